@@ -1,0 +1,74 @@
+# pbc_formation: developer and CI entry points.
+#   make venv    create/refresh .venv (Python 3.11) with the pinned deps and an editable install
+#   make demo    headless simulation of the thesis scenario, plot in out/demo.png
+#   make test    the test suite, on a per-run ROS domain, loopback discovery only
+#   make bench   every benchmarks/bench_*.py
+#   make lint    flake8, if installed in .venv
+#   make lock    regenerate requirements-lock.txt from a fresh venv
+#   make clean   build products (make distclean also removes .venv)
+
+SHELL := /bin/bash
+.DEFAULT_GOAL := venv
+
+PYTHON ?= $(shell command -v python3.11 >/dev/null 2>&1 && echo python3.11 || echo python3)
+VENV := .venv
+VPY := $(VENV)/bin/python
+STAMP := $(VENV)/.stamp
+PIP_FLAGS := -q --disable-pip-version-check
+PYTEST_ARGS ?=
+LOCK_VENV := build/lock-venv
+
+.PHONY: venv demo test bench lint lock clean distclean
+
+venv: $(STAMP)
+
+# Re-run only when the dependency declarations change; a second `make venv` is a no-op.
+$(STAMP): requirements.txt requirements-lock.txt setup.py setup.cfg
+	@test -x $(VPY) || { echo "creating $(VENV) with $(PYTHON)"; $(PYTHON) -m venv $(VENV); }
+	@$(VPY) -c 'import sys; sys.version_info[:2] == (3, 11) or print("warning: $(VENV) is Python %d.%d; the pins are for 3.11" % sys.version_info[:2])'
+	$(VPY) -m pip install $(PIP_FLAGS) --upgrade pip -c requirements-lock.txt
+	$(VPY) -m pip install $(PIP_FLAGS) -r requirements.txt -c requirements-lock.txt
+	$(VPY) -m pip install $(PIP_FLAGS) --no-deps -e .
+	@touch $@
+
+demo: venv
+	@mkdir -p out
+	$(VENV)/bin/pbc-formation simulate --config config/thesis_sim.yaml --scheme apbvc \
+		--uncertainty 0.8 --plot out/demo.png
+
+# ROS_DOMAIN_ID: the user's if set, else 1..100 from this shell's PID, so that concurrent
+# runs on one machine do not discover each other's nodes.
+test: venv
+	ROS_DOMAIN_ID="$${ROS_DOMAIN_ID:-$$(( $$$$ % 100 + 1 ))}" \
+	ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST \
+	RMW_IMPLEMENTATION=rmw_fastrtps_cpp \
+	$(VPY) -m pytest -q test $(PYTEST_ARGS)
+
+bench: venv
+	@if [ -d benchmarks ]; then $(VPY) -m benchmarks; else echo 'no benchmarks'; fi
+
+lint: venv
+	@if [ -x $(VENV)/bin/flake8 ]; then \
+		$(VENV)/bin/flake8 setup.py pbc_formation test benchmarks; \
+	else \
+		echo "flake8 is not installed in $(VENV) (lint is optional: $(VPY) -m pip install flake8)"; \
+	fi
+
+# Pins every package that `pip install -r requirements.txt` resolves to, pip and setuptools
+# included; the project itself is left out.
+lock:
+	rm -rf $(LOCK_VENV)
+	$(PYTHON) -m venv $(LOCK_VENV)
+	$(LOCK_VENV)/bin/python -m pip install $(PIP_FLAGS) --upgrade pip
+	$(LOCK_VENV)/bin/python -m pip install $(PIP_FLAGS) -r requirements.txt
+	{ echo '# Full `pip freeze --all` of a fresh Python 3.11 venv after'; \
+	  echo '#   pip install -r requirements.txt   (regenerate with `make lock`)'; \
+	  $(LOCK_VENV)/bin/python -m pip freeze --all --exclude pbc_formation; } > requirements-lock.txt
+	rm -rf $(LOCK_VENV)
+
+clean:
+	rm -rf out build install log .pytest_cache .hypothesis *.egg-info
+	find . -path ./$(VENV) -prune -o -name __pycache__ -type d -prune -exec rm -rf {} +
+
+distclean: clean
+	rm -rf $(VENV)

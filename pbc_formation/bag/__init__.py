@@ -1,0 +1,1 @@
+"""Bags (MCAP / rosbag2), their analysis and the thesis-style plots."""

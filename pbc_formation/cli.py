@@ -1,0 +1,145 @@
+"""The ``pbc-formation`` command.
+
+``pbc-formation simulate --config FILE [--scheme S] [--uncertainty U] [--seed K]
+[--duration S] [--json] [--plot FILE.png]`` runs the headless closed loop of the core.
+A bad file or flag exits with status 2 and one line naming the parameter, the value and
+what is allowed; never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+
+__all__ = ['main', 'build_parser']
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, exit 2
+        self.exit(2, f'{self.prog}: error: {message}\n')
+
+
+def _finite(name, lo=-math.inf, hi=math.inf, lo_open=False, hi_open=False):
+    def conv(text):
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f'{name}: invalid value {text!r}; allowed: a '
+                                             'number') from None
+        ok = math.isfinite(value) and (value > lo if lo_open else value >= lo) and \
+            (value < hi if hi_open else value <= hi)
+        if not ok:
+            lb = '(' if lo_open else '['
+            rb = ')' if hi_open else ']'
+            raise argparse.ArgumentTypeError(
+                f'{name}: invalid value {text!r}; allowed: a number in {lb}{lo:g}, {hi:g}{rb}')
+        return value
+    return conv
+
+
+def _seed(text):
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f'--seed: invalid value {text!r}; allowed: an '
+                                         'integer in [0, 2147483647]') from None
+    if not 0 <= value <= 2**31 - 1:
+        raise argparse.ArgumentTypeError(f'--seed: invalid value {text!r}; allowed: an '
+                                         'integer in [0, 2147483647]')
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of ``pbc-formation``."""
+    from pbc_formation.core.controllers import SCHEMES
+    parser = _Parser(prog='pbc-formation',
+                     description='Passivity-based formation control of differential-drive '
+                                 'robots (PBVC, APBVC, PBSC, RPBSC).')
+    sub = parser.add_subparsers(dest='command', metavar='COMMAND', parser_class=_Parser)
+    sub.required = True
+    sim = sub.add_parser('simulate', help='headless closed-loop simulation of the core')
+    sim.add_argument('--config', required=True, metavar='FILE',
+                     help='ROS 2 parameter YAML file (e.g. config/thesis_sim.yaml)')
+    sim.add_argument('--scheme', choices=list(SCHEMES), help='override the scheme')
+    sim.add_argument('--uncertainty', type=_finite('--uncertainty', -9.0, 1.0, hi_open=True),
+                     metavar='U', help='estimates = true * (1 - U), U < 1')
+    sim.add_argument('--seed', type=_seed, metavar='K',
+                     help='seed of the initial poses (3 m x 3 m box) and noise')
+    sim.add_argument('--duration', type=_finite('--duration', 0.0, 86400.0, lo_open=True),
+                     metavar='S', help='simulated time [s]')
+    sim.add_argument('--json', action='store_true', help='print one JSON object')
+    sim.add_argument('--plot', metavar='FILE.png', help='write thesis-style plots')
+    return parser
+
+
+def _summary_text(s: dict) -> str:
+    e = s['energy']
+    conv = f"yes, t_conv = {s['t_conv']:.3f} s" if s['converged'] else 'no'
+    lines = [
+        f"scheme {s['scheme']}  uncertainty {s['uncertainty']:+.2f}  seed {s['seed']}  "
+        f"duration {s['duration']:g} s  (wall {s['wall_s']:.2f} s)",
+        f"converged (phi <= {s['phi_stop']:g}): {conv}",
+        f"phi_final {s['phi_final']:.3e} J  formation error {s['formation_error_m'] * 1000:.3f}"
+        f" mm  switches {s['switches']}",
+        'Theta_hat / Theta: ' + '  '.join(f'{h:.4f}/{t:.4f}' for h, t in
+                                          zip(s['theta_hat_final'], s['theta_true'])),
+        f"energy: V0 {e['V0']:.4g} J  V_final {e['V_final']:.4g} J  dissipated "
+        f"{e['dissipated']:.4g} J  residual {e['residual']:+.3g} J  max leak "
+        f"{e['max_leak']:.3g} J ({100 * e['max_leak'] / e['V0']:.3f} % of V0)",
+    ]
+    if s.get('diverged'):
+        lines.append(f"DIVERGED at t = {s['t_diverged']} s")
+    return '\n'.join(lines)
+
+
+def _trace_from_result(result, cfg, index=0) -> dict:
+    ser = result.series
+    return {'t': result.t, 'x': ser['x'][:, index], 'y': ser['y'][:, index],
+            'th': ser['th'][:, index], 'theta_hat': ser['theta_hat'][:, index],
+            'phi': ser['phi'][:, index], 'V': ser['V'][:, index], 'D': ser['D'][:, index],
+            'theta_true': cfg.fleet.theta, 'edges': list(cfg.formation.edges),
+            'phi_stop': result.summaries[index]['phi_stop'], 'robots': list(cfg.fleet.names),
+            'title': f"{result.scheme.upper()}, U = {result.summaries[index]['uncertainty']:g}"
+                     f", seed {result.summaries[index]['seed']}"}
+
+
+def _cmd_simulate(args) -> int:
+    from pbc_formation.core.config import load_config
+    from pbc_formation.core.scenario import simulate
+    cfg = load_config(args.config, scheme=args.scheme, uncertainty=args.uncertainty,
+                      seed=args.seed, duration=args.duration)
+    result = simulate(cfg)
+    summary = result.summaries[0]
+    if args.plot:
+        from pbc_formation.bag.plots import plot_run
+        plot_run(_trace_from_result(result, cfg), args.plot)
+        summary['plot'] = args.plot
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        print(_summary_text(summary))
+        if args.plot:
+            print(f'plots written to {args.plot}')
+    return 0
+
+
+def main(argv=None) -> int:
+    """Entry point; returns the exit status."""
+    from pbc_formation import PbcError
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        if args.command == 'simulate':
+            return _cmd_simulate(args)
+    except PbcError as exc:
+        print(f'pbc-formation: error: {exc}', file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+    return 2
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,396 @@
+"""Typed, validated configuration loaded from a ROS 2 parameter YAML file.
+
+The file has the form ``/**: {ros__parameters: {...}}`` so that the same file configures
+the nodes with ``--ros-args --params-file``. Nested maps are ROS's dotted names
+(``time_varying: {k_s: 500.0}`` is the parameter ``time_varying.k_s``). Every parameter is
+listed in :data:`PARAMETERS` with its type, default, range, unit and description; the
+nodes declare their ROS parameters from the same table. A wrong value raises
+:class:`~pbc_formation.core.errors.ConfigError` naming the parameter, the value and what is
+allowed; an unknown key names the closest valid key.
+"""
+
+from __future__ import annotations
+
+import difflib
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from pbc_formation.core.controllers import SCHEMES, Gains
+from pbc_formation.core.errors import ConfigError
+from pbc_formation.core.formation import (GRAPH_PRESETS, SHAPE_PRESETS, Formation,
+                                          edges_for, laplacian, shape_offsets)
+from pbc_formation.core.params import Estimates, Fleet, as_robot_array
+
+__all__ = ['Param', 'PARAMETERS', 'Config', 'load_config', 'parse_parameters',
+           'load_yaml_parameters', 'TIME_VARYING', 'SWITCHING']
+
+TIME_VARYING = ('pbvc', 'apbvc')
+SWITCHING = ('pbsc', 'rpbsc')
+INF = math.inf
+
+
+@dataclass(frozen=True)
+class Param:
+    """One parameter: ``kind`` is float, int, str, bool, float_list, int_list, str_list."""
+
+    name: str
+    kind: str
+    default: object
+    description: str
+    unit: str = ''
+    lo: float = -INF
+    hi: float = INF
+    lo_open: bool = False
+    choices: tuple = ()
+    read_only: bool = False
+
+    def allowed(self) -> str:
+        """Human description of the allowed values."""
+        if self.choices:
+            return 'one of ' + ', '.join(self.choices)
+        base = {'float': 'a number', 'int': 'an integer', 'str': 'a string',
+                'bool': 'true or false', 'float_list': 'a list of numbers',
+                'int_list': 'a list of integers', 'str_list': 'a list of strings'}[self.kind]
+        if self.lo > -INF or self.hi < INF:
+            lo = '(' if self.lo_open else '['
+            base += f' in {lo}{self.lo:g}, {self.hi:g}]'
+        if self.unit:
+            base += f' [{self.unit}]'
+        return base
+
+    def check(self, value):
+        """Return ``value`` converted to this parameter's type, or raise ConfigError."""
+        bad = ConfigError(self.name, value, self.allowed())
+        if self.kind in ('float', 'int'):
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise bad
+            if self.kind == 'int' and not float(value).is_integer():
+                raise bad
+            value = int(value) if self.kind == 'int' else float(value)
+            self._range(value, bad)
+            return value
+        if self.kind == 'str':
+            if not isinstance(value, str) or (self.choices and value not in self.choices):
+                raise bad
+            return value
+        if self.kind == 'bool':
+            if not isinstance(value, bool):
+                raise bad
+            return value
+        if not isinstance(value, (list, tuple)) or len(value) == 0:
+            raise bad
+        out = []
+        for item in value:
+            if self.kind == 'str_list':
+                if not isinstance(item, str):
+                    raise bad
+                out.append(item)
+                continue
+            if isinstance(item, bool) or not isinstance(item, (int, float)):
+                raise bad
+            if self.kind == 'int_list' and not float(item).is_integer():
+                raise bad
+            item = int(item) if self.kind == 'int_list' else float(item)
+            self._range(item, bad)
+            out.append(item)
+        return out
+
+    def _range(self, value, bad):
+        if isinstance(value, float) and not math.isfinite(value):
+            raise bad
+        if value < self.lo or value > self.hi or (self.lo_open and value == self.lo):
+            raise bad
+
+
+def _p(*args, **kw):
+    return Param(*args, **kw)
+
+
+_ROBOT = 'one per robot'
+PARAMETERS = {p.name: p for p in [
+    _p('robots', 'str_list', None, 'robot names, also their ROS namespaces', read_only=True),
+    _p('mass', 'float_list', None, f'true mass m_i, {_ROBOT}', 'kg', 0, lo_open=True,
+       read_only=True),
+    _p('inertia', 'float_list', None, f'true inertia I_i about the centre, {_ROBOT}',
+       'kg m^2', 0, lo_open=True, read_only=True),
+    _p('com_offset', 'float_list', None, f'centre-of-mass offset d_i ahead of the centre, '
+       f'{_ROBOT}', 'm', 0, read_only=True),
+    _p('wheel_radius', 'float_list', [0.0325], f'wheel radius r_w, {_ROBOT} or one value',
+       'm', 0, lo_open=True, read_only=True),
+    _p('half_track', 'float_list', [0.1], f'centre-to-wheel distance c, {_ROBOT} or one '
+       'value', 'm', 0, lo_open=True, read_only=True),
+    _p('gear_ratio', 'float_list', [1.0], f'gearbox ratio G (motor/wheel), {_ROBOT} or one '
+       'value', '', 0, lo_open=True, read_only=True),
+    _p('estimated_mass', 'float_list', None, 'nominal mass m_hat (overrides uncertainty)',
+       'kg', 0, lo_open=True),
+    _p('estimated_inertia', 'float_list', None, 'nominal inertia I_hat (overrides '
+       'uncertainty)', 'kg m^2', 0, lo_open=True),
+    _p('estimated_theta', 'float_list', None, 'nominal Theta_hat = m_hat d (overrides '
+       'uncertainty)', 'kg m'),
+    _p('uncertainty', 'float', 0.0, 'U: estimates = true * (1 - U); negative over-estimates',
+       '', -9.0, 1.0, read_only=True),
+    _p('scheme', 'str', 'apbvc', 'control scheme', choices=tuple(SCHEMES)),
+    _p('graph', 'str', 'ring', 'formation graph', choices=GRAPH_PRESETS + ('explicit',),
+       read_only=True),
+    _p('edges', 'int_list', None, 'explicit edges as a flat list i0, j0, i1, j1, ...', '',
+       0, read_only=True),
+    _p('shape', 'str', 'polygon', 'desired shape', choices=SHAPE_PRESETS, read_only=True),
+    _p('shape_size', 'float', 1.0, 'polygon side / line spacing / isosceles base', 'm', 0,
+       lo_open=True, read_only=True),
+    _p('shape_height', 'float', None, 'isosceles apex height', 'm', 0, lo_open=True,
+       read_only=True),
+    _p('offsets_x', 'float_list', None, 'explicit offsets o_d x', 'm', read_only=True),
+    _p('offsets_y', 'float_list', None, 'explicit offsets o_d y', 'm', read_only=True),
+    _p('initial_x', 'float_list', None, 'initial x (else drawn from the seed)', 'm'),
+    _p('initial_y', 'float_list', None, 'initial y (else drawn from the seed)', 'm'),
+    _p('initial_yaw', 'float_list', None, 'initial yaw (else drawn from the seed)', 'rad'),
+    _p('initial_box', 'float', 3.0, 'side of the square initial positions are drawn from',
+       'm', 0, lo_open=True),
+    _p('seed', 'int', 0, 'random seed for initial poses and noise', '', 0, 2**31 - 1),
+    _p('duration', 'float', 30.0, 'simulated time', 's', 0, 86400.0, lo_open=True),
+    _p('control_rate', 'float', 240.0, 'controller rate (the mocap rate)', 'Hz', 1.0,
+       10000.0, read_only=True),
+    _p('plant_rate', 'float', 1000.0, 'minimal RK4 rate of the plant (>= control_rate)',
+       'Hz', 1.0, 1e6, read_only=True),
+    _p('final_heading', 'float', None, 'final heading r_d after the stop (absent: hold)',
+       'rad', -10.0, 10.0),
+    _p('restart_ratio', 'float', 100.0, 'resume after a stop when phi > ratio * phi_stop '
+       '(0: never)', '', 0.0),
+    _p('zoh_compensation', 'bool', True, 'evaluate position/heading terms at mid-period '
+       '(second-order accurate zero-order hold)'),
+    _p('mocap.position_noise', 'float', 0.0, 'mocap position noise (std)', 'm', 0.0, 1.0),
+    _p('mocap.yaw_noise', 'float', 0.0, 'mocap yaw noise (std)', 'rad', 0.0, 1.0),
+    _p('velocity.source', 'str', 'plant', 'plant (ground truth / odometry) or differentiate '
+       '(from mocap poses)', choices=('plant', 'differentiate')),
+    _p('velocity.filter_hz', 'float', 20.0, 'low-pass cut-off of differentiated velocity',
+       'Hz', 0.0, 1e4, lo_open=True),
+]}
+
+
+def _gain_params(prefix, k_s, phi_stop, extra):
+    common = [
+        _p(f'{prefix}.k_s', 'float', k_s, 'potential gain k_s (5.3)', 'N/m', 0, lo_open=True),
+        _p(f'{prefix}.b_s', 'float', 60.0, 'damping b_s', 'N s/m', 0, lo_open=True),
+        _p(f'{prefix}.k_p', 'float', 5.0, 'heading stiffness k_p', 'N m/rad', 0, lo_open=True),
+        _p(f'{prefix}.k_d', 'float', 3.0, 'heading damping k_d', 'N m s/rad', 0, lo_open=True),
+        _p(f'{prefix}.phi_stop', 'float', phi_stop, 'stopping threshold on phi', 'J', 0,
+           lo_open=True),
+        _p(f'{prefix}.stop_speed', 'float', 0.01, 'max ||v|| for the practical stop', 'm/s',
+           0, lo_open=True),
+    ]
+    for p in common + extra:
+        PARAMETERS[p.name] = p
+
+
+_gain_params('time_varying', 500.0, 1e-5, [
+    _p('time_varying.omega_o', 'float', 1.0, 'heading reference rate omega_o', 'rad/s',
+       -50.0, 50.0),
+    _p('time_varying.heading0', 'float', 0.0, 'heading reference th_o(0)', 'rad', -10.0, 10.0),
+    _p('time_varying.gamma', 'float', 50.0, 'APBVC adaptation gain gamma (3.10)', '', 0,
+       lo_open=True),
+])
+_gain_params('switching', 200.0, 2e-5, [
+    _p('switching.headings', 'float_list', [0.0, math.pi / 2], 'switching headings th_sigma',
+       'rad', -10.0, 10.0),
+    _p('switching.delta_m', 'float', 1e-4, 'strip half-width delta_m around G_sigma', 'm', 0,
+       lo_open=True),
+    _p('switching.eps_v', 'float', 1e-3, 'max ||v|| to switch', 'm/s', 0, lo_open=True),
+    _p('switching.heading_tol', 'float', 1e-3, 'max |th - th_sigma| to switch', 'rad', 0,
+       lo_open=True),
+    _p('switching.rate_tol', 'float', 1e-2, 'max |w| to switch; sgn -> sat below it',
+       'rad/s', 0, lo_open=True),
+    _p('switching.min_dwell', 'float', 0.5, 'min time between switches', 's', 0.0),
+])
+for _q in [
+    _p('robust.eta', 'float', 5.0, 'RPBSC sliding gain eta (4.5), >= |Theta_tilde| |w|',
+       'kg m/s', 0.0),
+    _p('robust.rho', 'float', 1.0, 'RPBSC bound rho >= ||Theta - Theta_hat|| (4.10)',
+       'kg m', 0.0),
+    _p('robust.eps_r', 'float', 1e-3, 'boundary layer eps of (4.11)', 'kg m^2/s^3', 0,
+       lo_open=True),
+    _p('robust.eps_s', 'float', 1e-3, 'sat(v / eps_s) boundary layer of (4.13)', 'm/s', 0,
+       lo_open=True),
+    _p('robust.leak_norm', 'str', 'robot', 'robot: |w_i| per robot; stacked: ||r\'||',
+       choices=('robot', 'stacked')),
+]:
+    PARAMETERS[_q.name] = _q
+
+
+def _flatten(tree, prefix=''):
+    out = {}
+    for key, val in tree.items():
+        name = f'{prefix}{key}'
+        if isinstance(val, dict):
+            out.update(_flatten(val, name + '.'))
+        else:
+            out[name] = val
+    return out
+
+
+def parse_parameters(raw: dict, schema: dict = PARAMETERS) -> dict:
+    """Validate a flat {name: value} dict; return typed values (missing keys absent)."""
+    out = {}
+    for name, value in raw.items():
+        if name not in schema:
+            close = difflib.get_close_matches(name, list(schema), n=1, cutoff=0.5)
+            hint = f'a known parameter (did you mean {close[0]!r}?)' if close else \
+                'a known parameter (see README, Configuration)'
+            raise ConfigError(name, value, hint)
+        out[name] = schema[name].check(value)
+    return out
+
+
+def load_yaml_parameters(path, node: str | None = None) -> dict:
+    """Read the flat parameters of ``/**`` (and of the section ``node``) from a YAML file."""
+    import yaml
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError('--config', str(path), 'an existing YAML parameter file')
+    try:
+        doc = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, 'problem_mark', None)
+        where = f' (line {mark.line + 1})' if mark else ''
+        raise ConfigError('--config', str(path), f'valid YAML{where}') from None
+    if not isinstance(doc, dict) or not doc:
+        raise ConfigError('--config', str(path), "a map '/**: {ros__parameters: {...}}'")
+    flat = {}
+    for section in ['/**'] + ([node] if node else []):
+        if section not in doc:
+            continue
+        body = doc[section]
+        if not isinstance(body, dict) or set(body) != {'ros__parameters'} or \
+                not isinstance(body['ros__parameters'], dict):
+            raise ConfigError(section, body, "a map with the single key 'ros__parameters'")
+        flat.update(_flatten(body['ros__parameters']))
+    if '/**' not in doc:
+        raise ConfigError('--config', str(path), "a '/**:' section with ros__parameters")
+    return flat
+
+
+@dataclass
+class Config:
+    """The validated configuration of one scenario (see :data:`PARAMETERS`)."""
+
+    values: dict
+    fleet: Fleet = field(init=False)
+    formation: Formation = field(init=False)
+
+    def __post_init__(self):
+        v = self.values
+        for name, p in PARAMETERS.items():
+            if name not in v and p.default is not None:
+                v[name] = p.default
+        for name in ('robots', 'mass', 'inertia', 'com_offset'):
+            if name not in v:
+                raise ConfigError(name, None, f'required: {PARAMETERS[name].allowed()}')
+        n = len(v['robots'])
+        per = {}
+        for name in ('mass', 'inertia', 'com_offset', 'wheel_radius', 'half_track',
+                     'gear_ratio'):
+            val = v[name]
+            per[name] = val[0] if len(val) == 1 and name in (
+                'wheel_radius', 'half_track', 'gear_ratio') else val
+        self.fleet = Fleet(names=tuple(v['robots']), **per)
+        edges = edges_for(v['graph'], n, v.get('edges'))
+        if v['graph'] != 'explicit' and 'edges' in v:
+            raise ConfigError('edges', v['edges'], "only with graph: 'explicit'")
+        lap = laplacian(n, edges)
+        ox, oy = shape_offsets(v['shape'], n, v['shape_size'], v.get('shape_height'),
+                               v.get('offsets_x'), v.get('offsets_y'))
+        self.formation = Formation(lap, ox, oy, edges)
+        if v['plant_rate'] < v['control_rate']:
+            raise ConfigError('plant_rate', v['plant_rate'],
+                              f">= control_rate ({v['control_rate']:g} Hz)")
+        for name in ('initial_x', 'initial_y', 'initial_yaw'):
+            if name in v:
+                as_robot_array(name, v[name], n)
+        given = [name in v for name in ('initial_x', 'initial_y', 'initial_yaw')]
+        if any(given) and not all(given):
+            missing = [nm for nm, g in zip(('initial_x', 'initial_y', 'initial_yaw'), given)
+                       if not g]
+            raise ConfigError(missing[0], None, 'initial_x, initial_y and initial_yaw together')
+        if len(set(v['switching.headings'])) < 2:
+            raise ConfigError('switching.headings', v['switching.headings'],
+                              'at least two distinct headings')
+        self.estimates()  # validates estimated_* lengths
+        self.gains()
+
+    # -- derived views ----------------------------------------------------------------------
+    @property
+    def scheme(self) -> str:
+        """The configured scheme."""
+        return self.values['scheme']
+
+    @property
+    def control_period(self) -> float:
+        """Control period [s]."""
+        return 1.0 / self.values['control_rate']
+
+    @property
+    def substeps(self) -> int:
+        """RK4 sub-steps per control period: ceil(plant_rate / control_rate)."""
+        return int(math.ceil(self.values['plant_rate'] / self.values['control_rate'] - 1e-9))
+
+    def estimates(self, uncertainty: float | None = None) -> Estimates:
+        """Nominal parameters for ``uncertainty`` (default: the configured U)."""
+        v = self.values
+        u = v['uncertainty'] if uncertainty is None else uncertainty
+        return self.fleet.estimates(u, mass=v.get('estimated_mass'),
+                                    inertia=v.get('estimated_inertia'),
+                                    theta=v.get('estimated_theta'))
+
+    def gains(self, scheme: str | None = None) -> Gains:
+        """The :class:`Gains` of ``scheme`` (default: the configured scheme)."""
+        scheme = scheme or self.scheme
+        if scheme not in SCHEMES:
+            raise ConfigError('scheme', scheme, ', '.join(SCHEMES))
+        v = self.values
+        fam = 'time_varying' if scheme in TIME_VARYING else 'switching'
+        kw = {k: v[f'{fam}.{k}'] for k in ('k_s', 'b_s', 'k_p', 'k_d', 'phi_stop',
+                                             'stop_speed')}
+        kw.update(omega_o=v['time_varying.omega_o'], heading0=v['time_varying.heading0'],
+                  gamma=v['time_varying.gamma'], headings=tuple(v['switching.headings']),
+                  delta_m=v['switching.delta_m'], eps_v=v['switching.eps_v'],
+                  heading_tol=v['switching.heading_tol'], rate_tol=v['switching.rate_tol'],
+                  min_dwell=v['switching.min_dwell'], eta=v['robust.eta'],
+                  rho=v['robust.rho'], eps_r=v['robust.eps_r'], eps_s=v['robust.eps_s'],
+                  leak_norm=v['robust.leak_norm'], restart_ratio=v['restart_ratio'],
+                  final_heading=v.get('final_heading', float('nan')),
+                  predict=v['zoh_compensation'])
+        return Gains(**kw)
+
+    def initial_poses(self, seed: int | None = None):
+        """Initial (x, y, yaw), each (N,): from the file, else drawn from ``seed``.
+
+        Positions uniform in an ``initial_box`` square centred on the origin, yaw uniform in
+        [-pi, pi).
+        """
+        v = self.values
+        if 'initial_x' in v:
+            return (np.array(v['initial_x'], float), np.array(v['initial_y'], float),
+                    np.array(v['initial_yaw'], float))
+        rng = np.random.default_rng(v['seed'] if seed is None else seed)
+        n = self.fleet.n
+        half = v['initial_box'] / 2
+        x = rng.uniform(-half, half, n)
+        y = rng.uniform(-half, half, n)
+        th = rng.uniform(-np.pi, np.pi, n)
+        return x, y, th
+
+    def with_overrides(self, **overrides) -> 'Config':
+        """A new Config with some values replaced (validated like the file)."""
+        vals = dict(self.values)
+        vals.update(parse_parameters({k: val for k, val in overrides.items()
+                                      if val is not None}))
+        return Config(vals)
+
+
+def load_config(path, node: str | None = None, **overrides) -> Config:
+    """Load and validate a parameter file; ``overrides`` (non-None) replace file values."""
+    raw = parse_parameters(load_yaml_parameters(path, node))
+    raw.update(parse_parameters({k: val for k, val in overrides.items() if val is not None}))
+    return Config(raw)

@@ -1,0 +1,199 @@
+"""Shared interface of the four passivity-based schemes (thesis Ch. 3-4).
+
+A controller is a discrete-time system run at the control rate:
+
+* state (:class:`ControllerState`, inspectable and copyable): ``theta_hat`` (..., N)
+  estimated Theta = m d [kg m]; ``sigma`` (...) switching index; ``switches`` (...) count;
+  ``stopped`` (...) practical-stop flag and ``t_stop`` [s]; ``ref_heading`` [rad] and
+  ``ref_t0`` [s], the heading reference th_ref(t) = ref_heading + omega (t - ref_t0);
+  ``t_last_switch`` [s].
+* input: time ``t`` [s] and a measurement x, y [m], th [rad], v [m/s], w [rad/s], each
+  (..., N); the control period ``dt`` [s].
+* output (:class:`ControlOutput`): ``u_s`` [N], ``u_r`` [N m], each (..., N), plus the
+  potential phi [J] and the heading reference used.
+* parameters: :class:`Gains` and the nominal :class:`~pbc_formation.core.params.Estimates`.
+
+External forces delta_s, delta_r are taken as zero (no known disturbance model).
+"""
+
+from __future__ import annotations
+
+import abc
+import copy
+import dataclasses
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from pbc_formation.core.formation import Formation, projected_gradient, wrap_angle
+
+__all__ = ['Gains', 'ControllerState', 'ControlOutput', 'Controller']
+
+
+@dataclass(frozen=True)
+class Gains:
+    """Gains of all schemes (each uses a subset), SI units.
+
+    Common: ``k_s`` potential gain [N/m], ``b_s`` damping [N s/m], ``k_p`` [N m/rad] and
+    ``k_d`` [N m s/rad] heading PD gains, ``phi_stop`` [J] stopping threshold,
+    ``stop_speed`` [m/s] max ||v|| for the practical stop, ``final_heading`` [rad] r_d
+    (NaN: hold the current common heading), ``restart_ratio``: resume when phi exceeds
+    ``restart_ratio * phi_stop`` after a stop (0 disables).
+    Time-varying (PBVC/APBVC): ``omega_o`` [rad/s], ``heading0`` th_o(0) [rad];
+    ``gamma`` adaptation gain [kg m / (rad^2 m) ... i.e. 1/(kg s)] of (3.10).
+    Switching (PBSC/RPBSC): ``headings`` [rad], ``delta_m`` [m] strip half-width,
+    ``eps_v`` [m/s], ``heading_tol`` [rad], ``rate_tol`` [rad/s] (settled headings),
+    ``min_dwell`` [s] between switches.
+    Robust (RPBSC): ``eta`` [kg m/s] (4.5), ``rho`` [kg m] (4.10), ``eps_r`` (4.11),
+    ``eps_s`` [m/s] sat boundary layer (4.13), ``leak_norm`` 'robot' (|w_i|) or
+    'stacked' (||r'||).
+    ``predict``: evaluate the position- and heading-dependent terms at the middle of the
+    hold interval, s(t + dt/2) ~ s + D_s v dt/2, th + w dt/2 (ZOH compensation; the held
+    output is then second-order accurate in dt). False evaluates them at the sample.
+    """
+
+    k_s: float = 500.0
+    b_s: float = 60.0
+    k_p: float = 20.0
+    k_d: float = 5.0
+    phi_stop: float = 1e-5
+    stop_speed: float = 0.01
+    final_heading: float = float('nan')
+    restart_ratio: float = 100.0
+    omega_o: float = 1.0
+    heading0: float = 0.0
+    gamma: float = 50.0
+    headings: tuple = (0.0, np.pi / 2)
+    delta_m: float = 1e-4
+    eps_v: float = 1e-3
+    heading_tol: float = 1e-3
+    rate_tol: float = 1e-2
+    min_dwell: float = 0.5
+    eta: float = 5.0
+    rho: float = 1.0
+    eps_r: float = 1e-3
+    eps_s: float = 1e-3
+    leak_norm: str = 'robot'
+    predict: bool = True
+
+    def replace(self, **changes) -> 'Gains':
+        """A copy with ``changes`` applied."""
+        return dataclasses.replace(self, **changes)
+
+
+@dataclass
+class ControllerState:
+    """Explicit state of a controller (see module docstring)."""
+
+    theta_hat: np.ndarray
+    sigma: np.ndarray
+    switches: np.ndarray
+    stopped: np.ndarray
+    t_stop: np.ndarray
+    ref_heading: np.ndarray
+    ref_t0: np.ndarray
+    t_last_switch: np.ndarray
+    extra: dict = field(default_factory=dict)
+
+    def copy(self) -> 'ControllerState':
+        """Deep copy."""
+        return copy.deepcopy(self)
+
+
+@dataclass
+class ControlOutput:
+    """One control step's output (arrays (..., N) unless noted)."""
+
+    u_s: np.ndarray
+    u_r: np.ndarray
+    phi: np.ndarray          # (...)
+    heading_ref: np.ndarray  # (..., N)
+    g: np.ndarray            # projected gradient [N]
+
+
+class Controller(abc.ABC):
+    """Base class: potential, projected gradient, practical stop and state handling."""
+
+    scheme = ''
+    switching = False
+
+    def __init__(self, gains: Gains, formation: Formation, theta_hat0, batch_shape=(),
+                 mass_hat=None):
+        self.gains = gains
+        self.mass_hat = None if mass_hat is None else np.asarray(mass_hat, dtype=float)
+        self.formation = formation
+        self.batch_shape = tuple(batch_shape)
+        self._theta_hat0 = np.broadcast_to(np.asarray(theta_hat0, dtype=float),
+                                           self.batch_shape + (formation.n,)).copy()
+        self.reset()
+
+    # -- state -------------------------------------------------------------------------
+    def reset(self, t0: float = 0.0) -> None:
+        """Return to the initial state at time ``t0``."""
+        b = self.batch_shape
+        self.state = ControllerState(
+            theta_hat=self._theta_hat0.copy(),
+            sigma=np.zeros(b, dtype=int),
+            switches=np.zeros(b, dtype=int),
+            stopped=np.zeros(b, dtype=bool),
+            t_stop=np.full(b, np.nan),
+            ref_heading=np.full(b, float(self._initial_heading())),
+            ref_t0=np.full(b, float(t0)),
+            t_last_switch=np.full(b, float(t0)),
+        )
+
+    def _initial_heading(self) -> float:
+        return self.gains.heading0
+
+    def set_gains(self, gains: Gains) -> None:
+        """Replace the gains; takes effect at the next step. State is kept."""
+        if self.switching and len(gains.headings) != len(self.gains.headings):
+            self.state.sigma = np.minimum(self.state.sigma, len(gains.headings) - 1)
+        self.gains = gains
+        self._gains_changed()
+
+    def _gains_changed(self) -> None:
+        pass
+
+    # -- helpers -----------------------------------------------------------------------
+    def _predict(self, x, y, th, v, w, dt):
+        if not self.gains.predict:
+            return x, y, th
+        h = 0.5 * dt
+        thm = th + 0.5 * h * w
+        return x + h * v * np.cos(thm), y + h * v * np.sin(thm), th + h * w
+
+    def _common(self, x, y, th):
+        ex, ey = self.formation.errors(x, y)
+        phi = self.formation.potential(x, y, self.gains.k_s)
+        g = projected_gradient(ex, ey, th, self.gains.k_s)
+        return ex, ey, phi, g
+
+    def _practical_stop(self, t, phi, v, hold_heading):
+        """Latch the practical stop (end of Sec. 3.2 / 4.2) and re-arm if phi grew back."""
+        gn = self.gains
+        st = self.state
+        speed = np.sqrt(np.sum(v * v, axis=-1))
+        newly = (~st.stopped) & (phi <= gn.phi_stop) & (speed <= gn.stop_speed)
+        if np.any(newly):
+            final = hold_heading if np.isnan(gn.final_heading) else np.full_like(
+                hold_heading, gn.final_heading)
+            st.ref_heading = np.where(newly, final, st.ref_heading)
+            st.t_stop = np.where(newly, t, st.t_stop)
+            st.stopped = st.stopped | newly
+        if gn.restart_ratio > 0:
+            resume = st.stopped & (phi > gn.restart_ratio * gn.phi_stop)
+            if np.any(resume):
+                st.stopped = st.stopped & ~resume
+                st.ref_t0 = np.where(resume, t, st.ref_t0)
+                st.t_last_switch = np.where(resume, t, st.t_last_switch)
+        return newly
+
+    @abc.abstractmethod
+    def step(self, t: float, x, y, th, v, w, dt: float) -> ControlOutput:
+        """Compute (u_s, u_r) from the measurement at time ``t``; ``dt`` is the period."""
+
+    @staticmethod
+    def heading_error(th, ref):
+        """th - ref wrapped to [-pi, pi) [rad]."""
+        return wrap_angle(th - ref)

@@ -1,0 +1,127 @@
+"""Passivity-based switching control: PBSC (3.1)+(4.1) and RPBSC (4.5), (4.9)-(4.11), (4.13).
+
+Headings are held at r_sigma = th_sigma 1_N, th_sigma from ``gains.headings``::
+
+    PBSC   u_s = -Theta_hat w^2 - b_s v - g
+           u_r = Theta_hat w v - k_d w - k_p wrap(th - th_sigma)          (Q_rs,hat v)
+    RPBSC  u_s = -Theta_hat w^2 - b_s v - g - eta |w| sgn(v)   (sat(v/eps_s) once |w| small)
+           u_r = (v w)(Theta_hat + du_r) - k_d w - k_p wrap(th - th_sigma)
+           du_r = -rho y / ||y|| if ||y|| > eps_r else -rho y / eps_r,  y = (v_i w_i^2)_i
+
+Supervisor (Th. 3 / Th. 4): switch sigma -> sigma + 1 (mod p_s) when (1) phi > phi_stop,
+(2) dist(s, G_sigma) <= delta_m (exact, see
+:class:`~pbc_formation.core.formation.ManifoldDistance`), (3) ||v|| <= eps_v, and the headings
+have settled (max |th - th_sigma| <= heading_tol, max |w| <= rate_tol), at least
+``min_dwell`` after the previous switch. The settling condition is applied to PBSC too: it
+is the "s stabilises on G_sigma" premise of Th. 3. When phi <= phi_stop (and ||v|| <=
+stop_speed) the last switch goes to r_d (default: keep th_sigma).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from pbc_formation.core.controllers.base import ControlOutput, Controller
+from pbc_formation.core.formation import ManifoldDistance
+
+__all__ = ['PBSC', 'RPBSC']
+
+
+class PBSC(Controller):
+    """Nominal passivity-based switching control."""
+
+    scheme = 'pbsc'
+    switching = True
+    robust = False
+
+    def __init__(self, gains, formation, theta_hat0, batch_shape=(), mass_hat=None):
+        self._dist = ManifoldDistance(formation.lap, gains.headings)
+        super().__init__(gains, formation, theta_hat0, batch_shape, mass_hat)
+
+    def _initial_heading(self) -> float:
+        return float(self.gains.headings[0])
+
+    def _gains_changed(self) -> None:
+        self._dist = ManifoldDistance(self.formation.lap, self.gains.headings)
+
+    def manifold_distance(self, x, y):
+        """dist(s, G_sigma) [m] for the current switching index, shape (...)."""
+        ex, ey = self.formation.errors(x, y)
+        return self._dist(ex, ey, self.state.sigma)
+
+    def target_heading(self):
+        """Current set-point th_sigma (or r_d after the stop) [rad], shape (...)."""
+        hd = np.asarray(self.gains.headings, dtype=float)[self.state.sigma]
+        return np.where(self.state.stopped, self.state.ref_heading, hd)
+
+    def _supervise(self, t, ex, ey, phi, th, v, w):
+        gn = self.gains
+        st = self.state
+        hd = np.asarray(gn.headings, dtype=float)[st.sigma]
+        self._practical_stop(t, phi, v, hd)
+        dist = self._dist(ex, ey, st.sigma)
+        speed = np.sqrt(np.sum(v * v, axis=-1))
+        settled = (np.max(np.abs(self.heading_error(th, hd[..., None])), axis=-1)
+                   <= gn.heading_tol) & (np.max(np.abs(w), axis=-1) <= gn.rate_tol)
+        switch = ((~st.stopped) & (phi > gn.phi_stop) & (dist <= gn.delta_m)
+                  & (speed <= gn.eps_v) & settled & (t - st.t_last_switch >= gn.min_dwell))
+        if np.any(switch):
+            st.sigma = np.where(switch, (st.sigma + 1) % len(gn.headings), st.sigma)
+            st.switches = st.switches + switch
+            st.t_last_switch = np.where(switch, t, st.t_last_switch)
+        return dist
+
+    def _sliding_s(self, v, w, dt):
+        return 0.0
+
+    def _sliding_r(self, v, w):
+        return 0.0
+
+    def step(self, t, x, y, th, v, w, dt):
+        gn = self.gains
+        st = self.state
+        x, y, th = self._predict(x, y, th, v, w, dt)
+        ex, ey, phi, g = self._common(x, y, th)
+        self._supervise(t, ex, ey, phi, th, v, w)
+        ref = self.target_heading()[..., None]
+        u_s = -st.theta_hat * w * w - gn.b_s * v - g - self._sliding_s(v, w, dt)
+        u_r = (v * w) * (st.theta_hat + self._sliding_r(v, w)) - gn.k_d * w \
+            - gn.k_p * self.heading_error(th, ref)
+        return ControlOutput(u_s=u_s, u_r=u_r, phi=phi,
+                             heading_ref=np.broadcast_to(ref, th.shape), g=g)
+
+
+class RPBSC(PBSC):
+    """Robust passivity-based switching control (sliding-mode terms (4.5), (4.11))."""
+
+    scheme = 'rpbsc'
+    robust = True
+
+    def _sliding_s(self, v, w, dt):
+        """eta |w| sgn(v) (4.5), or eta |w| sat(v / eps_s) (4.13) once |w| <= rate_tol.
+
+        The signum is discretised implicitly (backward Euler of the set-valued sgn,
+        Acary & Brogliato 2010): sgn(v) -> sat(m_hat v / (eta |w| dt)), i.e. never more
+        force than stops v within one control period. It equals sgn(v) whenever that
+        force would not overshoot, removes the chattering of an explicit sgn at 240 Hz, and
+        is always dissipative (same sign as v).
+        """
+        gn = self.gains
+        if gn.leak_norm == 'stacked':
+            wn = np.sqrt(np.sum(w * w, axis=-1, keepdims=True))
+        else:
+            wn = np.abs(w)
+        force = gn.eta * wn
+        turning = np.abs(w) > gn.rate_tol
+        if self.mass_hat is not None:
+            layer = np.maximum(force * dt / self.mass_hat, 1e-12)
+        else:
+            layer = np.full_like(force, 1e-12)
+        sgn = np.clip(v / np.where(turning, layer, np.maximum(layer, gn.eps_s)), -1.0, 1.0)
+        return force * sgn
+
+    def _sliding_r(self, v, w):
+        gn = self.gains
+        y = v * w * w
+        norm = np.sqrt(np.sum(y * y, axis=-1, keepdims=True))
+        return -gn.rho * y / np.maximum(norm, gn.eps_r)

@@ -1,0 +1,97 @@
+"""WMR plant: the full Lagrangian form (5.1) and the reduced dynamics (2.8)-(2.9).
+
+State layout (explicit, batched): an array ``X`` of shape (..., 6, N) with rows
+``x, y, th, v, w, z``: geometric centre [m], yaw [rad], forward speed [m/s], yaw rate
+[rad/s] and the dissipation quadrature ``z`` with z' = v^2 [m^2/s] (used by the energy audit).
+Inputs: ``u_s`` [N] and ``u_r`` [N m], shape (..., N), held constant over a step
+(zero-order hold). Parameters: :class:`~pbc_formation.core.params.Fleet` (true values).
+
+Reduced dynamics per robot (SPEC.md section 1)::
+
+    x' = v cos th,  y' = v sin th,  th' = w
+    m v' - m d w^2 = u_s          (H_s = m, Q_sr = -m d w)
+    I w' + m d w v = u_r          (H_r = I, Q_rs = +m d w)
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ['X', 'Y', 'TH', 'V', 'W', 'Z', 'NSTATE', 'make_state', 'reduced_rhs', 'rk4_step',
+           'integrate_hold', 'full_matrices', 'kinetic_energy']
+
+X, Y, TH, V, W, Z = range(6)
+NSTATE = 6
+
+
+def make_state(x, y, th, v=None, w=None) -> np.ndarray:
+    """Stack per-robot arrays (..., N) into a state of shape (..., 6, N)."""
+    x = np.asarray(x, dtype=float)
+    zeros = np.zeros_like(x)
+    y = np.broadcast_to(np.asarray(y, dtype=float), x.shape)
+    th = np.broadcast_to(np.asarray(th, dtype=float), x.shape)
+    v = zeros if v is None else np.broadcast_to(np.asarray(v, dtype=float), x.shape)
+    w = zeros if w is None else np.broadcast_to(np.asarray(w, dtype=float), x.shape)
+    return np.stack([x, y, th, v, w, zeros], axis=-2)
+
+
+def reduced_rhs(state: np.ndarray, u_s: np.ndarray, u_r: np.ndarray, mass: np.ndarray,
+                inertia: np.ndarray, theta: np.ndarray) -> np.ndarray:
+    """Time derivative of ``state`` (..., 6, N) under inputs ``u_s``, ``u_r`` (..., N).
+
+    ``theta`` is the true Theta = m d [kg m]. Pure function.
+    """
+    th = state[..., TH, :]
+    v = state[..., V, :]
+    w = state[..., W, :]
+    out = np.empty_like(state)
+    out[..., X, :] = v * np.cos(th)
+    out[..., Y, :] = v * np.sin(th)
+    out[..., TH, :] = w
+    out[..., V, :] = (u_s + theta * w * w) / mass
+    out[..., W, :] = (u_r - theta * w * v) / inertia
+    out[..., Z, :] = v * v
+    return out
+
+
+def rk4_step(state, u_s, u_r, dt, mass, inertia, theta):
+    """One classical Runge-Kutta step of length ``dt`` [s] with inputs held."""
+    k1 = reduced_rhs(state, u_s, u_r, mass, inertia, theta)
+    k2 = reduced_rhs(state + 0.5 * dt * k1, u_s, u_r, mass, inertia, theta)
+    k3 = reduced_rhs(state + 0.5 * dt * k2, u_s, u_r, mass, inertia, theta)
+    k4 = reduced_rhs(state + dt * k3, u_s, u_r, mass, inertia, theta)
+    return state + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+
+
+def integrate_hold(state, u_s, u_r, period, substeps, mass, inertia, theta):
+    """Advance ``state`` by one control ``period`` [s] in ``substeps`` RK4 steps (ZOH)."""
+    h = period / substeps
+    for _ in range(substeps):
+        state = rk4_step(state, u_s, u_r, h, mass, inertia, theta)
+    return state
+
+
+def kinetic_energy(state, mass, inertia):
+    """kappa_s = sum m v^2 / 2 and kappa_r = sum I w^2 / 2 [J], each shape (...)."""
+    v = state[..., V, :]
+    w = state[..., W, :]
+    return 0.5 * np.sum(mass * v * v, axis=-1), 0.5 * np.sum(inertia * w * w, axis=-1)
+
+
+def full_matrices(th: float, w: float, m: float, inertia: float, d: float):
+    """Full Lagrangian matrices of one robot, thesis (5.1) with q = [x, y, th].
+
+    Returns ``M`` (3x3), ``C`` (3x3, with w = th'), ``A`` (1x3, no side slip),
+    ``D`` (3x2, unconstrained distribution [[cos, 0], [sin, 0], [0, 1]]) and ``dM``, the
+    time derivative of M along th' = w. Used by the tests that check the reduced form.
+    """
+    s, c = np.sin(th), np.cos(th)
+    mass_matrix = np.array([[m, 0.0, -m * d * s], [0.0, m, m * d * c],
+                            [-m * d * s, m * d * c, inertia]])
+    coriolis = np.array([[0.0, 0.0, -m * d * w * c], [0.0, 0.0, -m * d * w * s],
+                         [0.0, 0.0, 0.0]])
+    constraint = np.array([[s, -c, 0.0]])
+    dist = np.array([[c, 0.0], [s, 0.0], [0.0, 1.0]])
+    dmass = np.array([[0.0, 0.0, -m * d * c * w], [0.0, 0.0, -m * d * s * w],
+                      [-m * d * c * w, -m * d * s * w, 0.0]])
+    return mass_matrix, coriolis, constraint, dist, dmass

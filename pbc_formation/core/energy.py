@@ -1,0 +1,46 @@
+"""Energy audit: the Lyapunov functions of the proofs, checked at run time (SPEC.md sec. 4).
+
+    APBVC      V = sum m v^2/2 + phi + sum (Theta - Theta_hat)^2 / (2 gamma),  dV/dt = -b_s sum v^2
+    PBVC/PBSC  V = kappa_s + phi,  dV/dt = -b_s sum v^2 + sum v (Theta - Theta_hat) w^2 (leak)
+    RPBSC      V = kappa_s + phi,  dV/dt <= -b_s sum v^2 when eta is large enough
+
+The dissipation integral D(t) = int b_s sum v^2 dt comes from the plant's quadrature state
+z' = v^2, so it is integrated by the same RK4 steps as the plant. The balance residual is
+R(t) = V(t) - V(0) + D(t); a positive R is energy that leaked into the s-dynamics.
+Arrays (..., N) per robot, scalars (...) per scenario, energies in J.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ['lyapunov', 'EnergyLedger']
+
+
+def lyapunov(kappa_s, phi, theta_true, theta_hat, gamma=None):
+    """V [J]: kappa_s + phi, plus the estimation term when ``gamma`` is given (APBVC)."""
+    value = np.asarray(kappa_s) + np.asarray(phi)
+    if gamma is not None:
+        err = np.asarray(theta_true) - np.asarray(theta_hat)
+        value = value + np.sum(err * err, axis=-1) / (2.0 * gamma)
+    return value
+
+
+class EnergyLedger:
+    """Running V(0), D(t), residual and maximal leak for a batch of scenarios.
+
+    State: ``v0`` (...), ``dissipated`` (...), ``max_leak`` (...), ``min_residual`` (...).
+    """
+
+    def __init__(self, v0):
+        self.v0 = np.array(v0, dtype=float)
+        self.dissipated = np.zeros_like(self.v0)
+        self.max_leak = np.zeros_like(self.v0)
+        self.residual = np.zeros_like(self.v0)
+
+    def update(self, value, dz_sum, b_s) -> np.ndarray:
+        """Add b_s * sum(dz) to D, then return the residual V - V(0) + D."""
+        self.dissipated = self.dissipated + b_s * dz_sum
+        self.residual = np.asarray(value) - self.v0 + self.dissipated
+        self.max_leak = np.fmax(self.max_leak, self.residual)
+        return self.residual

@@ -1,0 +1,118 @@
+"""Fleet parameters: true plant parameters and the controller's estimates.
+
+Robot i (SPEC.md section 1, thesis Sec. 5.1): mass ``m`` [kg], inertia ``I`` about the
+geometric centre [kg m^2], centre of mass ``d`` [m] ahead of the centre along the heading,
+wheel radius ``r_w`` [m], half track ``c`` [m] (centre to each wheel), gear ratio ``G``
+(motor turns per wheel turn). ``Theta = m d`` [kg m] is the only inertial quantity the
+s-side control laws need (thesis Sec. 5.1, Y_sr parameterisation).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from pbc_formation.core.errors import ConfigError
+
+__all__ = ['Fleet', 'Estimates', 'as_robot_array']
+
+
+def as_robot_array(name: str, value, n: int, *, positive: bool = False,
+                   nonnegative: bool = False) -> np.ndarray:
+    """Return ``value`` as a float array of shape (n,), validated.
+
+    A scalar is broadcast to every robot. Raises :class:`ConfigError` naming ``name``.
+    """
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise ConfigError(name, value, f'a number or a list of {n} numbers') from None
+    if arr.ndim == 0:
+        arr = np.full(n, float(arr))
+    if arr.shape != (n,):
+        raise ConfigError(name, value, f'a number or a list of {n} numbers (one per robot)')
+    if not np.all(np.isfinite(arr)):
+        raise ConfigError(name, value, 'finite numbers')
+    if positive and not np.all(arr > 0):
+        raise ConfigError(name, value, 'numbers > 0')
+    if nonnegative and not np.all(arr >= 0):
+        raise ConfigError(name, value, 'numbers >= 0')
+    return arr
+
+
+@dataclass(frozen=True)
+class Fleet:
+    """True parameters of N differential-drive robots, one entry per robot, SI units."""
+
+    names: tuple
+    mass: np.ndarray
+    inertia: np.ndarray
+    com_offset: np.ndarray
+    wheel_radius: np.ndarray
+    half_track: np.ndarray
+    gear_ratio: np.ndarray
+
+    def __post_init__(self):
+        names = tuple(self.names)
+        if len(names) < 2:
+            raise ConfigError('robots', list(names), 'at least 2 robot names')
+        for nm in names:
+            if not isinstance(nm, str) or not nm or not (nm[0].isalpha()) or not all(
+                    ch.isalnum() or ch == '_' for ch in nm):
+                raise ConfigError('robots', nm, 'names of letters, digits and _ starting '
+                                  'with a letter (valid ROS namespace tokens)')
+        if len(set(names)) != len(names):
+            dup = sorted({nm for nm in names if names.count(nm) > 1})
+            raise ConfigError('robots', dup, 'unique robot names')
+        n = len(names)
+        object.__setattr__(self, 'names', names)
+        object.__setattr__(self, 'mass', as_robot_array('mass', self.mass, n, positive=True))
+        object.__setattr__(self, 'inertia',
+                           as_robot_array('inertia', self.inertia, n, positive=True))
+        object.__setattr__(self, 'com_offset',
+                           as_robot_array('com_offset', self.com_offset, n, nonnegative=True))
+        object.__setattr__(self, 'wheel_radius',
+                           as_robot_array('wheel_radius', self.wheel_radius, n, positive=True))
+        object.__setattr__(self, 'half_track',
+                           as_robot_array('half_track', self.half_track, n, positive=True))
+        object.__setattr__(self, 'gear_ratio',
+                           as_robot_array('gear_ratio', self.gear_ratio, n, positive=True))
+
+    @property
+    def n(self) -> int:
+        """Number of robots."""
+        return len(self.names)
+
+    @property
+    def theta(self) -> np.ndarray:
+        """Theta_i = m_i d_i [kg m], shape (N,)."""
+        return self.mass * self.com_offset
+
+    def estimates(self, uncertainty: float = 0.0, *, mass=None, inertia=None,
+                  theta=None) -> 'Estimates':
+        """Estimated inertial parameters: true value times (1 - U), unless given explicitly.
+
+        ``uncertainty`` U in (-inf, 1): U = 0.8 under-estimates by 80 %, U = -0.8
+        over-estimates by 80 %.
+        """
+        u = float(uncertainty)
+        if not np.isfinite(u) or u >= 1.0 or u <= -10.0:
+            raise ConfigError('uncertainty', uncertainty, '-10 < U < 1')
+        f = 1.0 - u
+        m_hat = self.mass * f if mass is None else as_robot_array(
+            'estimated_mass', mass, self.n, positive=True)
+        i_hat = self.inertia * f if inertia is None else as_robot_array(
+            'estimated_inertia', inertia, self.n, positive=True)
+        th_hat = self.theta * f if theta is None else as_robot_array(
+            'estimated_theta', theta, self.n)
+        return Estimates(mass=m_hat, inertia=i_hat, theta=th_hat)
+
+
+@dataclass(frozen=True)
+class Estimates:
+    """The controller's nominal inertial parameters (hats), shape (N,) each."""
+
+    mass: np.ndarray
+    inertia: np.ndarray
+    theta: np.ndarray
