@@ -9,11 +9,16 @@ what is allowed; never a traceback.
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import math
 import sys
 
 __all__ = ['main', 'build_parser']
+
+# Modules that add sub-commands: each defines ``register(subparsers)``, which adds its
+# parsers with ``set_defaults(func=callable(args) -> exit status)``.
+_COMMAND_MODULES = ('pbc_formation.nodes.bringup', 'pbc_formation.bag.commands')
 
 
 class _Parser(argparse.ArgumentParser):
@@ -71,6 +76,15 @@ def build_parser() -> argparse.ArgumentParser:
                      metavar='S', help='simulated time [s]')
     sim.add_argument('--json', action='store_true', help='print one JSON object')
     sim.add_argument('--plot', metavar='FILE.png', help='write thesis-style plots')
+    sim.set_defaults(func=_cmd_simulate)
+    for modname in _COMMAND_MODULES:
+        try:
+            module = importlib.import_module(modname)
+        except ModuleNotFoundError as exc:   # that part of the suite is not installed
+            if exc.name != modname:
+                raise
+            continue
+        module.register(sub)
     return parser
 
 
@@ -131,14 +145,12 @@ def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
-        if args.command == 'simulate':
-            return _cmd_simulate(args)
+        return int(args.func(args))
     except PbcError as exc:
         print(f'pbc-formation: error: {exc}', file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         return 130
-    return 2
 
 
 if __name__ == '__main__':
