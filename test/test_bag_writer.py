@@ -1,0 +1,211 @@
+"""BagWriter / BagReader / recovery round trips, without DDS (tmp_path only)."""
+
+from pathlib import Path
+import struct
+
+from geometry_msgs.msg import PoseArray, PoseStamped
+from mcap.reader import make_reader
+from mcap_ros2.decoder import DecoderFactory
+import pytest
+from rclpy.serialization import deserialize_message, serialize_message
+from rosbags.highlevel import AnyReader
+from std_msgs.msg import Float64MultiArray
+import yaml
+
+from pbc_formation.bag.errors import BagError
+from pbc_formation.bag.reader import BagReader
+from pbc_formation.bag.recover import recover_bag, scan_mcap
+from pbc_formation.bag.schema import SEPARATOR, message_definition
+from pbc_formation.bag.writer import BagWriter, qos_dict
+
+T0 = 1_700_000_000_000_000_000
+
+
+def _pose(i):
+    m = PoseStamped()
+    m.header.frame_id = 'world'
+    m.header.stamp.sec = i
+    m.pose.position.x = float(i)
+    return m
+
+
+def _write(path, n=300, run_info=None, **kw):
+    with BagWriter(path, run_info=run_info or {'scheme': 'apbvc', 'seed': 3}, **kw) as w:
+        w.add_topic('/r1/pose', 'geometry_msgs/msg/PoseStamped', [qos_dict('best_effort')])
+        w.add_topic('/mocap/poses', 'geometry_msgs/msg/PoseArray', [qos_dict()])
+        w.add_topic('/sim/energy', 'std_msgs/msg/Float64MultiArray', [qos_dict()])
+        for i in range(n):
+            t = T0 + i * 10_000_000
+            w.write('/r1/pose', serialize_message(_pose(i)), t)
+            w.write('/mocap/poses', serialize_message(PoseArray(poses=[_pose(i).pose] * 3)),
+                    t + 1)
+            if i % 2 == 0:
+                w.write('/sim/energy', serialize_message(Float64MultiArray(data=[i, 1.0])),
+                        t + 2)
+    return Path(path)
+
+
+def test_definition_is_flattened_like_rosbag2():
+    text = message_definition('geometry_msgs/msg/PoseStamped')
+    assert text.startswith('# A Pose with reference coordinate frame and timestamp')
+    names = [line for line in text.splitlines() if line.startswith('MSG: ')]
+    assert names == ['MSG: std_msgs/Header', 'MSG: builtin_interfaces/Time',
+                     'MSG: geometry_msgs/Pose', 'MSG: geometry_msgs/Point',
+                     'MSG: geometry_msgs/Quaternion']
+    assert text.count(SEPARATOR + '\n') == 5
+    with pytest.raises(BagError):
+        message_definition('no_such_pkg/msg/Nothing')
+
+
+def test_round_trip_mcap_and_rosbags_agree(tmp_path):
+    bag = _write(tmp_path / 'run')
+    assert sorted(p.name for p in bag.iterdir()) == ['metadata.yaml', 'run_0.mcap']
+    expected = {'/r1/pose': ('geometry_msgs/msg/PoseStamped', 300),
+                '/mocap/poses': ('geometry_msgs/msg/PoseArray', 300),
+                '/sim/energy': ('std_msgs/msg/Float64MultiArray', 150)}
+    with BagReader(bag) as reader:
+        got = {n: (t.type, t.count) for n, t in reader.topics.items()}
+        assert got == expected
+        assert reader.profile == 'ros2'
+        assert reader.run_info == {'scheme': 'apbvc', 'seed': '3'}
+        start, end = reader.start_ns, reader.end_ns
+        assert (start, end) == (T0, T0 + 299 * 10_000_000 + 1)
+        decoded = list(reader.decoded(['/r1/pose']))
+        assert [m.pose.position.x for _, _, m in decoded] == [float(i) for i in range(300)]
+    # rosbags reads the directory (metadata.yaml + MCAP) with the same content
+    with AnyReader([bag]) as reader:
+        got = {c.topic: (c.msgtype, c.msgcount) for c in reader.connections}
+        assert got == expected
+        assert reader.start_time == start and reader.end_time == end + 1   # end exclusive
+        n = 0
+        for conn, _, raw in reader.messages():
+            msg = reader.deserialize(raw, conn.msgtype)
+            n += 1
+        assert n == 750 and msg.__msgtype__ in {t for t, _ in expected.values()}
+        qos = {c.topic: c.ext.offered_qos_profiles[0].reliability.name for c in
+               reader.connections}
+        assert qos['/r1/pose'] == 'BEST_EFFORT' and qos['/mocap/poses'] == 'RELIABLE'
+    # the mcap reader decodes with the embedded ros2msg schemas alone (as Foxglove does)
+    with open(bag / 'run_0.mcap', 'rb') as fh:
+        reader = make_reader(fh, decoder_factories=[DecoderFactory()])
+        counts = {}
+        for schema, channel, _, msg in reader.iter_decoded_messages():
+            assert schema.encoding == 'ros2msg' and channel.message_encoding == 'cdr'
+            counts[channel.topic] = counts.get(channel.topic, 0) + 1
+        assert counts == {n: c for n, (_, c) in expected.items()}
+    meta = yaml.safe_load((bag / 'metadata.yaml').read_text())['rosbag2_bagfile_information']
+    assert meta['version'] == 9 and meta['storage_identifier'] == 'mcap'
+    assert meta['message_count'] == 750
+    assert meta['custom_data']['pbc_formation.state'] == 'complete'
+    assert {t['topic_metadata']['name']: t['message_count']
+            for t in meta['topics_with_message_count']} == {n: c for n, (_, c) in
+                                                             expected.items()}
+
+
+def test_provisional_metadata_and_idempotent_close(tmp_path):
+    w = BagWriter(tmp_path / 'b', run_info={'scheme': 'pbvc'}).open()
+    meta = yaml.safe_load((tmp_path / 'b' / 'metadata.yaml').read_text())
+    assert meta['rosbag2_bagfile_information']['custom_data']['pbc_formation.state'] == \
+        'recording'
+    w.add_topic('/x', 'std_msgs/msg/Float64MultiArray')
+    w.write('/x', serialize_message(Float64MultiArray(data=[1.0])), T0)
+    w.close()
+    w.close()
+    with pytest.raises(BagError):
+        w.write('/x', b'', T0)
+    assert BagReader(tmp_path / 'b').topics['/x'].count == 1
+    with pytest.raises(BagError, match='not an empty directory'):
+        BagWriter(tmp_path / 'b').open()
+
+
+def test_data_reaches_the_file_every_flush_period(tmp_path):
+    now = [0.0]
+    w = BagWriter(tmp_path / 'b', chunk_size=10**9, flush_period=1.0, clock=lambda: now[0])
+    w.open()
+    w.add_topic('/p', 'geometry_msgs/msg/PoseStamped')
+    mcap = tmp_path / 'b' / 'b_0.mcap'
+    for i in range(50):                  # 0.98 s of messages: still in memory
+        now[0] = i * 0.02
+        w.write('/p', serialize_message(_pose(i)), T0 + i)
+    assert len(scan_mcap(mcap).messages) == 0
+    now[0] = 1.0
+    assert w.flush_if_due()              # the recorder's timer calls this
+    assert len(scan_mcap(mcap).messages) == 50
+    now[0] = 1.5
+    w.write('/p', serialize_message(_pose(50)), T0 + 50)
+    assert len(scan_mcap(mcap).messages) == 50
+    now[0] = 2.0
+    w.write('/p', serialize_message(_pose(51)), T0 + 51)   # writing past the period flushes
+    assert len(scan_mcap(mcap).messages) == 52
+    w.close()
+
+
+def test_recover_keeps_every_complete_message_before_the_cut(tmp_path):
+    bag = _write(tmp_path / 'full', n=400, chunk_size=4096)
+    data = (bag / 'full_0.mcap').read_bytes()
+    with BagReader(bag) as reader:
+        all_msgs = [(m.topic, m.log_time, m.data) for m in reader.messages()]
+    ends = _message_record_ends(data)
+    assert len(ends) == len(all_msgs)
+    previous = -1
+    for frac in (0.05, 0.3, 0.5, 0.77, 0.95, 0.999):
+        cut = int(len(data) * frac)
+        target = tmp_path / f'cut{frac}'
+        target.mkdir()
+        (target / 'metadata.yaml').write_text((bag / 'metadata.yaml').read_text())
+        (target / 'full_0.mcap').write_bytes(data[:cut])
+        with pytest.raises(BagError, match='bag recover'):
+            BagReader(target)
+        report = recover_bag(target)
+        assert (target / 'full_0.mcap.damaged').stat().st_size == cut
+        with BagReader(target) as reader:
+            got = [(m.topic, m.log_time, m.data) for m in reader.messages()]
+            assert reader.run_info == {'scheme': 'apbvc', 'seed': '3'}
+        # a prefix of the original (in log-time order, per topic) ...
+        for topic in {t for t, _, _ in all_msgs}:
+            orig = [m for m in all_msgs if m[0] == topic]
+            kept = [m for m in got if m[0] == topic]
+            assert kept == orig[:len(kept)]
+        # ... holding exactly the messages whose records end before the cut (chunks are
+        # uncompressed, so a cut chunk still gives its complete records)
+        assert len(got) == sum(1 for end in ends if end <= cut)
+        assert len(got) >= previous
+        previous = len(got)
+        assert sum(report.counts.values()) == len(got)
+    assert previous == len(all_msgs)
+
+
+def _message_record_ends(data):
+    """File offsets where each message record ends (the oracle for a cut file)."""
+    ends, pos = [], 8
+    while pos + 9 <= len(data):
+        op, length = struct.unpack_from('<BQ', data, pos)
+        body = pos + 9
+        if op == 0x06:   # chunk: 8+8+8+4 bytes, compression string, u64 records length
+            (clen,) = struct.unpack_from('<I', data, body + 28)
+            rec = body + 32 + clen + 8
+            rend = rec + struct.unpack_from('<Q', data, body + 32 + clen)[0]
+            while rec < rend:
+                iop, ilen = struct.unpack_from('<BQ', data, rec)
+                if iop == 0x05:
+                    ends.append(rec + 9 + ilen)
+                rec += 9 + ilen
+        elif op == 0x0F:   # data end
+            break
+        pos = body + length
+    return ends
+
+
+def test_recover_garbage_is_one_line_error(tmp_path):
+    (tmp_path / 'b').mkdir()
+    (tmp_path / 'b' / 'x.mcap').write_bytes(b'not an mcap at all')
+    with pytest.raises(BagError, match='not an MCAP file'):
+        recover_bag(tmp_path / 'b')
+
+
+def test_deserialize_written_bytes_roundtrip(tmp_path):
+    bag = _write(tmp_path / 'b', n=3)
+    with BagReader(bag) as reader:
+        raw = next(reader.messages(['/mocap/poses']))
+    msg = deserialize_message(raw.data, PoseArray)
+    assert len(msg.poses) == 3
