@@ -1,0 +1,273 @@
+"""Recorder node: writes the suite's topics to a rosbag2 MCAP bag, as they arrive.
+
+State: the open :class:`~pbc_formation.bag.writer.BagWriter` and one raw subscription per
+recorded topic. Inputs: every topic of the suite (default; the graph is searched every
+``discovery_period`` seconds, so publishers that appear later are picked up) or the topics in
+``topics``. Output: the bag directory ``output``.
+
+Messages are stored as they arrive, serialized (``raw=True`` subscriptions: no
+deserialize-reserialize), with log time = the node's clock (system time, or sim time with
+``use_sim_time``). QoS is matched to the publishers: best effort if any publisher is best
+effort, transient local if every publisher offers it; keep-last with a deep queue
+(``queue_depth``). The writer flushes and fsyncs at least every ``flush_period`` seconds, so a
+SIGKILL loses at most that much; SIGINT/SIGTERM finish the bag (:meth:`Recorder.close`).
+
+Parameters: ``output`` (string, bag directory, read-only), ``topics`` (string array; empty =
+the suite's topics), ``discovery_period`` [s], ``flush_period`` [s], ``queue_depth``.
+
+In-process use (bring-up)::
+
+    rec = Recorder(context=ctx, output='bags/run1', run_info={...}, topics=None)
+    ...spin it with the other nodes...
+    rec.close()
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import sys
+import threading
+from typing import Iterable, Mapping
+
+import rclpy
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy)
+
+from pbc_formation.bag.schema import message_class
+from pbc_formation.bag.writer import BagWriter, qos_dict
+
+__all__ = ['Recorder', 'SUITE_TOPICS', 'is_suite_topic', 'main']
+
+#: (name suffix, type) of every topic the suite publishes; '/clock' must match exactly.
+SUITE_TOPICS = (
+    ('/pose', 'geometry_msgs/msg/PoseStamped'),
+    ('/mocap/poses', 'geometry_msgs/msg/PoseArray'),
+    ('/odom', 'nav_msgs/msg/Odometry'),
+    ('/clock', 'rosgraph_msgs/msg/Clock'),
+    ('/sim/energy', 'std_msgs/msg/Float64MultiArray'),
+    ('/wheel_cmd', 'sensor_msgs/msg/JointState'),
+    ('/wheel_torques', 'sensor_msgs/msg/JointState'),
+    ('/formation/energy', 'std_msgs/msg/Float64MultiArray'),
+    ('/formation/theta_hat', 'std_msgs/msg/Float64MultiArray'),
+    ('/formation/diagnostics', 'diagnostic_msgs/msg/DiagnosticArray'),
+    ('/formation/markers', 'visualization_msgs/msg/MarkerArray'),
+    ('/formation/estop', 'std_msgs/msg/Bool'),
+)
+
+
+def is_suite_topic(name: str, msgtype: str) -> bool:
+    """True if ``name`` (fully qualified) of ``msgtype`` is one of the suite's topics."""
+    for suffix, typ in SUITE_TOPICS:
+        if msgtype != typ:
+            continue
+        if suffix == '/clock':
+            if name == '/clock':
+                return True
+        elif name.endswith(suffix):
+            return True
+    return False
+
+
+def _policy_name(value) -> str:
+    return getattr(value, 'name', str(value)).lower()
+
+
+def _descriptor(text, **kw):
+    return ParameterDescriptor(description=text, **kw)
+
+
+class Recorder(Node):
+    """Records topics to a bag; see the module docstring."""
+
+    def __init__(self, *, output: str | None = None, run_info: Mapping | None = None,
+                 topics: Iterable[str] | None = None, node_name: str = 'recorder', **kwargs):
+        super().__init__(node_name, **kwargs)
+        self.declare_parameter('output', '', _descriptor(
+            'bag directory to create (empty: rosbag2_<date>-<time>)', read_only=True))
+        self.declare_parameter('topics', [''], _descriptor(
+            'topics to record (relative names resolve in the node namespace); empty: every '
+            'topic of the suite', read_only=True))
+        self.declare_parameter('discovery_period', 0.5, _descriptor(
+            'period of the graph search for new topics [s]',
+            floating_point_range=[FloatingPointRange(from_value=0.05, to_value=60.0)]))
+        self.declare_parameter('flush_period', 1.0, _descriptor(
+            'longest time recorded data stays in memory before it is written and fsync-ed [s]',
+            read_only=True,
+            floating_point_range=[FloatingPointRange(from_value=0.01, to_value=1.0)]))
+        self.declare_parameter('queue_depth', 1000, _descriptor(
+            'keep-last depth of every subscription [messages]', read_only=True,
+            integer_range=[IntegerRange(from_value=1, to_value=100000)]))
+        output = output or self.get_parameter('output').value or datetime.datetime.now(
+        ).strftime('rosbag2_%Y_%m_%d-%H_%M_%S')
+        if topics is None:
+            topics = [t for t in self.get_parameter('topics').value if t]
+        self._wanted = ({self.resolve_topic_name(t) for t in topics} if topics else None)
+        self._depth = int(self.get_parameter('queue_depth').value)
+        self._lock = threading.Lock()
+        self._subs: dict[str, object] = {}
+        self.writer = BagWriter(output, run_info=run_info,
+                                flush_period=float(self.get_parameter('flush_period').value))
+        self.writer.open()
+        self.output = self.writer.path
+        self._discover()
+        self._discovery_timer = self.create_timer(
+            float(self.get_parameter('discovery_period').value), self._discover)
+        self._flush_timer = self.create_timer(
+            min(0.25, self.writer.flush_period / 2), self._flush)
+        self.get_logger().info(f'recording to {self.output}')
+
+    # -- graph -------------------------------------------------------------------------------
+
+    @property
+    def recorded_topics(self) -> list[str]:
+        """Topics subscribed so far (fully qualified)."""
+        return sorted(self._subs)
+
+    @property
+    def counts(self) -> dict[str, int]:
+        """Messages recorded per topic."""
+        with self._lock:
+            return self.writer.counts
+
+    def _discover(self) -> None:
+        if self.writer.closed:
+            return
+        for name, types in self.get_topic_names_and_types():
+            if name in self._subs or len(types) != 1:
+                continue
+            msgtype = types[0]
+            if self._wanted is not None:
+                if name not in self._wanted:
+                    continue
+            elif not is_suite_topic(name, msgtype):
+                continue
+            pubs = self.get_publishers_info_by_topic(name)
+            if not pubs:
+                continue   # only subscribers so far: wait for a publisher to match its QoS
+            self._subscribe(name, msgtype, [p.qos_profile for p in pubs])
+
+    def _subscribe(self, name: str, msgtype: str, offered) -> None:
+        best_effort = any(q.reliability == ReliabilityPolicy.BEST_EFFORT for q in offered)
+        latched = all(q.durability == DurabilityPolicy.TRANSIENT_LOCAL for q in offered)
+        qos = QoSProfile(
+            history=HistoryPolicy.KEEP_LAST, depth=self._depth,
+            reliability=(ReliabilityPolicy.BEST_EFFORT if best_effort
+                         else ReliabilityPolicy.RELIABLE),
+            durability=(DurabilityPolicy.TRANSIENT_LOCAL if latched
+                        else DurabilityPolicy.VOLATILE))
+        with self._lock:
+            self.writer.add_topic(name, msgtype, [
+                qos_dict(_policy_name(q.reliability), _policy_name(q.durability),
+                         _policy_name(q.history), q.depth) for q in offered])
+        clock = self.get_clock()
+        writer = self.writer
+        lock = self._lock
+
+        def callback(data: bytes, topic=name):
+            stamp = clock.now().nanoseconds
+            with lock:
+                if not writer.closed:
+                    writer.write(topic, data, stamp)
+
+        self._subs[name] = self.create_subscription(
+            message_class(msgtype), name, callback, qos, raw=True)
+        self.get_logger().debug(f'recording {name} [{msgtype}]')
+
+    def _flush(self) -> None:
+        with self._lock:
+            self.writer.flush_if_due()
+
+    # -- shutdown ----------------------------------------------------------------------------
+
+    def close(self) -> dict[str, int]:
+        """Finish the bag (idempotent); returns the counts per topic."""
+        with self._lock:
+            self.writer.close()
+            return self.writer.counts
+
+    def destroy_node(self):
+        self.close()
+        return super().destroy_node()
+
+
+def build_parser(prog: str = 'recorder', parser=None) -> argparse.ArgumentParser:
+    """Arguments of the stand-alone recorder (``ros2 run pbc_formation recorder``, also
+    ``pbc-formation record``)."""
+    if parser is None:
+        parser = argparse.ArgumentParser(prog=prog)
+    parser.description = ('Record the pbc_formation topics to a rosbag2 MCAP bag (Ctrl-C or '
+                          'SIGTERM to stop).')
+    parser.add_argument('-o', '--output', metavar='DIR',
+                        help='bag directory to create (default rosbag2_<date>-<time>)')
+    parser.add_argument('--topics', nargs='+', metavar='TOPIC',
+                        help='topics to record (default: every topic of the suite)')
+    parser.add_argument('--run-info', nargs='+', metavar='KEY=VALUE', default=[],
+                        help="run information stored in the bag's 'pbc_formation' metadata")
+    parser.add_argument('--duration', type=float, metavar='S',
+                        help='stop after S seconds of wall time')
+    return parser
+
+
+def _parse_run_info(items) -> dict:
+    from pbc_formation.bag.errors import BagError
+    info = {}
+    for item in items:
+        key, sep, value = item.partition('=')
+        if not sep or not key:
+            raise BagError(f'--run-info: invalid item {item!r}; expected KEY=VALUE')
+        info[key] = value
+    return info
+
+
+def run(args, ros_args=None) -> int:
+    """Record until SIGINT/SIGTERM (or ``args.duration``); the bag is finished either way."""
+    import signal
+    import time
+    run_info = _parse_run_info(args.run_info)
+    context = rclpy.context.Context()
+    rclpy.init(args=ros_args, context=context)
+    stop = threading.Event()
+    previous = {sig: signal.signal(sig, lambda *_: stop.set())
+                for sig in (signal.SIGINT, signal.SIGTERM)}
+    node = None
+    try:
+        node = Recorder(output=args.output, topics=args.topics, run_info=run_info,
+                        context=context)
+        executor = rclpy.executors.SingleThreadedExecutor(context=context)
+        executor.add_node(node)
+        deadline = None if args.duration is None else time.monotonic() + args.duration
+        while context.ok() and not stop.is_set() and (
+                deadline is None or time.monotonic() < deadline):
+            executor.spin_once(timeout_sec=0.1)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            counts = node.close()
+            node.destroy_node()
+            print(f'{node.output}: {sum(counts.values())} messages on {len(counts)} topics',
+                  file=sys.stderr)
+        rclpy.try_shutdown(context=context)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    return 0
+
+
+def main(args=None) -> int:
+    """Entry point of the ``recorder`` executable."""
+    from rclpy.utilities import remove_ros_args
+    from pbc_formation import PbcError
+    argv = list(sys.argv if args is None else args)
+    parsed = build_parser().parse_args(remove_ros_args(argv)[1:])
+    try:
+        return run(parsed, ros_args=argv)
+    except PbcError as exc:
+        print(f'recorder: error: {exc}', file=sys.stderr)
+        return 2
+
+
+if __name__ == '__main__':
+    sys.exit(main())
