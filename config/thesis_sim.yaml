@@ -38,9 +38,9 @@
     switching:
       k_s: 200.0
       phi_stop: 2.0e-5
-      b_s: 60.0
-      k_p: 5.0
-      k_d: 3.0
+      b_s: 100.0
+      k_p: 50.0
+      k_d: 8.0
       headings: [0.0, 1.5707963267948966]
       delta_m: 1.0e-4
       eps_v: 1.0e-3
@@ -49,8 +49,9 @@
       min_dwell: 0.5
       stop_speed: 0.01
     robust:
-      eta: 5.0
+      eta: 10.0
       rho: 1.0
       eps_r: 1.0e-3
       eps_s: 1.0e-3
+      sliding: equivalent
       leak_norm: robot

@@ -165,6 +165,8 @@ PARAMETERS = {p.name: p for p in [
     _p('mocap.yaw_noise', 'float', 0.0, 'mocap yaw noise (std)', 'rad', 0.0, 1.0),
     _p('velocity.source', 'str', 'plant', 'plant (ground truth / odometry) or differentiate '
        '(from mocap poses)', choices=('plant', 'differentiate')),
+    _p('velocity.window', 'int', 2, 'poses in the least-squares derivative window (2: '
+       'finite difference)', '', 2, 240),
     _p('velocity.filter_hz', 'float', 20.0, 'low-pass cut-off of differentiated velocity',
        'Hz', 0.0, 1e4, lo_open=True),
 ]}
@@ -213,8 +215,38 @@ for _q in [
        lo_open=True),
     _p('robust.eps_s', 'float', 1e-3, 'sat(v / eps_s) boundary layer of (4.13)', 'm/s', 0,
        lo_open=True),
+    _p('robust.sliding', 'str', 'equivalent', 'realisation of sgn(v) at the control rate',
+       choices=('equivalent', 'implicit', 'sgn')),
     _p('robust.leak_norm', 'str', 'robot', 'robot: |w_i| per robot; stacked: ||r\'||',
        choices=('robot', 'stacked')),
+]:
+    PARAMETERS[_q.name] = _q
+
+# Node-only parameters (pbc_formation.nodes); the headless simulate() ignores them.
+for _q in [
+    _p('pose_input', 'str', 'array', 'controller input: array (mocap/poses) or per_robot '
+       '(<robot>/pose, frames assembled by stamp)', choices=('array', 'per_robot')),
+    _p('sync_tolerance', 'float', 1e-3, 'stamps within this tolerance form one frame', 's',
+       0.0, 1.0),
+    _p('diagnostics_rate', 'float', 10.0, 'rate of formation/diagnostics and '
+       'formation/markers (frame-stamp time)', 'Hz', 0.0, 1000.0, lo_open=True),
+    _p('mocap.latency', 'float', 0.0, 'delay of the published mocap frames (rounded to '
+       'whole frames)', 's', 0.0, 1.0),
+    _p('mocap.drop_rate', 'float', 0.0, 'probability that a mocap frame is dropped '
+       '(seeded)', '', 0.0, 0.5),
+    _p('lockstep', 'bool', False, 'simulator advances only when the commands of the last '
+       'frame arrived (sim time, deterministic)'),
+    _p('lockstep_timeout', 'float', 1.0, 'lock-step: advance anyway after this wall time',
+       's', 0.0, 60.0, lo_open=True),
+    _p('cmd_timeout', 'float', 0.05, 'simulator applies zero torque to a robot whose last '
+       'command is older than this (sim time)', 's', 0.0, 10.0, lo_open=True),
+    _p('driver.torque_constant', 'float', 0.1, 'motor torque constant k_t', 'N m/A', 0,
+       lo_open=True),
+    _p('driver.current_limit', 'float', 0.0, 'motor current limit (0: none)', 'A', 0.0),
+    _p('driver.torque_limit', 'float', 0.0, 'motor torque limit, before the gearbox '
+       '(0: none)', 'N m', 0.0),
+    _p('driver.watchdog_periods', 'float', 2.0, 'zero torque once the last valid input is '
+       'older than this many control periods (checked every period)', '', 0.5, 100.0),
 ]:
     PARAMETERS[_q.name] = _q
 
@@ -360,7 +392,7 @@ class Config:
                   rho=v['robust.rho'], eps_r=v['robust.eps_r'], eps_s=v['robust.eps_s'],
                   leak_norm=v['robust.leak_norm'], restart_ratio=v['restart_ratio'],
                   final_heading=v.get('final_heading', float('nan')),
-                  predict=v['zoh_compensation'])
+                  predict=v['zoh_compensation'], sliding=v['robust.sliding'])
         return Gains(**kw)
 
     def initial_poses(self, seed: int | None = None):

@@ -1,10 +1,14 @@
-"""Velocity estimation from mocap poses: differentiation and low-pass filtering.
+"""Velocity estimation from mocap poses: differentiation and filtering.
 
-State: the previous pose (x, y, th) and the filtered world-frame velocity (vx, vy, w),
-arrays (..., N). Input: a pose at period ``dt`` [s]. Output: forward speed
-v = cos th vx + sin th vy [m/s] and yaw rate w [rad/s]. The filter is first order with
-cut-off ``cutoff_hz`` (alpha = 1 - exp(-2 pi f_c dt)); ``cutoff_hz = inf`` disables it.
-Yaw differences are wrapped, so a +-pi crossing is not a spike.
+State: a window of the last ``window`` poses (x, y, unwrapped th), arrays (..., N), and the
+filtered world-frame velocity (vx, vy, w). Input: a pose at period ``dt`` [s]. Output:
+forward speed v = cos th vx + sin th vy [m/s] and yaw rate w [rad/s].
+
+The derivative is the least-squares slope over the window (``window = 2``: the plain finite
+difference), i.e. a Savitzky-Golay first derivative: for white pose noise sigma it has
+std sigma / (dt sqrt(W (W^2 - 1) / 12)) and a delay of (W - 1) dt / 2. A first-order
+low-pass with cut-off ``cutoff_hz`` follows (alpha = 1 - exp(-2 pi f_c dt));
+``cutoff_hz = inf`` disables it. Yaw is unwrapped, so a +-pi crossing is not a spike.
 """
 
 from __future__ import annotations
@@ -19,35 +23,46 @@ __all__ = ['VelocityEstimator', 'add_pose_noise']
 class VelocityEstimator:
     """Finite differences of poses, filtered (see module docstring)."""
 
-    def __init__(self, cutoff_hz: float = 20.0):
+    def __init__(self, cutoff_hz: float = 20.0, window: int = 2):
         if not cutoff_hz > 0:
-            raise ValueError(f'velocity_filter_hz: invalid value {cutoff_hz!r}; allowed: > 0')
+            raise ValueError(f'velocity.filter_hz: invalid value {cutoff_hz!r}; allowed: > 0')
+        if int(window) != window or window < 2:
+            raise ValueError(f'velocity.window: invalid value {window!r}; allowed: integer >= 2')
         self.cutoff_hz = float(cutoff_hz)
-        self.prev = None
-        self.vel = None
+        self.window = int(window)
+        self.reset()
 
     def reset(self) -> None:
         """Forget the history."""
-        self.prev = None
+        self.hist = []
         self.vel = None
 
     def update(self, x, y, th, dt: float):
-        """Return (v, w) for the pose (x, y, th) measured ``dt`` after the previous one."""
+        """Return (v, w) for the pose (x, y, th) measured ``dt`` after the previous one.
+
+        ``dt <= 0`` (first sample, or a reset) restarts the history and returns zeros.
+        """
         x = np.asarray(x, dtype=float)
         y = np.asarray(y, dtype=float)
         th = np.asarray(th, dtype=float)
-        if self.prev is None or dt <= 0:
-            self.prev = (x.copy(), y.copy(), th.copy())
-            self.vel = (np.zeros_like(x), np.zeros_like(x), np.zeros_like(x))
+        if not self.hist or dt <= 0:
+            self.hist = [np.stack([x, y, th])]
+            self.vel = np.zeros((3,) + x.shape)
             return np.zeros_like(x), np.zeros_like(x)
-        px, py, pth = self.prev
-        raw = ((x - px) / dt, (y - py) / dt, wrap_angle(th - pth) / dt)
+        last = self.hist[-1]
+        th_unwrapped = last[2] + wrap_angle(th - last[2])
+        self.hist.append(np.stack([x, y, th_unwrapped]))
+        if len(self.hist) > self.window:
+            self.hist.pop(0)
+        k = len(self.hist)
+        tau = (np.arange(k) - (k - 1) / 2.0) * dt
+        weights = tau / np.sum(tau * tau)
+        raw = np.tensordot(weights, np.stack(self.hist), axes=(0, 0))
         if np.isinf(self.cutoff_hz):
             alpha = 1.0
         else:
             alpha = 1.0 - np.exp(-2.0 * np.pi * self.cutoff_hz * dt)
-        self.vel = tuple(f + alpha * (r - f) for f, r in zip(self.vel, raw))
-        self.prev = (x.copy(), y.copy(), th.copy())
+        self.vel = self.vel + alpha * (raw - self.vel)
         vx, vy, w = self.vel
         return np.cos(th) * vx + np.sin(th) * vy, w.copy()
 

@@ -77,7 +77,8 @@ def simulate_batch(cfg: Config, scheme: str | None = None, uncertainties=None, s
     pos_std, yaw_std = v['mocap.position_noise'], v['mocap.yaw_noise']
     rng = np.random.default_rng([v['seed'], *seeds, 7919])
     differentiate = v['velocity.source'] == 'differentiate'
-    estimator = VelocityEstimator(v['velocity.filter_hz']) if differentiate else None
+    estimator = VelocityEstimator(v['velocity.filter_hz'], v['velocity.window']) \
+        if differentiate else None
     form = cfg.formation
 
     def true_energy(st, theta_hat):

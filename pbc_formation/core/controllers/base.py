@@ -47,6 +47,8 @@ class Gains:
     Robust (RPBSC): ``eta`` [kg m/s] (4.5), ``rho`` [kg m] (4.10), ``eps_r`` (4.11),
     ``eps_s`` [m/s] sat boundary layer (4.13), ``leak_norm`` 'robot' (|w_i|) or
     'stacked' (||r'||).
+    ``sliding``: realisation of RPBSC's signum at the control rate: 'equivalent',
+    'implicit' or 'sgn' (see :meth:`RPBSC._sliding_s`).
     ``predict``: evaluate the position- and heading-dependent terms at the middle of the
     hold interval, s(t + dt/2) ~ s + D_s v dt/2, th + w dt/2 (ZOH compensation; the held
     output is then second-order accurate in dt). False evaluates them at the sample.
@@ -75,6 +77,7 @@ class Gains:
     eps_s: float = 1e-3
     leak_norm: str = 'robot'
     predict: bool = True
+    sliding: str = 'equivalent'
 
     def replace(self, **changes) -> 'Gains':
         """A copy with ``changes`` applied."""
@@ -131,7 +134,7 @@ class Controller(abc.ABC):
     def reset(self, t0: float = 0.0) -> None:
         """Return to the initial state at time ``t0``."""
         b = self.batch_shape
-        self.state = ControllerState(
+        self.state = ControllerState(  # extra: per-scheme memory (RPBSC: last v, u_s)
             theta_hat=self._theta_hat0.copy(),
             sigma=np.zeros(b, dtype=int),
             switches=np.zeros(b, dtype=int),

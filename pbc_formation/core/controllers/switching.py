@@ -77,6 +77,9 @@ class PBSC(Controller):
     def _sliding_r(self, v, w):
         return 0.0
 
+    def _remember(self, v, w, u_s):
+        pass
+
     def step(self, t, x, y, th, v, w, dt):
         gn = self.gains
         st = self.state
@@ -87,6 +90,7 @@ class PBSC(Controller):
         u_s = -st.theta_hat * w * w - gn.b_s * v - g - self._sliding_s(v, w, dt)
         u_r = (v * w) * (st.theta_hat + self._sliding_r(v, w)) - gn.k_d * w \
             - gn.k_p * self.heading_error(th, ref)
+        self._remember(v, w, u_s)
         return ControlOutput(u_s=u_s, u_r=u_r, phi=phi,
                              heading_ref=np.broadcast_to(ref, th.shape), g=g)
 
@@ -96,15 +100,29 @@ class RPBSC(PBSC):
 
     scheme = 'rpbsc'
     robust = True
+    LEAK_GAIN = 0.5   # smoothing of the leak estimate (equivalent control)
+    DEADBEAT = 0.5    # share of m_hat v / dt removed per period
 
     def _sliding_s(self, v, w, dt):
-        """eta |w| sgn(v) (4.5), or eta |w| sat(v / eps_s) (4.13) once |w| <= rate_tol.
+        """The s-side sliding term: eta |w| sgn(v) (4.5), eta |w| sat(v / eps_s) (4.13) once
+        |w| <= rate_tol. Returned as the force subtracted from u_s [N].
 
-        The signum is discretised implicitly (backward Euler of the set-valued sgn,
-        Acary & Brogliato 2010): sgn(v) -> sat(m_hat v / (eta |w| dt)), i.e. never more
-        force than stops v within one control period. It equals sgn(v) whenever that
-        force would not overshoot, removes the chattering of an explicit sgn at 240 Hz, and
-        is always dissipative (same sign as v).
+        ``gains.sliding`` selects how the signum is realised at the control rate:
+
+        * ``sgn``: literally, explicit. At 240 Hz it chatters with amplitude
+          eta |w| dt / m and lets the leak Theta_tilde w^2 through on average, O(dt).
+        * ``implicit``: backward Euler of the set-valued sgn (Acary & Brogliato 2010),
+          sgn(v) -> sat(m_hat v / (eta |w| dt)); chattering-free, always dissipative.
+        * ``equivalent`` (default): the sliding term takes the value of its equivalent
+          control (Utkin), estimated from the last period with a one-step delay (Su,
+          Drakunov & Ozguner 2000): the leak estimate
+          d_raw = m_hat (v_k - v_{k-1}) / dt - (u_{k-1} + Theta_hat w_{k-1}^2), smoothed
+          d_hat += 0.5 (d_raw - d_hat), plus a deadbeat share 0.5 m_hat v / dt, clipped to
+          the thesis bound eta |w|. At rest in the sliding phase d_hat is exact whatever
+          m_hat is, so the leak is cancelled instead of averaged. The loop is stable for
+          m_hat / m in [0.1, 2.5] (spectral radius <= 0.93 on [0.2, 1.8]: U in [-0.8, 0.8];
+          checked in test_core_controllers). The magnitude never exceeds eta |w|, as in
+          (4.5).
         """
         gn = self.gains
         if gn.leak_norm == 'stacked':
@@ -113,12 +131,28 @@ class RPBSC(PBSC):
             wn = np.abs(w)
         force = gn.eta * wn
         turning = np.abs(w) > gn.rate_tol
-        if self.mass_hat is not None:
-            layer = np.maximum(force * dt / self.mass_hat, 1e-12)
-        else:
-            layer = np.full_like(force, 1e-12)
-        sgn = np.clip(v / np.where(turning, layer, np.maximum(layer, gn.eps_s)), -1.0, 1.0)
-        return force * sgn
+        mass = self.mass_hat
+        if gn.sliding == 'sgn' or mass is None:
+            sgn = np.where(turning, np.sign(v), np.clip(v / gn.eps_s, -1.0, 1.0))
+            return force * sgn
+        if gn.sliding == 'implicit':
+            layer = np.maximum(force * dt / mass, 1e-12)
+            sgn = np.clip(v / np.where(turning, layer, np.maximum(layer, gn.eps_s)), -1, 1)
+            return force * sgn
+        prev = self.state.extra.get('prev')
+        leak = self.state.extra.get('leak', np.zeros_like(v))
+        if prev is not None:
+            pv, pu, pff = prev
+            leak = leak + self.LEAK_GAIN * (mass * (v - pv) / dt - (pu + pff) - leak)
+        self.state.extra['leak'] = leak
+        want = leak + self.DEADBEAT * mass * v / dt
+        slide = np.clip(want, -force, force)
+        settled = np.clip(v / gn.eps_s, -1.0, 1.0) * force
+        return np.where(turning, slide, settled)
+
+    def _remember(self, v, w, u_s):
+        self.state.extra['prev'] = (np.array(v, dtype=float), np.array(u_s, dtype=float),
+                                    self.state.theta_hat * w * w)
 
     def _sliding_r(self, v, w):
         gn = self.gains

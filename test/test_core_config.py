@@ -1,0 +1,169 @@
+"""Configuration loading and the rejection of malformed files and flags (acceptance 7)."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from pbc_formation.cli import main
+from pbc_formation.core.config import PARAMETERS, load_config
+from pbc_formation.core.errors import ConfigError
+
+ROOT = Path(__file__).resolve().parents[1]
+SIM = ROOT / 'config' / 'thesis_sim.yaml'
+EXP = ROOT / 'config' / 'thesis_experiment.yaml'
+
+
+def _write(tmp_path, params, name='bad.yaml'):
+    path = tmp_path / name
+    path.write_text(yaml.safe_dump({'/**': {'ros__parameters': params}}))
+    return path
+
+
+def _base():
+    return yaml.safe_load(SIM.read_text())['/**']['ros__parameters']
+
+
+def test_shipped_configs_load():
+    cfg = load_config(SIM)
+    assert cfg.fleet.n == 4 and cfg.substeps == 5
+    np.testing.assert_allclose(cfg.fleet.theta, [0.67, 0.85, 0.408, 0.315])
+    np.testing.assert_allclose(cfg.estimates(0.8).theta, 0.2 * cfg.fleet.theta)
+    np.testing.assert_allclose(cfg.estimates(-0.8).mass, 1.8 * cfg.fleet.mass)
+    assert cfg.gains('apbvc').k_s == 500 and cfg.gains('rpbsc').k_s == 200
+    assert cfg.gains('apbvc').phi_stop == 1e-5 and cfg.gains('pbsc').phi_stop == 2e-5
+    exp = load_config(EXP)
+    assert exp.fleet.n == 3
+    np.testing.assert_allclose(exp.fleet.gear_ratio, [51, 18, 18])
+    assert exp.gains('apbvc').k_s == 65 and exp.gains('rpbsc').k_s == 75
+    assert exp.values['mocap.position_noise'] == 0.0005
+
+
+def test_explicit_estimates_override_uncertainty(tmp_path):
+    p = _base()
+    p['estimated_theta'] = [0.5, 0.5, 0.5, 0.5]
+    cfg = load_config(_write(tmp_path, p))
+    np.testing.assert_allclose(cfg.estimates().theta, 0.5)
+    np.testing.assert_allclose(cfg.estimates().mass, 0.2 * cfg.fleet.mass)
+
+
+def test_every_parameter_documented():
+    for p in PARAMETERS.values():
+        assert p.description, p.name
+        assert p.allowed()
+
+
+# (mutation of the thesis config, the parameter the message must name)
+BAD_FILES = [
+    ({'mass': [6.7, -3.4, 3.4, 4.2]}, 'mass'),
+    ({'mass': [6.7, 3.4, 3.4]}, 'mass'),
+    ({'mass': 'heavy'}, 'mass'),
+    ({'inertia': [0.1, 0.0, 0.075, 0.2]}, 'inertia'),
+    ({'inertia': [0.1, float('nan'), 0.075, 0.2]}, 'inertia'),
+    ({'com_offset': [0.1, float('inf'), 0.1, 0.1]}, 'com_offset'),
+    ({'wheel_radius': [-0.03]}, 'wheel_radius'),
+    ({'robots': ['a', 'b', 'a', 'd']}, 'robots'),
+    ({'robots': ['a', 'b', 'c']}, 'mass'),
+    ({'robots': ['a', 'b c', 'd', 'e']}, 'robots'),
+    ({'scheme': 'lqr'}, 'scheme'),
+    ({'graph': 'star'}, 'graph'),
+    ({'graph': 'explicit', 'edges': [0, 1, 2, 3]}, 'edges'),
+    ({'graph': 'explicit', 'edges': [0, 1, 1]}, 'edges'),
+    ({'graph': 'explicit', 'edges': [0, 7]}, 'edges'),
+    ({'shape': 'explicit', 'offsets_x': [0.0, 1.0], 'offsets_y': [0, 0, 1, 1]}, 'offsets_x'),
+    ({'shape': 'hexagram'}, 'shape'),
+    ({'shape_size': -1.0}, 'shape_size'),
+    ({'control_rate': 2000.0}, 'plant_rate'),
+    ({'control_rate': 0.0}, 'control_rate'),
+    ({'uncertainty': 1.5}, 'uncertainty'),
+    ({'duration': -5.0}, 'duration'),
+    ({'seed': -1}, 'seed'),
+    ({'seed': 1.5}, 'seed'),
+    ({'time_varying': {'k_s': -500.0}}, 'time_varying.k_s'),
+    ({'time_varying': {'b_s': float('nan')}}, 'time_varying.b_s'),
+    ({'time_varying': {'gamma': 0.0}}, 'time_varying.gamma'),
+    ({'time_varying': {'k_ss': 1.0}}, 'time_varying.k_ss'),
+    ({'switching': {'headings': [0.0]}}, 'switching.headings'),
+    ({'switching': {'headings': [0.0, 'north']}}, 'switching.headings'),
+    ({'robust': {'eta': -1.0}}, 'robust.eta'),
+    ({'robust': {'leak_norm': 'max'}}, 'robust.leak_norm'),
+    ({'velocity': {'source': 'gps'}}, 'velocity.source'),
+    ({'mass_kg': [1.0, 1.0, 1.0, 1.0]}, 'mass_kg'),
+    ({'initial_x': [0.0, 1.0, 2.0, 3.0]}, 'initial_y'),
+    ({'zoh_compensation': 'yes'}, 'zoh_compensation'),
+]
+
+
+@pytest.mark.parametrize('change,name', BAD_FILES)
+def test_malformed_file_rejected(tmp_path, change, name, capsys):
+    p = _base()
+    for key, val in change.items():
+        if isinstance(val, dict):
+            p[key] = {**p.get(key, {}), **val}
+        else:
+            p[key] = val
+    path = _write(tmp_path, p)
+    with pytest.raises(ConfigError) as info:
+        load_config(path)
+    assert info.value.name == name
+    assert 'allowed' in str(info.value)
+    # the CLI: exit status 2, one line naming the parameter, no traceback
+    rc = main(['simulate', '--config', str(path), '--duration', '0.1'])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2
+    assert len(err.splitlines()) == 1 and name in err and 'Traceback' not in err
+
+
+def test_unknown_key_suggests_closest(tmp_path):
+    p = _base()
+    p['time_varying'] = {**p['time_varying'], 'gama': 3.0}
+    with pytest.raises(ConfigError, match="did you mean 'time_varying.gamma'"):
+        load_config(_write(tmp_path, p))
+
+
+@pytest.mark.parametrize('text', ['', 'not: [valid', '- a\n- b\n', 'foo: {ros__parameters: {}}',
+                                  "'/**': {params: {}}"])
+def test_malformed_yaml_rejected(tmp_path, text, capsys):
+    path = tmp_path / 'x.yaml'
+    path.write_text(text)
+    assert main(['simulate', '--config', str(path)]) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and 'Traceback' not in err
+
+
+BAD_FLAGS = [
+    ['--scheme', 'lqr'], ['--uncertainty', 'high'], ['--uncertainty', '1.0'],
+    ['--uncertainty', 'nan'], ['--seed', '-3'], ['--seed', 'x'], ['--duration', '0'],
+    ['--duration', 'inf'], ['--bogus'],
+]
+
+
+@pytest.mark.parametrize('flags', BAD_FLAGS)
+def test_malformed_flags_rejected(flags):
+    proc = subprocess.run([sys.executable, '-m', 'pbc_formation.cli', 'simulate', '--config',
+                           str(SIM), *flags], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert 'Traceback' not in proc.stderr
+    assert lines[-1].startswith('pbc-formation') and flags[0].lstrip('-') in lines[-1] or \
+        flags[0] in lines[-1] or flags[-1] in lines[-1]
+
+
+def test_missing_config_file(capsys):
+    assert main(['simulate', '--config', '/nonexistent/x.yaml']) == 2
+    assert '--config' in capsys.readouterr().err
+
+
+def test_simulate_json_fields(capsys):
+    assert main(['simulate', '--config', str(SIM), '--duration', '0.5', '--json']) == 0
+    out = json.loads(capsys.readouterr().out)
+    for key in ('scheme', 'uncertainty', 'seed', 'duration', 'converged', 't_conv', 'phi_final',
+                'formation_error_m', 'switches', 'theta_hat_final', 'theta_true', 'energy',
+                'wall_s'):
+        assert key in out
+    assert set(out['energy']) >= {'V0', 'V_final', 'dissipated', 'residual', 'max_leak'}
+    assert out['scheme'] == 'apbvc' and out['duration'] == 0.5 and out['t_conv'] is None
