@@ -1,0 +1,452 @@
+"""Pure numpy backends of the nodes (no rclpy): plant, controller, motor model, frame assembly.
+
+The ROS nodes in this package only convert messages (:mod:`pbc_formation.nodes.convert`) and
+call these blocks, so each block is deterministic given its state and tested without ROS.
+
+* :class:`PlantBackend` -- the simulator's physics and true energy audit. State: plant state
+  (6, N), frame index ``k``, energy ledger, mocap noise/drop generators, a latency queue.
+  Per frame it reproduces the loop of :func:`pbc_formation.core.scenario.simulate` exactly:
+  audit energy -> measure (noise) -> [controller] -> zero-order hold over ``substeps`` RK4
+  steps.
+* :class:`ControllerBackend` -- one control step per assembled frame: velocities (odometry or
+  differentiation), ``Controller.step``, wheel torques, the controller's own energy estimate
+  (with m_hat) and convergence bookkeeping.
+* :class:`MotorModel` -- the driver's map from requested wheel torques to commanded wheel
+  torques through the gearbox and the motor limits.
+* :class:`FrameAssembler` -- groups per-robot poses / twists into frames by time stamp.
+
+Time stamps are integer nanoseconds; times in seconds are relative to the first frame.
+"""
+
+from __future__ import annotations
+
+import collections
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from pbc_formation.core import dynamics as dyn
+from pbc_formation.core.config import Config
+from pbc_formation.core.controllers import make_controller
+from pbc_formation.core.drive import body_wrench, saturate_pair, wheel_torques
+from pbc_formation.core.energy import EnergyLedger, lyapunov
+from pbc_formation.core.estimation import VelocityEstimator, add_pose_noise
+
+__all__ = ['Frame', 'PlantBackend', 'ControllerBackend', 'StepResult', 'MotorModel',
+           'FrameAssembler', 'period_ns']
+
+NS = 1_000_000_000
+
+
+def period_ns(rate_hz: float) -> int:
+    """Control period in integer nanoseconds."""
+    return int(round(NS / rate_hz))
+
+
+def frame_stamp_ns(k: int, rate_hz: float) -> int:
+    """Stamp of frame ``k`` on the sim clock: round(k / rate) in ns (drift-free)."""
+    return int(round(k * NS / rate_hz))
+
+
+@dataclass
+class Frame:
+    """One mocap frame as published: stamp [ns], measured pose (N,) and true state (N,)."""
+
+    k: int
+    stamp_ns: int
+    x: np.ndarray
+    y: np.ndarray
+    th: np.ndarray
+    true_x: np.ndarray
+    true_y: np.ndarray
+    true_th: np.ndarray
+    v: np.ndarray
+    w: np.ndarray
+
+
+class PlantBackend:
+    """The plant with the true parameters and the true energy audit (SPEC.md sec. 1, 4).
+
+    Parameters: a :class:`Config` (fleet, formation, scheme's ``k_s`` and ``gamma``, seed,
+    initial poses, mocap noise) plus ``latency_frames`` (delay of published measurements, in
+    frames) and ``drop_rate`` (probability of a dropped frame, seeded). Inputs: wheel torques
+    (tau_L, tau_R) (N,) [N m] held over one control period. Outputs: :class:`Frame` (or
+    None when the frame is dropped / still in the latency queue) and the energy tuple
+    (V, kappa_s, phi, dissipated, residual) [J].
+    """
+
+    def __init__(self, cfg: Config, latency_frames: int = 0, drop_rate: float = 0.0):
+        v = cfg.values
+        self.cfg = cfg
+        self.scheme = cfg.scheme
+        self.fleet = cfg.fleet
+        self.formation = cfg.formation
+        self.gains = cfg.gains()
+        self.seed = int(v['seed'])
+        self.uncertainty = float(v['uncertainty'])
+        self.duration = float(v['duration'])
+        self.rate = float(v['control_rate'])
+        self.dt = cfg.control_period
+        self.substeps = cfg.substeps
+        self.steps = int(round(self.duration / self.dt))
+        self.gamma = self.gains.gamma if self.scheme == 'apbvc' else None
+        self.theta_hat0 = cfg.estimates().theta.copy()
+        x, y, th = cfg.initial_poses(self.seed)
+        self.state = dyn.make_state(x, y, th)
+        self.k = 0
+        self._noise = (float(v['mocap.position_noise']), float(v['mocap.yaw_noise']))
+        # the same generator (and draw order) as simulate(), so noisy runs agree too
+        self._rng = np.random.default_rng([self.seed, self.seed, 7919])
+        self._drop_rng = np.random.default_rng([self.seed, 104729])
+        self.latency_frames = int(latency_frames)
+        self.drop_rate = float(drop_rate)
+        self._queue = collections.deque()
+        self._z_prev = None
+        self.ledger = None
+        self.records = {name: [] for name in ('t', 'phi', 'V', 'D', 'residual', 'error')}
+        self.dropped = 0
+        self.energy = (math.nan,) * 5
+        self.wall0 = time.perf_counter()
+
+    @property
+    def n(self) -> int:
+        """Number of robots."""
+        return self.fleet.n
+
+    @property
+    def t(self) -> float:
+        """Simulated time of the current frame [s]."""
+        return self.k * self.dt
+
+    @property
+    def done(self) -> bool:
+        """True once the frame at ``duration`` has been measured."""
+        return self.k >= self.steps and len(self.records['t']) > self.steps
+
+    def stamp_ns(self, k: int | None = None) -> int:
+        """Stamp of frame ``k`` (default: the current one) [ns]."""
+        return frame_stamp_ns(self.k if k is None else k, self.rate)
+
+    def set_noise(self, position_std: float, yaw_std: float) -> None:
+        """Change the mocap noise (takes effect on the next frame)."""
+        self._noise = (float(position_std), float(yaw_std))
+
+    def audit(self, theta_hat) -> tuple:
+        """True energy of the current state; ``theta_hat`` enters V for APBVC only."""
+        st = self.state
+        kappa, _ = dyn.kinetic_energy(st, self.fleet.mass, self.fleet.inertia)
+        phi = float(self.formation.potential(st[dyn.X], st[dyn.Y], self.gains.k_s))
+        val = float(lyapunov(kappa, phi, self.fleet.theta, theta_hat, self.gamma))
+        if self.ledger is None:
+            self.ledger = EnergyLedger(val)
+            res = 0.0
+        else:
+            res = float(self.ledger.update(val, float(np.sum(st[dyn.Z] - self._z_prev)),
+                                           self.gains.b_s))
+        self._z_prev = st[dyn.Z].copy()
+        self.energy = (val, float(kappa), phi, float(self.ledger.dissipated), res)
+        return self.energy
+
+    def measure(self, theta_hat, stamp_ns: int | None = None) -> Frame | None:
+        """Audit and measure frame ``k``; returns the frame to publish now (or None).
+
+        ``stamp_ns`` (default: sim time of frame k) is the stamp the frame carries.
+        """
+        val, _, phi, dis, res = self.audit(theta_hat)
+        st = self.state
+        x, y, th = st[dyn.X], st[dyn.Y], st[dyn.TH]
+        rec = self.records
+        rec['t'].append(self.t)
+        rec['phi'].append(phi)
+        rec['V'].append(val)
+        rec['D'].append(dis)
+        rec['residual'].append(res)
+        rec['error'].append(float(self.formation.error(x, y)))
+        mx, my, mth = add_pose_noise(self._rng, x, y, th, *self._noise)
+        stamp = self.stamp_ns() if stamp_ns is None else int(stamp_ns)
+        frame = Frame(self.k, stamp, np.array(mx, float), np.array(my, float),
+                      np.array(mth, float), x.copy(), y.copy(), th.copy(),
+                      st[dyn.V].copy(), st[dyn.W].copy())
+        if self.drop_rate > 0 and self._drop_rng.random() < self.drop_rate:
+            self.dropped += 1
+            frame = None
+        self._queue.append(frame)
+        if len(self._queue) > self.latency_frames:
+            return self._queue.popleft()
+        return None
+
+    def advance(self, tau_l, tau_r) -> None:
+        """Hold wheel torques (N,) [N m] over one control period; k -> k + 1."""
+        fl = self.fleet
+        u_s, u_r = body_wrench(tau_l, tau_r, fl.wheel_radius, fl.half_track)
+        self.state = dyn.integrate_hold(self.state, u_s, u_r, self.dt, self.substeps,
+                                        fl.mass, fl.inertia, fl.theta)
+        if not np.all(np.isfinite(self.state)):
+            raise FloatingPointError(f'plant state not finite at t = {self.t:.4f} s')
+        self.k += 1
+
+    def summary(self, controller: dict | None = None) -> dict:
+        """The summary dict of :func:`~pbc_formation.core.scenario.simulate` (same keys).
+
+        ``controller`` supplies what only the controller knows: switches, stopped, t_stop,
+        theta_hat_final (absent: zeros / the initial estimates).
+        """
+        c = controller or {}
+        rec = self.records
+        phi = np.asarray(rec['phi'])
+        hit = np.nonzero(phi <= self.gains.phi_stop)[0]
+        t_conv = float(rec['t'][hit[0]]) if hit.size else None
+        led = self.ledger
+        return {
+            'scheme': self.scheme,
+            'uncertainty': self.uncertainty,
+            'seed': self.seed,
+            'duration': self.duration,
+            'converged': t_conv is not None,
+            't_conv': t_conv,
+            'phi_final': float(phi[-1]) if phi.size else math.nan,
+            'phi_stop': self.gains.phi_stop,
+            'formation_error_m': float(rec['error'][-1]) if rec['error'] else math.nan,
+            'switches': int(c.get('switches', 0)),
+            'stopped': bool(c.get('stopped', False)),
+            't_stop': c.get('t_stop'),
+            'theta_hat_final': [float(q) for q in c.get('theta_hat', self.theta_hat0)],
+            'theta_true': [float(q) for q in self.fleet.theta],
+            'energy': {'V0': float(led.v0) if led else math.nan,
+                       'V_final': float(rec['V'][-1]) if rec['V'] else math.nan,
+                       'dissipated': float(led.dissipated) if led else math.nan,
+                       'residual': float(led.residual) if led else math.nan,
+                       'max_leak': float(max(led.max_leak, 0.0)) if led else math.nan},
+            'diverged': False,
+            't_diverged': None,
+            'wall_s': time.perf_counter() - self.wall0,
+            'frames_dropped': self.dropped,
+        }
+
+
+@dataclass
+class StepResult:
+    """Output of one control step: wheel torques (N,) [N m] and the published estimates."""
+
+    stamp_ns: int
+    t: float
+    tau_l: np.ndarray
+    tau_r: np.ndarray
+    u_s: np.ndarray
+    u_r: np.ndarray
+    phi: float
+    kappa_s: float
+    V: float
+    dissipated: float
+    theta_hat: np.ndarray
+
+
+class ControllerBackend:
+    """The configured scheme behind frames of measurements.
+
+    State: the core controller (its :class:`ControllerState`), the velocity estimator, the
+    first frame stamp ``t0_ns`` (controller time t = stamp - t0), the previous stamp, the
+    estimated dissipation and ``t_conv``. Input per frame: stamp [ns], pose (N,), and, for
+    ``velocity.source = plant``, (v, w) (N,). Output: :class:`StepResult`.
+    Parameters: :class:`Config` (gains of the scheme, nominal estimates, wheel geometry).
+    """
+
+    def __init__(self, cfg: Config):
+        self.cfg = cfg
+        est = cfg.estimates()
+        self.mass_hat = est.mass
+        self.ctrl = make_controller(cfg.scheme, cfg.gains(), cfg.formation, est.theta,
+                                    mass_hat=est.mass)
+        self._make_estimator()
+        self.t0_ns = None
+        self.last_ns = None
+        self.t = 0.0
+        self.dissipated = 0.0
+        self.t_conv = None
+        self.steps = 0
+        self.last = None
+
+    def _make_estimator(self):
+        v = self.cfg.values
+        self.differentiate = v['velocity.source'] == 'differentiate'
+        self.estimator = None
+        if self.differentiate:
+            # velocity.window exists from the core's least-squares estimator on
+            extra = (v['velocity.window'],) if 'velocity.window' in v else ()
+            self.estimator = VelocityEstimator(v['velocity.filter_hz'], *extra)
+
+    @property
+    def scheme(self) -> str:
+        """Scheme currently running."""
+        return self.ctrl.scheme
+
+    def reconfigure(self, cfg: Config) -> None:
+        """Apply a new validated config from the next step on (gains, scheme, velocity)."""
+        old = self.cfg
+        self.cfg = cfg
+        if cfg.scheme != self.ctrl.scheme:
+            st = self.ctrl.state
+            est = cfg.estimates()
+            self.ctrl = make_controller(cfg.scheme, cfg.gains(), cfg.formation,
+                                        st.theta_hat.copy(), mass_hat=est.mass)
+            self.ctrl.reset(self.t)
+        else:
+            self.ctrl.set_gains(cfg.gains())
+        ov, nv = old.values, cfg.values
+        keys = ('velocity.source', 'velocity.filter_hz', 'velocity.window')
+        if any(ov.get(k) != nv.get(k) for k in keys):
+            self._make_estimator()
+
+    def step(self, stamp_ns: int, x, y, th, v=None, w=None) -> StepResult:
+        """One control step for the frame stamped ``stamp_ns``."""
+        cfg = self.cfg
+        dt = cfg.control_period
+        if self.t0_ns is None:
+            self.t0_ns = stamp_ns
+        t = (stamp_ns - self.t0_ns) * 1e-9
+        if self.differentiate:
+            dt_meas = 0.0 if self.last_ns is None else (stamp_ns - self.last_ns) * 1e-9
+            v, w = self.estimator.update(x, y, th, dt_meas)
+        elif v is None or w is None:
+            raise ValueError('velocity.source is plant but the frame has no twist')
+        v = np.asarray(v, float)
+        w = np.asarray(w, float)
+        out = self.ctrl.step(t, x, y, th, v, w, dt)
+        fl = cfg.fleet
+        tau_l, tau_r = wheel_torques(out.u_s, out.u_r, fl.wheel_radius, fl.half_track)
+        gains = self.ctrl.gains
+        phi = float(out.phi)
+        kappa = float(0.5 * np.sum(self.mass_hat * v * v))
+        if self.last_ns is not None:
+            self.dissipated += gains.b_s * float(np.sum(v * v)) * dt
+        if self.t_conv is None and phi <= gains.phi_stop:
+            self.t_conv = t
+        self.last_ns = stamp_ns
+        self.t = t
+        self.steps += 1
+        self.last = StepResult(stamp_ns, t, tau_l, tau_r, out.u_s, out.u_r, phi, kappa,
+                               kappa + phi, self.dissipated, self.ctrl.state.theta_hat.copy())
+        return self.last
+
+    def status(self) -> dict:
+        """Controller facts for summaries and diagnostics."""
+        st = self.ctrl.state
+        t_stop = float(st.t_stop) if np.isfinite(st.t_stop) else None
+        return {'scheme': self.scheme, 'sigma': int(st.sigma), 'switches': int(st.switches),
+                'stopped': bool(st.stopped), 't_stop': t_stop,
+                'converged': self.t_conv is not None, 't_conv': self.t_conv,
+                'theta_hat': [float(q) for q in st.theta_hat],
+                'phi': None if self.last is None else self.last.phi}
+
+
+class MotorModel:
+    """Wheel torque request -> commanded wheel torque through gearbox and motor limits.
+
+    Parameters: gear ratio ``G`` (motor turns per wheel turn), torque constant ``k_t``
+    [N m/A], ``current_limit`` [A] and motor ``torque_limit`` [N m] (0: no limit).
+    Map: tau_motor = tau_wheel / G, i = tau_motor / k_t; the current pair, then the motor
+    torque pair, is scaled together (ratio kept, :func:`saturate_pair`); the output wheel
+    torque is G k_t i. Stateless.
+    """
+
+    def __init__(self, gear_ratio: float, torque_constant: float, current_limit: float = 0.0,
+                 torque_limit: float = 0.0):
+        if not gear_ratio > 0 or not torque_constant > 0:
+            raise ValueError('gear_ratio and torque_constant must be > 0')
+        self.gear_ratio = float(gear_ratio)
+        self.torque_constant = float(torque_constant)
+        self.current_limit = float(current_limit)
+        self.torque_limit = float(torque_limit)
+
+    def __call__(self, tau_l: float, tau_r: float):
+        """(tau_L, tau_R) wheel torques [N m], (i_L, i_R) motor currents [A], saturated."""
+        g, kt = self.gear_ratio, self.torque_constant
+        i_l, i_r = tau_l / g / kt, tau_r / g / kt
+        sat = False
+        if self.current_limit > 0:
+            i_l, i_r, s = saturate_pair(i_l, i_r, self.current_limit)
+            sat = sat or bool(np.any(s))
+        if self.torque_limit > 0:
+            m_l, m_r, s = saturate_pair(kt * i_l, kt * i_r, self.torque_limit)
+            sat = sat or bool(np.any(s))
+            i_l, i_r = m_l / kt, m_r / kt
+        return (float(g * kt * i_l), float(g * kt * i_r)), (float(i_l), float(i_r)), sat
+
+
+class FrameAssembler:
+    """Group per-robot inputs into frames by time stamp.
+
+    A frame is complete when every robot has a pose (and a twist, if ``need_twist``) whose
+    stamps lie within ``tolerance_ns`` of the frame's first stamp. A complete frame is
+    emitted at once; pending frames older than it are discarded and counted as ``stale``,
+    and so are inputs older than the last emitted frame. At most ``max_pending`` frames wait.
+    """
+
+    def __init__(self, n: int, need_twist: bool, tolerance_ns: int = 0, max_pending: int = 16):
+        self.n = n
+        self.need_twist = need_twist
+        self.tolerance_ns = int(tolerance_ns)
+        self.max_pending = int(max_pending)
+        self.pending = []   # list of dicts, oldest first
+        self.last_ns = None
+        self.stale = 0
+
+    def _slot(self, stamp_ns):
+        if self.last_ns is not None and stamp_ns <= self.last_ns + self.tolerance_ns:
+            self.stale += 1
+            return None
+        for fr in self.pending:
+            if abs(stamp_ns - fr['stamp']) <= self.tolerance_ns:
+                return fr
+        fr = {'stamp': stamp_ns, 'pose': np.full((3, self.n), np.nan),
+              'twist': np.full((2, self.n), np.nan), 'have_pose': np.zeros(self.n, bool),
+              'have_twist': np.zeros(self.n, bool)}
+        self.pending.append(fr)
+        self.pending.sort(key=lambda f: f['stamp'])
+        while len(self.pending) > self.max_pending:
+            self.pending.pop(0)
+            self.stale += 1
+        return fr
+
+    def _complete(self, fr):
+        if not fr['have_pose'].all() or (self.need_twist and not fr['have_twist'].all()):
+            return None
+        older = [f for f in self.pending if f['stamp'] < fr['stamp']]
+        self.stale += len(older)
+        self.pending = [f for f in self.pending if f['stamp'] > fr['stamp']]
+        self.last_ns = fr['stamp']
+        p, tw = fr['pose'], fr['twist']
+        return (fr['stamp'], p[0].copy(), p[1].copy(), p[2].copy(),
+                tw[0].copy() if self.need_twist else None,
+                tw[1].copy() if self.need_twist else None)
+
+    def add_poses(self, stamp_ns, x, y, th):
+        """A whole frame of poses (N,); returns a complete frame tuple or None."""
+        fr = self._slot(stamp_ns)
+        if fr is None:
+            return None
+        fr['pose'][:] = (x, y, th)
+        fr['have_pose'][:] = True
+        return self._complete(fr)
+
+    def add_pose(self, i: int, stamp_ns, x, y, th):
+        """Robot ``i``'s pose; returns a complete frame tuple or None."""
+        fr = self._slot(stamp_ns)
+        if fr is None:
+            return None
+        fr['pose'][:, i] = (x, y, th)
+        fr['have_pose'][i] = True
+        return self._complete(fr)
+
+    def add_twist(self, i: int, stamp_ns, v, w):
+        """Robot ``i``'s (v, w); returns a complete frame tuple or None."""
+        if not self.need_twist:
+            return None
+        fr = self._slot(stamp_ns)
+        if fr is None:
+            return None
+        fr['twist'][:, i] = (v, w)
+        fr['have_twist'][i] = True
+        return self._complete(fr)

@@ -1,0 +1,266 @@
+"""One-command bring-up: ``pbc-formation run``.
+
+``pbc-formation run --config FILE [--scheme S] [--uncertainty U] [--seed K] [--duration S]
+[--lockstep | --realtime] [--record DIR] [--json] [--executor single|multi|events]``
+starts the simulator, the controller and one driver per robot (namespace = robot name) in
+one process, on one executor, in a private rclpy context; runs for ``duration``; prints
+the summary of ``simulate`` (same text and JSON fields, plus ``mode``, ``real_time_factor``
+and the node counters).
+
+``--lockstep`` (default): the simulator advances on commands (sim time on ``/clock``,
+controller and drivers with ``use_sim_time``), deterministic and faster than real time.
+``--realtime``: wall-clock pacing, stamps from the system clock.
+
+The nodes read the same file through their ``config_file`` parameter; the command-line
+overrides are passed as parameter overrides. :func:`run_suite` is the library entry point
+(used by the tests and the benchmark).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+
+__all__ = ['register', 'run_suite', 'Suite']
+
+EXECUTORS = ('single', 'multi', 'events')
+
+
+class Suite:
+    """The nodes of one bring-up in a context: ``simulator``, ``controller``, ``drivers``."""
+
+    def __init__(self, config: str, context, *, lockstep: bool = True, overrides=None,
+                 controller_overrides=None, namespace: str = '', executor: str = 'single'):
+        from rclpy.parameter import Parameter
+
+        from pbc_formation.nodes.controller import ControllerNode
+        from pbc_formation.nodes.driver import DriverNode
+        from pbc_formation.nodes.simulator import SimulatorNode
+        self.context = context
+        common = [Parameter('config_file', value=str(config))]
+        for name, value in (overrides or {}).items():
+            if value is not None:
+                common.append(Parameter(name, value=value))
+        sim_time = [Parameter('use_sim_time', value=bool(lockstep))]
+        ns = namespace.rstrip('/')
+        self.simulator = SimulatorNode(
+            context=context, namespace=ns or '/', autostart=False,
+            parameter_overrides=common + [Parameter('lockstep', value=bool(lockstep))])
+        ctrl_extra = [Parameter(k, value=v) for k, v in (controller_overrides or {}).items()]
+        # the controller takes its time from the frame stamps: no /clock subscription
+        self.controller = ControllerNode(context=context, namespace=ns or '/',
+                                         parameter_overrides=common + ctrl_extra)
+        self.drivers = [DriverNode(context=context, namespace=f'{ns}/{robot}',
+                                   parameter_overrides=common + sim_time)
+                        for robot in self.simulator.robots]
+        self.nodes = [self.simulator, self.controller] + self.drivers
+        self.executor = make_executor(executor, context)
+        for node in self.nodes:
+            self.executor.add_node(node)
+        self.recorder = None
+
+    def ready(self) -> bool:
+        """Every publisher of the command chain is matched with its subscriber."""
+        sim, ctrl = self.simulator, self.controller
+        if ctrl.per_robot:
+            poses = all(p.get_subscription_count() > 0 for p in sim.pub_pose)
+        else:
+            poses = sim.pub_array.get_subscription_count() > 0
+        odom = all(p.get_subscription_count() > 0 for p in sim.pub_odom)
+        torques = all(p.get_subscription_count() > 0 for p in ctrl.pub_torque)
+        cmds = all(d.pub_cmd.get_subscription_count() > 0 for d in self.drivers)
+        theta = ctrl.pub_theta.get_subscription_count() > 0
+        clock = sim.pub_clock.get_subscription_count() >= len(self.drivers)
+        return poses and odom and torques and cmds and theta and clock
+
+    def spin_until(self, predicate, timeout_s: float) -> bool:
+        """Spin until ``predicate()`` or the wall-clock deadline; returns predicate()."""
+        deadline = time.monotonic() + timeout_s
+        while not predicate():
+            if time.monotonic() > deadline:
+                return bool(predicate())
+            self.executor.spin_once(timeout_sec=0.05)
+        return True
+
+    def start(self, discovery_timeout_s: float = 20.0) -> None:
+        """Wait for discovery of the whole chain, then start the simulator."""
+        from pbc_formation import PbcError
+        if not self.spin_until(self.ready, discovery_timeout_s):
+            raise PbcError(f'bring-up: the nodes did not discover each other within '
+                           f'{discovery_timeout_s:g} s (ROS_DOMAIN_ID / discovery range?)')
+        # one more short spin so that the reader side of every match has settled too
+        end = time.monotonic() + 0.2
+        while time.monotonic() < end:
+            self.executor.spin_once(timeout_sec=0.02)
+        self.simulator.start()
+
+    def run(self, timeout_s: float | None = None) -> dict:
+        """Start, spin until the simulator is done, and return the summary."""
+        from pbc_formation import PbcError
+        sim = self.simulator
+        duration = sim.backend.duration
+        if timeout_s is None:
+            timeout_s = 60.0 + (20.0 if sim.lockstep else 1.5) * duration
+        self.start()
+        wall0 = time.perf_counter()
+        self.executor.spin_until_future_complete(sim.done, timeout_sec=timeout_s)
+        if not sim.done.done():
+            raise PbcError(f'bring-up: run did not finish within {timeout_s:g} s wall '
+                           f'(t = {sim.backend.t:.3f} s)')
+        wall = time.perf_counter() - wall0
+        return self.summary(wall)
+
+    def summary(self, wall: float) -> dict:
+        """The ``simulate`` summary plus the node suite's counters."""
+        ctrl = self.controller
+        st = ctrl.backend.status()
+        s = self.simulator.backend.summary({'switches': st['switches'], 'stopped': st['stopped'],
+                                           't_stop': st['t_stop'],
+                                           'theta_hat': st['theta_hat']})
+        s['wall_s'] = wall
+        s['mode'] = 'lockstep' if self.simulator.lockstep else 'realtime'
+        s['real_time_factor'] = s['duration'] / wall if wall > 0 else None
+        s['lockstep_timeouts'] = self.simulator.lockstep_timeouts
+        s['rejected_inputs'] = ctrl.rejected + self.simulator.rejected + sum(
+            d.rejected for d in self.drivers)
+        s['stale_inputs'] = ctrl.assembler.stale
+        s['controller_steps'] = ctrl.backend.steps
+        return s
+
+    def phi_series(self):
+        """(t, phi) of the true audit, numpy arrays."""
+        import numpy as np
+        rec = self.simulator.backend.records
+        return np.asarray(rec['t']), np.asarray(rec['phi'])
+
+    def close(self) -> None:
+        """Close the recorder, destroy the nodes and shut the executor down."""
+        if self.recorder is not None:
+            self.recorder.close()
+            self.recorder = None
+        for node in self.nodes:
+            self.executor.remove_node(node)
+            node.destroy_node()
+        self.executor.shutdown()
+
+
+def make_executor(kind: str, context):
+    """An rclpy executor of ``kind`` (single, multi, events) bound to ``context``."""
+    from rclpy.executors import MultiThreadedExecutor, SingleThreadedExecutor
+    if kind == 'single':
+        return SingleThreadedExecutor(context=context)
+    if kind == 'multi':
+        return MultiThreadedExecutor(num_threads=2, context=context)
+    if kind == 'events':
+        from rclpy.experimental import EventsExecutor
+        return EventsExecutor(context=context)
+    from pbc_formation.core.errors import ConfigError
+    raise ConfigError('--executor', kind, ', '.join(EXECUTORS))
+
+
+def _recorder_class():
+    """The bag recorder node class, or None when the bag package is not there."""
+    import importlib
+    for modname in ('pbc_formation.nodes.recorder', 'pbc_formation.bag.recorder'):
+        try:
+            module = importlib.import_module(modname)
+        except ImportError:
+            continue
+        cls = getattr(module, 'Recorder', None)
+        if cls is not None:
+            return cls
+    return None
+
+
+def run_suite(config, *, context=None, lockstep: bool = True, scheme=None, uncertainty=None,
+              seed=None, duration=None, executor: str = 'single', record: str | None = None,
+              controller_overrides=None, keep_suite: bool = False):
+    """Bring the suite up, run it, return ``(summary, (t, phi))`` (and the suite if kept).
+
+    With ``context=None`` a private context is initialised and shut down here; a given
+    context is left running (the caller owns it).
+    """
+    import rclpy
+    from rclpy.context import Context
+
+    from pbc_formation import PbcError
+    from pbc_formation.core.config import load_config
+    cfg = load_config(config, scheme=scheme, uncertainty=uncertainty, seed=seed,
+                      duration=duration)   # validates the file and overrides up front
+    own = context is None
+    if own:
+        context = Context()
+        rclpy.init(context=context, args=[])
+    suite = None
+    try:
+        suite = Suite(config, context, lockstep=lockstep, executor=executor,
+                      controller_overrides=controller_overrides,
+                      overrides={'scheme': scheme, 'uncertainty': uncertainty, 'seed': seed,
+                                 'duration': duration})
+        if record:
+            cls = _recorder_class()
+            if cls is None:
+                raise PbcError('--record: bag recording is not available (no '
+                               'pbc_formation.nodes.recorder in this installation)')
+            suite.recorder = cls(context=context, output=str(record),
+                                 run_info={'config': str(config), 'scheme': cfg.scheme,
+                                           'uncertainty': cfg.values['uncertainty'],
+                                           'seed': cfg.values['seed'],
+                                           'mode': 'lockstep' if lockstep else 'realtime'})
+            suite.executor.add_node(suite.recorder)
+            suite.nodes.append(suite.recorder)
+        summary = suite.run()
+        series = suite.phi_series()
+        if keep_suite:
+            return summary, series, suite
+        return summary, series
+    finally:
+        if suite is not None and not keep_suite:
+            suite.close()
+        if own and not keep_suite:
+            rclpy.try_shutdown(context=context)
+
+
+def register(subparsers) -> None:
+    """Add ``run`` to the ``pbc-formation`` sub-commands."""
+    from pbc_formation.cli import _finite, _seed
+    from pbc_formation.core.controllers import SCHEMES
+    run = subparsers.add_parser('run', help='run the ROS 2 node suite in one process')
+    run.add_argument('--config', required=True, metavar='FILE',
+                     help='ROS 2 parameter YAML file (e.g. config/thesis_sim.yaml)')
+    run.add_argument('--scheme', choices=list(SCHEMES), help='override the scheme')
+    run.add_argument('--uncertainty', type=_finite('--uncertainty', -9.0, 1.0, hi_open=True),
+                     metavar='U', help='estimates = true * (1 - U), U < 1')
+    run.add_argument('--seed', type=_seed, metavar='K', help='seed of initial poses and noise')
+    run.add_argument('--duration', type=_finite('--duration', 0.0, 86400.0, lo_open=True),
+                     metavar='S', help='simulated time [s]')
+    mode = run.add_mutually_exclusive_group()
+    mode.add_argument('--lockstep', dest='lockstep', action='store_true', default=True,
+                      help='sim time, advance on commands (default): deterministic')
+    mode.add_argument('--realtime', dest='lockstep', action='store_false',
+                      help='pace at wall-clock rate')
+    run.add_argument('--record', metavar='DIR', help='record the topics to a bag in DIR')
+    run.add_argument('--executor', choices=EXECUTORS, default='single',
+                     help='rclpy executor (default single-threaded)')
+    run.add_argument('--json', action='store_true', help='print one JSON object')
+    run.set_defaults(func=_cmd_run)
+
+
+def _cmd_run(args) -> int:
+    from pbc_formation.cli import _summary_text
+    summary, _ = run_suite(args.config, lockstep=args.lockstep, scheme=args.scheme,
+                           uncertainty=args.uncertainty, seed=args.seed,
+                           duration=args.duration, executor=args.executor, record=args.record)
+    if args.record:
+        summary['record'] = args.record
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        print(_summary_text(summary))
+        print(f"node suite: {summary['mode']}, real-time factor "
+              f"{summary['real_time_factor']:.2f}, lock-step timeouts "
+              f"{summary['lockstep_timeouts']}, rejected inputs {summary['rejected_inputs']}"
+              f", stale inputs {summary['stale_inputs']}")
+        if args.record:
+            print(f'bag written to {args.record}')
+    return 0

@@ -1,0 +1,186 @@
+"""Driver node, one per robot (node ``driver`` in namespace ``<suite ns>/<robot>``).
+
+State: the last valid input time (node clock; sim time with ``use_sim_time``), whether the
+output is zeroed by the watchdog, the e-stop latch, counters of rejected and saturated inputs.
+
+Input: ``wheel_torques`` (sensor_msgs/JointState, effort [tau_L, tau_R] requested wheel
+torques [N m]) and the e-stop ``<suite ns>/formation/estop`` (std_msgs/Bool, transient local:
+``True`` latches the stop until a ``False`` arrives).
+
+Output: ``wheel_cmd`` (JointState, effort [tau_L, tau_R] commanded wheel torques [N m]) through
+the :class:`~pbc_formation.nodes.backend.MotorModel`: gear ratio G of this robot, torque
+constant, current and motor-torque limits (0: none); saturation scales both wheels together,
+so the ratio (the turning direction) is kept. One command per valid input, with the input's
+stamp (so the simulator can match it to the mocap frame); zero while e-stopped. A message
+with NaN/Inf, a wrong length or unknown wheel names is rejected and never reaches
+``wheel_cmd``. Watchdog: checked every control period; once the last valid input is older
+than ``driver.watchdog_periods`` periods a zero command is sent (so within three periods of
+the last valid input with the default 2), and again on every later check.
+
+Parameters: ``robots``, ``gear_ratio``, ``control_rate`` (read-only structure, from the
+scenario), ``driver.torque_constant``, ``driver.current_limit``, ``driver.torque_limit``,
+``driver.watchdog_periods`` (live), ``robot`` (default: the last namespace token).
+"""
+
+from __future__ import annotations
+
+import sys
+
+import rclpy
+from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Bool
+
+from pbc_formation.core.config import PARAMETERS
+from pbc_formation.core.errors import ConfigError
+from pbc_formation.core.params import as_robot_array
+from pbc_formation.nodes import convert as cv
+from pbc_formation.nodes import topics as tp
+from pbc_formation.nodes.backend import MotorModel
+from pbc_formation.nodes.parameters import check_changes, declare_from_table, read_values
+
+__all__ = ['DriverNode', 'DRIVER_PARAMETERS', 'main']
+
+DRIVER_PARAMETERS = ('robots', 'gear_ratio', 'control_rate', 'driver.torque_constant',
+                     'driver.current_limit', 'driver.torque_limit', 'driver.watchdog_periods')
+
+
+class DriverNode(Node):
+    """See the module docstring. ``**kwargs`` go to :class:`rclpy.node.Node`."""
+
+    def __init__(self, node_name: str = 'driver', **kwargs):
+        super().__init__(node_name, **kwargs)
+        declare_from_table(self, DRIVER_PARAMETERS)
+        self.values = read_values(self, DRIVER_PARAMETERS)
+        if 'robots' not in self.values:
+            raise ConfigError('robots', None, f'required: {PARAMETERS["robots"].allowed()}')
+        default_robot = self.get_namespace().rstrip('/').rsplit('/', 1)[-1]
+        self.robot = self.declare_parameter(
+            'robot', default_robot, ParameterDescriptor(
+                description='this robot\'s name in robots (default: last namespace token)',
+                read_only=True)).value
+        robots = self.values['robots']
+        if self.robot not in robots:
+            raise ConfigError('robot', self.robot, f'one of {", ".join(robots)}')
+        self.index = robots.index(self.robot)
+        self._make_model()
+        self.estopped = False
+        self.last_valid = None       # rclpy Time of the last valid input
+        self.zeroed = False
+        self.rejected = 0
+        self.saturated = 0
+        self.published = 0
+        self.pub_cmd = self.create_publisher(JointState, tp.WHEEL_CMD, tp.RELIABLE, **tp.QUIET_PUB)
+        self.sub_torque = self.create_subscription(JointState, tp.WHEEL_TORQUES,
+                                                   self._on_torques, tp.RELIABLE,
+                                                   **tp.QUIET_SUB)
+        self.estop_name = tp.estop_topic(self.get_namespace())
+        self.sub_estop = self.create_subscription(Bool, self.estop_name, self._on_estop,
+                                                  tp.LATCHED)
+        self.period = 1.0 / self.values['control_rate']
+        self._m_cmd = None
+        # one-shot style watchdog: the timer is reset by every valid input, so it only
+        # fires (every timeout) once inputs stop
+        self.timer = self.create_timer(self._timeout(), self._watchdog)
+        self.timer.cancel()
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+
+    def _timeout(self) -> float:
+        return self.values['driver.watchdog_periods'] / self.values['control_rate']
+
+    def _make_model(self):
+        v = self.values
+        gear = as_robot_array('gear_ratio', v['gear_ratio'] if len(v['gear_ratio']) > 1
+                              else v['gear_ratio'][0], len(v['robots']), positive=True)
+        self.model = MotorModel(gear[self.index], v['driver.torque_constant'],
+                                v['driver.current_limit'], v['driver.torque_limit'])
+
+    def _on_set_parameters(self, params):
+        result, new, _ = check_changes(self.values, params, build_config=False)
+        if result.successful:
+            try:
+                old = self._timeout()
+                self.values = new
+                self._make_model()
+                if self._timeout() != old:
+                    self._rearm_timer()
+            except (ConfigError, ValueError) as exc:
+                return SetParametersResult(successful=False, reason=str(exc))
+        return result
+
+    # -- callbacks ----------------------------------------------------------------------------
+    def _on_estop(self, msg):
+        self.estopped = bool(msg.data)
+        if self.estopped:
+            self.get_logger().warning(f'e-stop engaged on {self.estop_name}')
+            self._send(0.0, 0.0, self.get_clock().now().nanoseconds)
+        else:
+            self.get_logger().info('e-stop released')
+
+    def _on_torques(self, msg):
+        try:
+            stamp, tau_l, tau_r = cv.wheel_efforts(msg)
+        except cv.MessageError as exc:
+            self.rejected += 1
+            self.get_logger().warning(f'wheel_torques rejected: {exc}',
+                                      throttle_duration_sec=1.0)
+            return
+        self.last_valid = self.get_clock().now()
+        self.zeroed = False
+        self.timer.reset()
+        if self.estopped:
+            self._send(0.0, 0.0, stamp)
+            return
+        (out_l, out_r), _, sat = self.model(tau_l, tau_r)
+        self.saturated += int(sat)
+        self._send(out_l, out_r, stamp)
+
+    def _rearm_timer(self):
+        self.destroy_timer(self.timer)
+        self.timer = self.create_timer(self._timeout(), self._watchdog)
+        if self.last_valid is None:
+            self.timer.cancel()
+
+    def _watchdog(self):
+        """Fires ``watchdog_periods`` control periods after the last valid input."""
+        if self.last_valid is None:
+            return
+        if not self.zeroed:
+            age = (self.get_clock().now() - self.last_valid).nanoseconds * 1e-9
+            self.get_logger().warning(
+                f'watchdog: no valid wheel_torques for {age * 1e3:.1f} ms, zero torque',
+                throttle_duration_sec=1.0)
+        self.zeroed = True
+        self._send(0.0, 0.0, self.get_clock().now().nanoseconds)
+
+    def _send(self, tau_l, tau_r, stamp_ns):
+        self._m_cmd = cv.wheel_msg(tau_l, tau_r, stamp_ns, out=self._m_cmd)
+        self.pub_cmd.publish(self._m_cmd)
+        self.published += 1
+
+
+def main(args=None) -> int:
+    """``ros2 run pbc_formation driver --ros-args -r __ns:=/wmr1 --params-file FILE``."""
+    from pbc_formation import PbcError
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = DriverNode()
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except PbcError as exc:
+        print(f'driver: error: {exc}', file=sys.stderr)
+        return 2
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,143 @@
+"""ROS parameters of the nodes, generated from :data:`pbc_formation.core.config.PARAMETERS`.
+
+Where the values come from, lowest priority first:
+
+1. the defaults of the table;
+2. the YAML file named by the ``config_file`` parameter, if any (read with
+   :func:`pbc_formation.core.config.load_yaml_parameters`: the ``/**`` section and the
+   section of the node's fully qualified name);
+3. ROS parameter overrides: ``--ros-args --params-file FILE`` / ``-p name:=value`` and, in
+   process, ``Node(parameter_overrides=...)``.
+
+So ``--ros-args --params-file config/thesis_sim.yaml`` works directly, and so does
+``-p config_file:=config/thesis_sim.yaml``. ROS parameter types are strict, and a YAML file
+easily says ``duration: 30`` for a float: an integer override of a float (or float-list)
+parameter is converted to float before the parameter is declared, as
+:mod:`pbc_formation.core.config` does for files. Every parameter is declared with a
+:class:`ParameterDescriptor` (description with unit and allowed values, a
+``FloatingPointRange``/``IntegerRange`` when both bounds are finite, ``read_only`` for
+structure). Optional parameters without a default are declared typed but unset.
+"""
+
+from __future__ import annotations
+
+import math
+
+from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
+                                SetParametersResult)
+from rclpy.exceptions import ParameterUninitializedException
+from rclpy.parameter import Parameter
+
+from pbc_formation.core.config import PARAMETERS, Config, load_yaml_parameters
+from pbc_formation.core.errors import ConfigError
+
+__all__ = ['TYPES', 'descriptor', 'declare_from_table', 'read_values', 'check_changes',
+           'CONFIG_FILE']
+
+CONFIG_FILE = 'config_file'
+
+TYPES = {
+    'float': Parameter.Type.DOUBLE, 'int': Parameter.Type.INTEGER,
+    'str': Parameter.Type.STRING, 'bool': Parameter.Type.BOOL,
+    'float_list': Parameter.Type.DOUBLE_ARRAY, 'int_list': Parameter.Type.INTEGER_ARRAY,
+    'str_list': Parameter.Type.STRING_ARRAY,
+}
+
+
+def descriptor(p) -> ParameterDescriptor:
+    """The ROS descriptor of a :class:`~pbc_formation.core.config.Param`."""
+    unit = f' [{p.unit}]' if p.unit else ''
+    desc = ParameterDescriptor(name=p.name, type=TYPES[p.kind].value,
+                               description=f'{p.description}{unit}',
+                               additional_constraints=f'allowed: {p.allowed()}',
+                               read_only=bool(p.read_only))
+    if math.isfinite(p.lo) and math.isfinite(p.hi):
+        if p.kind == 'float':
+            desc.floating_point_range = [FloatingPointRange(from_value=float(p.lo),
+                                                            to_value=float(p.hi), step=0.0)]
+        elif p.kind == 'int':
+            desc.integer_range = [IntegerRange(from_value=int(p.lo), to_value=int(p.hi),
+                                               step=0)]
+    return desc
+
+
+def _to_ros(p, value):
+    if p.kind == 'float':
+        return float(value)
+    if p.kind == 'float_list':
+        return [float(q) for q in value]
+    if p.kind == 'int_list':
+        return [int(q) for q in value]
+    return value
+
+
+def declare_from_table(node, names, extra_defaults: dict | None = None) -> None:
+    """Declare ``names`` (keys of PARAMETERS) on ``node`` with descriptors (see module doc).
+
+    Also declares ``config_file`` (read-only string). ``extra_defaults`` replace table
+    defaults (e.g. values a node needs that the table leaves unset).
+    """
+    overrides = getattr(node, '_parameter_overrides', {})
+    path = node.declare_parameter(
+        CONFIG_FILE, '', ParameterDescriptor(
+            description='optional ROS parameter YAML file; its values are the defaults of '
+                        'the other parameters (overrides win)', read_only=True)).value
+    from_file = {}
+    if path:
+        from_file = load_yaml_parameters(path, node.get_fully_qualified_name())
+    defaults = dict(extra_defaults or {})
+    for name in names:
+        p = PARAMETERS[name]
+        value = p.default if name not in defaults else defaults[name]
+        if name in from_file:
+            value = p.check(from_file[name])
+        if name in overrides:
+            raw = overrides[name].value
+            if isinstance(raw, (list, tuple)) or hasattr(raw, 'tolist'):
+                raw = list(raw)
+            value = p.check(raw)   # ConfigError names the parameter, value and range
+        desc = descriptor(p)
+        if value is None:
+            node.declare_parameter(name, TYPES[p.kind], desc, ignore_override=True)
+        else:
+            node.declare_parameter(name, _to_ros(p, value), desc, ignore_override=True)
+
+
+def read_values(node, names) -> dict:
+    """{name: typed value} of the declared ``names`` that are set."""
+    out = {}
+    for name in names:
+        try:
+            value = node.get_parameter(name).value
+        except ParameterUninitializedException:
+            continue
+        if value is None:
+            continue
+        if isinstance(value, (list, tuple)) or hasattr(value, 'tolist'):
+            value = list(value)
+        out[name] = PARAMETERS[name].check(value)
+    return out
+
+
+def check_changes(current: dict, params, build_config: bool = True):
+    """Validate a parameter change: (result, new_values, new_config or None).
+
+    ``current``: the node's typed values; ``params``: the rclpy Parameters being set.
+    Each value is checked with ``Param.check``; with ``build_config`` the whole set is
+    rebuilt as a :class:`Config` (cross-parameter rules). Nothing is applied here.
+    """
+    new = dict(current)
+    try:
+        for prm in params:
+            if prm.name not in PARAMETERS:
+                continue  # config_file, use_sim_time and node-specific parameters
+            if prm.type_ == Parameter.Type.NOT_SET:
+                raise ConfigError(prm.name, None, 'a value (parameters cannot be unset)')
+            value = prm.value
+            if isinstance(value, (list, tuple)) or hasattr(value, 'tolist'):
+                value = list(value)
+            new[prm.name] = PARAMETERS[prm.name].check(value)
+        cfg = Config(dict(new)) if build_config else None
+    except ConfigError as exc:
+        return SetParametersResult(successful=False, reason=str(exc)), None, None
+    return SetParametersResult(successful=True), new, cfg

@@ -1,0 +1,348 @@
+"""Simulator node: the plant with the true parameters, standing in for VICON.
+
+State: a :class:`~pbc_formation.nodes.backend.PlantBackend` (plant state, frame index, true
+energy ledger, seeded noise/drop generators), the held wheel command of every robot and its
+stamp, the latest ``formation/theta_hat``.
+
+Inputs: ``<robot>/wheel_cmd`` (sensor_msgs/JointState, effort [tau_L, tau_R] wheel torques
+[N m]; the command is held; a robot whose command is older than ``cmd_timeout`` (sim time,
+from the command's stamp) gets zero torque), ``formation/theta_hat`` (only for the APBVC
+term of the audited V).
+
+Outputs, once per frame (``control_rate``, default 240 Hz): ``/clock`` (sim time),
+``mocap/poses`` (PoseArray, robots in config order), ``<robot>/pose`` (PoseStamped, sent
+only while someone subscribes), ``<robot>/odom`` (true pose and twist), ``sim/energy`` (the
+true audit: V, kappa_s, phi, dissipated, residual [J]). Stamps: sim time in lock-step
+(frame k at k / control_rate from 0), the system clock in real-time mode (like a mocap
+driver), so latency is measurable against the stamp.
+
+Modes: ``lockstep: true`` advances one control period only when the commands stamped with the
+last published frame arrived from every robot (and, for APBVC, that frame's theta_hat), or
+after ``lockstep_timeout`` of wall time; runs are deterministic and faster than real time.
+``lockstep: false`` paces at wall-clock rate with a steady timer. The run ends after
+``duration`` (the last frame is published, :attr:`SimulatorNode.done` resolves with the
+summary; ``main`` then exits).
+
+Parameters: the scenario table of :mod:`pbc_formation.core.config` plus ``mocap.latency``,
+``mocap.drop_rate``, ``lockstep``, ``lockstep_timeout``, ``cmd_timeout``; see
+:mod:`pbc_formation.nodes.parameters` for how ``config_file`` / ``--params-file`` are read.
+Live: ``mocap.position_noise``, ``mocap.yaw_noise``, ``cmd_timeout``, ``lockstep_timeout``;
+the others are validated but apply at the next start.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+
+import numpy as np
+import rclpy
+from rclpy.clock import Clock, ClockType
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.task import Future
+
+from geometry_msgs.msg import PoseArray, PoseStamped
+from nav_msgs.msg import Odometry
+from rosgraph_msgs.msg import Clock as ClockMsg
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
+
+from pbc_formation.core.config import PARAMETERS, Config
+from pbc_formation.nodes import convert as cv
+from pbc_formation.nodes import topics as tp
+from pbc_formation.nodes.backend import PlantBackend
+from pbc_formation.nodes.parameters import check_changes, declare_from_table, read_values
+
+__all__ = ['SimulatorNode', 'SIMULATOR_PARAMETERS', 'main']
+
+NODE_ONLY = {'pose_input', 'sync_tolerance', 'diagnostics_rate', 'mocap.latency',
+             'mocap.drop_rate', 'lockstep', 'lockstep_timeout', 'cmd_timeout'} | \
+    {n for n in PARAMETERS if n.startswith('driver.')}
+SCENARIO_PARAMETERS = tuple(n for n in PARAMETERS if n not in NODE_ONLY)
+SIMULATOR_PARAMETERS = SCENARIO_PARAMETERS + ('mocap.latency', 'mocap.drop_rate', 'lockstep',
+                                              'lockstep_timeout', 'cmd_timeout')
+START_SETTLE_S = 0.5   # wall time between "all endpoints matched" and frame 0 (auto start)
+
+
+class SimulatorNode(Node):
+    """See the module docstring. ``**kwargs`` go to :class:`rclpy.node.Node`."""
+
+    def __init__(self, node_name: str = 'simulator', *, autostart: bool = True, **kwargs):
+        super().__init__(node_name, **kwargs)
+        if self.get_parameter('use_sim_time').value:
+            raise ValueError('simulator: use_sim_time must be false (it publishes /clock)')
+        declare_from_table(self, SIMULATOR_PARAMETERS)
+        self.values = read_values(self, SIMULATOR_PARAMETERS)
+        self.cfg = Config(dict(self.values))
+        v = self.cfg.values
+        latency = int(round(v['mocap.latency'] * v['control_rate']))
+        self.backend = PlantBackend(self.cfg, latency, v['mocap.drop_rate'])
+        self.robots = list(self.cfg.fleet.names)
+        n = self.backend.n
+        self.lockstep = bool(v['lockstep'])
+        self.cmd_l = np.zeros(n)
+        self.cmd_r = np.zeros(n)
+        self.cmd_stamp = np.full(n, -1, dtype=np.int64)   # ns, -1: none yet
+        self.frame_l = np.zeros(n)      # lock-step: the command stamped with the frame
+        self.frame_r = np.zeros(n)
+        self.got = np.zeros(n, dtype=bool)
+        self.need_theta = self.backend.scheme == 'apbvc'
+        self.got_theta = False
+        self.theta_hat = self.backend.theta_hat0.copy()
+        self.waiting_ns = None
+        self.wait_since = 0.0
+        self.started = False
+        self.autostart = autostart
+        self._ready_since = None
+        self.finished = False
+        self.rejected = 0
+        self.lockstep_timeouts = 0
+        self.pose_pub_wall = {}   # stamp_ns -> time.perf_counter() at publication (bench)
+        self.done = Future()
+        self._last_stamp = 0
+        # messages reused frame after frame (filled in place by convert)
+        self._m_clock = ClockMsg()
+        self._m_energy = None
+        self._m_array = None
+        self._m_pose = [None] * n
+        self._m_odom = [None] * n
+        # publishers
+        self.pub_clock = self.create_publisher(ClockMsg, tp.CLOCK, tp.RELIABLE, **tp.QUIET_PUB)
+        self.pub_array = self.create_publisher(PoseArray, tp.POSE_ARRAY, tp.RELIABLE,
+                                               **tp.QUIET_PUB)
+        self.pub_energy = self.create_publisher(Float64MultiArray, tp.SIM_ENERGY, tp.RELIABLE,
+                                                **tp.QUIET_PUB)
+        self.pub_pose = [self.create_publisher(PoseStamped, tp.robot_topic(r, tp.POSE),
+                                               tp.SENSOR, **tp.QUIET_PUB) for r in self.robots]
+        self.pub_odom = [self.create_publisher(Odometry, tp.robot_topic(r, tp.ODOM),
+                                               tp.RELIABLE, **tp.QUIET_PUB) for r in self.robots]
+        # subscriptions
+        self.sub_theta = self.create_subscription(Float64MultiArray, tp.THETA_HAT,
+                                                  self._on_theta_hat, tp.RELIABLE,
+                                                  **tp.QUIET_SUB)
+        self.sub_cmd = [self.create_subscription(
+            JointState, tp.robot_topic(r, tp.WHEEL_CMD),
+            lambda msg, i=i: self._on_wheel_cmd(i, msg), tp.RELIABLE, **tp.QUIET_SUB)
+            for i, r in enumerate(self.robots)]
+        self._steady = Clock(clock_type=ClockType.STEADY_TIME)
+        if self.lockstep:
+            self.timer = self.create_timer(0.01, self._watch, clock=self._steady)
+        else:
+            self.timer = self.create_timer(self.cfg.control_period, self._tick,
+                                           clock=self._steady)
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self.get_logger().info(
+            f'{n} robots, scheme {self.backend.scheme}, {v["control_rate"]:g} Hz, '
+            f'{"lock-step" if self.lockstep else "real-time"}, duration {v["duration"]:g} s')
+
+    # -- parameters -------------------------------------------------------------------------
+    def _on_set_parameters(self, params):
+        result, new, cfg = check_changes(self.values, params)
+        if result.successful:
+            self.values = new
+            v = cfg.values
+            self.backend.set_noise(v['mocap.position_noise'], v['mocap.yaw_noise'])
+            self.cfg = cfg
+        return result
+
+    # -- graph readiness ----------------------------------------------------------------------
+    def endpoints_ready(self) -> bool:
+        """Some controller reads the poses and every robot's command topic has a writer."""
+        reader = self.pub_array.get_subscription_count() > 0 or all(
+            p.get_subscription_count() > 0 for p in self.pub_pose)
+        writers = all(self.count_publishers(s.topic_name) > 0 for s in self.sub_cmd)
+        return reader and writers
+
+    def start(self) -> None:
+        """Publish frame 0 (lock-step) / start the wall-clock ticks (real time)."""
+        if self.started:
+            return
+        self.started = True
+        self.backend.wall0 = time.perf_counter()
+        if self.lockstep:
+            self._publish_frame()
+
+    def _maybe_autostart(self) -> None:
+        if self.started or not self.autostart:
+            return
+        now = time.monotonic()
+        if not self.endpoints_ready():
+            self._ready_since = None
+            return
+        if self._ready_since is None:
+            self._ready_since = now
+        if now - self._ready_since >= START_SETTLE_S:
+            self.start()
+
+    # -- callbacks ----------------------------------------------------------------------------
+    def _on_theta_hat(self, msg):
+        try:
+            vals = np.asarray(msg.data, dtype=float)
+            if vals.shape != (self.backend.n,) or not np.all(np.isfinite(vals)):
+                raise cv.MessageError(f'theta_hat: {vals.tolist()}')
+        except (cv.MessageError, ValueError):
+            self.rejected += 1
+            return
+        self.theta_hat = vals
+        if self.lockstep and self.waiting_ns is not None and self.need_theta:
+            # the controller publishes theta_hat and then the torques for one frame
+            self.got_theta = True
+            self._maybe_advance()
+
+    def _on_wheel_cmd(self, i: int, msg):
+        try:
+            stamp, tau_l, tau_r = cv.wheel_efforts(msg)
+        except cv.MessageError as exc:
+            self.rejected += 1
+            self.get_logger().warning(f'{self.robots[i]}/wheel_cmd rejected: {exc}',
+                                      throttle_duration_sec=1.0)
+            return
+        if stamp >= self.cmd_stamp[i]:
+            self.cmd_l[i] = tau_l
+            self.cmd_r[i] = tau_r
+            self.cmd_stamp[i] = stamp
+        if self.lockstep and stamp == self.waiting_ns:
+            self.frame_l[i] = tau_l
+            self.frame_r[i] = tau_r
+            self.got[i] = True
+            self._maybe_advance()
+
+    def _maybe_advance(self):
+        if self.got.all() and (self.got_theta or not self.need_theta):
+            self._advance()
+
+    def _watch(self):
+        """Lock-step supervision (10 ms wall timer): auto start and command timeout."""
+        if not self.started:
+            self._maybe_autostart()
+            return
+        if self.finished or self.waiting_ns is None:
+            return
+        if time.monotonic() - self.wait_since > self.values['lockstep_timeout']:
+            self.lockstep_timeouts += 1
+            missing = [r for r, g in zip(self.robots, self.got) if not g]
+            self.get_logger().warning(
+                f'lock-step: no command from {missing} for frame t = {self.backend.t:.4f} s '
+                f'within {self.values["lockstep_timeout"]:g} s; advancing with held commands',
+                throttle_duration_sec=1.0)
+            self._advance()
+
+    def _tick(self):
+        """Real-time mode: one frame per wall-clock control period."""
+        if not self.started:
+            self._maybe_autostart()
+            if not self.started:
+                return
+            self._publish_frame()
+            return
+        if self.finished:
+            return
+        self._advance()
+
+    # -- stepping -------------------------------------------------------------------------
+    def _held_torques(self):
+        """Commands to hold: in lock-step the ones stamped with the frame (deterministic),
+        else (and for robots that missed the frame) the latest, zero once too old."""
+        age = (self._last_stamp - self.cmd_stamp) * 1e-9
+        fresh = (self.cmd_stamp >= 0) & (age <= self.values['cmd_timeout'])
+        tau_l = np.where(fresh, self.cmd_l, 0.0)
+        tau_r = np.where(fresh, self.cmd_r, 0.0)
+        if self.lockstep:
+            tau_l = np.where(self.got, self.frame_l, tau_l)
+            tau_r = np.where(self.got, self.frame_r, tau_r)
+        return tau_l, tau_r
+
+    def _advance(self):
+        """Hold the commands over one period, then publish the next frame(s)."""
+        while True:
+            tau_l, tau_r = self._held_torques()
+            self.backend.advance(tau_l, tau_r)
+            published = self._publish_frame()
+            if published or self.finished or not self.lockstep:
+                return
+            # a dropped / delayed frame: nothing to wait for in lock-step
+
+    def _publish_frame(self) -> bool:
+        """Measure and publish the current frame; True when a pose frame went out."""
+        be = self.backend
+        stamp = be.stamp_ns() if self.lockstep else time.time_ns()
+        self._last_stamp = stamp
+        self.pub_clock.publish(cv.clock_msg(stamp, out=self._m_clock))
+        frame = be.measure(self.theta_hat, stamp)
+        if self.pub_energy.get_subscription_count() > 0:
+            self._m_energy = cv.labelled_array_msg(be.energy, cv.SIM_ENERGY_FIELDS,
+                                                   out=self._m_energy)
+            self.pub_energy.publish(self._m_energy)
+        self.got[:] = False
+        self.got_theta = False
+        self.waiting_ns = None
+        if frame is not None:
+            self._send(frame)
+        if be.done:
+            self._finish()
+        return frame is not None
+
+    def _send(self, fr):
+        self.pose_pub_wall[fr.stamp_ns] = time.perf_counter()
+        self._m_array = cv.pose_array_msg(fr.x, fr.y, fr.th, fr.stamp_ns, out=self._m_array)
+        self.pub_array.publish(self._m_array)
+        # the odometry goes out before the per-robot poses: a controller on per-robot input
+        # with plant velocities then completes its frame on the last pose
+        tx, ty, tth = fr.true_x.tolist(), fr.true_y.tolist(), fr.true_th.tolist()
+        tv, tw = fr.v.tolist(), fr.w.tolist()
+        for i, robot in enumerate(self.robots):
+            self._m_odom[i] = cv.odometry_msg(robot, tx[i], ty[i], tth[i], tv[i], tw[i],
+                                              fr.stamp_ns, out=self._m_odom[i])
+            self.pub_odom[i].publish(self._m_odom[i])
+        for i, pub in enumerate(self.pub_pose):
+            if pub.get_subscription_count() > 0:
+                self._m_pose[i] = cv.pose_stamped_msg(fr.x[i], fr.y[i], fr.th[i], fr.stamp_ns,
+                                                      out=self._m_pose[i])
+                pub.publish(self._m_pose[i])
+        self.waiting_ns = fr.stamp_ns
+        self.wait_since = time.monotonic()
+
+    def _finish(self):
+        if self.finished:
+            return
+        self.finished = True
+        self.waiting_ns = None
+        summary = self.backend.summary()
+        summary['lockstep_timeouts'] = self.lockstep_timeouts
+        self.get_logger().info(
+            f'done: t = {self.backend.t:g} s, phi_final {summary["phi_final"]:.3e} J, '
+            f't_conv {summary["t_conv"]}, wall {summary["wall_s"]:.2f} s')
+        if not self.done.done():
+            self.done.set_result(summary)
+
+    @property
+    def real_time_factor(self) -> float:
+        """Simulated seconds per wall second so far."""
+        wall = time.perf_counter() - self.backend.wall0
+        return self.backend.t / wall if wall > 0 else math.nan
+
+
+def main(args=None) -> int:
+    """``ros2 run pbc_formation simulator [--ros-args --params-file FILE]``."""
+    from pbc_formation import PbcError
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = SimulatorNode()
+        rclpy.spin_until_future_complete(node, node.done)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except PbcError as exc:
+        print(f'simulator: error: {exc}', file=sys.stderr)
+        return 2
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

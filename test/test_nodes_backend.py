@@ -1,0 +1,130 @@
+"""Pure parts of the node suite (no rclpy context): backends, motor model, frame assembly,
+message conversion."""
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pbc_formation.core.config import load_config
+from pbc_formation.core.scenario import simulate
+from pbc_formation.nodes import convert as cv
+from pbc_formation.nodes.backend import (ControllerBackend, FrameAssembler, MotorModel,
+                                         PlantBackend)
+
+ROOT = Path(__file__).resolve().parents[1]
+SIM = ROOT / 'config' / 'thesis_sim.yaml'
+
+
+def _run_backends(cfg, convert_messages=False):
+    """The node loop without ROS: plant frame -> controller -> wheel torques -> plant."""
+    plant = PlantBackend(cfg)
+    ctrl = ControllerBackend(cfg)
+    frame = plant.measure(ctrl.ctrl.state.theta_hat)
+    while not plant.done:
+        x, y, th = frame.x, frame.y, frame.th
+        if convert_messages:
+            _, x, y, th = cv.pose_array_to_arrays(
+                cv.pose_array_msg(x, y, th, frame.stamp_ns), plant.n)
+        res = ctrl.step(frame.stamp_ns, x, y, th, frame.v, frame.w)
+        plant.advance(res.tau_l, res.tau_r)
+        frame = plant.measure(res.theta_hat)
+    return plant, ctrl
+
+
+@pytest.mark.parametrize('scheme', ['apbvc', 'rpbsc'])
+def test_backend_loop_reproduces_simulate(scheme):
+    cfg = load_config(SIM, scheme=scheme, duration=1.0)
+    plant, ctrl = _run_backends(cfg)
+    ref = simulate(cfg)
+    phi = np.asarray(plant.records['phi'])
+    assert phi.shape == ref.series['phi'][:, 0].shape
+    # same loop order; only the wheel-torque round trip differs (rounding)
+    np.testing.assert_allclose(phi, ref.series['phi'][:, 0], rtol=1e-9, atol=1e-12)
+    s, r = plant.summary(), ref.summaries[0]
+    assert s['energy']['V0'] == pytest.approx(r['energy']['V0'], rel=1e-12)
+    assert s['energy']['dissipated'] == pytest.approx(r['energy']['dissipated'], rel=1e-8)
+    np.testing.assert_allclose(ctrl.ctrl.state.theta_hat, r['theta_hat_final'], rtol=1e-8)
+
+
+def test_backend_loop_through_messages_agrees():
+    cfg = load_config(SIM, scheme='apbvc', duration=0.5)
+    plant, _ = _run_backends(cfg, convert_messages=True)
+    ref = simulate(cfg)
+    np.testing.assert_allclose(plant.records['phi'], ref.series['phi'][:, 0], rtol=1e-8)
+
+
+def test_plant_drops_and_latency_are_seeded():
+    cfg = load_config(SIM, duration=0.2)
+    a = PlantBackend(cfg, latency_frames=2, drop_rate=0.3)
+    b = PlantBackend(cfg, latency_frames=2, drop_rate=0.3)
+    out_a = [a.measure(a.theta_hat0) for _ in range(20)]
+    out_b = [b.measure(b.theta_hat0) for _ in range(20)]
+    assert out_a[0] is None and out_a[1] is None            # two frames of latency
+    assert [f is None for f in out_a] == [f is None for f in out_b]
+    assert a.dropped == b.dropped > 0
+
+
+def test_motor_model_gear_and_ratio_preserving_saturation():
+    model = MotorModel(gear_ratio=51.0, torque_constant=0.02, current_limit=2.0)
+    (tl, tr), (il, ir), sat = model(1.0, 0.5)
+    assert not sat and (tl, tr) == pytest.approx((1.0, 0.5))
+    assert il == pytest.approx(1.0 / 51 / 0.02)             # wheel -> motor -> current
+    (tl, tr), (il, ir), sat = model(3.0, -1.5)              # i_L = 2.94 A > 2 A
+    assert sat
+    assert max(abs(il), abs(ir)) == pytest.approx(2.0)
+    assert tl / tr == pytest.approx(-2.0)                   # ratio kept
+    assert tl == pytest.approx(51 * 0.02 * 2.0)
+    torque = MotorModel(gear_ratio=18.0, torque_constant=0.05, torque_limit=0.1)
+    (tl, tr), _, sat = torque(-9.0, 0.9)                    # motor torque 0.5 > 0.1 N m
+    assert sat and tl == pytest.approx(-18 * 0.1) and tr == pytest.approx(18 * 0.01)
+
+
+def test_frame_assembler_groups_by_stamp_and_counts_stale():
+    fa = FrameAssembler(3, need_twist=True, tolerance_ns=100)
+    assert fa.add_pose(0, 1000, 0.0, 0.0, 0.0) is None
+    assert fa.add_pose(1, 1050, 1.0, 0.0, 0.0) is None      # within tolerance: same frame
+    assert fa.add_pose(2, 2000, 2.0, 0.0, 0.0) is None      # a newer frame begins
+    for i in range(3):
+        out = fa.add_twist(i, 1000, 0.1 * i, 0.0) if i < 2 else None
+    assert out is None
+    assert fa.add_pose(2, 1010, 2.0, 0.0, 0.0) is None      # poses done, twist 2 missing
+    done = fa.add_twist(2, 1000, 0.2, 0.0)
+    assert done is not None
+    stamp, x, y, th, v, w = done
+    assert stamp == 1000 and x.tolist() == [0.0, 1.0, 2.0] and v.tolist() == [0.0, 0.1, 0.2]
+    assert fa.add_pose(0, 900, 0.0, 0.0, 0.0) is None and fa.stale == 1   # late input
+    whole = FrameAssembler(2, need_twist=False)
+    assert whole.add_poses(5, [0, 1], [0, 0], [0, 0])[0] == 5
+
+
+def test_convert_round_trips():
+    msg = cv.pose_array_msg([0.5, -1.0], [2.0, 3.0], [3.0, -3.1], 1_234_567_890_123)
+    stamp, x, y, th = cv.pose_array_to_arrays(msg, 2)
+    assert stamp == 1_234_567_890_123 and msg.header.frame_id == 'world'
+    np.testing.assert_allclose(th, [3.0, -3.1], atol=1e-12)
+    again = cv.pose_array_msg([1.0, 1.0], [1.0, 1.0], [0.0, 0.0], 5, out=msg)
+    assert again is msg and cv.pose_array_to_arrays(msg, 2)[1].tolist() == [1.0, 1.0]
+    with pytest.raises(cv.MessageError):
+        cv.pose_array_to_arrays(msg, 3)
+    odom = cv.odometry_msg('wmr1', 1.0, 2.0, 0.3, 0.4, -0.5, 7)
+    assert odom.child_frame_id == 'wmr1/base_link'
+    assert cv.odometry_to_twist(odom) == (7, 0.4, -0.5)
+    js = cv.wheel_msg(1.5, -2.5, 9)
+    assert list(js.name) == ['left_wheel', 'right_wheel']
+    assert cv.wheel_efforts(js) == (9, 1.5, -2.5)
+    js.name = ['right_wheel', 'left_wheel']                 # looked up by name
+    assert cv.wheel_efforts(js) == (9, -2.5, 1.5)
+    js.effort = [math.nan, 0.0]
+    with pytest.raises(cv.MessageError):
+        cv.wheel_efforts(js)
+    arr = cv.labelled_array_msg([1, 2, 3, 4, 5], cv.SIM_ENERGY_FIELDS)
+    assert arr.layout.dim[0].label == 'V,kappa_s,phi,dissipated,residual'
+    assert cv.labelled_array_values(arr)['residual'] == 5.0
+    diag = cv.diagnostics_msg('pbc_formation/controller', {'converged': True, 't_conv': None,
+                                                           'robots': ['a', 'b']}, 3)
+    kv = {k.key: k.value for k in diag.status[0].values}
+    assert kv == {'converged': 'true', 't_conv': '', 'robots': 'a,b'}
+    mk = cv.formation_markers([0, 1], [0, 0], [(0, 1)], [0, 1], [1, 1], 3)
+    assert len(mk.markers) == 2 and len(mk.markers[1].points) == 2
