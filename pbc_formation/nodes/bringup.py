@@ -1,7 +1,7 @@
 """One-command bring-up: ``pbc-formation run``.
 
 ``pbc-formation run --config FILE [--scheme S] [--uncertainty U] [--seed K] [--duration S]
-[--lockstep | --realtime] [--record DIR] [--json] [--executor single|multi|events]``
+[--lockstep | --realtime] [--record DIR] [--json] [--executor events|single|multi]``
 starts the simulator, the controller and one driver per robot (namespace = robot name) in
 one process, on one executor, in a private rclpy context; runs for ``duration``; prints
 the summary of ``simulate`` (same text and JSON fields, plus ``mode``, ``real_time_factor``
@@ -10,6 +10,7 @@ and the node counters).
 ``--lockstep`` (default): the simulator advances on commands (sim time on ``/clock``,
 controller and drivers with ``use_sim_time``), deterministic and faster than real time.
 ``--realtime``: wall-clock pacing, stamps from the system clock.
+``--executor``: see :func:`default_executor`.
 
 The nodes read the same file through their ``config_file`` parameter; the command-line
 overrides are passed as parameter overrides. :func:`run_suite` is the library entry point
@@ -23,14 +24,30 @@ import time
 
 __all__ = ['register', 'run_suite', 'Suite']
 
-EXECUTORS = ('single', 'multi', 'events')
+EXECUTORS = ('events', 'single', 'multi')
+
+
+def default_executor() -> str:
+    """'events' (rclpy's C++ EventsExecutor, Jazzy: rclpy.experimental) when available.
+
+    The node suite moves ~35 messages per 240 Hz frame; the Python SingleThreadedExecutor
+    rebuilds its wait set (every subscription, timer, parameter service and QoS-event
+    handler of all nodes) for each wake-up, which makes a lock-step run 2-3x slower than
+    with the EventsExecutor (figures in docs/nodes.md). ``--executor single|multi`` selects
+    the classic executors.
+    """
+    try:
+        from rclpy.experimental import EventsExecutor  # noqa: F401
+    except ImportError:
+        return 'single'
+    return 'events'
 
 
 class Suite:
     """The nodes of one bring-up in a context: ``simulator``, ``controller``, ``drivers``."""
 
     def __init__(self, config: str, context, *, lockstep: bool = True, overrides=None,
-                 controller_overrides=None, namespace: str = '', executor: str = 'single'):
+                 controller_overrides=None, namespace: str = '', executor: str | None = None):
         from rclpy.parameter import Parameter
 
         from pbc_formation.nodes.controller import ControllerNode
@@ -54,7 +71,8 @@ class Suite:
                                    parameter_overrides=common + sim_time)
                         for robot in self.simulator.robots]
         self.nodes = [self.simulator, self.controller] + self.drivers
-        self.executor = make_executor(executor, context)
+        self.executor_kind = executor or default_executor()
+        self.executor = make_executor(self.executor_kind, context)
         for node in self.nodes:
             self.executor.add_node(node)
         self.recorder = None
@@ -119,6 +137,7 @@ class Suite:
                                            'theta_hat': st['theta_hat']})
         s['wall_s'] = wall
         s['mode'] = 'lockstep' if self.simulator.lockstep else 'realtime'
+        s['executor'] = self.executor_kind
         s['real_time_factor'] = s['duration'] / wall if wall > 0 else None
         s['lockstep_timeouts'] = self.simulator.lockstep_timeouts
         s['rejected_inputs'] = ctrl.rejected + self.simulator.rejected + sum(
@@ -173,7 +192,7 @@ def _recorder_class():
 
 
 def run_suite(config, *, context=None, lockstep: bool = True, scheme=None, uncertainty=None,
-              seed=None, duration=None, executor: str = 'single', record: str | None = None,
+              seed=None, duration=None, executor: str | None = None, record: str | None = None,
               controller_overrides=None, keep_suite: bool = False):
     """Bring the suite up, run it, return ``(summary, (t, phi))`` (and the suite if kept).
 
@@ -240,8 +259,8 @@ def register(subparsers) -> None:
     mode.add_argument('--realtime', dest='lockstep', action='store_false',
                       help='pace at wall-clock rate')
     run.add_argument('--record', metavar='DIR', help='record the topics to a bag in DIR')
-    run.add_argument('--executor', choices=EXECUTORS, default='single',
-                     help='rclpy executor (default single-threaded)')
+    run.add_argument('--executor', choices=EXECUTORS, default=None,
+                     help='rclpy executor (default: events when available, else single)')
     run.add_argument('--json', action='store_true', help='print one JSON object')
     run.set_defaults(func=_cmd_run)
 
