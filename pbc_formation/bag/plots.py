@@ -3,6 +3,10 @@
 A trace is a dict of arrays for one scenario: ``t`` (K,) [s]; ``x``, ``y``, ``th``,
 ``theta_hat`` (K, N); ``phi``, ``V``, ``D`` (K,); scalars ``theta_true`` (N,),
 ``ox``, ``oy`` (N,) desired offsets, ``edges`` list of (i, j), ``phi_stop``, ``title``.
+Series recorded at another rate may carry their own time axes: ``phi_t``, ``theta_t`` and
+``energy_t`` (default ``t``). A panel whose series is missing (``theta_hat`` or ``V``/``D``
+None) says so on the panel, and :func:`plot_run` returns normally but lists it in
+``missing_panels(trace)``, so a caller can say the figure is incomplete.
 """
 
 from __future__ import annotations
@@ -11,12 +15,27 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ['plot_run']
+__all__ = ['plot_run', 'plot_compare', 'missing_panels']
 
 
 def _polygon(ax, x, y, edges, style, label=None):
     for k, (i, j) in enumerate(edges):
         ax.plot([x[i], x[j]], [y[i], y[j]], style, lw=1.2, label=label if k == 0 else None)
+
+
+def missing_panels(trace: dict) -> list[str]:
+    """Names of the panels :func:`plot_run` cannot draw from ``trace``."""
+    out = []
+    if trace.get('theta_hat') is None:
+        out.append('Theta_hat')
+    if trace.get('V') is None or trace.get('D') is None:
+        out.append('energy audit')
+    return out
+
+
+def _no_data(ax, what):
+    ax.text(0.5, 0.5, f'no data: {what}', transform=ax.transAxes, ha='center', va='center',
+            color='r')
 
 
 def plot_run(trace: dict, path) -> Path:
@@ -58,7 +77,7 @@ def plot_run(trace: dict, path) -> Path:
     ax.set_title('headings')
     ax = axes[1, 1]
     phi = np.asarray(trace['phi'])
-    ax.semilogy(t, np.maximum(phi, 1e-300), 'b-', lw=1.0, label='phi')
+    ax.semilogy(np.asarray(trace.get('phi_t', t)), np.maximum(phi, 1e-300), 'b-', lw=1.0, label='phi')
     if trace.get('phi_stop'):
         ax.axhline(trace['phi_stop'], color='r', ls='--', lw=1.0, label='phi_stop')
     ax.set_xlabel('t [s]')
@@ -68,25 +87,67 @@ def plot_run(trace: dict, path) -> Path:
     ax = axes[2, 0]
     if trace.get('theta_hat') is not None:
         th_hat = np.asarray(trace['theta_hat'])
+        t_th = np.asarray(trace.get('theta_t', t))
         for i in range(n):
-            line, = ax.plot(t, th_hat[:, i], lw=1.0, label=f'{names[i]} estimate')
+            line, = ax.plot(t_th, th_hat[:, i], lw=1.0, label=f'{names[i]} estimate')
             if trace.get('theta_true') is not None:
                 ax.axhline(trace['theta_true'][i], color=line.get_color(), ls='--', lw=0.8)
+    else:
+        _no_data(ax, 'Theta_hat')
     ax.set_xlabel('t [s]')
     ax.set_ylabel('Theta = m d [kg m]')
     ax.set_title('Theta_hat (solid) and true Theta (dashed)')
     ax = axes[2, 1]
-    if trace.get('V') is not None:
-        ax.plot(t, trace['V'], 'b-', lw=1.0, label='V')
-        ax.plot(t, trace['D'], 'g-', lw=1.0, label='dissipated D')
-        ax.plot(t, np.asarray(trace['V']) - trace['V'][0] + np.asarray(trace['D']), 'r-',
+    if trace.get('V') is not None and trace.get('D') is not None:
+        t_e = np.asarray(trace.get('energy_t', t))
+        ax.plot(t_e, trace['V'], 'b-', lw=1.0, label='V')
+        ax.plot(t_e, trace['D'], 'g-', lw=1.0, label='dissipated D')
+        ax.plot(t_e, np.asarray(trace['V']) - trace['V'][0] + np.asarray(trace['D']), 'r-',
                 lw=1.0, label='residual V - V(0) + D')
         ax.set_yscale('symlog', linthresh=1e-3)
+        ax.legend(fontsize=7)
+    else:
+        _no_data(ax, 'V and dissipation')
     ax.set_xlabel('t [s]')
     ax.set_ylabel('energy [J]')
     ax.set_title('energy audit')
-    ax.legend(fontsize=7)
-    fig.suptitle(trace.get('title', ''))
+    missing = missing_panels(trace)
+    title = trace.get('title', '')
+    if missing:
+        title += f"  [INCOMPLETE: no {', '.join(missing)}]"
+    fig.suptitle(title)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path
+
+
+def plot_compare(traces: list[dict], path) -> Path:
+    """Side-by-side comparison of several runs: phi(t) (log) and formation error(t)."""
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.5))
+    for trace in traces:
+        label = trace.get('title', '')
+        axes[0].semilogy(np.asarray(trace.get('phi_t', trace['t'])),
+                         np.maximum(np.asarray(trace['phi']), 1e-300), lw=1.0, label=label)
+        if trace.get('error') is not None:
+            axes[1].plot(trace['t'], np.asarray(trace['error']) * 100, lw=1.0, label=label)
+    stops = {tr.get('phi_stop') for tr in traces if tr.get('phi_stop')}
+    for stop in stops:
+        axes[0].axhline(stop, color='r', ls='--', lw=1.0)
+    axes[0].set_xlabel('t [s]')
+    axes[0].set_ylabel('phi [J]')
+    axes[0].set_title('navigation potential (phi_stop dashed)')
+    axes[1].set_xlabel('t [s]')
+    axes[1].set_ylabel('formation error [cm]')
+    axes[1].set_title('formation error (translation removed)')
+    for ax in axes:
+        ax.legend(fontsize=7)
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -165,7 +165,8 @@ class BagReader:
         topics = None if topics is None else list(topics)
         try:
             for schema, channel, message in self._reader.iter_messages(
-                    topics=topics, start_time=start_ns, end_time=end_ns, log_time_order=True):
+                    topics=topics, starting_at=start_ns, ending_before=end_ns,
+                    log_time_order=True):
                 yield RawMessage(channel.topic, schema.name if schema else '',
                                  message.log_time, message.publish_time, message.data)
         except BagError:

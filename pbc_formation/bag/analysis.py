@@ -1,0 +1,392 @@
+"""Run summaries and thesis-style traces from a recorded bag (``pbc-formation analyze``).
+
+Inputs (topic names matched by suffix, so a namespaced run works): ``mocap/poses`` (required:
+positions and headings per frame, header stamp = sim time), ``sim/energy`` (true energy audit;
+fallback ``formation/energy``), ``formation/theta_hat``, ``formation/diagnostics``, ``/clock``,
+and the run information the recorder stored (``pbc_formation`` metadata: scheme, uncertainty,
+seed, robots, k_s, phi_stop, offsets_x, offsets_y, edges, theta_true).
+
+Time base: t = sim time - t0 [s], t0 = run info ``t0`` if given, else the first mocap frame's
+stamp. Messages without a header (the Float64MultiArray topics) get the sim time of the last
+``/clock`` recorded before them (their log time when the bag has no ``/clock``).
+
+Summary: t_conv = first frame time with phi <= phi_stop, phi computed from the mocap frames
+(5.3) when the run info has k_s, offsets and edges (``t_conv_source = 'mocap'``), else from the
+energy topic; terminal formation error from the last mocap frame (translation removed) and its
+mean over the last 5 s [m]; switches from the last diagnostics; Theta_hat final vs true; the
+energy balance from ``sim/energy``; message counts and rates (per second of sim time).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from pbc_formation.bag.errors import BagError
+from pbc_formation.bag.reader import BagReader
+
+__all__ = ['analyze_bag', 'load_run', 'summary_table', 'summary_text', 'BagRun']
+
+_LAST_WINDOW = 5.0   # s, window of the mean formation error
+
+
+def _find_topic(topics, suffix: str, required: bool = False, bag=None):
+    hits = sorted((t for t in topics if t == suffix or t.endswith('/' + suffix.lstrip('/'))),
+                  key=len)
+    if not hits:
+        if required:
+            raise BagError(f'{bag}: the bag has no {suffix} topic, needed for the analysis '
+                           f'(it has {len(topics)} topics: {", ".join(sorted(topics)[:8])}'
+                           f'{", ..." if len(topics) > 8 else ""})')
+        return None
+    return hits[0]
+
+
+def _floats(text, name, bag):
+    if text is None or text == '':
+        return None
+    try:
+        value = json.loads(text) if text.strip().startswith('[') else \
+            [float(v) for v in text.split(',')]
+        return np.asarray(value, dtype=float)
+    except (ValueError, TypeError):
+        raise BagError(f'{bag}: run info {name}={text!r} is not a list of numbers') from None
+
+
+def _edges(text, bag):
+    if text is None or text == '':
+        return None
+    try:
+        if text.strip().startswith('['):
+            return [tuple(int(v) for v in e) for e in json.loads(text)]
+        out = []
+        for item in text.split(','):
+            a, b = item.replace(':', '-').split('-')
+            out.append((int(a), int(b)))
+        return out
+    except (ValueError, TypeError):
+        raise BagError(f'{bag}: run info edges={text!r} is not a list of i-j pairs') from None
+
+
+def _float(text, default=None):
+    try:
+        return float(text)
+    except (TypeError, ValueError):
+        return default
+
+
+def _stamp(header) -> int:
+    return header.stamp.sec * 1_000_000_000 + header.stamp.nanosec
+
+
+def _yaw(q) -> float:
+    return math.atan2(2.0 * (q.w * q.z + q.x * q.y), 1.0 - 2.0 * (q.y * q.y + q.z * q.z))
+
+
+class BagRun:
+    """The decoded series of one bag (arrays shaped (K,) or (K, N)); see the module doc."""
+
+    def __init__(self, path):
+        self.path = Path(path)
+        with BagReader(path) as reader:
+            self._load(reader)
+
+    def _load(self, reader: BagReader) -> None:
+        bag = self.path
+        topics = reader.topics
+        self.topic_info = {n: {'type': t.type, 'count': t.count} for n, t in topics.items()}
+        self.run_info = info = reader.run_info
+        mocap = _find_topic(topics, 'mocap/poses', required=True, bag=bag)
+        if topics[mocap].count == 0:
+            raise BagError(f'{bag}: {mocap} has no messages, needed for the analysis')
+        energy = (_find_topic(topics, 'sim/energy') or _find_topic(topics, 'formation/energy'))
+        theta = _find_topic(topics, 'formation/theta_hat')
+        diag = _find_topic(topics, 'formation/diagnostics')
+        clock = '/clock' if '/clock' in topics else None
+        self.energy_topic = energy
+        wanted = [t for t in (mocap, energy, theta, diag, clock) if t]
+        frames, stamps = [], []
+        clock_log, clock_val = [], []
+        en_log, en_val, en_labels = [], [], None
+        th_log, th_val, th_labels = [], [], None
+        last_diag = None
+        log_times = {n: [] for n in topics}
+        for raw in reader.messages():
+            log_times[raw.topic].append(raw.log_time)
+        for topic, log, msg in reader.decoded(wanted):
+            if topic == mocap:
+                stamps.append(_stamp(msg.header))
+                frames.append([(p.position.x, p.position.y, _yaw(p.orientation))
+                               for p in msg.poses])
+            elif topic == clock:
+                clock_log.append(log)
+                clock_val.append(msg.clock.sec * 1_000_000_000 + msg.clock.nanosec)
+            elif topic == energy:
+                en_log.append(log)
+                en_val.append(list(msg.data))
+                if en_labels is None and msg.layout.dim:
+                    en_labels = msg.layout.dim[0].label.split(',')
+            elif topic == theta:
+                th_log.append(log)
+                th_val.append(list(msg.data))
+                if th_labels is None and msg.layout.dim:
+                    th_labels = msg.layout.dim[0].label.split(',')
+            elif topic == diag:
+                for status in msg.status:
+                    if status.name == 'pbc_formation/controller':
+                        last_diag = {kv.key: kv.value for kv in status.values}
+        sizes = {len(f) for f in frames}
+        if len(sizes) != 1 or 0 in sizes:
+            raise BagError(f'{bag}: {mocap} frames have varying or zero robot counts {sorted(sizes)}')
+        arr = np.asarray(frames, dtype=float)           # (K, N, 3)
+        order = np.argsort(np.asarray(stamps), kind='stable')
+        arr = arr[order]
+        stamps = np.asarray(stamps, dtype=np.int64)[order]
+        self.t0_ns = int(_float(info.get('t0'), stamps[0] / 1e9) * 1e9) \
+            if 't0' in info else int(stamps[0])
+        self.t = (stamps - self.t0_ns) / 1e9
+        self.x, self.y, self.th = arr[:, :, 0], arr[:, :, 1], arr[:, :, 2]
+        n = self.x.shape[1]
+        robots = [r for r in info.get('robots', '').split(',') if r]
+        if not robots and last_diag and last_diag.get('robots'):
+            robots = last_diag['robots'].split(',')
+        self.robots = robots if len(robots) == n else [f'robot{i + 1}' for i in range(n)]
+        clock_log = np.asarray(clock_log, dtype=np.int64)
+        clock_val = np.asarray(clock_val, dtype=np.int64)
+
+        def to_t(logs):
+            logs = np.asarray(logs, dtype=np.int64)
+            if len(clock_log):
+                idx = np.searchsorted(clock_log, logs, side='right') - 1
+                sim = clock_val[np.clip(idx, 0, len(clock_val) - 1)]
+            else:
+                sim = logs
+            return (sim - self.t0_ns) / 1e9
+
+        self._to_t = to_t
+        self.rates = {}
+        for name, logs in log_times.items():
+            tt = to_t(logs) if logs else np.zeros(0)
+            span = float(tt[-1] - tt[0]) if len(tt) > 1 else 0.0
+            self.rates[name] = (len(tt) - 1) / span if span > 0 else 0.0
+        self.energy_labels = en_labels or []
+        self.energy_t = to_t(en_log) if en_log else np.zeros(0)
+        self.energy = np.asarray(en_val, dtype=float) if en_val else np.zeros((0, 0))
+        self.theta_t = to_t(th_log) if th_log else np.zeros(0)
+        self.theta_hat = np.asarray(th_val, dtype=float) if th_val else None
+        self.theta_labels = th_labels
+        self.diagnostics = last_diag or {}
+        self.k_s = _float(info.get('k_s'))
+        self.phi_stop = _float(info.get('phi_stop'))
+        self.ox = _floats(info.get('offsets_x'), 'offsets_x', bag)
+        self.oy = _floats(info.get('offsets_y'), 'offsets_y', bag)
+        self.edges = _edges(info.get('edges'), bag)
+        self.theta_true = _floats(info.get('theta_true'), 'theta_true', bag)
+        for name in ('ox', 'oy', 'theta_true'):
+            value = getattr(self, name)
+            if value is not None and len(value) != n:
+                raise BagError(f'{bag}: run info {name} has {len(value)} values for {n} robots')
+
+    # -- derived series ----------------------------------------------------------------------
+
+    def energy_column(self, label: str):
+        if label in self.energy_labels:
+            return self.energy[:, self.energy_labels.index(label)]
+        return None
+
+    @property
+    def has_geometry(self) -> bool:
+        return self.ox is not None and self.oy is not None
+
+    def phi_mocap(self):
+        """phi(s) of every mocap frame (5.3) [J], or None without k_s, offsets or edges."""
+        if not (self.has_geometry and self.edges is not None and self.k_s is not None):
+            return None
+        from pbc_formation.core.formation import laplacian, potential
+        lap = laplacian(self.x.shape[1], self.edges)
+        return potential(self.x, self.y, self.ox, self.oy, lap, self.k_s)
+
+    def formation_error(self):
+        """Formation error of every mocap frame [m] (translation removed)."""
+        if not self.has_geometry:
+            return None
+        from pbc_formation.core.formation import formation_error
+        return formation_error(self.x, self.y, self.ox, self.oy)
+
+    def trace(self) -> dict:
+        """The trace dict of :func:`pbc_formation.bag.plots.plot_run`."""
+        phi_t, phi = self.t, self.phi_mocap()
+        col = self.energy_column('phi')
+        if col is not None:
+            phi_t, phi = self.energy_t, col
+        if phi is None:
+            raise BagError(f'{self.path}: no phi series (no energy topic and no k_s/offsets/'
+                           'edges in the run info)')
+        V, D = self.energy_column('V'), self.energy_column('dissipated')
+        trace = {'t': self.t, 'x': self.x, 'y': self.y, 'th': self.th,
+                 'phi_t': phi_t, 'phi': phi, 'phi_stop': self.phi_stop,
+                 'robots': self.robots, 'edges': self.edges or [],
+                 'theta_true': self.theta_true, 'error': self.formation_error(),
+                 'title': f"{self.run_info.get('scheme', '?').upper()}, "
+                          f"U = {self.run_info.get('uncertainty', '?')}, {self.path.name}"}
+        if self.theta_hat is not None and self.theta_hat.ndim == 2 and \
+                self.theta_hat.shape[1] == self.x.shape[1]:
+            trace['theta_hat'], trace['theta_t'] = self.theta_hat, self.theta_t
+        if V is not None and D is not None:
+            trace['V'], trace['D'], trace['energy_t'] = V, D, self.energy_t
+        return trace
+
+
+def load_run(path) -> BagRun:
+    """Decode the series of the bag at ``path``."""
+    return BagRun(path)
+
+
+def analyze_bag(path, run: BagRun | None = None) -> dict:
+    """The summary dict of one bag (see the module docstring)."""
+    run = run or BagRun(path)
+    info = run.run_info
+    phi_stop = run.phi_stop
+    phi_m = run.phi_mocap()
+    phi_e = run.energy_column('phi')
+    t_conv, source = None, None
+    if phi_stop is not None:
+        if phi_m is not None:
+            hit = np.nonzero(phi_m <= phi_stop)[0]
+            t_conv, source = (float(run.t[hit[0]]) if len(hit) else None), 'mocap'
+        elif phi_e is not None:
+            hit = np.nonzero(phi_e <= phi_stop)[0]
+            t_conv, source = (float(run.energy_t[hit[0]]) if len(hit) else None), \
+                run.energy_topic
+    err = run.formation_error()
+    duration = float(run.t[-1])
+    mean_last = None
+    if err is not None:
+        window = run.t >= duration - _LAST_WINDOW
+        mean_last = float(np.mean(err[window]))
+    energy = None
+    V, D, R = (run.energy_column(k) for k in ('V', 'dissipated', 'residual'))
+    if V is not None and D is not None and len(V):
+        residual = R if R is not None else V - V[0] + D
+        energy = {'source': run.energy_topic, 'V0': float(V[0]), 'V_final': float(V[-1]),
+                  'dissipated': float(D[-1]), 'residual': float(residual[-1]),
+                  'max_leak': float(max(np.max(residual), 0.0))}
+    switches = run.diagnostics.get('switches')
+    theta_hat = None
+    if run.theta_hat is not None and len(run.theta_hat):
+        theta_hat = [float(v) for v in run.theta_hat[-1]]
+    phi_final = float(phi_m[-1]) if phi_m is not None else (
+        float(phi_e[-1]) if phi_e is not None and len(phi_e) else None)
+    return {
+        'bag': str(run.path),
+        'scheme': info.get('scheme') or run.diagnostics.get('scheme'),
+        'uncertainty': _float(info.get('uncertainty'), info.get('uncertainty')),
+        'seed': int(info['seed']) if str(info.get('seed', '')).lstrip('-').isdigit() else None,
+        'robots': run.robots,
+        'duration': duration,
+        'phi_stop': phi_stop,
+        'converged': t_conv is not None,
+        't_conv': t_conv,
+        't_conv_source': source,
+        'phi_final': phi_final,
+        'formation_error_m': float(err[-1]) if err is not None else None,
+        'mean_error_last5_m': mean_last,
+        'switches': int(switches) if switches not in (None, '') and
+        str(switches).isdigit() else None,
+        'theta_hat_final': theta_hat,
+        'theta_true': None if run.theta_true is None else [float(v) for v in run.theta_true],
+        'energy': energy,
+        'topics': {name: {'type': t['type'], 'count': t['count'],
+                          'rate_hz': round(run.rates.get(name, 0.0), 3)}
+                   for name, t in sorted(run.topic_info.items())},
+    }
+
+
+def _fmt(value, spec='.4g', scale=1.0, unit=''):
+    if value is None:
+        return '-'
+    if isinstance(value, (int, float)):
+        return f'{value * scale:{spec}}{unit}'
+    return str(value)
+
+
+def summary_text(s: dict) -> str:
+    """Human-readable summary of one bag."""
+    conv = f"yes, t_conv = {s['t_conv']:.3f} s ({s['t_conv_source']})" if s['converged'] \
+        else 'no'
+    lines = [f"{s['bag']}: scheme {s['scheme']}  uncertainty {s['uncertainty']}  seed "
+             f"{s['seed']}  robots {','.join(s['robots'])}  duration {s['duration']:.3f} s",
+             f"converged (phi <= {_fmt(s['phi_stop'])}): {conv}",
+             f"phi_final {_fmt(s['phi_final'], '.3e')} J  formation error "
+             f"{_fmt(s['formation_error_m'], '.3f', 1000)} mm  mean over last 5 s "
+             f"{_fmt(s['mean_error_last5_m'], '.3f', 1000)} mm  switches {_fmt(s['switches'])}"]
+    if s['theta_hat_final'] is not None:
+        true = s['theta_true'] or [None] * len(s['theta_hat_final'])
+        lines.append('Theta_hat / Theta: ' + '  '.join(
+            f'{h:.4f}/{_fmt(t, ".4f")}' for h, t in zip(s['theta_hat_final'], true)))
+    e = s['energy']
+    if e:
+        lines.append(f"energy ({e['source']}): V0 {e['V0']:.4g} J  V_final {e['V_final']:.4g}"
+                     f" J  dissipated {e['dissipated']:.4g} J  residual {e['residual']:+.3g} J"
+                     f"  max leak {e['max_leak']:.3g} J")
+    lines.append('topics:')
+    width = max(len(n) for n in s['topics'])
+    for name, t in s['topics'].items():
+        lines.append(f"  {name.ljust(width)}  {t['count']:8d}  {t['rate_hz']:9.2f} Hz  "
+                     f"{t['type']}")
+    return '\n'.join(lines)
+
+
+_ROWS = [('scheme', 'scheme', None), ('uncertainty', 'uncertainty', None),
+         ('robots', 'robots', None), ('duration [s]', 'duration', '.3f'),
+         ('converged', 'converged', None), ('t_conv [s]', 't_conv', '.3f'),
+         ('phi_final [J]', 'phi_final', '.3e'),
+         ('terminal error [mm]', 'formation_error_m', '.3f'),
+         ('mean error last 5 s [mm]', 'mean_error_last5_m', '.3f'),
+         ('switches', 'switches', None), ('energy residual [J]', None, '+.3g'),
+         ('messages', None, None)]
+
+
+def summary_table(summaries: list[dict]) -> str:
+    """Side-by-side table of several bag summaries (one column per bag)."""
+    cols = [[Path(s['bag']).name for s in summaries]]
+    names = ['bag']
+    for label, key, spec in _ROWS:
+        names.append(label)
+        row = []
+        for s in summaries:
+            if label == 'robots':
+                value = len(s['robots'])
+            elif label == 'energy residual [J]':
+                value = s['energy']['residual'] if s['energy'] else None
+            elif label == 'messages':
+                value = sum(t['count'] for t in s['topics'].values())
+            else:
+                value = s[key]
+            scale = 1000 if '[mm]' in label else 1.0
+            row.append(_fmt(value, spec, scale) if spec and isinstance(value, (int, float))
+                       and not isinstance(value, bool) else _fmt(value))
+        cols.append(row)
+    n_theta = max((len(s['theta_hat_final'] or []) for s in summaries), default=0)
+    for i in range(n_theta):
+        names.append(f'Theta_hat/Theta {i + 1}')
+        row = []
+        for s in summaries:
+            h = (s['theta_hat_final'] or [None] * n_theta)[i] if i < len(
+                s['theta_hat_final'] or []) else None
+            t = (s['theta_true'] or [None] * n_theta)[i] if i < len(
+                s['theta_true'] or []) else None
+            row.append(f'{_fmt(h, ".4f")}/{_fmt(t, ".4f")}')
+        cols.append(row)
+    width0 = max(len(n) for n in names)
+    widths = [max(len(c[j]) for c in cols) for j in range(len(summaries))]
+    lines = []
+    for name, row in zip(names, cols):
+        lines.append(name.ljust(width0) + '  ' + '  '.join(
+            v.rjust(w) for v, w in zip(row, widths)))
+        if name == 'bag':
+            lines.append('-' * width0 + '  ' + '  '.join('-' * w for w in widths))
+    return '\n'.join(lines)

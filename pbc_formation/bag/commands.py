@@ -1,0 +1,125 @@
+"""``pbc-formation`` sub-commands for bags: ``record``, ``replay``, ``analyze``, ``bag recover``.
+
+Each handler returns the exit status; bad input raises :class:`BagError` (one line, exit 2).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+import sys
+
+from pbc_formation.bag.errors import BagError
+
+__all__ = ['register']
+
+
+def _cmd_record(args) -> int:
+    from pbc_formation.nodes import recorder
+    return recorder.run(args)
+
+
+def _cmd_replay(args) -> int:
+    from pbc_formation.nodes import replay
+    if not args.rate > 0:
+        raise BagError(f'--rate: invalid value {args.rate!r}; allowed: a number > 0')
+    return replay.run(args)
+
+
+def _cmd_analyze(args) -> int:
+    from pbc_formation.bag.analysis import analyze_bag, load_run, summary_table, summary_text
+    runs, summaries = [], []
+    for bag in args.bags:
+        run = load_run(bag)
+        runs.append(run)
+        summaries.append(analyze_bag(bag, run))
+    plots, incomplete = [], []
+    if args.plots:
+        from pbc_formation.bag.plots import missing_panels, plot_compare, plot_run
+        out = Path(args.plots)
+        traces = [run.trace() for run in runs]   # every bag first: no half-written set
+        names = _unique_names(runs)
+        for trace, name, summary in zip(traces, names, summaries):
+            path = plot_run(trace, out / f'{name}.png')
+            summary['plot'] = str(path)
+            missing = missing_panels(trace)
+            summary['plot_missing'] = missing
+            if missing:
+                incomplete.append(f'{path} (no {", ".join(missing)})')
+            plots.append(path)
+        if len(traces) > 1:
+            plots.append(plot_compare(traces, out / 'compare.png'))
+    if args.json:
+        print(json.dumps(summaries[0] if len(summaries) == 1 else summaries))
+    else:
+        for s in summaries:
+            print(summary_text(s))
+            print()
+        if len(summaries) > 1:
+            print(summary_table(summaries))
+        for path in plots:
+            print(f'plot written to {path}')
+    for item in incomplete:
+        print(f'pbc-formation: warning: incomplete plot {item}', file=sys.stderr)
+    return 0
+
+
+def _unique_names(runs) -> list[str]:
+    names, seen = [], {}
+    for run in runs:
+        name = run.path.name or 'bag'
+        if name.endswith('.mcap'):
+            name = name[:-5]
+        seen[name] = seen.get(name, 0) + 1
+        names.append(name if seen[name] == 1 else f'{name}_{seen[name]}')
+    return names
+
+
+def _cmd_recover(args) -> int:
+    from pbc_formation.bag.recover import recover_bag
+    report = recover_bag(args.bag, args.output)
+    total = sum(report.counts.values())
+    span = ((report.end_ns - report.start_ns) / 1e9) if total else 0.0
+    if args.json:
+        print(json.dumps({'output': str(report.output), 'counts': report.counts,
+                          'messages': total, 'seconds': span,
+                          'bytes_kept': report.bytes_scanned,
+                          'bytes_total': report.bytes_total,
+                          'was_complete': report.complete}))
+    else:
+        print(f'recovered {total} messages on {len(report.counts)} topics ({span:.3f} s) into '
+              f'{report.output}; {report.bytes_total - report.bytes_scanned} bytes after the '
+              'last complete record dropped')
+    return 0
+
+
+def register(subparsers) -> None:
+    """Add ``record``, ``replay``, ``analyze`` and ``bag`` to ``pbc-formation``."""
+    from pbc_formation.nodes import recorder, replay
+    rec = subparsers.add_parser('record', help='record the suite topics to a bag (stand-alone)')
+    recorder.build_parser(parser=rec)
+    rec.set_defaults(func=_cmd_record)
+
+    rep = subparsers.add_parser('replay', help='republish a bag with its timing')
+    replay.build_parser(parser=rep)
+    rep.set_defaults(func=_cmd_replay)
+
+    ana = subparsers.add_parser('analyze', help='summaries (and plots) of recorded runs')
+    ana.add_argument('bags', nargs='+', metavar='BAG', help='bag directories')
+    ana.add_argument('--json', action='store_true',
+                     help='print JSON (an object, or a list for several bags)')
+    ana.add_argument('--plots', metavar='DIR', help='write thesis-style PNG plots to DIR')
+    ana.set_defaults(func=_cmd_analyze)
+
+    bag = subparsers.add_parser('bag', help='bag maintenance')
+    bag_sub = bag.add_subparsers(dest='bag_command', metavar='COMMAND',
+                                 parser_class=getattr(subparsers, '_parser_class',
+                                                      type(bag)))
+    bag_sub.required = True
+    recover = bag_sub.add_parser('recover', help='rebuild a readable bag from a truncated MCAP')
+    recover.add_argument('bag', metavar='DIR', help='bag directory (or .mcap file)')
+    recover.add_argument('-o', '--output', metavar='DIR',
+                         help='write the recovered bag here (default: in place, the damaged '
+                              'file kept as <file>.damaged)')
+    recover.add_argument('--json', action='store_true', help='print one JSON object')
+    recover.set_defaults(func=_cmd_recover)

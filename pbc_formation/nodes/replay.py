@@ -1,0 +1,236 @@
+"""Replay node: republishes a bag's serialized messages with their recorded timing.
+
+State: the open bag and one publisher per replayed topic (type and QoS from the bag: best
+effort or transient local where the recording's publishers offered it). Output: the recorded
+topics (same names), and ``/clock`` (rosgraph_msgs/Clock, bag time) with ``clock``.
+
+Timing: message m is published at wall time w0 + (t_m - t_start) / rate, with t the recorded log
+time; ``start`` [s] skips the first seconds of the bag, ``duration`` [s] stops after that much
+bag time, ``loop`` starts over at the end. Messages are published raw (``Publisher.publish``
+with bytes): no deserialization.
+
+``pbc-formation replay BAG [--rate R] [--topics ...] [--start S] [--duration S] [--loop]
+[--clock]`` and the ``replay`` executable run :func:`main`.
+"""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import dataclass, field
+import sys
+import threading
+import time
+from typing import Iterable
+
+import rclpy
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+
+from pbc_formation.bag.errors import BagError
+from pbc_formation.bag.reader import BagReader
+from pbc_formation.bag.schema import message_class
+
+__all__ = ['Replayer', 'ReplayStats', 'build_parser', 'run', 'main']
+
+
+@dataclass
+class ReplayStats:
+    """What one :meth:`Replayer.play` did: messages per topic, bag and wall time [s]."""
+
+    counts: dict = field(default_factory=dict)
+    bag_seconds: float = 0.0
+    wall_seconds: float = 0.0
+    loops: int = 0
+    #: (topic, log time [ns]) of every message in publish order, when ``log_order`` is set
+    order: list = field(default_factory=list)
+
+
+def _qos(profiles) -> QoSProfile:
+    best_effort = any(str(p.get('reliability', '')).lower() in ('best_effort', '2')
+                      for p in profiles)
+    latched = bool(profiles) and all(
+        str(p.get('durability', '')).lower() in ('transient_local', '1') for p in profiles)
+    return QoSProfile(depth=1000,
+                      reliability=(ReliabilityPolicy.BEST_EFFORT if best_effort
+                                   else ReliabilityPolicy.RELIABLE),
+                      durability=(DurabilityPolicy.TRANSIENT_LOCAL if latched
+                                  else DurabilityPolicy.VOLATILE))
+
+
+class Replayer(Node):
+    """Republishes a bag; see the module docstring. Call :meth:`play` (blocking)."""
+
+    def __init__(self, bag, *, rate: float = 1.0, topics: Iterable[str] | None = None,
+                 start: float = 0.0, duration: float | None = None, loop: bool = False,
+                 clock: bool = False, clock_period: float = 0.01, log_order: bool = False,
+                 node_name: str = 'replay', **kwargs):
+        if not rate > 0:
+            raise BagError(f'--rate: invalid value {rate!r}; allowed: a number > 0')
+        if start < 0 or (duration is not None and not duration > 0):
+            raise BagError('--start must be >= 0 and --duration > 0')
+        self.reader = BagReader(bag)
+        wanted = list(self.reader.topics) if topics is None else list(topics)
+        unknown = [t for t in wanted if t not in self.reader.topics]
+        if unknown:
+            self.reader.close()
+            raise BagError(f'{bag}: no topic {", ".join(unknown)} in the bag; it has '
+                           f'{", ".join(sorted(self.reader.topics))}')
+        super().__init__(node_name, **kwargs)
+        self.rate = float(rate)
+        self.loop = bool(loop)
+        self.clock = bool(clock)
+        self.clock_period = float(clock_period)
+        self.log_order = bool(log_order)
+        if self.clock:
+            wanted = [t for t in wanted if t != '/clock']
+        self.topics = wanted
+        self._pubs = {}
+        for name in wanted:
+            info = self.reader.topics[name]
+            self._pubs[name] = self.create_publisher(message_class(info.type), name,
+                                                     _qos(info.qos))
+        if self.clock:
+            from rosgraph_msgs.msg import Clock
+            self._clock_pub = self.create_publisher(Clock, '/clock', QoSProfile(depth=100))
+            self._clock_msg = Clock()
+        start_ns = self.reader.start_ns or 0
+        self.begin_ns = start_ns + int(start * 1e9)
+        self.end_ns = (None if duration is None else self.begin_ns + int(duration * 1e9))
+        self._stop = threading.Event()
+
+    @property
+    def publishers_by_topic(self) -> dict:
+        return dict(self._pubs)
+
+    def stop(self) -> None:
+        """Make :meth:`play` return after the message in progress."""
+        self._stop.set()
+
+    def wait_for_subscribers(self, timeout: float = 5.0) -> bool:
+        """Wait until every publisher has a subscriber (or timeout [s]); True if all do."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline and not self._stop.is_set():
+            if all(p.get_subscription_count() > 0 for p in self._pubs.values()):
+                return True
+            time.sleep(0.01)
+        return False
+
+    def _publish_clock(self, bag_ns: int) -> None:
+        self._clock_msg.clock.sec, self._clock_msg.clock.nanosec = divmod(bag_ns, 10**9)
+        self._clock_pub.publish(self._clock_msg)
+
+    def play(self) -> ReplayStats:
+        """Publish the selected messages with their timing; returns what was published."""
+        stats = ReplayStats(counts={t: 0 for t in self.topics})
+        wall_start = time.monotonic()
+        while not self._stop.is_set():
+            stats.loops += 1
+            self._play_once(stats)
+            if not self.loop:
+                break
+        stats.wall_seconds = time.monotonic() - wall_start
+        return stats
+
+    def _play_once(self, stats: ReplayStats) -> None:
+        w0 = time.monotonic()
+        last_clock = None
+        first = last = None
+        for raw in self.reader.messages(self._pubs.keys(), start_ns=self.begin_ns,
+                                        end_ns=self.end_ns):
+            if self._stop.is_set():
+                return
+            if first is None:
+                first = raw.log_time
+            due = w0 + (raw.log_time - self.begin_ns) / 1e9 / self.rate
+            while True:
+                wait = due - time.monotonic()
+                if wait <= 0 or self._stop.is_set():
+                    break
+                if self.clock and last_clock is not None:
+                    # keep /clock going while waiting
+                    now_bag = self.begin_ns + int((time.monotonic() - w0) * self.rate * 1e9)
+                    if (now_bag - last_clock) >= self.clock_period * 1e9:
+                        self._publish_clock(now_bag)
+                        last_clock = now_bag
+                    wait = min(wait, self.clock_period / self.rate)
+                time.sleep(min(wait, 0.05))
+            if self.clock and (last_clock is None or raw.log_time > last_clock):
+                self._publish_clock(raw.log_time)
+                last_clock = raw.log_time
+            self._pubs[raw.topic].publish(raw.data)
+            stats.counts[raw.topic] += 1
+            if self.log_order:
+                stats.order.append((raw.topic, raw.log_time))
+            last = raw.log_time
+        if first is not None:
+            stats.bag_seconds += (last - first) / 1e9
+
+    def destroy_node(self):
+        self.reader.close()
+        return super().destroy_node()
+
+
+def build_parser(prog: str = 'replay', parser=None) -> argparse.ArgumentParser:
+    """Arguments of ``replay`` (also used by ``pbc-formation replay``)."""
+    if parser is None:
+        parser = argparse.ArgumentParser(prog=prog)
+    parser.description = 'Republish a bag with its recorded timing.'
+    parser.add_argument('bag', metavar='BAG', help='bag directory (or .mcap file)')
+    parser.add_argument('--rate', type=float, default=1.0, metavar='R',
+                        help='speed factor (2 = twice as fast); default 1')
+    parser.add_argument('--topics', nargs='+', metavar='TOPIC', help='replay only these')
+    parser.add_argument('--start', type=float, default=0.0, metavar='S',
+                        help='skip the first S seconds of the bag')
+    parser.add_argument('--duration', type=float, metavar='S',
+                        help='replay S seconds of bag time')
+    parser.add_argument('--loop', action='store_true', help='start over at the end')
+    parser.add_argument('--clock', action='store_true',
+                        help='publish /clock (bag time) for nodes with use_sim_time')
+    parser.add_argument('--wait-for-subscribers', type=float, default=0.0, metavar='S',
+                        help='wait up to S seconds for a subscriber on every topic first')
+    return parser
+
+
+def run(args, ros_args=None) -> int:
+    """Replay as ``args`` say; the exit status."""
+    import signal
+    context = rclpy.context.Context()
+    rclpy.init(args=ros_args, context=context)
+    node = None
+    previous = {}
+    try:
+        node = Replayer(args.bag, rate=args.rate, topics=args.topics, start=args.start,
+                        duration=args.duration, loop=args.loop, clock=args.clock,
+                        context=context)
+        previous = {sig: signal.signal(sig, lambda *_: node.stop())
+                    for sig in (signal.SIGINT, signal.SIGTERM)}
+        if args.wait_for_subscribers > 0:
+            node.wait_for_subscribers(args.wait_for_subscribers)
+        stats = node.play()
+        print(f'replayed {sum(stats.counts.values())} messages of {len(stats.counts)} topics, '
+              f'{stats.bag_seconds:.3f} s of bag time in {stats.wall_seconds:.3f} s',
+              file=sys.stderr)
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown(context=context)
+    return 0
+
+
+def main(args=None) -> int:
+    """Entry point of the ``replay`` executable."""
+    from rclpy.utilities import remove_ros_args
+    from pbc_formation import PbcError
+    argv = list(sys.argv if args is None else args)
+    parsed = build_parser().parse_args(remove_ros_args(argv)[1:])
+    try:
+        return run(parsed, ros_args=argv)
+    except PbcError as exc:
+        print(f'replay: error: {exc}', file=sys.stderr)
+        return 2
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,107 @@
+"""Replay: timing scaled by --rate, order and count kept, --clock, --start/--duration."""
+
+import time
+
+import pytest
+import rclpy
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.qos import QoSProfile
+from rclpy.serialization import serialize_message
+from rosgraph_msgs.msg import Clock
+from std_msgs.msg import Float64MultiArray
+
+from pbc_formation.bag.errors import BagError
+from pbc_formation.bag.synthetic import BackgroundSpinner, spin_until, wait_matched
+from pbc_formation.bag.writer import BagWriter, qos_dict
+from pbc_formation.nodes.replay import Replayer
+
+T0 = 1_000_000_000_000
+
+
+def _bag(path, n=200, dt=0.01):
+    """Two interleaved topics, n messages each over n * dt seconds; data[0] = index."""
+    with BagWriter(path) as w:
+        w.add_topic('/a', 'std_msgs/msg/Float64MultiArray', [qos_dict()])
+        w.add_topic('/b', 'std_msgs/msg/Float64MultiArray', [qos_dict()])
+        for i in range(n):
+            t = T0 + int(i * dt * 1e9)
+            w.write('/a', serialize_message(Float64MultiArray(data=[float(2 * i)])), t)
+            w.write('/b', serialize_message(Float64MultiArray(data=[float(2 * i + 1)])),
+                    t + int(dt * 1e9 / 2))
+    return path
+
+
+@pytest.fixture
+def ctx():
+    context = rclpy.context.Context()
+    rclpy.init(context=context)
+    try:
+        yield context
+    finally:
+        rclpy.try_shutdown(context=context)
+
+
+def _receive(ctx, replayer, topics, expected):
+    sub_node = rclpy.create_node('replay_sink', context=ctx)
+    got = []
+    for name in topics:
+        sub_node.create_subscription(
+            Float64MultiArray if name != '/clock' else Clock, name,
+            lambda m, name=name: got.append((name, time.monotonic(), m)),
+            QoSProfile(depth=1000))
+    ex = SingleThreadedExecutor(context=ctx)
+    ex.add_node(sub_node)
+    try:
+        assert wait_matched(replayer.publishers_by_topic.values())
+        with BackgroundSpinner(ex, step=0.005):
+            stats = replayer.play()
+            deadline = time.monotonic() + 5
+            while sum(1 for g in got if g[0] != '/clock') < expected and \
+                    time.monotonic() < deadline:
+                time.sleep(0.01)
+        spin_until(ex, lambda: False, 0.1)
+    finally:
+        ex.shutdown()
+        sub_node.destroy_node()
+        replayer.destroy_node()
+    return stats, got
+
+
+def test_rate_two_halves_wall_time_keeps_order_and_count(ctx, tmp_path):
+    bag = _bag(tmp_path / 'bag')               # 2.0 s of bag time, 400 messages
+    rep = Replayer(bag, rate=2.0, context=ctx, log_order=True)
+    stats, got = _receive(ctx, rep, ['/a', '/b'], 400)
+    assert stats.counts == {'/a': 200, '/b': 200}
+    assert len(got) == 400
+    # published in the recorded (log-time) order across topics ...
+    times = [t for _, t in stats.order]
+    assert times == sorted(times) and [n for n, _ in stats.order] == ['/a', '/b'] * 200
+    # ... and received in order on each topic (DDS orders per topic, not across topics)
+    for name, first in (('/a', 0), ('/b', 1)):
+        values = [m.data[0] for n, _, m in got if n == name]
+        assert values == [float(v) for v in range(first, 400, 2)]
+    span = got[-1][1] - got[0][1]
+    bag_span = 1.995
+    assert span == pytest.approx(bag_span / 2, abs=0.08), span
+    assert stats.wall_seconds == pytest.approx(bag_span / 2, abs=0.1)
+
+
+def test_topics_start_duration_and_clock(ctx, tmp_path):
+    bag = _bag(tmp_path / 'bag')
+    rep = Replayer(bag, rate=4.0, topics=['/a'], start=0.5, duration=1.0, clock=True,
+                   context=ctx)
+    stats, got = _receive(ctx, rep, ['/a', '/b', '/clock'], 100)
+    data = [m.data[0] for n, _, m in got if n == '/a']
+    assert data == [float(2 * i) for i in range(50, 150)]   # t in [0.5, 1.5)
+    assert not [g for g in got if g[0] == '/b']
+    clocks = [m.clock.sec * 10**9 + m.clock.nanosec for n, _, m in got if n == '/clock']
+    assert clocks and clocks == sorted(clocks)
+    assert clocks[0] >= T0 + 500_000_000 and clocks[-1] < T0 + 1_500_000_000
+
+
+def test_bad_arguments(ctx, tmp_path):
+    bag = _bag(tmp_path / 'bag', n=3)
+    with pytest.raises(BagError, match='--rate'):
+        Replayer(bag, rate=0.0, context=ctx)
+    with pytest.raises(BagError, match='no topic /nope'):
+        Replayer(bag, topics=['/nope'], context=ctx)
