@@ -1,0 +1,124 @@
+"""Per-robot pose input from another process, as a real mocap driver publishes it
+(acceptance 4): one geometry_msgs/PoseStamped topic per rigid body, sensor-data QoS, every
+body of a frame with the frame's stamp. The controller assembles the frames by stamp and
+answers each with wheel torques stamped like the frame."""
+
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import rclpy
+from rclpy.context import Context
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.parameter import Parameter
+
+from sensor_msgs.msg import JointState
+
+from pbc_formation.core.config import load_config
+from pbc_formation.core.controllers import make_controller
+from pbc_formation.core.drive import wheel_torques
+from pbc_formation.nodes import convert as cv
+from pbc_formation.nodes import topics as tp
+from pbc_formation.nodes.controller import ControllerNode
+
+ROOT = Path(__file__).resolve().parents[1]
+SIM = ROOT / 'config' / 'thesis_sim.yaml'
+X = [0.3, 1.4, 1.1, -0.2]
+Y = [-0.1, 0.2, 1.3, 0.9]
+TH = [0.1, -0.4, 2.0, -2.5]
+STAMP0 = 1_700_000_000_000_000_000
+PERIOD = 10_000_000            # the fake mocap runs at 100 Hz
+
+MOCAP = textwrap.dedent(f'''
+    import sys, time
+    import rclpy
+    from rclpy.qos import qos_profile_sensor_data
+    from geometry_msgs.msg import PoseStamped
+    from pbc_formation.nodes.convert import pose_stamped_msg
+    rclpy.init()
+    node = rclpy.create_node('fake_mocap')
+    robots = ['wmr1', 'wmr2', 'wmr3', 'wmr4']
+    pubs = [node.create_publisher(PoseStamped, '/' + r + '/pose', qos_profile_sensor_data)
+            for r in robots]
+    k = 0
+    try:
+        while rclpy.ok() and k < 3000:
+            stamp = {STAMP0} + k * {PERIOD}
+            for i, pub in enumerate(pubs):
+                pub.publish(pose_stamped_msg({X}[i], {Y}[i], {TH}[i], stamp))
+            k += 1
+            time.sleep(0.01)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+''')
+
+
+def _expected():
+    """Torques for the static frame: v = w = 0 (differentiated), PBSC set-point 0."""
+    cfg = load_config(SIM, scheme='pbsc')
+    est = cfg.estimates()
+    ctrl = make_controller('pbsc', cfg.gains(), cfg.formation, est.theta, mass_hat=est.mass)
+    zero = np.zeros(4)
+    out = ctrl.step(0.0, np.array(X), np.array(Y), np.array(TH), zero, zero,
+                    cfg.control_period)
+    return wheel_torques(out.u_s, out.u_r, cfg.fleet.wheel_radius, cfg.fleet.half_track)
+
+
+@pytest.fixture
+def ctx():
+    context = Context()
+    rclpy.init(context=context, args=[])
+    try:
+        yield context
+    finally:
+        rclpy.try_shutdown(context=context)
+
+
+def test_per_robot_pose_topics_from_another_process(ctx):
+    ctrl = ControllerNode(context=ctx, parameter_overrides=[
+        Parameter('config_file', value=str(SIM)), Parameter('scheme', value='pbsc'),
+        Parameter('pose_input', value='per_robot'),
+        Parameter('velocity.source', value='differentiate')])
+    probe = rclpy.create_node('torque_probe', context=ctx)
+    got = {r: [] for r in ctrl.robots}
+    for r in ctrl.robots:
+        probe.create_subscription(JointState, f'/{r}/wheel_torques',
+                                  lambda m, r=r: got[r].append(cv.wheel_efforts(m)),
+                                  tp.RELIABLE)
+    executor = SingleThreadedExecutor(context=ctx)
+    executor.add_node(ctrl)
+    executor.add_node(probe)
+    mocap = subprocess.Popen([sys.executable, '-c', MOCAP], stdout=subprocess.PIPE,
+                             stderr=subprocess.STDOUT)
+    try:
+        deadline = time.monotonic() + 30.0
+        while min(len(v) for v in got.values()) < 20:
+            assert mocap.poll() is None, mocap.stdout.read().decode()
+            assert time.monotonic() < deadline, f'torques received: {got}'
+            executor.spin_once(timeout_sec=0.05)
+    finally:
+        mocap.terminate()
+        try:
+            mocap.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            mocap.kill()
+        executor.shutdown()
+        ctrl.destroy_node()
+        probe.destroy_node()
+    tau_l, tau_r = _expected()
+    for i, r in enumerate(ctrl.robots):
+        stamps = [s for s, _, _ in got[r]]
+        # each answer carries the stamp of a frame the mocap process published
+        assert all((s - STAMP0) % PERIOD == 0 for s in stamps)
+        assert stamps == sorted(stamps)
+        _, tl, tr = got[r][-1]
+        assert (tl, tr) == pytest.approx((tau_l[i], tau_r[i]), rel=1e-9, abs=1e-12)
+    assert ctrl.rejected == 0
+    assert ctrl.backend.steps >= 20
