@@ -22,12 +22,14 @@
     duration: 40.0
     control_rate: 240.0                   # Hz, VICON rate
     plant_rate: 1000.0
+    wheel_torque_limit: 1.5               # N m per wheel at the shaft (motor limit x gear)
     restart_ratio: 100.0
     mocap:
       position_noise: 0.0005              # m (0.5 mm)
       yaw_noise: 0.0017453292519943296    # rad (0.1 deg)
     velocity:
       source: differentiate
+      window: 8                           # least-squares slope over 8 poses (15 ms delay)
       filter_hz: 20.0
     time_varying:
       k_s: 65.0
@@ -43,13 +45,13 @@
       k_s: 75.0
       phi_stop: 0.01
       b_s: 60.0
-      k_p: 10.0
-      k_d: 4.0
+      k_p: 2.0
+      k_d: 0.5
       headings: [0.0, 1.5707963267948966]
       delta_m: 1.0e-3
-      eps_v: 5.0e-3
+      eps_v: 1.0e-2
       heading_tol: 1.0e-2
-      rate_tol: 5.0e-2
+      rate_tol: 0.1
       min_dwell: 0.5
       stop_speed: 0.02
     robust:

@@ -124,6 +124,8 @@ PARAMETERS = {p.name: p for p in [
        'value', 'm', 0, lo_open=True, read_only=True),
     _p('gear_ratio', 'float_list', [1.0], f'gearbox ratio G (motor/wheel), {_ROBOT} or one '
        'value', '', 0, lo_open=True, read_only=True),
+    _p('wheel_torque_limit', 'float', None, 'max |torque| per wheel at the wheel shaft; '
+       'both wheels are scaled together (absent: no limit)', 'N m', 0, lo_open=True),
     _p('estimated_mass', 'float_list', None, 'nominal mass m_hat (overrides uncertainty)',
        'kg', 0, lo_open=True),
     _p('estimated_inertia', 'float_list', None, 'nominal inertia I_hat (overrides '

@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from pbc_formation.core import drive
 from pbc_formation.core import dynamics as dyn
 from pbc_formation.core.config import Config
 from pbc_formation.core.controllers import make_controller
@@ -80,6 +81,7 @@ def simulate_batch(cfg: Config, scheme: str | None = None, uncertainties=None, s
     estimator = VelocityEstimator(v['velocity.filter_hz'], v['velocity.window']) \
         if differentiate else None
     form = cfg.formation
+    limit = v.get('wheel_torque_limit')
 
     def true_energy(st, theta_hat):
         kappa, _ = dyn.kinetic_energy(st, mass, inertia)
@@ -122,8 +124,13 @@ def simulate_batch(cfg: Config, scheme: str | None = None, uncertainties=None, s
                 mv, mw = state[:, dyn.V], state[:, dyn.W]
             if k < steps:
                 out = ctrl.step(t, mx, my, mth, mv, mw, dt)
-                u_s = np.where(diverged[:, None], 0.0, out.u_s)
-                u_r = np.where(diverged[:, None], 0.0, out.u_r)
+                u_s, u_r = out.u_s, out.u_r
+                if limit is not None:   # the driver's saturation, ratio kept
+                    tl, tr = drive.wheel_torques(u_s, u_r, fleet.wheel_radius, fleet.half_track)
+                    tl, tr, _ = drive.saturate_pair(tl, tr, limit)
+                    u_s, u_r = drive.body_wrench(tl, tr, fleet.wheel_radius, fleet.half_track)
+                u_s = np.where(diverged[:, None], 0.0, u_s)
+                u_r = np.where(diverged[:, None], 0.0, u_r)
             if record:
                 for nm, arr in (('x', x), ('y', y), ('th', th), ('v', state[:, dyn.V]),
                                 ('w', state[:, dyn.W]), ('theta_hat', ctrl.state.theta_hat),
