@@ -128,3 +128,19 @@ def test_convert_round_trips():
     assert kv == {'converged': 'true', 't_conv': '', 'robots': 'a,b'}
     mk = cv.formation_markers([0, 1], [0, 0], [(0, 1)], [0, 1], [1, 1], 3)
     assert len(mk.markers) == 2 and len(mk.markers[1].points) == 2
+
+
+def test_scalar_plant_integration_is_the_core_rk4():
+    from pbc_formation.core import dynamics as dyn
+    from pbc_formation.nodes.backend import integrate_hold_scalar
+    rng = np.random.default_rng(5)
+    n = 5
+    state = dyn.make_state(*(rng.normal(size=n) for _ in range(5)))
+    state[dyn.Z] = rng.normal(size=n)
+    mass, inertia = rng.uniform(1, 7, n), rng.uniform(0.05, 0.5, n)
+    theta = mass * rng.uniform(0, 0.3, n)
+    u_s, u_r = rng.normal(size=n) * 20, rng.normal(size=n)
+    ref = dyn.integrate_hold(state, u_s, u_r, 1 / 240, 5, mass, inertia, theta)
+    out = integrate_hold_scalar(state, u_s, u_r, 1 / 240, 5, mass, inertia, theta)
+    # same operations in the same order: equal up to libm vs numpy cos/sin (bitwise here)
+    np.testing.assert_allclose(out, ref, rtol=1e-14, atol=1e-14)

@@ -88,7 +88,7 @@ class Suite:
         torques = all(p.get_subscription_count() > 0 for p in ctrl.pub_torque)
         cmds = all(d.pub_cmd.get_subscription_count() > 0 for d in self.drivers)
         theta = ctrl.pub_theta.get_subscription_count() > 0
-        clock = sim.pub_clock.get_subscription_count() >= len(self.drivers)
+        clock = not sim.lockstep or sim.pub_clock.get_subscription_count() >= len(self.drivers)
         return poses and odom and torques and cmds and theta and clock
 
     def spin_until(self, predicate, timeout_s: float) -> bool:

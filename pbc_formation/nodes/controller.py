@@ -77,9 +77,13 @@ class ControllerNode(Node):
         self.latency_ns = collections.deque(maxlen=100_000)  # system clock - frame stamp
         self.compute_s = collections.deque(maxlen=100_000)   # frame complete -> published
         self._last_diag_ns = None
-        self._m_torque = [None] * n     # messages reused frame after frame
-        self._m_theta = None
-        self._m_energy = None
+        # per-frame messages as CDR bytes (convert's fast path; foreign layouts fall back)
+        self._c_wheel = cv.WheelCodec()
+        self._c_theta = cv.ArrayCodec(','.join(self.robots), n)
+        self._c_energy = cv.ArrayCodec(cv.CTRL_ENERGY_FIELDS, len(cv.CTRL_ENERGY_FIELDS))
+        self._c_array = cv.PoseArrayCodec(n)
+        self._c_pose = cv.PoseStampedCodec()
+        self._c_odom = [cv.OdometryCodec(r) for r in self.robots]
         self.pub_torque = [self.create_publisher(JointState, tp.robot_topic(r, tp.WHEEL_TORQUES),
                                                  tp.RELIABLE, **tp.QUIET_PUB) for r in self.robots]
         self.pub_theta = self.create_publisher(Float64MultiArray, tp.THETA_HAT, tp.RELIABLE,
@@ -93,16 +97,16 @@ class ControllerNode(Node):
         if self.per_robot:
             self.sub_pose = [self.create_subscription(
                 PoseStamped, tp.robot_topic(r, tp.POSE),
-                lambda msg, i=i: self._on_pose(i, msg), tp.SENSOR)
+                lambda msg, i=i: self._on_pose(i, msg), tp.SENSOR, raw=True)
                 for i, r in enumerate(self.robots)]
         else:
             self.sub_pose = [self.create_subscription(PoseArray, tp.POSE_ARRAY,
-                                                      self._on_pose_array, tp.RELIABLE)]
+                                                      self._on_pose_array, tp.RELIABLE,
+                                                      raw=True)]
         # odometry is subscribed to always, used when velocity.source is plant
         self.sub_odom = [self.create_subscription(
             Odometry, tp.robot_topic(r, tp.ODOM), lambda msg, i=i: self._on_odom(i, msg),
-            tp.RELIABLE) for i, r in enumerate(self.robots)]
-        self._label = ','.join(self.robots)
+            tp.RELIABLE, raw=True) for i, r in enumerate(self.robots)]
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.get_logger().info(
             f'{n} robots, scheme {self.backend.scheme}, input '
@@ -141,20 +145,16 @@ class ControllerNode(Node):
 
     def _on_pose_array(self, msg):
         try:
-            if msg.header.frame_id not in ('', cv.WORLD_FRAME):
-                raise cv.MessageError(f'frame_id {msg.header.frame_id!r}, expected world')
-            stamp, x, y, th = cv.pose_array_to_arrays(msg, len(self.robots))
-        except cv.MessageError as exc:
+            stamp, x, y, th = self._c_array.decode(msg)
+        except (cv.MessageError, ValueError) as exc:
             self._reject(tp.POSE_ARRAY, exc)
             return
         self._process(self.assembler.add_poses(stamp, x, y, th))
 
     def _on_pose(self, i, msg):
         try:
-            if msg.header.frame_id not in ('', cv.WORLD_FRAME):
-                raise cv.MessageError(f'frame_id {msg.header.frame_id!r}, expected world')
-            stamp, x, y, th = cv.pose_stamped_to_pose(msg)
-        except cv.MessageError as exc:
+            stamp, x, y, th = self._c_pose.decode(msg)
+        except (cv.MessageError, ValueError) as exc:
             self._reject(f'{self.robots[i]}/pose', exc)
             return
         self._process(self.assembler.add_pose(i, stamp, x, y, th))
@@ -163,8 +163,8 @@ class ControllerNode(Node):
         if not self.assembler.need_twist:
             return
         try:
-            stamp, v, w = cv.odometry_to_twist(msg)
-        except cv.MessageError as exc:
+            stamp, v, w = self._c_odom[i].decode_twist(msg)
+        except (cv.MessageError, ValueError) as exc:
             self._reject(f'{self.robots[i]}/odom', exc)
             return
         self._process(self.assembler.add_twist(i, stamp, v, w))
@@ -176,20 +176,16 @@ class ControllerNode(Node):
         t_in = time.perf_counter()
         stamp, x, y, th, v, w = frame
         res = self.backend.step(stamp, x, y, th, v, w)
-        # theta_hat first: in lock-step the simulator audits V with it (APBVC)
-        self._m_theta = cv.labelled_array_msg(res.theta_hat, self._label, out=self._m_theta)
-        self.pub_theta.publish(self._m_theta)
         tau_l, tau_r = res.tau_l.tolist(), res.tau_r.tolist()
         for i, pub in enumerate(self.pub_torque):
-            self._m_torque[i] = cv.wheel_msg(tau_l[i], tau_r[i], stamp, out=self._m_torque[i])
-            pub.publish(self._m_torque[i])
+            pub.publish(self._c_wheel.encode(tau_l[i], tau_r[i], stamp))
         self.latency_ns.append(time.time_ns() - stamp)
         self.compute_s.append(time.perf_counter() - t_in)
+        # one theta_hat per frame (the lock-step simulator audits V with it, APBVC)
+        self.pub_theta.publish(self._c_theta.encode(res.theta_hat))
         if self.pub_energy.get_subscription_count() > 0:
-            self._m_energy = cv.labelled_array_msg(
-                (res.V, res.kappa_s, res.phi, res.dissipated), cv.CTRL_ENERGY_FIELDS,
-                out=self._m_energy)
-            self.pub_energy.publish(self._m_energy)
+            self.pub_energy.publish(self._c_energy.encode(
+                (res.V, res.kappa_s, res.phi, res.dissipated)))
         period = 1e9 / self.values['diagnostics_rate']
         if self._last_diag_ns is None or stamp - self._last_diag_ns >= period - 1:
             self._last_diag_ns = stamp

@@ -41,6 +41,8 @@ __all__ = [
     'pose_array_msg', 'pose_array_to_arrays', 'pose_stamped_msg', 'pose_stamped_to_pose',
     'odometry_msg', 'odometry_to_twist', 'wheel_msg', 'wheel_efforts', 'labelled_array_msg',
     'labelled_array_values', 'clock_msg', 'diagnostics_msg', 'formation_markers',
+    'CdrLayout', 'PoseArrayCodec', 'PoseStampedCodec', 'OdometryCodec', 'WheelCodec',
+    'ArrayCodec', 'ClockCodec',
 ]
 
 WHEEL_NAMES = ('left_wheel', 'right_wheel')
@@ -292,3 +294,315 @@ def formation_markers(tx, ty, edges, x, y, stamp_ns: int,
     msg = MarkerArray()
     msg.markers = [targets, lines]
     return msg
+
+
+# -- serialized fast path ---------------------------------------------------------------------
+# At 240 Hz the suite moves ~35 messages per frame; converting a Python message to and from
+# its C representation costs 20-80 us each (Odometry carries two 36-double covariances).
+# The suite's own per-frame messages have a fixed layout once their strings and sequence
+# lengths are fixed, so they are published and read as CDR bytes: a template serialized by
+# rclpy itself (rclpy.serialization, with sentinel values to find where each number sits)
+# is patched with struct. A received message that does not match the template exactly (other
+# strings or lengths, e.g. from a foreign mocap driver) falls back to rclpy's deserializer,
+# so every valid message is still read.
+_SENTINEL_BASE = 0x3FF0A5A5_00000000
+
+
+class CdrLayout:
+    """Fixed CDR layout of ``prototype`` with numeric ``slots`` [(struct code, path)].
+
+    ``path`` is a tuple of attribute names and sequence indices from the message root.
+    :meth:`encode` returns the serialized message with the slot values patched in;
+    :meth:`decode` returns the slot values of a serialized message of this layout, or None.
+    """
+
+    def __init__(self, prototype, slots):
+        import struct
+
+        from rclpy.serialization import serialize_message
+        self.msg_type = type(prototype)
+        codes = [code for code, _ in slots]
+        for i, (code, path) in enumerate(slots):
+            _set_path(prototype, path, _sentinel(code, i))
+        raw = serialize_message(prototype)
+        offsets = []
+        for i, code in enumerate(codes):
+            pattern = struct.pack('<' + code, _sentinel(code, i))
+            at = raw.find(pattern)
+            if at < 0 or raw.find(pattern, at + 1) >= 0:
+                raise RuntimeError(f'CdrLayout: cannot locate slot {slots[i][1]}')
+            offsets.append(at)
+        order = sorted(range(len(codes)), key=offsets.__getitem__)
+        if order != list(range(len(codes))):
+            raise RuntimeError('CdrLayout: slots must be listed in serialization order')
+        self.template = raw
+        self.size = len(raw)
+        fmt, pos = '<', 0
+        slot_bytes = set()
+        for code, at in zip(codes, offsets):
+            if at > pos:
+                fmt += f'{at - pos}x'
+            fmt += code
+            pos = at + struct.calcsize('<' + code)
+            slot_bytes.update(range(at, pos))
+        self._struct = struct.Struct(fmt)
+        # the constant part: every data byte (strings, sequence lengths, fixed numbers)
+        # that is not a slot; alignment padding is excluded, its content is unspecified
+        data = set()
+        end = _cdr_walk(prototype, 4, data)
+        if end > self.size:
+            raise RuntimeError('CdrLayout: layout walk longer than the serialized message')
+        const = sorted(data - slot_bytes)
+        runs = []
+        for b in const:
+            if runs and runs[-1][1] == b:
+                runs[-1][1] = b + 1
+            else:
+                runs.append([b, b + 1])
+        runs.insert(0, [0, 4])          # the encapsulation header
+        self._const = [(a, b, raw[a:b]) for a, b in runs]
+
+    def encode(self, *values) -> bytes:
+        """Serialized message with ``values`` in the slots (in slot order)."""
+        buf = bytearray(self.template)
+        self._struct.pack_into(buf, 0, *values)
+        # pack_into wrote zeros into the pad bytes: restore the constant spans
+        for (a, b, const) in self._const:
+            buf[a:b] = const
+        return bytes(buf)
+
+    def decode(self, raw: bytes):
+        """Slot values of ``raw``, or None if ``raw`` is not of this exact layout."""
+        if len(raw) != self.size:
+            return None
+        for a, b, const in self._const:
+            if raw[a:b] != const:
+                return None
+        return self._struct.unpack_from(raw, 0)
+
+
+_PRIMITIVE_SIZE = {'boolean': 1, 'octet': 1, 'char': 1, 'uint8': 1, 'int8': 1, 'uint16': 2,
+                   'int16': 2, 'uint32': 4, 'int32': 4, 'float': 4, 'uint64': 8, 'int64': 8,
+                   'double': 8}
+
+
+def _align(pos: int, size: int) -> int:
+    # XCDR1 aligns to the element size, counted from the end of the 4-byte encapsulation
+    rem = (pos - 4) % size
+    return pos if rem == 0 else pos + size - rem
+
+
+def _cdr_walk(msg, pos: int, data: set) -> int:
+    """Mark the data bytes of ``msg`` serialized from ``pos``; return the end position."""
+    from rosidl_parser.definition import (AbstractGenericString, AbstractNestedType,
+                                          Array, BasicType, NamespacedType)
+
+    def value(t, v, pos):
+        if isinstance(t, BasicType):
+            size = _PRIMITIVE_SIZE[t.typename]
+            pos = _align(pos, size)
+            data.update(range(pos, pos + size))
+            return pos + size
+        if isinstance(t, AbstractGenericString):
+            pos = _align(pos, 4)
+            n = len(v.encode('utf-8')) + 1
+            data.update(range(pos, pos + 4 + n))
+            return pos + 4 + n
+        if isinstance(t, NamespacedType):
+            return _cdr_walk(v, pos, data)
+        if isinstance(t, AbstractNestedType):
+            if not isinstance(t, Array):
+                pos = _align(pos, 4)
+                data.update(range(pos, pos + 4))
+                pos += 4
+            for item in v:
+                pos = value(t.value_type, item, pos)
+            return pos
+        raise TypeError(f'CdrLayout: unsupported field type {t!r}')
+
+    for name, t in zip(msg.get_fields_and_field_types(), msg.SLOT_TYPES):
+        pos = value(t, getattr(msg, name), pos)
+    return pos
+
+
+def _sentinel(code: str, i: int):
+    import struct
+    if code == 'd':
+        return struct.unpack('<d', struct.pack('<Q', _SENTINEL_BASE + 0x10001 * (i + 1)))[0]
+    if code == 'i':
+        return 0x5A5A0000 + 17 * (i + 1)
+    if code == 'I':
+        return 0x3A5A0000 + 17 * (i + 1)
+    raise ValueError(code)
+
+
+def _set_path(msg, path, value):
+    obj = msg
+    for key in path[:-1]:
+        obj = obj[key] if isinstance(key, int) else getattr(obj, key)
+    last = path[-1]
+    if isinstance(last, int):
+        obj[last] = value
+    else:
+        setattr(obj, last, value)
+
+
+_STAMP = [('i', ('header', 'stamp', 'sec')), ('I', ('header', 'stamp', 'nanosec'))]
+
+
+def _pose_slots(prefix):
+    return [('d', prefix + ('position', 'x')), ('d', prefix + ('position', 'y')),
+            ('d', prefix + ('orientation', 'z')), ('d', prefix + ('orientation', 'w'))]
+
+
+def _split(ns: int):
+    return ns // 1_000_000_000, ns % 1_000_000_000
+
+
+def _yaw(qz: float, qw: float) -> float:
+    # quaternion_to_yaw with x = y = 0, bit for bit
+    return math.atan2(2.0 * (qw * qz + 0.0), 1.0 - 2.0 * (0.0 + qz * qz))
+
+
+class PoseArrayCodec:
+    """``mocap/poses`` of ``n`` robots in ``frame_id`` as CDR bytes."""
+
+    def __init__(self, n: int, frame_id: str = WORLD_FRAME):
+        self.n = n
+        proto = pose_array_msg(np.zeros(n), np.zeros(n), np.zeros(n), 0, frame_id)
+        slots = list(_STAMP)
+        for i in range(n):
+            slots += _pose_slots(('poses', i))
+        self.layout = CdrLayout(proto, slots)
+
+    def encode(self, x, y, th, stamp_ns: int) -> bytes:
+        vals = list(_split(stamp_ns))
+        for a, b, c in zip(np.asarray(x, float).tolist(), np.asarray(y, float).tolist(),
+                           np.asarray(th, float).tolist()):
+            half = 0.5 * c
+            vals += (a, b, math.sin(half), math.cos(half))
+        return self.layout.encode(*vals)
+
+    def decode(self, raw: bytes):
+        """(stamp_ns, x, y, th) like :func:`pose_array_to_arrays`; MessageError if unusable."""
+        vals = self.layout.decode(raw)
+        if vals is None:
+            from rclpy.serialization import deserialize_message
+            msg = deserialize_message(raw, PoseArray)
+            if msg.header.frame_id not in ('', WORLD_FRAME):
+                raise MessageError(f'frame_id {msg.header.frame_id!r}, expected world')
+            return pose_array_to_arrays(msg, self.n)
+        v = np.asarray(vals[2:], float).reshape(self.n, 4)
+        th = np.array([_yaw(qz, qw) for qz, qw in v[:, 2:].tolist()])
+        out = np.stack([v[:, 0], v[:, 1], th])
+        _finite(out, 'mocap/poses')
+        return vals[0] * 1_000_000_000 + vals[1], out[0], out[1], out[2]
+
+
+class PoseStampedCodec:
+    """``<robot>/pose`` as CDR bytes."""
+
+    def __init__(self, frame_id: str = WORLD_FRAME):
+        self.layout = CdrLayout(pose_stamped_msg(0.0, 0.0, 0.0, 0, frame_id),
+                                _STAMP + _pose_slots(('pose',)))
+
+    def encode(self, x: float, y: float, th: float, stamp_ns: int) -> bytes:
+        half = 0.5 * th
+        return self.layout.encode(*_split(stamp_ns), x, y, math.sin(half), math.cos(half))
+
+    def decode(self, raw: bytes):
+        """(stamp_ns, x, y, th) like :func:`pose_stamped_to_pose`."""
+        vals = self.layout.decode(raw)
+        if vals is None:
+            from rclpy.serialization import deserialize_message
+            msg = deserialize_message(raw, PoseStamped)
+            if msg.header.frame_id not in ('', WORLD_FRAME):
+                raise MessageError(f'frame_id {msg.header.frame_id!r}, expected world')
+            return pose_stamped_to_pose(msg)
+        sec, nsec, x, y, qz, qw = vals
+        th = _yaw(qz, qw)
+        if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(th)):
+            raise MessageError(f'pose: non-finite value in {[x, y, th]}')
+        return sec * 1_000_000_000 + nsec, x, y, th
+
+
+class OdometryCodec:
+    """``<robot>/odom`` (true pose and twist) as CDR bytes."""
+
+    def __init__(self, robot: str, frame_id: str = WORLD_FRAME):
+        proto = odometry_msg(robot, 0.0, 0.0, 0.0, 0.0, 0.0, 0, frame_id)
+        slots = _STAMP + _pose_slots(('pose', 'pose')) + [
+            ('d', ('twist', 'twist', 'linear', 'x')), ('d', ('twist', 'twist', 'angular', 'z'))]
+        self.layout = CdrLayout(proto, slots)
+
+    def encode(self, x, y, th, v, w, stamp_ns: int) -> bytes:
+        half = 0.5 * th
+        return self.layout.encode(*_split(stamp_ns), x, y, math.sin(half), math.cos(half),
+                                  v, w)
+
+    def decode_twist(self, raw: bytes):
+        """(stamp_ns, v, w) like :func:`odometry_to_twist`."""
+        vals = self.layout.decode(raw)
+        if vals is None:
+            from rclpy.serialization import deserialize_message
+            return odometry_to_twist(deserialize_message(raw, Odometry))
+        v, w = vals[6], vals[7]
+        if not (math.isfinite(v) and math.isfinite(w)):
+            raise MessageError(f'odom: non-finite twist {[v, w]}')
+        return vals[0] * 1_000_000_000 + vals[1], v, w
+
+
+class WheelCodec:
+    """``wheel_torques`` / ``wheel_cmd`` (JointState, effort [tau_L, tau_R]) as CDR bytes."""
+
+    def __init__(self):
+        self.layout = CdrLayout(wheel_msg(0.0, 0.0, 0),
+                                _STAMP + [('d', ('effort', 0)), ('d', ('effort', 1))])
+
+    def encode(self, tau_l: float, tau_r: float, stamp_ns: int) -> bytes:
+        return self.layout.encode(*_split(stamp_ns), tau_l, tau_r)
+
+    def decode(self, raw: bytes):
+        """(stamp_ns, tau_L, tau_R) like :func:`wheel_efforts`."""
+        vals = self.layout.decode(raw)
+        if vals is None:
+            from rclpy.serialization import deserialize_message
+            return wheel_efforts(deserialize_message(raw, JointState))
+        sec, nsec, tau_l, tau_r = vals
+        if not (math.isfinite(tau_l) and math.isfinite(tau_r)):
+            raise MessageError(f'wheel command: non-finite effort {[tau_l, tau_r]}')
+        return sec * 1_000_000_000 + nsec, tau_l, tau_r
+
+
+class ArrayCodec:
+    """A labelled Float64MultiArray of ``n`` values as CDR bytes."""
+
+    def __init__(self, labels, n: int):
+        self.n = n
+        self.layout = CdrLayout(labelled_array_msg(np.zeros(n), labels),
+                                [('d', ('data', i)) for i in range(n)])
+
+    def encode(self, values) -> bytes:
+        return self.layout.encode(*np.asarray(values, float).tolist())
+
+    def decode(self, raw: bytes) -> np.ndarray:
+        """The values (n,); MessageError for another length or non-finite values."""
+        vals = self.layout.decode(raw)
+        if vals is None:
+            from rclpy.serialization import deserialize_message
+            vals = list(deserialize_message(raw, Float64MultiArray).data)
+        arr = np.asarray(vals, float)
+        if arr.shape != (self.n,) or not np.all(np.isfinite(arr)):
+            raise MessageError(f'array: expected {self.n} finite values, got {arr.tolist()}')
+        return arr
+
+
+class ClockCodec:
+    """``/clock`` as CDR bytes."""
+
+    def __init__(self):
+        self.layout = CdrLayout(clock_msg(0), [('i', ('clock', 'sec')),
+                                               ('I', ('clock', 'nanosec'))])
+
+    def encode(self, ns: int) -> bytes:
+        return self.layout.encode(*_split(ns))

@@ -76,16 +76,15 @@ class DriverNode(Node):
         self.pub_cmd = self.create_publisher(JointState, tp.WHEEL_CMD, tp.RELIABLE, **tp.QUIET_PUB)
         self.sub_torque = self.create_subscription(JointState, tp.WHEEL_TORQUES,
                                                    self._on_torques, tp.RELIABLE,
-                                                   **tp.QUIET_SUB)
+                                                   raw=True, **tp.QUIET_SUB)
         self.estop_name = tp.estop_topic(self.get_namespace())
         self.sub_estop = self.create_subscription(Bool, self.estop_name, self._on_estop,
                                                   tp.LATCHED)
         self.period = 1.0 / self.values['control_rate']
-        self._m_cmd = None
-        # one-shot style watchdog: the timer is reset by every valid input, so it only
-        # fires (every timeout) once inputs stop
-        self.timer = self.create_timer(self._timeout(), self._watchdog)
-        self.timer.cancel()
+        self._codec = cv.WheelCodec()     # CDR bytes in and out (convert's fast path)
+        # checked every control period; the age test below does not rely on timer.reset()
+        # (whose semantics differ between executors)
+        self.timer = self.create_timer(self.period, self._watchdog)
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
     def _timeout(self) -> float:
@@ -102,11 +101,8 @@ class DriverNode(Node):
         result, new, _ = check_changes(self.values, params, build_config=False)
         if result.successful:
             try:
-                old = self._timeout()
                 self.values = new
                 self._make_model()
-                if self._timeout() != old:
-                    self._rearm_timer()
             except (ConfigError, ValueError) as exc:
                 return SetParametersResult(successful=False, reason=str(exc))
         return result
@@ -122,15 +118,14 @@ class DriverNode(Node):
 
     def _on_torques(self, msg):
         try:
-            stamp, tau_l, tau_r = cv.wheel_efforts(msg)
-        except cv.MessageError as exc:
+            stamp, tau_l, tau_r = self._codec.decode(msg)
+        except (cv.MessageError, ValueError) as exc:
             self.rejected += 1
             self.get_logger().warning(f'wheel_torques rejected: {exc}',
                                       throttle_duration_sec=1.0)
             return
         self.last_valid = self.get_clock().now()
         self.zeroed = False
-        self.timer.reset()
         if self.estopped:
             self._send(0.0, 0.0, stamp)
             return
@@ -138,18 +133,14 @@ class DriverNode(Node):
         self.saturated += int(sat)
         self._send(out_l, out_r, stamp)
 
-    def _rearm_timer(self):
-        self.destroy_timer(self.timer)
-        self.timer = self.create_timer(self._timeout(), self._watchdog)
-        if self.last_valid is None:
-            self.timer.cancel()
-
     def _watchdog(self):
-        """Fires ``watchdog_periods`` control periods after the last valid input."""
+        """Every control period: zero once the last valid input is older than the timeout."""
         if self.last_valid is None:
             return
+        age = (self.get_clock().now() - self.last_valid).nanoseconds * 1e-9
+        if age <= self._timeout() + 1e-9:
+            return
         if not self.zeroed:
-            age = (self.get_clock().now() - self.last_valid).nanoseconds * 1e-9
             self.get_logger().warning(
                 f'watchdog: no valid wheel_torques for {age * 1e3:.1f} ms, zero torque',
                 throttle_duration_sec=1.0)
@@ -157,8 +148,7 @@ class DriverNode(Node):
         self._send(0.0, 0.0, self.get_clock().now().nanoseconds)
 
     def _send(self, tau_l, tau_r, stamp_ns):
-        self._m_cmd = cv.wheel_msg(tau_l, tau_r, stamp_ns, out=self._m_cmd)
-        self.pub_cmd.publish(self._m_cmd)
+        self.pub_cmd.publish(self._codec.encode(tau_l, tau_r, stamp_ns))
         self.published += 1
 
 

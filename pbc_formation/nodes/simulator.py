@@ -102,12 +102,14 @@ class SimulatorNode(Node):
         self.pose_pub_wall = {}   # stamp_ns -> time.perf_counter() at publication (bench)
         self.done = Future()
         self._last_stamp = 0
-        # messages reused frame after frame (filled in place by convert)
-        self._m_clock = ClockMsg()
-        self._m_energy = None
-        self._m_array = None
-        self._m_pose = [None] * n
-        self._m_odom = [None] * n
+        # per-frame messages go out and come in as CDR bytes (convert's fast path)
+        self._c_clock = cv.ClockCodec()
+        self._c_energy = cv.ArrayCodec(cv.SIM_ENERGY_FIELDS, len(cv.SIM_ENERGY_FIELDS))
+        self._c_array = cv.PoseArrayCodec(n)
+        self._c_pose = cv.PoseStampedCodec()
+        self._c_odom = [cv.OdometryCodec(r) for r in self.robots]
+        self._c_wheel = cv.WheelCodec()
+        self._c_theta = cv.ArrayCodec(','.join(self.robots), n)
         # publishers
         self.pub_clock = self.create_publisher(ClockMsg, tp.CLOCK, tp.RELIABLE, **tp.QUIET_PUB)
         self.pub_array = self.create_publisher(PoseArray, tp.POSE_ARRAY, tp.RELIABLE,
@@ -121,10 +123,11 @@ class SimulatorNode(Node):
         # subscriptions
         self.sub_theta = self.create_subscription(Float64MultiArray, tp.THETA_HAT,
                                                   self._on_theta_hat, tp.RELIABLE,
-                                                  **tp.QUIET_SUB)
+                                                  raw=True, **tp.QUIET_SUB)
         self.sub_cmd = [self.create_subscription(
             JointState, tp.robot_topic(r, tp.WHEEL_CMD),
-            lambda msg, i=i: self._on_wheel_cmd(i, msg), tp.RELIABLE, **tp.QUIET_SUB)
+            lambda msg, i=i: self._on_wheel_cmd(i, msg), tp.RELIABLE, raw=True,
+            **tp.QUIET_SUB)
             for i, r in enumerate(self.robots)]
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)
         if self.lockstep:
@@ -179,9 +182,7 @@ class SimulatorNode(Node):
     # -- callbacks ----------------------------------------------------------------------------
     def _on_theta_hat(self, msg):
         try:
-            vals = np.asarray(msg.data, dtype=float)
-            if vals.shape != (self.backend.n,) or not np.all(np.isfinite(vals)):
-                raise cv.MessageError(f'theta_hat: {vals.tolist()}')
+            vals = self._c_theta.decode(msg)
         except (cv.MessageError, ValueError):
             self.rejected += 1
             return
@@ -193,8 +194,8 @@ class SimulatorNode(Node):
 
     def _on_wheel_cmd(self, i: int, msg):
         try:
-            stamp, tau_l, tau_r = cv.wheel_efforts(msg)
-        except cv.MessageError as exc:
+            stamp, tau_l, tau_r = self._c_wheel.decode(msg)
+        except (cv.MessageError, ValueError) as exc:
             self.rejected += 1
             self.get_logger().warning(f'{self.robots[i]}/wheel_cmd rejected: {exc}',
                                       throttle_duration_sec=1.0)
@@ -269,12 +270,10 @@ class SimulatorNode(Node):
         be = self.backend
         stamp = be.stamp_ns() if self.lockstep else time.time_ns()
         self._last_stamp = stamp
-        self.pub_clock.publish(cv.clock_msg(stamp, out=self._m_clock))
+        self.pub_clock.publish(self._c_clock.encode(stamp))
         frame = be.measure(self.theta_hat, stamp)
         if self.pub_energy.get_subscription_count() > 0:
-            self._m_energy = cv.labelled_array_msg(be.energy, cv.SIM_ENERGY_FIELDS,
-                                                   out=self._m_energy)
-            self.pub_energy.publish(self._m_energy)
+            self.pub_energy.publish(self._c_energy.encode(be.energy))
         self.got[:] = False
         self.got_theta = False
         self.waiting_ns = None
@@ -286,21 +285,18 @@ class SimulatorNode(Node):
 
     def _send(self, fr):
         self.pose_pub_wall[fr.stamp_ns] = time.perf_counter()
-        self._m_array = cv.pose_array_msg(fr.x, fr.y, fr.th, fr.stamp_ns, out=self._m_array)
-        self.pub_array.publish(self._m_array)
-        # the odometry goes out before the per-robot poses: a controller on per-robot input
-        # with plant velocities then completes its frame on the last pose
+        stamp = fr.stamp_ns
+        # odometry first, the pose frame last: the controller completes a frame on its
+        # last input, so the poses arrive with the smallest delay after their stamp
         tx, ty, tth = fr.true_x.tolist(), fr.true_y.tolist(), fr.true_th.tolist()
         tv, tw = fr.v.tolist(), fr.w.tolist()
-        for i, robot in enumerate(self.robots):
-            self._m_odom[i] = cv.odometry_msg(robot, tx[i], ty[i], tth[i], tv[i], tw[i],
-                                              fr.stamp_ns, out=self._m_odom[i])
-            self.pub_odom[i].publish(self._m_odom[i])
+        for i, pub in enumerate(self.pub_odom):
+            pub.publish(self._c_odom[i].encode(tx[i], ty[i], tth[i], tv[i], tw[i], stamp))
+        self.pub_array.publish(self._c_array.encode(fr.x, fr.y, fr.th, stamp))
+        mx, my, mth = fr.x.tolist(), fr.y.tolist(), fr.th.tolist()
         for i, pub in enumerate(self.pub_pose):
             if pub.get_subscription_count() > 0:
-                self._m_pose[i] = cv.pose_stamped_msg(fr.x[i], fr.y[i], fr.th[i], fr.stamp_ns,
-                                                      out=self._m_pose[i])
-                pub.publish(self._m_pose[i])
+                pub.publish(self._c_pose.encode(mx[i], my[i], mth[i], stamp))
         self.waiting_ns = fr.stamp_ns
         self.wait_since = time.monotonic()
 
