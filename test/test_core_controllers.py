@@ -173,3 +173,41 @@ def test_batch_matches_single():
                 o = c.step(k / 240, *[a[i] for a in args], 1 / 240)
                 np.testing.assert_allclose(out.u_s[i], o.u_s, atol=1e-12)
                 np.testing.assert_allclose(out.u_r[i], o.u_r, atol=1e-12)
+
+
+def test_equivalent_sliding_loop_is_stable_over_mass_uncertainty():
+    """Linearised loop of RPBSC's equivalent-control sliding (state v, a_{k-1}, d_hat):
+    stable for m_hat / m in [0.1, 2.2], i.e. for U in [-1.2, 0.9]."""
+    from pbc_formation.core.controllers import RPBSC
+    beta, kappa = RPBSC.LEAK_GAIN, RPBSC.DEADBEAT
+    for r in np.linspace(0.1, 2.2, 43):
+        dh = np.array([0.0, beta * (r - 1.0), 1.0 - beta])
+        a = -dh - np.array([kappa * r, 0.0, 0.0])
+        v = np.array([1.0, 0.0, 0.0]) + a
+        radius = max(abs(np.linalg.eigvals(np.vstack([v, a, dh]))))
+        assert radius < 1.0, r
+
+
+@pytest.mark.parametrize('ratio', [0.2, 1.0, 1.8])
+def test_equivalent_sliding_cancels_leak_at_240hz(ratio):
+    """A robot turning at w = 5 rad/s with Theta_tilde = 0.5 kg m: the leak force 12.5 N.
+    Sampled at 240 Hz, the equivalent-control sliding holds v near zero (mean drift far
+    below the explicit signum's) for m_hat / m = ratio."""
+    form = Formation(laplacian(2, [(0, 1)]), np.zeros(2), np.zeros(2))
+    m, dt, w, leak = 3.4, 1 / 240, 5.0, 0.5 * 25.0
+    drift = {}
+    for mode in ('equivalent', 'sgn'):
+        ctrl = make_controller('rpbsc', Gains(eta=10.0, b_s=100.0, sliding=mode, predict=False),
+                               form, np.zeros(2), mass_hat=np.full(2, m * ratio))
+        v = np.zeros(2)
+        path = 0.0
+        for k in range(480):
+            f = ctrl._sliding_s(v, np.full(2, w), dt)
+            u = -100.0 * v - f
+            ctrl._remember(v, np.full(2, w), u)
+            v_next = v + dt * (u + leak) / m
+            path += 0.5 * dt * (v[0] + v_next[0])
+            v = v_next
+        drift[mode] = abs(path)
+    assert drift['equivalent'] < 0.2 * drift['sgn']
+    assert drift['equivalent'] < 2e-3

@@ -120,8 +120,8 @@ class RPBSC(PBSC):
           d_hat += 0.5 (d_raw - d_hat), plus a deadbeat share 0.5 m_hat v / dt, clipped to
           the thesis bound eta |w|. At rest in the sliding phase d_hat is exact whatever
           m_hat is, so the leak is cancelled instead of averaged. The loop is stable for
-          m_hat / m in [0.1, 2.5] (spectral radius <= 0.93 on [0.2, 1.8]: U in [-0.8, 0.8];
-          checked in test_core_controllers). The magnitude never exceeds eta |w|, as in
+          m_hat / m in [0.1, 2.2] (spectral radius <= 0.92 on [0.2, 1.8], i.e. U in
+          [-0.8, 0.8]; checked in test_core_controllers). The magnitude never exceeds eta |w|, as in
           (4.5).
         """
         gn = self.gains
