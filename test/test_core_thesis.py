@@ -62,9 +62,9 @@ def test_nominal_schemes_keep_steady_state_error(thesis, scheme):
     res = simulate_batch(thesis, scheme, [0.8] * len(SEEDS), SEEDS, 60.0)
     phi = res.series['phi']
     phi_stop = res.summaries[0]['phi_stop']
+    err = np.median([s['formation_error_m'] for s in res.summaries])
     print(f'\n{scheme} U=+0.8: min phi over 60 s {np.min(phi):.3e} (phi_stop {phi_stop:g}), '
-          f'final error median {np.median([s["formation_error_m"] for s in res.summaries]) * 1e3:.2f}'
-          ' mm')
+          f'final error median {err * 1e3:.2f} mm')
     assert not any(s['converged'] for s in res.summaries)
     assert np.min(phi) > 10 * phi_stop
 

@@ -384,8 +384,8 @@ class Config:
             raise ConfigError('scheme', scheme, ', '.join(SCHEMES))
         v = self.values
         fam = 'time_varying' if scheme in TIME_VARYING else 'switching'
-        kw = {k: v[f'{fam}.{k}'] for k in ('k_s', 'b_s', 'k_p', 'k_d', 'phi_stop',
-                                             'stop_speed')}
+        common = ('k_s', 'b_s', 'k_p', 'k_d', 'phi_stop', 'stop_speed')
+        kw = {k: v[f'{fam}.{k}'] for k in common}
         kw.update(omega_o=v['time_varying.omega_o'], heading0=v['time_varying.heading0'],
                   gamma=v['time_varying.gamma'], headings=tuple(v['switching.headings']),
                   delta_m=v['switching.delta_m'], eps_v=v['switching.eps_v'],

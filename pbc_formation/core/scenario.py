@@ -99,17 +99,15 @@ def simulate_batch(cfg: Config, scheme: str | None = None, uncertainties=None, s
     t_div = np.full(b, np.nan)
     u_s = np.zeros((b, n))
     u_r = np.zeros((b, n))
+    z_prev = state[:, dyn.Z].copy()
     wall0 = time.perf_counter()
     with np.errstate(all='ignore'):
         for k in range(k_rec):
             t = k * dt
             x, y, th = state[:, dyn.X], state[:, dyn.Y], state[:, dyn.TH]
             phi, val = true_energy(state, ctrl.state.theta_hat)
-            if k == 0:
-                res = np.zeros(b)
-            else:
-                res = ledger.update(val, np.sum(state[:, dyn.Z] - z_prev, axis=-1),
-                                    ctrl.gains.b_s)
+            res = ledger.update(val, np.sum(state[:, dyn.Z] - z_prev, axis=-1),
+                                ctrl.gains.b_s)
             z_prev = state[:, dyn.Z].copy()
             bad = ~np.all(np.isfinite(state), axis=(-2, -1)) | (np.abs(phi) > 1e12)
             newly = bad & ~diverged

@@ -121,8 +121,8 @@ class RPBSC(PBSC):
           the thesis bound eta |w|. At rest in the sliding phase d_hat is exact whatever
           m_hat is, so the leak is cancelled instead of averaged. The loop is stable for
           m_hat / m in [0.1, 2.2] (spectral radius <= 0.92 on [0.2, 1.8], i.e. U in
-          [-0.8, 0.8]; checked in test_core_controllers). The magnitude never exceeds eta |w|, as in
-          (4.5).
+          [-0.8, 0.8]; checked in test_core_controllers). The magnitude never exceeds
+          eta |w|, as in (4.5).
         """
         gn = self.gains
         if gn.leak_norm == 'stacked':
