@@ -6,8 +6,8 @@ fallback ``formation/energy``), ``formation/theta_hat``, ``formation/diagnostics
 and the run information the recorder stored (``pbc_formation`` metadata: scheme, uncertainty,
 seed, robots, k_s, phi_stop, offsets_x, offsets_y, edges, theta_true).
 
-Time base: t = sim time - t0 [s], t0 = run info ``t0`` if given, else the first mocap frame's
-stamp. Messages without a header (the Float64MultiArray topics) get the sim time of the last
+Time base: t = sim time - t0 [s], t0 = run info ``t0`` [s] if given, else 0 for a lock-step
+run (run info ``mode: lockstep``), else the first mocap frame's stamp. Messages without a header (the Float64MultiArray topics) get the sim time of the last
 ``/clock`` recorded before them (their log time when the bag has no ``/clock``).
 
 Summary: t_conv = first frame time with phi <= phi_stop, phi computed from the mocap frames
@@ -145,8 +145,12 @@ class BagRun:
         order = np.argsort(np.asarray(stamps), kind='stable')
         arr = arr[order]
         stamps = np.asarray(stamps, dtype=np.int64)[order]
-        self.t0_ns = int(_float(info.get('t0'), stamps[0] / 1e9) * 1e9) \
-            if 't0' in info else int(stamps[0])
+        if _float(info.get('t0')) is not None:
+            self.t0_ns = int(round(_float(info['t0']) * 1e9))
+        elif info.get('mode') == 'lockstep':
+            self.t0_ns = 0            # lock-step sim time starts at 0 (frame k at k / rate)
+        else:
+            self.t0_ns = int(stamps[0])
         self.t = (stamps - self.t0_ns) / 1e9
         self.x, self.y, self.th = arr[:, :, 0], arr[:, :, 1], arr[:, :, 2]
         n = self.x.shape[1]

@@ -28,6 +28,7 @@ import argparse
 import datetime
 import sys
 import threading
+import time
 from typing import Iterable, Mapping
 
 import rclpy
@@ -36,6 +37,7 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy)
 
+from pbc_formation.bag.runinfo import complete_run_info
 from pbc_formation.bag.schema import message_class
 from pbc_formation.bag.writer import BagWriter, qos_dict
 
@@ -108,7 +110,8 @@ class Recorder(Node):
         self._depth = int(self.get_parameter('queue_depth').value)
         self._lock = threading.Lock()
         self._subs: dict[str, object] = {}
-        self.writer = BagWriter(output, run_info=run_info,
+        self.run_info = complete_run_info(run_info)
+        self.writer = BagWriter(output, run_info=self.run_info,
                                 flush_period=float(self.get_parameter('flush_period').value))
         self.writer.open()
         self.output = self.writer.path
@@ -162,12 +165,18 @@ class Recorder(Node):
             self.writer.add_topic(name, msgtype, [
                 qos_dict(_policy_name(q.reliability), _policy_name(q.durability),
                          _policy_name(q.history), q.depth) for q in offered])
-        clock = self.get_clock()
         writer = self.writer
         lock = self._lock
+        if self.get_parameter('use_sim_time').value:
+            clock = self.get_clock()
+
+            def now() -> int:
+                return clock.now().nanoseconds
+        else:
+            now = time.time_ns   # = the node's ROS clock without sim time, 50x cheaper
 
         def callback(data: bytes, topic=name):
-            stamp = clock.now().nanoseconds
+            stamp = now()
             with lock:
                 if not writer.closed:
                     writer.write(topic, data, stamp)
@@ -191,6 +200,17 @@ class Recorder(Node):
     def destroy_node(self):
         self.close()
         return super().destroy_node()
+
+
+def make_executor(context):
+    """rclpy's C++ EventsExecutor (Jazzy: rclpy.experimental) if available, else the
+    SingleThreadedExecutor; the events executor dispatches a raw message several times faster
+    (benchmarks/bench_recorder.py)."""
+    try:
+        from rclpy.experimental import EventsExecutor
+        return EventsExecutor(context=context)
+    except (ImportError, OSError, ValueError):   # faulthandler needs a real stderr
+        return rclpy.executors.SingleThreadedExecutor(context=context)
 
 
 def build_parser(prog: str = 'recorder', parser=None) -> argparse.ArgumentParser:
@@ -225,7 +245,6 @@ def _parse_run_info(items) -> dict:
 def run(args, ros_args=None) -> int:
     """Record until SIGINT/SIGTERM (or ``args.duration``); the bag is finished either way."""
     import signal
-    import time
     run_info = _parse_run_info(args.run_info)
     context = rclpy.context.Context()
     rclpy.init(args=ros_args, context=context)
@@ -236,7 +255,7 @@ def run(args, ros_args=None) -> int:
     try:
         node = Recorder(output=args.output, topics=args.topics, run_info=run_info,
                         context=context)
-        executor = rclpy.executors.SingleThreadedExecutor(context=context)
+        executor = make_executor(context)
         executor.add_node(node)
         deadline = None if args.duration is None else time.monotonic() + args.duration
         while context.ok() and not stop.is_set() and (
