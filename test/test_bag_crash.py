@@ -16,7 +16,6 @@ import yaml
 
 from pbc_formation.bag.errors import BagError
 from pbc_formation.bag.reader import BagReader
-from pbc_formation.bag.recover import recover_bag
 from pbc_formation.bag.synthetic import SyntheticSuite, wait_matched
 from pbc_formation.cli import main as cli_main
 

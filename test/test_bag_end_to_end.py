@@ -7,6 +7,7 @@ Theta_hat, and every per-frame topic of the simulator recorded once per frame.
 """
 
 import json
+import os
 from pathlib import Path
 
 import pytest
@@ -52,3 +53,30 @@ def test_run_record_analyze_reproduces_the_summary(tmp_path, capfd):
             f'/{r}/{k}' for r in s['robots'] for k in ('pose', 'odom')]:
         assert counts[name] == frames, (name, counts[name], frames)
     assert len(t) >= frames
+
+
+@pytest.mark.skipif(not os.environ.get('PBC_SLOW_TESTS'),
+                    reason='60 s thesis run (~40 s wall); set PBC_SLOW_TESTS=1')
+def test_sixty_second_thesis_run_records_every_message(tmp_path):
+    ctx = rclpy.context.Context()
+    rclpy.init(context=ctx, args=[])
+    bag = tmp_path / 'run60'
+    try:
+        summary, (t, phi) = bringup.run_suite(SIM, context=ctx, scheme='apbvc',
+                                              duration=60.0, record=str(bag))
+    finally:
+        rclpy.try_shutdown(context=ctx)
+    frames = 60 * 240
+    steps = summary['controller_steps']
+    with BagReader(bag) as reader:
+        counts = {n: i.count for n, i in reader.topics.items()}
+    robots = [f'wmr{i}' for i in range(1, 5)]
+    for name in ['/mocap/poses', '/sim/energy', '/clock'] + [
+            f'/{r}/{k}' for r in robots for k in ('pose', 'odom')]:
+        assert counts[name] == frames, (name, counts[name])
+    for name in ['/formation/energy', '/formation/theta_hat'] + [
+            f'/{r}/wheel_torques' for r in robots]:
+        assert counts[name] == steps, (name, counts[name], steps)
+    for r in robots:   # the driver's answer to the very last frame may still be in flight
+        assert steps - 1 <= counts[f'/{r}/wheel_cmd'] <= steps
+    assert counts['/formation/diagnostics'] >= 599

@@ -97,9 +97,9 @@ def test_round_trip_mcap_and_rosbags_agree(tmp_path):
     assert meta['version'] == 9 and meta['storage_identifier'] == 'mcap'
     assert meta['message_count'] == 750
     assert meta['custom_data']['pbc_formation.state'] == 'complete'
-    assert {t['topic_metadata']['name']: t['message_count']
-            for t in meta['topics_with_message_count']} == {n: c for n, (_, c) in
-                                                             expected.items()}
+    recorded = {t['topic_metadata']['name']: t['message_count']
+                for t in meta['topics_with_message_count']}
+    assert recorded == {n: c for n, (_, c) in expected.items()}
 
 
 def test_provisional_metadata_and_idempotent_close(tmp_path):

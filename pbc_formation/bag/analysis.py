@@ -7,8 +7,9 @@ and the run information the recorder stored (``pbc_formation`` metadata: scheme,
 seed, robots, k_s, phi_stop, offsets_x, offsets_y, edges, theta_true).
 
 Time base: t = sim time - t0 [s], t0 = run info ``t0`` [s] if given, else 0 for a lock-step
-run (run info ``mode: lockstep``), else the first mocap frame's stamp. Messages without a header (the Float64MultiArray topics) get the sim time of the last
-``/clock`` recorded before them (their log time when the bag has no ``/clock``).
+run (run info ``mode: lockstep``), else the first mocap frame's stamp. Messages without a
+header (the Float64MultiArray topics) get the sim time of the last ``/clock`` recorded before
+them (their log time when the bag has no ``/clock``).
 
 Summary: t_conv = first frame time with phi <= phi_stop, phi computed from the mocap frames
 (5.3) when the run info has k_s, offsets and edges (``t_conv_source = 'mocap'``), else from the
@@ -140,7 +141,8 @@ class BagRun:
                         last_diag = {kv.key: kv.value for kv in status.values}
         sizes = {len(f) for f in frames}
         if len(sizes) != 1 or 0 in sizes:
-            raise BagError(f'{bag}: {mocap} frames have varying or zero robot counts {sorted(sizes)}')
+            raise BagError(f'{bag}: {mocap} frames have varying or zero robot counts '
+                           f'{sorted(sizes)}')
         arr = np.asarray(frames, dtype=float)           # (K, N, 3)
         order = np.argsort(np.asarray(stamps), kind='stable')
         arr = arr[order]

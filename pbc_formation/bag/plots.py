@@ -77,7 +77,8 @@ def plot_run(trace: dict, path) -> Path:
     ax.set_title('headings')
     ax = axes[1, 1]
     phi = np.asarray(trace['phi'])
-    ax.semilogy(np.asarray(trace.get('phi_t', t)), np.maximum(phi, 1e-300), 'b-', lw=1.0, label='phi')
+    ax.semilogy(np.asarray(trace.get('phi_t', t)), np.maximum(phi, 1e-300), 'b-', lw=1.0,
+                label='phi')
     if trace.get('phi_stop'):
         ax.axhline(trace['phi_stop'], color='r', ls='--', lw=1.0, label='phi_stop')
     ax.set_xlabel('t [s]')
