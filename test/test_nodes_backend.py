@@ -144,3 +144,44 @@ def test_scalar_plant_integration_is_the_core_rk4():
     out = integrate_hold_scalar(state, u_s, u_r, 1 / 240, 5, mass, inertia, theta)
     # same operations in the same order: equal up to libm vs numpy cos/sin (bitwise here)
     np.testing.assert_allclose(out, ref, rtol=1e-14, atol=1e-14)
+
+
+def test_cdr_codecs_are_rclpys_serialization():
+    from rclpy.serialization import deserialize_message, serialize_message
+    from geometry_msgs.msg import PoseArray
+    x, y, th = np.array([0.5, -1.0, 2.0]), np.array([1.0, 0.0, -2.0]), np.array([0.3, -3.0, 1.0])
+    stamp = 1_700_000_000_123_456_789
+    cases = [
+        (cv.PoseArrayCodec(3).encode(x, y, th, stamp), cv.pose_array_msg(x, y, th, stamp)),
+        (cv.PoseStampedCodec().encode(0.5, 1.0, 0.3, stamp),
+         cv.pose_stamped_msg(0.5, 1.0, 0.3, stamp)),
+        (cv.OdometryCodec('wmr2').encode(0.5, 1.0, 0.3, 0.2, -0.1, stamp),
+         cv.odometry_msg('wmr2', 0.5, 1.0, 0.3, 0.2, -0.1, stamp)),
+        (cv.WheelCodec().encode(1.5, -0.5, stamp), cv.wheel_msg(1.5, -0.5, stamp)),
+        (cv.ArrayCodec('a,b,c', 3).encode([1.0, 2.0, 3.0]),
+         cv.labelled_array_msg([1.0, 2.0, 3.0], 'a,b,c')),
+        (cv.ClockCodec().encode(stamp), cv.clock_msg(stamp)),
+    ]
+    for raw, msg in cases:
+        # same message; byte equality would also compare the (unspecified) padding
+        assert deserialize_message(raw, type(msg)) == msg, type(msg).__name__
+        assert len(raw) == len(serialize_message(msg))
+    # decoding: own layout (padding bytes are not compared), and foreign layouts
+    codec = cv.PoseArrayCodec(3)
+    raw = bytearray(codec.encode(x, y, th, stamp))
+    raw[22:24] = b'\xee\xee'                       # padding after 'world\0' + count
+    got = codec.decode(bytes(raw))
+    assert got[0] == stamp and np.allclose(got[3], th, atol=1e-15)
+    foreign = cv.pose_array_msg(x, y, th, stamp, frame_id='')
+    assert codec.decode(serialize_message(foreign))[1].tolist() == x.tolist()
+    with pytest.raises(cv.MessageError):
+        codec.decode(serialize_message(cv.pose_array_msg(x, y, th, stamp, frame_id='map')))
+    wheel = cv.WheelCodec()
+    js = cv.wheel_msg(1.0, 2.0, 5)
+    js.position = [9.0, 9.0]                      # another layout: read by name, not offset
+    assert wheel.decode(serialize_message(js)) == (5, 1.0, 2.0)
+    js = cv.wheel_msg(1.0, 2.0, 5)
+    js.effort = [math.inf, 0.0]
+    with pytest.raises(cv.MessageError):
+        wheel.decode(serialize_message(js))
+    assert deserialize_message(cases[0][0], PoseArray).poses[2].position.y == -2.0

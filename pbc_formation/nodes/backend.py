@@ -333,6 +333,7 @@ class ControllerBackend:
         self.t_conv = None
         self.steps = 0
         self.last = None
+        self._pending = None
 
     def _make_estimator(self):
         v = self.cfg.values
@@ -382,22 +383,36 @@ class ControllerBackend:
         out = self.ctrl.step(t, x, y, th, v, w, dt)
         fl = cfg.fleet
         tau_l, tau_r = wheel_torques(out.u_s, out.u_r, fl.wheel_radius, fl.half_track)
-        gains = self.ctrl.gains
-        phi = float(out.phi)
-        kappa = float(0.5 * np.sum(self.mass_hat * v * v))
-        if self.last_ns is not None:
-            self.dissipated += gains.b_s * float(np.sum(v * v)) * dt
-        if self.t_conv is None and phi <= gains.phi_stop:
-            self.t_conv = t
+        first = self.last_ns is None
         self.last_ns = stamp_ns
         self.t = t
         self.steps += 1
-        self.last = StepResult(stamp_ns, t, tau_l, tau_r, out.u_s, out.u_r, phi, kappa,
-                               kappa + phi, self.dissipated, self.ctrl.state.theta_hat.copy())
+        self._pending = (v, first)
+        self.last = StepResult(stamp_ns, t, tau_l, tau_r, out.u_s, out.u_r, float(out.phi),
+                               math.nan, math.nan, self.dissipated,
+                               self.ctrl.state.theta_hat.copy())
         return self.last
+
+    def account(self) -> StepResult:
+        """Energy estimate and convergence of the last step (after its torques went out):
+        kappa_s = sum m_hat v^2 / 2, V = kappa_s + phi, D += b_s sum v^2 dt."""
+        res = self.last
+        if self._pending is None:
+            return res
+        v, first = self._pending
+        self._pending = None
+        gains = self.ctrl.gains
+        kappa = float(0.5 * np.sum(self.mass_hat * v * v))
+        if not first:
+            self.dissipated += gains.b_s * float(np.sum(v * v)) * self.cfg.control_period
+        if self.t_conv is None and res.phi <= gains.phi_stop:
+            self.t_conv = res.t
+        res.kappa_s, res.V, res.dissipated = kappa, kappa + res.phi, self.dissipated
+        return res
 
     def status(self) -> dict:
         """Controller facts for summaries and diagnostics."""
+        self.account()
         st = self.ctrl.state
         t_stop = float(st.t_stop) if np.isfinite(st.t_stop) else None
         return {'scheme': self.scheme, 'sigma': int(st.sigma), 'switches': int(st.switches),

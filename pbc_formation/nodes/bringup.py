@@ -119,6 +119,8 @@ class Suite:
         duration = sim.backend.duration
         if timeout_s is None:
             timeout_s = 60.0 + (20.0 if sim.lockstep else 1.5) * duration
+        if self.recorder is not None:
+            self._wait_for_recorder()
         self.start()
         wall0 = time.perf_counter()
         self.executor.spin_until_future_complete(sim.done, timeout_sec=timeout_s)
@@ -127,6 +129,22 @@ class Suite:
                            f'(t = {sim.backend.t:.3f} s)')
         wall = time.perf_counter() - wall0
         return self.summary(wall)
+
+    def _wait_for_recorder(self, timeout_s: float = 15.0) -> None:
+        """Spin until the recorder subscribed to the suite's main topics (no lost frames)."""
+        from pbc_formation import PbcError
+        from pbc_formation.nodes import topics as tp
+        ctrl = self.controller
+        wanted = {ctrl.resolve_topic_name(t) for t in (tp.POSE_ARRAY, tp.THETA_HAT, tp.ENERGY)}
+        wanted.add(self.simulator.resolve_topic_name(tp.SIM_ENERGY))
+        wanted.update(d.resolve_topic_name(tp.WHEEL_CMD) for d in self.drivers)
+
+        def subscribed():
+            return wanted <= set(self.recorder.recorded_topics)
+        if not self.spin_until(subscribed, timeout_s):
+            missing = sorted(wanted - set(self.recorder.recorded_topics))
+            raise PbcError(f'--record: the recorder did not subscribe to {missing} within '
+                           f'{timeout_s:g} s')
 
     def summary(self, wall: float) -> dict:
         """The ``simulate`` summary plus the node suite's counters."""

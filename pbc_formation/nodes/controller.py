@@ -183,6 +183,7 @@ class ControllerNode(Node):
         self.compute_s.append(time.perf_counter() - t_in)
         # one theta_hat per frame (the lock-step simulator audits V with it, APBVC)
         self.pub_theta.publish(self._c_theta.encode(res.theta_hat))
+        res = self.backend.account()
         if self.pub_energy.get_subscription_count() > 0:
             self.pub_energy.publish(self._c_energy.encode(
                 (res.V, res.kappa_s, res.phi, res.dissipated)))

@@ -268,17 +268,20 @@ class SimulatorNode(Node):
     def _publish_frame(self) -> bool:
         """Measure and publish the current frame; True when a pose frame went out."""
         be = self.backend
+        frame = be.measure(self.theta_hat)
+        # real time: stamped with the system clock at publication, as a mocap driver does
         stamp = be.stamp_ns() if self.lockstep else time.time_ns()
+        if frame is not None and not self.lockstep and be.latency_frames == 0:
+            frame.stamp_ns = stamp
         self._last_stamp = stamp
         self.pub_clock.publish(self._c_clock.encode(stamp))
-        frame = be.measure(self.theta_hat, stamp)
-        if self.pub_energy.get_subscription_count() > 0:
-            self.pub_energy.publish(self._c_energy.encode(be.energy))
         self.got[:] = False
         self.got_theta = False
         self.waiting_ns = None
         if frame is not None:
             self._send(frame)
+        if self.pub_energy.get_subscription_count() > 0:
+            self.pub_energy.publish(self._c_energy.encode(be.energy))
         if be.done:
             self._finish()
         return frame is not None
