@@ -99,6 +99,19 @@ def test_analyze_several_bags_table_and_plots(bags, tmp_path, capsys):
         assert (tmp_path / 'plots' / name).stat().st_size > 10_000
 
 
+def test_analyze_from_per_robot_pose_topics(bags, tmp_path, capsys):
+    a, _, t_conv = bags
+    bag, _ = _synthetic_bag(tmp_path / 'permocap', drop=('/mocap/poses',))
+    assert main(['analyze', str(a), '--json']) == 0
+    ref = json.loads(capsys.readouterr().out)
+    assert main(['analyze', str(bag), '--json']) == 0
+    s = json.loads(capsys.readouterr().out)
+    assert s['pose_source'] == 'per-robot pose topics'
+    assert ref['pose_source'] == '/mocap/poses'
+    assert s['t_conv'] == pytest.approx(t_conv, abs=1e-9)
+    assert s['formation_error_m'] == pytest.approx(ref['formation_error_m'], abs=1e-12)
+
+
 def test_plot_without_energy_is_marked_incomplete(tmp_path, capsys):
     bag, _ = _synthetic_bag(tmp_path / 'noenergy', seconds=2.0,
                             drop=('/sim/energy', '/formation/energy'))
@@ -155,9 +168,10 @@ def test_bad_inputs_exit_2_with_one_line(bags, tmp_path, capsys):
     assert main(['analyze', str(garbage)]) == 2
     assert 'metadata' in _one_error_line(capsys)
     # a bag without the needed topics
-    nomocap, _ = _synthetic_bag(tmp_path / 'nomocap', seconds=1.0, drop=('/mocap/poses',))
+    nomocap, _ = _synthetic_bag(tmp_path / 'nomocap', seconds=1.0,
+                                drop=('/mocap/poses', '/pose'))
     assert main(['analyze', str(nomocap)]) == 2
-    assert 'no mocap/poses topic' in _one_error_line(capsys)
+    assert 'no mocap/poses topic and no <robot>/pose' in _one_error_line(capsys)
     assert not (tmp_path / 'p').exists()
     assert main(['analyze', str(nomocap), '--plots', str(tmp_path / 'p')]) == 2
     _one_error_line(capsys)

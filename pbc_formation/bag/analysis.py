@@ -1,7 +1,9 @@
 """Run summaries and thesis-style traces from a recorded bag (``pbc-formation analyze``).
 
-Inputs (topic names matched by suffix, so a namespaced run works): ``mocap/poses`` (required:
-positions and headings per frame, header stamp = sim time), ``sim/energy`` (true energy audit;
+Inputs (topic names matched by suffix, so a namespaced run works): ``mocap/poses``
+(positions and headings per frame, header stamp = sim time; without it, frames are assembled
+by stamp from the ``<robot>/pose`` topics of the run info's robots, as a real mocap driver
+publishes them), ``sim/energy`` (true energy audit;
 fallback ``formation/energy``), ``formation/theta_hat``, ``formation/diagnostics``, ``/clock``,
 and the run information the recorder stored (``pbc_formation`` metadata: scheme, uncertainty,
 seed, robots, k_s, phi_stop, offsets_x, offsets_y, edges, theta_true).
@@ -100,16 +102,28 @@ class BagRun:
         topics = reader.topics
         self.topic_info = {n: {'type': t.type, 'count': t.count} for n, t in topics.items()}
         self.run_info = info = reader.run_info
-        mocap = _find_topic(topics, 'mocap/poses', required=True, bag=bag)
-        if topics[mocap].count == 0:
-            raise BagError(f'{bag}: {mocap} has no messages, needed for the analysis')
+        mocap = _find_topic(topics, 'mocap/poses')
+        pose_topics = {}
+        if mocap is None or topics[mocap].count == 0:
+            # a real mocap driver: one PoseStamped topic per rigid body, frames by stamp
+            robots = [r for r in info.get('robots', '').split(',') if r]
+            pose_topics = {_find_topic(topics, f'{r}/pose'): i for i, r in enumerate(robots)}
+            if not robots or None in pose_topics or any(
+                    topics[t].count == 0 for t in pose_topics):
+                what = 'no mocap/poses topic' if mocap is None else f'{mocap} is empty'
+                raise BagError(
+                    f'{bag}: {what} and no <robot>/pose topic for every robot of the run '
+                    f'info, needed for the analysis (the bag has {len(topics)} topics: '
+                    f'{", ".join(sorted(topics)[:8])}{", ..." if len(topics) > 8 else ""})')
+            mocap = None
         energy = (_find_topic(topics, 'sim/energy') or _find_topic(topics, 'formation/energy'))
         theta = _find_topic(topics, 'formation/theta_hat')
         diag = _find_topic(topics, 'formation/diagnostics')
         clock = '/clock' if '/clock' in topics else None
         self.energy_topic = energy
-        wanted = [t for t in (mocap, energy, theta, diag, clock) if t]
+        wanted = [t for t in (mocap, energy, theta, diag, clock) if t] + list(pose_topics)
         frames, stamps = [], []
+        per_robot: dict[int, dict] = {}
         clock_log, clock_val = [], []
         en_log, en_val, en_labels = [], [], None
         th_log, th_val, th_labels = [], [], None
@@ -122,6 +136,10 @@ class BagRun:
                 stamps.append(_stamp(msg.header))
                 frames.append([(p.position.x, p.position.y, _yaw(p.orientation))
                                for p in msg.poses])
+            elif topic in pose_topics:
+                p = msg.pose
+                per_robot.setdefault(_stamp(msg.header), {})[pose_topics[topic]] = (
+                    p.position.x, p.position.y, _yaw(p.orientation))
             elif topic == clock:
                 clock_log.append(log)
                 clock_val.append(msg.clock.sec * 1_000_000_000 + msg.clock.nanosec)
@@ -139,6 +157,16 @@ class BagRun:
                 for status in msg.status:
                     if status.name == 'pbc_formation/controller':
                         last_diag = {kv.key: kv.value for kv in status.values}
+        if pose_topics:
+            n = len(pose_topics)
+            for stamp in sorted(per_robot):
+                if len(per_robot[stamp]) == n:     # frames with every robot only
+                    stamps.append(stamp)
+                    frames.append([per_robot[stamp][i] for i in range(n)])
+            if not frames:
+                raise BagError(f'{bag}: the per-robot pose topics share no time stamp; '
+                               'cannot assemble mocap frames')
+        self.pose_source = mocap or 'per-robot pose topics'
         sizes = {len(f) for f in frames}
         if len(sizes) != 1 or 0 in sizes:
             raise BagError(f'{bag}: {mocap} frames have varying or zero robot counts '
@@ -292,6 +320,7 @@ def analyze_bag(path, run: BagRun | None = None) -> dict:
         'uncertainty': _float(info.get('uncertainty'), info.get('uncertainty')),
         'seed': int(info['seed']) if str(info.get('seed', '')).lstrip('-').isdigit() else None,
         'robots': run.robots,
+        'pose_source': run.pose_source,
         'duration': duration,
         'phi_stop': phi_stop,
         'converged': t_conv is not None,
