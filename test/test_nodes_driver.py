@@ -151,3 +151,26 @@ def test_estop_latches_until_released(bench):
     bench.estop.publish(Bool(data=False))
     bench.wait(lambda: not bench.driver.estopped)
     assert bench.send(1.0, -1.0)[1:] == pytest.approx((1.0, -1.0))
+
+
+def test_external_clock_watchdog_of_the_in_process_bring_up():
+    ctx = Context()
+    rclpy.init(context=ctx, args=[])
+    try:
+        drv = DriverNode(context=ctx, namespace='/wmr1', external_clock=True,
+                         parameter_overrides=[Parameter('robots', value=['wmr1', 'wmr2']),
+                                              Parameter('control_rate', value=RATE)])
+        sent = []
+        drv._send = lambda l, r, stamp: sent.append((stamp, l, r))
+        assert drv.timer is None                   # no timer, no /clock subscription
+        t0 = 5 * PERIOD_NS
+        drv.tick(t0)
+        drv._on_torques(cv.WheelCodec().encode(0.4, 0.2, t0))
+        assert sent == [(t0, pytest.approx(0.4), pytest.approx(0.2))]
+        drv.tick(t0 + 2 * PERIOD_NS)               # two periods: still within the timeout
+        assert len(sent) == 1
+        drv.tick(t0 + 3 * PERIOD_NS)               # three periods: zero
+        assert sent[-1] == (t0 + 3 * PERIOD_NS, 0.0, 0.0) and drv.zeroed
+        drv.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=ctx)

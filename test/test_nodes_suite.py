@@ -81,10 +81,10 @@ def _call(suite, client_node, srv_type, name, request, timeout=10.0):
     return future.result()
 
 
-def _set(suite, client_node, name, value):
+def _set(suite, client_node, name, value, node='/controller'):
     req = SetParameters.Request()
     req.parameters = [Parameter(name, value=value).to_parameter_msg()]
-    res = _call(suite, client_node, SetParameters, '/controller/set_parameters', req)
+    res = _call(suite, client_node, SetParameters, f'{node}/set_parameters', req)
     return res.results[0]
 
 
@@ -105,6 +105,10 @@ def test_gain_change_through_the_parameter_service(ctx):
         ro = _set(suite, client_node, 'robots', ['a', 'b'])
         assert not ro.successful and 'read-only' in ro.reason.lower()
         assert ctrl.backend.ctrl.gains == before
+        # the simulator applies its live parameters and refuses start-only ones
+        assert not _set(suite, client_node, 'seed', 7, node='/simulator').successful
+        assert _set(suite, client_node, 'cmd_timeout', 0.1, node='/simulator').successful
+        assert sim.values['cmd_timeout'] == 0.1
         suite.start()
         deadline = time.monotonic() + 30.0
         while sim.backend.k < 120:

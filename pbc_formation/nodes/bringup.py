@@ -7,8 +7,9 @@ one process, on one executor, in a private rclpy context; runs for ``duration``;
 the summary of ``simulate`` (same text and JSON fields, plus ``mode``, ``real_time_factor``
 and the node counters).
 
-``--lockstep`` (default): the simulator advances on commands (sim time on ``/clock``,
-controller and drivers with ``use_sim_time``), deterministic and faster than real time.
+``--lockstep`` (default): the simulator advances on commands (sim time on ``/clock``; the
+controller takes its time from the frame stamps, the drivers' watchdogs get the sim time
+from the simulator in process), deterministic and faster than real time.
 ``--realtime``: wall-clock pacing, stamps from the system clock.
 ``--executor``: see :func:`default_executor`.
 
@@ -58,7 +59,6 @@ class Suite:
         for name, value in (overrides or {}).items():
             if value is not None:
                 common.append(Parameter(name, value=value))
-        sim_time = [Parameter('use_sim_time', value=bool(lockstep))]
         ns = namespace.rstrip('/')
         self.simulator = SimulatorNode(
             context=context, namespace=ns or '/', autostart=False,
@@ -67,9 +67,14 @@ class Suite:
         # the controller takes its time from the frame stamps: no /clock subscription
         self.controller = ControllerNode(context=context, namespace=ns or '/',
                                          parameter_overrides=common + ctrl_extra)
+        # lock-step: the drivers' watchdogs run on the simulator's clock, handed to them in
+        # process (DriverNode.tick) instead of four /clock subscriptions and timers; this is
+        # what use_sim_time gives separate processes (3.25x instead of 2.5x real time)
         self.drivers = [DriverNode(context=context, namespace=f'{ns}/{robot}',
-                                   parameter_overrides=common + sim_time)
+                                   external_clock=bool(lockstep), parameter_overrides=common)
                         for robot in self.simulator.robots]
+        if lockstep:
+            self.simulator.time_listeners.extend(d.tick for d in self.drivers)
         self.nodes = [self.simulator, self.controller] + self.drivers
         self.executor_kind = executor or default_executor()
         self.executor = make_executor(self.executor_kind, context)
@@ -88,8 +93,7 @@ class Suite:
         torques = all(p.get_subscription_count() > 0 for p in ctrl.pub_torque)
         cmds = all(d.pub_cmd.get_subscription_count() > 0 for d in self.drivers)
         theta = ctrl.pub_theta.get_subscription_count() > 0
-        clock = not sim.lockstep or sim.pub_clock.get_subscription_count() >= len(self.drivers)
-        return poses and odom and torques and cmds and theta and clock
+        return poses and odom and torques and cmds and theta
 
     def spin_until(self, predicate, timeout_s: float) -> bool:
         """Spin until ``predicate()`` or the wall-clock deadline; returns predicate()."""

@@ -51,8 +51,10 @@ DRIVER_PARAMETERS = ('robots', 'gear_ratio', 'control_rate', 'driver.torque_cons
 class DriverNode(Node):
     """See the module docstring. ``**kwargs`` go to :class:`rclpy.node.Node`."""
 
-    def __init__(self, node_name: str = 'driver', **kwargs):
+    def __init__(self, node_name: str = 'driver', *, external_clock: bool = False, **kwargs):
         super().__init__(node_name, **kwargs)
+        self.external_clock = external_clock   # in-process lock-step: time from tick()
+        self._ext_ns = 0
         declare_from_table(self, DRIVER_PARAMETERS)
         self.values = read_values(self, DRIVER_PARAMETERS)
         if 'robots' not in self.values:
@@ -68,7 +70,7 @@ class DriverNode(Node):
         self.index = robots.index(self.robot)
         self._make_model()
         self.estopped = False
-        self.last_valid = None       # rclpy Time of the last valid input
+        self.last_valid = None       # time of the last valid input [ns]
         self.zeroed = False
         self.rejected = 0
         self.saturated = 0
@@ -83,8 +85,10 @@ class DriverNode(Node):
         self.period = 1.0 / self.values['control_rate']
         self._codec = cv.WheelCodec()     # CDR bytes in and out (convert's fast path)
         # checked every control period; the age test below does not rely on timer.reset()
-        # (whose semantics differ between executors)
-        self.timer = self.create_timer(self.period, self._watchdog)
+        # (whose semantics differ between executors). With an external clock the owner
+        # calls tick() once per period instead.
+        self.timer = None if external_clock else self.create_timer(self.period,
+                                                                   self._watchdog)
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
     def _timeout(self) -> float:
@@ -112,7 +116,7 @@ class DriverNode(Node):
         self.estopped = bool(msg.data)
         if self.estopped:
             self.get_logger().warning(f'e-stop engaged on {self.estop_name}')
-            self._send(0.0, 0.0, self.get_clock().now().nanoseconds)
+            self._send(0.0, 0.0, self._now_ns())
         else:
             self.get_logger().info('e-stop released')
 
@@ -124,7 +128,7 @@ class DriverNode(Node):
             self.get_logger().warning(f'wheel_torques rejected: {exc}',
                                       throttle_duration_sec=1.0)
             return
-        self.last_valid = self.get_clock().now()
+        self.last_valid = self._now_ns()
         self.zeroed = False
         if self.estopped:
             self._send(0.0, 0.0, stamp)
@@ -133,11 +137,20 @@ class DriverNode(Node):
         self.saturated += int(sat)
         self._send(out_l, out_r, stamp)
 
+    def _now_ns(self) -> int:
+        return self._ext_ns if self.external_clock else self.get_clock().now().nanoseconds
+
+    def tick(self, now_ns: int) -> None:
+        """External clock (in-process lock-step bring-up): time is ``now_ns``; check the
+        watchdog. Replaces the timer and the /clock subscription of ``use_sim_time``."""
+        self._ext_ns = int(now_ns)
+        self._watchdog()
+
     def _watchdog(self):
         """Every control period: zero once the last valid input is older than the timeout."""
         if self.last_valid is None:
             return
-        age = (self.get_clock().now() - self.last_valid).nanoseconds * 1e-9
+        age = (self._now_ns() - self.last_valid) * 1e-9
         if age <= self._timeout() + 1e-9:
             return
         if not self.zeroed:
@@ -145,7 +158,7 @@ class DriverNode(Node):
                 f'watchdog: no valid wheel_torques for {age * 1e3:.1f} ms, zero torque',
                 throttle_duration_sec=1.0)
         self.zeroed = True
-        self._send(0.0, 0.0, self.get_clock().now().nanoseconds)
+        self._send(0.0, 0.0, self._now_ns())
 
     def _send(self, tau_l, tau_r, stamp_ns):
         self.pub_cmd.publish(self._codec.encode(tau_l, tau_r, stamp_ns))

@@ -27,7 +27,7 @@ Parameters: the scenario table of :mod:`pbc_formation.core.config` plus ``mocap.
 ``mocap.drop_rate``, ``lockstep``, ``lockstep_timeout``, ``cmd_timeout``; see
 :mod:`pbc_formation.nodes.parameters` for how ``config_file`` / ``--params-file`` are read.
 Live: ``mocap.position_noise``, ``mocap.yaw_noise``, ``cmd_timeout``, ``lockstep_timeout``;
-the others are validated but apply at the next start.
+a change of any other parameter is refused with a reason (it is read at start only).
 """
 
 from __future__ import annotations
@@ -63,6 +63,8 @@ NODE_ONLY = {'pose_input', 'sync_tolerance', 'diagnostics_rate', 'mocap.latency'
 SCENARIO_PARAMETERS = tuple(n for n in PARAMETERS if n not in NODE_ONLY)
 SIMULATOR_PARAMETERS = SCENARIO_PARAMETERS + ('mocap.latency', 'mocap.drop_rate', 'lockstep',
                                               'lockstep_timeout', 'cmd_timeout')
+LIVE = frozenset({'mocap.position_noise', 'mocap.yaw_noise', 'cmd_timeout',
+                  'lockstep_timeout'})   # parameters the running simulator applies at once
 START_SETTLE_S = 0.5   # wall time between "all endpoints matched" and frame 0 (auto start)
 
 
@@ -101,6 +103,7 @@ class SimulatorNode(Node):
         self.lockstep_timeouts = 0
         self.pose_pub_wall = {}   # stamp_ns -> time.perf_counter() at publication (bench)
         self.done = Future()
+        self.time_listeners = []   # in process: callables(now_ns) told each new frame time
         self._last_stamp = 0
         # per-frame messages go out and come in as CDR bytes (convert's fast path)
         self._c_clock = cv.ClockCodec()
@@ -144,6 +147,12 @@ class SimulatorNode(Node):
     def _on_set_parameters(self, params):
         result, new, cfg = check_changes(self.values, params)
         if result.successful:
+            fixed = sorted(k for k in new if k not in LIVE and new[k] != self.values.get(k))
+            if fixed:
+                result.successful = False
+                result.reason = (f'{fixed[0]}: set at start only (--ros-args -p / a params '
+                                 f'file); live: {", ".join(sorted(LIVE))}')
+                return result
             self.values = new
             v = cfg.values
             self.backend.set_noise(v['mocap.position_noise'], v['mocap.yaw_noise'])
@@ -275,6 +284,8 @@ class SimulatorNode(Node):
             frame.stamp_ns = stamp
         self._last_stamp = stamp
         self.pub_clock.publish(self._c_clock.encode(stamp))
+        for listener in self.time_listeners:
+            listener(stamp)
         self.got[:] = False
         self.got_theta = False
         self.waiting_ns = None
