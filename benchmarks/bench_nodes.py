@@ -10,6 +10,9 @@ Rows:
   the mocap frame they answer (the simulator stamps frames with the system clock in this
   mode), p50 / p99 / max over all frames; also the controller's compute time per frame
   (frame complete -> torques published).
+* ``realtime, mocap process``: the simulator in its own process, as a mocap driver would
+  be, and velocities differentiated from the poses (the thesis experiment's setting, no
+  odometry); the controller and the drivers in the benchmark process.
 
 Smoke mode (``main(smoke=True)`` or ``PBC_BENCH_SMOKE=1``) runs 1 s lock-step and 1 s real
 time, for ``make test``.
@@ -64,6 +67,57 @@ def _realtime(executor: str, duration: float) -> dict:
             'compute_p50_ms': float(np.percentile(comp, 50))}
 
 
+def _realtime_mocap_process(duration: float) -> dict:
+    """Simulator in its own process (the mocap stand-in), controller and drivers here, with
+    velocities differentiated from the poses as on the real robots (thesis Sec. 5.2)."""
+    import subprocess
+    import sys
+    import time
+
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.parameter import Parameter
+
+    from pbc_formation.nodes.bringup import default_executor, make_executor
+    from pbc_formation.nodes.controller import ControllerNode
+    from pbc_formation.nodes.driver import DriverNode
+    ctx = Context()
+    rclpy.init(context=ctx, args=[])
+    sim = subprocess.Popen([sys.executable, '-m', 'pbc_formation.nodes.simulator', '--ros-args',
+                            '--params-file', str(CONFIG), '-p', f'duration:={duration}'],
+                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    nodes = []
+    try:
+        common = [Parameter('config_file', value=str(CONFIG))]
+        ctrl = ControllerNode(context=ctx, parameter_overrides=common + [
+            Parameter('velocity.source', value='differentiate')])
+        nodes = [ctrl] + [DriverNode(context=ctx, namespace=f'/{r}', parameter_overrides=common)
+                          for r in ctrl.robots]
+        executor = make_executor(default_executor(), ctx)
+        for node in nodes:
+            executor.add_node(node)
+        deadline = time.monotonic() + duration + 60.0
+        while sim.poll() is None and time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.1)
+        executor.shutdown()
+        lat = np.asarray(ctrl.latency_ns, float) * 1e-6
+        comp = np.asarray(ctrl.compute_s, float) * 1e3
+    finally:
+        if sim.poll() is None:
+            sim.terminate()
+            sim.wait(timeout=10)
+        for node in nodes:
+            node.destroy_node()
+        rclpy.try_shutdown(context=ctx)
+    lat = lat[5:] if lat.size > 10 else lat
+    return {'mode': 'realtime, mocap process', 'executor': default_executor(),
+            'sim_s': duration, 'frames': int(lat.size),
+            'latency_p50_ms': float(np.percentile(lat, 50)),
+            'latency_p99_ms': float(np.percentile(lat, 99)),
+            'latency_max_ms': float(lat.max()),
+            'compute_p50_ms': float(np.percentile(comp, 50))}
+
+
 def main(smoke: bool | None = None):
     """Return the benchmark table (list of row dicts)."""
     from pbc_formation.nodes.bringup import default_executor
@@ -75,6 +129,8 @@ def main(smoke: bool | None = None):
         rows.append(_lockstep(ex, 1.0 if smoke else None))
     for ex in executors:
         rows.append(_realtime(ex, 1.0 if smoke else 10.0))
+    if not smoke:
+        rows.append(_realtime_mocap_process(10.0))
     return rows
 
 
