@@ -89,7 +89,7 @@ def _set(suite, client_node, name, value, node='/controller'):
 
 
 def test_gain_change_through_the_parameter_service(ctx):
-    duration = 1.0
+    duration = 2.0
     suite = Suite(SIM, ctx, overrides={'scheme': 'apbvc', 'duration': duration})
     client_node = rclpy.create_node('param_client', context=ctx)
     suite.executor.add_node(client_node)
@@ -133,5 +133,5 @@ def test_gain_change_through_the_parameter_service(ctx):
     ref_phi = ref.series['phi'][:, 0]
     # identical to the unchanged run before the change, different after it
     np.testing.assert_allclose(phi[:120], ref_phi[:120], rtol=1e-6)
-    assert k_change < len(phi) - 10
+    assert k_change < len(phi) - 100                       # the change came mid-run
     assert abs(phi[-1] - ref_phi[-1]) > 1e-3 * ref_phi[-1]
