@@ -73,6 +73,8 @@ def test_sigkill_then_recover_keeps_all_but_the_last_second(ctx, tmp_path):
             times = [m.log_time for m in reader.messages([name])]
             spans[name] = (times[-1] - times[0]) / 1e9 if len(times) > 1 else 0.0
         slow = {'/formation/diagnostics', '/formation/markers'}   # every 24th frame: 0.8 s
+        shortest = min(v for k, v in spans.items() if k not in slow)
+        print(f'shortest recovered span {shortest:.3f} s of 10 s recorded')
         for name, span in spans.items():
             assert span >= (9.0 - 0.8 if name in slow else 9.0), (name, span)
         # every frame of the first 9 s is there (no hole): 30 Hz frames

@@ -9,6 +9,7 @@ import time
 
 import pytest
 import rclpy
+import rclpy.parameter
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import DurabilityPolicy, QoSProfile
 from std_msgs.msg import Bool
@@ -107,3 +108,34 @@ def test_topics_selection_and_transient_local(ctx, tmp_path):
     assert counts == {'/formation/estop': 1}
     with BagReader(tmp_path / 'bag') as reader:
         assert reader.topics['/formation/estop'].qos[0]['durability'] == 'transient_local'
+
+
+def test_best_effort_publisher_appearing_later_is_recorded(ctx, tmp_path):
+    from geometry_msgs.msg import PoseStamped
+    from rclpy.qos import qos_profile_sensor_data
+    node = rclpy.create_node('late_pubs', context=ctx)
+    reliable = node.create_publisher(PoseStamped, 'r1/pose', 10)
+    rec = Recorder(context=ctx, output=str(tmp_path / 'bag'),
+                   parameter_overrides=[rclpy.parameter.Parameter('discovery_period',
+                                                                  value=0.1)])
+    ex = SingleThreadedExecutor(context=ctx)
+    ex.add_node(rec)
+    ex.add_node(node)
+    try:
+        assert spin_until(ex, lambda: '/r1/pose' in rec.recorded_topics, 10.0)
+        assert rec._sub_best_effort['/r1/pose'] is False
+        late = node.create_publisher(PoseStamped, 'r1/pose', qos_profile_sensor_data)
+        assert spin_until(ex, lambda: rec._sub_best_effort['/r1/pose'], 10.0)
+        assert spin_until(ex, lambda: late.get_subscription_count() > 0 and
+                          reliable.get_subscription_count() > 0, 10.0)
+        for _ in range(5):
+            late.publish(PoseStamped())
+            reliable.publish(PoseStamped())
+        assert spin_until(ex, lambda: rec.counts.get('/r1/pose') == 10, 10.0), rec.counts
+        rec.close()
+    finally:
+        ex.shutdown()
+        rec.destroy_node()
+        node.destroy_node()
+    with BagReader(tmp_path / 'bag') as reader:
+        assert reader.topics['/r1/pose'].count == 10

@@ -99,6 +99,27 @@ def test_topics_start_duration_and_clock(ctx, tmp_path):
     assert clocks[0] >= T0 + 500_000_000 and clocks[-1] < T0 + 1_500_000_000
 
 
+def test_sim_time_follows_the_recorded_clock(ctx, tmp_path):
+    # a lock-step recording: 2 s of sim time (/clock) logged within 0.5 s of wall time
+    with BagWriter(tmp_path / 'bag') as w:
+        w.add_topic('/clock', 'rosgraph_msgs/msg/Clock', [qos_dict()])
+        w.add_topic('/a', 'std_msgs/msg/Float64MultiArray', [qos_dict()])
+        for i in range(200):
+            log = T0 + i * 2_500_000
+            clock = Clock()
+            clock.clock.sec, clock.clock.nanosec = divmod(i * 10_000_000, 10**9)
+            w.write('/clock', serialize_message(clock), log)
+            w.write('/a', serialize_message(Float64MultiArray(data=[float(i)])), log + 1)
+    rep = Replayer(tmp_path / 'bag', rate=2.0, topics=['/a'], sim_time=True, start=0.5,
+                   context=ctx)
+    stats, got = _receive(ctx, rep, ['/a'], 150)
+    assert [m.data[0] for _, _, m in got] == [float(i) for i in range(50, 200)]
+    assert stats.bag_seconds == pytest.approx(1.49)
+    assert got[-1][1] - got[0][1] == pytest.approx(1.49 / 2, abs=0.08)
+    with pytest.raises(BagError, match='needs a recorded /clock'):
+        Replayer(_bag(tmp_path / 'noclock', n=3), sim_time=True, context=ctx)
+
+
 def test_bad_arguments(ctx, tmp_path):
     bag = _bag(tmp_path / 'bag', n=3)
     with pytest.raises(BagError, match='--rate'):

@@ -176,9 +176,11 @@ class BagWriter:
         """Register ``topic`` of ``msgtype`` ('pkg/msg/Type') with its offered QoS profiles."""
         self._check_open()
         if topic in self._topics:
-            if self._topics[topic]['type'] != msgtype:
+            entry = self._topics[topic]
+            if entry['type'] != msgtype:
                 raise BagError(f'topic {topic}: type {msgtype} differs from the recorded '
-                               f"{self._topics[topic]['type']}")
+                               f"{entry['type']}")
+            entry['qos'].extend(q for q in qos if q not in entry['qos'])
             return
         if msgtype not in self._schemas:
             self._schemas[msgtype] = self._mcap.register_schema(
@@ -192,6 +194,10 @@ class BagWriter:
                       'topic_type_hash': digest})
         self._topics[topic] = {'name': topic, 'type': msgtype, 'qos': qos, 'hash': digest,
                                'count': 0, 'channel': channel}
+
+    def topic_type(self, topic: str) -> str:
+        """The message type of a registered topic."""
+        return self._topics[topic]['type']
 
     def write(self, topic: str, data: bytes, log_time_ns: int,
               publish_time_ns: int | None = None) -> None:
@@ -213,11 +219,16 @@ class BagWriter:
         self._dirty = True
         self.flush_if_due()
 
-    def flush_if_due(self) -> bool:
-        """Flush if the last flush is ``flush_period`` old; True if it flushed."""
+    def flush_if_due(self, slack: float = 0.0) -> bool:
+        """Flush if the last flush is ``flush_period - slack`` [s] old; True if it flushed.
+
+        A caller polling every ``p`` seconds passes ``slack >= p`` so that the gap between
+        two flushes stays below ``flush_period`` (the recorder polls every period / 10 with
+        slack = period / 5: a flush at least every 0.9 period).
+        """
         if self._mcap is None or not self._dirty:
             return False
-        if self._clock() - self._last_flush < self.flush_period:
+        if self._clock() - self._last_flush < self.flush_period - slack:
             return False
         self.flush()
         return True

@@ -110,6 +110,7 @@ class Recorder(Node):
         self._depth = int(self.get_parameter('queue_depth').value)
         self._lock = threading.Lock()
         self._subs: dict[str, object] = {}
+        self._sub_best_effort: dict[str, bool] = {}
         self.run_info = complete_run_info(run_info)
         self.writer = BagWriter(output, run_info=self.run_info,
                                 flush_period=float(self.get_parameter('flush_period').value))
@@ -118,8 +119,8 @@ class Recorder(Node):
         self._discover()
         self._discovery_timer = self.create_timer(
             float(self.get_parameter('discovery_period').value), self._discover)
-        self._flush_timer = self.create_timer(
-            min(0.25, self.writer.flush_period / 2), self._flush)
+        self._flush_poll = self.writer.flush_period / 10
+        self._flush_timer = self.create_timer(self._flush_poll, self._flush)
         self.get_logger().info(f'recording to {self.output}')
 
     # -- graph -------------------------------------------------------------------------------
@@ -139,7 +140,10 @@ class Recorder(Node):
         if self.writer.closed:
             return
         for name, types in self.get_topic_names_and_types():
-            if name in self._subs or len(types) != 1:
+            if name in self._subs:
+                self._rematch(name)
+                continue
+            if len(types) != 1:
                 continue
             msgtype = types[0]
             if self._wanted is not None:
@@ -152,8 +156,22 @@ class Recorder(Node):
                 continue   # only subscribers so far: wait for a publisher to match its QoS
             self._subscribe(name, msgtype, [p.qos_profile for p in pubs])
 
+    def _rematch(self, name: str) -> None:
+        """A best-effort publisher that appeared after a reliable subscription was made does
+        not match it: subscribe again, best effort (rosbag2 only warns)."""
+        if self._sub_best_effort.get(name):
+            return
+        offered = [p.qos_profile for p in self.get_publishers_info_by_topic(name)]
+        if any(q.reliability == ReliabilityPolicy.BEST_EFFORT for q in offered):
+            self.get_logger().info(f'{name}: a best-effort publisher appeared; '
+                                   'subscribing best effort')
+            old = self._subs.pop(name)
+            self._subscribe(name, self.writer.topic_type(name), offered)
+            self.destroy_subscription(old)
+
     def _subscribe(self, name: str, msgtype: str, offered) -> None:
         best_effort = any(q.reliability == ReliabilityPolicy.BEST_EFFORT for q in offered)
+        self._sub_best_effort[name] = best_effort
         latched = all(q.durability == DurabilityPolicy.TRANSIENT_LOCAL for q in offered)
         qos = QoSProfile(
             history=HistoryPolicy.KEEP_LAST, depth=self._depth,
@@ -187,7 +205,7 @@ class Recorder(Node):
 
     def _flush(self) -> None:
         with self._lock:
-            self.writer.flush_if_due()
+            self.writer.flush_if_due(slack=2 * self._flush_poll)
 
     # -- shutdown ----------------------------------------------------------------------------
 

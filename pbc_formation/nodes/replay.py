@@ -5,8 +5,10 @@ effort or transient local where the recording's publishers offered it). Output: 
 topics (same names), and ``/clock`` (rosgraph_msgs/Clock, bag time) with ``clock``.
 
 Timing: message m is published at wall time w0 + (t_m - t_start) / rate, with t the recorded log
-time; ``start`` [s] skips the first seconds of the bag, ``duration`` [s] stops after that much
-bag time, ``loop`` starts over at the end. Messages are published raw (``Publisher.publish``
+time, or with ``sim_time`` the sim time of the last recorded ``/clock`` before it (a lock-step
+run is recorded faster than real time; this replays it at the pace of its sim time);
+``start`` [s] skips the first seconds of the bag, ``duration`` [s] stops after that much bag
+time, ``loop`` starts over at the end. Messages are published raw (``Publisher.publish``
 with bytes): no deserialization.
 
 ``pbc-formation replay BAG [--rate R] [--topics ...] [--start S] [--duration S] [--loop]
@@ -63,7 +65,7 @@ class Replayer(Node):
     def __init__(self, bag, *, rate: float = 1.0, topics: Iterable[str] | None = None,
                  start: float = 0.0, duration: float | None = None, loop: bool = False,
                  clock: bool = False, clock_period: float = 0.01, log_order: bool = False,
-                 node_name: str = 'replay', **kwargs):
+                 sim_time: bool = False, node_name: str = 'replay', **kwargs):
         if not rate > 0:
             raise BagError(f'--rate: invalid value {rate!r}; allowed: a number > 0')
         if start < 0 or (duration is not None and not duration > 0):
@@ -93,10 +95,33 @@ class Replayer(Node):
             from rosgraph_msgs.msg import Clock
             self._clock_pub = self.create_publisher(Clock, '/clock', QoSProfile(depth=100))
             self._clock_msg = Clock()
-        start_ns = self.reader.start_ns or 0
+        self.sim_time = bool(sim_time)
+        self._clock_map = self._load_clock_map(bag) if self.sim_time else None
+        start_ns = self._clock_map[1][0] if self.sim_time else (self.reader.start_ns or 0)
         self.begin_ns = start_ns + int(start * 1e9)
         self.end_ns = (None if duration is None else self.begin_ns + int(duration * 1e9))
         self._stop = threading.Event()
+
+    def _load_clock_map(self, bag):
+        """(log times, clock values) [ns] of the recorded /clock, for ``sim_time``."""
+        import numpy as np
+        if '/clock' not in self.reader.topics or not self.reader.topics['/clock'].count:
+            raise BagError(f'{bag}: --sim-time needs a recorded /clock; the bag has none')
+        logs, values = [], []
+        for _, log, msg in self.reader.decoded(['/clock']):
+            logs.append(log)
+            values.append(msg.clock.sec * 1_000_000_000 + msg.clock.nanosec)
+        return np.asarray(logs, dtype=np.int64), np.maximum.accumulate(
+            np.asarray(values, dtype=np.int64))
+
+    def _bag_time(self, log_ns: int) -> int:
+        """The replay time line: log time, or with ``sim_time`` the last /clock value."""
+        if self._clock_map is None:
+            return log_ns
+        import numpy as np
+        logs, values = self._clock_map
+        idx = int(np.searchsorted(logs, log_ns, side='right')) - 1
+        return int(values[max(idx, 0)])
 
     @property
     def publishers_by_topic(self) -> dict:
@@ -135,13 +160,17 @@ class Replayer(Node):
         w0 = time.monotonic()
         last_clock = None
         first = last = None
-        for raw in self.reader.messages(self._pubs.keys(), start_ns=self.begin_ns,
-                                        end_ns=self.end_ns):
+        window = {} if self.sim_time else {'start_ns': self.begin_ns, 'end_ns': self.end_ns}
+        for raw in self.reader.messages(self._pubs.keys(), **window):
             if self._stop.is_set():
                 return
+            t_bag = self._bag_time(raw.log_time)
+            if self.sim_time and (t_bag < self.begin_ns or (
+                    self.end_ns is not None and t_bag >= self.end_ns)):
+                continue
             if first is None:
-                first = raw.log_time
-            due = w0 + (raw.log_time - self.begin_ns) / 1e9 / self.rate
+                first = t_bag
+            due = w0 + (t_bag - self.begin_ns) / 1e9 / self.rate
             while True:
                 wait = due - time.monotonic()
                 if wait <= 0 or self._stop.is_set():
@@ -154,14 +183,14 @@ class Replayer(Node):
                         last_clock = now_bag
                     wait = min(wait, self.clock_period / self.rate)
                 time.sleep(min(wait, 0.05))
-            if self.clock and (last_clock is None or raw.log_time > last_clock):
-                self._publish_clock(raw.log_time)
-                last_clock = raw.log_time
+            if self.clock and (last_clock is None or t_bag > last_clock):
+                self._publish_clock(t_bag)
+                last_clock = t_bag
             self._pubs[raw.topic].publish(raw.data)
             stats.counts[raw.topic] += 1
             if self.log_order:
-                stats.order.append((raw.topic, raw.log_time))
-            last = raw.log_time
+                stats.order.append((raw.topic, t_bag))
+            last = t_bag
         if first is not None:
             stats.bag_seconds += (last - first) / 1e9
 
@@ -186,6 +215,9 @@ def build_parser(prog: str = 'replay', parser=None) -> argparse.ArgumentParser:
     parser.add_argument('--loop', action='store_true', help='start over at the end')
     parser.add_argument('--clock', action='store_true',
                         help='publish /clock (bag time) for nodes with use_sim_time')
+    parser.add_argument('--sim-time', action='store_true',
+                        help='follow the recorded /clock (sim time) instead of the log time, '
+                             'e.g. for a lock-step run recorded faster than real time')
     parser.add_argument('--wait-for-subscribers', type=float, default=0.0, metavar='S',
                         help='wait up to S seconds for a subscriber on every topic first')
     return parser
@@ -201,7 +233,7 @@ def run(args, ros_args=None) -> int:
     try:
         node = Replayer(args.bag, rate=args.rate, topics=args.topics, start=args.start,
                         duration=args.duration, loop=args.loop, clock=args.clock,
-                        context=context)
+                        sim_time=args.sim_time, context=context)
         previous = {sig: signal.signal(sig, lambda *_: node.stop())
                     for sig in (signal.SIGINT, signal.SIGTERM)}
         if args.wait_for_subscribers > 0:
