@@ -174,3 +174,13 @@ def test_external_clock_watchdog_of_the_in_process_bring_up():
         drv.destroy_node()
     finally:
         rclpy.try_shutdown(context=ctx)
+
+
+@pytest.mark.parametrize('module', ['simulator', 'controller', 'driver'])
+def test_executables_print_usage(module):
+    import subprocess
+    import sys
+    proc = subprocess.run([sys.executable, '-m', f'pbc_formation.nodes.{module}', '--help'],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.startswith(f'usage: {module}')

@@ -49,7 +49,8 @@ from pbc_formation.core.config import Config
 from pbc_formation.nodes import convert as cv
 from pbc_formation.nodes import topics as tp
 from pbc_formation.nodes.backend import ControllerBackend, FrameAssembler
-from pbc_formation.nodes.parameters import check_changes, declare_from_table, read_values
+from pbc_formation.nodes.parameters import (check_changes, declare_from_table, read_values,
+                                             usage_requested)
 from pbc_formation.nodes.simulator import SCENARIO_PARAMETERS
 
 __all__ = ['ControllerNode', 'CONTROLLER_PARAMETERS', 'main']
@@ -217,6 +218,9 @@ class ControllerNode(Node):
 def main(args=None) -> int:
     """``ros2 run pbc_formation controller [--ros-args --params-file FILE]``."""
     from pbc_formation import PbcError
+    if usage_requested(args):
+        print(f'usage: controller [--ros-args --params-file FILE]\n\n{__doc__}')
+        return 0
     rclpy.init(args=args)
     node = None
     try:

@@ -40,7 +40,8 @@ from pbc_formation.core.params import as_robot_array
 from pbc_formation.nodes import convert as cv
 from pbc_formation.nodes import topics as tp
 from pbc_formation.nodes.backend import MotorModel
-from pbc_formation.nodes.parameters import check_changes, declare_from_table, read_values
+from pbc_formation.nodes.parameters import (check_changes, declare_from_table, read_values,
+                                             usage_requested)
 
 __all__ = ['DriverNode', 'DRIVER_PARAMETERS', 'main']
 
@@ -168,6 +169,9 @@ class DriverNode(Node):
 def main(args=None) -> int:
     """``ros2 run pbc_formation driver --ros-args -r __ns:=/wmr1 --params-file FILE``."""
     from pbc_formation import PbcError
+    if usage_requested(args):
+        print(f'usage: driver --ros-args -r __ns:=/<robot> --params-file FILE\n\n{__doc__}')
+        return 0
     rclpy.init(args=args)
     node = None
     try:

@@ -32,7 +32,7 @@ from pbc_formation.core.config import PARAMETERS, Config, load_yaml_parameters
 from pbc_formation.core.errors import ConfigError
 
 __all__ = ['TYPES', 'descriptor', 'declare_from_table', 'read_values', 'check_changes',
-           'CONFIG_FILE']
+           'CONFIG_FILE', 'usage_requested']
 
 CONFIG_FILE = 'config_file'
 
@@ -141,3 +141,12 @@ def check_changes(current: dict, params, build_config: bool = True):
     except ConfigError as exc:
         return SetParametersResult(successful=False, reason=str(exc)), None, None
     return SetParametersResult(successful=True), new, cfg
+
+
+def usage_requested(args=None) -> bool:
+    """True when ``-h``/``--help`` is among the non-ROS arguments of an executable."""
+    import sys
+
+    from rclpy.utilities import remove_ros_args
+    argv = list(sys.argv if args is None else args)
+    return any(a in ('-h', '--help') for a in remove_ros_args(args=argv)[1:])

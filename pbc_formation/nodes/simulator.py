@@ -53,7 +53,8 @@ from pbc_formation.core.config import PARAMETERS, Config
 from pbc_formation.nodes import convert as cv
 from pbc_formation.nodes import topics as tp
 from pbc_formation.nodes.backend import PlantBackend
-from pbc_formation.nodes.parameters import check_changes, declare_from_table, read_values
+from pbc_formation.nodes.parameters import (check_changes, declare_from_table, read_values,
+                                             usage_requested)
 
 __all__ = ['SimulatorNode', 'SIMULATOR_PARAMETERS', 'main']
 
@@ -337,6 +338,9 @@ class SimulatorNode(Node):
 def main(args=None) -> int:
     """``ros2 run pbc_formation simulator [--ros-args --params-file FILE]``."""
     from pbc_formation import PbcError
+    if usage_requested(args):
+        print(f'usage: simulator [--ros-args --params-file FILE [-p lockstep:=true]]\n\n{__doc__}')
+        return 0
     rclpy.init(args=args)
     node = None
     try:
