@@ -271,6 +271,7 @@ class BagRun:
             trace['theta_hat'], trace['theta_t'] = self.theta_hat, self.theta_t
         if V is not None and D is not None:
             trace['V'], trace['D'], trace['energy_t'] = V, D, self.energy_t
+            trace['residual'] = self.energy_column('residual')
         return trace
 
 

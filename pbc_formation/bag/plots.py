@@ -3,7 +3,8 @@
 A trace is a dict of arrays for one scenario: ``t`` (K,) [s]; ``x``, ``y``, ``th``,
 ``theta_hat`` (K, N); ``phi``, ``V``, ``D`` (K,); scalars ``theta_true`` (N,),
 ``ox``, ``oy`` (N,) desired offsets, ``edges`` list of (i, j), ``phi_stop``, ``title``.
-Series recorded at another rate may carry their own time axes: ``phi_t``, ``theta_t`` and
+Optional ``residual`` (K,) is the audited balance V - V(0) + D (default: computed from V and
+D). Series recorded at another rate may carry their own time axes: ``phi_t``, ``theta_t`` and
 ``energy_t`` (default ``t``). A panel whose series is missing (``theta_hat`` or ``V``/``D``
 None) says so on the panel, and :func:`plot_run` returns normally but lists it in
 ``missing_panels(trace)``, so a caller can say the figure is incomplete.
@@ -103,8 +104,10 @@ def plot_run(trace: dict, path) -> Path:
         t_e = np.asarray(trace.get('energy_t', t))
         ax.plot(t_e, trace['V'], 'b-', lw=1.0, label='V')
         ax.plot(t_e, trace['D'], 'g-', lw=1.0, label='dissipated D')
-        ax.plot(t_e, np.asarray(trace['V']) - trace['V'][0] + np.asarray(trace['D']), 'r-',
-                lw=1.0, label='residual V - V(0) + D')
+        residual = trace.get('residual')
+        if residual is None:
+            residual = np.asarray(trace['V']) - trace['V'][0] + np.asarray(trace['D'])
+        ax.plot(t_e, residual, 'r-', lw=1.0, label='residual V - V(0) + D')
         ax.set_yscale('symlog', linthresh=1e-3)
         ax.legend(fontsize=7)
     else:
