@@ -89,7 +89,7 @@ class Suite:
             poses = all(p.get_subscription_count() > 0 for p in sim.pub_pose)
         else:
             poses = sim.pub_array.get_subscription_count() > 0
-        odom = all(p.get_subscription_count() > 0 for p in sim.pub_odom)
+        odom = not ctrl.sub_odom or all(p.get_subscription_count() > 0 for p in sim.pub_odom)
         torques = all(p.get_subscription_count() > 0 for p in ctrl.pub_torque)
         cmds = all(d.pub_cmd.get_subscription_count() > 0 for d in self.drivers)
         theta = ctrl.pub_theta.get_subscription_count() > 0

@@ -104,15 +104,25 @@ class ControllerNode(Node):
             self.sub_pose = [self.create_subscription(PoseArray, tp.POSE_ARRAY,
                                                       self._on_pose_array, tp.RELIABLE,
                                                       raw=True)]
-        # odometry is subscribed to always, used when velocity.source is plant
-        self.sub_odom = [self.create_subscription(
-            Odometry, tp.robot_topic(r, tp.ODOM), lambda msg, i=i: self._on_odom(i, msg),
-            tp.RELIABLE, raw=True) for i, r in enumerate(self.robots)]
+        # odometry only while velocity.source is plant (each message costs a callback)
+        self.sub_odom = []
+        self._subscribe_odometry()
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.get_logger().info(
             f'{n} robots, scheme {self.backend.scheme}, input '
             f'{"per-robot pose topics" if self.per_robot else tp.POSE_ARRAY}, velocity '
             f'{v["velocity.source"]}')
+
+    def _subscribe_odometry(self):
+        want = self.cfg.values['velocity.source'] == 'plant'
+        if want and not self.sub_odom:
+            self.sub_odom = [self.create_subscription(
+                Odometry, tp.robot_topic(r, tp.ODOM), lambda msg, i=i: self._on_odom(i, msg),
+                tp.RELIABLE, raw=True) for i, r in enumerate(self.robots)]
+        elif not want and self.sub_odom:
+            for sub in self.sub_odom:
+                self.destroy_subscription(sub)
+            self.sub_odom = []
 
     def _make_assembler(self):
         v = self.cfg.values
@@ -137,6 +147,7 @@ class ControllerNode(Node):
             stale = self.assembler.stale
             self._make_assembler()
             self.assembler.stale = stale
+            self._subscribe_odometry()
         return result
 
     # -- inputs -----------------------------------------------------------------------------

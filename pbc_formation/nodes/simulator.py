@@ -10,8 +10,9 @@ from the command's stamp) gets zero torque), ``formation/theta_hat`` (only for t
 term of the audited V).
 
 Outputs, once per frame (``control_rate``, default 240 Hz): ``/clock`` (sim time),
-``mocap/poses`` (PoseArray, robots in config order), ``<robot>/pose`` (PoseStamped, sent
-only while someone subscribes), ``<robot>/odom`` (true pose and twist), ``sim/energy`` (the
+``mocap/poses`` (PoseArray, robots in config order), ``<robot>/pose`` (PoseStamped),
+``<robot>/odom`` (true pose and twist; these two only while someone subscribes),
+``sim/energy`` (the
 true audit: V, kappa_s, phi, dissipated, residual [J]). Stamps: sim time in lock-step
 (frame k at k / control_rate from 0), the system clock in real-time mode (like a mocap
 driver), so latency is measurable against the stamp.
@@ -301,13 +302,15 @@ class SimulatorNode(Node):
     def _send(self, fr):
         self.pose_pub_wall[fr.stamp_ns] = time.perf_counter()
         stamp = fr.stamp_ns
-        # odometry first, the pose frame last: the controller completes a frame on its
-        # last input, so the poses arrive with the smallest delay after their stamp
+        # the pose frame first (all a controller on differentiated velocities waits for),
+        # then the odometry, sent only while someone subscribes
+        self.pub_array.publish(self._c_array.encode(fr.x, fr.y, fr.th, stamp))
         tx, ty, tth = fr.true_x.tolist(), fr.true_y.tolist(), fr.true_th.tolist()
         tv, tw = fr.v.tolist(), fr.w.tolist()
         for i, pub in enumerate(self.pub_odom):
-            pub.publish(self._c_odom[i].encode(tx[i], ty[i], tth[i], tv[i], tw[i], stamp))
-        self.pub_array.publish(self._c_array.encode(fr.x, fr.y, fr.th, stamp))
+            if pub.get_subscription_count() > 0:
+                pub.publish(self._c_odom[i].encode(tx[i], ty[i], tth[i], tv[i], tw[i],
+                                                   stamp))
         mx, my, mth = fr.x.tolist(), fr.y.tolist(), fr.th.tolist()
         for i, pub in enumerate(self.pub_pose):
             if pub.get_subscription_count() > 0:
