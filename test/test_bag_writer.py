@@ -70,6 +70,12 @@ def test_round_trip_mcap_and_rosbags_agree(tmp_path):
         assert reader.run_info == {'scheme': 'apbvc', 'seed': '3'}
         start, end = reader.start_ns, reader.end_ns
         assert (start, end) == (T0, T0 + 299 * 10_000_000 + 1)
+        fast = reader.scan(with_data=['/mocap/poses'])
+        for name in expected:
+            slow = [(m.log_time, m.data) for m in reader.messages([name])]
+            assert list(fast[name][0]) == [t for t, _ in slow]
+        assert fast['/mocap/poses'][1] == [m.data for m in reader.messages(['/mocap/poses'])]
+        assert fast['/r1/pose'][1] is None
         decoded = list(reader.decoded(['/r1/pose']))
         assert [m.pose.position.x for _, _, m in decoded] == [float(i) for i in range(300)]
     # rosbags reads the directory (metadata.yaml + MCAP) with the same content

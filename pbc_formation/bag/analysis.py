@@ -89,6 +89,23 @@ def _yaw(q) -> float:
     return math.atan2(2.0 * (q.w * q.z + q.x * q.y), 1.0 - 2.0 * (q.y * q.y + q.z * q.z))
 
 
+def _decode(scanned, wanted, topics, bag):
+    """(topic, log time, rclpy message) of the ``wanted`` topics, per topic in order."""
+    from rclpy.serialization import deserialize_message
+
+    from pbc_formation.bag.schema import message_class
+    for topic in wanted:
+        cls = message_class(topics[topic].type)
+        logs, datas = scanned[topic]
+        for log, data in zip(logs, datas):
+            try:
+                msg = deserialize_message(data, cls)
+            except Exception as exc:  # noqa: BLE001
+                raise BagError(f'{bag}: a {topics[topic].type} message on {topic} does not '
+                               f'deserialize ({exc})') from None
+            yield topic, int(log), msg
+
+
 class BagRun:
     """The decoded series of one bag (arrays shaped (K,) or (K, N)); see the module doc."""
 
@@ -128,10 +145,9 @@ class BagRun:
         en_log, en_val, en_labels = [], [], None
         th_log, th_val, th_labels = [], [], None
         last_diag = None
-        log_times = {n: [] for n in topics}
-        for raw in reader.messages():
-            log_times[raw.topic].append(raw.log_time)
-        for topic, log, msg in reader.decoded(wanted):
+        scanned = reader.scan(with_data=wanted)
+        log_times = {n: v[0] for n, v in scanned.items()}
+        for topic, log, msg in _decode(scanned, wanted, topics, bag):
             if topic == mocap:
                 stamps.append(_stamp(msg.header))
                 frames.append([(p.position.x, p.position.y, _yaw(p.orientation))
@@ -203,7 +219,7 @@ class BagRun:
         self._to_t = to_t
         self.rates = {}
         for name, logs in log_times.items():
-            tt = to_t(logs) if logs else np.zeros(0)
+            tt = to_t(logs) if len(logs) else np.zeros(0)
             span = float(tt[-1] - tt[0]) if len(tt) > 1 else 0.0
             self.rates[name] = (len(tt) - 1) / span if span > 0 else 0.0
         self.energy_labels = en_labels or []

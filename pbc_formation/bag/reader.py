@@ -175,6 +175,79 @@ class BagReader:
             raise BagError(f'{self.mcap_path}: corrupt MCAP data ({type(exc).__name__}: '
                            f'{exc}); {_recover_hint(self.directory)}') from None
 
+    def scan(self, topics: Iterable[str] | None = None, with_data: Iterable[str] | None = None
+             ) -> dict[str, tuple]:
+        """Fast bulk read: {topic: (log times [ns] int64 array, [data bytes] or None)}.
+
+        Each topic's messages in log-time order (stable); data only for ``with_data`` topics.
+        Walks the data section with struct (uncompressed or lz4 chunks), about 10x faster
+        than :meth:`messages` for whole-bag statistics; other compressions fall back to it.
+        """
+        import struct
+
+        import numpy as np
+        wanted = set(self.topics if topics is None else topics)
+        keep = set(with_data or ())
+        by_id = {cid: ch.topic for cid, ch in self._summary.channels.items()
+                 if ch.topic in wanted}
+        times: dict[str, list] = {t: [] for t in wanted}
+        datas: dict[str, list] = {t: [] for t in keep & wanted}
+        head = struct.Struct('<BQ')
+        msg_head = struct.Struct('<HIQ')
+
+        def walk(buf, pos, end):
+            while pos + 9 <= end:
+                opcode, length = head.unpack_from(buf, pos)
+                body = pos + 9
+                if body + length > end:
+                    raise BagError(f'{self.mcap_path}: corrupt MCAP data (record past the '
+                                   f'end); {_recover_hint(self.directory)}')
+                if opcode == 0x05:
+                    cid, _, log = msg_head.unpack_from(buf, body)
+                    topic = by_id.get(cid)
+                    if topic is not None:
+                        times[topic].append(log)
+                        if topic in datas:
+                            datas[topic].append(bytes(buf[body + 22:body + length]))
+                elif opcode == 0x06:
+                    (clen,) = struct.unpack_from('<I', buf, body + 28)
+                    compression = bytes(buf[body + 32:body + 32 + clen])
+                    rpos = body + 32 + clen
+                    (rlen,) = struct.unpack_from('<Q', buf, rpos)
+                    records = buf[rpos + 8:rpos + 8 + rlen]
+                    if compression == b'lz4':
+                        import lz4.frame
+                        records = memoryview(lz4.frame.decompress(bytes(records)))
+                    elif compression:
+                        raise NotImplementedError(compression)
+                    walk(records, 0, len(records))
+                elif opcode == 0x0F:   # data end
+                    return True
+                pos = body + length
+            return False
+
+        try:
+            data = memoryview(self.mcap_path.read_bytes())
+            walk(data, 8, len(data))
+        except NotImplementedError:
+            times = {t: [] for t in wanted}
+            datas = {t: [] for t in keep & wanted}
+            for raw in self.messages(wanted):
+                times[raw.topic].append(raw.log_time)
+                if raw.topic in datas:
+                    datas[raw.topic].append(raw.data)
+            # already in log-time order
+        except struct.error:
+            raise BagError(f'{self.mcap_path}: corrupt MCAP data; '
+                           f'{_recover_hint(self.directory)}') from None
+        out = {}
+        for topic in wanted:
+            t = np.asarray(times[topic], dtype=np.int64)
+            order = np.argsort(t, kind='stable')
+            d = datas.get(topic)
+            out[topic] = (t[order], None if d is None else [d[i] for i in order])
+        return out
+
     def decoded(self, topics: Iterable[str] | None = None) -> Iterator[tuple[str, int, object]]:
         """(topic, log_time_ns, rclpy message) in log-time order."""
         from rclpy.serialization import deserialize_message
