@@ -1,6 +1,6 @@
 # pbc_formation: developer and CI entry points.
 #   make venv    create/refresh .venv (Python 3.11) with the pinned deps and an editable install
-#   make demo    headless simulation of the thesis scenario, plot in out/demo.png
+#   make demo    the thesis scenario through the ROS 2 nodes, bag in out/demo_bag, plots in out/plots
 #   make test    the test suite, on a per-run ROS domain, loopback discovery only
 #   make bench   every benchmarks/bench_*.py
 #   make lint    flake8, if installed in .venv
@@ -18,6 +18,10 @@ PIP_FLAGS := -q --disable-pip-version-check
 PYTEST_ARGS ?=
 LOCK_VENV := build/lock-venv
 
+# DDS stays on this host; the domain is the user's ROS_DOMAIN_ID, else 1..100 from the PID.
+ROS_ENV = ROS_DOMAIN_ID="$${ROS_DOMAIN_ID:-$$(( $$$$ % 100 + 1 ))}" \
+	ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST RMW_IMPLEMENTATION=rmw_fastrtps_cpp
+
 .PHONY: venv demo test bench lint lock clean distclean
 
 venv: $(STAMP)
@@ -31,18 +35,20 @@ $(STAMP): requirements.txt requirements-lock.txt setup.py setup.cfg
 	$(VPY) -m pip install $(PIP_FLAGS) --no-deps -e .
 	@touch $@
 
+# The default scenario through the ROS 2 nodes (simulator, controller, four drivers, recorder
+# in one process, lock-step sim time): thesis simulation, APBVC, U = 0.8. Records a bag,
+# prints the summary, then analyses the bag and writes the thesis-style plots.
 demo: venv
-	@mkdir -p out
-	$(VENV)/bin/pbc-formation simulate --config config/thesis_sim.yaml --scheme apbvc \
-		--uncertainty 0.8 --plot out/demo.png
+	@rm -rf out/demo_bag && mkdir -p out
+	$(ROS_ENV) $(VENV)/bin/pbc-formation run --config config/thesis_sim.yaml --scheme apbvc \
+		--uncertainty 0.8 --record out/demo_bag
+	$(VENV)/bin/pbc-formation analyze out/demo_bag --plots out/plots
+	@echo "bag: out/demo_bag  plots: out/plots/"
 
 # ROS_DOMAIN_ID: the user's if set, else 1..100 from this shell's PID, so that concurrent
 # runs on one machine do not discover each other's nodes.
 test: venv
-	ROS_DOMAIN_ID="$${ROS_DOMAIN_ID:-$$(( $$$$ % 100 + 1 ))}" \
-	ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST \
-	RMW_IMPLEMENTATION=rmw_fastrtps_cpp \
-	$(VPY) -m pytest -q test $(PYTEST_ARGS)
+	$(ROS_ENV) $(VPY) -m pytest -q test $(PYTEST_ARGS)
 
 bench: venv
 	@if [ -d benchmarks ]; then $(VPY) -m benchmarks; else echo 'no benchmarks'; fi
