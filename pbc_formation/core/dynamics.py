@@ -64,11 +64,51 @@ def rk4_step(state, u_s, u_r, dt, mass, inertia, theta):
 
 
 def integrate_hold(state, u_s, u_r, period, substeps, mass, inertia, theta):
-    """Advance ``state`` by one control ``period`` [s] in ``substeps`` RK4 steps (ZOH)."""
+    """Advance ``state`` by one control ``period`` [s] in ``substeps`` RK4 steps (ZOH).
+
+    The same classical RK4 as :func:`rk4_step`, operation for operation (results are bit
+    for bit equal), written on the rows of the state: x, y and z do not feed back into the
+    derivatives, so only (th, v, w) are staged, and no (6, N) temporaries are built. About
+    3x faster than repeated :func:`rk4_step` calls.
+    """
     h = period / substeps
+    hh = 0.5 * h
+    h6 = h / 6.0
+    x, y, th, v, w, z = (np.ascontiguousarray(state[..., k, :]) for k in range(NSTATE))
+    cos, sin = np.cos, np.sin
     for _ in range(substeps):
-        state = rk4_step(state, u_s, u_r, h, mass, inertia, theta)
-    return state
+        a1 = v * cos(th)
+        b1 = v * sin(th)
+        d1 = (u_s + theta * w * w) / mass
+        e1 = (u_r - theta * w * v) / inertia
+        th2 = th + hh * w
+        v2 = v + hh * d1
+        w2 = w + hh * e1
+        a2 = v2 * cos(th2)
+        b2 = v2 * sin(th2)
+        d2 = (u_s + theta * w2 * w2) / mass
+        e2 = (u_r - theta * w2 * v2) / inertia
+        th3 = th + hh * w2
+        v3 = v + hh * d2
+        w3 = w + hh * e2
+        a3 = v3 * cos(th3)
+        b3 = v3 * sin(th3)
+        d3 = (u_s + theta * w3 * w3) / mass
+        e3 = (u_r - theta * w3 * v3) / inertia
+        th4 = th + h * w3
+        v4 = v + h * d3
+        w4 = w + h * e3
+        a4 = v4 * cos(th4)
+        b4 = v4 * sin(th4)
+        d4 = (u_s + theta * w4 * w4) / mass
+        e4 = (u_r - theta * w4 * v4) / inertia
+        x = x + h6 * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
+        y = y + h6 * (b1 + 2.0 * b2 + 2.0 * b3 + b4)
+        z = z + h6 * (v * v + 2.0 * (v2 * v2) + 2.0 * (v3 * v3) + v4 * v4)
+        th = th + h6 * (w + 2.0 * w2 + 2.0 * w3 + w4)
+        v = v + h6 * (d1 + 2.0 * d2 + 2.0 * d3 + d4)
+        w = w + h6 * (e1 + 2.0 * e2 + 2.0 * e3 + e4)
+    return np.stack([x, y, th, v, w, z], axis=-2)
 
 
 def kinetic_energy(state, mass, inertia):
