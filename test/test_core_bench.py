@@ -1,0 +1,14 @@
+"""The core benchmark runs in smoke mode and produces numbers (no targets asserted)."""
+
+import math
+
+from benchmarks import bench_core
+
+
+def test_bench_core_smoke(monkeypatch):
+    monkeypatch.setenv('PBC_BENCH_SMOKE', '1')
+    single, sweep = bench_core.main()
+    assert single['core_wall_s'] > 0 and single['solve_ivp_wall_s'] > 0
+    # the two implementations integrate the same closed loop
+    assert math.isclose(single['phi_final_core'], single['phi_final_solve_ivp'], rel_tol=1e-3)
+    assert sweep['wall_s'] > 0 and sweep['peak_rss_mb'] > 0
