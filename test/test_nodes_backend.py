@@ -185,3 +185,12 @@ def test_cdr_codecs_are_rclpys_serialization():
     with pytest.raises(cv.MessageError):
         wheel.decode(serialize_message(js))
     assert deserialize_message(cases[0][0], PoseArray).poses[2].position.y == -2.0
+
+
+def test_motor_model_wheel_limit_is_the_core_saturation():
+    from pbc_formation.core.drive import saturate_pair
+    model = MotorModel(gear_ratio=18.0, torque_constant=0.05, wheel_limit=0.4)
+    (tl, tr), _, sat = model(0.9, -0.3)
+    a, b, _ = saturate_pair(0.9, -0.3, 0.4)
+    assert sat and (tl, tr) == (float(a), float(b))      # bit for bit as simulate()
+    assert model(0.3, 0.1)[0] == (0.3, 0.1)               # unsaturated: unchanged

@@ -21,6 +21,7 @@ from pbc_formation.nodes.bringup import Suite, run_suite
 
 ROOT = Path(__file__).resolve().parents[1]
 SIM = ROOT / 'config' / 'thesis_sim.yaml'
+EXP = ROOT / 'config' / 'thesis_experiment.yaml'   # mocap noise, differentiation, saturation
 
 
 @pytest.fixture
@@ -33,14 +34,17 @@ def ctx():
         rclpy.try_shutdown(context=context)
 
 
-def _reference(scheme, duration, seed=0):
-    return simulate(load_config(SIM, scheme=scheme, seed=seed, duration=duration))
+def _reference(scheme, duration, seed=0, config=SIM):
+    return simulate(load_config(config, scheme=scheme, seed=seed, duration=duration))
 
 
-@pytest.mark.parametrize('scheme,duration', [('apbvc', 13.0), ('rpbsc', 13.5)])
-def test_scheme_converges_through_the_nodes_and_agrees_with_simulate(ctx, scheme, duration):
-    summary, (t, phi) = run_suite(SIM, context=ctx, scheme=scheme, duration=duration)
-    ref = _reference(scheme, duration)
+@pytest.mark.parametrize('config,scheme,duration', [(SIM, 'apbvc', 13.0), (SIM, 'rpbsc', 13.5),
+                                                    (EXP, 'rpbsc', 20.5)],
+                         ids=['thesis_sim-apbvc', 'thesis_sim-rpbsc', 'thesis_experiment-rpbsc'])
+def test_scheme_converges_through_the_nodes_and_agrees_with_simulate(ctx, config, scheme,
+                                                                     duration):
+    summary, (t, phi) = run_suite(config, context=ctx, scheme=scheme, duration=duration)
+    ref = _reference(scheme, duration, config=config)
     r = ref.summaries[0]
     assert r['converged'], 'the headless reference must converge for this seed/duration'
     assert summary['converged'], summary

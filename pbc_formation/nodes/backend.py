@@ -30,7 +30,7 @@ import numpy as np
 from pbc_formation.core import dynamics as dyn
 from pbc_formation.core.config import Config
 from pbc_formation.core.controllers import make_controller
-from pbc_formation.core.drive import body_wrench, saturate_pair, wheel_torques
+from pbc_formation.core.drive import body_wrench, wheel_torques
 from pbc_formation.core.energy import EnergyLedger, lyapunov
 from pbc_formation.core.estimation import VelocityEstimator, add_pose_noise
 
@@ -423,37 +423,44 @@ class ControllerBackend:
 
 
 class MotorModel:
-    """Wheel torque request -> commanded wheel torque through gearbox and motor limits.
+    """Wheel torque request -> commanded wheel torque through gearbox and limits.
 
     Parameters: gear ratio ``G`` (motor turns per wheel turn), torque constant ``k_t``
-    [N m/A], ``current_limit`` [A] and motor ``torque_limit`` [N m] (0: no limit).
-    Map: tau_motor = tau_wheel / G, i = tau_motor / k_t; the current pair, then the motor
-    torque pair, is scaled together (ratio kept, :func:`saturate_pair`); the output wheel
-    torque is G k_t i. Stateless.
+    [N m/A], ``current_limit`` [A], motor ``torque_limit`` [N m] and ``wheel_limit``
+    [N m] at the wheel shaft (the scenario's ``wheel_torque_limit``); 0 or None: no limit.
+    Map: tau_motor = tau_wheel / G, i = tau_motor / k_t. When a limit is exceeded both
+    wheels are scaled by the same factor (the smallest over the limits), so their ratio is
+    kept (as :func:`pbc_formation.core.drive.saturate_pair`); otherwise the request passes
+    unchanged, bit for bit. Stateless.
     """
 
     def __init__(self, gear_ratio: float, torque_constant: float, current_limit: float = 0.0,
-                 torque_limit: float = 0.0):
+                 torque_limit: float = 0.0, wheel_limit: float | None = None):
         if not gear_ratio > 0 or not torque_constant > 0:
             raise ValueError('gear_ratio and torque_constant must be > 0')
         self.gear_ratio = float(gear_ratio)
         self.torque_constant = float(torque_constant)
         self.current_limit = float(current_limit)
         self.torque_limit = float(torque_limit)
+        self.wheel_limit = float(wheel_limit or 0.0)
 
     def __call__(self, tau_l: float, tau_r: float):
         """(tau_L, tau_R) wheel torques [N m], (i_L, i_R) motor currents [A], saturated."""
         g, kt = self.gear_ratio, self.torque_constant
-        i_l, i_r = tau_l / g / kt, tau_r / g / kt
-        sat = False
+        peak = max(abs(tau_l), abs(tau_r))           # at the wheel [N m]
+        limits = []
         if self.current_limit > 0:
-            i_l, i_r, s = saturate_pair(i_l, i_r, self.current_limit)
-            sat = sat or bool(np.any(s))
+            limits.append(self.current_limit * kt * g)   # current limit seen at the wheel
         if self.torque_limit > 0:
-            m_l, m_r, s = saturate_pair(kt * i_l, kt * i_r, self.torque_limit)
-            sat = sat or bool(np.any(s))
-            i_l, i_r = m_l / kt, m_r / kt
-        return (float(g * kt * i_l), float(g * kt * i_r)), (float(i_l), float(i_r)), sat
+            limits.append(self.torque_limit * g)
+        if self.wheel_limit > 0:
+            limits.append(self.wheel_limit)
+        binding = min(limits) if limits else math.inf
+        sat = peak > binding
+        if sat:
+            scale = binding / peak
+            tau_l, tau_r = tau_l * scale, tau_r * scale
+        return (float(tau_l), float(tau_r)), (tau_l / g / kt, tau_r / g / kt), sat
 
 
 class FrameAssembler:

@@ -18,7 +18,8 @@ than ``driver.watchdog_periods`` periods a zero command is sent (so within three
 the last valid input with the default 2), and again on every later check.
 
 Parameters: ``robots``, ``gear_ratio``, ``control_rate`` (read-only structure, from the
-scenario), ``driver.torque_constant``, ``driver.current_limit``, ``driver.torque_limit``,
+scenario), ``wheel_torque_limit`` (the scenario's wheel-shaft limit, which ``simulate``
+applies too), ``driver.torque_constant``, ``driver.current_limit``, ``driver.torque_limit``,
 ``driver.watchdog_periods`` (live), ``robot`` (default: the last namespace token).
 """
 
@@ -45,8 +46,9 @@ from pbc_formation.nodes.parameters import (check_changes, declare_from_table, r
 
 __all__ = ['DriverNode', 'DRIVER_PARAMETERS', 'main']
 
-DRIVER_PARAMETERS = ('robots', 'gear_ratio', 'control_rate', 'driver.torque_constant',
-                     'driver.current_limit', 'driver.torque_limit', 'driver.watchdog_periods')
+DRIVER_PARAMETERS = ('robots', 'gear_ratio', 'control_rate', 'wheel_torque_limit',
+                     'driver.torque_constant', 'driver.current_limit', 'driver.torque_limit',
+                     'driver.watchdog_periods')
 
 
 class DriverNode(Node):
@@ -100,7 +102,8 @@ class DriverNode(Node):
         gear = as_robot_array('gear_ratio', v['gear_ratio'] if len(v['gear_ratio']) > 1
                               else v['gear_ratio'][0], len(v['robots']), positive=True)
         self.model = MotorModel(gear[self.index], v['driver.torque_constant'],
-                                v['driver.current_limit'], v['driver.torque_limit'])
+                                v['driver.current_limit'], v['driver.torque_limit'],
+                                v.get('wheel_torque_limit'))
 
     def _on_set_parameters(self, params):
         result, new, _ = check_changes(self.values, params, build_config=False)
