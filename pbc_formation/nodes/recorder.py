@@ -93,7 +93,7 @@ class Recorder(Node):
             'topics to record (relative names resolve in the node namespace); empty: every '
             'topic of the suite', read_only=True))
         self.declare_parameter('discovery_period', 0.5, _descriptor(
-            'period of the graph search for new topics [s]',
+            'period of the graph search for new topics [s]', read_only=True,
             floating_point_range=[FloatingPointRange(from_value=0.05, to_value=60.0)]))
         self.declare_parameter('flush_period', 1.0, _descriptor(
             'longest time recorded data stays in memory before it is written and fsync-ed [s]',
