@@ -132,7 +132,7 @@ def test_convert_round_trips():
 
 def test_scalar_plant_integration_is_the_core_rk4():
     from pbc_formation.core import dynamics as dyn
-    from pbc_formation.nodes.backend import integrate_hold_scalar
+    from pbc_formation.core.dynamics import integrate_hold_scalar
     rng = np.random.default_rng(5)
     n = 5
     state = dyn.make_state(*(rng.normal(size=n) for _ in range(5)))

@@ -15,10 +15,12 @@ Reduced dynamics per robot (SPEC.md section 1)::
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 __all__ = ['X', 'Y', 'TH', 'V', 'W', 'Z', 'NSTATE', 'make_state', 'reduced_rhs', 'rk4_step',
-           'integrate_hold', 'full_matrices', 'kinetic_energy']
+           'integrate_hold', 'integrate_hold_scalar', 'full_matrices', 'kinetic_energy']
 
 X, Y, TH, V, W, Z = range(6)
 NSTATE = 6
@@ -109,6 +111,68 @@ def integrate_hold(state, u_s, u_r, period, substeps, mass, inertia, theta):
         v = v + h6 * (d1 + 2.0 * d2 + 2.0 * d3 + d4)
         w = w + h6 * (e1 + 2.0 * e2 + 2.0 * e3 + e4)
     return np.stack([x, y, th, v, w, z], axis=-2)
+
+
+def integrate_hold_scalar(state, u_s, u_r, period, substeps, mass, inertia, theta):
+    """:func:`integrate_hold` for one (6, N) state, robot by
+    robot on Python floats.
+
+    The same RK4 with the same operation order, so the result is bit for bit the core's
+    wherever ``math.cos`` and ``numpy.cos`` agree (checked by the tests). For a handful of
+    robots it is ~6x faster than the vectorised form, whose cost at N = 4 is numpy call
+    overhead; the simulator node uses it for small fleets.
+    """
+    h = period / substeps
+    hh = 0.5 * h
+    h6 = h / 6.0
+    cos, sin = math.cos, math.sin
+    out = np.empty_like(state)
+    cols = state.T.tolist()
+    for i, (x, y, th, v, w, z) in enumerate(cols):
+        us, ur = float(u_s[i]), float(u_r[i])
+        m, inr, tq = float(mass[i]), float(inertia[i]), float(theta[i])
+        for _ in range(substeps):
+            a1 = v * cos(th)
+            b1 = v * sin(th)
+            c1 = w
+            d1 = (us + tq * w * w) / m
+            e1 = (ur - tq * w * v) / inr
+            f1 = v * v
+            th2 = th + hh * c1
+            v2 = v + hh * d1
+            w2 = w + hh * e1
+            a2 = v2 * cos(th2)
+            b2 = v2 * sin(th2)
+            c2 = w2
+            d2 = (us + tq * w2 * w2) / m
+            e2 = (ur - tq * w2 * v2) / inr
+            f2 = v2 * v2
+            th3 = th + hh * c2
+            v3 = v + hh * d2
+            w3 = w + hh * e2
+            a3 = v3 * cos(th3)
+            b3 = v3 * sin(th3)
+            c3 = w3
+            d3 = (us + tq * w3 * w3) / m
+            e3 = (ur - tq * w3 * v3) / inr
+            f3 = v3 * v3
+            th4 = th + h * c3
+            v4 = v + h * d3
+            w4 = w + h * e3
+            a4 = v4 * cos(th4)
+            b4 = v4 * sin(th4)
+            c4 = w4
+            d4 = (us + tq * w4 * w4) / m
+            e4 = (ur - tq * w4 * v4) / inr
+            f4 = v4 * v4
+            x = x + h6 * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
+            y = y + h6 * (b1 + 2.0 * b2 + 2.0 * b3 + b4)
+            th = th + h6 * (c1 + 2.0 * c2 + 2.0 * c3 + c4)
+            v = v + h6 * (d1 + 2.0 * d2 + 2.0 * d3 + d4)
+            w = w + h6 * (e1 + 2.0 * e2 + 2.0 * e3 + e4)
+            z = z + h6 * (f1 + 2.0 * f2 + 2.0 * f3 + f4)
+        out[:, i] = (x, y, th, v, w, z)
+    return out
 
 
 def kinetic_energy(state, mass, inertia):
