@@ -34,8 +34,6 @@ import sys
 import time
 
 import numpy as np
-import rclpy
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 
 from diagnostic_msgs.msg import DiagnosticArray
@@ -50,7 +48,7 @@ from pbc_formation.nodes import convert as cv
 from pbc_formation.nodes import topics as tp
 from pbc_formation.nodes.backend import ControllerBackend, FrameAssembler
 from pbc_formation.nodes.parameters import (check_changes, declare_from_table, read_values,
-                                             usage_requested)
+                                            run_executable)
 from pbc_formation.nodes.simulator import SCENARIO_PARAMETERS
 
 __all__ = ['ControllerNode', 'CONTROLLER_PARAMETERS', 'main']
@@ -228,25 +226,8 @@ class ControllerNode(Node):
 
 def main(args=None) -> int:
     """``ros2 run pbc_formation controller [--ros-args --params-file FILE]``."""
-    from pbc_formation import PbcError
-    if usage_requested(args):
-        print(f'usage: controller [--ros-args --params-file FILE]\n\n{__doc__}')
-        return 0
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = ControllerNode()
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except PbcError as exc:
-        print(f'controller: error: {exc}', file=sys.stderr)
-        return 2
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    return run_executable('controller', 'controller [--ros-args --params-file FILE]',
+                          __doc__, ControllerNode, args)
 
 
 if __name__ == '__main__':

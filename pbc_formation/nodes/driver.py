@@ -27,9 +27,7 @@ from __future__ import annotations
 
 import sys
 
-import rclpy
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 
 from sensor_msgs.msg import JointState
@@ -42,7 +40,7 @@ from pbc_formation.nodes import convert as cv
 from pbc_formation.nodes import topics as tp
 from pbc_formation.nodes.backend import MotorModel
 from pbc_formation.nodes.parameters import (check_changes, declare_from_table, read_values,
-                                             usage_requested)
+                                            run_executable)
 
 __all__ = ['DriverNode', 'DRIVER_PARAMETERS', 'main']
 
@@ -171,25 +169,8 @@ class DriverNode(Node):
 
 def main(args=None) -> int:
     """``ros2 run pbc_formation driver --ros-args -r __ns:=/wmr1 --params-file FILE``."""
-    from pbc_formation import PbcError
-    if usage_requested(args):
-        print(f'usage: driver --ros-args -r __ns:=/<robot> --params-file FILE\n\n{__doc__}')
-        return 0
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = DriverNode()
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except PbcError as exc:
-        print(f'driver: error: {exc}', file=sys.stderr)
-        return 2
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    return run_executable('driver', 'driver --ros-args -r __ns:=/<robot> --params-file FILE',
+                          __doc__, DriverNode, args)
 
 
 if __name__ == '__main__':

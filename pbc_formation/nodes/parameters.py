@@ -150,3 +150,38 @@ def usage_requested(args=None) -> bool:
     from rclpy.utilities import remove_ros_args
     argv = list(sys.argv if args is None else args)
     return any(a in ('-h', '--help') for a in remove_ros_args(args=argv)[1:])
+
+
+def run_executable(name: str, usage: str, doc: str, make_node, args=None, spin=None) -> int:
+    """The ``main()`` of every executable (ros2/examples pattern).
+
+    ``-h``/``--help`` prints ``usage`` and ``doc``; otherwise ``rclpy.init(args=args)``,
+    build the node with ``make_node()``, spin it (``spin(node)`` if given, else
+    ``rclpy.spin``), and on KeyboardInterrupt / ExternalShutdownException destroy the node
+    and ``rclpy.try_shutdown()``. A :class:`~pbc_formation.PbcError` (bad parameter) is one
+    line on stderr and exit status 2.
+    """
+    import sys
+
+    import rclpy
+    from rclpy.executors import ExternalShutdownException
+
+    from pbc_formation import PbcError
+    if usage_requested(args):
+        print(f'usage: {usage}\n\n{doc}')
+        return 0
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = make_node()
+        (spin or rclpy.spin)(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except PbcError as exc:
+        print(f'{name}: error: {exc}', file=sys.stderr)
+        return 2
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0

@@ -40,7 +40,6 @@ import time
 import numpy as np
 import rclpy
 from rclpy.clock import Clock, ClockType
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.task import Future
 
@@ -55,7 +54,7 @@ from pbc_formation.nodes import convert as cv
 from pbc_formation.nodes import topics as tp
 from pbc_formation.nodes.backend import PlantBackend
 from pbc_formation.nodes.parameters import (check_changes, declare_from_table, read_values,
-                                             usage_requested)
+                                            run_executable)
 
 __all__ = ['SimulatorNode', 'SIMULATOR_PARAMETERS', 'main']
 
@@ -340,25 +339,10 @@ class SimulatorNode(Node):
 
 def main(args=None) -> int:
     """``ros2 run pbc_formation simulator [--ros-args --params-file FILE]``."""
-    from pbc_formation import PbcError
-    if usage_requested(args):
-        print(f'usage: simulator [--ros-args --params-file FILE [-p lockstep:=true]]\n\n{__doc__}')
-        return 0
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = SimulatorNode()
-        rclpy.spin_until_future_complete(node, node.done)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except PbcError as exc:
-        print(f'simulator: error: {exc}', file=sys.stderr)
-        return 2
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    return run_executable('simulator',
+                          'simulator [--ros-args --params-file FILE [-p lockstep:=true]]',
+                          __doc__, SimulatorNode, args,
+                          spin=lambda node: rclpy.spin_until_future_complete(node, node.done))
 
 
 if __name__ == '__main__':
