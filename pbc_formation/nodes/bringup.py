@@ -34,8 +34,8 @@ def default_executor() -> str:
     The node suite moves ~35 messages per 240 Hz frame; the Python SingleThreadedExecutor
     rebuilds its wait set (every subscription, timer, parameter service and QoS-event
     handler of all nodes) for each wake-up, which makes a lock-step run 2-3x slower than
-    with the EventsExecutor (figures in docs/nodes.md). ``--executor single|multi`` selects
-    the classic executors.
+    with the EventsExecutor (figures in README.md, ROS 2 node suite).
+    ``--executor single|multi`` selects the classic executors.
     """
     try:
         from rclpy.experimental import EventsExecutor  # noqa: F401
@@ -154,9 +154,9 @@ class Suite:
         """The ``simulate`` summary plus the node suite's counters."""
         ctrl = self.controller
         st = ctrl.backend.status()
-        s = self.simulator.backend.summary({'switches': st['switches'], 'stopped': st['stopped'],
-                                           't_stop': st['t_stop'],
-                                           'theta_hat': st['theta_hat']})
+        s = self.simulator.backend.summary({'switches': st['switches'],
+                                            'stopped': st['stopped'], 't_stop': st['t_stop'],
+                                            'theta_hat': st['theta_hat']})
         s['wall_s'] = wall
         s['mode'] = 'lockstep' if self.simulator.lockstep else 'realtime'
         s['executor'] = self.executor_kind
