@@ -11,6 +11,8 @@ imported: the middleware reads these variables when a context is initialised.
 
 import os
 
+import pytest
+
 _DEFAULTS = {
     'ROS_DOMAIN_ID': str(os.getpid() % 100 + 1),
     'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST',
@@ -19,3 +21,15 @@ _DEFAULTS = {
 for _name, _value in _DEFAULTS.items():
     if not os.environ.get(_name):  # unset or empty
         os.environ[_name] = _value
+
+
+@pytest.fixture
+def ctx():
+    """A fresh rclpy Context per test (as rclpy's own tests do), shut down afterwards."""
+    import rclpy
+    context = rclpy.context.Context()
+    rclpy.init(context=context, args=[])
+    try:
+        yield context
+    finally:
+        rclpy.try_shutdown(context=context)

@@ -11,7 +11,6 @@ import sys
 import time
 
 import pytest
-import rclpy
 import yaml
 
 from pbc_formation.bag.errors import BagError
@@ -47,16 +46,6 @@ def _record_with(ctx, out, seconds, sig):
             proc.wait()
         pub.destroy_node()
     return proc.returncode, k_start
-
-
-@pytest.fixture
-def ctx():
-    context = rclpy.context.Context()
-    rclpy.init(context=context)
-    try:
-        yield context
-    finally:
-        rclpy.try_shutdown(context=context)
 
 
 def test_sigkill_then_recover_keeps_all_but_the_last_second(ctx, tmp_path):

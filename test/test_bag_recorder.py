@@ -22,16 +22,6 @@ from pbc_formation.bag.synthetic import BackgroundSpinner, SyntheticSuite, spin_
 from pbc_formation.nodes.recorder import Recorder, is_suite_topic
 
 
-@pytest.fixture
-def ctx():
-    context = rclpy.context.Context()
-    rclpy.init(context=context)
-    try:
-        yield context
-    finally:
-        rclpy.try_shutdown(context=context)
-
-
 def test_suite_topic_filter():
     assert is_suite_topic('/r1/pose', 'geometry_msgs/msg/PoseStamped')
     assert is_suite_topic('/ns/mocap/poses', 'geometry_msgs/msg/PoseArray')

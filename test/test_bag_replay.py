@@ -31,16 +31,6 @@ def _bag(path, n=200, dt=0.01):
     return path
 
 
-@pytest.fixture
-def ctx():
-    context = rclpy.context.Context()
-    rclpy.init(context=context)
-    try:
-        yield context
-    finally:
-        rclpy.try_shutdown(context=context)
-
-
 def _receive(ctx, replayer, topics, expected):
     sub_node = rclpy.create_node('replay_sink', context=ctx)
     got = []

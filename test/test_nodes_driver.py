@@ -161,7 +161,7 @@ def test_external_clock_watchdog_of_the_in_process_bring_up():
                          parameter_overrides=[Parameter('robots', value=['wmr1', 'wmr2']),
                                               Parameter('control_rate', value=RATE)])
         sent = []
-        drv._send = lambda l, r, stamp: sent.append((stamp, l, r))
+        drv._send = lambda left, right, stamp: sent.append((stamp, left, right))
         assert drv.timer is None                   # no timer, no /clock subscription
         t0 = 5 * PERIOD_NS
         drv.tick(t0)

@@ -12,7 +12,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 import rclpy
-from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
 
@@ -69,16 +68,6 @@ def _expected():
     out = ctrl.step(0.0, np.array(X), np.array(Y), np.array(TH), zero, zero,
                     cfg.control_period)
     return wheel_torques(out.u_s, out.u_r, cfg.fleet.wheel_radius, cfg.fleet.half_track)
-
-
-@pytest.fixture
-def ctx():
-    context = Context()
-    rclpy.init(context=context, args=[])
-    try:
-        yield context
-    finally:
-        rclpy.try_shutdown(context=context)
 
 
 def test_per_robot_pose_topics_from_another_process(ctx):

@@ -12,7 +12,6 @@ import numpy as np
 import pytest
 import rclpy
 from rcl_interfaces.srv import GetParameters, SetParameters
-from rclpy.context import Context
 from rclpy.parameter import Parameter
 
 from pbc_formation.core.config import load_config
@@ -22,16 +21,6 @@ from pbc_formation.nodes.bringup import Suite, run_suite
 ROOT = Path(__file__).resolve().parents[1]
 SIM = ROOT / 'config' / 'thesis_sim.yaml'
 EXP = ROOT / 'config' / 'thesis_experiment.yaml'   # mocap noise, differentiation, saturation
-
-
-@pytest.fixture
-def ctx():
-    context = Context()
-    rclpy.init(context=context, args=[])
-    try:
-        yield context
-    finally:
-        rclpy.try_shutdown(context=context)
 
 
 def _reference(scheme, duration, seed=0, config=SIM):
