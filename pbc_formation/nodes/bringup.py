@@ -288,7 +288,11 @@ def register(subparsers) -> None:
 
 
 def _cmd_run(args) -> int:
+    import os
+
     from pbc_formation.cli import _summary_text
+    # Safe default: DDS discovery stays on this host unless the user set a range.
+    os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
     summary, _ = run_suite(args.config, lockstep=args.lockstep, scheme=args.scheme,
                            uncertainty=args.uncertainty, seed=args.seed,
                            duration=args.duration, executor=args.executor, record=args.record)
