@@ -21,6 +21,10 @@ from pbc_formation.bag.writer import METADATA_NAME
 __all__ = ['BagReader', 'TopicInfo', 'RawMessage', 'find_mcap']
 
 
+class _FallBack(Exception):
+    """The fast scan met a chunk it does not decode; use the general reader instead."""
+
+
 @dataclass(frozen=True)
 class TopicInfo:
     """One recorded topic: type ('pkg/msg/Type'), message count and offered QoS profiles."""
@@ -219,7 +223,7 @@ class BagReader:
                         import lz4.frame
                         records = memoryview(lz4.frame.decompress(bytes(records)))
                     elif compression:
-                        raise NotImplementedError(compression)
+                        raise _FallBack(compression)
                     walk(records, 0, len(records))
                 elif opcode == 0x0F:   # data end
                     return True
@@ -229,7 +233,7 @@ class BagReader:
         try:
             data = memoryview(self.mcap_path.read_bytes())
             walk(data, 8, len(data))
-        except NotImplementedError:
+        except _FallBack:   # compression the fast scan does not handle: general reader
             times = {t: [] for t in wanted}
             datas = {t: [] for t in keep & wanted}
             for raw in self.messages(wanted):
