@@ -185,3 +185,21 @@ def run_executable(name: str, usage: str, doc: str, make_node, args=None, spin=N
             node.destroy_node()
         rclpy.try_shutdown()
     return 0
+
+
+def run_argparse_executable(name: str, build_parser, run, args=None) -> int:
+    """``main()`` of an executable with its own flags (recorder, replay): the non-ROS
+    arguments go to ``build_parser()``, then ``run(parsed, ros_args=argv)``; a
+    :class:`~pbc_formation.PbcError` is one line on stderr and exit status 2."""
+    import sys
+
+    from rclpy.utilities import remove_ros_args
+
+    from pbc_formation import PbcError
+    argv = list(sys.argv if args is None else args)
+    parsed = build_parser().parse_args(remove_ros_args(argv)[1:])
+    try:
+        return run(parsed, ros_args=argv)
+    except PbcError as exc:
+        print(f'{name}: error: {exc}', file=sys.stderr)
+        return 2

@@ -253,15 +253,8 @@ def run(args, ros_args=None) -> int:
 
 def main(args=None) -> int:
     """Entry point of the ``replay`` executable."""
-    from rclpy.utilities import remove_ros_args
-    from pbc_formation import PbcError
-    argv = list(sys.argv if args is None else args)
-    parsed = build_parser().parse_args(remove_ros_args(argv)[1:])
-    try:
-        return run(parsed, ros_args=argv)
-    except PbcError as exc:
-        print(f'replay: error: {exc}', file=sys.stderr)
-        return 2
+    from pbc_formation.nodes.parameters import run_argparse_executable
+    return run_argparse_executable('replay', build_parser, run, args)
 
 
 if __name__ == '__main__':
