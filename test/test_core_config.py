@@ -80,6 +80,7 @@ BAD_FILES = [
     ({'control_rate': 2000.0}, 'plant_rate'),
     ({'control_rate': 0.0}, 'control_rate'),
     ({'uncertainty': 1.5}, 'uncertainty'),
+    ({'uncertainty': 1.0}, 'uncertainty'),
     ({'duration': -5.0}, 'duration'),
     ({'seed': -1}, 'seed'),
     ({'seed': 1.5}, 'seed'),

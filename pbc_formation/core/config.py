@@ -45,6 +45,7 @@ class Param:
     hi: float = INF
     lo_open: bool = False
     choices: tuple = ()
+    hi_open: bool = False
     read_only: bool = False
 
     def allowed(self) -> str:
@@ -56,7 +57,8 @@ class Param:
                 'int_list': 'a list of integers', 'str_list': 'a list of strings'}[self.kind]
         if self.lo > -INF or self.hi < INF:
             lo = '(' if self.lo_open else '['
-            base += f' in {lo}{self.lo:g}, {self.hi:g}]'
+            hi = ')' if self.hi_open else ']'
+            base += f' in {lo}{self.lo:g}, {self.hi:g}{hi}'
         if self.unit:
             base += f' [{self.unit}]'
         return base
@@ -101,7 +103,8 @@ class Param:
     def _range(self, value, bad):
         if isinstance(value, float) and not math.isfinite(value):
             raise bad
-        if value < self.lo or value > self.hi or (self.lo_open and value == self.lo):
+        if value < self.lo or value > self.hi or (self.lo_open and value == self.lo) or \
+                (self.hi_open and value == self.hi):
             raise bad
 
 
@@ -133,7 +136,7 @@ PARAMETERS = {p.name: p for p in [
     _p('estimated_theta', 'float_list', None, 'nominal Theta_hat = m_hat d (overrides '
        'uncertainty)', 'kg m'),
     _p('uncertainty', 'float', 0.0, 'U: estimates = true * (1 - U); negative over-estimates',
-       '', -9.0, 1.0, read_only=True),
+       '', -9.0, 1.0, read_only=True, hi_open=True),
     _p('scheme', 'str', 'apbvc', 'control scheme', choices=tuple(SCHEMES)),
     _p('graph', 'str', 'ring', 'formation graph', choices=GRAPH_PRESETS + ('explicit',),
        read_only=True),

@@ -93,12 +93,12 @@ class Fleet:
                   theta=None) -> 'Estimates':
         """Estimated inertial parameters: true value times (1 - U), unless given explicitly.
 
-        ``uncertainty`` U in (-inf, 1): U = 0.8 under-estimates by 80 %, U = -0.8
+        ``uncertainty`` U in [-9, 1): U = 0.8 under-estimates by 80 %, U = -0.8
         over-estimates by 80 %.
         """
         u = float(uncertainty)
-        if not np.isfinite(u) or u >= 1.0 or u <= -10.0:
-            raise ConfigError('uncertainty', uncertainty, '-10 < U < 1')
+        if not np.isfinite(u) or u >= 1.0 or u < -9.0:
+            raise ConfigError('uncertainty', uncertainty, 'a number in [-9, 1)')
         f = 1.0 - u
         m_hat = self.mass * f if mass is None else as_robot_array(
             'estimated_mass', mass, self.n, positive=True)
