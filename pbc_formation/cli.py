@@ -57,24 +57,30 @@ def _seed(text):
     return value
 
 
+def add_scenario_arguments(parser) -> None:
+    """--config, --scheme, --uncertainty, --seed, --duration (simulate, run)."""
+    from pbc_formation.core.controllers import SCHEMES
+    parser.add_argument('--config', required=True, metavar='FILE',
+                        help='ROS 2 parameter YAML file (e.g. config/thesis_sim.yaml)')
+    parser.add_argument('--scheme', choices=list(SCHEMES), help='override the scheme')
+    parser.add_argument('--uncertainty',
+                        type=_finite('--uncertainty', -9.0, 1.0, hi_open=True), metavar='U',
+                        help='estimates = true * (1 - U), U < 1')
+    parser.add_argument('--seed', type=_seed, metavar='K',
+                        help='seed of the initial poses (3 m x 3 m box) and noise')
+    parser.add_argument('--duration', type=_finite('--duration', 0.0, 86400.0, lo_open=True),
+                        metavar='S', help='simulated time [s]')
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``pbc-formation``."""
-    from pbc_formation.core.controllers import SCHEMES
     parser = _Parser(prog='pbc-formation',
                      description='Passivity-based formation control of differential-drive '
                                  'robots (PBVC, APBVC, PBSC, RPBSC).')
     sub = parser.add_subparsers(dest='command', metavar='COMMAND', parser_class=_Parser)
     sub.required = True
     sim = sub.add_parser('simulate', help='headless closed-loop simulation of the core')
-    sim.add_argument('--config', required=True, metavar='FILE',
-                     help='ROS 2 parameter YAML file (e.g. config/thesis_sim.yaml)')
-    sim.add_argument('--scheme', choices=list(SCHEMES), help='override the scheme')
-    sim.add_argument('--uncertainty', type=_finite('--uncertainty', -9.0, 1.0, hi_open=True),
-                     metavar='U', help='estimates = true * (1 - U), U < 1')
-    sim.add_argument('--seed', type=_seed, metavar='K',
-                     help='seed of the initial poses (3 m x 3 m box) and noise')
-    sim.add_argument('--duration', type=_finite('--duration', 0.0, 86400.0, lo_open=True),
-                     metavar='S', help='simulated time [s]')
+    add_scenario_arguments(sim)
     sim.add_argument('--json', action='store_true', help='print one JSON object')
     sim.add_argument('--plot', metavar='FILE.png', help='write thesis-style plots')
     sim.set_defaults(func=_cmd_simulate)

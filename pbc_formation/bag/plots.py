@@ -120,6 +120,11 @@ def plot_run(trace: dict, path) -> Path:
     if missing:
         title += f"  [INCOMPLETE: no {', '.join(missing)}]"
     fig.suptitle(title)
+    return _save(fig, path)
+
+
+def _save(fig, path) -> Path:
+    import matplotlib.pyplot as plt
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -152,9 +157,4 @@ def plot_compare(traces: list[dict], path) -> Path:
     axes[1].set_title('formation error (translation removed)')
     for ax in axes:
         ax.legend(fontsize=7)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
-    return path
+    return _save(fig, path)

@@ -264,17 +264,9 @@ def run_suite(config, *, context=None, lockstep: bool = True, scheme=None, uncer
 
 def register(subparsers) -> None:
     """Add ``run`` to the ``pbc-formation`` sub-commands."""
-    from pbc_formation.cli import _finite, _seed
-    from pbc_formation.core.controllers import SCHEMES
+    from pbc_formation.cli import add_scenario_arguments
     run = subparsers.add_parser('run', help='run the ROS 2 node suite in one process')
-    run.add_argument('--config', required=True, metavar='FILE',
-                     help='ROS 2 parameter YAML file (e.g. config/thesis_sim.yaml)')
-    run.add_argument('--scheme', choices=list(SCHEMES), help='override the scheme')
-    run.add_argument('--uncertainty', type=_finite('--uncertainty', -9.0, 1.0, hi_open=True),
-                     metavar='U', help='estimates = true * (1 - U), U < 1')
-    run.add_argument('--seed', type=_seed, metavar='K', help='seed of initial poses and noise')
-    run.add_argument('--duration', type=_finite('--duration', 0.0, 86400.0, lo_open=True),
-                     metavar='S', help='simulated time [s]')
+    add_scenario_arguments(run)
     mode = run.add_mutually_exclusive_group()
     mode.add_argument('--lockstep', dest='lockstep', action='store_true', default=True,
                       help='sim time, advance on commands (default): deterministic')
