@@ -2,6 +2,11 @@
 # Measured parameters from the thesis; mocap at 240 Hz with pose noise, velocities from
 # numerical differentiation and filtering, as in the experiment. k_s and phi_stop as in the
 # thesis (65 / 75, 0.01); the other gains are our choice (README.md, Configuration).
+#
+# Also the lab configuration, torque (effort) drivers: README.md, "Real robots: the lab
+# walk-through". The same file configures every node (--params-file); the controller reads
+# the vrpn_mocap topics with `-p pose_input:=per_robot`. Velocity-controlled bases
+# (diff_drive_controller, cmd_vel): config/thesis_experiment_velocity.yaml.
 /**:
   ros__parameters:
     robots: [large, small1, small2]
@@ -24,9 +29,16 @@
     plant_rate: 1000.0
     wheel_torque_limit: 1.5               # N m per wheel at the shaft (motor limit x gear)
     restart_ratio: 100.0
+    sync_tolerance: 0.002                 # s: per-body stamps this close form one frame
     mocap:
       position_noise: 0.0005              # m (0.5 mm)
       yaw_noise: 0.0017453292519943296    # rad (0.1 deg)
+      topic_pattern: /vrpn_mocap/{body}/pose   # vrpn_mocap's names (pose_input: per_robot)
+      bodies: [large, small1, small2]     # rigid bodies as named in the VICON/Motive project
+    driver:
+      output: effort                      # wheel torques on <robot>/wheel_cmd
+      torque_constant: 0.1                # N m/A, motor k_t
+      watchdog_periods: 2.0               # zero after 2 periods (8.3 ms) without input
     velocity:
       source: differentiate
       window: 8                           # least-squares slope over 8 poses (15 ms delay)

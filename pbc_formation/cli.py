@@ -131,7 +131,11 @@ def _cmd_simulate(args) -> int:
     from pbc_formation.core.scenario import simulate
     cfg = load_config(args.config, scheme=args.scheme, uncertainty=args.uncertainty,
                       seed=args.seed, duration=args.duration)
-    result = simulate(cfg)
+    if cfg.values['driver.output'] == 'velocity':   # velocity-controlled bases (issue 7)
+        from pbc_formation.core.velocity_base import simulate_velocity_batch
+        result = simulate_velocity_batch(cfg)
+    else:
+        result = simulate(cfg)
     summary = result.summaries[0]
     if args.plot:
         from pbc_formation.bag.plots import plot_run

@@ -86,10 +86,14 @@ def _rows(result, theta_true) -> list:
 def _run_chunk(config_path: str, overrides: dict, scheme: str, pairs: list, duration):
     from pbc_formation.core.config import load_config
     from pbc_formation.core.scenario import simulate_batch
+    from pbc_formation.core.velocity_base import simulate_velocity_batch
     cfg = load_config(config_path, **overrides)
     us = [p[0] for p in pairs]
     seeds = [p[1] for p in pairs]
-    res = simulate_batch(cfg, scheme, us, seeds, duration, record=False)
+    # driver.output: velocity -> the velocity-controlled base chain (issue 7)
+    run = simulate_velocity_batch if cfg.values['driver.output'] == 'velocity' else \
+        simulate_batch
+    res = run(cfg, scheme, us, seeds, duration, record=False)
     return _rows(res, cfg.fleet.theta), res.wall_s
 
 

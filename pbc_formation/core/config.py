@@ -255,6 +255,32 @@ for _q in [
 ]:
     PARAMETERS[_q.name] = _q
 
+# Real-robot path (issue 7): velocity-commanded bases (driver velocity mode, the simulator's
+# matching base, pbc_formation.core.velocity_base) and mocap topic names.
+for _q in [
+    _p('driver.output', 'str', 'effort', 'effort: wheel_cmd torques; velocity: cmd_vel '
+       '(TwistStamped) integrated from the torques with the nominal dynamics. The simulator '
+       'and simulate model the matching base', choices=('effort', 'velocity'), read_only=True),
+    _p('driver.max_speed', 'float', 0.0, 'velocity mode: limit of |v| commanded (0: none)',
+       'm/s', 0.0),
+    _p('driver.max_yaw_rate', 'float', 0.0, 'velocity mode: limit of |w| commanded '
+       '(0: none)', 'rad/s', 0.0),
+    _p('driver.max_accel', 'float', 0.0, 'velocity mode: limit of |v\'| of the integrator '
+       '(0: none)', 'm/s^2', 0.0),
+    _p('driver.max_yaw_accel', 'float', 0.0, 'velocity mode: limit of |w\'| of the '
+       'integrator (0: none)', 'rad/s^2', 0.0),
+    _p('base.bandwidth', 'float', 10.0, 'simulated velocity base: bandwidth of its '
+       'wheel-speed loop', 'Hz', 0.0, 1e4, lo_open=True),
+    _p('base.torque_limit', 'float', 0.0, 'simulated velocity base: wheel torque limit of '
+       'its loop, ratio kept (0: none)', 'N m', 0.0),
+    _p('mocap.topic_pattern', 'str', '{robot}/pose', 'per-robot pose topic (controller '
+       'pose_input per_robot; simulator output); {robot} and {body} are replaced, e.g. '
+       '/vrpn_mocap/{body}/pose'),
+    _p('mocap.bodies', 'str_list', None, 'mocap rigid-body name of each robot, for {body} '
+       '(absent: the robot names)'),
+]:
+    PARAMETERS[_q.name] = _q
+
 
 def _flatten(tree, prefix=''):
     out = {}

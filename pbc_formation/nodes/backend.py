@@ -189,6 +189,22 @@ class PlantBackend:
             raise FloatingPointError(f'plant state not finite at t = {self.t:.4f} s')
         self.k += 1
 
+    def advance_velocity(self, v_cmd, w_cmd) -> None:
+        """Velocity-controlled base (issue 7): hold the twist (v_cmd [m/s], w_cmd [rad/s])
+        (N,) over one control period, tracked by the base's wheel-speed loop
+        (:func:`pbc_formation.core.velocity_base.base_hold`, ``base.*``); k -> k + 1."""
+        from pbc_formation.core.velocity_base import base_from_config, base_hold
+        fl = self.fleet
+        omega_b, limit = base_from_config(self.cfg.values)
+        self.state, sat = base_hold(self.state, np.asarray(v_cmd, float),
+                                    np.asarray(w_cmd, float), self.dt, self.substeps,
+                                    fl.mass, fl.inertia, fl.theta, fl.wheel_radius,
+                                    fl.half_track, omega_b, limit)
+        self.base_saturated = getattr(self, 'base_saturated', 0) + int(np.sum(sat))
+        if not np.all(np.isfinite(self.state)):
+            raise FloatingPointError(f'plant state not finite at t = {self.t:.4f} s')
+        self.k += 1
+
     def summary(self, controller: dict | None = None) -> dict:
         """The summary dict of :func:`~pbc_formation.core.scenario.simulate` (same keys).
 

@@ -91,7 +91,7 @@ class Suite:
             poses = sim.pub_array.get_subscription_count() > 0
         odom = not ctrl.sub_odom or all(p.get_subscription_count() > 0 for p in sim.pub_odom)
         torques = all(p.get_subscription_count() > 0 for p in ctrl.pub_torque)
-        cmds = all(d.pub_cmd.get_subscription_count() > 0 for d in self.drivers)
+        cmds = all(_driver_output(d).get_subscription_count() > 0 for d in self.drivers)
         theta = ctrl.pub_theta.get_subscription_count() > 0
         return poses and odom and torques and cmds and theta
 
@@ -141,7 +141,7 @@ class Suite:
         ctrl = self.controller
         wanted = {ctrl.resolve_topic_name(t) for t in (tp.POSE_ARRAY, tp.THETA_HAT, tp.ENERGY)}
         wanted.add(self.simulator.resolve_topic_name(tp.SIM_ENERGY))
-        wanted.update(d.resolve_topic_name(tp.WHEEL_CMD) for d in self.drivers)
+        wanted.update(_driver_output(d).topic_name for d in self.drivers)
 
         def subscribed():
             return wanted <= set(self.recorder.recorded_topics)
@@ -185,6 +185,12 @@ class Suite:
         self.executor.shutdown()
 
 
+def _driver_output(driver):
+    """The publisher a driver commands its base with: ``cmd_vel`` in velocity mode (issue
+    7), else ``wheel_cmd``."""
+    return driver.pub_vel if getattr(driver, 'pub_vel', None) is not None else driver.pub_cmd
+
+
 def make_executor(kind: str, context):
     """An rclpy executor of ``kind`` (single, multi, events) bound to ``context``."""
     from rclpy.executors import MultiThreadedExecutor, SingleThreadedExecutor
@@ -215,11 +221,12 @@ def _recorder_class():
 
 def run_suite(config, *, context=None, lockstep: bool = True, scheme=None, uncertainty=None,
               seed=None, duration=None, executor: str | None = None, record: str | None = None,
-              controller_overrides=None, keep_suite: bool = False):
+              controller_overrides=None, keep_suite: bool = False, driver_output=None):
     """Bring the suite up, run it, return ``(summary, (t, phi))`` (and the suite if kept).
 
     With ``context=None`` a private context is initialised and shut down here; a given
-    context is left running (the caller owns it).
+    context is left running (the caller owns it). ``driver_output='velocity'`` runs the
+    velocity chain (drivers publish ``cmd_vel``, the simulator's base tracks it; issue 7).
     """
     import rclpy
     from rclpy.context import Context
@@ -227,7 +234,8 @@ def run_suite(config, *, context=None, lockstep: bool = True, scheme=None, uncer
     from pbc_formation import PbcError
     from pbc_formation.core.config import load_config
     cfg = load_config(config, scheme=scheme, uncertainty=uncertainty, seed=seed,
-                      duration=duration)   # validates the file and overrides up front
+                      duration=duration, **{'driver.output': driver_output})
+    # (validates the file and the overrides up front)
     own = context is None
     if own:
         context = Context()
@@ -237,7 +245,7 @@ def run_suite(config, *, context=None, lockstep: bool = True, scheme=None, uncer
         suite = Suite(config, context, lockstep=lockstep, executor=executor,
                       controller_overrides=controller_overrides,
                       overrides={'scheme': scheme, 'uncertainty': uncertainty, 'seed': seed,
-                                 'duration': duration})
+                                 'duration': duration, 'driver.output': driver_output})
         if record:
             cls = _recorder_class()
             if cls is None:
@@ -247,7 +255,8 @@ def run_suite(config, *, context=None, lockstep: bool = True, scheme=None, uncer
                                  run_info={'config': str(config), 'scheme': cfg.scheme,
                                            'uncertainty': cfg.values['uncertainty'],
                                            'seed': cfg.values['seed'],
-                                           'mode': 'lockstep' if lockstep else 'realtime'})
+                                           'mode': 'lockstep' if lockstep else 'realtime',
+                                 'driver_output': cfg.values['driver.output']})
             suite.executor.add_node(suite.recorder)
             suite.nodes.append(suite.recorder)
         summary = suite.run()
@@ -276,6 +285,9 @@ def register(subparsers) -> None:
     run.add_argument('--executor', choices=EXECUTORS, default=None,
                      help='rclpy executor (default: events when available, else single)')
     run.add_argument('--json', action='store_true', help='print one JSON object')
+    run.add_argument('--driver-output', choices=('effort', 'velocity'), default=None,
+                     help='drivers command torques (effort) or cmd_vel twists to a '
+                          'velocity-controlled base (default: driver.output of the file)')
     run.set_defaults(func=_cmd_run)
 
 
@@ -287,7 +299,8 @@ def _cmd_run(args) -> int:
     os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
     summary, _ = run_suite(args.config, lockstep=args.lockstep, scheme=args.scheme,
                            uncertainty=args.uncertainty, seed=args.seed,
-                           duration=args.duration, executor=args.executor, record=args.record)
+                           duration=args.duration, executor=args.executor, record=args.record,
+                           driver_output=args.driver_output)
     if args.record:
         summary['record'] = args.record
     if args.json:

@@ -5,8 +5,11 @@ theta_hat, sigma, switches, stop flag; velocity estimator; energy estimate) and 
 :class:`~pbc_formation.nodes.backend.FrameAssembler` that groups inputs by stamp.
 
 Inputs: ``mocap/poses`` (PoseArray, robots in config order; ``pose_input: array``, the
-default) or ``<robot>/pose`` (PoseStamped, sensor-data QoS, ``pose_input: per_robot``, for
-real mocap drivers: poses whose stamps lie within ``sync_tolerance`` form one frame).
+default) or one PoseStamped topic per robot (sensor-data QoS, ``pose_input: per_robot``, for
+real mocap drivers: poses whose source stamps lie within ``sync_tolerance`` form one frame),
+named by ``mocap.topic_pattern`` (default ``<robot>/pose``; e.g. ``/vrpn_mocap/{body}/pose``)
+with ``mocap.bodies`` (see :mod:`pbc_formation.nodes.mocap`); bodies missing from dropped
+frames, or late, are counted per body in ``formation/diagnostics``.
 Velocities: ``velocity.source: plant`` takes (v, w) from ``<robot>/odom`` of the same stamp;
 ``differentiate`` differentiates and low-pass filters the poses. A frame is processed when
 complete; older incomplete frames are dropped and counted as stale; malformed or non-finite
@@ -47,6 +50,7 @@ from pbc_formation.core.config import Config
 from pbc_formation.nodes import convert as cv
 from pbc_formation.nodes import topics as tp
 from pbc_formation.nodes.backend import ControllerBackend, FrameAssembler
+from pbc_formation.nodes.mocap import MocapMonitor, pose_topics
 from pbc_formation.nodes.parameters import (check_changes, declare_from_table, read_values,
                                             run_executable)
 from pbc_formation.nodes.simulator import SCENARIO_PARAMETERS
@@ -93,11 +97,9 @@ class ControllerNode(Node):
                                               **tp.QUIET_PUB)
         self.pub_markers = self.create_publisher(MarkerArray, tp.MARKERS, tp.RELIABLE,
                                                  **tp.QUIET_PUB)
+        self.mocap = None
         if self.per_robot:
-            self.sub_pose = [self.create_subscription(
-                PoseStamped, tp.robot_topic(r, tp.POSE),
-                lambda msg, i=i: self._on_pose(i, msg), tp.SENSOR, raw=True)
-                for i, r in enumerate(self.robots)]
+            self._subscribe_mocap()
         else:
             self.sub_pose = [self.create_subscription(PoseArray, tp.POSE_ARRAY,
                                                       self._on_pose_array, tp.RELIABLE,
@@ -108,8 +110,19 @@ class ControllerNode(Node):
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.get_logger().info(
             f'{n} robots, scheme {self.backend.scheme}, input '
-            f'{"per-robot pose topics" if self.per_robot else tp.POSE_ARRAY}, velocity '
+            f'{", ".join(self.pose_topics) if self.per_robot else tp.POSE_ARRAY}, velocity '
             f'{v["velocity.source"]}')
+
+    def _subscribe_mocap(self):
+        """Per-robot pose topics named by ``mocap.topic_pattern`` / ``mocap.bodies``
+        (sensor-data QoS, source stamps kept), with the missing/late monitor."""
+        v = self.cfg.values
+        bodies = v.get('mocap.bodies') or self.robots
+        self.pose_topics = pose_topics(v['mocap.topic_pattern'], self.robots, bodies)
+        self.mocap = MocapMonitor(bodies)
+        self.sub_pose = [self.create_subscription(
+            PoseStamped, name, lambda msg, i=i: self._on_pose(i, msg), tp.SENSOR, raw=True)
+            for i, name in enumerate(self.pose_topics)]
 
     def _subscribe_odometry(self):
         want = self.cfg.values['velocity.source'] == 'plant'
@@ -136,6 +149,10 @@ class ControllerNode(Node):
         if cfg.values['pose_input'] != self.values['pose_input']:
             return type(result)(successful=False,
                                 reason='pose_input: applies at start only (restart the node)')
+        for key in ('mocap.topic_pattern', 'mocap.bodies'):
+            if cfg.values.get(key) != self.values.get(key):
+                return type(result)(successful=False,
+                                    reason=f'{key}: applies at start only (restart the node)')
         old_source = self.values['velocity.source']
         self.values = new
         self.cfg = cfg
@@ -167,7 +184,7 @@ class ControllerNode(Node):
         except (cv.MessageError, ValueError) as exc:
             self._reject(f'{self.robots[i]}/pose', exc)
             return
-        self._process(self.assembler.add_pose(i, stamp, x, y, th))
+        self._process(self.mocap.add_pose(self.assembler, i, stamp, x, y, th))
 
     def _on_odom(self, i, msg):
         if not self.assembler.need_twist:
@@ -209,7 +226,18 @@ class ControllerNode(Node):
                 'sigma': st['sigma'], 'switches': st['switches'],
                 'converged': st['converged'], 't_conv': st['t_conv'],
                 'stopped': st['stopped'], 'phi': st['phi'], 'rejected_inputs': self.rejected,
-                'stale_inputs': self.assembler.stale, 'robots': self.robots}
+                'stale_inputs': self.assembler.stale, 'robots': self.robots,
+                **self._mocap_report()}
+
+    def _mocap_report(self) -> dict:
+        """Per-body missing/late counts and the bodies silent for over 0.5 s of frame time
+        (per-robot input only)."""
+        if self.mocap is None:
+            return {}
+        now = self.assembler.last_ns if self.assembler.last_ns is not None else 0
+        silent = self.mocap.silent(max(now, max(self.mocap.last_stamp)), 500_000_000)
+        return {**self.mocap.report(), 'mocap_silent': silent,
+                'mocap_topics': self.pose_topics}
 
     def publish_diagnostics(self, stamp, x, y):
         """Publish diagnostics and markers for the frame at ``stamp``."""

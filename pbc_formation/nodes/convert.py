@@ -606,3 +606,32 @@ class ClockCodec:
 
     def encode(self, ns: int) -> bytes:
         return self.layout.encode(*_split(ns))
+
+
+# -- velocity-commanded bases (issue 7): geometry_msgs/TwistStamped on <robot>/cmd_vel -----
+def twist_stamped_msg(v: float, w: float, stamp_ns: int, frame_id: str = ''):
+    """``geometry_msgs/TwistStamped`` for a differential drive: linear.x = v [m/s],
+    angular.z = w [rad/s] (what ros2_control's diff_drive_controller reads)."""
+    from geometry_msgs.msg import TwistStamped
+    msg = TwistStamped()
+    _set_stamp(msg.header, stamp_ns)
+    msg.header.frame_id = frame_id
+    msg.twist.linear.x = float(v)
+    msg.twist.angular.z = float(w)
+    return msg
+
+
+def twist_stamped_to_vw(msg):
+    """(stamp_ns, v, w) of a TwistStamped; :class:`MessageError` for a non-finite value or a
+    component a differential drive cannot follow (linear.y/z, angular.x/y not zero)."""
+    lin, ang = msg.twist.linear, msg.twist.angular
+    vals = [lin.x, lin.y, lin.z, ang.x, ang.y, ang.z]
+    if not all(math.isfinite(q) for q in vals):
+        raise MessageError(f'cmd_vel: non-finite value in {vals}')
+    if lin.y or lin.z or ang.x or ang.y:
+        raise MessageError(f'cmd_vel: a differential drive takes linear.x and angular.z '
+                           f'only, got {vals}')
+    return time_to_ns(msg.header.stamp), float(lin.x), float(ang.z)
+
+
+__all__ += ['twist_stamped_msg', 'twist_stamped_to_vw']

@@ -30,12 +30,14 @@ import sys
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.node import Node
 
+from geometry_msgs.msg import TwistStamped
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool
 
 from pbc_formation.core.config import PARAMETERS
 from pbc_formation.core.errors import ConfigError
-from pbc_formation.core.params import as_robot_array
+from pbc_formation.core.params import Fleet, as_robot_array
+from pbc_formation.core.velocity_base import NominalIntegrator, limits_from_config
 from pbc_formation.nodes import convert as cv
 from pbc_formation.nodes import topics as tp
 from pbc_formation.nodes.backend import MotorModel
@@ -44,9 +46,15 @@ from pbc_formation.nodes.parameters import (check_changes, declare_from_table, r
 
 __all__ = ['DriverNode', 'DRIVER_PARAMETERS', 'main']
 
+# velocity mode (issue 7): the limits and the nominal model of this robot
+VELOCITY_PARAMETERS = ('driver.output', 'driver.max_speed', 'driver.max_yaw_rate',
+                       'driver.max_accel', 'driver.max_yaw_accel', 'mass', 'inertia',
+                       'com_offset', 'wheel_radius', 'half_track', 'uncertainty',
+                       'estimated_mass', 'estimated_inertia', 'estimated_theta')
 DRIVER_PARAMETERS = ('robots', 'gear_ratio', 'control_rate', 'wheel_torque_limit',
                      'driver.torque_constant', 'driver.current_limit', 'driver.torque_limit',
-                     'driver.watchdog_periods')
+                     'driver.watchdog_periods') + VELOCITY_PARAMETERS
+CMD_VEL = 'cmd_vel'
 
 
 class DriverNode(Node):
@@ -77,6 +85,8 @@ class DriverNode(Node):
         self.saturated = 0
         self.published = 0
         self.pub_cmd = self.create_publisher(JointState, tp.WHEEL_CMD, tp.RELIABLE, **tp.QUIET_PUB)
+        self.pub_vel = None if self.integrator is None else self.create_publisher(
+            TwistStamped, CMD_VEL, tp.RELIABLE)
         self.sub_torque = self.create_subscription(JointState, tp.WHEEL_TORQUES,
                                                    self._on_torques, tp.RELIABLE,
                                                    raw=True, **tp.QUIET_SUB)
@@ -102,6 +112,47 @@ class DriverNode(Node):
         self.model = MotorModel(gear[self.index], v['driver.torque_constant'],
                                 v['driver.current_limit'], v['driver.torque_limit'],
                                 v.get('wheel_torque_limit'))
+        self._make_integrator()
+
+    # -- velocity mode (issue 7) ----------------------------------------------------------------
+    def _make_integrator(self):
+        """Velocity mode: the :class:`NominalIntegrator` of this robot (nominal m_hat, I_hat,
+        Theta_hat from the scenario's estimates, wheel geometry, ``driver.max_*``); a
+        rebuild (live limit change) keeps the commanded twist. Effort mode: None."""
+        v = self.values
+        if v['driver.output'] != 'velocity':
+            self.integrator = None
+            return
+        for name in ('mass', 'inertia', 'com_offset'):
+            if name not in v:
+                raise ConfigError(name, None, 'required with driver.output: velocity (the '
+                                  'nominal model of the robot): ' + PARAMETERS[name].allowed())
+        per = {k: (v[k][0] if len(v[k]) == 1 else v[k]) for k in
+               ('wheel_radius', 'half_track', 'gear_ratio')}
+        fleet = Fleet(names=tuple(v['robots']), mass=v['mass'], inertia=v['inertia'],
+                      com_offset=v['com_offset'], **per)
+        est = fleet.estimates(v['uncertainty'], mass=v.get('estimated_mass'),
+                              inertia=v.get('estimated_inertia'),
+                              theta=v.get('estimated_theta'))
+        i = self.index
+        old = getattr(self, 'integrator', None)
+        self.integrator = NominalIntegrator(est.mass[i], est.inertia[i], est.theta[i],
+                                            fleet.wheel_radius[i], fleet.half_track[i],
+                                            limits_from_config(v))
+        if old is not None:
+            self.integrator.reset(old.v, old.w)
+
+    def _send_velocity(self, tau_l, tau_r, stamp_ns):
+        """Velocity mode: integrate the commanded torques over one period and publish the
+        twist on ``cmd_vel``; e-stop and watchdog: zero twist, integrator reset to rest."""
+        if self.estopped or self.zeroed:
+            self.integrator.reset(0.0, 0.0)
+            v_cmd, w_cmd = 0.0, 0.0
+        else:
+            v_cmd, w_cmd = self.integrator.step(tau_l, tau_r, self.period)
+        self.pub_vel.publish(cv.twist_stamped_msg(float(v_cmd), float(w_cmd), stamp_ns,
+                                                  f'{self.robot}/base_link'))
+        self.published += 1
 
     def _on_set_parameters(self, params):
         result, new, _ = check_changes(self.values, params, build_config=False)
@@ -163,6 +214,9 @@ class DriverNode(Node):
         self._send(0.0, 0.0, self._now_ns())
 
     def _send(self, tau_l, tau_r, stamp_ns):
+        if self.integrator is not None:
+            self._send_velocity(tau_l, tau_r, stamp_ns)
+            return
         self.pub_cmd.publish(self._codec.encode(tau_l, tau_r, stamp_ns))
         self.published += 1
 

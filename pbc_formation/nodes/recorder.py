@@ -51,6 +51,7 @@ SUITE_TOPICS = (
     ('/clock', 'rosgraph_msgs/msg/Clock'),
     ('/sim/energy', 'std_msgs/msg/Float64MultiArray'),
     ('/wheel_cmd', 'sensor_msgs/msg/JointState'),
+    ('/cmd_vel', 'geometry_msgs/msg/TwistStamped'),   # driver velocity mode (issue 7)
     ('/wheel_torques', 'sensor_msgs/msg/JointState'),
     ('/formation/energy', 'std_msgs/msg/Float64MultiArray'),
     ('/formation/theta_hat', 'std_msgs/msg/Float64MultiArray'),

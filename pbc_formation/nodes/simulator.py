@@ -53,6 +53,7 @@ from pbc_formation.core.config import PARAMETERS, Config
 from pbc_formation.nodes import convert as cv
 from pbc_formation.nodes import topics as tp
 from pbc_formation.nodes.backend import PlantBackend
+from pbc_formation.nodes.mocap import pose_topics
 from pbc_formation.nodes.parameters import (check_changes, declare_from_table, read_values,
                                             run_executable)
 
@@ -60,12 +61,16 @@ __all__ = ['SimulatorNode', 'SIMULATOR_PARAMETERS', 'main']
 
 NODE_ONLY = {'pose_input', 'sync_tolerance', 'diagnostics_rate', 'mocap.latency',
              'mocap.drop_rate', 'lockstep', 'lockstep_timeout', 'cmd_timeout'} | \
-    {n for n in PARAMETERS if n.startswith('driver.')}
+    {n for n in PARAMETERS if n.startswith(('driver.', 'base.'))}
+# the base the simulated robots have: torque (effort) or a velocity loop on cmd_vel (issue 7)
+VELOCITY_BASE_PARAMETERS = ('driver.output', 'base.bandwidth', 'base.torque_limit')
 SCENARIO_PARAMETERS = tuple(n for n in PARAMETERS if n not in NODE_ONLY)
 SIMULATOR_PARAMETERS = SCENARIO_PARAMETERS + ('mocap.latency', 'mocap.drop_rate', 'lockstep',
-                                              'lockstep_timeout', 'cmd_timeout')
+                                              'lockstep_timeout', 'cmd_timeout') + \
+    VELOCITY_BASE_PARAMETERS
 LIVE = frozenset({'mocap.position_noise', 'mocap.yaw_noise', 'cmd_timeout',
                   'lockstep_timeout'})   # parameters the running simulator applies at once
+CMD_VEL = 'cmd_vel'   # velocity base input, geometry_msgs/TwistStamped (issue 7)
 START_SETTLE_S = 0.5   # wall time between "all endpoints matched" and frame 0 (auto start)
 
 
@@ -120,19 +125,25 @@ class SimulatorNode(Node):
                                                **tp.QUIET_PUB)
         self.pub_energy = self.create_publisher(Float64MultiArray, tp.SIM_ENERGY, tp.RELIABLE,
                                                 **tp.QUIET_PUB)
-        self.pub_pose = [self.create_publisher(PoseStamped, tp.robot_topic(r, tp.POSE),
-                                               tp.SENSOR, **tp.QUIET_PUB) for r in self.robots]
+        self.pose_topics = pose_topics(v['mocap.topic_pattern'], self.robots,
+                                       v.get('mocap.bodies'))   # as a mocap driver names them
+        self.pub_pose = [self.create_publisher(PoseStamped, name, tp.SENSOR, **tp.QUIET_PUB)
+                         for name in self.pose_topics]
         self.pub_odom = [self.create_publisher(Odometry, tp.robot_topic(r, tp.ODOM),
                                                tp.RELIABLE, **tp.QUIET_PUB) for r in self.robots]
         # subscriptions
         self.sub_theta = self.create_subscription(Float64MultiArray, tp.THETA_HAT,
                                                   self._on_theta_hat, tp.RELIABLE,
                                                   raw=True, **tp.QUIET_SUB)
-        self.sub_cmd = [self.create_subscription(
-            JointState, tp.robot_topic(r, tp.WHEEL_CMD),
-            lambda msg, i=i: self._on_wheel_cmd(i, msg), tp.RELIABLE, raw=True,
-            **tp.QUIET_SUB)
-            for i, r in enumerate(self.robots)]
+        self.velocity_base = v['driver.output'] == 'velocity'
+        if self.velocity_base:
+            self._subscribe_cmd_vel()
+        else:
+            self.sub_cmd = [self.create_subscription(
+                JointState, tp.robot_topic(r, tp.WHEEL_CMD),
+                lambda msg, i=i: self._on_wheel_cmd(i, msg), tp.RELIABLE, raw=True,
+                **tp.QUIET_SUB)
+                for i, r in enumerate(self.robots)]
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)
         if self.lockstep:
             self.timer = self.create_timer(0.01, self._watch, clock=self._steady)
@@ -220,6 +231,42 @@ class SimulatorNode(Node):
             self.got[i] = True
             self._maybe_advance()
 
+    def _subscribe_cmd_vel(self):
+        """Velocity base: ``<robot>/cmd_vel`` (TwistStamped) instead of ``wheel_cmd``; the
+        held (v, w) is kept in ``cmd_l`` / ``cmd_r`` (``frame_l`` / ``frame_r``)."""
+        from geometry_msgs.msg import TwistStamped
+        self.sub_cmd = [self.create_subscription(
+            TwistStamped, tp.robot_topic(r, CMD_VEL),
+            lambda msg, i=i: self._on_cmd_vel(i, msg), tp.RELIABLE, **tp.QUIET_SUB)
+            for i, r in enumerate(self.robots)]
+
+    def _on_cmd_vel(self, i: int, msg):
+        try:
+            stamp, v_cmd, w_cmd = cv.twist_stamped_to_vw(msg)
+        except (cv.MessageError, ValueError) as exc:
+            self.rejected += 1
+            self.get_logger().warning(f'{self.robots[i]}/cmd_vel rejected: {exc}',
+                                      throttle_duration_sec=1.0)
+            return
+        if stamp >= self.cmd_stamp[i]:
+            self.cmd_l[i] = v_cmd
+            self.cmd_r[i] = w_cmd
+            self.cmd_stamp[i] = stamp
+        if self.lockstep and stamp == self.waiting_ns:
+            self.frame_l[i] = v_cmd
+            self.frame_r[i] = w_cmd
+            self.got[i] = True
+            self._maybe_advance()
+
+    def _plant_step(self, a, b):
+        """Hold the commands over one period: wheel torques (tau_L, tau_R), or for a
+        velocity base the twist (v, w) tracked by its wheel-speed loop (a stale command
+        is a zero twist: the base brakes)."""
+        if self.velocity_base:
+            self.backend.advance_velocity(a, b)
+        else:
+            self.backend.advance(a, b)
+
     def _maybe_advance(self):
         if self.got.all() and (self.got_theta or not self.need_theta):
             self._advance()
@@ -269,7 +316,7 @@ class SimulatorNode(Node):
         """Hold the commands over one period, then publish the next frame(s)."""
         while True:
             tau_l, tau_r = self._held_torques()
-            self.backend.advance(tau_l, tau_r)
+            self._plant_step(tau_l, tau_r)
             published = self._publish_frame()
             if published or self.finished or not self.lockstep:
                 return
