@@ -111,3 +111,89 @@ def test_per_robot_pose_topics_from_another_process(ctx):
         assert (tl, tr) == pytest.approx((tau_l[i], tau_r[i]), rel=1e-9, abs=1e-12)
     assert ctrl.rejected == 0
     assert ctrl.backend.steps >= 20
+
+
+# -- issue 7: vrpn_mocap-style names, configurable bodies, the missing/late report ----------
+BODIES = ['rb_alpha', 'rb_beta', 'rb_gamma', 'rb_delta']
+VRPN = textwrap.dedent(f'''
+    import time
+    import rclpy
+    from rclpy.qos import qos_profile_sensor_data
+    from geometry_msgs.msg import PoseStamped
+    from pbc_formation.nodes.convert import pose_stamped_msg
+    rclpy.init()
+    node = rclpy.create_node('vrpn_mocap_client')
+    bodies = {BODIES}
+    pubs = [node.create_publisher(PoseStamped, '/vrpn_mocap/' + b + '/pose',
+                                  qos_profile_sensor_data) for b in bodies]
+    k = 0
+    try:
+        while rclpy.ok() and k < 3000:
+            stamp = {STAMP0} + k * {PERIOD}
+            for i, pub in enumerate(pubs):
+                if i == 2 and k % 5 == 4:
+                    continue                        # rb_gamma occluded in every 5th frame
+                # bodies of one frame a little apart, as a VRPN client stamps them
+                pub.publish(pose_stamped_msg({X}[i], {Y}[i], {TH}[i], stamp + 100_000 * i))
+            if k % 7 == 6:                          # rb_delta once more, one frame late
+                pubs[3].publish(pose_stamped_msg({X}[3], {Y}[3], {TH}[3], stamp - {PERIOD}))
+            k += 1
+            time.sleep(0.01)
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+''')
+
+
+def test_vrpn_mocap_topics_from_another_process_drive_the_controller(ctx):
+    ctrl = ControllerNode(context=ctx, parameter_overrides=[
+        Parameter('config_file', value=str(SIM)), Parameter('scheme', value='pbsc'),
+        Parameter('pose_input', value='per_robot'),
+        Parameter('velocity.source', value='differentiate'),
+        Parameter('sync_tolerance', value=0.001),
+        Parameter('mocap.topic_pattern', value='/vrpn_mocap/{body}/pose'),
+        Parameter('mocap.bodies', value=BODIES)])
+    assert ctrl.pose_topics == [f'/vrpn_mocap/{b}/pose' for b in BODIES]
+    probe = rclpy.create_node('torque_probe', context=ctx)
+    got = {r: [] for r in ctrl.robots}
+    for r in ctrl.robots:
+        probe.create_subscription(JointState, f'/{r}/wheel_torques',
+                                  lambda m, r=r: got[r].append(cv.wheel_efforts(m)),
+                                  tp.RELIABLE)
+    executor = SingleThreadedExecutor(context=ctx)
+    executor.add_node(ctrl)
+    executor.add_node(probe)
+    mocap = subprocess.Popen([sys.executable, '-c', VRPN], stdout=subprocess.PIPE,
+                             stderr=subprocess.STDOUT)
+    try:
+        deadline = time.monotonic() + 30.0
+        while min(len(v) for v in got.values()) < 40 or ctrl.mocap.missing[2] < 3 or \
+                ctrl.mocap.late[3] < 3:
+            assert mocap.poll() is None, mocap.stdout.read().decode()
+            assert time.monotonic() < deadline, f'torques {got}, diag {ctrl.diagnostics()}'
+            executor.spin_once(timeout_sec=0.05)
+    finally:
+        mocap.terminate()
+        try:
+            mocap.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            mocap.kill()
+        executor.shutdown()
+        probe.destroy_node()
+    try:
+        tau_l, tau_r = _expected()
+        for i, r in enumerate(ctrl.robots):
+            stamps = [s for s, _, _ in got[r]]
+            # the source stamp of the frame's first body is kept; no frame without rb_gamma
+            assert all((s - STAMP0) % PERIOD == 0 for s in stamps)
+            assert all((s - STAMP0) // PERIOD % 5 != 4 for s in stamps)
+            _, tl, tr = got[r][-1]
+            assert (tl, tr) == pytest.approx((tau_l[i], tau_r[i]), rel=1e-9, abs=1e-12)
+        d = ctrl.diagnostics()
+        # only the occluded body is reported missing, only the repeated one late
+        assert d['mocap_missing'].startswith('rb_gamma:') and ',' not in d['mocap_missing']
+        assert d['mocap_late'].startswith('rb_delta:') and ',' not in d['mocap_late']
+        assert d['mocap_late_total'] >= 3 and d['mocap_missing_total'] >= 3
+        assert ctrl.rejected == 0
+    finally:
+        ctrl.destroy_node()
