@@ -135,8 +135,10 @@ def _spin_until(executor, pred, timeout=20.0):
 
 
 def test_driver_velocity_mode_integrates_torques_into_cmd_vel(ctx):
+    # the watchdog (wall clock here) at its longest, 0.42 s: it must not fire between inputs
     drv = DriverNode(context=ctx, namespace='/small1', parameter_overrides=[
-        Parameter('config_file', value=str(VEL))])
+        Parameter('config_file', value=str(VEL)),
+        Parameter('driver.watchdog_periods', value=100.0)])
     assert drv.integrator is not None and drv.pub_vel is not None
     probe = rclpy.create_node('probe', context=ctx)
     got = []
@@ -169,6 +171,16 @@ def test_driver_velocity_mode_integrates_torques_into_cmd_vel(ctx):
         _spin_until(ex, lambda: got[-1][0] == 2000)
         assert got[-1][1:] == (0.0, 0.0)                   # e-stopped: zero twist
         assert drv.rejected == 0
+        # the watchdog: no input for 0.42 s -> zero twist stamped with the node's clock
+        estop.publish(Bool(data=False))
+        _spin_until(ex, lambda: not drv.estopped)
+        pub.publish(cv.wheel_msg(0.02, 0.03, 3000))
+        _spin_until(ex, lambda: got[-1][0] == 3000)
+        assert got[-1][1] != 0.0
+        _spin_until(ex, lambda: drv.zeroed, timeout=5.0)
+        _spin_until(ex, lambda: got[-1][0] > 10**15)
+        assert got[-1][1:] == (0.0, 0.0)
+        assert float(drv.integrator.v) == 0.0 and float(drv.integrator.w) == 0.0
     finally:
         ex.shutdown()
         drv.destroy_node()
@@ -181,3 +193,55 @@ def test_run_suite_velocity_chain_agrees_with_the_headless_chain(ctx):
     assert summary['lockstep_timeouts'] == 0 and summary['rejected_inputs'] == 0
     np.testing.assert_allclose(phi, ref.series['phi'][:, 0], rtol=1e-6, atol=1e-9)
     assert summary['energy']['V0'] == pytest.approx(ref.summaries[0]['energy']['V0'])
+
+
+def test_controller_takes_the_latest_base_odometry(ctx):
+    """velocity.odom_sync latest: a base's wheel odometry on its own clock (not stamped like
+    the mocap frames) supplies (v, w); odometry older than 0.1 s skips the frame."""
+    from geometry_msgs.msg import PoseArray
+    from nav_msgs.msg import Odometry
+
+    from pbc_formation.core.controllers import make_controller
+    from pbc_formation.core.drive import wheel_torques
+    from pbc_formation.nodes.controller import ControllerNode
+    ctrl = ControllerNode(context=ctx, parameter_overrides=[
+        Parameter('config_file', value=str(VEL)), Parameter('scheme', value='pbsc'),
+        Parameter('velocity.odom_sync', value='latest')])
+    probe = rclpy.create_node('probe', context=ctx)
+    got = []
+    probe.create_subscription(JointState, '/small2/wheel_torques',
+                              lambda m: got.append(cv.wheel_efforts(m)), tp.RELIABLE)
+    pub_pose = probe.create_publisher(PoseArray, '/mocap/poses', tp.RELIABLE)
+    pub_odom = [probe.create_publisher(Odometry, f'/{r}/odom', tp.RELIABLE)
+                for r in ctrl.robots]
+    ex = SingleThreadedExecutor(context=ctx)
+    ex.add_node(ctrl)
+    ex.add_node(probe)
+    x, y, th = np.array([0.1, 1.2, 0.4]), np.array([0.0, 0.3, 1.1]), np.array([0.2, -1.0, 2.0])
+    v, w = np.array([0.05, -0.1, 0.2]), np.array([0.3, 0.0, -0.4])
+    t0 = 5_000_000_000
+    try:
+        _spin_until(ex, lambda: pub_pose.get_subscription_count() > 0 and all(
+            p.get_subscription_count() > 0 for p in pub_odom) and
+            ctrl.pub_torque[2].get_subscription_count() > 0)
+        for i, p in enumerate(pub_odom):        # stamped 3.1 ms before the frame, own clock
+            p.publish(cv.odometry_msg(ctrl.robots[i], 0.0, 0.0, 0.0, v[i], w[i],
+                                      t0 - 3_100_000 + i))
+        _spin_until(ex, lambda: len(ctrl.latest_odom) == 3)
+        pub_pose.publish(cv.pose_array_msg(x, y, th, t0))
+        _spin_until(ex, lambda: len(got) == 1)
+        cfg = load_config(VEL, scheme='pbsc')
+        est = cfg.estimates()
+        core = make_controller('pbsc', cfg.gains(), cfg.formation, est.theta,
+                               mass_hat=est.mass)
+        out = core.step(0.0, x, y, th, v, w, cfg.control_period)
+        tl, tr = wheel_torques(out.u_s, out.u_r, cfg.fleet.wheel_radius, cfg.fleet.half_track)
+        assert got[0] == (t0, pytest.approx(tl[2], rel=1e-12), pytest.approx(tr[2], rel=1e-12))
+        stale = ctrl.assembler.stale
+        pub_pose.publish(cv.pose_array_msg(x, y, th, t0 + 200_000_000))   # odometry 0.2 s old
+        _spin_until(ex, lambda: ctrl.assembler.stale > stale)
+        assert len(got) == 1
+    finally:
+        ex.shutdown()
+        ctrl.destroy_node()
+        probe.destroy_node()

@@ -278,6 +278,10 @@ for _q in [
        '/vrpn_mocap/{body}/pose'),
     _p('mocap.bodies', 'str_list', None, 'mocap rigid-body name of each robot, for {body} '
        '(absent: the robot names)'),
+    _p('velocity.odom_sync', 'str', 'stamp', 'velocity.source plant: stamp (odometry '
+       'stamped like the pose frame, as the simulator sends it) or latest (each robot\'s '
+       'newest odometry, e.g. a base\'s wheel odometry; older than 0.1 s: frame skipped)',
+       choices=('stamp', 'latest')),
 ]:
     PARAMETERS[_q.name] = _q
 

@@ -137,8 +137,11 @@ class ControllerNode(Node):
 
     def _make_assembler(self):
         v = self.cfg.values
+        self.assembler_odom_sync = v['velocity.odom_sync']
+        self.latest_odom = {}     # velocity.odom_sync latest: robot index -> (stamp, v, w)
         self.assembler = FrameAssembler(
-            len(self.cfg.fleet.names), need_twist=v['velocity.source'] == 'plant',
+            len(self.cfg.fleet.names), need_twist=v['velocity.source'] == 'plant' and
+            v['velocity.odom_sync'] == 'stamp',
             tolerance_ns=int(round(v['sync_tolerance'] * 1e9)))
 
     # -- parameters -------------------------------------------------------------------------
@@ -158,6 +161,7 @@ class ControllerNode(Node):
         self.cfg = cfg
         self.backend.reconfigure(cfg)
         if cfg.values['velocity.source'] != old_source or \
+                cfg.values['velocity.odom_sync'] != self.assembler_odom_sync or \
                 cfg.values['sync_tolerance'] * 1e9 != self.assembler.tolerance_ns:
             stale = self.assembler.stale
             self._make_assembler()
@@ -188,6 +192,7 @@ class ControllerNode(Node):
 
     def _on_odom(self, i, msg):
         if not self.assembler.need_twist:
+            self._keep_latest_odom(i, msg)
             return
         try:
             stamp, v, w = self._c_odom[i].decode_twist(msg)
@@ -197,7 +202,36 @@ class ControllerNode(Node):
         self._process(self.assembler.add_twist(i, stamp, v, w))
 
     # -- control step -----------------------------------------------------------------------
+    def _keep_latest_odom(self, i, msg):
+        """``velocity.odom_sync: latest``: keep each robot's newest (stamp, v, w)."""
+        if self.cfg.values['velocity.source'] != 'plant':
+            return
+        try:
+            stamp, v, w = self._c_odom[i].decode_twist(msg)
+        except (cv.MessageError, ValueError) as exc:
+            self._reject(f'{self.robots[i]}/odom', exc)
+            return
+        latest = self.latest_odom
+        if i not in latest or stamp >= latest[i][0]:
+            latest[i] = (stamp, v, w)
+
+    def _with_latest_odom(self, frame):
+        """The frame with the newest odometry twist of every robot, or None (counted
+        stale) when one is missing or older than 0.1 s before the frame's stamp."""
+        stamp = frame[0]
+        latest = self.latest_odom
+        if len(latest) < len(self.robots) or any(
+                stamp - latest[i][0] > 100_000_000 for i in range(len(self.robots))):
+            self.assembler.stale += 1
+            return None
+        v = np.array([latest[i][1] for i in range(len(self.robots))])
+        w = np.array([latest[i][2] for i in range(len(self.robots))])
+        return frame[:4] + (v, w)
+
     def _process(self, frame):
+        if frame is not None and frame[4] is None and \
+                self.cfg.values['velocity.source'] == 'plant':
+            frame = self._with_latest_odom(frame)
         if frame is None:
             return
         t_in = time.perf_counter()
