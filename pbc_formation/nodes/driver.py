@@ -17,10 +17,21 @@ with NaN/Inf, a wrong length or unknown wheel names is rejected and never reache
 than ``driver.watchdog_periods`` periods a zero command is sent (so within three periods of
 the last valid input with the default 2), and again on every later check.
 
+Velocity mode (``driver.output: velocity``, issue 7): instead of ``wheel_cmd`` the driver
+publishes ``cmd_vel`` (geometry_msgs/TwistStamped, linear.x = v, angular.z = w, the input's
+stamp) for a velocity-controlled base (ros2_control's diff_drive_controller): the commanded
+torques, after the motor model, are integrated over one control period through the reduced
+dynamics with the nominal parameters of this robot
+(:class:`~pbc_formation.core.velocity_base.NominalIntegrator`, limits ``driver.max_*``);
+e-stop and watchdog send a zero twist and reset the integrator to rest.
+
 Parameters: ``robots``, ``gear_ratio``, ``control_rate`` (read-only structure, from the
 scenario), ``wheel_torque_limit`` (the scenario's wheel-shaft limit, which ``simulate``
 applies too), ``driver.torque_constant``, ``driver.current_limit``, ``driver.torque_limit``,
-``driver.watchdog_periods`` (live), ``robot`` (default: the last namespace token).
+``driver.watchdog_periods`` (live), ``robot`` (default: the last namespace token); velocity
+mode: ``driver.output`` (start-up only), ``driver.max_*`` (live), the nominal model from
+``mass``, ``inertia``, ``com_offset``, ``wheel_radius``, ``half_track``, ``uncertainty``,
+``estimated_*``.
 """
 
 from __future__ import annotations

@@ -9,6 +9,13 @@ Inputs: ``<robot>/wheel_cmd`` (sensor_msgs/JointState, effort [tau_L, tau_R] whe
 from the command's stamp) gets zero torque), ``formation/theta_hat`` (only for the APBVC
 term of the audited V).
 
+Velocity base (``driver.output: velocity``, issue 7): ``<robot>/cmd_vel`` (TwistStamped)
+replaces ``wheel_cmd``; the held twist (zero once older than ``cmd_timeout``) is tracked by
+the base's wheel-speed loop (``base.bandwidth``, ``base.torque_limit``;
+:func:`~pbc_formation.core.velocity_base.base_hold`) at the plant rate.
+Per-robot poses go out under ``mocap.topic_pattern`` / ``mocap.bodies`` (e.g.
+``/vrpn_mocap/{body}/pose``), so the simulator can stand in for a lab's mocap driver.
+
 Outputs, once per frame (``control_rate``, default 240 Hz): ``/clock`` (sim time),
 ``mocap/poses`` (PoseArray, robots in config order), ``<robot>/pose`` (PoseStamped),
 ``<robot>/odom`` (true pose and twist; these two only while someone subscribes),
