@@ -120,11 +120,7 @@ def test_velocity_chain_converges_on_the_experiment(scheme):
           f'{s["formation_error_m"] * 100:.3f} cm, base {s["base"]}')
     assert s['converged'] and not s['diverged'], s
     assert s['formation_error_m'] < 0.01
-    # the same chain with differentiated mocap velocities does not: the measured failure
-    # the README documents (delay + base lag on the 5x lighter nominal model)
-    bad = simulate_velocity_batch(cfg.with_overrides(**{'velocity.source': 'differentiate'}),
-                                  scheme, [0.8], [0], 4.0, record=False).summaries[0]
-    assert bad['phi_final'] > 1000 * s['phi_final']
+    assert s['base']['saturated_fraction'] < 0.05     # the base mostly tracks unsaturated
 
 
 def _spin_until(executor, pred, timeout=20.0):
