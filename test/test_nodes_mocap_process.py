@@ -197,3 +197,20 @@ def test_vrpn_mocap_topics_from_another_process_drive_the_controller(ctx):
         assert ctrl.rejected == 0
     finally:
         ctrl.destroy_node()
+
+
+def test_pose_topic_names_are_validated():
+    from pbc_formation.core.errors import ConfigError
+    from pbc_formation.nodes.mocap import pose_topics
+    robots = ['wmr1', 'wmr2']
+    assert pose_topics('{robot}/pose', robots) == ['wmr1/pose', 'wmr2/pose']
+    assert pose_topics('/vrpn_mocap/{body}/pose', robots, ['a', 'b']) == \
+        ['/vrpn_mocap/a/pose', '/vrpn_mocap/b/pose']
+    for pattern, bodies, name in [('/vrpn_mocap/pose', None, 'mocap.topic_pattern'),
+                                  ('/{body}/pose', ['a'], 'mocap.bodies'),
+                                  ('/{body}/pose', ['a', 'a'], 'mocap.topic_pattern'),
+                                  ('/{body}/pose', ['a', '9x'], 'mocap.bodies'),
+                                  ('/{body}//pose', ['a', 'b'], 'mocap.topic_pattern'),
+                                  ('/{rigid}/pose', ['a', 'b'], 'mocap.topic_pattern')]:
+        with pytest.raises(ConfigError, match=name.replace('.', r'\.')):
+            pose_topics(pattern, robots, bodies)
