@@ -13,6 +13,8 @@ from pbc_formation.cli import main
 from pbc_formation.core.config import PARAMETERS, load_config
 from pbc_formation.core.errors import ConfigError
 
+from bad_input_cases import BAD_FILES, apply_change, case_id
+
 ROOT = Path(__file__).resolve().parents[1]
 SIM = ROOT / 'config' / 'thesis_sim.yaml'
 EXP = ROOT / 'config' / 'thesis_experiment.yaml'
@@ -57,66 +59,20 @@ def test_every_parameter_documented():
         assert p.allowed()
 
 
-# (mutation of the thesis config, the parameter the message must name)
-BAD_FILES = [
-    ({'mass': [6.7, -3.4, 3.4, 4.2]}, 'mass'),
-    ({'mass': [6.7, 3.4, 3.4]}, 'mass'),
-    ({'mass': 'heavy'}, 'mass'),
-    ({'inertia': [0.1, 0.0, 0.075, 0.2]}, 'inertia'),
-    ({'inertia': [0.1, float('nan'), 0.075, 0.2]}, 'inertia'),
-    ({'com_offset': [0.1, float('inf'), 0.1, 0.1]}, 'com_offset'),
-    ({'wheel_radius': [-0.03]}, 'wheel_radius'),
-    ({'robots': ['a', 'b', 'a', 'd']}, 'robots'),
-    ({'robots': ['a', 'b', 'c']}, 'mass'),
-    ({'robots': ['a', 'b c', 'd', 'e']}, 'robots'),
-    ({'scheme': 'lqr'}, 'scheme'),
-    ({'graph': 'star'}, 'graph'),
-    ({'graph': 'explicit', 'edges': [0, 1, 2, 3]}, 'edges'),
-    ({'graph': 'explicit', 'edges': [0, 1, 1]}, 'edges'),
-    ({'graph': 'explicit', 'edges': [0, 7]}, 'edges'),
-    ({'shape': 'explicit', 'offsets_x': [0.0, 1.0], 'offsets_y': [0, 0, 1, 1]}, 'offsets_x'),
-    ({'shape': 'hexagram'}, 'shape'),
-    ({'shape_size': -1.0}, 'shape_size'),
-    ({'control_rate': 2000.0}, 'plant_rate'),
-    ({'control_rate': 0.0}, 'control_rate'),
-    ({'uncertainty': 1.5}, 'uncertainty'),
-    ({'uncertainty': 1.0}, 'uncertainty'),
-    ({'duration': -5.0}, 'duration'),
-    ({'seed': -1}, 'seed'),
-    ({'seed': 1.5}, 'seed'),
-    ({'time_varying': {'k_s': -500.0}}, 'time_varying.k_s'),
-    ({'time_varying': {'b_s': float('nan')}}, 'time_varying.b_s'),
-    ({'time_varying': {'gamma': 0.0}}, 'time_varying.gamma'),
-    ({'time_varying': {'k_ss': 1.0}}, 'time_varying.k_ss'),
-    ({'switching': {'headings': [0.0]}}, 'switching.headings'),
-    ({'switching': {'headings': [0.0, 'north']}}, 'switching.headings'),
-    ({'robust': {'eta': -1.0}}, 'robust.eta'),
-    ({'robust': {'leak_norm': 'max'}}, 'robust.leak_norm'),
-    ({'velocity': {'source': 'gps'}}, 'velocity.source'),
-    ({'mass_kg': [1.0, 1.0, 1.0, 1.0]}, 'mass_kg'),
-    ({'initial_x': [0.0, 1.0, 2.0, 3.0]}, 'initial_y'),
-    ({'zoh_compensation': 'yes'}, 'zoh_compensation'),
-]
-
-
-@pytest.mark.parametrize('change,name', BAD_FILES)
+@pytest.mark.parametrize('change,name', BAD_FILES, ids=[case_id(c) for c in BAD_FILES])
 def test_malformed_file_rejected(tmp_path, change, name, capsys):
-    p = _base()
-    for key, val in change.items():
-        if isinstance(val, dict):
-            p[key] = {**p.get(key, {}), **val}
-        else:
-            p[key] = val
-    path = _write(tmp_path, p)
+    path = _write(tmp_path, apply_change(_base(), change))
     with pytest.raises(ConfigError) as info:
         load_config(path)
     assert info.value.name == name
     assert 'allowed' in str(info.value)
-    # the CLI: exit status 2, one line naming the parameter, no traceback
-    rc = main(['simulate', '--config', str(path), '--duration', '0.1'])
-    err = capsys.readouterr().err.strip()
-    assert rc == 2
-    assert len(err.splitlines()) == 1 and name in err and 'Traceback' not in err
+    # the CLI, headless and node suite: exit status 2, one line naming the parameter, its
+    # value and what is allowed, no traceback (run validates before any node starts)
+    for command in ('simulate', 'run'):
+        rc = main([command, '--config', str(path), '--duration', '0.1'])
+        err = capsys.readouterr().err.strip()
+        assert rc == 2, command
+        assert err == f'pbc-formation: error: {info.value}', command
 
 
 def test_unknown_key_suggests_closest(tmp_path):

@@ -172,10 +172,12 @@ def test_cdr_codecs_are_rclpys_serialization():
     raw[22:24] = b'\xee\xee'                       # padding after 'world\0' + count
     got = codec.decode(bytes(raw))
     assert got[0] == stamp and np.allclose(got[3], th, atol=1e-15)
-    foreign = cv.pose_array_msg(x, y, th, stamp, frame_id='')
+    foreign = cv.pose_array_msg(x, y, th, stamp)
+    foreign.poses[1].position.z = 0.5              # another layout: deserialized
     assert codec.decode(serialize_message(foreign))[1].tolist() == x.tolist()
-    with pytest.raises(cv.MessageError):
-        codec.decode(serialize_message(cv.pose_array_msg(x, y, th, stamp, frame_id='map')))
+    for frame in ('map', ''):                      # only the configured frame (input.frame_id)
+        with pytest.raises(cv.MessageError):
+            codec.decode(serialize_message(cv.pose_array_msg(x, y, th, stamp, frame_id=frame)))
     wheel = cv.WheelCodec()
     js = cv.wheel_msg(1.0, 2.0, 5)
     js.position = [9.0, 9.0]                      # another layout: read by name, not offset

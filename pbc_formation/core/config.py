@@ -58,7 +58,7 @@ class Param:
         if self.lo > -INF or self.hi < INF:
             lo = '(' if self.lo_open else '['
             hi = ')' if self.hi_open else ']'
-            base += f' in {lo}{self.lo:g}, {self.hi:g}{hi}'
+            base += f' in {lo}{_bound(self.lo, self.kind)}, {_bound(self.hi, self.kind)}{hi}'
         if self.unit:
             base += f' [{self.unit}]'
         return base
@@ -106,6 +106,13 @@ class Param:
         if value < self.lo or value > self.hi or (self.lo_open and value == self.lo) or \
                 (self.hi_open and value == self.hi):
             raise bad
+
+
+def _bound(value: float, kind: str) -> str:
+    # integer bounds in full (2147483647, not 2.14748e+09)
+    if kind in ('int', 'int_list') and math.isfinite(value):
+        return str(int(value))
+    return f'{value:g}'
 
 
 def _p(*args, **kw):
@@ -252,6 +259,23 @@ for _q in [
        '(0: none)', 'N m', 0.0),
     _p('driver.watchdog_periods', 'float', 2.0, 'zero torque once the last valid input is '
        'older than this many control periods (checked every period)', '', 0.5, 100.0),
+]:
+    PARAMETERS[_q.name] = _q
+
+# Input validation of the nodes' message callbacks (README, ROS 2 node suite: bad input).
+for _q in [
+    _p('input.frame_id', 'str', 'world', 'frame_id every pose input must carry (others are '
+       'rejected)'),
+    _p('input.max_position', 'float', 1000.0, 'poses with |x| or |y| above this are '
+       'rejected', 'm', 0, lo_open=True),
+    _p('input.max_speed', 'float', 50.0, 'odometry with |v| above this is rejected', 'm/s',
+       0, lo_open=True),
+    _p('input.max_yaw_rate', 'float', 100.0, 'odometry with |w| above this is rejected',
+       'rad/s', 0, lo_open=True),
+    _p('input.quaternion_tolerance', 'float', 0.01, 'orientations with | |q| - 1 | up to '
+       'this are normalised, others rejected', '', 0.0, 0.5),
+    _p('input.max_future', 'float', 1.0, 'pose/odometry stamps later than the node clock '
+       'plus this are rejected', 's', 0, 3600.0, lo_open=True),
 ]:
     PARAMETERS[_q.name] = _q
 

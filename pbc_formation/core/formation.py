@@ -67,7 +67,7 @@ def laplacian(n: int, edges) -> np.ndarray:
                 frontier.append(int(m))
     if len(seen) != n:
         missing = sorted(set(range(n)) - seen)
-        raise ConfigError('edges', [list(e) for e in edges],
+        raise ConfigError('edges', [[int(k) for k in e] for e in edges],
                           f'a connected graph (robots {missing} are not reached from robot 0)')
     return lap
 

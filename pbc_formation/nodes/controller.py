@@ -47,18 +47,18 @@ from pbc_formation.core.config import Config
 from pbc_formation.nodes import convert as cv
 from pbc_formation.nodes import topics as tp
 from pbc_formation.nodes.backend import ControllerBackend, FrameAssembler
-from pbc_formation.nodes.parameters import (check_changes, declare_from_table, read_values,
-                                            run_executable)
+from pbc_formation.nodes.parameters import (CheckedParameters, check_changes,
+                                            declare_from_table, read_values, run_executable)
 from pbc_formation.nodes.simulator import SCENARIO_PARAMETERS
 
 __all__ = ['ControllerNode', 'CONTROLLER_PARAMETERS', 'main']
 
 CONTROLLER_PARAMETERS = SCENARIO_PARAMETERS + ('pose_input', 'sync_tolerance',
-                                               'diagnostics_rate')
+                                               'diagnostics_rate') + cv.INPUT_PARAMETERS
 STATUS_NAME = 'pbc_formation/controller'
 
 
-class ControllerNode(Node):
+class ControllerNode(CheckedParameters, Node):
     """See the module docstring. ``**kwargs`` go to :class:`rclpy.node.Node`."""
 
     def __init__(self, node_name: str = 'controller', **kwargs):
@@ -73,6 +73,7 @@ class ControllerNode(Node):
         self.per_robot = v['pose_input'] == 'per_robot'
         self._make_assembler()
         self.rejected = 0
+        self.rejected_by = dict.fromkeys(cv.REJECT_REASONS + ('non_finite_output',), 0)
         self.latency_ns = collections.deque(maxlen=100_000)  # system clock - frame stamp
         self.compute_s = collections.deque(maxlen=100_000)   # frame complete -> published
         self._last_diag_ns = None
@@ -80,9 +81,7 @@ class ControllerNode(Node):
         self._c_wheel = cv.WheelCodec()
         self._c_theta = cv.ArrayCodec(','.join(self.robots), n)
         self._c_energy = cv.ArrayCodec(cv.CTRL_ENERGY_FIELDS, len(cv.CTRL_ENERGY_FIELDS))
-        self._c_array = cv.PoseArrayCodec(n)
-        self._c_pose = cv.PoseStampedCodec()
-        self._c_odom = [cv.OdometryCodec(r) for r in self.robots]
+        self._make_input_codecs()
         self.pub_torque = [self.create_publisher(JointState, tp.robot_topic(r, tp.WHEEL_TORQUES),
                                                  tp.RELIABLE, **tp.QUIET_PUB) for r in self.robots]
         self.pub_theta = self.create_publisher(Float64MultiArray, tp.THETA_HAT, tp.RELIABLE,
@@ -122,6 +121,12 @@ class ControllerNode(Node):
                 self.destroy_subscription(sub)
             self.sub_odom = []
 
+    def _make_input_codecs(self):
+        self.limits = cv.InputLimits.from_values(self.values)
+        self._c_array = cv.PoseArrayCodec(len(self.robots), limits=self.limits)
+        self._c_pose = cv.PoseStampedCodec(limits=self.limits)
+        self._c_odom = [cv.OdometryCodec(r, limits=self.limits) for r in self.robots]
+
     def _make_assembler(self):
         v = self.cfg.values
         self.assembler = FrameAssembler(
@@ -137,7 +142,10 @@ class ControllerNode(Node):
             return type(result)(successful=False,
                                 reason='pose_input: applies at start only (restart the node)')
         old_source = self.values['velocity.source']
+        input_changed = any(new.get(k) != self.values.get(k) for k in cv.INPUT_PARAMETERS)
         self.values = new
+        if input_changed:
+            self._make_input_codecs()
         self.cfg = cfg
         self.backend.reconfigure(cfg)
         if cfg.values['velocity.source'] != old_source or \
@@ -149,14 +157,33 @@ class ControllerNode(Node):
         return result
 
     # -- inputs -----------------------------------------------------------------------------
+    # Every input is decoded and validated by its codec (convert.InputLimits) and its stamp
+    # checked here; a rejected message is counted by reason and changes nothing.
     def _reject(self, what: str, exc: Exception):
+        reason = getattr(exc, 'reason', 'malformed')
         self.rejected += 1
-        self.get_logger().warning(f'{what} rejected: {exc}', throttle_duration_sec=1.0)
+        self.rejected_by[reason] = self.rejected_by.get(reason, 0) + 1
+        self.get_logger().warning(f'{what} rejected ({reason}): {exc}',
+                                  throttle_duration_sec=1.0)
+
+    def _check_stamp(self, stamp: int, what: str) -> None:
+        """Out of order: not after the last processed frame. Future: later than the node
+        clock plus ``input.max_future`` (once the clock runs; relative to the clock, not to
+        the last frame, so a pause in the mocap stream does not lock the input out)."""
+        last = self.assembler.last_ns
+        if last is not None and stamp <= last:
+            raise cv.MessageError(f'{what}: stamp {stamp} ns not after the last processed '
+                                  f'frame {last} ns', 'out_of_order')
+        now = self.get_clock().now().nanoseconds
+        if now > 0 and stamp > now + self.limits.max_future_ns:
+            raise cv.MessageError(f'{what}: stamp {stamp} ns more than input.max_future '
+                                  f'ahead of the clock ({now} ns)', 'future')
 
     def _on_pose_array(self, msg):
         try:
             stamp, x, y, th = self._c_array.decode(msg)
-        except (cv.MessageError, ValueError) as exc:
+            self._check_stamp(stamp, tp.POSE_ARRAY)
+        except Exception as exc:  # noqa: BLE001 -- an input boundary: count, never raise
             self._reject(tp.POSE_ARRAY, exc)
             return
         self._process(self.assembler.add_poses(stamp, x, y, th))
@@ -164,7 +191,8 @@ class ControllerNode(Node):
     def _on_pose(self, i, msg):
         try:
             stamp, x, y, th = self._c_pose.decode(msg)
-        except (cv.MessageError, ValueError) as exc:
+            self._check_stamp(stamp, f'{self.robots[i]}/pose')
+        except Exception as exc:  # noqa: BLE001
             self._reject(f'{self.robots[i]}/pose', exc)
             return
         self._process(self.assembler.add_pose(i, stamp, x, y, th))
@@ -174,7 +202,8 @@ class ControllerNode(Node):
             return
         try:
             stamp, v, w = self._c_odom[i].decode_twist(msg)
-        except (cv.MessageError, ValueError) as exc:
+            self._check_stamp(stamp, f'{self.robots[i]}/odom')
+        except Exception as exc:  # noqa: BLE001
             self._reject(f'{self.robots[i]}/odom', exc)
             return
         self._process(self.assembler.add_twist(i, stamp, v, w))
@@ -187,6 +216,12 @@ class ControllerNode(Node):
         stamp, x, y, th, v, w = frame
         res = self.backend.step(stamp, x, y, th, v, w)
         tau_l, tau_r = res.tau_l.tolist(), res.tau_r.tolist()
+        if not (np.all(np.isfinite(res.tau_l)) and np.all(np.isfinite(res.tau_r))):
+            # never a NaN on a wheel: validated inputs should make this unreachable
+            self.rejected_by['non_finite_output'] += 1
+            self.get_logger().error('non-finite wheel torques, commanding zero',
+                                    throttle_duration_sec=1.0)
+            tau_l = tau_r = [0.0] * len(tau_l)
         for i, pub in enumerate(self.pub_torque):
             pub.publish(self._c_wheel.encode(tau_l[i], tau_r[i], stamp))
         self.latency_ns.append(time.time_ns() - stamp)
@@ -209,12 +244,15 @@ class ControllerNode(Node):
                 'sigma': st['sigma'], 'switches': st['switches'],
                 'converged': st['converged'], 't_conv': st['t_conv'],
                 'stopped': st['stopped'], 'phi': st['phi'], 'rejected_inputs': self.rejected,
-                'stale_inputs': self.assembler.stale, 'robots': self.robots}
+                'stale_inputs': self.assembler.stale, 'robots': self.robots,
+                **{f'rejected.{k}': n for k, n in self.rejected_by.items()}}
 
     def publish_diagnostics(self, stamp, x, y):
         """Publish diagnostics and markers for the frame at ``stamp``."""
         d = self.diagnostics()
         level = 0 if not (d['rejected_inputs'] or d['stale_inputs']) else 1
+        if d['rejected.non_finite_output']:
+            level = 2
         msg = 'converged' if d['converged'] else 'running'
         self.pub_diag.publish(cv.diagnostics_msg(STATUS_NAME, d, stamp, level, msg))
         form = self.cfg.formation

@@ -42,7 +42,7 @@ __all__ = [
     'odometry_msg', 'odometry_to_twist', 'wheel_msg', 'wheel_efforts', 'labelled_array_msg',
     'labelled_array_values', 'clock_msg', 'diagnostics_msg', 'formation_markers',
     'CdrLayout', 'PoseArrayCodec', 'PoseStampedCodec', 'OdometryCodec', 'WheelCodec',
-    'ArrayCodec', 'ClockCodec',
+    'ArrayCodec', 'ClockCodec', 'InputLimits', 'INPUT_PARAMETERS', 'REJECT_REASONS',
 ]
 
 WHEEL_NAMES = ('left_wheel', 'right_wheel')
@@ -51,8 +51,86 @@ SIM_ENERGY_FIELDS = ('V', 'kappa_s', 'phi', 'dissipated', 'residual')
 CTRL_ENERGY_FIELDS = ('V', 'kappa_s', 'phi', 'dissipated')
 
 
+# Why an input message was rejected (the per-reason counters of the nodes' diagnostics).
+REJECT_REASONS = ('malformed', 'non_finite', 'out_of_range', 'quaternion', 'frame_id',
+                  'out_of_order', 'future')
+INPUT_PARAMETERS = ('input.frame_id', 'input.max_position', 'input.max_speed',
+                    'input.max_yaw_rate', 'input.quaternion_tolerance', 'input.max_future')
+
+
 class MessageError(PbcError, ValueError):
-    """A message that cannot be converted (the reason says why)."""
+    """A message that cannot be converted (the text says why; ``reason`` is one of
+    :data:`REJECT_REASONS`)."""
+
+    def __init__(self, text: str, reason: str = 'malformed'):
+        super().__init__(text)
+        self.reason = reason
+
+
+class InputLimits:
+    """What a pose / odometry input must satisfy (the ``input.*`` parameters).
+
+    * ``frame_id``: the only accepted ``header.frame_id`` of poses (an empty one too is
+      rejected);
+    * position: x, y, z and the quaternion finite, |x|, |y| <= ``max_position`` [m];
+    * orientation: | |q| - 1 | <= ``quaternion_tolerance``: q is normalised before the yaw is
+      taken; otherwise (a zero quaternion included) rejected;
+    * twist: |v| <= ``max_speed`` [m/s], |w| <= ``max_yaw_rate`` [rad/s], finite;
+    * stamp: ``sec >= 0`` and ``nanosec < 1e9`` (checked here); ordering and the future bound
+      ``max_future`` [s] are checked by the controller, which knows the last frame and its
+      clock.
+    """
+
+    def __init__(self, frame_id: str = 'world', max_position: float = 1000.0,
+                 max_speed: float = 50.0, max_yaw_rate: float = 100.0,
+                 quaternion_tolerance: float = 0.01, max_future: float = 1.0):
+        self.frame_id = frame_id
+        self.max_position = float(max_position)
+        self.max_speed = float(max_speed)
+        self.max_yaw_rate = float(max_yaw_rate)
+        self.quaternion_tolerance = float(quaternion_tolerance)
+        self.max_future_ns = int(round(float(max_future) * 1e9))
+
+    @classmethod
+    def from_values(cls, values: dict) -> 'InputLimits':
+        """From a node's typed parameter values (``input.*``, defaults where absent)."""
+        kw = {name.split('.', 1)[1]: values[name] for name in INPUT_PARAMETERS
+              if name in values}
+        return cls(**kw)
+
+
+_DEFAULT_LIMITS = InputLimits()
+
+
+def _stamp_ns(sec: int, nanosec: int, what: str) -> int:
+    if sec < 0 or not 0 <= nanosec < 1_000_000_000:
+        raise MessageError(f'{what}: invalid stamp sec={sec}, nanosec={nanosec}')
+    return sec * 1_000_000_000 + nanosec
+
+
+def _checked_pose(x, y, z, qx, qy, qz, qw, limits: InputLimits, what: str) -> float:
+    """Yaw [rad] of a validated pose (see :class:`InputLimits`); MessageError otherwise."""
+    vals = (x, y, z, qx, qy, qz, qw)
+    if not all(math.isfinite(q) for q in vals):
+        raise MessageError(f'{what}: non-finite value in {list(vals)}', 'non_finite')
+    lim = limits.max_position
+    if abs(x) > lim or abs(y) > lim:
+        raise MessageError(f'{what}: position ({x!r}, {y!r}) outside +-{lim:g} m '
+                           '(input.max_position)', 'out_of_range')
+    norm = math.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
+    if not abs(norm - 1.0) <= limits.quaternion_tolerance:
+        raise MessageError(f'{what}: quaternion norm {norm!r}, expected 1 +- '
+                           f'{limits.quaternion_tolerance:g} (input.quaternion_tolerance)',
+                           'quaternion')
+    if norm != 1.0:
+        qx, qy, qz, qw = qx / norm, qy / norm, qz / norm, qw / norm
+    return math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
+
+
+def _check_frame(frame_id: str, limits: InputLimits, what: str) -> None:
+    if frame_id != limits.frame_id:
+        raise MessageError(f'{what}: frame_id {frame_id!r}, expected {limits.frame_id!r} '
+                           '(input.frame_id)', 'frame_id')
 
 
 # -- time -------------------------------------------------------------------------------------
@@ -129,17 +207,22 @@ def pose_array_msg(x, y, th, stamp_ns: int, frame_id: str = WORLD_FRAME,
     return msg
 
 
-def pose_array_to_arrays(msg: PoseArray, n: int):
-    """(stamp_ns, x, y, th), arrays (n,); raises MessageError for a wrong length or NaN."""
+def pose_array_to_arrays(msg: PoseArray, n: int, limits: InputLimits | None = None):
+    """(stamp_ns, x, y, th), arrays (n,); raises MessageError for a wrong length, NaN or a
+    pose that violates ``limits`` (:class:`InputLimits`; the frame id is checked by the
+    codec)."""
+    limits = limits or _DEFAULT_LIMITS
     if len(msg.poses) != n:
         raise MessageError(f'mocap/poses: {len(msg.poses)} poses, expected {n} (one per robot)')
     xyz = np.empty((3, n))
     for i, p in enumerate(msg.poses):
-        xyz[0, i] = p.position.x
-        xyz[1, i] = p.position.y
-        xyz[2, i] = quaternion_to_yaw(p.orientation)
-    _finite(xyz, 'mocap/poses')
-    return time_to_ns(msg.header.stamp), xyz[0], xyz[1], xyz[2]
+        q, o = p.position, p.orientation
+        xyz[0, i] = q.x
+        xyz[1, i] = q.y
+        xyz[2, i] = _checked_pose(q.x, q.y, q.z, o.x, o.y, o.z, o.w, limits,
+                                  f'mocap/poses[{i}]')
+    st = msg.header.stamp
+    return _stamp_ns(st.sec, st.nanosec, 'mocap/poses'), xyz[0], xyz[1], xyz[2]
 
 
 def pose_stamped_msg(x: float, y: float, th: float, stamp_ns: int,
@@ -154,11 +237,13 @@ def pose_stamped_msg(x: float, y: float, th: float, stamp_ns: int,
     return msg
 
 
-def pose_stamped_to_pose(msg: PoseStamped):
-    """(stamp_ns, x, y, th); raises MessageError for NaN or Inf."""
-    p = msg.pose
-    x, y, th = _finite([p.position.x, p.position.y, quaternion_to_yaw(p.orientation)], 'pose')
-    return time_to_ns(msg.header.stamp), float(x), float(y), float(th)
+def pose_stamped_to_pose(msg: PoseStamped, limits: InputLimits | None = None):
+    """(stamp_ns, x, y, th); raises MessageError for NaN or Inf or a pose that violates
+    ``limits`` (:class:`InputLimits`; the frame id is checked by the codec)."""
+    q, o = msg.pose.position, msg.pose.orientation
+    th = _checked_pose(q.x, q.y, q.z, o.x, o.y, o.z, o.w, limits or _DEFAULT_LIMITS, 'pose')
+    st = msg.header.stamp
+    return _stamp_ns(st.sec, st.nanosec, 'pose'), float(q.x), float(q.y), th
 
 
 # -- odometry ---------------------------------------------------------------------------------
@@ -178,12 +263,23 @@ def odometry_msg(robot: str, x: float, y: float, th: float, v: float, w: float,
     return msg
 
 
-def odometry_to_twist(msg: Odometry):
-    """(stamp_ns, v [m/s], w [rad/s]); raises MessageError for NaN or Inf."""
+def odometry_to_twist(msg: Odometry, limits: InputLimits | None = None):
+    """(stamp_ns, v [m/s], w [rad/s]); raises MessageError for NaN or Inf or a twist beyond
+    ``limits`` (:class:`InputLimits`)."""
     v, w = msg.twist.twist.linear.x, msg.twist.twist.angular.z
+    st = msg.header.stamp
+    return _stamp_ns(st.sec, st.nanosec, 'odom'), *_checked_twist(v, w, limits)
+
+
+def _checked_twist(v: float, w: float, limits: InputLimits | None):
+    limits = limits or _DEFAULT_LIMITS
     if not (math.isfinite(v) and math.isfinite(w)):
-        raise MessageError(f'odom: non-finite twist {[v, w]}')
-    return time_to_ns(msg.header.stamp), v, w
+        raise MessageError(f'odom: non-finite twist {[v, w]}', 'non_finite')
+    if abs(v) > limits.max_speed or abs(w) > limits.max_yaw_rate:
+        raise MessageError(f'odom: twist (v, w) = ({v!r}, {w!r}) beyond '
+                           f'({limits.max_speed:g} m/s, {limits.max_yaw_rate:g} rad/s) '
+                           '(input.max_speed, input.max_yaw_rate)', 'out_of_range')
+    return v, w
 
 
 # -- wheels -----------------------------------------------------------------------------------
@@ -205,15 +301,16 @@ def wheel_efforts(msg: JointState):
     effort = list(msg.effort)
     if len(effort) != len(names):
         raise MessageError(f'wheel command: {len(names)} names but {len(effort)} efforts')
-    try:
-        tau_l = effort[names.index(WHEEL_NAMES[0])]
-        tau_r = effort[names.index(WHEEL_NAMES[1])]
-    except ValueError:
-        raise MessageError(f'wheel command: names {names}, expected {list(WHEEL_NAMES)}') \
-            from None
+    # other joints may be listed too; each wheel exactly once
+    if any(names.count(w) != 1 for w in WHEEL_NAMES):
+        raise MessageError(f'wheel command: names {names}, expected each of '
+                           f'{list(WHEEL_NAMES)} once')
+    tau_l = effort[names.index(WHEEL_NAMES[0])]
+    tau_r = effort[names.index(WHEEL_NAMES[1])]
     if not (math.isfinite(tau_l) and math.isfinite(tau_r)):
-        raise MessageError(f'wheel command: non-finite effort {[tau_l, tau_r]}')
-    return time_to_ns(msg.header.stamp), float(tau_l), float(tau_r)
+        raise MessageError(f'wheel command: non-finite effort {[tau_l, tau_r]}', 'non_finite')
+    st = msg.header.stamp
+    return _stamp_ns(st.sec, st.nanosec, 'wheel command'), float(tau_l), float(tau_r)
 
 
 # -- labelled vectors -------------------------------------------------------------------------
@@ -465,10 +562,13 @@ def _yaw(qz: float, qw: float) -> float:
 
 
 class PoseArrayCodec:
-    """``mocap/poses`` of ``n`` robots in ``frame_id`` as CDR bytes."""
+    """``mocap/poses`` of ``n`` robots in ``frame_id`` as CDR bytes; :meth:`decode` validates
+    with ``limits`` (:class:`InputLimits`, whose ``frame_id`` replaces ``frame_id``)."""
 
-    def __init__(self, n: int, frame_id: str = WORLD_FRAME):
+    def __init__(self, n: int, frame_id: str = WORLD_FRAME, limits: InputLimits | None = None):
         self.n = n
+        self.limits = limits or InputLimits(frame_id=frame_id)
+        frame_id = self.limits.frame_id
         proto = pose_array_msg(np.zeros(n), np.zeros(n), np.zeros(n), 0, frame_id)
         slots = list(_STAMP)
         for i in range(n):
@@ -489,21 +589,29 @@ class PoseArrayCodec:
         if vals is None:
             from rclpy.serialization import deserialize_message
             msg = deserialize_message(raw, PoseArray)
-            if msg.header.frame_id not in ('', WORLD_FRAME):
-                raise MessageError(f'frame_id {msg.header.frame_id!r}, expected world')
-            return pose_array_to_arrays(msg, self.n)
+            _check_frame(msg.header.frame_id, self.limits, 'mocap/poses')
+            return pose_array_to_arrays(msg, self.n, self.limits)
         v = np.asarray(vals[2:], float).reshape(self.n, 4)
+        stamp = _stamp_ns(vals[0], vals[1], 'mocap/poses')
+        lim = self.limits
+        norm = np.hypot(v[:, 2], v[:, 3])
+        if not (np.all(np.abs(v[:, :2]) <= lim.max_position) and
+                np.all(np.abs(norm - 1.0) <= lim.quaternion_tolerance)):
+            # the exact reason (and the non-finite case) from the scalar check
+            for i, (x, y, qz, qw) in enumerate(v.tolist()):
+                _checked_pose(x, y, 0.0, 0.0, 0.0, qz, qw, lim, f'mocap/poses[{i}]')
+        if np.any(norm != 1.0):
+            v[:, 2:] /= norm[:, None]
         th = np.array([_yaw(qz, qw) for qz, qw in v[:, 2:].tolist()])
-        out = np.stack([v[:, 0], v[:, 1], th])
-        _finite(out, 'mocap/poses')
-        return vals[0] * 1_000_000_000 + vals[1], out[0], out[1], out[2]
+        return stamp, v[:, 0], v[:, 1], th
 
 
 class PoseStampedCodec:
     """``<robot>/pose`` as CDR bytes."""
 
-    def __init__(self, frame_id: str = WORLD_FRAME):
-        self.layout = CdrLayout(pose_stamped_msg(0.0, 0.0, 0.0, 0, frame_id),
+    def __init__(self, frame_id: str = WORLD_FRAME, limits: InputLimits | None = None):
+        self.limits = limits or InputLimits(frame_id=frame_id)
+        self.layout = CdrLayout(pose_stamped_msg(0.0, 0.0, 0.0, 0, self.limits.frame_id),
                                 _STAMP + _pose_slots(('pose',)))
 
     def encode(self, x: float, y: float, th: float, stamp_ns: int) -> bytes:
@@ -516,20 +624,19 @@ class PoseStampedCodec:
         if vals is None:
             from rclpy.serialization import deserialize_message
             msg = deserialize_message(raw, PoseStamped)
-            if msg.header.frame_id not in ('', WORLD_FRAME):
-                raise MessageError(f'frame_id {msg.header.frame_id!r}, expected world')
-            return pose_stamped_to_pose(msg)
+            _check_frame(msg.header.frame_id, self.limits, 'pose')
+            return pose_stamped_to_pose(msg, self.limits)
         sec, nsec, x, y, qz, qw = vals
-        th = _yaw(qz, qw)
-        if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(th)):
-            raise MessageError(f'pose: non-finite value in {[x, y, th]}')
-        return sec * 1_000_000_000 + nsec, x, y, th
+        th = _checked_pose(x, y, 0.0, 0.0, 0.0, qz, qw, self.limits, 'pose')
+        return _stamp_ns(sec, nsec, 'pose'), x, y, th
 
 
 class OdometryCodec:
     """``<robot>/odom`` (true pose and twist) as CDR bytes."""
 
-    def __init__(self, robot: str, frame_id: str = WORLD_FRAME):
+    def __init__(self, robot: str, frame_id: str = WORLD_FRAME,
+                 limits: InputLimits | None = None):
+        self.limits = limits
         proto = odometry_msg(robot, 0.0, 0.0, 0.0, 0.0, 0.0, 0, frame_id)
         slots = _STAMP + _pose_slots(('pose', 'pose')) + [
             ('d', ('twist', 'twist', 'linear', 'x')), ('d', ('twist', 'twist', 'angular', 'z'))]
@@ -545,11 +652,9 @@ class OdometryCodec:
         vals = self.layout.decode(raw)
         if vals is None:
             from rclpy.serialization import deserialize_message
-            return odometry_to_twist(deserialize_message(raw, Odometry))
-        v, w = vals[6], vals[7]
-        if not (math.isfinite(v) and math.isfinite(w)):
-            raise MessageError(f'odom: non-finite twist {[v, w]}')
-        return vals[0] * 1_000_000_000 + vals[1], v, w
+            return odometry_to_twist(deserialize_message(raw, Odometry), self.limits)
+        v, w = _checked_twist(vals[6], vals[7], self.limits)
+        return _stamp_ns(vals[0], vals[1], 'odom'), v, w
 
 
 class WheelCodec:
@@ -570,8 +675,9 @@ class WheelCodec:
             return wheel_efforts(deserialize_message(raw, JointState))
         sec, nsec, tau_l, tau_r = vals
         if not (math.isfinite(tau_l) and math.isfinite(tau_r)):
-            raise MessageError(f'wheel command: non-finite effort {[tau_l, tau_r]}')
-        return sec * 1_000_000_000 + nsec, tau_l, tau_r
+            raise MessageError(f'wheel command: non-finite effort {[tau_l, tau_r]}',
+                               'non_finite')
+        return _stamp_ns(sec, nsec, 'wheel command'), tau_l, tau_r
 
 
 class ArrayCodec:

@@ -26,10 +26,12 @@ applies too), ``driver.torque_constant``, ``driver.current_limit``, ``driver.tor
 from __future__ import annotations
 
 import sys
+import time
 
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.node import Node
 
+from diagnostic_msgs.msg import DiagnosticArray
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool
 
@@ -39,8 +41,8 @@ from pbc_formation.core.params import as_robot_array
 from pbc_formation.nodes import convert as cv
 from pbc_formation.nodes import topics as tp
 from pbc_formation.nodes.backend import MotorModel
-from pbc_formation.nodes.parameters import (check_changes, declare_from_table, read_values,
-                                            run_executable)
+from pbc_formation.nodes.parameters import (CheckedParameters, check_changes,
+                                            declare_from_table, read_values, run_executable)
 
 __all__ = ['DriverNode', 'DRIVER_PARAMETERS', 'main']
 
@@ -49,7 +51,7 @@ DRIVER_PARAMETERS = ('robots', 'gear_ratio', 'control_rate', 'wheel_torque_limit
                      'driver.watchdog_periods')
 
 
-class DriverNode(Node):
+class DriverNode(CheckedParameters, Node):
     """See the module docstring. ``**kwargs`` go to :class:`rclpy.node.Node`."""
 
     def __init__(self, node_name: str = 'driver', *, external_clock: bool = False, **kwargs):
@@ -74,6 +76,9 @@ class DriverNode(Node):
         self.last_valid = None       # time of the last valid input [ns]
         self.zeroed = False
         self.rejected = 0
+        self.rejected_by = dict.fromkeys(cv.REJECT_REASONS, 0)
+        self._diag_wall = None        # time.monotonic() of the last rejection report
+        self._diag_pending = False
         self.saturated = 0
         self.published = 0
         self.pub_cmd = self.create_publisher(JointState, tp.WHEEL_CMD, tp.RELIABLE, **tp.QUIET_PUB)
@@ -81,6 +86,11 @@ class DriverNode(Node):
                                                    self._on_torques, tp.RELIABLE,
                                                    raw=True, **tp.QUIET_SUB)
         self.estop_name = tp.estop_topic(self.get_namespace())
+        # rejections are reported on the suite's formation/diagnostics (status
+        # pbc_formation/driver/<robot>), at most once a second, checked every period
+        self.diag_name = self.estop_name[:-len(tp.ESTOP)] + tp.DIAGNOSTICS
+        self.pub_diag = self.create_publisher(DiagnosticArray, self.diag_name, tp.RELIABLE,
+                                              **tp.QUIET_PUB)
         self.sub_estop = self.create_subscription(Bool, self.estop_name, self._on_estop,
                                                   tp.LATCHED)
         self.period = 1.0 / self.values['control_rate']
@@ -125,10 +135,14 @@ class DriverNode(Node):
     def _on_torques(self, msg):
         try:
             stamp, tau_l, tau_r = self._codec.decode(msg)
-        except (cv.MessageError, ValueError) as exc:
+        except Exception as exc:  # noqa: BLE001 -- an input boundary: count, never raise
+            reason = getattr(exc, 'reason', 'malformed')
             self.rejected += 1
-            self.get_logger().warning(f'wheel_torques rejected: {exc}',
+            self.rejected_by[reason] = self.rejected_by.get(reason, 0) + 1
+            self.get_logger().warning(f'wheel_torques rejected ({reason}): {exc}',
                                       throttle_duration_sec=1.0)
+            self._diag_pending = True
+            self._report_rejections()
             return
         self.last_valid = self._now_ns()
         self.zeroed = False
@@ -148,8 +162,27 @@ class DriverNode(Node):
         self._ext_ns = int(now_ns)
         self._watchdog()
 
+    def diagnostics(self) -> dict:
+        """The KeyValues of this driver's status on ``formation/diagnostics``."""
+        return {'robot': self.robot, 'rejected_inputs': self.rejected,
+                **{f'rejected.{k}': n for k, n in self.rejected_by.items()},
+                'saturated': self.saturated, 'zeroed': self.zeroed, 'estopped': self.estopped}
+
+    def _report_rejections(self):
+        now = time.monotonic()
+        if not self._diag_pending or (self._diag_wall is not None and
+                                      now - self._diag_wall < 1.0):
+            return
+        self._diag_wall = now
+        self._diag_pending = False
+        self.pub_diag.publish(cv.diagnostics_msg(
+            f'pbc_formation/driver/{self.robot}', self.diagnostics(), self._now_ns(), 1,
+            f'{self.rejected} wheel_torques messages rejected'))
+
     def _watchdog(self):
         """Every control period: zero once the last valid input is older than the timeout."""
+        if self._diag_pending:
+            self._report_rejections()
         if self.last_valid is None:
             return
         age = (self._now_ns() - self.last_valid) * 1e-9

@@ -17,10 +17,19 @@ parameter is converted to float before the parameter is declared, as
 :class:`ParameterDescriptor` (description with unit and allowed values, a
 ``FloatingPointRange``/``IntegerRange`` when both bounds are finite, ``read_only`` for
 structure). Optional parameters without a default are declared typed but unset.
+
+At run time (``ros2 param set``, the ``SetParameters`` services) :class:`CheckedParameters`
+validates each table parameter before rclpy's own descriptor checks, so that every refusal
+names the parameter, the value and what is allowed (rclpy's type and read-only refusals name
+neither the value nor the allowed range): an undeclared name (with the closest declared
+one), a read-only one (with its current value), a value of the wrong type or out of range.
+An integer for a float parameter is converted, as in files. :func:`check_changes` then
+rebuilds the whole :class:`Config` (cross-parameter rules) in the node's on-set callback.
 """
 
 from __future__ import annotations
 
+import difflib
 import math
 
 from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
@@ -32,7 +41,7 @@ from pbc_formation.core.config import PARAMETERS, Config, load_yaml_parameters
 from pbc_formation.core.errors import ConfigError
 
 __all__ = ['TYPES', 'descriptor', 'declare_from_table', 'read_values', 'check_changes',
-           'CONFIG_FILE', 'usage_requested']
+           'CONFIG_FILE', 'usage_requested', 'CheckedParameters', 'precheck']
 
 CONFIG_FILE = 'config_file'
 
@@ -137,10 +146,71 @@ def check_changes(current: dict, params, build_config: bool = True):
             if isinstance(value, (list, tuple)) or hasattr(value, 'tolist'):
                 value = list(value)
             new[prm.name] = PARAMETERS[prm.name].check(value)
-        cfg = Config(dict(new)) if build_config else None
     except ConfigError as exc:
         return SetParametersResult(successful=False, reason=str(exc)), None, None
+    try:
+        cfg = Config(dict(new)) if build_config else None
+    except ConfigError as exc:
+        # a cross-parameter rule: name what was set, then the rule that failed
+        changed = [p for p in params if p.name in PARAMETERS]
+        if len(changed) == 1 and changed[0].name != exc.name:
+            prm = changed[0]
+            reason = str(ConfigError(prm.name, new[prm.name],
+                                     f'consistent with the other parameters ({exc})'))
+        else:
+            reason = str(exc)
+        return SetParametersResult(successful=False, reason=reason), None, None
     return SetParametersResult(successful=True), new, cfg
+
+
+def _plain(value):
+    if isinstance(value, (list, tuple)) or hasattr(value, 'tolist'):
+        return list(value)
+    return value
+
+
+def precheck(node, prm):
+    """``(parameter, None)`` ready for rclpy (typed as the table says), or ``(None, reason)``
+    with the reason of a :class:`ConfigError` (see the module doc)."""
+    name, value = prm.name, _plain(prm.value)
+    if not node.has_parameter(name):
+        names = node.list_parameters([], 0).names
+        close = difflib.get_close_matches(name, names, n=1, cutoff=0.5)
+        hint = f' (did you mean {close[0]!r}?)' if close else ''
+        return None, str(ConfigError(name, value, f'a parameter of node '
+                                     f'{node.get_fully_qualified_name()}{hint}'))
+    p = PARAMETERS.get(name)
+    if p is None:
+        return prm, None      # config_file, robot, use_sim_time: rclpy's checks
+    if p.read_only:
+        try:
+            current = _plain(node.get_parameter(name).value)
+        except ParameterUninitializedException:
+            current = None
+        return None, str(ConfigError(name, value, f'read-only (structure, fixed at start: '
+                                     f'--ros-args -p / a params file); current value '
+                                     f'{current!r}'))
+    if prm.type_ == Parameter.Type.NOT_SET:
+        return None, str(ConfigError(name, None, 'a value (parameters cannot be unset)'))
+    try:
+        checked = p.check(value)
+    except ConfigError as exc:
+        return None, str(exc)
+    return Parameter(name, TYPES[p.kind], _to_ros(p, checked)), None
+
+
+class CheckedParameters:
+    """Mixin for :class:`rclpy.node.Node` subclasses: :func:`precheck` every parameter of a
+    ``set_parameters_atomically`` call (the path of both parameter services) first."""
+
+    def set_parameters_atomically(self, parameter_list):
+        checked = []
+        for prm in parameter_list:
+            prm, reason = precheck(self, prm)
+            if reason is not None:
+                return SetParametersResult(successful=False, reason=reason)
+            checked.append(prm)
+        return super().set_parameters_atomically(checked)
 
 
 def usage_requested(args=None) -> bool:

@@ -43,6 +43,7 @@ from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from rclpy.task import Future
 
+from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseArray, PoseStamped
 from nav_msgs.msg import Odometry
 from rosgraph_msgs.msg import Clock as ClockMsg
@@ -53,14 +54,14 @@ from pbc_formation.core.config import PARAMETERS, Config
 from pbc_formation.nodes import convert as cv
 from pbc_formation.nodes import topics as tp
 from pbc_formation.nodes.backend import PlantBackend
-from pbc_formation.nodes.parameters import (check_changes, declare_from_table, read_values,
-                                            run_executable)
+from pbc_formation.nodes.parameters import (CheckedParameters, check_changes,
+                                            declare_from_table, read_values, run_executable)
 
 __all__ = ['SimulatorNode', 'SIMULATOR_PARAMETERS', 'main']
 
 NODE_ONLY = {'pose_input', 'sync_tolerance', 'diagnostics_rate', 'mocap.latency',
              'mocap.drop_rate', 'lockstep', 'lockstep_timeout', 'cmd_timeout'} | \
-    {n for n in PARAMETERS if n.startswith('driver.')}
+    {n for n in PARAMETERS if n.startswith(('driver.', 'input.'))}
 SCENARIO_PARAMETERS = tuple(n for n in PARAMETERS if n not in NODE_ONLY)
 SIMULATOR_PARAMETERS = SCENARIO_PARAMETERS + ('mocap.latency', 'mocap.drop_rate', 'lockstep',
                                               'lockstep_timeout', 'cmd_timeout')
@@ -69,7 +70,7 @@ LIVE = frozenset({'mocap.position_noise', 'mocap.yaw_noise', 'cmd_timeout',
 START_SETTLE_S = 0.5   # wall time between "all endpoints matched" and frame 0 (auto start)
 
 
-class SimulatorNode(Node):
+class SimulatorNode(CheckedParameters, Node):
     """See the module docstring. ``**kwargs`` go to :class:`rclpy.node.Node`."""
 
     def __init__(self, node_name: str = 'simulator', *, autostart: bool = True, **kwargs):
@@ -101,6 +102,9 @@ class SimulatorNode(Node):
         self._ready_since = None
         self.finished = False
         self.rejected = 0
+        self.rejected_by = dict.fromkeys(cv.REJECT_REASONS, 0)
+        self._diag_wall = None        # time.monotonic() of the last rejection report
+        self._diag_pending = False
         self.lockstep_timeouts = 0
         self.pose_pub_wall = {}   # stamp_ns -> time.perf_counter() at publication (bench)
         self.done = Future()
@@ -122,6 +126,8 @@ class SimulatorNode(Node):
                                                 **tp.QUIET_PUB)
         self.pub_pose = [self.create_publisher(PoseStamped, tp.robot_topic(r, tp.POSE),
                                                tp.SENSOR, **tp.QUIET_PUB) for r in self.robots]
+        self.pub_diag = self.create_publisher(DiagnosticArray, tp.DIAGNOSTICS, tp.RELIABLE,
+                                              **tp.QUIET_PUB)
         self.pub_odom = [self.create_publisher(Odometry, tp.robot_topic(r, tp.ODOM),
                                                tp.RELIABLE, **tp.QUIET_PUB) for r in self.robots]
         # subscriptions
@@ -193,8 +199,8 @@ class SimulatorNode(Node):
     def _on_theta_hat(self, msg):
         try:
             vals = self._c_theta.decode(msg)
-        except (cv.MessageError, ValueError):
-            self.rejected += 1
+        except Exception as exc:  # noqa: BLE001 -- an input boundary: count, never raise
+            self._reject(tp.THETA_HAT, exc)
             return
         self.theta_hat = vals
         if self.lockstep and self.waiting_ns is not None and self.need_theta:
@@ -205,10 +211,8 @@ class SimulatorNode(Node):
     def _on_wheel_cmd(self, i: int, msg):
         try:
             stamp, tau_l, tau_r = self._c_wheel.decode(msg)
-        except (cv.MessageError, ValueError) as exc:
-            self.rejected += 1
-            self.get_logger().warning(f'{self.robots[i]}/wheel_cmd rejected: {exc}',
-                                      throttle_duration_sec=1.0)
+        except Exception as exc:  # noqa: BLE001
+            self._reject(f'{self.robots[i]}/wheel_cmd', exc)
             return
         if stamp >= self.cmd_stamp[i]:
             self.cmd_l[i] = tau_l
@@ -219,6 +223,34 @@ class SimulatorNode(Node):
             self.frame_r[i] = tau_r
             self.got[i] = True
             self._maybe_advance()
+
+    def _reject(self, what: str, exc: Exception):
+        reason = getattr(exc, 'reason', 'malformed')
+        self.rejected += 1
+        self.rejected_by[reason] = self.rejected_by.get(reason, 0) + 1
+        self.get_logger().warning(f'{what} rejected ({reason}): {exc}',
+                                  throttle_duration_sec=1.0)
+        self._diag_pending = True
+        self._report_rejections()
+
+    def diagnostics(self) -> dict:
+        """The KeyValues of the simulator's status on ``formation/diagnostics``."""
+        return {'rejected_inputs': self.rejected,
+                **{f'rejected.{k}': n for k, n in self.rejected_by.items()},
+                'lockstep_timeouts': self.lockstep_timeouts, 't': self.backend.t}
+
+    def _report_rejections(self):
+        """Publish the rejection counters (status pbc_formation/simulator), at most once a
+        second; checked on each rejection and each frame."""
+        now = time.monotonic()
+        if not self._diag_pending or (self._diag_wall is not None and
+                                      now - self._diag_wall < 1.0):
+            return
+        self._diag_wall = now
+        self._diag_pending = False
+        self.pub_diag.publish(cv.diagnostics_msg(
+            'pbc_formation/simulator', self.diagnostics(), self._last_stamp, 1,
+            f'{self.rejected} input messages rejected'))
 
     def _maybe_advance(self):
         if self.got.all() and (self.got_theta or not self.need_theta):
@@ -290,6 +322,8 @@ class SimulatorNode(Node):
         self.got[:] = False
         self.got_theta = False
         self.waiting_ns = None
+        if self._diag_pending:
+            self._report_rejections()
         if frame is not None:
             self._send(frame)
         if self.pub_energy.get_subscription_count() > 0:
