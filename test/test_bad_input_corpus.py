@@ -167,6 +167,8 @@ def test_parameter_services_reject_the_corpus(ctx):
         assert ok.successful, ok.reason
         assert ctrl.backend.ctrl.gains.b_s == 120.0
         assert svc.get('controller', ['time_varying.b_s']) == [120.0]
+        ok = svc.set('controller', 'input.frame_id', 'map')
+        assert ok.successful and ctrl.limits.frame_id == ctrl._c_array.limits.frame_id == 'map'
         ok = svc.set('driver', 'driver.current_limit', 2.0)
         assert ok.successful and svc.nodes['driver'].model.current_limit == 2.0
         ok = svc.set('simulator', 'cmd_timeout', 0.2)
