@@ -9,8 +9,9 @@ default) or ``<robot>/pose`` (PoseStamped, sensor-data QoS, ``pose_input: per_ro
 real mocap drivers: poses whose stamps lie within ``sync_tolerance`` form one frame).
 Velocities: ``velocity.source: plant`` takes (v, w) from ``<robot>/odom`` of the same stamp;
 ``differentiate`` differentiates and low-pass filters the poses. A frame is processed when
-complete; older incomplete frames are dropped and counted as stale; malformed or non-finite
-messages are counted as rejected.
+complete; older incomplete frames are dropped and counted as stale; malformed, non-finite,
+out-of-range, wrong-frame, out-of-order or far-future messages are rejected and counted by
+reason (``input.*`` parameters, :class:`~pbc_formation.nodes.convert.InputLimits`).
 
 Outputs per processed frame: ``<robot>/wheel_torques`` (JointState, effort [tau_L, tau_R]
 [N m] from :func:`pbc_formation.core.drive.wheel_torques`, header stamp = the frame's stamp),

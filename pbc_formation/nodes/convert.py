@@ -100,6 +100,7 @@ class InputLimits:
 
 
 _DEFAULT_LIMITS = InputLimits()
+_UNIT = 1e-12       # |q| this close to 1 is used as it is (bit for bit as before)
 
 
 def _stamp_ns(sec: int, nanosec: int, what: str) -> int:
@@ -122,7 +123,7 @@ def _checked_pose(x, y, z, qx, qy, qz, qw, limits: InputLimits, what: str) -> fl
         raise MessageError(f'{what}: quaternion norm {norm!r}, expected 1 +- '
                            f'{limits.quaternion_tolerance:g} (input.quaternion_tolerance)',
                            'quaternion')
-    if norm != 1.0:
+    if abs(norm - 1.0) > _UNIT:
         qx, qy, qz, qw = qx / norm, qy / norm, qz / norm, qw / norm
     return math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
 
@@ -600,7 +601,7 @@ class PoseArrayCodec:
             # the exact reason (and the non-finite case) from the scalar check
             for i, (x, y, qz, qw) in enumerate(v.tolist()):
                 _checked_pose(x, y, 0.0, 0.0, 0.0, qz, qw, lim, f'mocap/poses[{i}]')
-        if np.any(norm != 1.0):
+        if np.any(np.abs(norm - 1.0) > _UNIT):
             v[:, 2:] /= norm[:, None]
         th = np.array([_yaw(qz, qw) for qz, qw in v[:, 2:].tolist()])
         return stamp, v[:, 0], v[:, 1], th

@@ -13,7 +13,9 @@ constant, current and motor-torque limits (0: none); saturation scales both whee
 so the ratio (the turning direction) is kept. One command per valid input, with the input's
 stamp (so the simulator can match it to the mocap frame); zero while e-stopped. A message
 with NaN/Inf, a wrong length or unknown wheel names is rejected and never reaches
-``wheel_cmd``. Watchdog: checked every control period; once the last valid input is older
+``wheel_cmd``; rejections are counted by reason and reported on the suite's
+``formation/diagnostics`` (status ``pbc_formation/driver/<robot>``, at most once a second,
+after a rejection). Watchdog: checked every control period; once the last valid input is older
 than ``driver.watchdog_periods`` periods a zero command is sent (so within three periods of
 the last valid input with the default 2), and again on every later check.
 

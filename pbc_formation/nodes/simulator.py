@@ -13,9 +13,10 @@ Outputs, once per frame (``control_rate``, default 240 Hz): ``/clock`` (sim time
 ``mocap/poses`` (PoseArray, robots in config order), ``<robot>/pose`` (PoseStamped),
 ``<robot>/odom`` (true pose and twist; these two only while someone subscribes),
 ``sim/energy`` (the
-true audit: V, kappa_s, phi, dissipated, residual [J]). Stamps: sim time in lock-step
-(frame k at k / control_rate from 0), the system clock in real-time mode (like a mocap
-driver), so latency is measurable against the stamp.
+true audit: V, kappa_s, phi, dissipated, residual [J]); after a rejected input, at most once
+a second, ``formation/diagnostics`` (status ``pbc_formation/simulator``, rejection counts).
+Stamps: sim time in lock-step (frame k at k / control_rate from 0), the system clock in
+real-time mode (like a mocap driver), so latency is measurable against the stamp.
 
 Modes: ``lockstep: true`` advances one control period only when the commands stamped with the
 last published frame arrived from every robot (and, for APBVC, that frame's theta_hat), or
