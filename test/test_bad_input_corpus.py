@@ -160,6 +160,9 @@ def test_parameter_services_reject_the_corpus(ctx):
                 assert a == b or (isinstance(a, float) and math.isnan(a) and math.isnan(b)), \
                     (k, n, a, b)
             assert _same(_state(svc.nodes[k]), states[k]), k
+        res = svc.set('driver', 'robot', 'wmr3')           # node-specific structure too
+        assert not res.successful and res.reason.startswith("robot: invalid value 'wmr3'; ")
+        assert "read-only" in res.reason and "current value 'wmr1'" in res.reason
         # the refusals are not blanket: a valid change is applied (an integer for a float
         # parameter is converted, as in files), and visible through the service
         ctrl = svc.nodes['controller']

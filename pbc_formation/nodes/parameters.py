@@ -180,9 +180,7 @@ def precheck(node, prm):
         return None, str(ConfigError(name, value, f'a parameter of node '
                                      f'{node.get_fully_qualified_name()}{hint}'))
     p = PARAMETERS.get(name)
-    if p is None:
-        return prm, None      # config_file, robot, use_sim_time: rclpy's checks
-    if p.read_only:
+    if node.describe_parameter(name).read_only:      # table structure, config_file, robot
         try:
             current = _plain(node.get_parameter(name).value)
         except ParameterUninitializedException:
@@ -190,6 +188,8 @@ def precheck(node, prm):
         return None, str(ConfigError(name, value, f'read-only (structure, fixed at start: '
                                      f'--ros-args -p / a params file); current value '
                                      f'{current!r}'))
+    if p is None:
+        return prm, None      # use_sim_time and other node-specific ones: rclpy's checks
     if prm.type_ == Parameter.Type.NOT_SET:
         return None, str(ConfigError(name, None, 'a value (parameters cannot be unset)'))
     try:
