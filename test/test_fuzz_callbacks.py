@@ -46,8 +46,9 @@ ANY_FLOAT = st.floats(allow_nan=True, allow_infinity=True)
 
 
 def _mostly(ok, bad, p_bad=0.1):
-    """``ok`` most of the time, else ``bad``."""
-    return st.integers(0, 99).flatmap(lambda k: bad if k < 100 * p_bad else ok)
+    """``ok`` most of the time, else ``bad`` (one_of picks a branch uniformly; flatmap would
+    build a strategy per draw, several times slower)."""
+    return st.one_of(*([ok] * max(1, round((1 - p_bad) / p_bad))), bad)
 
 
 COORD = st.one_of(st.floats(-5.0, 5.0), WILD, ANY_FLOAT)
