@@ -119,6 +119,7 @@ class Controller(abc.ABC):
 
     scheme = ''
     switching = False
+    impl = 'vector'     # 'scalar' for the fast path of controllers/scalar.py
 
     def __init__(self, gains: Gains, formation: Formation, theta_hat0, batch_shape=(),
                  mass_hat=None):
