@@ -20,7 +20,8 @@ import math
 import numpy as np
 
 __all__ = ['X', 'Y', 'TH', 'V', 'W', 'Z', 'NSTATE', 'make_state', 'reduced_rhs', 'rk4_step',
-           'integrate_hold', 'integrate_hold_scalar', 'full_matrices', 'kinetic_energy']
+           'integrate_hold', 'integrate_hold_scalar',
+           'integrate_hold_floats', 'full_matrices', 'kinetic_energy']
 
 X, Y, TH, V, W, Z = range(6)
 NSTATE = 6
@@ -122,15 +123,22 @@ def integrate_hold_scalar(state, u_s, u_r, period, substeps, mass, inertia, thet
     robots it is ~6x faster than the vectorised form, whose cost at N = 4 is numpy call
     overhead; the simulator node uses it for small fleets.
     """
+    cols = integrate_hold_floats(state.T.tolist(), np.ravel(u_s).tolist(),
+                                 np.ravel(u_r).tolist(), period, substeps,
+                                 np.ravel(mass).tolist(), np.ravel(inertia).tolist(),
+                                 np.ravel(theta).tolist())
+    return np.array(cols, dtype=float).T.copy()
+
+
+def integrate_hold_floats(cols, u_s, u_r, period, substeps, mass, inertia, theta) -> list:
+    """:func:`integrate_hold` on lists: ``cols`` one (x, y, th, v, w, z) per robot, inputs
+    and parameters lists of N floats; returns the new list of per-robot 6-tuples."""
     h = period / substeps
     hh = 0.5 * h
     h6 = h / 6.0
     cos, sin = math.cos, math.sin
-    out = np.empty_like(state)
-    cols = state.T.tolist()
-    for i, (x, y, th, v, w, z) in enumerate(cols):
-        us, ur = float(u_s[i]), float(u_r[i])
-        m, inr, tq = float(mass[i]), float(inertia[i]), float(theta[i])
+    out = []
+    for (x, y, th, v, w, z), us, ur, m, inr, tq in zip(cols, u_s, u_r, mass, inertia, theta):
         for _ in range(substeps):
             a1 = v * cos(th)
             b1 = v * sin(th)
@@ -171,7 +179,7 @@ def integrate_hold_scalar(state, u_s, u_r, period, substeps, mass, inertia, thet
             v = v + h6 * (d1 + 2.0 * d2 + 2.0 * d3 + d4)
             w = w + h6 * (e1 + 2.0 * e2 + 2.0 * e3 + e4)
             z = z + h6 * (f1 + 2.0 * f2 + 2.0 * f3 + f4)
-        out[:, i] = (x, y, th, v, w, z)
+        out.append((x, y, th, v, w, z))
     return out
 
 

@@ -10,6 +10,7 @@ A scenario whose state turns non-finite is flagged ``diverged`` and frozen; the 
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 
@@ -49,9 +50,60 @@ def first_crossing(t, values, threshold):
     return np.where(found, t[idx], np.nan)
 
 
+class _Setup:
+    """Everything a run needs, built once from the config (shared by both loops)."""
+
+    def __init__(self, cfg, scheme, uncertainties, seeds, duration, impl):
+        v = cfg.values
+        self.scheme = scheme
+        self.seeds = seeds
+        self.b = b = len(seeds)
+        self.uncertainties = uncertainties
+        self.duration = duration
+        self.fleet = fleet = cfg.fleet
+        self.n = fleet.n
+        self.gains = gains = cfg.gains(scheme)
+        est = [cfg.estimates(u) for u in uncertainties]
+        theta_hat0 = np.stack([e.theta for e in est])
+        self.ctrl = make_controller(scheme, gains, cfg.formation, theta_hat0, (b,),
+                                    mass_hat=np.stack([e.mass for e in est]), impl=impl)
+        poses = [cfg.initial_poses(s) for s in seeds]
+        self.state = dyn.make_state(np.stack([p[0] for p in poses]),
+                                    np.stack([p[1] for p in poses]),
+                                    np.stack([p[2] for p in poses]))
+        self.dt = cfg.control_period
+        self.sub = cfg.substeps
+        self.steps = int(round(duration / self.dt))
+        self.gamma = gains.gamma if scheme == 'apbvc' else None
+        self.pos_std, self.yaw_std = v['mocap.position_noise'], v['mocap.yaw_noise']
+        self.rng = np.random.default_rng([v['seed'], *seeds, 7919])
+        self.differentiate = v['velocity.source'] == 'differentiate'
+        self.estimator = VelocityEstimator(v['velocity.filter_hz'], v['velocity.window']) \
+            if self.differentiate else None
+        self.form = cfg.formation
+        self.limit = v.get('wheel_torque_limit')
+
+    def saturate(self, u_s, u_r):
+        """The driver's saturation (ratio kept), if a wheel torque limit is set."""
+        if self.limit is None:
+            return u_s, u_r
+        fl = self.fleet
+        tl, tr = drive.wheel_torques(u_s, u_r, fl.wheel_radius, fl.half_track)
+        tl, tr, _ = drive.saturate_pair(tl, tr, self.limit)
+        return drive.body_wrench(tl, tr, fl.wheel_radius, fl.half_track)
+
+
 def simulate_batch(cfg: Config, scheme: str | None = None, uncertainties=None, seeds=None,
-                   duration: float | None = None, record: bool = True) -> SimResult:
-    """Simulate B = len(seeds) scenarios of one scheme (uncertainty per scenario)."""
+                   duration: float | None = None, record: bool = True,
+                   impl: str = 'auto') -> SimResult:
+    """Simulate B = len(seeds) scenarios of one scheme (uncertainty per scenario).
+
+    ``record=False`` keeps no time series (``series`` is empty; the summaries are complete),
+    which is what sweeps need. ``impl`` is passed to :func:`make_controller`; one scenario
+    of a small fleet (B = 1, scalar controller) runs the loop on Python floats with the
+    scalar plant (:func:`~pbc_formation.core.dynamics.integrate_hold_floats`), the same
+    operations in the same order as the array loop, so the results agree to rounding.
+    """
     scheme = scheme or cfg.scheme
     v = cfg.values
     seeds = [v['seed']] if seeds is None else list(seeds)
@@ -60,95 +112,17 @@ def simulate_batch(cfg: Config, scheme: str | None = None, uncertainties=None, s
         uncertainties = [v['uncertainty']] * b
     uncertainties = np.broadcast_to(np.asarray(uncertainties, float), (b,))
     duration = v['duration'] if duration is None else float(duration)
-    fleet = cfg.fleet
-    n = fleet.n
-    gains = cfg.gains(scheme)
-    est = [cfg.estimates(u) for u in uncertainties]
-    theta_hat0 = np.stack([e.theta for e in est])
-    ctrl = make_controller(scheme, gains, cfg.formation, theta_hat0, (b,),
-                           mass_hat=np.stack([e.mass for e in est]))
-    poses = [cfg.initial_poses(s) for s in seeds]
-    state = dyn.make_state(np.stack([p[0] for p in poses]), np.stack([p[1] for p in poses]),
-                           np.stack([p[2] for p in poses]))
-    dt = cfg.control_period
-    sub = cfg.substeps
-    steps = int(round(duration / dt))
-    mass, inertia, theta = fleet.mass, fleet.inertia, fleet.theta
-    gamma = gains.gamma if scheme == 'apbvc' else None
-    pos_std, yaw_std = v['mocap.position_noise'], v['mocap.yaw_noise']
-    rng = np.random.default_rng([v['seed'], *seeds, 7919])
-    differentiate = v['velocity.source'] == 'differentiate'
-    estimator = VelocityEstimator(v['velocity.filter_hz'], v['velocity.window']) \
-        if differentiate else None
-    form = cfg.formation
-    limit = v.get('wheel_torque_limit')
-
-    def true_energy(st, theta_hat):
-        kappa, _ = dyn.kinetic_energy(st, mass, inertia)
-        phi = form.potential(st[:, dyn.X], st[:, dyn.Y], gains.k_s)
-        return phi, lyapunov(kappa, phi, theta, theta_hat, gamma)
-
-    phi0, v0 = true_energy(state, ctrl.state.theta_hat)
-    ledger = EnergyLedger(v0)
-    k_rec = steps + 1
-    names = ('x', 'y', 'th', 'v', 'w', 'theta_hat', 'u_s', 'u_r')
-    series = {nm: np.full((k_rec, b, n), np.nan) for nm in names} if record else {}
-    scal = ('phi', 'V', 'D', 'residual', 'error', 'sigma', 'stopped')
-    series.update({nm: np.full((k_rec, b), np.nan) for nm in scal})
-    diverged = np.zeros(b, dtype=bool)
-    t_div = np.full(b, np.nan)
-    u_s = np.zeros((b, n))
-    u_r = np.zeros((b, n))
-    z_prev = state[:, dyn.Z].copy()
+    su = _Setup(cfg, scheme, uncertainties, seeds, duration, impl)
     wall0 = time.perf_counter()
-    with np.errstate(all='ignore'):
-        for k in range(k_rec):
-            t = k * dt
-            x, y, th = state[:, dyn.X], state[:, dyn.Y], state[:, dyn.TH]
-            phi, val = true_energy(state, ctrl.state.theta_hat)
-            res = ledger.update(val, np.sum(state[:, dyn.Z] - z_prev, axis=-1),
-                                ctrl.gains.b_s)
-            z_prev = state[:, dyn.Z].copy()
-            bad = ~np.all(np.isfinite(state), axis=(-2, -1)) | (np.abs(phi) > 1e12)
-            newly = bad & ~diverged
-            if np.any(newly):
-                t_div = np.where(newly, t, t_div)
-                diverged |= newly
-            # measurement and control for this instant
-            mx, my, mth = add_pose_noise(rng, x, y, th, pos_std, yaw_std)
-            if differentiate:
-                mv, mw = estimator.update(mx, my, mth, dt if k > 0 else 0.0)
-            else:
-                mv, mw = state[:, dyn.V], state[:, dyn.W]
-            if k < steps:
-                out = ctrl.step(t, mx, my, mth, mv, mw, dt)
-                u_s, u_r = out.u_s, out.u_r
-                if limit is not None:   # the driver's saturation, ratio kept
-                    tl, tr = drive.wheel_torques(u_s, u_r, fleet.wheel_radius, fleet.half_track)
-                    tl, tr, _ = drive.saturate_pair(tl, tr, limit)
-                    u_s, u_r = drive.body_wrench(tl, tr, fleet.wheel_radius, fleet.half_track)
-                u_s = np.where(diverged[:, None], 0.0, u_s)
-                u_r = np.where(diverged[:, None], 0.0, u_r)
-            if record:
-                for nm, arr in (('x', x), ('y', y), ('th', th), ('v', state[:, dyn.V]),
-                                ('w', state[:, dyn.W]), ('theta_hat', ctrl.state.theta_hat),
-                                ('u_s', u_s), ('u_r', u_r)):
-                    series[nm][k] = arr
-            series['phi'][k] = phi
-            series['V'][k] = val
-            series['D'][k] = ledger.dissipated
-            series['residual'][k] = res
-            series['error'][k] = form.error(x, y)
-            series['sigma'][k] = ctrl.state.sigma
-            series['stopped'][k] = ctrl.state.stopped
-            if k == steps:
-                break
-            new = dyn.integrate_hold(state, u_s, u_r, dt, sub, mass, inertia, theta)
-            state = np.where(diverged[:, None, None], state, new)
+    if b == 1 and su.ctrl.impl == 'scalar':
+        fin = _loop_single(su, record)
+    else:
+        fin = _loop_batch(su, record)
     wall = time.perf_counter() - wall0
-    tgrid = np.arange(k_rec) * dt
-    phi_stop = gains.phi_stop
-    t_conv = first_crossing(tgrid, series['phi'], phi_stop)
+    ctrl, gains, fleet = su.ctrl, su.gains, su.fleet
+    theta = fleet.theta
+    tgrid = np.arange(su.steps + 1) * su.dt
+    t_conv, diverged, t_div = fin['t_conv'], fin['diverged'], fin['t_div']
     summaries = []
     for i in range(b):
         summaries.append({
@@ -158,26 +132,251 @@ def simulate_batch(cfg: Config, scheme: str | None = None, uncertainties=None, s
             'duration': duration,
             'converged': bool(np.isfinite(t_conv[i])) and not diverged[i],
             't_conv': None if not np.isfinite(t_conv[i]) else float(t_conv[i]),
-            'phi_final': float(series['phi'][-1, i]),
-            'phi_stop': phi_stop,
-            'formation_error_m': float(series['error'][-1, i]),
+            'phi_final': float(fin['phi'][i]),
+            'phi_stop': gains.phi_stop,
+            'formation_error_m': float(fin['error'][i]),
             'switches': int(ctrl.state.switches[i]),
             'stopped': bool(ctrl.state.stopped[i]),
             't_stop': None if not np.isfinite(ctrl.state.t_stop[i])
             else float(ctrl.state.t_stop[i]),
             'theta_hat_final': [float(q) for q in ctrl.state.theta_hat[i]],
             'theta_true': [float(q) for q in theta],
-            'energy': {'V0': float(ledger.v0[i]), 'V_final': float(series['V'][-1, i]),
-                       'dissipated': float(ledger.dissipated[i]),
-                       'residual': float(ledger.residual[i]),
-                       'max_leak': float(max(ledger.max_leak[i], 0.0))},
+            'energy': {'V0': float(fin['v0'][i]), 'V_final': float(fin['V'][i]),
+                       'dissipated': float(fin['dissipated'][i]),
+                       'residual': float(fin['residual'][i]),
+                       'max_leak': float(max(fin['max_leak'][i], 0.0))},
             'diverged': bool(diverged[i]),
             't_diverged': None if not np.isfinite(t_div[i]) else float(t_div[i]),
             'wall_s': wall / b,
         })
-    return SimResult(scheme=scheme, t=tgrid, series=series, summaries=summaries, wall_s=wall,
+    return SimResult(scheme=scheme, t=tgrid, series=fin['series'], summaries=summaries,
+                     wall_s=wall,
                      meta={'robots': list(fleet.names), 'control_rate': v['control_rate'],
-                           'substeps': sub, 'k_s': gains.k_s, 'phi_stop': phi_stop})
+                           'substeps': su.sub, 'k_s': gains.k_s, 'phi_stop': gains.phi_stop})
+
+
+_VEC_NAMES = ('x', 'y', 'th', 'v', 'w', 'theta_hat', 'u_s', 'u_r')
+_SCAL_NAMES = ('phi', 'V', 'D', 'residual', 'error', 'sigma', 'stopped')
+
+
+def _loop_batch(su: _Setup, record: bool) -> dict:
+    """The closed loop on arrays (B, N) for a batch of scenarios."""
+    b, n, dt, steps = su.b, su.n, su.dt, su.steps
+    fleet, gains, ctrl, form = su.fleet, su.gains, su.ctrl, su.form
+    mass, inertia, theta = fleet.mass, fleet.inertia, fleet.theta
+    gamma, rng, estimator = su.gamma, su.rng, su.estimator
+    state = su.state
+
+    def true_energy(st, theta_hat):
+        kappa, _ = dyn.kinetic_energy(st, mass, inertia)
+        phi = form.potential(st[:, dyn.X], st[:, dyn.Y], gains.k_s)
+        return phi, lyapunov(kappa, phi, theta, theta_hat, gamma)
+
+    phi0, v0 = true_energy(state, ctrl.state.theta_hat)
+    ledger = EnergyLedger(v0)
+    k_rec = steps + 1
+    series = {}
+    if record:
+        series = {nm: np.full((k_rec, b, n), np.nan) for nm in _VEC_NAMES}
+        series.update({nm: np.full((k_rec, b), np.nan) for nm in _SCAL_NAMES})
+    phi_stop = gains.phi_stop
+    t_conv = np.full(b, np.nan)
+    diverged = np.zeros(b, dtype=bool)
+    t_div = np.full(b, np.nan)
+    u_s = np.zeros((b, n))
+    u_r = np.zeros((b, n))
+    z_prev = state[:, dyn.Z].copy()
+    phi = val = None
+    with np.errstate(all='ignore'):
+        for k in range(k_rec):
+            t = k * dt
+            x, y, th = state[:, dyn.X], state[:, dyn.Y], state[:, dyn.TH]
+            phi, val = true_energy(state, ctrl.state.theta_hat)
+            z = state[:, dyn.Z]
+            res = ledger.update(val, np.sum(z - z_prev, axis=-1), ctrl.gains.b_s)
+            z_prev = z
+            hit = (phi <= phi_stop) & np.isnan(t_conv)
+            if hit.any():
+                t_conv[hit] = t
+            bad = ~np.isfinite(state).all(axis=(-2, -1)) | (np.abs(phi) > 1e12)
+            newly = bad & ~diverged
+            if newly.any():
+                t_div[newly] = t
+                diverged |= newly
+            # measurement and control for this instant
+            mx, my, mth = add_pose_noise(rng, x, y, th, su.pos_std, su.yaw_std)
+            if estimator is not None:
+                mv, mw = estimator.update(mx, my, mth, dt if k > 0 else 0.0)
+            else:
+                mv, mw = state[:, dyn.V], state[:, dyn.W]
+            if k < steps:
+                out = ctrl.step(t, mx, my, mth, mv, mw, dt)
+                u_s, u_r = su.saturate(out.u_s, out.u_r)
+                if diverged.any():
+                    u_s = np.where(diverged[:, None], 0.0, u_s)
+                    u_r = np.where(diverged[:, None], 0.0, u_r)
+            if record:
+                for nm, arr in (('x', x), ('y', y), ('th', th), ('v', state[:, dyn.V]),
+                                ('w', state[:, dyn.W]), ('theta_hat', ctrl.state.theta_hat),
+                                ('u_s', u_s), ('u_r', u_r)):
+                    series[nm][k] = arr
+                series['phi'][k] = phi
+                series['V'][k] = val
+                series['D'][k] = ledger.dissipated
+                series['residual'][k] = res
+                series['error'][k] = form.error(x, y)
+                series['sigma'][k] = ctrl.state.sigma
+                series['stopped'][k] = ctrl.state.stopped
+            if k == steps:
+                break
+            new = dyn.integrate_hold(state, u_s, u_r, dt, su.sub, mass, inertia, theta)
+            state = np.where(diverged[:, None, None], state, new) if diverged.any() else new
+    return {'series': series, 't_conv': t_conv, 'diverged': diverged, 't_div': t_div,
+            'phi': phi, 'V': val, 'error': form.error(state[:, dyn.X], state[:, dyn.Y]),
+            'v0': ledger.v0, 'dissipated': ledger.dissipated, 'residual': ledger.residual,
+            'max_leak': ledger.max_leak}
+
+
+def _loop_single(su: _Setup, record: bool) -> dict:
+    """The closed loop of :func:`_loop_batch` for one scenario, on Python floats.
+
+    Same order of operations; potential, energy and formation error are taken robot by robot
+    (sums in index order), the plant by :func:`dyn.integrate_hold_floats`.
+    """
+    n, dt, steps, sub = su.n, su.dt, su.steps, su.sub
+    fleet, gains, ctrl, form = su.fleet, su.gains, su.ctrl, su.form
+    mass, inertia, theta = (a.tolist() for a in (fleet.mass, fleet.inertia, fleet.theta))
+    gamma, rng, estimator = su.gamma, su.rng, su.estimator
+    k_s, phi_stop = gains.k_s, gains.phi_stop
+    ox, oy = form.ox.tolist(), form.oy.tolist()
+    lap = form.lap.tolist()
+    lap_cols = [[(i, lap[i][j]) for i in range(n) if lap[i][j] != 0.0] for j in range(n)]
+    noisy = su.pos_std > 0 or su.yaw_std > 0
+    isfinite = math.isfinite
+
+    def potential(xs, ys):
+        erx = [a - c for a, c in zip(xs, ox)]
+        ery = [a - c for a, c in zip(ys, oy)]
+        qx = 0.0
+        qy = 0.0
+        for j, col in enumerate(lap_cols):
+            sx = 0.0
+            sy = 0.0
+            for i, lij in col:
+                sx += erx[i] * lij
+                sy += ery[i] * lij
+            qx += erx[j] * sx
+            qy += ery[j] * sy
+        return 0.5 * k_s * (qx + qy)
+
+    def error(xs, ys):
+        erx = [a - c for a, c in zip(xs, ox)]
+        ery = [a - c for a, c in zip(ys, oy)]
+        mx = sum(erx) / n
+        my = sum(ery) / n
+        acc = 0.0
+        for a, c in zip(erx, ery):
+            a -= mx
+            c -= my
+            acc += a * a + c * c
+        return math.sqrt(acc)
+
+    def energy(xs, ys, vs, th_hat):
+        phi = potential(xs, ys)
+        kappa = 0.0
+        for m, vi in zip(mass, vs):
+            kappa += m * vi * vi
+        val = 0.5 * kappa + phi
+        if gamma is not None:
+            acc = 0.0
+            for tq, q in zip(theta, th_hat):
+                e = tq - q
+                acc += e * e
+            val = val + acc / (2.0 * gamma)
+        return phi, val
+
+    cols = su.state[0].T.tolist()
+    xs, ys, ths, vs, ws, zs = (list(r) for r in zip(*cols))
+    th_hat = ctrl.state.theta_hat.ravel().tolist()
+    phi, v0 = energy(xs, ys, vs, th_hat)
+    dissipated = 0.0
+    residual = 0.0
+    max_leak = 0.0
+    t_conv = math.nan
+    diverged = False
+    t_div = math.nan
+    us = [0.0] * n
+    ur = [0.0] * n
+    z_prev = zs
+    rec = {nm: [] for nm in _VEC_NAMES + _SCAL_NAMES} if record else None
+    val = v0
+    with np.errstate(all='ignore'):
+        for k in range(steps + 1):
+            t = k * dt
+            th_hat = ctrl.state.theta_hat.ravel().tolist()
+            phi, val = energy(xs, ys, vs, th_hat)
+            dz = 0.0
+            for a, c in zip(zs, z_prev):
+                dz += a - c
+            dissipated = dissipated + ctrl.gains.b_s * dz
+            residual = val - v0 + dissipated
+            if residual > max_leak:     # np.fmax: a NaN residual is ignored
+                max_leak = residual
+            z_prev = zs
+            if phi <= phi_stop and t_conv != t_conv:
+                t_conv = t
+            if not diverged and not (all(isfinite(q) for c in cols for q in c)
+                                     and not abs(phi) > 1e12):
+                diverged = True
+                t_div = t
+            if noisy:
+                mx, my, mth = add_pose_noise(rng, np.array([xs]), np.array([ys]),
+                                             np.array([ths]), su.pos_std, su.yaw_std)
+            else:
+                mx, my, mth = xs, ys, ths
+            if estimator is not None:
+                mv, mw = estimator.update(np.asarray(mx, float).reshape(1, n),
+                                          np.asarray(my, float).reshape(1, n),
+                                          np.asarray(mth, float).reshape(1, n),
+                                          dt if k > 0 else 0.0)
+            else:
+                mv, mw = vs, ws
+            if k < steps:
+                out = ctrl.step(t, mx, my, mth, mv, mw, dt)
+                u_s, u_r = su.saturate(out.u_s, out.u_r)
+                if diverged:
+                    us = [0.0] * n
+                    ur = [0.0] * n
+                else:
+                    us = u_s.ravel().tolist()
+                    ur = u_r.ravel().tolist()
+            if record:
+                for nm, arr in (('x', xs), ('y', ys), ('th', ths), ('v', vs), ('w', ws),
+                                ('theta_hat', ctrl.state.theta_hat.ravel().tolist()),
+                                ('u_s', us), ('u_r', ur)):
+                    rec[nm].append(arr)
+                for nm, val_k in (('phi', phi), ('V', val), ('D', dissipated),
+                                  ('residual', residual), ('error', error(xs, ys)),
+                                  ('sigma', ctrl.state.sigma.item()),
+                                  ('stopped', ctrl.state.stopped.item())):
+                    rec[nm].append(val_k)
+            if k == steps:
+                break
+            if not diverged:
+                cols = dyn.integrate_hold_floats(cols, us, ur, dt, sub, mass, inertia, theta)
+                xs, ys, ths, vs, ws, zs = (list(r) for r in zip(*cols))
+    series = {}
+    if record:
+        series = {nm: np.array(rec[nm], dtype=float)[:, None, :] for nm in _VEC_NAMES}
+        series.update({nm: np.array(rec[nm], dtype=float)[:, None] for nm in _SCAL_NAMES})
+
+    def one(q):
+        return np.array([q], dtype=float)
+
+    return {'series': series, 't_conv': one(t_conv), 'diverged': np.array([diverged]),
+            't_div': one(t_div), 'phi': one(phi), 'V': one(val), 'error': one(error(xs, ys)),
+            'v0': one(v0), 'dissipated': one(dissipated), 'residual': one(residual),
+            'max_leak': one(max_leak)}
 
 
 def simulate(cfg: Config, scheme: str | None = None, uncertainty: float | None = None,

@@ -41,6 +41,8 @@ def _flat(a, n):
     """A length-n list of floats from an array-like of n (or 1) values."""
     if isinstance(a, np.ndarray):
         out = a.ravel().tolist()
+    elif type(a) is list and len(a) == n:
+        return a
     else:
         out = np.ravel(np.asarray(a, dtype=float)).tolist()
     if len(out) != n:
