@@ -83,8 +83,7 @@ def bench_sweep(smoke: bool) -> dict:
     else:
         schemes, us, seeds, duration = ['apbvc', 'rpbsc'], list(np.linspace(-0.8, 0.8, 50)), \
             list(range(10)), 30.0
-    batch = max(1, -(-len(us) * len(seeds) // jobs))
-    rows, wall = run_sweep(CONFIG, schemes, us, seeds, duration, jobs=jobs, batch=batch)
+    rows, wall = run_sweep(CONFIG, schemes, us, seeds, duration, jobs=jobs)
     peak = max(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss,
                resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) / 1024.0
     n = len(rows)

@@ -4,7 +4,8 @@
 --seeds 0-99 [--duration S] [--jobs J] [--batch B] [--out results.csv] [--plots DIR]
 [--json]``
 
-All (uncertainty, seed) pairs of one scheme are cut into batches of at most ``B`` scenarios;
+All (uncertainty, seed) pairs of one scheme are cut into batches of at most ``B`` scenarios
+(default :func:`auto_batch`: the largest batches that still give every worker a task);
 each batch is one call of :func:`pbc_formation.core.scenario.simulate_batch` (the scenarios
 advance together as arrays, each with its own supervisor, stop flag and energy ledger), and
 batches are spread over ``J`` worker processes. A diverging scenario is reported in its row
@@ -27,7 +28,8 @@ import numpy as np
 
 from pbc_formation.core.errors import ConfigError
 
-__all__ = ['ROW_FIELDS', 'parse_seeds', 'parse_floats', 'run_sweep', 'summarise', 'register']
+__all__ = ['ROW_FIELDS', 'parse_seeds', 'parse_floats', 'auto_batch', 'run_sweep', 'summarise',
+           'register']
 
 ROW_FIELDS = ('scheme', 'uncertainty', 'seed', 'converged', 't_conv', 'terminal_error_m',
               'switches', 'energy_residual_rel', 'max_leak_rel', 'theta_hat_error_rel',
@@ -93,13 +95,29 @@ def _run_chunk(config_path: str, overrides: dict, scheme: str, pairs: list, dura
     return _rows(res, cfg.fleet.theta), res.wall_s
 
 
-def run_sweep(config_path, schemes, uncertainties, seeds, duration=None, jobs=1, batch=64,
+MAX_AUTO_BATCH = 1024
+
+
+def auto_batch(n_pairs: int, n_schemes: int, jobs: int) -> int:
+    """Scenarios per core call when ``--batch`` is not given: as large as possible (the
+    per-scenario cost of a batched step falls with the batch: numpy call overhead is
+    shared) while giving every worker a task: ceil(n_pairs / ceil(jobs / n_schemes)),
+    at most :data:`MAX_AUTO_BATCH`."""
+    per_scheme = -(-max(jobs, 1) // max(n_schemes, 1))
+    return max(1, min(MAX_AUTO_BATCH, -(-n_pairs // per_scheme)))
+
+
+def run_sweep(config_path, schemes, uncertainties, seeds, duration=None, jobs=1, batch=None,
               progress=None, overrides=None) -> tuple:
-    """Run every (scheme, U, seed); return (rows sorted by scheme, U, seed; wall seconds)."""
+    """Run every (scheme, U, seed); return (rows sorted by scheme, U, seed; wall seconds).
+
+    ``batch``: scenarios per core call (None: :func:`auto_batch`)."""
     overrides = dict(overrides or {})
     tasks = []
+    pairs = [(u, s) for u in uncertainties for s in seeds]
+    if batch is None:
+        batch = auto_batch(len(pairs), len(schemes), jobs)
     for scheme in schemes:
-        pairs = [(u, s) for u in uncertainties for s in seeds]
         for k in range(0, len(pairs), batch):
             tasks.append((scheme, pairs[k:k + batch]))
     total = sum(len(p) for _, p in tasks)
@@ -217,7 +235,7 @@ def _cmd(args) -> int:
     us = parse_floats('--uncertainties', args.uncertainties) if args.uncertainties \
         else [cfg.values['uncertainty']]
     seeds = parse_seeds(args.seeds)
-    if args.jobs < 1 or args.batch < 1:
+    if args.jobs < 1 or (args.batch is not None and args.batch < 1):
         raise ConfigError('--jobs' if args.jobs < 1 else '--batch',
                           args.jobs if args.jobs < 1 else args.batch, 'an integer >= 1')
     tty = sys.stderr.isatty()
@@ -267,8 +285,9 @@ def register(sub) -> None:
                    metavar='S')
     p.add_argument('--jobs', type=int, default=os.cpu_count() or 1, metavar='J',
                    help='worker processes (default: CPU count)')
-    p.add_argument('--batch', type=int, default=64, metavar='B',
-                   help='scenarios advanced together per core call')
+    p.add_argument('--batch', type=int, default=None, metavar='B',
+                   help='scenarios advanced together per core call (default: as many as '
+                   'give every worker one task, at most %d)' % MAX_AUTO_BATCH)
     p.add_argument('--out', metavar='results.csv')
     p.add_argument('--plots', metavar='DIR')
     p.add_argument('--json', action='store_true')

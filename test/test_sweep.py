@@ -4,6 +4,7 @@ import csv
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from pbc_formation.cli import main
@@ -59,3 +60,56 @@ def test_sweep_bad_flags(flags, capsys):
     assert main(['sweep', '--config', str(SIM), '--duration', '1', *flags]) == 2
     err = capsys.readouterr().err
     assert len(err.strip().splitlines()) == 1 and 'Traceback' not in err
+
+
+def test_diverging_scenario_is_reported_and_the_others_are_unchanged(monkeypatch):
+    """Issue 5: one RPBSC scenario of a batch diverges (its controller output turns NaN
+    at t = 0.5 s, as a numerical blow-up would); its row says diverged with the time, and
+    the other rows of the same batch (converging with 7 switches by t = 14 s) equal their
+    runs alone (t_conv and switches exactly,
+    terminal error and energy residual to 1e-9 relative)."""
+    from pbc_formation.core import scenario
+    real = scenario.make_controller
+    poisoned_seed = 1
+
+    def make_controller(*args, **kwargs):
+        ctrl = real(*args, **kwargs)
+        step = ctrl.step
+        row = seeds_in_batch.index(poisoned_seed) if len(seeds_in_batch) > 1 else None
+
+        def poisoned(t, *a):
+            out = step(t, *a)
+            if row is not None and t >= 0.5:
+                out.u_s[row] = np.nan
+            return out
+        ctrl.step = poisoned
+        return ctrl
+
+    real_batch = scenario.simulate_batch
+    seeds_in_batch = []
+
+    def simulate_batch(cfg, scheme, us, seeds, *a, **k):
+        seeds_in_batch[:] = list(seeds)
+        return real_batch(cfg, scheme, us, seeds, *a, **k)
+
+    monkeypatch.setattr(scenario, 'make_controller', make_controller)
+    monkeypatch.setattr(scenario, 'simulate_batch', simulate_batch)
+    rows, _ = run_sweep(SIM, ['rpbsc'], [0.8], [0, 1, 2], duration=14.0, jobs=1, batch=3)
+    bad = [r for r in rows if r['seed'] == poisoned_seed]
+    assert len(bad) == 1 and bad[0]['diverged'] and not bad[0]['converged']
+    dt = 1 / 240
+    assert bad[0]['t_diverged'] == pytest.approx(0.5 + dt, abs=1.5 * dt)
+    summary = summarise(rows)
+    assert summary[0]['diverged'] == 1 and summary[0]['runs'] == 3
+    monkeypatch.undo()
+    cfg = load_config(SIM)
+    for r in rows:
+        if r['seed'] == poisoned_seed:
+            continue
+        one = simulate(cfg, 'rpbsc', 0.8, r['seed'], 14.0).summaries[0]
+        assert not r['diverged'] and r['t_diverged'] is None and r['converged']
+        assert r['t_conv'] == one['t_conv'] and r['switches'] == one['switches']
+        assert r['terminal_error_m'] == pytest.approx(one['formation_error_m'], rel=1e-9)
+        e = one['energy']
+        assert r['energy_residual_rel'] == pytest.approx(e['residual'] / e['V0'], rel=1e-9,
+                                                         abs=1e-12)
