@@ -6,14 +6,18 @@ step; the discrete state (sigma, switches, stopped, t_stop, ref_heading, ref_t0,
 t_last_switch) is identical. Over whole simulated runs t_conv and switches are identical.
 """
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from pbc_formation.core.config import load_config
 from pbc_formation.core.controllers import Gains, make_controller
 from pbc_formation.core.controllers.scalar import SCALAR_SCHEMES
 from pbc_formation.core.formation import Formation, edges_for, laplacian, shape_offsets
+from pbc_formation.core.scenario import simulate_batch
 
 REL = 1e-12
 ABS = 1e-12
@@ -173,3 +177,43 @@ def test_auto_selection():
         make_controller('pbvc', Gains(), form, np.ones((2, 4)), (2,), impl='scalar')
     with pytest.raises(ConfigError):
         make_controller('pbvc', Gains(), form, np.ones(4), impl='fast')
+
+
+SIM = Path(__file__).resolve().parents[1] / 'config'
+
+
+@pytest.mark.parametrize('scheme, duration', [('apbvc', 12.5), ('rpbsc', 14.5), ('pbvc', 3.0),
+                                              ('pbsc', 6.0)])
+def test_whole_runs_float_loop_equals_array_loop(scheme, duration):
+    """simulate() of one scenario runs the float loop (scalar controller and plant); the
+    array loop (impl='vector') gives the same run: t_conv, t_stop, switches identical, the
+    phi, V, residual, theta_hat, u_s, x and error series to 1e-9 relative (atol 1e-12),
+    sigma and stopped series identical. APBVC and RPBSC converge and stop within the run,
+    PBSC and RPBSC switch."""
+    cfg = load_config(SIM / 'thesis_sim.yaml', initial_box=0.3)
+    a = simulate_batch(cfg, scheme, [0.8], [3], duration)
+    b = simulate_batch(cfg, scheme, [0.8], [3], duration, impl='vector')
+    sa, sb = a.summaries[0], b.summaries[0]
+    for key in ('t_conv', 't_stop', 'switches', 'stopped', 'converged', 'diverged'):
+        assert sa[key] == sb[key], key
+    for key in ('phi', 'V', 'residual', 'theta_hat', 'u_s', 'x', 'error'):
+        np.testing.assert_allclose(a.series[key], b.series[key], rtol=1e-9, atol=1e-12,
+                                   err_msg=key)
+    np.testing.assert_array_equal(a.series['sigma'], b.series['sigma'])
+    np.testing.assert_array_equal(a.series['stopped'], b.series['stopped'])
+    if scheme in ('apbvc', 'rpbsc'):
+        assert sa['converged'] and sa['stopped']
+    if scheme in ('pbsc', 'rpbsc'):
+        assert sa['switches'] > 0
+
+
+@pytest.mark.parametrize('name', ['thesis_experiment.yaml'])
+def test_whole_run_with_noise_and_differentiation(name):
+    """Mocap noise and velocity differentiation (the experiment config) go through the
+    same random draws in both loops."""
+    cfg = load_config(SIM / name)
+    assert cfg.values['mocap.position_noise'] > 0
+    a = simulate_batch(cfg, 'rpbsc', [0.8], [1], 4.0)
+    b = simulate_batch(cfg, 'rpbsc', [0.8], [1], 4.0, impl='vector')
+    np.testing.assert_allclose(a.series['phi'], b.series['phi'], rtol=1e-9, atol=1e-12)
+    assert a.summaries[0]['switches'] == b.summaries[0]['switches']
