@@ -21,7 +21,7 @@ import numpy as np
 
 __all__ = ['X', 'Y', 'TH', 'V', 'W', 'Z', 'NSTATE', 'make_state', 'reduced_rhs', 'rk4_step',
            'integrate_hold', 'integrate_hold_scalar',
-           'integrate_hold_floats', 'full_matrices', 'kinetic_energy']
+           'integrate_hold_floats', 'integrate_hold_rows', 'full_matrices', 'kinetic_energy']
 
 X, Y, TH, V, W, Z = range(6)
 NSTATE = 6
@@ -130,6 +130,13 @@ def integrate_hold_scalar(state, u_s, u_r, period, substeps, mass, inertia, thet
     return np.array(cols, dtype=float).T.copy()
 
 
+def integrate_hold_rows(rows, u_s, u_r, period, substeps, mass, inertia, theta) -> tuple:
+    """:func:`integrate_hold_floats` on the six rows (x, y, th, v, w, z), each a list of N
+    floats; returns the six new rows (lists)."""
+    out = integrate_hold_floats(zip(*rows), u_s, u_r, period, substeps, mass, inertia, theta)
+    return tuple(list(r) for r in zip(*out))
+
+
 def integrate_hold_floats(cols, u_s, u_r, period, substeps, mass, inertia, theta) -> list:
     """:func:`integrate_hold` on lists: ``cols`` one (x, y, th, v, w, z) per robot, inputs
     and parameters lists of N floats; returns the new list of per-robot 6-tuples."""
@@ -143,8 +150,9 @@ def integrate_hold_floats(cols, u_s, u_r, period, substeps, mass, inertia, theta
             a1 = v * cos(th)
             b1 = v * sin(th)
             c1 = w
-            d1 = (us + tq * w * w) / m
-            e1 = (ur - tq * w * v) / inr
+            tw = tq * w
+            d1 = (us + tw * w) / m
+            e1 = (ur - tw * v) / inr
             f1 = v * v
             th2 = th + hh * c1
             v2 = v + hh * d1
@@ -152,8 +160,9 @@ def integrate_hold_floats(cols, u_s, u_r, period, substeps, mass, inertia, theta
             a2 = v2 * cos(th2)
             b2 = v2 * sin(th2)
             c2 = w2
-            d2 = (us + tq * w2 * w2) / m
-            e2 = (ur - tq * w2 * v2) / inr
+            tw = tq * w2
+            d2 = (us + tw * w2) / m
+            e2 = (ur - tw * v2) / inr
             f2 = v2 * v2
             th3 = th + hh * c2
             v3 = v + hh * d2
@@ -161,8 +170,9 @@ def integrate_hold_floats(cols, u_s, u_r, period, substeps, mass, inertia, theta
             a3 = v3 * cos(th3)
             b3 = v3 * sin(th3)
             c3 = w3
-            d3 = (us + tq * w3 * w3) / m
-            e3 = (ur - tq * w3 * v3) / inr
+            tw = tq * w3
+            d3 = (us + tw * w3) / m
+            e3 = (ur - tw * v3) / inr
             f3 = v3 * v3
             th4 = th + h * c3
             v4 = v + h * d3
@@ -170,8 +180,9 @@ def integrate_hold_floats(cols, u_s, u_r, period, substeps, mass, inertia, theta
             a4 = v4 * cos(th4)
             b4 = v4 * sin(th4)
             c4 = w4
-            d4 = (us + tq * w4 * w4) / m
-            e4 = (ur - tq * w4 * v4) / inr
+            tw = tq * w4
+            d4 = (us + tw * w4) / m
+            e4 = (ur - tw * v4) / inr
             f4 = v4 * v4
             x = x + h6 * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
             y = y + h6 * (b1 + 2.0 * b2 + 2.0 * b3 + b4)

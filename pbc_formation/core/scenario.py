@@ -6,6 +6,11 @@ estimate velocities (ground truth or differentiated), run the controller, hold i
 true parameters. A leading batch axis B runs several scenarios (seeds, uncertainties) of one
 scheme together; every scenario keeps its own supervisor, stop flag and energy ledger.
 A scenario whose state turns non-finite is flagged ``diverged`` and frozen; the others go on.
+
+Two implementations of the same loop: :func:`_loop_batch` on arrays (B, N), and for one
+scenario with the scalar controller :func:`_loop_single` on Python floats (the vectorised
+loop's cost at B = 1, N = 4 is numpy call overhead: 5x faster). Same operations in the same
+order, results equal to rounding (sums over robots may be taken in another order).
 """
 
 from __future__ import annotations
@@ -31,7 +36,8 @@ class SimResult:
     """Time series (first axis time, K samples at the control rate) and per-run summaries.
 
     ``t`` (K,) [s]; ``x, y, th, v, w, theta_hat, u_s, u_r`` (K, B, N); ``phi, V, D,
-    residual, error, sigma, stopped`` (K, B). ``summaries``: one dict per scenario.
+    residual, error, sigma, stopped`` (K, B); ``series`` is empty for ``record=False``.
+    ``summaries``: one dict per scenario.
     """
 
     scheme: str
@@ -295,8 +301,7 @@ def _loop_single(su: _Setup, record: bool) -> dict:
             val = val + acc / (2.0 * gamma)
         return phi, val
 
-    cols = su.state[0].T.tolist()
-    xs, ys, ths, vs, ws, zs = (list(r) for r in zip(*cols))
+    xs, ys, ths, vs, ws, zs = su.state[0].tolist()
     th_hat = ctrl.state.theta_hat.ravel().tolist()
     phi, v0 = energy(xs, ys, vs, th_hat)
     dissipated = 0.0
@@ -310,10 +315,10 @@ def _loop_single(su: _Setup, record: bool) -> dict:
     z_prev = zs
     rec = {nm: [] for nm in _VEC_NAMES + _SCAL_NAMES} if record else None
     val = v0
+    step_floats = ctrl.step_floats if su.limit is None else None
     with np.errstate(all='ignore'):
         for k in range(steps + 1):
             t = k * dt
-            th_hat = ctrl.state.theta_hat.ravel().tolist()
             phi, val = energy(xs, ys, vs, th_hat)
             dz = 0.0
             for a, c in zip(zs, z_prev):
@@ -325,10 +330,13 @@ def _loop_single(su: _Setup, record: bool) -> dict:
             z_prev = zs
             if phi <= phi_stop and t_conv != t_conv:
                 t_conv = t
-            if not diverged and not (all(isfinite(q) for c in cols for q in c)
-                                     and not abs(phi) > 1e12):
-                diverged = True
-                t_div = t
+            if not diverged:
+                # a finite total means every entry is finite; else look at each one
+                fin = isfinite(sum(xs) + sum(ys) + sum(ths) + sum(vs) + sum(ws) + sum(zs)) \
+                    or all(isfinite(q) for r in (xs, ys, ths, vs, ws, zs) for q in r)
+                if not fin or abs(phi) > 1e12:
+                    diverged = True
+                    t_div = t
             if noisy:
                 mx, my, mth = add_pose_noise(rng, np.array([xs]), np.array([ys]),
                                              np.array([ths]), su.pos_std, su.yaw_std)
@@ -342,18 +350,21 @@ def _loop_single(su: _Setup, record: bool) -> dict:
             else:
                 mv, mw = vs, ws
             if k < steps:
-                out = ctrl.step(t, mx, my, mth, mv, mw, dt)
-                u_s, u_r = su.saturate(out.u_s, out.u_r)
+                if step_floats is not None:
+                    u_s, u_r = step_floats(t, mx, my, mth, mv, mw, dt)[:2]
+                else:
+                    out = ctrl.step(t, mx, my, mth, mv, mw, dt)
+                    u_s, u_r = su.saturate(out.u_s, out.u_r)
+                    u_s, u_r = u_s.ravel().tolist(), u_r.ravel().tolist()
                 if diverged:
                     us = [0.0] * n
                     ur = [0.0] * n
                 else:
-                    us = u_s.ravel().tolist()
-                    ur = u_r.ravel().tolist()
+                    us, ur = u_s, u_r
+                th_hat = ctrl.state.theta_hat.ravel().tolist()
             if record:
                 for nm, arr in (('x', xs), ('y', ys), ('th', ths), ('v', vs), ('w', ws),
-                                ('theta_hat', ctrl.state.theta_hat.ravel().tolist()),
-                                ('u_s', us), ('u_r', ur)):
+                                ('theta_hat', th_hat), ('u_s', us), ('u_r', ur)):
                     rec[nm].append(arr)
                 for nm, val_k in (('phi', phi), ('V', val), ('D', dissipated),
                                   ('residual', residual), ('error', error(xs, ys)),
@@ -363,8 +374,8 @@ def _loop_single(su: _Setup, record: bool) -> dict:
             if k == steps:
                 break
             if not diverged:
-                cols = dyn.integrate_hold_floats(cols, us, ur, dt, sub, mass, inertia, theta)
-                xs, ys, ths, vs, ws, zs = (list(r) for r in zip(*cols))
+                xs, ys, ths, vs, ws, zs = dyn.integrate_hold_rows(
+                    (xs, ys, ths, vs, ws, zs), us, ur, dt, sub, mass, inertia, theta)
     series = {}
     if record:
         series = {nm: np.array(rec[nm], dtype=float)[:, None, :] for nm in _VEC_NAMES}

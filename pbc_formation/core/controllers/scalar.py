@@ -12,7 +12,7 @@ be taken in another order; ``math.cos`` may differ from ``numpy.cos`` in the las
 tests compare both over random states and gains and over whole runs (t_conv identical).
 
 :func:`~pbc_formation.core.controllers.make_controller` picks these for batch shapes () and
-(1,) with at most :data:`SCALAR_MAX_ROBOTS` robots (``impl='auto'``); ``impl='vector'`` or
+(1,) with at most :data:`SCALAR_MAX_ROBOTS` (24) robots (``impl='auto'``); ``impl='vector'`` or
 ``'scalar'`` forces a choice.
 """
 
@@ -29,9 +29,10 @@ from pbc_formation.core.controllers.time_varying import APBVC, PBVC
 __all__ = ['SCALAR_MAX_ROBOTS', 'ScalarPBVC', 'ScalarAPBVC', 'ScalarPBSC', 'ScalarRPBSC',
            'SCALAR_SCHEMES']
 
-#: Largest fleet for which ``impl='auto'`` takes the scalar step (measured crossover with the
-#: vector step is near 40 robots; above a dozen the gain is small).
-SCALAR_MAX_ROBOTS = 16
+#: Largest fleet for which ``impl='auto'`` takes the scalar step. Measured (loaded 2-core
+#: machine): scalar / vector step 80 / 224 us (APBVC) and 107 / 598 us (RPBSC) at N = 4,
+#: 167 / 309 and 329 / 618 us at N = 24, break-even near N = 32 (RPBSC) and 50 (APBVC).
+SCALAR_MAX_ROBOTS = 24
 
 _PI = math.pi
 _TWO_PI = 2.0 * math.pi
@@ -173,6 +174,16 @@ class _ScalarMixin:
             self._set_scalar('t_last_switch', t)
         return stopped
 
+    def step(self, t, x, y, th, v, w, dt):
+        """Controller.step: the :class:`ControlOutput` of :meth:`step_floats`."""
+        return self._output(*self.step_floats(t, x, y, th, v, w, dt))
+
+    def step_floats(self, t, x, y, th, v, w, dt):
+        """The step on Python floats: inputs lists (or arrays) of N values, returns
+        (u_s, u_r, g) as lists, phi and the heading reference as floats, in the order
+        (u_s, u_r, phi, ref, g). Updates the state as :meth:`step` does."""
+        raise NotImplementedError
+
     def _output(self, u_s, u_r, phi, ref, g):
         n = self._n
         arr = np.array((u_s, u_r, g, [ref] * n), dtype=float).reshape((4,) + self._nshape)
@@ -187,7 +198,7 @@ class _ScalarTimeVarying(_ScalarMixin):
         super().reset(t0)
         self._scalar_setup()
 
-    def step(self, t, x, y, th, v, w, dt):
+    def step_floats(self, t, x, y, th, v, w, dt):
         gn = self.gains
         st = self.state
         n = self._n
@@ -210,7 +221,7 @@ class _ScalarTimeVarying(_ScalarMixin):
         b_s, k_d, k_p = gn.b_s, gn.k_d, gn.k_p
         u_s = [-q * wi * wi - b_s * vi - gi for q, wi, vi, gi in zip(th_hat, w, v, g)]
         u_r = [-k_d * (wi - omega) - k_p * _wrap(ti - ref) for wi, ti in zip(w, th)]
-        return self._output(u_s, u_r, phi, ref, g)
+        return u_s, u_r, phi, ref, g
 
 
 class ScalarPBVC(_ScalarTimeVarying, PBVC):
@@ -237,7 +248,7 @@ class _ScalarSwitching(_ScalarMixin):
                                 np.sin(hdg).tolist(), dist._pinv.tolist())
         return self._dist_cache
 
-    def step(self, t, x, y, th, v, w, dt):
+    def step_floats(self, t, x, y, th, v, w, dt):
         gn = self.gains
         st = self.state
         n = self._n
@@ -285,7 +296,7 @@ class _ScalarSwitching(_ScalarMixin):
             u_s = [-q * wi * wi - b_s * vi - gi for q, wi, vi, gi in zip(th_hat, w, v, g)]
             u_r = [(vi * wi) * q - k_d * wi - k_p * _wrap(ti - ref)
                    for vi, wi, q, ti in zip(v, w, th_hat, th)]
-        return self._output(u_s, u_r, phi, ref, g)
+        return u_s, u_r, phi, ref, g
 
     def _sliding_mode(self):
         return 'sgn' if self._mass_list is None else self.gains.sliding
