@@ -6,7 +6,9 @@
    (RK45, rtol 1e-6, atol 1e-9) implementation of the same closed loop written here: the
    same control law (the core's controller object) held over each period, the plant
    integrated by solve_ivp from sample to sample. Reports both wall times, their ratio and
-   the final phi of each.
+   the final phi of each. A single run takes the core's float loop (scalar controller and
+   plant); the same run through the array loop (``impl='vector'``, the path batches take) is
+   timed too, for the old-vs-new ratio in one process.
 2. A sweep of 1000 runs (4 robots, 30 s each: 10 seeds x 2 schemes x 50 uncertainties from
    -0.8 to 0.8) over the machine's cores: wall time, runs per second, aggregate real-time
    factor and peak memory (max RSS of the workers and of this process).
@@ -59,7 +61,7 @@ def solve_ivp_closed_loop(cfg, scheme, uncertainty, seed, duration):
 
 def bench_single(smoke: bool) -> dict:
     from pbc_formation.core.config import load_config
-    from pbc_formation.core.scenario import simulate
+    from pbc_formation.core.scenario import simulate, simulate_batch
     cfg = load_config(CONFIG)
     duration = 2.0 if smoke else 30.0
     t0 = time.perf_counter()
@@ -68,10 +70,16 @@ def bench_single(smoke: bool) -> dict:
     t0 = time.perf_counter()
     phi_ref = solve_ivp_closed_loop(cfg, 'apbvc', 0.8, 0, duration)
     ref = time.perf_counter() - t0
+    # the same run through the array loop (vector controller and plant, batch of one)
+    t0 = time.perf_counter()
+    arr = simulate_batch(cfg, 'apbvc', [0.8], [0], duration, impl='vector')
+    array_loop = time.perf_counter() - t0
     phi = res.summaries[0]['phi_final']
     return {'benchmark': f'single thesis run ({duration:g} s, APBVC, U=0.8)',
             'core_wall_s': ours, 'solve_ivp_wall_s': ref, 'speed-up': ref / ours,
             'phi_final_core': phi, 'phi_final_solve_ivp': phi_ref,
+            'array_loop_wall_s': array_loop,
+            'phi_final_array_loop': arr.summaries[0]['phi_final'],
             'target': '>= 2x, same phi'}
 
 

@@ -11,4 +11,6 @@ def test_bench_core_smoke(monkeypatch):
     assert single['core_wall_s'] > 0 and single['solve_ivp_wall_s'] > 0
     # the two implementations integrate the same closed loop
     assert math.isclose(single['phi_final_core'], single['phi_final_solve_ivp'], rel_tol=1e-3)
+    # float loop and array loop: the same run to rounding
+    assert math.isclose(single['phi_final_core'], single['phi_final_array_loop'], rel_tol=1e-9)
     assert sweep['wall_s'] > 0 and sweep['peak_rss_mb'] > 0
