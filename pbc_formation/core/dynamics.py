@@ -20,7 +20,8 @@ import math
 import numpy as np
 
 __all__ = ['X', 'Y', 'TH', 'V', 'W', 'Z', 'NSTATE', 'make_state', 'reduced_rhs', 'rk4_step',
-           'integrate_hold', 'integrate_hold_scalar', 'full_matrices', 'kinetic_energy']
+           'integrate_hold', 'integrate_hold_scalar',
+           'integrate_hold_floats', 'integrate_hold_rows', 'full_matrices', 'kinetic_energy']
 
 X, Y, TH, V, W, Z = range(6)
 NSTATE = 6
@@ -122,21 +123,36 @@ def integrate_hold_scalar(state, u_s, u_r, period, substeps, mass, inertia, thet
     robots it is ~6x faster than the vectorised form, whose cost at N = 4 is numpy call
     overhead; the simulator node uses it for small fleets.
     """
+    cols = integrate_hold_floats(state.T.tolist(), np.ravel(u_s).tolist(),
+                                 np.ravel(u_r).tolist(), period, substeps,
+                                 np.ravel(mass).tolist(), np.ravel(inertia).tolist(),
+                                 np.ravel(theta).tolist())
+    return np.array(cols, dtype=float).T.copy()
+
+
+def integrate_hold_rows(rows, u_s, u_r, period, substeps, mass, inertia, theta) -> tuple:
+    """:func:`integrate_hold_floats` on the six rows (x, y, th, v, w, z), each a list of N
+    floats; returns the six new rows (lists)."""
+    out = integrate_hold_floats(zip(*rows), u_s, u_r, period, substeps, mass, inertia, theta)
+    return tuple(list(r) for r in zip(*out))
+
+
+def integrate_hold_floats(cols, u_s, u_r, period, substeps, mass, inertia, theta) -> list:
+    """:func:`integrate_hold` on lists: ``cols`` one (x, y, th, v, w, z) per robot, inputs
+    and parameters lists of N floats; returns the new list of per-robot 6-tuples."""
     h = period / substeps
     hh = 0.5 * h
     h6 = h / 6.0
     cos, sin = math.cos, math.sin
-    out = np.empty_like(state)
-    cols = state.T.tolist()
-    for i, (x, y, th, v, w, z) in enumerate(cols):
-        us, ur = float(u_s[i]), float(u_r[i])
-        m, inr, tq = float(mass[i]), float(inertia[i]), float(theta[i])
+    out = []
+    for (x, y, th, v, w, z), us, ur, m, inr, tq in zip(cols, u_s, u_r, mass, inertia, theta):
         for _ in range(substeps):
             a1 = v * cos(th)
             b1 = v * sin(th)
             c1 = w
-            d1 = (us + tq * w * w) / m
-            e1 = (ur - tq * w * v) / inr
+            tw = tq * w
+            d1 = (us + tw * w) / m
+            e1 = (ur - tw * v) / inr
             f1 = v * v
             th2 = th + hh * c1
             v2 = v + hh * d1
@@ -144,8 +160,9 @@ def integrate_hold_scalar(state, u_s, u_r, period, substeps, mass, inertia, thet
             a2 = v2 * cos(th2)
             b2 = v2 * sin(th2)
             c2 = w2
-            d2 = (us + tq * w2 * w2) / m
-            e2 = (ur - tq * w2 * v2) / inr
+            tw = tq * w2
+            d2 = (us + tw * w2) / m
+            e2 = (ur - tw * v2) / inr
             f2 = v2 * v2
             th3 = th + hh * c2
             v3 = v + hh * d2
@@ -153,8 +170,9 @@ def integrate_hold_scalar(state, u_s, u_r, period, substeps, mass, inertia, thet
             a3 = v3 * cos(th3)
             b3 = v3 * sin(th3)
             c3 = w3
-            d3 = (us + tq * w3 * w3) / m
-            e3 = (ur - tq * w3 * v3) / inr
+            tw = tq * w3
+            d3 = (us + tw * w3) / m
+            e3 = (ur - tw * v3) / inr
             f3 = v3 * v3
             th4 = th + h * c3
             v4 = v + h * d3
@@ -162,8 +180,9 @@ def integrate_hold_scalar(state, u_s, u_r, period, substeps, mass, inertia, thet
             a4 = v4 * cos(th4)
             b4 = v4 * sin(th4)
             c4 = w4
-            d4 = (us + tq * w4 * w4) / m
-            e4 = (ur - tq * w4 * v4) / inr
+            tw = tq * w4
+            d4 = (us + tw * w4) / m
+            e4 = (ur - tw * v4) / inr
             f4 = v4 * v4
             x = x + h6 * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
             y = y + h6 * (b1 + 2.0 * b2 + 2.0 * b3 + b4)
@@ -171,7 +190,7 @@ def integrate_hold_scalar(state, u_s, u_r, period, substeps, mass, inertia, thet
             v = v + h6 * (d1 + 2.0 * d2 + 2.0 * d3 + d4)
             w = w + h6 * (e1 + 2.0 * e2 + 2.0 * e3 + e4)
             z = z + h6 * (f1 + 2.0 * f2 + 2.0 * f3 + f4)
-        out[:, i] = (x, y, th, v, w, z)
+        out.append((x, y, th, v, w, z))
     return out
 
 
