@@ -194,7 +194,9 @@ def test_vrpn_mocap_topics_from_another_process_drive_the_controller(ctx):
         assert d['mocap_missing'].startswith('rb_gamma:') and ',' not in d['mocap_missing']
         assert d['mocap_late'].startswith('rb_delta:') and ',' not in d['mocap_late']
         assert d['mocap_late_total'] >= 3 and d['mocap_missing_total'] >= 3
-        assert ctrl.rejected == 0
+        # the late poses are the input check's out-of-order rejections, nothing else
+        assert ctrl.rejected == d['mocap_late_total']
+        assert {k for k, n in ctrl.rejected_by.items() if n} == {'out_of_order'}
     finally:
         ctrl.destroy_node()
 

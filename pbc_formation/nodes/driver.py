@@ -13,7 +13,9 @@ constant, current and motor-torque limits (0: none); saturation scales both whee
 so the ratio (the turning direction) is kept. One command per valid input, with the input's
 stamp (so the simulator can match it to the mocap frame); zero while e-stopped. A message
 with NaN/Inf, a wrong length or unknown wheel names is rejected and never reaches
-``wheel_cmd``. Watchdog: checked every control period; once the last valid input is older
+``wheel_cmd``; rejections are counted by reason and reported on the suite's
+``formation/diagnostics`` (status ``pbc_formation/driver/<robot>``, at most once a second,
+after a rejection). Watchdog: checked every control period; once the last valid input is older
 than ``driver.watchdog_periods`` periods a zero command is sent (so within three periods of
 the last valid input with the default 2), and again on every later check.
 
@@ -37,10 +39,12 @@ mode: ``driver.output`` (start-up only), ``driver.max_*`` (live), the nominal mo
 from __future__ import annotations
 
 import sys
+import time
 
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.node import Node
 
+from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import TwistStamped
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool
@@ -52,8 +56,8 @@ from pbc_formation.core.velocity_base import NominalIntegrator, limits_from_conf
 from pbc_formation.nodes import convert as cv
 from pbc_formation.nodes import topics as tp
 from pbc_formation.nodes.backend import MotorModel
-from pbc_formation.nodes.parameters import (check_changes, declare_from_table, read_values,
-                                            run_executable)
+from pbc_formation.nodes.parameters import (CheckedParameters, check_changes,
+                                            declare_from_table, read_values, run_executable)
 
 __all__ = ['DriverNode', 'DRIVER_PARAMETERS', 'main']
 
@@ -68,7 +72,7 @@ DRIVER_PARAMETERS = ('robots', 'gear_ratio', 'control_rate', 'wheel_torque_limit
 CMD_VEL = 'cmd_vel'
 
 
-class DriverNode(Node):
+class DriverNode(CheckedParameters, Node):
     """See the module docstring. ``**kwargs`` go to :class:`rclpy.node.Node`."""
 
     def __init__(self, node_name: str = 'driver', *, external_clock: bool = False, **kwargs):
@@ -93,6 +97,9 @@ class DriverNode(Node):
         self.last_valid = None       # time of the last valid input [ns]
         self.zeroed = False
         self.rejected = 0
+        self.rejected_by = dict.fromkeys(cv.REJECT_REASONS, 0)
+        self._diag_wall = None        # time.monotonic() of the last rejection report
+        self._diag_pending = False
         self.saturated = 0
         self.published = 0
         self.pub_cmd = self.create_publisher(JointState, tp.WHEEL_CMD, tp.RELIABLE, **tp.QUIET_PUB)
@@ -102,6 +109,11 @@ class DriverNode(Node):
                                                    self._on_torques, tp.RELIABLE,
                                                    raw=True, **tp.QUIET_SUB)
         self.estop_name = tp.estop_topic(self.get_namespace())
+        # rejections are reported on the suite's formation/diagnostics (status
+        # pbc_formation/driver/<robot>), at most once a second, checked every period
+        self.diag_name = self.estop_name[:-len(tp.ESTOP)] + tp.DIAGNOSTICS
+        self.pub_diag = self.create_publisher(DiagnosticArray, self.diag_name, tp.RELIABLE,
+                                              **tp.QUIET_PUB)
         self.sub_estop = self.create_subscription(Bool, self.estop_name, self._on_estop,
                                                   tp.LATCHED)
         self.period = 1.0 / self.values['control_rate']
@@ -131,6 +143,10 @@ class DriverNode(Node):
         Theta_hat from the scenario's estimates, wheel geometry, ``driver.max_*``); a
         rebuild (live limit change) keeps the commanded twist. Effort mode: None."""
         v = self.values
+        n = len(v['robots'])
+        for name in ('estimated_mass', 'estimated_inertia', 'estimated_theta'):
+            if name in v:     # validated in both modes (one value per robot)
+                as_robot_array(name, v[name], n, positive=name != 'estimated_theta')
         if v['driver.output'] != 'velocity':
             self.integrator = None
             return
@@ -168,10 +184,13 @@ class DriverNode(Node):
     def _on_set_parameters(self, params):
         result, new, _ = check_changes(self.values, params, build_config=False)
         if result.successful:
+            old = self.values
             try:
                 self.values = new
                 self._make_model()
             except (ConfigError, ValueError) as exc:
+                self.values = old        # a refused change changes nothing
+                self._make_model()
                 return SetParametersResult(successful=False, reason=str(exc))
         return result
 
@@ -187,10 +206,14 @@ class DriverNode(Node):
     def _on_torques(self, msg):
         try:
             stamp, tau_l, tau_r = self._codec.decode(msg)
-        except (cv.MessageError, ValueError) as exc:
+        except Exception as exc:  # noqa: BLE001 -- an input boundary: count, never raise
+            reason = getattr(exc, 'reason', 'malformed')
             self.rejected += 1
-            self.get_logger().warning(f'wheel_torques rejected: {exc}',
+            self.rejected_by[reason] = self.rejected_by.get(reason, 0) + 1
+            self.get_logger().warning(f'wheel_torques rejected ({reason}): {exc}',
                                       throttle_duration_sec=1.0)
+            self._diag_pending = True
+            self._report_rejections()
             return
         self.last_valid = self._now_ns()
         self.zeroed = False
@@ -210,8 +233,27 @@ class DriverNode(Node):
         self._ext_ns = int(now_ns)
         self._watchdog()
 
+    def diagnostics(self) -> dict:
+        """The KeyValues of this driver's status on ``formation/diagnostics``."""
+        return {'robot': self.robot, 'rejected_inputs': self.rejected,
+                **{f'rejected.{k}': n for k, n in self.rejected_by.items()},
+                'saturated': self.saturated, 'zeroed': self.zeroed, 'estopped': self.estopped}
+
+    def _report_rejections(self):
+        now = time.monotonic()
+        if not self._diag_pending or (self._diag_wall is not None and
+                                      now - self._diag_wall < 1.0):
+            return
+        self._diag_wall = now
+        self._diag_pending = False
+        self.pub_diag.publish(cv.diagnostics_msg(
+            f'pbc_formation/driver/{self.robot}', self.diagnostics(), self._now_ns(), 1,
+            f'{self.rejected} wheel_torques messages rejected'))
+
     def _watchdog(self):
         """Every control period: zero once the last valid input is older than the timeout."""
+        if self._diag_pending:
+            self._report_rejections()
         if self.last_valid is None:
             return
         age = (self._now_ns() - self.last_valid) * 1e-9

@@ -9,7 +9,8 @@ per-robot pose output, so that it can stand in for a lab's mocap driver).
   (one rigid-body name per robot; default the robot names).
 * :class:`MocapMonitor`: wraps a :class:`~pbc_formation.nodes.backend.FrameAssembler` and
   counts, per body, the inputs that came *late* (stamped at or before a frame that was
-  already assembled, so they were dropped) and the frames that were dropped *missing* that
+  already assembled, so they were dropped; the controller also counts here the poses its
+  input check rejects as ``out_of_order``) and the frames that were dropped *missing* that
   body (an incomplete frame overtaken by a complete newer one, or pushed out of the queue).
 """
 
