@@ -255,6 +255,18 @@ for _q in [
 ]:
     PARAMETERS[_q.name] = _q
 
+# Fleet-level torque topic (nodes: controller output, driver input; scale for large fleets).
+for _q in [
+    _p('torque_output', 'str', 'auto', 'controller: wheel torques on <robot>/wheel_torques '
+       '(per_robot), formation/wheel_torques (fleet), both, or auto (per_robot up to 16 '
+       'robots, fleet above)', choices=('auto', 'per_robot', 'fleet', 'both'),
+       read_only=True),
+    _p('torque_input', 'str', 'auto', 'driver: read wheel_torques (per_robot) or its entry of '
+       'formation/wheel_torques (fleet); auto: as the controller\'s auto',
+       choices=('auto', 'per_robot', 'fleet'), read_only=True),
+]:
+    PARAMETERS[_q.name] = _q
+
 
 def _flatten(tree, prefix=''):
     out = {}

@@ -1,7 +1,8 @@
 """One-command bring-up: ``pbc-formation run``.
 
 ``pbc-formation run --config FILE [--scheme S] [--uncertainty U] [--seed K] [--duration S]
-[--lockstep | --realtime] [--record DIR] [--json] [--executor events|single|multi]``
+[--lockstep | --realtime] [--record DIR] [--json] [--executor events|single|multi]
+[--torques auto|per_robot|fleet]``
 starts the simulator, the controller and one driver per robot (namespace = robot name) in
 one process, on one executor, in a private rclpy context; runs for ``duration``; prints
 the summary of ``simulate`` (same text and JSON fields, plus ``mode``, ``real_time_factor``
@@ -11,7 +12,9 @@ and the node counters).
 controller takes its time from the frame stamps, the drivers' watchdogs get the sim time
 from the simulator in process), deterministic and faster than real time.
 ``--realtime``: wall-clock pacing, stamps from the system clock.
-``--executor``: see :func:`default_executor`.
+``--executor``: see :func:`default_executor`. ``--torques``: the wheel-torque topics between
+controller and drivers (``torque_output`` / ``torque_input``; auto: per-robot topics up to
+16 robots, the fleet message ``formation/wheel_torques`` above).
 
 The nodes read the same file through their ``config_file`` parameter; the command-line
 overrides are passed as parameter overrides. :func:`run_suite` is the library entry point
@@ -26,6 +29,7 @@ import time
 __all__ = ['register', 'run_suite', 'Suite']
 
 EXECUTORS = ('events', 'single', 'multi')
+TORQUE_TOPICS = ('auto', 'per_robot', 'fleet')
 
 
 def default_executor() -> str:
@@ -90,7 +94,9 @@ class Suite:
         else:
             poses = sim.pub_array.get_subscription_count() > 0
         odom = not ctrl.sub_odom or all(p.get_subscription_count() > 0 for p in sim.pub_odom)
-        torques = all(p.get_subscription_count() > 0 for p in ctrl.pub_torque)
+        torques = all(p.get_subscription_count() > 0 for p in ctrl.pub_torque) and (
+            ctrl.pub_fleet is None or ctrl.pub_fleet.get_subscription_count() >=
+            sum(d.fleet_input for d in self.drivers))
         cmds = all(d.pub_cmd.get_subscription_count() > 0 for d in self.drivers)
         theta = ctrl.pub_theta.get_subscription_count() > 0
         return poses and odom and torques and cmds and theta
@@ -215,11 +221,13 @@ def _recorder_class():
 
 def run_suite(config, *, context=None, lockstep: bool = True, scheme=None, uncertainty=None,
               seed=None, duration=None, executor: str | None = None, record: str | None = None,
-              controller_overrides=None, keep_suite: bool = False):
+              controller_overrides=None, keep_suite: bool = False, torques: str | None = None):
     """Bring the suite up, run it, return ``(summary, (t, phi))`` (and the suite if kept).
 
     With ``context=None`` a private context is initialised and shut down here; a given
-    context is left running (the caller owns it).
+    context is left running (the caller owns it). ``torques`` (auto, per_robot, fleet) sets
+    the controller's ``torque_output`` and the drivers' ``torque_input`` together (None: the
+    config file's values, auto by default).
     """
     import rclpy
     from rclpy.context import Context
@@ -237,7 +245,8 @@ def run_suite(config, *, context=None, lockstep: bool = True, scheme=None, uncer
         suite = Suite(config, context, lockstep=lockstep, executor=executor,
                       controller_overrides=controller_overrides,
                       overrides={'scheme': scheme, 'uncertainty': uncertainty, 'seed': seed,
-                                 'duration': duration})
+                                 'duration': duration, 'torque_output': torques,
+                                 'torque_input': torques})
         if record:
             cls = _recorder_class()
             if cls is None:
@@ -275,6 +284,11 @@ def register(subparsers) -> None:
     run.add_argument('--record', metavar='DIR', help='record the topics to a bag in DIR')
     run.add_argument('--executor', choices=EXECUTORS, default=None,
                      help='rclpy executor (default: events when available, else single)')
+    run.add_argument('--torques', choices=TORQUE_TOPICS, default=None,
+                     help='wheel-torque topics from controller to drivers: per_robot '
+                          '(<robot>/wheel_torques), fleet (formation/wheel_torques, one '
+                          'message per frame), auto (per_robot up to 16 robots; default: the '
+                          'config file\'s torque_output / torque_input)')
     run.add_argument('--json', action='store_true', help='print one JSON object')
     run.set_defaults(func=_cmd_run)
 
@@ -287,7 +301,8 @@ def _cmd_run(args) -> int:
     os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
     summary, _ = run_suite(args.config, lockstep=args.lockstep, scheme=args.scheme,
                            uncertainty=args.uncertainty, seed=args.seed,
-                           duration=args.duration, executor=args.executor, record=args.record)
+                           duration=args.duration, executor=args.executor, record=args.record,
+                           torques=args.torques)
     if args.record:
         summary['record'] = args.record
     if args.json:

@@ -13,17 +13,23 @@ complete; older incomplete frames are dropped and counted as stale; malformed or
 messages are counted as rejected.
 
 Outputs per processed frame: ``<robot>/wheel_torques`` (JointState, effort [tau_L, tau_R]
-[N m] from :func:`pbc_formation.core.drive.wheel_torques`, header stamp = the frame's stamp),
-``formation/theta_hat`` (N values, label = robot names), ``formation/energy`` (V, kappa_s,
-phi, dissipated [J], the controller's own estimate with m_hat); at ``diagnostics_rate`` (in
-frame-stamp time): ``formation/diagnostics`` (one status ``pbc_formation/controller``) and
+[N m] from :func:`pbc_formation.core.drive.wheel_torques`, header stamp = the frame's stamp)
+and/or the fleet message ``formation/wheel_torques`` (one JointState, name
+``['<robot>/left', '<robot>/right', ...]`` in config order, effort [tau_L, tau_R, ...],
+same stamp), as ``torque_output`` says (auto: per-robot up to
+:data:`~pbc_formation.nodes.topics.PER_ROBOT_TORQUES_MAX` robots, fleet above),
+``formation/theta_hat`` (N values, label = robot names; while subscribed),
+``formation/energy`` (V, kappa_s, phi, dissipated [J], the controller's own estimate with
+m_hat; while subscribed); at ``diagnostics_rate`` (in frame-stamp time):
+``formation/diagnostics`` (one status ``pbc_formation/controller``) and
 ``formation/markers`` (targets and graph edges).
 
 Parameters: the scenario table of :mod:`pbc_formation.core.config` plus ``pose_input``,
-``sync_tolerance``, ``diagnostics_rate``. A change goes through ``Param.check`` and a full
-:class:`~pbc_formation.core.config.Config` rebuild; an invalid one is rejected with the reason
-and changes nothing; a valid one takes effect on the next control step (gains via
-``Controller.set_gains``; a new ``scheme`` starts a new controller that keeps theta_hat).
+``sync_tolerance``, ``diagnostics_rate``, ``torque_output`` (start-up only). A change goes
+through ``Param.check`` and a full :class:`~pbc_formation.core.config.Config` rebuild; an
+invalid one is rejected with the reason and changes nothing; a valid one takes effect on
+the next control step (gains via ``Controller.set_gains``; a new ``scheme`` starts a new
+controller that keeps theta_hat).
 Structure (robots, masses, graph, shape, rates) is read-only.
 """
 
@@ -54,7 +60,7 @@ from pbc_formation.nodes.simulator import SCENARIO_PARAMETERS
 __all__ = ['ControllerNode', 'CONTROLLER_PARAMETERS', 'main']
 
 CONTROLLER_PARAMETERS = SCENARIO_PARAMETERS + ('pose_input', 'sync_tolerance',
-                                               'diagnostics_rate')
+                                               'diagnostics_rate', 'torque_output')
 STATUS_NAME = 'pbc_formation/controller'
 
 
@@ -83,8 +89,7 @@ class ControllerNode(Node):
         self._c_array = cv.PoseArrayCodec(n)
         self._c_pose = cv.PoseStampedCodec()
         self._c_odom = [cv.OdometryCodec(r) for r in self.robots]
-        self.pub_torque = [self.create_publisher(JointState, tp.robot_topic(r, tp.WHEEL_TORQUES),
-                                                 tp.RELIABLE, **tp.QUIET_PUB) for r in self.robots]
+        self._make_torque_publishers()
         self.pub_theta = self.create_publisher(Float64MultiArray, tp.THETA_HAT, tp.RELIABLE,
                                                **tp.QUIET_PUB)
         self.pub_energy = self.create_publisher(Float64MultiArray, tp.ENERGY, tp.RELIABLE,
@@ -110,6 +115,32 @@ class ControllerNode(Node):
             f'{n} robots, scheme {self.backend.scheme}, input '
             f'{"per-robot pose topics" if self.per_robot else tp.POSE_ARRAY}, velocity '
             f'{v["velocity.source"]}')
+
+    # -- torque outputs ---------------------------------------------------------------------
+    def _make_torque_publishers(self):
+        """``torque_output``: per-robot ``<robot>/wheel_torques`` and/or the fleet message
+        ``formation/wheel_torques`` (one JointState per frame for all robots)."""
+        per_robot, fleet = tp.torque_mode(self.values['torque_output'], len(self.robots))
+        self.pub_torque = [self.create_publisher(JointState, tp.robot_topic(r, tp.WHEEL_TORQUES),
+                                                 tp.RELIABLE, **tp.QUIET_PUB)
+                           for r in self.robots] if per_robot else []
+        self.pub_fleet = self.create_publisher(JointState, tp.FLEET_TORQUES, tp.RELIABLE,
+                                               **tp.QUIET_PUB) if fleet else None
+        self._c_fleet = cv.FleetWheelCodec(self.robots) if fleet else None
+
+    def torque_publishers(self) -> list:
+        """Every wheel-torque publisher of this controller (per-robot first, then fleet)."""
+        return self.pub_torque + ([self.pub_fleet] if self.pub_fleet is not None else [])
+
+    def _publish_torques(self, tau_l, tau_r, stamp):
+        """Wheel torques (N,) [N m] of the frame at ``stamp`` on the configured topics
+        (the fleet message first: large fleets are why it exists)."""
+        if self.pub_fleet is not None:
+            self.pub_fleet.publish(self._c_fleet.encode(tau_l, tau_r, stamp))
+        if self.pub_torque:
+            encode = self._c_wheel.encode
+            for pub, a, b in zip(self.pub_torque, tau_l.tolist(), tau_r.tolist()):
+                pub.publish(encode(a, b, stamp))
 
     def _subscribe_odometry(self):
         want = self.cfg.values['velocity.source'] == 'plant'
@@ -186,13 +217,13 @@ class ControllerNode(Node):
         t_in = time.perf_counter()
         stamp, x, y, th, v, w = frame
         res = self.backend.step(stamp, x, y, th, v, w)
-        tau_l, tau_r = res.tau_l.tolist(), res.tau_r.tolist()
-        for i, pub in enumerate(self.pub_torque):
-            pub.publish(self._c_wheel.encode(tau_l[i], tau_r[i], stamp))
+        self._publish_torques(res.tau_l, res.tau_r, stamp)
         self.latency_ns.append(time.time_ns() - stamp)
         self.compute_s.append(time.perf_counter() - t_in)
-        # one theta_hat per frame (the lock-step simulator audits V with it, APBVC)
-        self.pub_theta.publish(self._c_theta.encode(res.theta_hat))
+        # one theta_hat per frame while someone listens (the lock-step simulator audits V
+        # with it, APBVC; the recorder)
+        if self.pub_theta.get_subscription_count() > 0:
+            self.pub_theta.publish(self._c_theta.encode(res.theta_hat))
         res = self.backend.account()
         if self.pub_energy.get_subscription_count() > 0:
             self.pub_energy.publish(self._c_energy.encode(

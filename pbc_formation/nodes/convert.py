@@ -42,7 +42,7 @@ __all__ = [
     'odometry_msg', 'odometry_to_twist', 'wheel_msg', 'wheel_efforts', 'labelled_array_msg',
     'labelled_array_values', 'clock_msg', 'diagnostics_msg', 'formation_markers',
     'CdrLayout', 'PoseArrayCodec', 'PoseStampedCodec', 'OdometryCodec', 'WheelCodec',
-    'ArrayCodec', 'ClockCodec',
+    'ArrayCodec', 'ClockCodec', 'fleet_wheel_names', 'fleet_wheel_msg', 'FleetWheelCodec',
 ]
 
 WHEEL_NAMES = ('left_wheel', 'right_wheel')
@@ -337,6 +337,7 @@ class CdrLayout:
             raise RuntimeError('CdrLayout: slots must be listed in serialization order')
         self.template = raw
         self.size = len(raw)
+        self.offsets = offsets          # byte offset of each slot in the serialized message
         fmt, pos = '<', 0
         slot_bytes = set()
         for code, at in zip(codes, offsets):
@@ -464,6 +465,9 @@ def _yaw(qz: float, qw: float) -> float:
     return math.atan2(2.0 * (qw * qz + 0.0), 1.0 - 2.0 * (0.0 + qz * qz))
 
 
+_YAW_LOOP_MAX = 8      # robots up to which a Python loop of atan2 beats numpy's call overhead
+
+
 class PoseArrayCodec:
     """``mocap/poses`` of ``n`` robots in ``frame_id`` as CDR bytes."""
 
@@ -493,7 +497,12 @@ class PoseArrayCodec:
                 raise MessageError(f'frame_id {msg.header.frame_id!r}, expected world')
             return pose_array_to_arrays(msg, self.n)
         v = np.asarray(vals[2:], float).reshape(self.n, 4)
-        th = np.array([_yaw(qz, qw) for qz, qw in v[:, 2:].tolist()])
+        if self.n > _YAW_LOOP_MAX:
+            # numpy's arctan2 is the same libm atan2 as math.atan2 (checked bit for bit)
+            qz, qw = v[:, 2], v[:, 3]
+            th = np.arctan2(2.0 * (qw * qz + 0.0), 1.0 - 2.0 * (0.0 + qz * qz))
+        else:
+            th = np.array([_yaw(qz, qw) for qz, qw in v[:, 2:].tolist()])
         out = np.stack([v[:, 0], v[:, 1], th])
         _finite(out, 'mocap/poses')
         return vals[0] * 1_000_000_000 + vals[1], out[0], out[1], out[2]
@@ -606,3 +615,117 @@ class ClockCodec:
 
     def encode(self, ns: int) -> bytes:
         return self.layout.encode(*_split(ns))
+
+
+# -- fleet-level wheel torques ----------------------------------------------------------------
+def fleet_wheel_names(robots: Sequence[str]) -> list:
+    """Joint names of ``formation/wheel_torques``: ``['<robot>/left', '<robot>/right', ...]``
+    in config order."""
+    return [f'{r}/{side}' for r in robots for side in ('left', 'right')]
+
+
+def fleet_wheel_msg(robots: Sequence[str], tau_l, tau_r, stamp_ns: int) -> JointState:
+    """``sensor_msgs/JointState`` of the whole fleet: effort [tau_L1, tau_R1, tau_L2, ...]
+    [N m], names from :func:`fleet_wheel_names`, stamp = the pose frame's."""
+    msg = JointState()
+    msg.name = fleet_wheel_names(robots)
+    _set_stamp(msg.header, stamp_ns)
+    eff = np.empty(2 * len(robots))
+    eff[0::2] = np.asarray(tau_l, float)
+    eff[1::2] = np.asarray(tau_r, float)
+    msg.effort = array.array('d', eff.tolist())
+    return msg
+
+
+class FleetWheelCodec:
+    """``formation/wheel_torques`` (one JointState per frame for the whole fleet) as CDR bytes.
+
+    The controller encodes (tau_L, tau_R) arrays (N,); a driver decodes its own pair with
+    :meth:`decode_robot`. In this layout the joint names are constant bytes and the efforts
+    are one contiguous run of 2N little-endian doubles, so encoding is a join of bytes and a
+    driver reads two doubles at a fixed offset after comparing the constant bytes: first with
+    this encoder's padding (one comparison, our own messages), else byte run by byte run
+    without the padding (rclpy and rclcpp leave CDR padding uninitialised). Any other layout
+    (another robot list or order, other names, lengths) is deserialized and looked up by
+    name, the index cached per name list.
+    """
+
+    def __init__(self, robots: Sequence[str]):
+        import struct
+        self.robots = list(robots)
+        n = len(self.robots)
+        self.n = n
+        layout = CdrLayout(fleet_wheel_msg(self.robots, np.zeros(n), np.zeros(n), 0),
+                           _STAMP + [('d', ('effort', k)) for k in range(2 * n)])
+        raw = layout.template
+        self.size = layout.size
+        self._stamp_at = layout.offsets[0]
+        if layout.offsets[1] != self._stamp_at + 4:
+            raise RuntimeError('FleetWheelCodec: unexpected stamp layout')
+        self._eff_at = layout.offsets[2]
+        if layout.offsets[2:] != [self._eff_at + 8 * k for k in range(2 * n)]:
+            raise RuntimeError('FleetWheelCodec: efforts are not contiguous')
+        self._eff_end = self._eff_at + 16 * n
+        self._head = raw[:self._stamp_at]
+        self._const = layout._const     # data bytes without padding (other serializers)
+        self._mid = raw[self._stamp_at + 8:self._eff_at]
+        self._tail = raw[self._eff_end:]
+        self._stamp = struct.Struct('<iI')
+        self._pair = struct.Struct('<2d')
+        self._own = {r: i for i, r in enumerate(self.robots)}
+        self._names = None      # the last foreign name list seen, and its index map
+        self._index = {}
+
+    # -- controller side ---------------------------------------------------------------------
+    def encode(self, tau_l, tau_r, stamp_ns: int) -> bytes:
+        """Serialized message of wheel torques (N,) [N m] for the frame at ``stamp_ns``."""
+        eff = np.empty(2 * self.n, dtype='<f8')
+        eff[0::2] = tau_l
+        eff[1::2] = tau_r
+        return b''.join((self._head, self._stamp.pack(*_split(int(stamp_ns))), self._mid,
+                         eff.tobytes(), self._tail))
+
+    # -- driver side -------------------------------------------------------------------------
+    def decode_robot(self, raw: bytes, robot: str):
+        """(stamp_ns, tau_L, tau_R) of ``robot``; MessageError if the message does not carry
+        the robot, has names and efforts of different lengths, or its values are not finite."""
+        index = self._own.get(robot)
+        if index is not None and len(raw) == self.size and (
+                (raw.startswith(self._head) and raw.endswith(self._tail) and
+                 raw[self._stamp_at + 8:self._eff_at] == self._mid) or
+                all(raw[a:b] == const for a, b, const in self._const)):
+            sec, nsec = self._stamp.unpack_from(raw, self._stamp_at)
+            tau_l, tau_r = self._pair.unpack_from(raw, self._eff_at + 16 * index)
+            stamp = sec * 1_000_000_000 + nsec
+        else:
+            from rclpy.serialization import deserialize_message
+            msg = deserialize_message(raw, JointState)
+            stamp, tau_l, tau_r = self._lookup(msg, robot)
+        if not (math.isfinite(tau_l) and math.isfinite(tau_r)):
+            raise MessageError(f'{robot}: non-finite fleet wheel torque {[tau_l, tau_r]}')
+        return stamp, tau_l, tau_r
+
+    def _lookup(self, msg: JointState, robot: str):
+        names = tuple(msg.name)
+        effort = msg.effort
+        if len(effort) != len(names):
+            raise MessageError(f'fleet wheel torques: {len(names)} names but {len(effort)} '
+                               'efforts')
+        if names != self._names:
+            self._index = {name: k for k, name in enumerate(names)}
+            self._names = names
+        try:
+            k_l = self._index[f'{robot}/left']
+            k_r = self._index[f'{robot}/right']
+        except KeyError:
+            raise MessageError(f'fleet wheel torques: no {robot}/left and {robot}/right '
+                               f'among {len(names)} names') from None
+        return time_to_ns(msg.header.stamp), float(effort[k_l]), float(effort[k_r])
+
+    def decode_all(self, raw: bytes):
+        """(stamp_ns, tau_L (N,), tau_R (N,)) in this codec's robot order (tests, tools)."""
+        out_l, out_r = np.empty(self.n), np.empty(self.n)
+        stamp = None
+        for i, robot in enumerate(self.robots):
+            stamp, out_l[i], out_r[i] = self.decode_robot(raw, robot)
+        return stamp, out_l, out_r

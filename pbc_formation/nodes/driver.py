@@ -4,7 +4,11 @@ State: the last valid input time (node clock; sim time with ``use_sim_time``), w
 output is zeroed by the watchdog, the e-stop latch, counters of rejected and saturated inputs.
 
 Input: ``wheel_torques`` (sensor_msgs/JointState, effort [tau_L, tau_R] requested wheel
-torques [N m]) and the e-stop ``<suite ns>/formation/estop`` (std_msgs/Bool, transient local:
+torques [N m]), or with ``torque_input: fleet`` (auto: fleets of more than
+:data:`~pbc_formation.nodes.topics.PER_ROBOT_TORQUES_MAX` robots) this robot's entries
+``<robot>/left``, ``<robot>/right`` of the fleet message ``<suite ns>/formation/wheel_torques``
+(one JointState per frame for all robots; looked up by name, the index cached), and the
+e-stop ``<suite ns>/formation/estop`` (std_msgs/Bool, transient local:
 ``True`` latches the stop until a ``False`` arrives).
 
 Output: ``wheel_cmd`` (JointState, effort [tau_L, tau_R] commanded wheel torques [N m]) through
@@ -20,7 +24,8 @@ the last valid input with the default 2), and again on every later check.
 Parameters: ``robots``, ``gear_ratio``, ``control_rate`` (read-only structure, from the
 scenario), ``wheel_torque_limit`` (the scenario's wheel-shaft limit, which ``simulate``
 applies too), ``driver.torque_constant``, ``driver.current_limit``, ``driver.torque_limit``,
-``driver.watchdog_periods`` (live), ``robot`` (default: the last namespace token).
+``driver.watchdog_periods`` (live), ``torque_input`` (start-up only), ``robot`` (default: the
+last namespace token).
 """
 
 from __future__ import annotations
@@ -46,7 +51,7 @@ __all__ = ['DriverNode', 'DRIVER_PARAMETERS', 'main']
 
 DRIVER_PARAMETERS = ('robots', 'gear_ratio', 'control_rate', 'wheel_torque_limit',
                      'driver.torque_constant', 'driver.current_limit', 'driver.torque_limit',
-                     'driver.watchdog_periods')
+                     'driver.watchdog_periods', 'torque_input')
 
 
 class DriverNode(Node):
@@ -77,9 +82,7 @@ class DriverNode(Node):
         self.saturated = 0
         self.published = 0
         self.pub_cmd = self.create_publisher(JointState, tp.WHEEL_CMD, tp.RELIABLE, **tp.QUIET_PUB)
-        self.sub_torque = self.create_subscription(JointState, tp.WHEEL_TORQUES,
-                                                   self._on_torques, tp.RELIABLE,
-                                                   raw=True, **tp.QUIET_SUB)
+        self._subscribe_torques()
         self.estop_name = tp.estop_topic(self.get_namespace())
         self.sub_estop = self.create_subscription(Bool, self.estop_name, self._on_estop,
                                                   tp.LATCHED)
@@ -91,6 +94,35 @@ class DriverNode(Node):
         self.timer = None if external_clock else self.create_timer(self.period,
                                                                    self._watchdog)
         self.add_on_set_parameters_callback(self._on_set_parameters)
+
+    def _subscribe_torques(self):
+        """``torque_input``: this robot's ``wheel_torques``, or its entry of the fleet
+        message ``<suite ns>/formation/wheel_torques`` (looked up by name)."""
+        robots = self.values['robots']
+        per_robot, _ = tp.torque_mode(self.values['torque_input'], len(robots))
+        self.fleet_input = not per_robot
+        if self.fleet_input:
+            self._c_fleet = cv.FleetWheelCodec(robots)
+            self.torque_topic = tp.suite_topic(self.get_namespace(), tp.FLEET_TORQUES)
+            callback = self._on_fleet_torques
+        else:
+            self.torque_topic = tp.WHEEL_TORQUES
+            callback = self._on_torques
+        self.sub_torque = self.create_subscription(JointState, self.torque_topic, callback,
+                                                   tp.RELIABLE, raw=True, **tp.QUIET_SUB)
+
+    def _on_fleet_torques(self, msg):
+        """This robot's (tau_L, tau_R) from ``formation/wheel_torques``; a message without
+        this robot, with names and efforts of different lengths or a non-finite value for
+        this robot is rejected and counted, like a bad ``wheel_torques``."""
+        try:
+            stamp, tau_l, tau_r = self._c_fleet.decode_robot(msg, self.robot)
+        except (cv.MessageError, ValueError) as exc:
+            self.rejected += 1
+            self.get_logger().warning(f'{tp.FLEET_TORQUES} rejected: {exc}',
+                                      throttle_duration_sec=1.0)
+            return
+        self._apply(stamp, tau_l, tau_r)
 
     def _timeout(self) -> float:
         return self.values['driver.watchdog_periods'] / self.values['control_rate']
@@ -130,6 +162,10 @@ class DriverNode(Node):
             self.get_logger().warning(f'wheel_torques rejected: {exc}',
                                       throttle_duration_sec=1.0)
             return
+        self._apply(stamp, tau_l, tau_r)
+
+    def _apply(self, stamp, tau_l, tau_r):
+        """A valid torque request for the frame at ``stamp``: motor model, then wheel_cmd."""
         self.last_valid = self._now_ns()
         self.zeroed = False
         if self.estopped:

@@ -59,7 +59,8 @@ from pbc_formation.nodes.parameters import (check_changes, declare_from_table, r
 __all__ = ['SimulatorNode', 'SIMULATOR_PARAMETERS', 'main']
 
 NODE_ONLY = {'pose_input', 'sync_tolerance', 'diagnostics_rate', 'mocap.latency',
-             'mocap.drop_rate', 'lockstep', 'lockstep_timeout', 'cmd_timeout'} | \
+             'mocap.drop_rate', 'lockstep', 'lockstep_timeout', 'cmd_timeout',
+             'torque_output', 'torque_input'} | \
     {n for n in PARAMETERS if n.startswith('driver.')}
 SCENARIO_PARAMETERS = tuple(n for n in PARAMETERS if n not in NODE_ONLY)
 SIMULATOR_PARAMETERS = SCENARIO_PARAMETERS + ('mocap.latency', 'mocap.drop_rate', 'lockstep',

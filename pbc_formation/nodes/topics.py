@@ -14,6 +14,7 @@ topic                       type                                QoS             
 ``sim/energy``              std_msgs/Float64MultiArray          reliable, 10       mocap
 ``<robot>/wheel_cmd``       sensor_msgs/JointState              reliable, 10       control
 ``<robot>/wheel_torques``   sensor_msgs/JointState              reliable, 10       control
+``formation/wheel_torques`` sensor_msgs/JointState (fleet)      reliable, 10       control
 ``formation/energy``        std_msgs/Float64MultiArray          reliable, 10       control
 ``formation/theta_hat``     std_msgs/Float64MultiArray          reliable, 10       control
 ``formation/diagnostics``   diagnostic_msgs/DiagnosticArray     reliable, 10       10 Hz
@@ -22,6 +23,10 @@ topic                       type                                QoS             
 ==========================  ==================================  =================  =========
 
 (TL: transient local, so a driver that starts after the e-stop was pressed still sees it.)
+``formation/wheel_torques`` carries the whole fleet in one message (name
+``['<robot>/left', '<robot>/right', ...]`` in config order, effort [tau_L, tau_R, ...] N m);
+which of the two torque topics the controller publishes and a driver reads is
+``torque_output`` / ``torque_input`` (:func:`torque_mode`).
 The reliable mocap/command topics keep lock-step runs lossless; the per-robot pose topics use
 the sensor-data profile that ROS 2 mocap drivers use (best effort, depth 5).
 """
@@ -33,8 +38,9 @@ from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityP
                        qos_profile_sensor_data)
 
 __all__ = ['POSE', 'POSE_ARRAY', 'ODOM', 'CLOCK', 'SIM_ENERGY', 'WHEEL_CMD', 'WHEEL_TORQUES',
-           'ENERGY', 'THETA_HAT', 'DIAGNOSTICS', 'MARKERS', 'ESTOP', 'RELIABLE', 'SENSOR',
-           'LATCHED', 'robot_topic', 'estop_topic', 'QUIET_PUB', 'QUIET_SUB']
+           'FLEET_TORQUES', 'PER_ROBOT_TORQUES_MAX', 'torque_mode', 'suite_topic', 'ENERGY',
+           'THETA_HAT', 'DIAGNOSTICS', 'MARKERS', 'ESTOP', 'RELIABLE', 'SENSOR', 'LATCHED',
+           'robot_topic', 'estop_topic', 'QUIET_PUB', 'QUIET_SUB']
 
 POSE = 'pose'
 POSE_ARRAY = 'mocap/poses'
@@ -43,6 +49,7 @@ CLOCK = '/clock'
 SIM_ENERGY = 'sim/energy'
 WHEEL_CMD = 'wheel_cmd'
 WHEEL_TORQUES = 'wheel_torques'
+FLEET_TORQUES = 'formation/wheel_torques'
 ENERGY = 'formation/energy'
 THETA_HAT = 'formation/theta_hat'
 DIAGNOSTICS = 'formation/diagnostics'
@@ -70,11 +77,34 @@ def robot_topic(robot: str, topic: str) -> str:
     return f'{robot}/{topic}'
 
 
+def suite_topic(node_namespace: str, topic: str) -> str:
+    """Absolute name of the suite topic ``topic`` for a node in ``<suite ns>/<robot>``: the
+    relative name resolved in the suite namespace (the parent of the node's namespace)."""
+    parent = node_namespace.rstrip('/').rsplit('/', 1)[0]
+    return f'{parent}/{topic}' if parent else f'/{topic}'
+
+
 def estop_topic(node_namespace: str) -> str:
     """Absolute e-stop name for a driver in ``<suite ns>/<robot>``: ``<suite ns>/formation/estop``.
 
     The relative name ``formation/estop`` resolved in the suite namespace (the parent of the
     driver's namespace), so one e-stop topic reaches every robot of the suite.
     """
-    parent = node_namespace.rstrip('/').rsplit('/', 1)[0]
-    return f'{parent}/{ESTOP}' if parent else f'/{ESTOP}'
+    return suite_topic(node_namespace, ESTOP)
+
+
+# ``auto``: per-robot torque topics up to this many robots, the fleet topic above. Per-robot
+# topics cost the controller one publish per robot per frame (~15-20 us each in rclpy here)
+# and any node that watches every robot's torques (recorder, monitor) 240 N messages/s; one
+# rclpy subscriber takes ~7,000 msg/s (SPEC.md sec. 6), so at 16 robots such a node is at
+# about half its capacity (3,840 msg/s). The fleet message is one publish and 240 msg/s for
+# any N (README, benchmarks: controller node at N = 4..100).
+PER_ROBOT_TORQUES_MAX = 16
+
+
+def torque_mode(setting: str, n_robots: int) -> tuple[bool, bool]:
+    """(per_robot, fleet): which torque topics ``torque_output`` / ``torque_input`` =
+    ``setting`` (auto, per_robot, fleet, both) means for a fleet of ``n_robots``."""
+    if setting == 'auto':
+        setting = 'per_robot' if n_robots <= PER_ROBOT_TORQUES_MAX else 'fleet'
+    return setting in ('per_robot', 'both'), setting in ('fleet', 'both')
