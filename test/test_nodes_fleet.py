@@ -60,10 +60,15 @@ class FleetBench:
                   Parameter('control_rate', value=240.0),
                   Parameter('driver.torque_constant', value=0.05),
                   Parameter('driver.current_limit', value=1.0)]
-        self.fleet = [DriverNode(context=ctx, namespace=f'/a/{r}', parameter_overrides=common + [
-            Parameter('torque_input', value='fleet')]) for r in ROBOTS]
-        self.single = [DriverNode(context=ctx, namespace=f'/b/{r}', parameter_overrides=common + [
-            Parameter('torque_input', value='per_robot')]) for r in ROBOTS]
+        # external clock, never ticked: no watchdog zeros between the test's messages
+        self.fleet = [DriverNode(context=ctx, namespace=f'/a/{r}', external_clock=True,
+                                 parameter_overrides=common + [
+                                     Parameter('torque_input', value='fleet')])
+                      for r in ROBOTS]
+        self.single = [DriverNode(context=ctx, namespace=f'/b/{r}', external_clock=True,
+                                  parameter_overrides=common + [
+                                      Parameter('torque_input', value='per_robot')])
+                       for r in ROBOTS]
         self.node = rclpy.create_node('fleet_probe', context=ctx)
         self.cmds = {}
         for ns in ('a', 'b'):

@@ -20,8 +20,8 @@ same stamp), as ``torque_output`` says (auto: per-robot up to
 :data:`~pbc_formation.nodes.topics.PER_ROBOT_TORQUES_MAX` robots, fleet above),
 ``formation/theta_hat`` (N values, label = robot names; while subscribed),
 ``formation/energy`` (V, kappa_s, phi, dissipated [J], the controller's own estimate with
-m_hat; while subscribed); at ``diagnostics_rate`` (in frame-stamp time):
-``formation/diagnostics`` (one status ``pbc_formation/controller``) and
+m_hat; while subscribed); at ``diagnostics_rate`` (in frame-stamp time, while either has a
+subscriber): ``formation/diagnostics`` (one status ``pbc_formation/controller``) and
 ``formation/markers`` (targets and graph edges).
 
 Parameters: the scenario table of :mod:`pbc_formation.core.config` plus ``pose_input``,
@@ -98,6 +98,10 @@ class ControllerNode(Node):
                                               **tp.QUIET_PUB)
         self.pub_markers = self.create_publisher(MarkerArray, tp.MARKERS, tp.RELIABLE,
                                                  **tp.QUIET_PUB)
+        self._raw_theta = tp.RawPublisher(self.pub_theta)     # per-frame publish path
+        self._raw_energy = tp.RawPublisher(self.pub_energy)
+        self._raw_diag = tp.RawPublisher(self.pub_diag)
+        self._raw_markers = tp.RawPublisher(self.pub_markers)
         if self.per_robot:
             self.sub_pose = [self.create_subscription(
                 PoseStamped, tp.robot_topic(r, tp.POSE),
@@ -127,6 +131,8 @@ class ControllerNode(Node):
         self.pub_fleet = self.create_publisher(JointState, tp.FLEET_TORQUES, tp.RELIABLE,
                                                **tp.QUIET_PUB) if fleet else None
         self._c_fleet = cv.FleetWheelCodec(self.robots) if fleet else None
+        self._raw_torque = [tp.RawPublisher(p).publish for p in self.pub_torque]
+        self._raw_fleet = tp.RawPublisher(self.pub_fleet).publish if fleet else None
 
     def torque_publishers(self) -> list:
         """Every wheel-torque publisher of this controller (per-robot first, then fleet)."""
@@ -135,12 +141,12 @@ class ControllerNode(Node):
     def _publish_torques(self, tau_l, tau_r, stamp):
         """Wheel torques (N,) [N m] of the frame at ``stamp`` on the configured topics
         (the fleet message first: large fleets are why it exists)."""
-        if self.pub_fleet is not None:
-            self.pub_fleet.publish(self._c_fleet.encode(tau_l, tau_r, stamp))
-        if self.pub_torque:
+        if self._raw_fleet is not None:
+            self._raw_fleet(self._c_fleet.encode(tau_l, tau_r, stamp))
+        if self._raw_torque:
             encode = self._c_wheel.encode
-            for pub, a, b in zip(self.pub_torque, tau_l.tolist(), tau_r.tolist()):
-                pub.publish(encode(a, b, stamp))
+            for publish, a, b in zip(self._raw_torque, tau_l.tolist(), tau_r.tolist()):
+                publish(encode(a, b, stamp))
 
     def _subscribe_odometry(self):
         want = self.cfg.values['velocity.source'] == 'plant'
@@ -222,16 +228,19 @@ class ControllerNode(Node):
         self.compute_s.append(time.perf_counter() - t_in)
         # one theta_hat per frame while someone listens (the lock-step simulator audits V
         # with it, APBVC; the recorder)
-        if self.pub_theta.get_subscription_count() > 0:
-            self.pub_theta.publish(self._c_theta.encode(res.theta_hat))
+        if self._raw_theta.subscription_count() > 0:
+            self._raw_theta.publish(self._c_theta.encode(res.theta_hat))
         res = self.backend.account()
-        if self.pub_energy.get_subscription_count() > 0:
-            self.pub_energy.publish(self._c_energy.encode(
+        if self._raw_energy.subscription_count() > 0:
+            self._raw_energy.publish(self._c_energy.encode(
                 (res.V, res.kappa_s, res.phi, res.dissipated)))
         period = 1e9 / self.values['diagnostics_rate']
         if self._last_diag_ns is None or stamp - self._last_diag_ns >= period - 1:
             self._last_diag_ns = stamp
-            self.publish_diagnostics(stamp, x, y)
+            # built from Python message objects (~0.5-1 ms with markers): only for listeners
+            if self._raw_diag.subscription_count() > 0 or \
+                    self._raw_markers.subscription_count() > 0:
+                self.publish_diagnostics(stamp, x, y)
 
     def diagnostics(self) -> dict:
         """The KeyValues of ``formation/diagnostics`` as a dict."""

@@ -306,6 +306,7 @@ def formation_markers(tx, ty, edges, x, y, stamp_ns: int,
 # strings or lengths, e.g. from a foreign mocap driver) falls back to rclpy's deserializer,
 # so every valid message is still read.
 _SENTINEL_BASE = 0x3FF0A5A5_00000000
+_CONST_LOOP_MAX = 32    # constant spans compared in a Python loop; more: one numpy gather
 
 
 class CdrLayout:
@@ -362,23 +363,39 @@ class CdrLayout:
                 runs.append([b, b + 1])
         runs.insert(0, [0, 4])          # the encapsulation header
         self._const = [(a, b, raw[a:b]) for a, b in runs]
+        # pack_into writes zeros between the slots: only the constant spans that are not
+        # all zero bytes (strings, lengths, the encapsulation; not 0.0 fields) need restoring
+        self._restore = [(a, b, c) for a, b, c in self._const if any(c)]
+        # many constant spans (arrays of poses): compared as one numpy gather
+        self._const_at = self._const_bytes = None
+        if len(self._const) > _CONST_LOOP_MAX:
+            self._const_at = np.concatenate([np.arange(a, b) for a, b, _ in self._const])
+            self._const_bytes = np.frombuffer(b''.join(c for _, _, c in self._const), np.uint8)
 
     def encode(self, *values) -> bytes:
         """Serialized message with ``values`` in the slots (in slot order)."""
         buf = bytearray(self.template)
         self._struct.pack_into(buf, 0, *values)
-        # pack_into wrote zeros into the pad bytes: restore the constant spans
-        for (a, b, const) in self._const:
+        for (a, b, const) in self._restore:
             buf[a:b] = const
         return bytes(buf)
 
-    def decode(self, raw: bytes):
-        """Slot values of ``raw``, or None if ``raw`` is not of this exact layout."""
+    def matches(self, raw: bytes) -> bool:
+        """True if ``raw`` has this layout (size and every constant data byte)."""
         if len(raw) != self.size:
-            return None
+            return False
+        if self._const_at is not None:
+            return bool(np.array_equal(np.frombuffer(raw, np.uint8)[self._const_at],
+                                       self._const_bytes))
         for a, b, const in self._const:
             if raw[a:b] != const:
-                return None
+                return False
+        return True
+
+    def decode(self, raw: bytes):
+        """Slot values of ``raw``, or None if ``raw`` is not of this exact layout."""
+        if not self.matches(raw):
+            return None
         return self._struct.unpack_from(raw, 0)
 
 
@@ -465,7 +482,7 @@ def _yaw(qz: float, qw: float) -> float:
     return math.atan2(2.0 * (qw * qz + 0.0), 1.0 - 2.0 * (0.0 + qz * qz))
 
 
-_YAW_LOOP_MAX = 8      # robots up to which a Python loop of atan2 beats numpy's call overhead
+_YAW_LOOP_MAX = 16     # robots up to which plain floats beat numpy (its per-call overhead)
 
 
 class PoseArrayCodec:
@@ -478,6 +495,14 @@ class PoseArrayCodec:
         for i in range(n):
             slots += _pose_slots(('poses', i))
         self.layout = CdrLayout(proto, slots)
+        # the poses are one run of 7 doubles each (position x y z, orientation x y z w):
+        # decoding reads them with one numpy view instead of unpacking 4 N numbers
+        off = self.layout.offsets
+        self._poses_at = off[2] if n else None
+        if n and off[2:] != [off[2] + 56 * i + d for i in range(n) for d in (0, 8, 40, 48)]:
+            self._poses_at = None
+        import struct
+        self._stamp = struct.Struct('<iI')
 
     def encode(self, x, y, th, stamp_ns: int) -> bytes:
         vals = list(_split(stamp_ns))
@@ -489,23 +514,31 @@ class PoseArrayCodec:
 
     def decode(self, raw: bytes):
         """(stamp_ns, x, y, th) like :func:`pose_array_to_arrays`; MessageError if unusable."""
-        vals = self.layout.decode(raw)
-        if vals is None:
+        layout = self.layout
+        if not layout.matches(raw):
             from rclpy.serialization import deserialize_message
             msg = deserialize_message(raw, PoseArray)
             if msg.header.frame_id not in ('', WORLD_FRAME):
                 raise MessageError(f'frame_id {msg.header.frame_id!r}, expected world')
             return pose_array_to_arrays(msg, self.n)
-        v = np.asarray(vals[2:], float).reshape(self.n, 4)
-        if self.n > _YAW_LOOP_MAX:
-            # numpy's arctan2 is the same libm atan2 as math.atan2 (checked bit for bit)
-            qz, qw = v[:, 2], v[:, 3]
-            th = np.arctan2(2.0 * (qw * qz + 0.0), 1.0 - 2.0 * (0.0 + qz * qz))
+        if self._poses_at is None or self.n <= _YAW_LOOP_MAX:
+            # few robots: plain floats (numpy's per-call overhead dominates here)
+            vals = layout._struct.unpack_from(raw, 0)
+            sec, nsec = vals[0], vals[1]
+            xs, ys = vals[2::4], vals[3::4]
+            th = [_yaw(a, b) for a, b in zip(vals[4::4], vals[5::4])]
+            if not all(map(math.isfinite, xs + ys + tuple(th))):
+                _finite([xs, ys, th], 'mocap/poses')
+            x, y, th = np.array(xs), np.array(ys), np.array(th)
         else:
-            th = np.array([_yaw(qz, qw) for qz, qw in v[:, 2:].tolist()])
-        out = np.stack([v[:, 0], v[:, 1], th])
-        _finite(out, 'mocap/poses')
-        return vals[0] * 1_000_000_000 + vals[1], out[0], out[1], out[2]
+            sec, nsec = self._stamp.unpack_from(raw, layout.offsets[0])
+            v = np.frombuffer(raw, '<f8', 7 * self.n, self._poses_at).reshape(self.n, 7)
+            if not np.isfinite(v).all():     # finite quaternions give finite yaws
+                _finite(v, 'mocap/poses')
+            x, y, qz, qw = v[:, 0].copy(), v[:, 1].copy(), v[:, 5], v[:, 6]
+            # numpy's arctan2 is the same libm atan2 as math.atan2 (checked bit for bit)
+            th = np.arctan2(2.0 * (qw * qz + 0.0), 1.0 - 2.0 * (0.0 + qz * qz))
+        return sec * 1_000_000_000 + nsec, x, y, th
 
 
 class PoseStampedCodec:
@@ -667,7 +700,7 @@ class FleetWheelCodec:
             raise RuntimeError('FleetWheelCodec: efforts are not contiguous')
         self._eff_end = self._eff_at + 16 * n
         self._head = raw[:self._stamp_at]
-        self._const = layout._const     # data bytes without padding (other serializers)
+        self._layout = layout           # data bytes without padding (other serializers)
         self._mid = raw[self._stamp_at + 8:self._eff_at]
         self._tail = raw[self._eff_end:]
         self._stamp = struct.Struct('<iI')
@@ -693,7 +726,7 @@ class FleetWheelCodec:
         if index is not None and len(raw) == self.size and (
                 (raw.startswith(self._head) and raw.endswith(self._tail) and
                  raw[self._stamp_at + 8:self._eff_at] == self._mid) or
-                all(raw[a:b] == const for a, b, const in self._const)):
+                self._layout.matches(raw)):
             sec, nsec = self._stamp.unpack_from(raw, self._stamp_at)
             tau_l, tau_r = self._pair.unpack_from(raw, self._eff_at + 16 * index)
             stamp = sec * 1_000_000_000 + nsec

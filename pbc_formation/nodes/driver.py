@@ -82,6 +82,7 @@ class DriverNode(Node):
         self.saturated = 0
         self.published = 0
         self.pub_cmd = self.create_publisher(JointState, tp.WHEEL_CMD, tp.RELIABLE, **tp.QUIET_PUB)
+        self._raw_cmd = tp.RawPublisher(self.pub_cmd).publish
         self._subscribe_torques()
         self.estop_name = tp.estop_topic(self.get_namespace())
         self.sub_estop = self.create_subscription(Bool, self.estop_name, self._on_estop,
@@ -199,7 +200,7 @@ class DriverNode(Node):
         self._send(0.0, 0.0, self._now_ns())
 
     def _send(self, tau_l, tau_r, stamp_ns):
-        self.pub_cmd.publish(self._codec.encode(tau_l, tau_r, stamp_ns))
+        self._raw_cmd(self._codec.encode(tau_l, tau_r, stamp_ns))
         self.published += 1
 
 

@@ -9,7 +9,8 @@ Inputs: ``<robot>/wheel_cmd`` (sensor_msgs/JointState, effort [tau_L, tau_R] whe
 from the command's stamp) gets zero torque), ``formation/theta_hat`` (only for the APBVC
 term of the audited V).
 
-Outputs, once per frame (``control_rate``, default 240 Hz): ``/clock`` (sim time),
+Outputs, once per frame (``control_rate``, default 240 Hz): ``/clock`` (sim time; while
+subscribed),
 ``mocap/poses`` (PoseArray, robots in config order), ``<robot>/pose`` (PoseStamped),
 ``<robot>/odom`` (true pose and twist; these two only while someone subscribes),
 ``sim/energy`` (the
@@ -125,6 +126,12 @@ class SimulatorNode(Node):
                                                tp.SENSOR, **tp.QUIET_PUB) for r in self.robots]
         self.pub_odom = [self.create_publisher(Odometry, tp.robot_topic(r, tp.ODOM),
                                                tp.RELIABLE, **tp.QUIET_PUB) for r in self.robots]
+        # the per-frame publish path (topics.RawPublisher: no per-call Python checks)
+        self._raw_clock = tp.RawPublisher(self.pub_clock)
+        self._raw_array = tp.RawPublisher(self.pub_array).publish
+        self._raw_energy = tp.RawPublisher(self.pub_energy)
+        self._raw_pose = [tp.RawPublisher(p) for p in self.pub_pose]
+        self._raw_odom = [tp.RawPublisher(p) for p in self.pub_odom]
         # subscriptions
         self.sub_theta = self.create_subscription(Float64MultiArray, tp.THETA_HAT,
                                                   self._on_theta_hat, tp.RELIABLE,
@@ -285,7 +292,8 @@ class SimulatorNode(Node):
         if frame is not None and not self.lockstep and be.latency_frames == 0:
             frame.stamp_ns = stamp
         self._last_stamp = stamp
-        self.pub_clock.publish(self._c_clock.encode(stamp))
+        if self._raw_clock.subscription_count() > 0:    # in process nobody needs /clock
+            self._raw_clock.publish(self._c_clock.encode(stamp))
         for listener in self.time_listeners:
             listener(stamp)
         self.got[:] = False
@@ -293,8 +301,8 @@ class SimulatorNode(Node):
         self.waiting_ns = None
         if frame is not None:
             self._send(frame)
-        if self.pub_energy.get_subscription_count() > 0:
-            self.pub_energy.publish(self._c_energy.encode(be.energy))
+        if self._raw_energy.subscription_count() > 0:
+            self._raw_energy.publish(self._c_energy.encode(be.energy))
         if be.done:
             self._finish()
         return frame is not None
@@ -304,17 +312,19 @@ class SimulatorNode(Node):
         stamp = fr.stamp_ns
         # the pose frame first (all a controller on differentiated velocities waits for),
         # then the odometry, sent only while someone subscribes
-        self.pub_array.publish(self._c_array.encode(fr.x, fr.y, fr.th, stamp))
-        tx, ty, tth = fr.true_x.tolist(), fr.true_y.tolist(), fr.true_th.tolist()
-        tv, tw = fr.v.tolist(), fr.w.tolist()
-        for i, pub in enumerate(self.pub_odom):
-            if pub.get_subscription_count() > 0:
-                pub.publish(self._c_odom[i].encode(tx[i], ty[i], tth[i], tv[i], tw[i],
-                                                   stamp))
-        mx, my, mth = fr.x.tolist(), fr.y.tolist(), fr.th.tolist()
-        for i, pub in enumerate(self.pub_pose):
-            if pub.get_subscription_count() > 0:
-                pub.publish(self._c_pose.encode(mx[i], my[i], mth[i], stamp))
+        self._raw_array(self._c_array.encode(fr.x, fr.y, fr.th, stamp))
+        odom = [i for i, pub in enumerate(self._raw_odom) if pub.subscription_count() > 0]
+        if odom:
+            tx, ty, tth = fr.true_x.tolist(), fr.true_y.tolist(), fr.true_th.tolist()
+            tv, tw = fr.v.tolist(), fr.w.tolist()
+            for i in odom:
+                self._raw_odom[i].publish(self._c_odom[i].encode(tx[i], ty[i], tth[i], tv[i],
+                                                                 tw[i], stamp))
+        poses = [i for i, pub in enumerate(self._raw_pose) if pub.subscription_count() > 0]
+        if poses:
+            mx, my, mth = fr.x.tolist(), fr.y.tolist(), fr.th.tolist()
+            for i in poses:
+                self._raw_pose[i].publish(self._c_pose.encode(mx[i], my[i], mth[i], stamp))
         self.waiting_ns = fr.stamp_ns
         self.wait_since = time.monotonic()
 

@@ -40,7 +40,7 @@ from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityP
 __all__ = ['POSE', 'POSE_ARRAY', 'ODOM', 'CLOCK', 'SIM_ENERGY', 'WHEEL_CMD', 'WHEEL_TORQUES',
            'FLEET_TORQUES', 'PER_ROBOT_TORQUES_MAX', 'torque_mode', 'suite_topic', 'ENERGY',
            'THETA_HAT', 'DIAGNOSTICS', 'MARKERS', 'ESTOP', 'RELIABLE', 'SENSOR', 'LATCHED',
-           'robot_topic', 'estop_topic', 'QUIET_PUB', 'QUIET_SUB']
+           'robot_topic', 'estop_topic', 'QUIET_PUB', 'QUIET_SUB', 'RawPublisher']
 
 POSE = 'pose'
 POSE_ARRAY = 'mocap/poses'
@@ -70,6 +70,26 @@ LATCHED = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
 # odometry, e-stop) keep them, so an incompatible QoS offer is still reported.
 QUIET_PUB = {'event_callbacks': PublisherEventCallbacks(use_default_callbacks=False)}
 QUIET_SUB = {'event_callbacks': SubscriptionEventCallbacks(use_default_callbacks=False)}
+
+
+class RawPublisher:
+    """The per-frame publish path of an rclpy ``Publisher``: ``publish(raw)`` of CDR bytes and
+    ``subscription_count()``, bound to the publisher's C handle.
+
+    ``Publisher.publish`` enters the handle as a context manager and runs ``isinstance``
+    against the message metaclass on every call (~5 us of 15 us per publish here, 2-3 us of
+    a subscription count); per frame the suite publishes 10-15 messages. Use only from the
+    node's own callbacks (one executor thread) with bytes of the publisher's type; after the
+    publisher is destroyed a call raises ``RCLError`` (no crash).
+    """
+
+    __slots__ = ('publisher', 'publish', 'subscription_count')
+
+    def __init__(self, publisher):
+        handle = publisher.handle
+        self.publisher = publisher
+        self.publish = handle.publish_raw
+        self.subscription_count = handle.get_subscription_count
 
 
 def robot_topic(robot: str, topic: str) -> str:
