@@ -20,6 +20,7 @@ time, for ``make test``.
 
 from __future__ import annotations
 
+import math
 import os
 from pathlib import Path
 
@@ -118,6 +119,126 @@ def _realtime_mocap_process(duration: float) -> dict:
             'compute_p50_ms': float(np.percentile(comp, 50))}
 
 
+def fleet_config(n: int, directory) -> Path:
+    """A parameter file for ``n`` robots: config/thesis_sim.yaml with the four thesis robots
+    repeated in turn (masses, inertias, offsets), ring graph, regular n-gon of 1 m sides
+    (the presets; no new core math), initial positions in a box that fits the polygon."""
+    import yaml
+    raw = yaml.safe_load(CONFIG.read_text())
+    prm = raw['/**']['ros__parameters']
+    for key in ('mass', 'inertia', 'com_offset'):
+        prm[key] = [prm[key][i % len(prm[key])] for i in range(n)]
+    prm['robots'] = [f'r{i + 1:03d}' for i in range(n)]
+    prm['graph'], prm['shape'], prm['shape_size'] = 'ring', 'polygon', 1.0
+    prm['initial_box'] = max(3.0, n / math.pi)      # about the polygon's diameter
+    path = Path(directory) / f'fleet_{n}.yaml'
+    path.write_text(yaml.safe_dump(raw))
+    return path
+
+
+def _helper(*args):
+    import subprocess
+    import sys
+    return subprocess.Popen([sys.executable, '-m', 'benchmarks.mocap_feeder', *args],
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
+                            text=True)
+
+
+def _controller_fleet(n: int, output: str, frames: int, directory) -> dict:
+    """The controller node alone in this process (events executor), ``n`` robots, fed whole
+    mocap frames at 240 Hz wall clock by a feeder process, its torques read by a sink
+    process (the drivers' stand-in), velocities differentiated from the poses.
+
+    Per frame: latency = system time when the torques are published - the frame's stamp
+    (the feeder stamps at publication); late = latency > one period, or never answered.
+    CPU per cycle = this process's CPU time (all threads: executor, DDS) over the run /
+    frames answered. Compute = frame complete -> torques published (controller node code).
+    """
+    import json
+    import signal
+    import time
+
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.parameter import Parameter
+
+    from pbc_formation.nodes import topics as tp
+    from pbc_formation.nodes.bringup import make_executor
+    from pbc_formation.nodes.controller import ControllerNode
+    path = fleet_config(n, directory)
+    per_robot, _ = tp.torque_mode(output, n)
+    ctx = Context()
+    rclpy.init(context=ctx, args=[])
+    sink = _helper('sink', '--config', str(path), '--topics',
+                   'per_robot' if per_robot else 'fleet')
+    feeder = None
+    ctrl = None
+    try:
+        ctrl = ControllerNode(context=ctx, parameter_overrides=[
+            Parameter('config_file', value=str(path)),
+            Parameter('velocity.source', value='differentiate'),
+            Parameter('torque_output', value=output)])
+        period_ns = int(round(1e9 / ctrl.cfg.values['control_rate']))
+        executor = make_executor('events', ctx)
+        executor.add_node(ctrl)
+        deadline = time.monotonic() + 60.0
+        pubs = ctrl.torque_publishers()
+        while not all(p.get_subscription_count() > 0 for p in pubs):
+            if time.monotonic() > deadline:
+                raise RuntimeError('controller bench: the sink did not subscribe')
+            executor.spin_once(timeout_sec=0.05)
+        feeder = _helper('feed', '--config', str(path), '--frames', str(frames))
+        cpu = {}
+
+        def watch():
+            steps = ctrl.backend.steps
+            if steps and 'cpu0' not in cpu:
+                cpu['cpu0'], cpu['steps0'] = time.process_time(), steps
+            if feeder.poll() is not None and not done.done():
+                done.set_result(True)
+        from rclpy.task import Future
+        done = Future()
+        timer = ctrl.create_timer(0.05, watch)
+        executor.spin_until_future_complete(done, timeout_sec=frames / 240.0 + 90.0)
+        cpu['cpu1'], cpu['steps1'] = time.process_time(), ctrl.backend.steps
+        ctrl.destroy_timer(timer)
+        # the last answers in flight
+        end = time.monotonic() + 0.3
+        while time.monotonic() < end:
+            executor.spin_once(timeout_sec=0.05)
+        executor.shutdown()
+        fed = json.loads(feeder.communicate(timeout=30)[0].strip().splitlines()[-1])
+    finally:
+        sink.send_signal(signal.SIGINT)
+        try:
+            got = json.loads(sink.communicate(timeout=30)[0].strip().splitlines()[-1])
+        except (ValueError, IndexError):
+            got = {'received': -1}
+        for proc in (feeder, sink):
+            if proc is not None and proc.poll() is None:
+                proc.kill()
+                proc.wait(timeout=10)
+        if ctrl is not None:
+            ctrl.destroy_node()
+        rclpy.try_shutdown(context=ctx)
+    lat = np.asarray(ctrl.latency_ns, float)
+    comp = np.asarray(ctrl.compute_s, float) * 1e3
+    answered = int(lat.size)
+    late = int(np.sum(lat > period_ns)) + max(fed['frames'] - answered, 0)
+    steps = max(cpu['steps1'] - cpu.get('steps0', 0), 1)
+    lat_ms = lat * 1e-6
+    return {'mode': f'controller N={n}', 'executor': 'events',
+            'torques': 'per_robot' if per_robot else 'fleet', 'frames': fed['frames'],
+            'answered': answered, 'late_pct': 100.0 * late / max(fed['frames'], 1),
+            'cpu_per_cycle_ms': 1e3 * (cpu['cpu1'] - cpu.get('cpu0', cpu['cpu1'])) / steps,
+            'latency_p50_ms': float(np.percentile(lat_ms, 50)),
+            'latency_p99_ms': float(np.percentile(lat_ms, 99)),
+            'latency_max_ms': float(lat_ms.max()),
+            'compute_p50_ms': float(np.percentile(comp, 50)),
+            'sink_received': got['received'],
+            'feeder_late_p99_ms': fed['feeder_late_p99_ms']}
+
+
 def main(smoke: bool | None = None):
     """Return the benchmark table (list of row dicts)."""
     from pbc_formation.nodes.bringup import default_executor
@@ -131,7 +252,19 @@ def main(smoke: bool | None = None):
         rows.append(_realtime(ex, 1.0 if smoke else 10.0))
     if not smoke:
         rows.append(_realtime_mocap_process(10.0))
+    import tempfile
+    with tempfile.TemporaryDirectory(prefix='pbc_bench_') as tmp:
+        if smoke:
+            rows.append(_controller_fleet(16, 'fleet', 240, tmp))
+        else:
+            for n, output, seconds in FLEET_ROWS:
+                rows.append(_controller_fleet(n, output, int(240 * seconds), tmp))
     return rows
+
+
+#: (robots, torque_output, seconds at 240 Hz) of the controller-node rows
+FLEET_ROWS = [(4, 'per_robot', 10), (4, 'fleet', 10), (16, 'per_robot', 10), (16, 'fleet', 10),
+              (64, 'per_robot', 10), (64, 'fleet', 10), (100, 'fleet', 20)]
 
 
 if __name__ == '__main__':

@@ -1,0 +1,147 @@
+"""Helper processes of the controller-node benchmark (``bench_nodes``): a mocap feeder and a
+torque sink, each its own rclpy process as a mocap driver and the robots' drivers would be.
+
+``python -m benchmarks.mocap_feeder feed --config FILE --frames K [--rate HZ]``
+    publishes ``mocap/poses`` (PoseArray, CDR bytes of :class:`PoseArrayCodec`) on a
+    wall-clock schedule at ``rate`` (default: the config's ``control_rate``) for exactly K
+    frames once the controller has subscribed, each stamped with the system clock at
+    publication (as a mocap driver does). The poses: the config's formation, 20 % too large,
+    turning about its centre at 0.2 rad/s, robots heading along their path (smooth, so the
+    differentiated velocities are sane). Prints one JSON line: frames, wall time, the feeder's
+    own lateness (publication time - schedule) p50 / p99 / max [ms].
+
+``python -m benchmarks.mocap_feeder sink --config FILE --topics fleet|per_robot``
+    subscribes to the controller's wheel torques (``formation/wheel_torques`` or every
+    ``<robot>/wheel_torques``; raw, not deserialized) and counts them until SIGINT / SIGTERM;
+    prints one JSON line: messages received.
+
+Both loops are bounded in count and time (at most ``--timeout`` seconds, default 120).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import signal
+import sys
+import time
+
+
+def _config(path):
+    from pbc_formation.core.config import load_config
+    return load_config(path)
+
+
+def feed(args) -> dict:
+    import numpy as np
+    import rclpy
+    from rclpy.node import Node
+
+    from geometry_msgs.msg import PoseArray
+
+    from pbc_formation.nodes import convert as cv
+    from pbc_formation.nodes import topics as tp
+    cfg = _config(args.config)
+    rate = args.rate or cfg.values['control_rate']
+    period_ns = int(round(1e9 / rate))
+    ox, oy = cfg.formation.ox * 1.2, cfg.formation.oy * 1.2
+    radius = np.hypot(ox, oy)
+    angle0 = np.arctan2(oy, ox)
+    omega = 0.2
+    codec = cv.PoseArrayCodec(cfg.fleet.n)
+    rclpy.init(args=[])
+    node = Node('mocap_feeder')
+    pub = node.create_publisher(PoseArray, tp.POSE_ARRAY, tp.RELIABLE)
+    give_up = time.monotonic() + args.timeout
+    while pub.get_subscription_count() == 0 and time.monotonic() < give_up:
+        time.sleep(0.05)
+    time.sleep(0.5)      # let the reader side of the match settle
+    late = []
+    t0 = time.time_ns()
+    nxt = t0
+    for k in range(args.frames):
+        while True:
+            now = time.time_ns()
+            if now >= nxt:
+                break
+            time.sleep((nxt - now) * 1e-9)   # the stamp is taken at publication anyway
+        t = k / rate
+        a = angle0 + omega * t
+        x, y = radius * np.cos(a), radius * np.sin(a)
+        th = a + math.pi / 2
+        stamp = time.time_ns()
+        pub.publish(codec.encode(x, y, th, stamp))
+        late.append(stamp - nxt)
+        nxt += period_ns
+        if time.monotonic() > give_up:
+            break
+    wall = (time.time_ns() - t0) * 1e-9
+    time.sleep(0.5)      # reliable delivery of the last frames before the writer goes
+    node.destroy_node()
+    rclpy.try_shutdown()
+    lat = np.asarray(late, float) * 1e-6
+    return {'frames': len(late), 'wall_s': wall,
+            'feeder_late_p50_ms': float(np.percentile(lat, 50)),
+            'feeder_late_p99_ms': float(np.percentile(lat, 99)),
+            'feeder_late_max_ms': float(lat.max())}
+
+
+def sink(args) -> dict:
+    import rclpy
+    from rclpy.executors import ExternalShutdownException
+    from rclpy.node import Node
+
+    from sensor_msgs.msg import JointState
+
+    from pbc_formation.nodes import topics as tp
+    cfg = _config(args.config)
+    rclpy.init(args=[])
+    node = Node('torque_sink')
+    count = [0]
+
+    def on_msg(_raw):
+        count[0] += 1
+    names = [tp.FLEET_TORQUES] if args.topics == 'fleet' else [
+        tp.robot_topic(r, tp.WHEEL_TORQUES) for r in cfg.fleet.names]
+    subs = [node.create_subscription(JointState, n, on_msg, tp.RELIABLE, raw=True)
+            for n in names]
+    stop = [False]
+
+    def on_signal(*_):
+        stop[0] = True
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    give_up = time.monotonic() + args.timeout
+    try:
+        while not stop[0] and time.monotonic() < give_up:
+            rclpy.spin_once(node, timeout_sec=0.1)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    del subs
+    node.destroy_node()
+    rclpy.try_shutdown()
+    return {'received': count[0]}
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog='python -m benchmarks.mocap_feeder',
+                                     description=__doc__.split('\n\n')[0])
+    sub = parser.add_subparsers(dest='role', required=True)
+    f = sub.add_parser('feed')
+    f.add_argument('--config', required=True)
+    f.add_argument('--frames', type=int, required=True)
+    f.add_argument('--rate', type=float, default=None)
+    f.add_argument('--timeout', type=float, default=120.0)
+    s = sub.add_parser('sink')
+    s.add_argument('--config', required=True)
+    s.add_argument('--topics', choices=('fleet', 'per_robot'), required=True)
+    s.add_argument('--timeout', type=float, default=120.0)
+    args = parser.parse_args(argv)
+    out = feed(args) if args.role == 'feed' else sink(args)
+    print(json.dumps(out), flush=True)
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
