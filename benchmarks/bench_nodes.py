@@ -1,10 +1,14 @@
-"""Node-suite benchmark: lock-step real-time factor and real-time pose-to-torque latency.
+"""Node-suite benchmark: lock-step real-time factor, real-time pose-to-torque latency, and
+the controller node at N = 4..100 robots.
 
 Rows:
 
-* ``lockstep``: ``pbc-formation run --lockstep`` on config/thesis_sim.yaml (APBVC, U = 0.8,
-  seed 0, the file's 30 s), per executor; real-time factor = simulated / wall time of the run
-  (discovery and start-up excluded).
+* ``lockstep N=4``: ``pbc-formation run --lockstep`` on config/thesis_sim.yaml (APBVC,
+  U = 0.8, seed 0, the file's 30 s), per executor and torque topics (auto = per-robot for 4
+  robots, fleet = ``formation/wheel_torques``); real-time factor = simulated / wall time of
+  the run (discovery and start-up excluded); CPU per cycle = process CPU time of the run
+  (all threads) / frames, less sensitive to other load on the machine than wall time.
+* ``lockstep N=16``: the same for 16 robots (:func:`fleet_config`), 10 s.
 * ``realtime``: ``--realtime`` at the mocap rate (240 Hz, 4 robots, 10 s); latency = the
   controller's system-clock time when the wheel torques are published minus the stamp of
   the mocap frame they answer (the simulator stamps frames with the system clock in this
@@ -13,9 +17,13 @@ Rows:
 * ``realtime, mocap process``: the simulator in its own process, as a mocap driver would
   be, and velocities differentiated from the poses (the thesis experiment's setting, no
   odometry); the controller and the drivers in the benchmark process.
+* ``controller N=n``: the controller node alone in the benchmark process, fed whole mocap
+  frames (PoseArray) at 240 Hz wall clock by a feeder process, its torques read by a sink
+  process (:mod:`benchmarks.mocap_feeder`); late-cycle fraction, CPU per cycle, latency.
+  Target (issue 5): N = 100 with under 0.1 % late cycles.
 
-Smoke mode (``main(smoke=True)`` or ``PBC_BENCH_SMOKE=1``) runs 1 s lock-step and 1 s real
-time, for ``make test``.
+Smoke mode (``main(smoke=True)`` or ``PBC_BENCH_SMOKE=1``) runs 1 s lock-step, 1 s real
+time and 1 s of the controller with 16 robots on the fleet topic, for ``make test``.
 """
 
 from __future__ import annotations
@@ -34,11 +42,15 @@ def _env_smoke() -> bool:
     return os.environ.get('PBC_BENCH_SMOKE', '').strip() not in ('', '0', 'false', 'no')
 
 
-def _lockstep(executor: str, duration: float | None) -> dict:
+def _lockstep(executor: str, duration: float | None, config=CONFIG, torques=None) -> dict:
     from pbc_formation.nodes.bringup import run_suite
-    s, _ = run_suite(CONFIG, lockstep=True, duration=duration, executor=executor)
-    return {'mode': 'lockstep', 'executor': executor, 'sim_s': s['duration'],
-            'wall_s': s['wall_s'], 'real_time_factor': s['real_time_factor'],
+    s, _ = run_suite(config, lockstep=True, duration=duration, executor=executor,
+                     torques=torques)
+    frames = max(s['controller_steps'], 1)
+    return {'mode': f'lockstep N={len(s["theta_true"])}', 'executor': executor,
+            'torques': torques or 'auto', 'sim_s': s['duration'], 'wall_s': s['wall_s'],
+            'real_time_factor': s['real_time_factor'],
+            'cpu_per_cycle_ms': 1e3 * s['cpu_s'] / frames,
             'converged': s['converged'], 't_conv_s': s['t_conv'] or float('nan')}
 
 
@@ -150,7 +162,8 @@ def _controller_fleet(n: int, output: str, frames: int, directory) -> dict:
     process (the drivers' stand-in), velocities differentiated from the poses.
 
     Per frame: latency = system time when the torques are published - the frame's stamp
-    (the feeder stamps at publication); late = latency > one period, or never answered.
+    (the feeder stamps at publication); late = latency > one period, or never answered;
+    the first ``WARMUP_FRAMES`` (0.1 s) are not counted.
     CPU per cycle = this process's CPU time (all threads: executor, DDS) over the run /
     frames answered. Compute = frame complete -> torques published (controller node code).
     """
@@ -169,9 +182,11 @@ def _controller_fleet(n: int, output: str, frames: int, directory) -> dict:
     per_robot, _ = tp.torque_mode(output, n)
     ctx = Context()
     rclpy.init(context=ctx, args=[])
+    # both helpers start at once (their imports overlap); the feeder waits for the
+    # controller's subscription and the sink's match is awaited below before frame 0 matters
     sink = _helper('sink', '--config', str(path), '--topics',
                    'per_robot' if per_robot else 'fleet')
-    feeder = None
+    feeder = _helper('feed', '--config', str(path), '--frames', str(frames))
     ctrl = None
     try:
         ctrl = ControllerNode(context=ctx, parameter_overrides=[
@@ -187,7 +202,6 @@ def _controller_fleet(n: int, output: str, frames: int, directory) -> dict:
             if time.monotonic() > deadline:
                 raise RuntimeError('controller bench: the sink did not subscribe')
             executor.spin_once(timeout_sec=0.05)
-        feeder = _helper('feed', '--config', str(path), '--frames', str(frames))
         cpu = {}
 
         def watch():
@@ -221,15 +235,16 @@ def _controller_fleet(n: int, output: str, frames: int, directory) -> dict:
         if ctrl is not None:
             ctrl.destroy_node()
         rclpy.try_shutdown(context=ctx)
-    lat = np.asarray(ctrl.latency_ns, float)
-    comp = np.asarray(ctrl.compute_s, float) * 1e3
-    answered = int(lat.size)
+    lat = np.asarray(ctrl.latency_ns, float)[WARMUP_FRAMES:]
+    comp = np.asarray(ctrl.compute_s, float)[WARMUP_FRAMES:] * 1e3
+    answered = int(lat.size) + WARMUP_FRAMES
     late = int(np.sum(lat > period_ns)) + max(fed['frames'] - answered, 0)
     steps = max(cpu['steps1'] - cpu.get('steps0', 0), 1)
     lat_ms = lat * 1e-6
     return {'mode': f'controller N={n}', 'executor': 'events',
             'torques': 'per_robot' if per_robot else 'fleet', 'frames': fed['frames'],
-            'answered': answered, 'late_pct': 100.0 * late / max(fed['frames'], 1),
+            'answered': answered,
+            'late_pct': 100.0 * late / max(fed['frames'] - WARMUP_FRAMES, 1),
             'cpu_per_cycle_ms': 1e3 * (cpu['cpu1'] - cpu.get('cpu0', cpu['cpu1'])) / steps,
             'latency_p50_ms': float(np.percentile(lat_ms, 50)),
             'latency_p99_ms': float(np.percentile(lat_ms, 99)),
@@ -239,25 +254,34 @@ def _controller_fleet(n: int, output: str, frames: int, directory) -> dict:
             'feeder_late_p99_ms': fed['feeder_late_p99_ms']}
 
 
-def main(smoke: bool | None = None):
-    """Return the benchmark table (list of row dicts)."""
+def main(smoke: bool | None = None, parts=('lockstep', 'realtime', 'controller')):
+    """Return the benchmark table (list of row dicts); ``parts`` selects row groups."""
+    import tempfile
+
     from pbc_formation.nodes.bringup import default_executor
     smoke = _env_smoke() if smoke is None else smoke
-    executors = [default_executor()] if smoke else list(dict.fromkeys(
-        [default_executor(), 'single']))
+    ev = default_executor()
+    executors = [ev] if smoke else list(dict.fromkeys([ev, 'single']))
     rows = []
-    for ex in executors:
-        rows.append(_lockstep(ex, 1.0 if smoke else None))
-    for ex in executors:
-        rows.append(_realtime(ex, 1.0 if smoke else 10.0))
-    if not smoke:
-        rows.append(_realtime_mocap_process(10.0))
-    import tempfile
     with tempfile.TemporaryDirectory(prefix='pbc_bench_') as tmp:
-        if smoke:
-            rows.append(_controller_fleet(16, 'fleet', 240, tmp))
-        else:
-            for n, output, seconds in FLEET_ROWS:
+        if 'lockstep' in parts:
+            if smoke:
+                rows.append(_lockstep(ev, 1.0))
+            else:
+                for torques in ('auto', 'fleet'):
+                    rows.append(_lockstep(ev, None, torques=torques))
+                rows.append(_lockstep('single', None))
+                cfg16 = fleet_config(16, tmp)
+                for torques in ('auto', 'fleet'):
+                    rows.append(_lockstep(ev, LOCKSTEP_16_S, cfg16, torques=torques))
+        if 'realtime' in parts:
+            for ex in executors:
+                rows.append(_realtime(ex, 1.0 if smoke else 10.0))
+            if not smoke:
+                rows.append(_realtime_mocap_process(10.0))
+        if 'controller' in parts:
+            specs = [(16, 'fleet', 1)] if smoke else FLEET_ROWS
+            for n, output, seconds in specs:
                 rows.append(_controller_fleet(n, output, int(240 * seconds), tmp))
     return rows
 
@@ -265,6 +289,8 @@ def main(smoke: bool | None = None):
 #: (robots, torque_output, seconds at 240 Hz) of the controller-node rows
 FLEET_ROWS = [(4, 'per_robot', 10), (4, 'fleet', 10), (16, 'per_robot', 10), (16, 'fleet', 10),
               (64, 'per_robot', 10), (64, 'fleet', 10), (100, 'fleet', 20)]
+LOCKSTEP_16_S = 10.0      # simulated seconds of the 16-robot lock-step rows
+WARMUP_FRAMES = 24        # the controller rows skip the first 0.1 s (imports, first calls)
 
 
 if __name__ == '__main__':

@@ -85,6 +85,7 @@ class Suite:
         for node in self.nodes:
             self.executor.add_node(node)
         self.recorder = None
+        self.cpu_s = None
 
     def ready(self) -> bool:
         """Every publisher of the command chain is matched with its subscriber."""
@@ -133,7 +134,9 @@ class Suite:
             self._wait_for_recorder()
         self.start()
         wall0 = time.perf_counter()
+        cpu0 = time.process_time()
         self.executor.spin_until_future_complete(sim.done, timeout_sec=timeout_s)
+        self.cpu_s = time.process_time() - cpu0
         if not sim.done.done():
             raise PbcError(f'bring-up: run did not finish within {timeout_s:g} s wall '
                            f'(t = {sim.backend.t:.3f} s)')
@@ -167,6 +170,7 @@ class Suite:
         s['mode'] = 'lockstep' if self.simulator.lockstep else 'realtime'
         s['executor'] = self.executor_kind
         s['real_time_factor'] = s['duration'] / wall if wall > 0 else None
+        s['cpu_s'] = self.cpu_s      # process CPU time of the run (all threads)
         s['lockstep_timeouts'] = self.simulator.lockstep_timeouts
         s['rejected_inputs'] = ctrl.rejected + self.simulator.rejected + sum(
             d.rejected for d in self.drivers)
