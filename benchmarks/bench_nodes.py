@@ -276,7 +276,15 @@ def main(smoke: bool | None = None, parts=('lockstep', 'realtime', 'controller')
                     rows.append(_lockstep(ev, LOCKSTEP_16_S, cfg16, torques=torques))
         if 'realtime' in parts:
             for ex in executors:
-                rows.append(_realtime(ex, 1.0 if smoke else 10.0))
+                try:
+                    rows.append(_realtime(ex, 1.0 if smoke else 10.0))
+                except (FloatingPointError, ValueError) as exc:
+                    if smoke:
+                        raise
+                    # the loop is only stable while the controller keeps up: on a machine
+                    # loaded by other work a slow executor can fall frames behind
+                    rows.append({'mode': 'realtime', 'executor': ex,
+                                 'error': f'plant diverged ({exc})'})
             if not smoke:
                 rows.append(_realtime_mocap_process(10.0))
         if 'controller' in parts:
@@ -294,5 +302,8 @@ WARMUP_FRAMES = 24        # the controller rows skip the first 0.1 s (imports, f
 
 
 if __name__ == '__main__':
+    import sys
+
     from benchmarks.__main__ import format_table
-    print(format_table(main()))
+    parts = tuple(sys.argv[1:]) or ('lockstep', 'realtime', 'controller')
+    print(format_table(main(parts=parts)))

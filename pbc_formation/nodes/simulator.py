@@ -104,7 +104,6 @@ class SimulatorNode(Node):
         self.finished = False
         self.rejected = 0
         self.lockstep_timeouts = 0
-        self.pose_pub_wall = {}   # stamp_ns -> time.perf_counter() at publication (bench)
         self.done = Future()
         self.time_listeners = []   # in process: callables(now_ns) told each new frame time
         self._last_stamp = 0
@@ -308,7 +307,6 @@ class SimulatorNode(Node):
         return frame is not None
 
     def _send(self, fr):
-        self.pose_pub_wall[fr.stamp_ns] = time.perf_counter()
         stamp = fr.stamp_ns
         # the pose frame first (all a controller on differentiated velocities waits for),
         # then the odometry, sent only while someone subscribes
