@@ -407,6 +407,10 @@ class FrameAssembler:
     stamps lie within ``tolerance_ns`` of the frame's first stamp. A complete frame is
     emitted at once; pending frames older than it are discarded and counted as ``stale``,
     and so are inputs older than the last emitted frame. At most ``max_pending`` frames wait.
+
+    Pending frames hold plain Python lists and counters (one input is a few list stores, not
+    numpy calls: the controller adds N + 1 inputs per frame with odometry); the emitted frame
+    is fresh arrays (N,).
     """
 
     def __init__(self, n: int, need_twist: bool, tolerance_ns: int = 0, max_pending: int = 16):
@@ -414,7 +418,7 @@ class FrameAssembler:
         self.need_twist = need_twist
         self.tolerance_ns = int(tolerance_ns)
         self.max_pending = int(max_pending)
-        self.pending = []   # list of dicts, oldest first
+        self.pending = []   # list of _Pending, oldest first
         self.last_ns = None
         self.stale = 0
 
@@ -423,37 +427,45 @@ class FrameAssembler:
             self.stale += 1
             return None
         for fr in self.pending:
-            if abs(stamp_ns - fr['stamp']) <= self.tolerance_ns:
+            if abs(stamp_ns - fr.stamp) <= self.tolerance_ns:
                 return fr
-        fr = {'stamp': stamp_ns, 'pose': np.full((3, self.n), np.nan),
-              'twist': np.full((2, self.n), np.nan), 'have_pose': np.zeros(self.n, bool),
-              'have_twist': np.zeros(self.n, bool)}
+        fr = _Pending(stamp_ns, self.n)
         self.pending.append(fr)
-        self.pending.sort(key=lambda f: f['stamp'])
+        self.pending.sort(key=lambda f: f.stamp)
         while len(self.pending) > self.max_pending:
             self.pending.pop(0)
             self.stale += 1
         return fr
 
     def _complete(self, fr):
-        if not fr['have_pose'].all() or (self.need_twist and not fr['have_twist'].all()):
+        if fr.n_pose < self.n or (self.need_twist and fr.n_twist < self.n):
             return None
-        older = [f for f in self.pending if f['stamp'] < fr['stamp']]
+        older = [f for f in self.pending if f.stamp < fr.stamp]
         self.stale += len(older)
-        self.pending = [f for f in self.pending if f['stamp'] > fr['stamp']]
-        self.last_ns = fr['stamp']
-        p, tw = fr['pose'], fr['twist']
-        return (fr['stamp'], p[0].copy(), p[1].copy(), p[2].copy(),
-                tw[0].copy() if self.need_twist else None,
-                tw[1].copy() if self.need_twist else None)
+        self.pending = [f for f in self.pending if f.stamp > fr.stamp]
+        self.last_ns = fr.stamp
+        return (fr.stamp, np.array(fr.x, float), np.array(fr.y, float), np.array(fr.th, float),
+                np.array(fr.v, float) if self.need_twist else None,
+                np.array(fr.w, float) if self.need_twist else None)
 
     def add_poses(self, stamp_ns, x, y, th):
         """A whole frame of poses (N,); returns a complete frame tuple or None."""
+        if not self.need_twist and not self.pending:
+            # the common case (mocap/poses, differentiated velocities): complete at once
+            if self.last_ns is not None and stamp_ns <= self.last_ns + self.tolerance_ns:
+                self.stale += 1
+                return None
+            self.last_ns = stamp_ns
+            return (stamp_ns, np.array(x, float), np.array(y, float), np.array(th, float),
+                    None, None)
         fr = self._slot(stamp_ns)
         if fr is None:
             return None
-        fr['pose'][:] = (x, y, th)
-        fr['have_pose'][:] = True
+        fr.x = np.asarray(x, float).tolist()
+        fr.y = np.asarray(y, float).tolist()
+        fr.th = np.asarray(th, float).tolist()
+        fr.have_pose = [True] * self.n
+        fr.n_pose = self.n
         return self._complete(fr)
 
     def add_pose(self, i: int, stamp_ns, x, y, th):
@@ -461,8 +473,10 @@ class FrameAssembler:
         fr = self._slot(stamp_ns)
         if fr is None:
             return None
-        fr['pose'][:, i] = (x, y, th)
-        fr['have_pose'][i] = True
+        fr.x[i], fr.y[i], fr.th[i] = x, y, th
+        if not fr.have_pose[i]:
+            fr.have_pose[i] = True
+            fr.n_pose += 1
         return self._complete(fr)
 
     def add_twist(self, i: int, stamp_ns, v, w):
@@ -472,6 +486,23 @@ class FrameAssembler:
         fr = self._slot(stamp_ns)
         if fr is None:
             return None
-        fr['twist'][:, i] = (v, w)
-        fr['have_twist'][i] = True
+        fr.v[i], fr.w[i] = v, w
+        if not fr.have_twist[i]:
+            fr.have_twist[i] = True
+            fr.n_twist += 1
         return self._complete(fr)
+
+
+class _Pending:
+    """One frame being assembled: stamp [ns], per-robot values (NaN until set), flags."""
+
+    __slots__ = ('stamp', 'x', 'y', 'th', 'v', 'w', 'have_pose', 'have_twist', 'n_pose',
+                 'n_twist')
+
+    def __init__(self, stamp: int, n: int):
+        nan = math.nan
+        self.stamp = stamp
+        self.x, self.y, self.th = [nan] * n, [nan] * n, [nan] * n
+        self.v, self.w = [nan] * n, [nan] * n
+        self.have_pose, self.have_twist = [False] * n, [False] * n
+        self.n_pose = self.n_twist = 0
