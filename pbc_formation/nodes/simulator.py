@@ -263,6 +263,8 @@ class SimulatorNode(Node):
     def _held_torques(self):
         """Commands to hold: in lock-step the ones stamped with the frame (deterministic),
         else (and for robots that missed the frame) the latest, zero once too old."""
+        if self.lockstep and self.got.all():     # the usual lock-step case, no masks needed
+            return self.frame_l.copy(), self.frame_r.copy()
         age = (self._last_stamp - self.cmd_stamp) * 1e-9
         fresh = (self.cmd_stamp >= 0) & (age <= self.values['cmd_timeout'])
         tau_l = np.where(fresh, self.cmd_l, 0.0)
