@@ -28,7 +28,6 @@ time and 1 s of the controller with 16 robots on the fleet topic, for ``make tes
 
 from __future__ import annotations
 
-import math
 import os
 from pathlib import Path
 
@@ -134,7 +133,9 @@ def _realtime_mocap_process(duration: float) -> dict:
 def fleet_config(n: int, directory) -> Path:
     """A parameter file for ``n`` robots: config/thesis_sim.yaml with the four thesis robots
     repeated in turn (masses, inertias, offsets), ring graph, regular n-gon of 1 m sides
-    (the presets; no new core math), initial positions in a box that fits the polygon."""
+    (the presets; no new core math); initial positions from the file's 3 m box (a box as
+    wide as a 100-gon, 32 m, starts so far from the shape that k_s = 500 diverges in the
+    headless core as well)."""
     import yaml
     raw = yaml.safe_load(CONFIG.read_text())
     prm = raw['/**']['ros__parameters']
@@ -142,7 +143,6 @@ def fleet_config(n: int, directory) -> Path:
         prm[key] = [prm[key][i % len(prm[key])] for i in range(n)]
     prm['robots'] = [f'r{i + 1:03d}' for i in range(n)]
     prm['graph'], prm['shape'], prm['shape_size'] = 'ring', 'polygon', 1.0
-    prm['initial_box'] = max(3.0, n / math.pi)      # about the polygon's diameter
     path = Path(directory) / f'fleet_{n}.yaml'
     path.write_text(yaml.safe_dump(raw))
     return path

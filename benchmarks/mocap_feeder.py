@@ -3,8 +3,9 @@ torque sink, each its own rclpy process as a mocap driver and the robots' driver
 
 ``python -m benchmarks.mocap_feeder feed --config FILE --frames K [--rate HZ]``
     publishes ``mocap/poses`` (PoseArray, CDR bytes of :class:`PoseArrayCodec`) on a
-    wall-clock schedule at ``rate`` (default: the config's ``control_rate``) for exactly K
-    frames once the controller has subscribed, each stamped with the system clock at
+    wall-clock schedule at ``rate`` (default: the config's ``control_rate``; after a late
+    frame the next one waits at least half a period, no bursts) for exactly K frames once
+    the controller has subscribed, each stamped with the system clock at
     publication (as a mocap driver does). The poses: the config's formation, 20 % too large,
     turning about its centre at 0.2 rad/s, robots heading along their path (smooth, so the
     differentiated velocities are sane). Prints one JSON line: frames, wall time, the feeder's
@@ -73,7 +74,9 @@ def feed(args) -> dict:
         stamp = time.time_ns()
         pub.publish(codec.encode(x, y, th, stamp))
         late.append(stamp - nxt)
-        nxt += period_ns
+        # a feeder descheduled by other load must not burst: frames closer than the
+        # controller's sync tolerance would count as one; keep at least half a period
+        nxt = max(nxt + period_ns, time.time_ns() + period_ns // 2)
         if time.monotonic() > give_up:
             break
     wall = (time.time_ns() - t0) * 1e-9
