@@ -272,7 +272,7 @@ def main(smoke: bool | None = None, parts=('lockstep', 'realtime', 'controller')
                     rows.append(_lockstep(ev, None, torques=torques))
                 rows.append(_lockstep('single', None))
                 cfg16 = fleet_config(16, tmp)
-                for torques in ('auto', 'fleet'):
+                for torques in ('per_robot', 'fleet'):
                     rows.append(_lockstep(ev, LOCKSTEP_16_S, cfg16, torques=torques))
         if 'realtime' in parts:
             for ex in executors:

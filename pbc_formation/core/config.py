@@ -258,7 +258,7 @@ for _q in [
 # Fleet-level torque topic (nodes: controller output, driver input; scale for large fleets).
 for _q in [
     _p('torque_output', 'str', 'auto', 'controller: wheel torques on <robot>/wheel_torques '
-       '(per_robot), formation/wheel_torques (fleet), both, or auto (per_robot up to 16 '
+       '(per_robot), formation/wheel_torques (fleet), both, or auto (per_robot up to 8 '
        'robots, fleet above)', choices=('auto', 'per_robot', 'fleet', 'both'),
        read_only=True),
     _p('torque_input', 'str', 'auto', 'driver: read wheel_torques (per_robot) or its entry of '

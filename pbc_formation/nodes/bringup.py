@@ -14,7 +14,7 @@ from the simulator in process), deterministic and faster than real time.
 ``--realtime``: wall-clock pacing, stamps from the system clock.
 ``--executor``: see :func:`default_executor`. ``--torques``: the wheel-torque topics between
 controller and drivers (``torque_output`` / ``torque_input``; auto: per-robot topics up to
-16 robots, the fleet message ``formation/wheel_torques`` above).
+8 robots, the fleet message ``formation/wheel_torques`` above).
 
 The nodes read the same file through their ``config_file`` parameter; the command-line
 overrides are passed as parameter overrides. :func:`run_suite` is the library entry point
@@ -291,7 +291,7 @@ def register(subparsers) -> None:
     run.add_argument('--torques', choices=TORQUE_TOPICS, default=None,
                      help='wheel-torque topics from controller to drivers: per_robot '
                           '(<robot>/wheel_torques), fleet (formation/wheel_torques, one '
-                          'message per frame), auto (per_robot up to 16 robots; default: the '
+                          'message per frame), auto (per_robot up to 8 robots; default: the '
                           'config file\'s torque_output / torque_input)')
     run.add_argument('--json', action='store_true', help='print one JSON object')
     run.set_defaults(func=_cmd_run)

@@ -113,13 +113,14 @@ def estop_topic(node_namespace: str) -> str:
     return suite_topic(node_namespace, ESTOP)
 
 
-# ``auto``: per-robot torque topics up to this many robots, the fleet topic above. Per-robot
-# topics cost the controller one publish per robot per frame (~15-20 us each in rclpy here)
-# and any node that watches every robot's torques (recorder, monitor) 240 N messages/s; one
-# rclpy subscriber takes ~7,000 msg/s (SPEC.md sec. 6), so at 16 robots such a node is at
-# about half its capacity (3,840 msg/s). The fleet message is one publish and 240 msg/s for
-# any N (README, benchmarks: controller node at N = 4..100).
-PER_ROBOT_TORQUES_MAX = 16
+# ``auto``: per-robot torque topics up to this many robots, the fleet topic above. Measured
+# (bench_nodes, controller node at 240 Hz): per-robot topics cost the controller ~0.035 ms
+# of CPU per robot per cycle (0.67 ms at 4 robots, 1.1 ms at 16, 2.6 ms at 64, with late
+# cycles growing to 36 %), the fleet message a flat ~0.6 ms for 4 to 100 robots. Up to 8
+# robots the per-robot topics (what a robot's own driver and `ros2 topic echo` expect) cost
+# at most ~0.15 ms, 4 % of the period; a node watching every robot's torques (recorder)
+# gets 240 N msg/s of the ~7,000 one rclpy subscriber takes (SPEC.md sec. 6).
+PER_ROBOT_TORQUES_MAX = 8
 
 
 def torque_mode(setting: str, n_robots: int) -> tuple[bool, bool]:
