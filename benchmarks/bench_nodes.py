@@ -53,7 +53,7 @@ def _lockstep(executor: str, duration: float | None, config=CONFIG, torques=None
             'converged': s['converged'], 't_conv_s': s['t_conv'] or float('nan')}
 
 
-def _realtime(executor: str, duration: float) -> dict:
+def _realtime(executor: str, duration: float, torques: str | None = None) -> dict:
     import rclpy
     from rclpy.context import Context
 
@@ -62,7 +62,7 @@ def _realtime(executor: str, duration: float) -> dict:
     rclpy.init(context=ctx, args=[])
     try:
         s, _, suite = run_suite(CONFIG, context=ctx, lockstep=False, duration=duration,
-                                executor=executor, keep_suite=True)
+                                executor=executor, keep_suite=True, torques=torques)
         try:
             lat = np.asarray(suite.controller.latency_ns, float) * 1e-6
             comp = np.asarray(suite.controller.compute_s, float) * 1e3
@@ -71,7 +71,8 @@ def _realtime(executor: str, duration: float) -> dict:
     finally:
         rclpy.try_shutdown(context=ctx)
     lat = lat[5:] if lat.size > 10 else lat         # skip the first frames (warm-up)
-    return {'mode': 'realtime', 'executor': executor, 'sim_s': s['duration'],
+    return {'mode': 'realtime', 'executor': executor, 'torques': torques or 'auto',
+            'sim_s': s['duration'],
             'wall_s': s['wall_s'], 'real_time_factor': s['real_time_factor'],
             'frames': int(lat.size), 'latency_p50_ms': float(np.percentile(lat, 50)),
             'latency_p99_ms': float(np.percentile(lat, 99)),
@@ -286,6 +287,7 @@ def main(smoke: bool | None = None, parts=('lockstep', 'realtime', 'controller')
                     rows.append({'mode': 'realtime', 'executor': ex,
                                  'error': f'plant diverged ({exc})'})
             if not smoke:
+                rows.append(_realtime(ev, 10.0, torques='fleet'))
                 rows.append(_realtime_mocap_process(10.0))
         if 'controller' in parts:
             specs = [(16, 'fleet', 1)] if smoke else FLEET_ROWS
