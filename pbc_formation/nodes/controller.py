@@ -9,8 +9,9 @@ default) or ``<robot>/pose`` (PoseStamped, sensor-data QoS, ``pose_input: per_ro
 real mocap drivers: poses whose stamps lie within ``sync_tolerance`` form one frame).
 Velocities: ``velocity.source: plant`` takes (v, w) from ``<robot>/odom`` of the same stamp;
 ``differentiate`` differentiates and low-pass filters the poses. A frame is processed when
-complete; older incomplete frames are dropped and counted as stale; malformed or non-finite
-messages are counted as rejected.
+complete; older incomplete frames are dropped and counted as stale; malformed, non-finite,
+out-of-range, wrong-frame, out-of-order or far-future messages are rejected and counted by
+reason (``input.*`` parameters, :class:`~pbc_formation.nodes.convert.InputLimits`).
 
 Outputs per processed frame: ``<robot>/wheel_torques`` (JointState, effort [tau_L, tau_R]
 [N m] from :func:`pbc_formation.core.drive.wheel_torques`, header stamp = the frame's stamp)
@@ -53,18 +54,19 @@ from pbc_formation.core.config import Config
 from pbc_formation.nodes import convert as cv
 from pbc_formation.nodes import topics as tp
 from pbc_formation.nodes.backend import ControllerBackend, FrameAssembler
-from pbc_formation.nodes.parameters import (check_changes, declare_from_table, read_values,
-                                            run_executable)
+from pbc_formation.nodes.parameters import (CheckedParameters, check_changes,
+                                            declare_from_table, read_values, run_executable)
 from pbc_formation.nodes.simulator import SCENARIO_PARAMETERS
 
 __all__ = ['ControllerNode', 'CONTROLLER_PARAMETERS', 'main']
 
 CONTROLLER_PARAMETERS = SCENARIO_PARAMETERS + ('pose_input', 'sync_tolerance',
-                                               'diagnostics_rate', 'torque_output')
+                                               'diagnostics_rate',
+                                               'torque_output') + cv.INPUT_PARAMETERS
 STATUS_NAME = 'pbc_formation/controller'
 
 
-class ControllerNode(Node):
+class ControllerNode(CheckedParameters, Node):
     """See the module docstring. ``**kwargs`` go to :class:`rclpy.node.Node`."""
 
     def __init__(self, node_name: str = 'controller', **kwargs):
@@ -79,6 +81,7 @@ class ControllerNode(Node):
         self.per_robot = v['pose_input'] == 'per_robot'
         self._make_assembler()
         self.rejected = 0
+        self.rejected_by = dict.fromkeys(cv.REJECT_REASONS + ('non_finite_output',), 0)
         self.latency_ns = collections.deque(maxlen=100_000)  # system clock - frame stamp
         self.compute_s = collections.deque(maxlen=100_000)   # frame complete -> published
         self._last_diag_ns = None
@@ -86,9 +89,8 @@ class ControllerNode(Node):
         self._c_wheel = cv.WheelCodec()
         self._c_theta = cv.ArrayCodec(','.join(self.robots), n)
         self._c_energy = cv.ArrayCodec(cv.CTRL_ENERGY_FIELDS, len(cv.CTRL_ENERGY_FIELDS))
-        self._c_array = cv.PoseArrayCodec(n)
-        self._c_pose = cv.PoseStampedCodec()
-        self._c_odom = [cv.OdometryCodec(r) for r in self.robots]
+        self._make_input_codecs()
+        self._fast = tp.FastPublishers(self)     # the per-frame publish path
         self._make_torque_publishers()
         self.pub_theta = self.create_publisher(Float64MultiArray, tp.THETA_HAT, tp.RELIABLE,
                                                **tp.QUIET_PUB)
@@ -98,10 +100,6 @@ class ControllerNode(Node):
                                               **tp.QUIET_PUB)
         self.pub_markers = self.create_publisher(MarkerArray, tp.MARKERS, tp.RELIABLE,
                                                  **tp.QUIET_PUB)
-        self._raw_theta = tp.RawPublisher(self.pub_theta)     # per-frame publish path
-        self._raw_energy = tp.RawPublisher(self.pub_energy)
-        self._raw_diag = tp.RawPublisher(self.pub_diag)
-        self._raw_markers = tp.RawPublisher(self.pub_markers)
         if self.per_robot:
             self.sub_pose = [self.create_subscription(
                 PoseStamped, tp.robot_topic(r, tp.POSE),
@@ -131,8 +129,6 @@ class ControllerNode(Node):
         self.pub_fleet = self.create_publisher(JointState, tp.FLEET_TORQUES, tp.RELIABLE,
                                                **tp.QUIET_PUB) if fleet else None
         self._c_fleet = cv.FleetWheelCodec(self.robots) if fleet else None
-        self._raw_torque = [tp.RawPublisher(p).publish for p in self.pub_torque]
-        self._raw_fleet = tp.RawPublisher(self.pub_fleet).publish if fleet else None
 
     def torque_publishers(self) -> list:
         """Every wheel-torque publisher of this controller (per-robot first, then fleet)."""
@@ -141,12 +137,14 @@ class ControllerNode(Node):
     def _publish_torques(self, tau_l, tau_r, stamp):
         """Wheel torques (N,) [N m] of the frame at ``stamp`` on the configured topics
         (the fleet message first: large fleets are why it exists)."""
-        if self._raw_fleet is not None:
-            self._raw_fleet(self._c_fleet.encode(tau_l, tau_r, stamp))
-        if self._raw_torque:
+        fleet = self._fast('pub_fleet')
+        if fleet is not None:
+            fleet.publish(self._c_fleet.encode(tau_l, tau_r, stamp))
+        per_robot = self._fast('pub_torque')
+        if per_robot:
             encode = self._c_wheel.encode
-            for publish, a, b in zip(self._raw_torque, tau_l.tolist(), tau_r.tolist()):
-                publish(encode(a, b, stamp))
+            for pub, a, b in zip(per_robot, tau_l.tolist(), tau_r.tolist()):
+                pub.publish(encode(a, b, stamp))
 
     def _subscribe_odometry(self):
         want = self.cfg.values['velocity.source'] == 'plant'
@@ -158,6 +156,12 @@ class ControllerNode(Node):
             for sub in self.sub_odom:
                 self.destroy_subscription(sub)
             self.sub_odom = []
+
+    def _make_input_codecs(self):
+        self.limits = cv.InputLimits.from_values(self.values)
+        self._c_array = cv.PoseArrayCodec(len(self.robots), limits=self.limits)
+        self._c_pose = cv.PoseStampedCodec(limits=self.limits)
+        self._c_odom = [cv.OdometryCodec(r, limits=self.limits) for r in self.robots]
 
     def _make_assembler(self):
         v = self.cfg.values
@@ -174,7 +178,10 @@ class ControllerNode(Node):
             return type(result)(successful=False,
                                 reason='pose_input: applies at start only (restart the node)')
         old_source = self.values['velocity.source']
+        input_changed = any(new.get(k) != self.values.get(k) for k in cv.INPUT_PARAMETERS)
         self.values = new
+        if input_changed:
+            self._make_input_codecs()
         self.cfg = cfg
         self.backend.reconfigure(cfg)
         if cfg.values['velocity.source'] != old_source or \
@@ -186,14 +193,33 @@ class ControllerNode(Node):
         return result
 
     # -- inputs -----------------------------------------------------------------------------
+    # Every input is decoded and validated by its codec (convert.InputLimits) and its stamp
+    # checked here; a rejected message is counted by reason and changes nothing.
     def _reject(self, what: str, exc: Exception):
+        reason = getattr(exc, 'reason', 'malformed')
         self.rejected += 1
-        self.get_logger().warning(f'{what} rejected: {exc}', throttle_duration_sec=1.0)
+        self.rejected_by[reason] = self.rejected_by.get(reason, 0) + 1
+        self.get_logger().warning(f'{what} rejected ({reason}): {exc}',
+                                  throttle_duration_sec=1.0)
+
+    def _check_stamp(self, stamp: int, what: str) -> None:
+        """Out of order: not after the last processed frame. Future: later than the node
+        clock plus ``input.max_future`` (once the clock runs; relative to the clock, not to
+        the last frame, so a pause in the mocap stream does not lock the input out)."""
+        last = self.assembler.last_ns
+        if last is not None and stamp <= last:
+            raise cv.MessageError(f'{what}: stamp {stamp} ns not after the last processed '
+                                  f'frame {last} ns', 'out_of_order')
+        now = self.get_clock().now().nanoseconds
+        if now > 0 and stamp > now + self.limits.max_future_ns:
+            raise cv.MessageError(f'{what}: stamp {stamp} ns more than input.max_future '
+                                  f'ahead of the clock ({now} ns)', 'future')
 
     def _on_pose_array(self, msg):
         try:
             stamp, x, y, th = self._c_array.decode(msg)
-        except (cv.MessageError, ValueError) as exc:
+            self._check_stamp(stamp, tp.POSE_ARRAY)
+        except Exception as exc:  # noqa: BLE001 -- an input boundary: count, never raise
             self._reject(tp.POSE_ARRAY, exc)
             return
         self._process(self.assembler.add_poses(stamp, x, y, th))
@@ -201,7 +227,8 @@ class ControllerNode(Node):
     def _on_pose(self, i, msg):
         try:
             stamp, x, y, th = self._c_pose.decode(msg)
-        except (cv.MessageError, ValueError) as exc:
+            self._check_stamp(stamp, f'{self.robots[i]}/pose')
+        except Exception as exc:  # noqa: BLE001
             self._reject(f'{self.robots[i]}/pose', exc)
             return
         self._process(self.assembler.add_pose(i, stamp, x, y, th))
@@ -211,7 +238,8 @@ class ControllerNode(Node):
             return
         try:
             stamp, v, w = self._c_odom[i].decode_twist(msg)
-        except (cv.MessageError, ValueError) as exc:
+            self._check_stamp(stamp, f'{self.robots[i]}/odom')
+        except Exception as exc:  # noqa: BLE001
             self._reject(f'{self.robots[i]}/odom', exc)
             return
         self._process(self.assembler.add_twist(i, stamp, v, w))
@@ -223,23 +251,32 @@ class ControllerNode(Node):
         t_in = time.perf_counter()
         stamp, x, y, th, v, w = frame
         res = self.backend.step(stamp, x, y, th, v, w)
-        self._publish_torques(res.tau_l, res.tau_r, stamp)
+        tau_l, tau_r = res.tau_l, res.tau_r
+        if not (np.isfinite(tau_l).all() and np.isfinite(tau_r).all()):
+            # never a NaN on a wheel: validated inputs should make this unreachable
+            self.rejected_by['non_finite_output'] += 1
+            self.get_logger().error('non-finite wheel torques, commanding zero',
+                                    throttle_duration_sec=1.0)
+            tau_l = tau_r = np.zeros(len(tau_l))
+        self._publish_torques(tau_l, tau_r, stamp)
         self.latency_ns.append(time.time_ns() - stamp)
         self.compute_s.append(time.perf_counter() - t_in)
         # one theta_hat per frame while someone listens (the lock-step simulator audits V
         # with it, APBVC; the recorder)
-        if self._raw_theta.subscription_count() > 0:
-            self._raw_theta.publish(self._c_theta.encode(res.theta_hat))
+        theta = self._fast('pub_theta')
+        if theta.subscription_count() > 0:
+            theta.publish(self._c_theta.encode(res.theta_hat))
         res = self.backend.account()
-        if self._raw_energy.subscription_count() > 0:
-            self._raw_energy.publish(self._c_energy.encode(
+        energy = self._fast('pub_energy')
+        if energy.subscription_count() > 0:
+            energy.publish(self._c_energy.encode(
                 (res.V, res.kappa_s, res.phi, res.dissipated)))
         period = 1e9 / self.values['diagnostics_rate']
         if self._last_diag_ns is None or stamp - self._last_diag_ns >= period - 1:
             self._last_diag_ns = stamp
             # built from Python message objects (~0.5-1 ms with markers): only for listeners
-            if self._raw_diag.subscription_count() > 0 or \
-                    self._raw_markers.subscription_count() > 0:
+            if self._fast('pub_diag').subscription_count() > 0 or \
+                    self._fast('pub_markers').subscription_count() > 0:
                 self.publish_diagnostics(stamp, x, y)
 
     def diagnostics(self) -> dict:
@@ -249,12 +286,15 @@ class ControllerNode(Node):
                 'sigma': st['sigma'], 'switches': st['switches'],
                 'converged': st['converged'], 't_conv': st['t_conv'],
                 'stopped': st['stopped'], 'phi': st['phi'], 'rejected_inputs': self.rejected,
-                'stale_inputs': self.assembler.stale, 'robots': self.robots}
+                'stale_inputs': self.assembler.stale, 'robots': self.robots,
+                **{f'rejected.{k}': n for k, n in self.rejected_by.items()}}
 
     def publish_diagnostics(self, stamp, x, y):
         """Publish diagnostics and markers for the frame at ``stamp``."""
         d = self.diagnostics()
         level = 0 if not (d['rejected_inputs'] or d['stale_inputs']) else 1
+        if d['rejected.non_finite_output']:
+            level = 2
         msg = 'converged' if d['converged'] else 'running'
         self.pub_diag.publish(cv.diagnostics_msg(STATUS_NAME, d, stamp, level, msg))
         form = self.cfg.formation

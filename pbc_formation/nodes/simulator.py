@@ -14,9 +14,10 @@ subscribed),
 ``mocap/poses`` (PoseArray, robots in config order), ``<robot>/pose`` (PoseStamped),
 ``<robot>/odom`` (true pose and twist; these two only while someone subscribes),
 ``sim/energy`` (the
-true audit: V, kappa_s, phi, dissipated, residual [J]). Stamps: sim time in lock-step
-(frame k at k / control_rate from 0), the system clock in real-time mode (like a mocap
-driver), so latency is measurable against the stamp.
+true audit: V, kappa_s, phi, dissipated, residual [J]); after a rejected input, at most once
+a second, ``formation/diagnostics`` (status ``pbc_formation/simulator``, rejection counts).
+Stamps: sim time in lock-step (frame k at k / control_rate from 0), the system clock in
+real-time mode (like a mocap driver), so latency is measurable against the stamp.
 
 Modes: ``lockstep: true`` advances one control period only when the commands stamped with the
 last published frame arrived from every robot (and, for APBVC, that frame's theta_hat), or
@@ -44,6 +45,7 @@ from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from rclpy.task import Future
 
+from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseArray, PoseStamped
 from nav_msgs.msg import Odometry
 from rosgraph_msgs.msg import Clock as ClockMsg
@@ -54,15 +56,15 @@ from pbc_formation.core.config import PARAMETERS, Config
 from pbc_formation.nodes import convert as cv
 from pbc_formation.nodes import topics as tp
 from pbc_formation.nodes.backend import PlantBackend
-from pbc_formation.nodes.parameters import (check_changes, declare_from_table, read_values,
-                                            run_executable)
+from pbc_formation.nodes.parameters import (CheckedParameters, check_changes,
+                                            declare_from_table, read_values, run_executable)
 
 __all__ = ['SimulatorNode', 'SIMULATOR_PARAMETERS', 'main']
 
 NODE_ONLY = {'pose_input', 'sync_tolerance', 'diagnostics_rate', 'mocap.latency',
              'mocap.drop_rate', 'lockstep', 'lockstep_timeout', 'cmd_timeout',
              'torque_output', 'torque_input'} | \
-    {n for n in PARAMETERS if n.startswith('driver.')}
+    {n for n in PARAMETERS if n.startswith(('driver.', 'input.'))}
 SCENARIO_PARAMETERS = tuple(n for n in PARAMETERS if n not in NODE_ONLY)
 SIMULATOR_PARAMETERS = SCENARIO_PARAMETERS + ('mocap.latency', 'mocap.drop_rate', 'lockstep',
                                               'lockstep_timeout', 'cmd_timeout')
@@ -71,7 +73,7 @@ LIVE = frozenset({'mocap.position_noise', 'mocap.yaw_noise', 'cmd_timeout',
 START_SETTLE_S = 0.5   # wall time between "all endpoints matched" and frame 0 (auto start)
 
 
-class SimulatorNode(Node):
+class SimulatorNode(CheckedParameters, Node):
     """See the module docstring. ``**kwargs`` go to :class:`rclpy.node.Node`."""
 
     def __init__(self, node_name: str = 'simulator', *, autostart: bool = True, **kwargs):
@@ -103,6 +105,9 @@ class SimulatorNode(Node):
         self._ready_since = None
         self.finished = False
         self.rejected = 0
+        self.rejected_by = dict.fromkeys(cv.REJECT_REASONS, 0)
+        self._diag_wall = None        # time.monotonic() of the last rejection report
+        self._diag_pending = False
         self.lockstep_timeouts = 0
         self.done = Future()
         self.time_listeners = []   # in process: callables(now_ns) told each new frame time
@@ -123,14 +128,12 @@ class SimulatorNode(Node):
                                                 **tp.QUIET_PUB)
         self.pub_pose = [self.create_publisher(PoseStamped, tp.robot_topic(r, tp.POSE),
                                                tp.SENSOR, **tp.QUIET_PUB) for r in self.robots]
+        self.pub_diag = self.create_publisher(DiagnosticArray, tp.DIAGNOSTICS, tp.RELIABLE,
+                                              **tp.QUIET_PUB)
         self.pub_odom = [self.create_publisher(Odometry, tp.robot_topic(r, tp.ODOM),
                                                tp.RELIABLE, **tp.QUIET_PUB) for r in self.robots]
         # the per-frame publish path (topics.RawPublisher: no per-call Python checks)
-        self._raw_clock = tp.RawPublisher(self.pub_clock)
-        self._raw_array = tp.RawPublisher(self.pub_array).publish
-        self._raw_energy = tp.RawPublisher(self.pub_energy)
-        self._raw_pose = [tp.RawPublisher(p) for p in self.pub_pose]
-        self._raw_odom = [tp.RawPublisher(p) for p in self.pub_odom]
+        self._fast = tp.FastPublishers(self)
         # subscriptions
         self.sub_theta = self.create_subscription(Float64MultiArray, tp.THETA_HAT,
                                                   self._on_theta_hat, tp.RELIABLE,
@@ -200,8 +203,8 @@ class SimulatorNode(Node):
     def _on_theta_hat(self, msg):
         try:
             vals = self._c_theta.decode(msg)
-        except (cv.MessageError, ValueError):
-            self.rejected += 1
+        except Exception as exc:  # noqa: BLE001 -- an input boundary: count, never raise
+            self._reject(tp.THETA_HAT, exc)
             return
         self.theta_hat = vals
         if self.lockstep and self.waiting_ns is not None and self.need_theta:
@@ -212,10 +215,8 @@ class SimulatorNode(Node):
     def _on_wheel_cmd(self, i: int, msg):
         try:
             stamp, tau_l, tau_r = self._c_wheel.decode(msg)
-        except (cv.MessageError, ValueError) as exc:
-            self.rejected += 1
-            self.get_logger().warning(f'{self.robots[i]}/wheel_cmd rejected: {exc}',
-                                      throttle_duration_sec=1.0)
+        except Exception as exc:  # noqa: BLE001
+            self._reject(f'{self.robots[i]}/wheel_cmd', exc)
             return
         if stamp >= self.cmd_stamp[i]:
             self.cmd_l[i] = tau_l
@@ -226,6 +227,34 @@ class SimulatorNode(Node):
             self.frame_r[i] = tau_r
             self.got[i] = True
             self._maybe_advance()
+
+    def _reject(self, what: str, exc: Exception):
+        reason = getattr(exc, 'reason', 'malformed')
+        self.rejected += 1
+        self.rejected_by[reason] = self.rejected_by.get(reason, 0) + 1
+        self.get_logger().warning(f'{what} rejected ({reason}): {exc}',
+                                  throttle_duration_sec=1.0)
+        self._diag_pending = True
+        self._report_rejections()
+
+    def diagnostics(self) -> dict:
+        """The KeyValues of the simulator's status on ``formation/diagnostics``."""
+        return {'rejected_inputs': self.rejected,
+                **{f'rejected.{k}': n for k, n in self.rejected_by.items()},
+                'lockstep_timeouts': self.lockstep_timeouts, 't': self.backend.t}
+
+    def _report_rejections(self):
+        """Publish the rejection counters (status pbc_formation/simulator), at most once a
+        second; checked on each rejection and each frame."""
+        now = time.monotonic()
+        if not self._diag_pending or (self._diag_wall is not None and
+                                      now - self._diag_wall < 1.0):
+            return
+        self._diag_wall = now
+        self._diag_pending = False
+        self.pub_diag.publish(cv.diagnostics_msg(
+            'pbc_formation/simulator', self.diagnostics(), self._last_stamp, 1,
+            f'{self.rejected} input messages rejected'))
 
     def _maybe_advance(self):
         if self.got.all() and (self.got_theta or not self.need_theta):
@@ -293,17 +322,21 @@ class SimulatorNode(Node):
         if frame is not None and not self.lockstep and be.latency_frames == 0:
             frame.stamp_ns = stamp
         self._last_stamp = stamp
-        if self._raw_clock.subscription_count() > 0:    # in process nobody needs /clock
-            self._raw_clock.publish(self._c_clock.encode(stamp))
+        clock = self._fast('pub_clock')
+        if clock.subscription_count() > 0:    # in process nobody needs /clock
+            clock.publish(self._c_clock.encode(stamp))
         for listener in self.time_listeners:
             listener(stamp)
         self.got[:] = False
         self.got_theta = False
         self.waiting_ns = None
+        if self._diag_pending:
+            self._report_rejections()
         if frame is not None:
             self._send(frame)
-        if self._raw_energy.subscription_count() > 0:
-            self._raw_energy.publish(self._c_energy.encode(be.energy))
+        energy = self._fast('pub_energy')
+        if energy.subscription_count() > 0:
+            energy.publish(self._c_energy.encode(be.energy))
         if be.done:
             self._finish()
         return frame is not None
@@ -312,19 +345,20 @@ class SimulatorNode(Node):
         stamp = fr.stamp_ns
         # the pose frame first (all a controller on differentiated velocities waits for),
         # then the odometry, sent only while someone subscribes
-        self._raw_array(self._c_array.encode(fr.x, fr.y, fr.th, stamp))
-        odom = [i for i, pub in enumerate(self._raw_odom) if pub.subscription_count() > 0]
+        self._fast('pub_array').publish(self._c_array.encode(fr.x, fr.y, fr.th, stamp))
+        raw_odom, raw_pose = self._fast('pub_odom'), self._fast('pub_pose')
+        odom = [i for i, pub in enumerate(raw_odom) if pub.subscription_count() > 0]
         if odom:
             tx, ty, tth = fr.true_x.tolist(), fr.true_y.tolist(), fr.true_th.tolist()
             tv, tw = fr.v.tolist(), fr.w.tolist()
             for i in odom:
-                self._raw_odom[i].publish(self._c_odom[i].encode(tx[i], ty[i], tth[i], tv[i],
-                                                                 tw[i], stamp))
-        poses = [i for i, pub in enumerate(self._raw_pose) if pub.subscription_count() > 0]
+                raw_odom[i].publish(self._c_odom[i].encode(tx[i], ty[i], tth[i], tv[i],
+                                                           tw[i], stamp))
+        poses = [i for i, pub in enumerate(raw_pose) if pub.subscription_count() > 0]
         if poses:
             mx, my, mth = fr.x.tolist(), fr.y.tolist(), fr.th.tolist()
             for i in poses:
-                self._raw_pose[i].publish(self._c_pose.encode(mx[i], my[i], mth[i], stamp))
+                raw_pose[i].publish(self._c_pose.encode(mx[i], my[i], mth[i], stamp))
         self.waiting_ns = fr.stamp_ns
         self.wait_since = time.monotonic()
 

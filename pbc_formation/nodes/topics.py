@@ -40,7 +40,8 @@ from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityP
 __all__ = ['POSE', 'POSE_ARRAY', 'ODOM', 'CLOCK', 'SIM_ENERGY', 'WHEEL_CMD', 'WHEEL_TORQUES',
            'FLEET_TORQUES', 'PER_ROBOT_TORQUES_MAX', 'torque_mode', 'suite_topic', 'ENERGY',
            'THETA_HAT', 'DIAGNOSTICS', 'MARKERS', 'ESTOP', 'RELIABLE', 'SENSOR', 'LATCHED',
-           'robot_topic', 'estop_topic', 'QUIET_PUB', 'QUIET_SUB', 'RawPublisher']
+           'robot_topic', 'estop_topic', 'QUIET_PUB', 'QUIET_SUB', 'RawPublisher',
+           'FastPublishers']
 
 POSE = 'pose'
 POSE_ARRAY = 'mocap/poses'
@@ -86,10 +87,37 @@ class RawPublisher:
     __slots__ = ('publisher', 'publish', 'subscription_count')
 
     def __init__(self, publisher):
-        handle = publisher.handle
         self.publisher = publisher
-        self.publish = handle.publish_raw
-        self.subscription_count = handle.get_subscription_count
+        handle = getattr(publisher, 'handle', None)
+        if handle is None:      # not an rclpy Publisher (a test's stand-in): its own methods
+            self.publish = publisher.publish
+            self.subscription_count = publisher.get_subscription_count
+        else:
+            self.publish = handle.publish_raw
+            self.subscription_count = handle.get_subscription_count
+
+
+class FastPublishers:
+    """The :class:`RawPublisher` of a node's publisher attribute (or list of them), by
+    attribute name, rebuilt when the attribute is replaced (tests swap publishers for
+    recorders); ``None`` stays ``None``. One dict lookup and identity test per use."""
+
+    def __init__(self, owner):
+        self._owner = owner
+        self._cache = {}
+
+    def __call__(self, name: str):
+        pub = getattr(self._owner, name)
+        hit = self._cache.get(name)
+        if hit is None or hit[0] is not pub:
+            if pub is None:
+                raw = None
+            elif isinstance(pub, (list, tuple)):
+                raw = [RawPublisher(p) for p in pub]
+            else:
+                raw = RawPublisher(pub)
+            hit = self._cache[name] = (pub, raw)
+        return hit[1]
 
 
 def robot_topic(robot: str, topic: str) -> str:
