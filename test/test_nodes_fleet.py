@@ -50,6 +50,15 @@ def test_fleet_codec_matches_rclpy_and_reads_foreign_layouts():
         assert other.decode_robot(ours, 'r1') == (stamp, tl[1], tr[1])
         with pytest.raises(cv.MessageError, match='no zz/left'):
             codec.decode_robot(ours, 'zz')
+    # a robot's joint listed twice is ambiguous: rejected; invalid stamps too
+    msg = cv.fleet_wheel_msg(['a', 'b', 'a'], [0.1] * 3, [0.2] * 3, 5)
+    with pytest.raises(cv.MessageError, match='twice'):
+        cv.FleetWheelCodec(['a', 'b']).decode_robot(serialize_message(msg), 'a')
+    assert cv.FleetWheelCodec(['a', 'b']).decode_robot(serialize_message(msg), 'b')[1] == 0.1
+    msg = cv.fleet_wheel_msg(['a', 'b'], [0.1] * 2, [0.2] * 2, 5)
+    msg.header.stamp.sec = -1
+    with pytest.raises(cv.MessageError, match='stamp'):
+        cv.FleetWheelCodec(['a', 'b']).decode_robot(serialize_message(msg), 'a')
 
 
 class FleetBench:
