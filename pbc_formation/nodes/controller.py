@@ -17,17 +17,23 @@ out-of-range, wrong-frame, out-of-order or far-future messages are rejected and 
 reason (``input.*`` parameters, :class:`~pbc_formation.nodes.convert.InputLimits`).
 
 Outputs per processed frame: ``<robot>/wheel_torques`` (JointState, effort [tau_L, tau_R]
-[N m] from :func:`pbc_formation.core.drive.wheel_torques`, header stamp = the frame's stamp),
-``formation/theta_hat`` (N values, label = robot names), ``formation/energy`` (V, kappa_s,
-phi, dissipated [J], the controller's own estimate with m_hat); at ``diagnostics_rate`` (in
-frame-stamp time): ``formation/diagnostics`` (one status ``pbc_formation/controller``) and
+[N m] from :func:`pbc_formation.core.drive.wheel_torques`, header stamp = the frame's stamp)
+and/or the fleet message ``formation/wheel_torques`` (one JointState, name
+``['<robot>/left', '<robot>/right', ...]`` in config order, effort [tau_L, tau_R, ...],
+same stamp), as ``torque_output`` says (auto: per-robot up to
+:data:`~pbc_formation.nodes.topics.PER_ROBOT_TORQUES_MAX` robots, fleet above),
+``formation/theta_hat`` (N values, label = robot names; while subscribed),
+``formation/energy`` (V, kappa_s, phi, dissipated [J], the controller's own estimate with
+m_hat; while subscribed); at ``diagnostics_rate`` (in frame-stamp time, while either has a
+subscriber): ``formation/diagnostics`` (one status ``pbc_formation/controller``) and
 ``formation/markers`` (targets and graph edges).
 
 Parameters: the scenario table of :mod:`pbc_formation.core.config` plus ``pose_input``,
-``sync_tolerance``, ``diagnostics_rate``. A change goes through ``Param.check`` and a full
-:class:`~pbc_formation.core.config.Config` rebuild; an invalid one is rejected with the reason
-and changes nothing; a valid one takes effect on the next control step (gains via
-``Controller.set_gains``; a new ``scheme`` starts a new controller that keeps theta_hat).
+``sync_tolerance``, ``diagnostics_rate``, ``torque_output`` (start-up only). A change goes
+through ``Param.check`` and a full :class:`~pbc_formation.core.config.Config` rebuild; an
+invalid one is rejected with the reason and changes nothing; a valid one takes effect on
+the next control step (gains via ``Controller.set_gains``; a new ``scheme`` starts a new
+controller that keeps theta_hat).
 Structure (robots, masses, graph, shape, rates) is read-only.
 """
 
@@ -59,7 +65,8 @@ from pbc_formation.nodes.simulator import SCENARIO_PARAMETERS
 __all__ = ['ControllerNode', 'CONTROLLER_PARAMETERS', 'main']
 
 CONTROLLER_PARAMETERS = SCENARIO_PARAMETERS + ('pose_input', 'sync_tolerance',
-                                               'diagnostics_rate') + cv.INPUT_PARAMETERS
+                                               'diagnostics_rate',
+                                               'torque_output') + cv.INPUT_PARAMETERS
 STATUS_NAME = 'pbc_formation/controller'
 
 
@@ -87,8 +94,8 @@ class ControllerNode(CheckedParameters, Node):
         self._c_theta = cv.ArrayCodec(','.join(self.robots), n)
         self._c_energy = cv.ArrayCodec(cv.CTRL_ENERGY_FIELDS, len(cv.CTRL_ENERGY_FIELDS))
         self._make_input_codecs()
-        self.pub_torque = [self.create_publisher(JointState, tp.robot_topic(r, tp.WHEEL_TORQUES),
-                                                 tp.RELIABLE, **tp.QUIET_PUB) for r in self.robots]
+        self._fast = tp.FastPublishers(self)     # the per-frame publish path
+        self._make_torque_publishers()
         self.pub_theta = self.create_publisher(Float64MultiArray, tp.THETA_HAT, tp.RELIABLE,
                                                **tp.QUIET_PUB)
         self.pub_energy = self.create_publisher(Float64MultiArray, tp.ENERGY, tp.RELIABLE,
@@ -123,6 +130,34 @@ class ControllerNode(CheckedParameters, Node):
         self.sub_pose = [self.create_subscription(
             PoseStamped, name, lambda msg, i=i: self._on_pose(i, msg), tp.SENSOR, raw=True)
             for i, name in enumerate(self.pose_topics)]
+
+    # -- torque outputs ---------------------------------------------------------------------
+    def _make_torque_publishers(self):
+        """``torque_output``: per-robot ``<robot>/wheel_torques`` and/or the fleet message
+        ``formation/wheel_torques`` (one JointState per frame for all robots)."""
+        per_robot, fleet = tp.torque_mode(self.values['torque_output'], len(self.robots))
+        self.pub_torque = [self.create_publisher(JointState, tp.robot_topic(r, tp.WHEEL_TORQUES),
+                                                 tp.RELIABLE, **tp.QUIET_PUB)
+                           for r in self.robots] if per_robot else []
+        self.pub_fleet = self.create_publisher(JointState, tp.FLEET_TORQUES, tp.RELIABLE,
+                                               **tp.QUIET_PUB) if fleet else None
+        self._c_fleet = cv.FleetWheelCodec(self.robots) if fleet else None
+
+    def torque_publishers(self) -> list:
+        """Every wheel-torque publisher of this controller (per-robot first, then fleet)."""
+        return self.pub_torque + ([self.pub_fleet] if self.pub_fleet is not None else [])
+
+    def _publish_torques(self, tau_l, tau_r, stamp):
+        """Wheel torques (N,) [N m] of the frame at ``stamp`` on the configured topics
+        (the fleet message first: large fleets are why it exists)."""
+        fleet = self._fast('pub_fleet')
+        if fleet is not None:
+            fleet.publish(self._c_fleet.encode(tau_l, tau_r, stamp))
+        per_robot = self._fast('pub_torque')
+        if per_robot:
+            encode = self._c_wheel.encode
+            for pub, a, b in zip(per_robot, tau_l.tolist(), tau_r.tolist()):
+                pub.publish(encode(a, b, stamp))
 
     def _subscribe_odometry(self):
         want = self.cfg.values['velocity.source'] == 'plant'
@@ -269,27 +304,33 @@ class ControllerNode(CheckedParameters, Node):
         t_in = time.perf_counter()
         stamp, x, y, th, v, w = frame
         res = self.backend.step(stamp, x, y, th, v, w)
-        tau_l, tau_r = res.tau_l.tolist(), res.tau_r.tolist()
-        if not (np.all(np.isfinite(res.tau_l)) and np.all(np.isfinite(res.tau_r))):
+        tau_l, tau_r = res.tau_l, res.tau_r
+        if not (np.isfinite(tau_l).all() and np.isfinite(tau_r).all()):
             # never a NaN on a wheel: validated inputs should make this unreachable
             self.rejected_by['non_finite_output'] += 1
             self.get_logger().error('non-finite wheel torques, commanding zero',
                                     throttle_duration_sec=1.0)
-            tau_l = tau_r = [0.0] * len(tau_l)
-        for i, pub in enumerate(self.pub_torque):
-            pub.publish(self._c_wheel.encode(tau_l[i], tau_r[i], stamp))
+            tau_l = tau_r = np.zeros(len(tau_l))
+        self._publish_torques(tau_l, tau_r, stamp)
         self.latency_ns.append(time.time_ns() - stamp)
         self.compute_s.append(time.perf_counter() - t_in)
-        # one theta_hat per frame (the lock-step simulator audits V with it, APBVC)
-        self.pub_theta.publish(self._c_theta.encode(res.theta_hat))
+        # one theta_hat per frame while someone listens (the lock-step simulator audits V
+        # with it, APBVC; the recorder)
+        theta = self._fast('pub_theta')
+        if theta.subscription_count() > 0:
+            theta.publish(self._c_theta.encode(res.theta_hat))
         res = self.backend.account()
-        if self.pub_energy.get_subscription_count() > 0:
-            self.pub_energy.publish(self._c_energy.encode(
+        energy = self._fast('pub_energy')
+        if energy.subscription_count() > 0:
+            energy.publish(self._c_energy.encode(
                 (res.V, res.kappa_s, res.phi, res.dissipated)))
         period = 1e9 / self.values['diagnostics_rate']
         if self._last_diag_ns is None or stamp - self._last_diag_ns >= period - 1:
             self._last_diag_ns = stamp
-            self.publish_diagnostics(stamp, x, y)
+            # built from Python message objects (~0.5-1 ms with markers): only for listeners
+            if self._fast('pub_diag').subscription_count() > 0 or \
+                    self._fast('pub_markers').subscription_count() > 0:
+                self.publish_diagnostics(stamp, x, y)
 
     def diagnostics(self) -> dict:
         """The KeyValues of ``formation/diagnostics`` as a dict."""

@@ -43,6 +43,7 @@ __all__ = [
     'labelled_array_values', 'clock_msg', 'diagnostics_msg', 'formation_markers',
     'CdrLayout', 'PoseArrayCodec', 'PoseStampedCodec', 'OdometryCodec', 'WheelCodec',
     'ArrayCodec', 'ClockCodec', 'InputLimits', 'INPUT_PARAMETERS', 'REJECT_REASONS',
+    'fleet_wheel_names', 'fleet_wheel_msg', 'FleetWheelCodec',
 ]
 
 WHEEL_NAMES = ('left_wheel', 'right_wheel')
@@ -404,6 +405,7 @@ def formation_markers(tx, ty, edges, x, y, stamp_ns: int,
 # strings or lengths, e.g. from a foreign mocap driver) falls back to rclpy's deserializer,
 # so every valid message is still read.
 _SENTINEL_BASE = 0x3FF0A5A5_00000000
+_CONST_LOOP_MAX = 32    # constant spans compared in a Python loop; more: one numpy gather
 
 
 class CdrLayout:
@@ -435,6 +437,7 @@ class CdrLayout:
             raise RuntimeError('CdrLayout: slots must be listed in serialization order')
         self.template = raw
         self.size = len(raw)
+        self.offsets = offsets          # byte offset of each slot in the serialized message
         fmt, pos = '<', 0
         slot_bytes = set()
         for code, at in zip(codes, offsets):
@@ -459,23 +462,39 @@ class CdrLayout:
                 runs.append([b, b + 1])
         runs.insert(0, [0, 4])          # the encapsulation header
         self._const = [(a, b, raw[a:b]) for a, b in runs]
+        # pack_into writes zeros between the slots: only the constant spans that are not
+        # all zero bytes (strings, lengths, the encapsulation; not 0.0 fields) need restoring
+        self._restore = [(a, b, c) for a, b, c in self._const if any(c)]
+        # many constant spans (arrays of poses): compared as one numpy gather
+        self._const_at = self._const_bytes = None
+        if len(self._const) > _CONST_LOOP_MAX:
+            self._const_at = np.concatenate([np.arange(a, b) for a, b, _ in self._const])
+            self._const_bytes = np.frombuffer(b''.join(c for _, _, c in self._const), np.uint8)
 
     def encode(self, *values) -> bytes:
         """Serialized message with ``values`` in the slots (in slot order)."""
         buf = bytearray(self.template)
         self._struct.pack_into(buf, 0, *values)
-        # pack_into wrote zeros into the pad bytes: restore the constant spans
-        for (a, b, const) in self._const:
+        for (a, b, const) in self._restore:
             buf[a:b] = const
         return bytes(buf)
 
-    def decode(self, raw: bytes):
-        """Slot values of ``raw``, or None if ``raw`` is not of this exact layout."""
+    def matches(self, raw: bytes) -> bool:
+        """True if ``raw`` has this layout (size and every constant data byte)."""
         if len(raw) != self.size:
-            return None
+            return False
+        if self._const_at is not None:
+            return bool(np.array_equal(np.frombuffer(raw, np.uint8)[self._const_at],
+                                       self._const_bytes))
         for a, b, const in self._const:
             if raw[a:b] != const:
-                return None
+                return False
+        return True
+
+    def decode(self, raw: bytes):
+        """Slot values of ``raw``, or None if ``raw`` is not of this exact layout."""
+        if not self.matches(raw):
+            return None
         return self._struct.unpack_from(raw, 0)
 
 
@@ -562,6 +581,9 @@ def _yaw(qz: float, qw: float) -> float:
     return math.atan2(2.0 * (qw * qz + 0.0), 1.0 - 2.0 * (0.0 + qz * qz))
 
 
+_YAW_LOOP_MAX = 16     # robots up to which plain floats beat numpy (its per-call overhead)
+
+
 class PoseArrayCodec:
     """``mocap/poses`` of ``n`` robots in ``frame_id`` as CDR bytes; :meth:`decode` validates
     with ``limits`` (:class:`InputLimits`, whose ``frame_id`` replaces ``frame_id``)."""
@@ -575,6 +597,14 @@ class PoseArrayCodec:
         for i in range(n):
             slots += _pose_slots(('poses', i))
         self.layout = CdrLayout(proto, slots)
+        # the poses are one run of 7 doubles each (position x y z, orientation x y z w):
+        # decoding reads them with one numpy view instead of unpacking 4 N numbers
+        off = self.layout.offsets
+        self._poses_at = off[2] if n else None
+        if n and off[2:] != [off[2] + 56 * i + d for i in range(n) for d in (0, 8, 40, 48)]:
+            self._poses_at = None
+        import struct
+        self._stamp = struct.Struct('<iI')
 
     def encode(self, x, y, th, stamp_ns: int) -> bytes:
         vals = list(_split(stamp_ns))
@@ -586,25 +616,38 @@ class PoseArrayCodec:
 
     def decode(self, raw: bytes):
         """(stamp_ns, x, y, th) like :func:`pose_array_to_arrays`; MessageError if unusable."""
-        vals = self.layout.decode(raw)
-        if vals is None:
+        layout = self.layout
+        if not layout.matches(raw):
             from rclpy.serialization import deserialize_message
             msg = deserialize_message(raw, PoseArray)
             _check_frame(msg.header.frame_id, self.limits, 'mocap/poses')
             return pose_array_to_arrays(msg, self.n, self.limits)
-        v = np.asarray(vals[2:], float).reshape(self.n, 4)
-        stamp = _stamp_ns(vals[0], vals[1], 'mocap/poses')
         lim = self.limits
-        norm = np.hypot(v[:, 2], v[:, 3])
+        if self._poses_at is None or self.n <= _YAW_LOOP_MAX:
+            # few robots: plain floats (numpy's per-call overhead dominates here); the
+            # layout fixes z = qx = qy = 0
+            vals = layout._struct.unpack_from(raw, 0)
+            stamp = _stamp_ns(vals[0], vals[1], 'mocap/poses')
+            xs, ys = vals[2::4], vals[3::4]
+            th = [_checked_pose(x, y, 0.0, 0.0, 0.0, qz, qw, lim, f'mocap/poses[{i}]')
+                  for i, (x, y, qz, qw) in enumerate(zip(xs, ys, vals[4::4], vals[5::4]))]
+            return stamp, np.array(xs), np.array(ys), np.array(th)
+        sec, nsec = self._stamp.unpack_from(raw, layout.offsets[0])
+        stamp = _stamp_ns(sec, nsec, 'mocap/poses')
+        v = np.frombuffer(raw, '<f8', 7 * self.n, self._poses_at).reshape(self.n, 7)
+        x, y, qz, qw = v[:, 0].copy(), v[:, 1].copy(), v[:, 5], v[:, 6]
+        norm = np.hypot(qz, qw)
         if not (np.all(np.abs(v[:, :2]) <= lim.max_position) and
                 np.all(np.abs(norm - 1.0) <= lim.quaternion_tolerance)):
             # the exact reason (and the non-finite case) from the scalar check
-            for i, (x, y, qz, qw) in enumerate(v.tolist()):
-                _checked_pose(x, y, 0.0, 0.0, 0.0, qz, qw, lim, f'mocap/poses[{i}]')
+            for i, (a, b, c, d) in enumerate(zip(x.tolist(), y.tolist(), qz.tolist(),
+                                                 qw.tolist())):
+                _checked_pose(a, b, 0.0, 0.0, 0.0, c, d, lim, f'mocap/poses[{i}]')
         if np.any(np.abs(norm - 1.0) > _UNIT):
-            v[:, 2:] /= norm[:, None]
-        th = np.array([_yaw(qz, qw) for qz, qw in v[:, 2:].tolist()])
-        return stamp, v[:, 0], v[:, 1], th
+            qz, qw = qz / norm, qw / norm
+        # numpy's arctan2 is the same libm atan2 as math.atan2 (checked bit for bit)
+        th = np.arctan2(2.0 * (qw * qz + 0.0), 1.0 - 2.0 * (0.0 + qz * qz))
+        return stamp, x, y, th
 
 
 class PoseStampedCodec:
@@ -742,3 +785,129 @@ def twist_stamped_to_vw(msg):
 
 
 __all__ += ['twist_stamped_msg', 'twist_stamped_to_vw']
+
+
+# -- fleet-level wheel torques ----------------------------------------------------------------
+def fleet_wheel_names(robots: Sequence[str]) -> list:
+    """Joint names of ``formation/wheel_torques``: ``['<robot>/left', '<robot>/right', ...]``
+    in config order."""
+    return [f'{r}/{side}' for r in robots for side in ('left', 'right')]
+
+
+def fleet_wheel_msg(robots: Sequence[str], tau_l, tau_r, stamp_ns: int) -> JointState:
+    """``sensor_msgs/JointState`` of the whole fleet: effort [tau_L1, tau_R1, tau_L2, ...]
+    [N m], names from :func:`fleet_wheel_names`, stamp = the pose frame's."""
+    msg = JointState()
+    msg.name = fleet_wheel_names(robots)
+    _set_stamp(msg.header, stamp_ns)
+    eff = np.empty(2 * len(robots))
+    eff[0::2] = np.asarray(tau_l, float)
+    eff[1::2] = np.asarray(tau_r, float)
+    msg.effort = array.array('d', eff.tolist())
+    return msg
+
+
+class FleetWheelCodec:
+    """``formation/wheel_torques`` (one JointState per frame for the whole fleet) as CDR bytes.
+
+    The controller encodes (tau_L, tau_R) arrays (N,); a driver decodes its own pair with
+    :meth:`decode_robot`. In this layout the joint names are constant bytes and the efforts
+    are one contiguous run of 2N little-endian doubles, so encoding is a join of bytes and a
+    driver reads two doubles at a fixed offset after comparing the constant bytes: first with
+    this encoder's padding (one comparison, our own messages), else byte run by byte run
+    without the padding (rclpy and rclcpp leave CDR padding uninitialised). Any other layout
+    (another robot list or order, other names, lengths) is deserialized and looked up by
+    name, the index cached per name list.
+    """
+
+    def __init__(self, robots: Sequence[str]):
+        import struct
+        self.robots = list(robots)
+        n = len(self.robots)
+        self.n = n
+        layout = CdrLayout(fleet_wheel_msg(self.robots, np.zeros(n), np.zeros(n), 0),
+                           _STAMP + [('d', ('effort', k)) for k in range(2 * n)])
+        raw = layout.template
+        self.size = layout.size
+        self._stamp_at = layout.offsets[0]
+        if layout.offsets[1] != self._stamp_at + 4:
+            raise RuntimeError('FleetWheelCodec: unexpected stamp layout')
+        self._eff_at = layout.offsets[2]
+        if layout.offsets[2:] != [self._eff_at + 8 * k for k in range(2 * n)]:
+            raise RuntimeError('FleetWheelCodec: efforts are not contiguous')
+        self._eff_end = self._eff_at + 16 * n
+        self._head = raw[:self._stamp_at]
+        self._layout = layout           # data bytes without padding (other serializers)
+        self._mid = raw[self._stamp_at + 8:self._eff_at]
+        self._tail = raw[self._eff_end:]
+        self._stamp = struct.Struct('<iI')
+        self._pair = struct.Struct('<2d')
+        self._own = {r: i for i, r in enumerate(self.robots)}
+        self._names = None      # the last foreign name list seen, its index map, duplicates
+        self._index = {}
+        self._twice = set()
+
+    # -- controller side ---------------------------------------------------------------------
+    def encode(self, tau_l, tau_r, stamp_ns: int) -> bytes:
+        """Serialized message of wheel torques (N,) [N m] for the frame at ``stamp_ns``."""
+        eff = np.empty(2 * self.n, dtype='<f8')
+        eff[0::2] = tau_l
+        eff[1::2] = tau_r
+        return b''.join((self._head, self._stamp.pack(*_split(int(stamp_ns))), self._mid,
+                         eff.tobytes(), self._tail))
+
+    # -- driver side -------------------------------------------------------------------------
+    def decode_robot(self, raw: bytes, robot: str):
+        """(stamp_ns, tau_L, tau_R) of ``robot``; MessageError if the message does not carry
+        the robot, has names and efforts of different lengths, or its values are not finite."""
+        index = self._own.get(robot)
+        if index is not None and len(raw) == self.size and (
+                (raw.startswith(self._head) and raw.endswith(self._tail) and
+                 raw[self._stamp_at + 8:self._eff_at] == self._mid) or
+                self._layout.matches(raw)):
+            sec, nsec = self._stamp.unpack_from(raw, self._stamp_at)
+            tau_l, tau_r = self._pair.unpack_from(raw, self._eff_at + 16 * index)
+            stamp = _stamp_ns(sec, nsec, 'fleet wheel torques')
+        else:
+            from rclpy.serialization import deserialize_message
+            msg = deserialize_message(raw, JointState)
+            stamp, tau_l, tau_r = self._lookup(msg, robot)
+        if not (math.isfinite(tau_l) and math.isfinite(tau_r)):
+            raise MessageError(f'{robot}: non-finite fleet wheel torque {[tau_l, tau_r]}',
+                               'non_finite')
+        return stamp, tau_l, tau_r
+
+    def _lookup(self, msg: JointState, robot: str):
+        names = tuple(msg.name)
+        effort = msg.effort
+        if len(effort) != len(names):
+            raise MessageError(f'fleet wheel torques: {len(names)} names but {len(effort)} '
+                               'efforts')
+        if names != self._names:
+            self._index = {}
+            self._twice = set()
+            for k, name in enumerate(names):
+                if name in self._index:
+                    self._twice.add(name)
+                self._index[name] = k
+            self._names = names
+        left, right = f'{robot}/left', f'{robot}/right'
+        if left in self._twice or right in self._twice:
+            raise MessageError(f'fleet wheel torques: {left} or {right} listed twice')
+        try:
+            k_l = self._index[left]
+            k_r = self._index[right]
+        except KeyError:
+            raise MessageError(f'fleet wheel torques: no {left} and {right} among '
+                               f'{len(names)} names') from None
+        st = msg.header.stamp
+        return (_stamp_ns(st.sec, st.nanosec, 'fleet wheel torques'), float(effort[k_l]),
+                float(effort[k_r]))
+
+    def decode_all(self, raw: bytes):
+        """(stamp_ns, tau_L (N,), tau_R (N,)) in this codec's robot order (tests, tools)."""
+        out_l, out_r = np.empty(self.n), np.empty(self.n)
+        stamp = None
+        for i, robot in enumerate(self.robots):
+            stamp, out_l[i], out_r[i] = self.decode_robot(raw, robot)
+        return stamp, out_l, out_r

@@ -82,9 +82,9 @@ class MocapMonitor:
         out = assembler.add_pose(i, stamp_ns, x, y, th)
         emitted = out[0] if out is not None else None
         for fr in before:
-            if any(fr is p for p in assembler.pending) or fr['stamp'] == emitted:
+            if any(fr is p for p in assembler.pending) or fr.stamp == emitted:
                 continue
-            for j, have in enumerate(fr['have_pose']):
+            for j, have in enumerate(fr.have_pose):
                 if not have:
                     self.missing[j] += 1
         return out

@@ -16,7 +16,8 @@ the base's wheel-speed loop (``base.bandwidth``, ``base.torque_limit``;
 Per-robot poses go out under ``mocap.topic_pattern`` / ``mocap.bodies`` (e.g.
 ``/vrpn_mocap/{body}/pose``), so the simulator can stand in for a lab's mocap driver.
 
-Outputs, once per frame (``control_rate``, default 240 Hz): ``/clock`` (sim time),
+Outputs, once per frame (``control_rate``, default 240 Hz): ``/clock`` (sim time; while
+subscribed),
 ``mocap/poses`` (PoseArray, robots in config order), ``<robot>/pose`` (PoseStamped),
 ``<robot>/odom`` (true pose and twist; these two only while someone subscribes),
 ``sim/energy`` (the
@@ -69,7 +70,8 @@ from pbc_formation.nodes.parameters import (CheckedParameters, check_changes,
 __all__ = ['SimulatorNode', 'SIMULATOR_PARAMETERS', 'main']
 
 NODE_ONLY = {'pose_input', 'sync_tolerance', 'diagnostics_rate', 'mocap.latency',
-             'mocap.drop_rate', 'lockstep', 'lockstep_timeout', 'cmd_timeout'} | \
+             'mocap.drop_rate', 'lockstep', 'lockstep_timeout', 'cmd_timeout',
+             'torque_output', 'torque_input'} | \
     {n for n in PARAMETERS if n.startswith(('driver.', 'input.', 'base.'))}
 # the base the simulated robots have: torque (effort) or a velocity loop on cmd_vel (issue 7)
 VELOCITY_BASE_PARAMETERS = ('driver.output', 'base.bandwidth', 'base.torque_limit')
@@ -119,7 +121,6 @@ class SimulatorNode(CheckedParameters, Node):
         self._diag_wall = None        # time.monotonic() of the last rejection report
         self._diag_pending = False
         self.lockstep_timeouts = 0
-        self.pose_pub_wall = {}   # stamp_ns -> time.perf_counter() at publication (bench)
         self.done = Future()
         self.time_listeners = []   # in process: callables(now_ns) told each new frame time
         self._last_stamp = 0
@@ -145,6 +146,8 @@ class SimulatorNode(CheckedParameters, Node):
                                               **tp.QUIET_PUB)
         self.pub_odom = [self.create_publisher(Odometry, tp.robot_topic(r, tp.ODOM),
                                                tp.RELIABLE, **tp.QUIET_PUB) for r in self.robots]
+        # the per-frame publish path (topics.RawPublisher: no per-call Python checks)
+        self._fast = tp.FastPublishers(self)
         # subscriptions
         self.sub_theta = self.create_subscription(Float64MultiArray, tp.THETA_HAT,
                                                   self._on_theta_hat, tp.RELIABLE,
@@ -341,6 +344,8 @@ class SimulatorNode(CheckedParameters, Node):
     def _held_torques(self):
         """Commands to hold: in lock-step the ones stamped with the frame (deterministic),
         else (and for robots that missed the frame) the latest, zero once too old."""
+        if self.lockstep and self.got.all():     # the usual lock-step case, no masks needed
+            return self.frame_l.copy(), self.frame_r.copy()
         age = (self._last_stamp - self.cmd_stamp) * 1e-9
         fresh = (self.cmd_stamp >= 0) & (age <= self.values['cmd_timeout'])
         tau_l = np.where(fresh, self.cmd_l, 0.0)
@@ -369,7 +374,9 @@ class SimulatorNode(CheckedParameters, Node):
         if frame is not None and not self.lockstep and be.latency_frames == 0:
             frame.stamp_ns = stamp
         self._last_stamp = stamp
-        self.pub_clock.publish(self._c_clock.encode(stamp))
+        clock = self._fast('pub_clock')
+        if clock.subscription_count() > 0:    # in process nobody needs /clock
+            clock.publish(self._c_clock.encode(stamp))
         for listener in self.time_listeners:
             listener(stamp)
         self.got[:] = False
@@ -379,28 +386,31 @@ class SimulatorNode(CheckedParameters, Node):
             self._report_rejections()
         if frame is not None:
             self._send(frame)
-        if self.pub_energy.get_subscription_count() > 0:
-            self.pub_energy.publish(self._c_energy.encode(be.energy))
+        energy = self._fast('pub_energy')
+        if energy.subscription_count() > 0:
+            energy.publish(self._c_energy.encode(be.energy))
         if be.done:
             self._finish()
         return frame is not None
 
     def _send(self, fr):
-        self.pose_pub_wall[fr.stamp_ns] = time.perf_counter()
         stamp = fr.stamp_ns
         # the pose frame first (all a controller on differentiated velocities waits for),
         # then the odometry, sent only while someone subscribes
-        self.pub_array.publish(self._c_array.encode(fr.x, fr.y, fr.th, stamp))
-        tx, ty, tth = fr.true_x.tolist(), fr.true_y.tolist(), fr.true_th.tolist()
-        tv, tw = fr.v.tolist(), fr.w.tolist()
-        for i, pub in enumerate(self.pub_odom):
-            if pub.get_subscription_count() > 0:
-                pub.publish(self._c_odom[i].encode(tx[i], ty[i], tth[i], tv[i], tw[i],
-                                                   stamp))
-        mx, my, mth = fr.x.tolist(), fr.y.tolist(), fr.th.tolist()
-        for i, pub in enumerate(self.pub_pose):
-            if pub.get_subscription_count() > 0:
-                pub.publish(self._c_pose.encode(mx[i], my[i], mth[i], stamp))
+        self._fast('pub_array').publish(self._c_array.encode(fr.x, fr.y, fr.th, stamp))
+        raw_odom, raw_pose = self._fast('pub_odom'), self._fast('pub_pose')
+        odom = [i for i, pub in enumerate(raw_odom) if pub.subscription_count() > 0]
+        if odom:
+            tx, ty, tth = fr.true_x.tolist(), fr.true_y.tolist(), fr.true_th.tolist()
+            tv, tw = fr.v.tolist(), fr.w.tolist()
+            for i in odom:
+                raw_odom[i].publish(self._c_odom[i].encode(tx[i], ty[i], tth[i], tv[i],
+                                                           tw[i], stamp))
+        poses = [i for i, pub in enumerate(raw_pose) if pub.subscription_count() > 0]
+        if poses:
+            mx, my, mth = fr.x.tolist(), fr.y.tolist(), fr.th.tolist()
+            for i in poses:
+                raw_pose[i].publish(self._c_pose.encode(mx[i], my[i], mth[i], stamp))
         self.waiting_ns = fr.stamp_ns
         self.wait_since = time.monotonic()
 

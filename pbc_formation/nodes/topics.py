@@ -14,6 +14,7 @@ topic                       type                                QoS             
 ``sim/energy``              std_msgs/Float64MultiArray          reliable, 10       mocap
 ``<robot>/wheel_cmd``       sensor_msgs/JointState              reliable, 10       control
 ``<robot>/wheel_torques``   sensor_msgs/JointState              reliable, 10       control
+``formation/wheel_torques`` sensor_msgs/JointState (fleet)      reliable, 10       control
 ``formation/energy``        std_msgs/Float64MultiArray          reliable, 10       control
 ``formation/theta_hat``     std_msgs/Float64MultiArray          reliable, 10       control
 ``formation/diagnostics``   diagnostic_msgs/DiagnosticArray     reliable, 10       10 Hz
@@ -22,6 +23,10 @@ topic                       type                                QoS             
 ==========================  ==================================  =================  =========
 
 (TL: transient local, so a driver that starts after the e-stop was pressed still sees it.)
+``formation/wheel_torques`` carries the whole fleet in one message (name
+``['<robot>/left', '<robot>/right', ...]`` in config order, effort [tau_L, tau_R, ...] N m);
+which of the two torque topics the controller publishes and a driver reads is
+``torque_output`` / ``torque_input`` (:func:`torque_mode`).
 The reliable mocap/command topics keep lock-step runs lossless; the per-robot pose topics use
 the sensor-data profile that ROS 2 mocap drivers use (best effort, depth 5).
 """
@@ -33,8 +38,10 @@ from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityP
                        qos_profile_sensor_data)
 
 __all__ = ['POSE', 'POSE_ARRAY', 'ODOM', 'CLOCK', 'SIM_ENERGY', 'WHEEL_CMD', 'WHEEL_TORQUES',
-           'ENERGY', 'THETA_HAT', 'DIAGNOSTICS', 'MARKERS', 'ESTOP', 'RELIABLE', 'SENSOR',
-           'LATCHED', 'robot_topic', 'estop_topic', 'QUIET_PUB', 'QUIET_SUB']
+           'FLEET_TORQUES', 'PER_ROBOT_TORQUES_MAX', 'torque_mode', 'suite_topic', 'ENERGY',
+           'THETA_HAT', 'DIAGNOSTICS', 'MARKERS', 'ESTOP', 'RELIABLE', 'SENSOR', 'LATCHED',
+           'robot_topic', 'estop_topic', 'QUIET_PUB', 'QUIET_SUB', 'RawPublisher',
+           'FastPublishers']
 
 POSE = 'pose'
 POSE_ARRAY = 'mocap/poses'
@@ -43,6 +50,7 @@ CLOCK = '/clock'
 SIM_ENERGY = 'sim/energy'
 WHEEL_CMD = 'wheel_cmd'
 WHEEL_TORQUES = 'wheel_torques'
+FLEET_TORQUES = 'formation/wheel_torques'
 ENERGY = 'formation/energy'
 THETA_HAT = 'formation/theta_hat'
 DIAGNOSTICS = 'formation/diagnostics'
@@ -65,9 +73,63 @@ QUIET_PUB = {'event_callbacks': PublisherEventCallbacks(use_default_callbacks=Fa
 QUIET_SUB = {'event_callbacks': SubscriptionEventCallbacks(use_default_callbacks=False)}
 
 
+class RawPublisher:
+    """The per-frame publish path of an rclpy ``Publisher``: ``publish(raw)`` of CDR bytes and
+    ``subscription_count()``, bound to the publisher's C handle.
+
+    ``Publisher.publish`` enters the handle as a context manager and runs ``isinstance``
+    against the message metaclass on every call (~5 us of 15 us per publish here, 2-3 us of
+    a subscription count); per frame the suite publishes 10-15 messages. Use only from the
+    node's own callbacks (one executor thread) with bytes of the publisher's type; after the
+    publisher is destroyed a call raises ``RCLError`` (no crash).
+    """
+
+    __slots__ = ('publisher', 'publish', 'subscription_count')
+
+    def __init__(self, publisher):
+        self.publisher = publisher
+        handle = getattr(publisher, 'handle', None)
+        if handle is None:      # not an rclpy Publisher (a test's stand-in): its own methods
+            self.publish = publisher.publish
+            self.subscription_count = publisher.get_subscription_count
+        else:
+            self.publish = handle.publish_raw
+            self.subscription_count = handle.get_subscription_count
+
+
+class FastPublishers:
+    """The :class:`RawPublisher` of a node's publisher attribute (or list of them), by
+    attribute name, rebuilt when the attribute is replaced (tests swap publishers for
+    recorders); ``None`` stays ``None``. One dict lookup and identity test per use."""
+
+    def __init__(self, owner):
+        self._owner = owner
+        self._cache = {}
+
+    def __call__(self, name: str):
+        pub = getattr(self._owner, name)
+        hit = self._cache.get(name)
+        if hit is None or hit[0] is not pub:
+            if pub is None:
+                raw = None
+            elif isinstance(pub, (list, tuple)):
+                raw = [RawPublisher(p) for p in pub]
+            else:
+                raw = RawPublisher(pub)
+            hit = self._cache[name] = (pub, raw)
+        return hit[1]
+
+
 def robot_topic(robot: str, topic: str) -> str:
     """Relative per-robot name ``<robot>/<topic>``."""
     return f'{robot}/{topic}'
+
+
+def suite_topic(node_namespace: str, topic: str) -> str:
+    """Absolute name of the suite topic ``topic`` for a node in ``<suite ns>/<robot>``: the
+    relative name resolved in the suite namespace (the parent of the node's namespace)."""
+    parent = node_namespace.rstrip('/').rsplit('/', 1)[0]
+    return f'{parent}/{topic}' if parent else f'/{topic}'
 
 
 def estop_topic(node_namespace: str) -> str:
@@ -76,5 +138,22 @@ def estop_topic(node_namespace: str) -> str:
     The relative name ``formation/estop`` resolved in the suite namespace (the parent of the
     driver's namespace), so one e-stop topic reaches every robot of the suite.
     """
-    parent = node_namespace.rstrip('/').rsplit('/', 1)[0]
-    return f'{parent}/{ESTOP}' if parent else f'/{ESTOP}'
+    return suite_topic(node_namespace, ESTOP)
+
+
+# ``auto``: per-robot torque topics up to this many robots, the fleet topic above. Measured
+# (bench_nodes, controller node at 240 Hz): per-robot topics cost the controller ~0.035 ms
+# of CPU per robot per cycle (0.67 ms at 4 robots, 1.1 ms at 16, 2.6 ms at 64, with late
+# cycles growing to 36 %), the fleet message a flat ~0.6 ms for 4 to 100 robots. Up to 8
+# robots the per-robot topics (what a robot's own driver and `ros2 topic echo` expect) cost
+# at most ~0.15 ms, 4 % of the period; a node watching every robot's torques (recorder)
+# gets 240 N msg/s of the ~7,000 one rclpy subscriber takes (SPEC.md sec. 6).
+PER_ROBOT_TORQUES_MAX = 8
+
+
+def torque_mode(setting: str, n_robots: int) -> tuple[bool, bool]:
+    """(per_robot, fleet): which torque topics ``torque_output`` / ``torque_input`` =
+    ``setting`` (auto, per_robot, fleet, both) means for a fleet of ``n_robots``."""
+    if setting == 'auto':
+        setting = 'per_robot' if n_robots <= PER_ROBOT_TORQUES_MAX else 'fleet'
+    return setting in ('per_robot', 'both'), setting in ('fleet', 'both')
