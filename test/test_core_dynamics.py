@@ -123,6 +123,10 @@ def test_wheel_map_round_trip():
     # definition of SPEC.md section 1
     np.testing.assert_allclose((tr + tl) / rw, u_s, atol=1e-12)
     np.testing.assert_allclose(c * (tr - tl) / rw, u_r, atol=1e-12)
+    # the float version (controller node's per-frame path): the same bits
+    fl, fr = drive.wheel_torques_floats(u_s.tolist(), u_r.tolist(), [rw] * 100, c.tolist())
+    np.testing.assert_array_equal(fl, tl)
+    np.testing.assert_array_equal(fr, tr)
     ml, mr = drive.motor_torques(tl, tr, 51.0)
     np.testing.assert_allclose(ml * 51.0, tl)
     wl, wr = drive.wheel_speeds(0.3, 0.5, rw, 0.135)

@@ -196,3 +196,29 @@ def test_motor_model_wheel_limit_is_the_core_saturation():
     a, b, _ = saturate_pair(0.9, -0.3, 0.4)
     assert sat and (tl, tr) == (float(a), float(b))      # bit for bit as simulate()
     assert model(0.3, 0.1)[0] == (0.3, 0.1)               # unsaturated: unchanged
+
+
+@pytest.mark.parametrize('scheme', ['pbvc', 'apbvc', 'pbsc', 'rpbsc'])
+def test_controller_backend_float_path_equals_array_path(scheme):
+    """The per-frame float path (scalar controller's step_floats, float wheel map and energy)
+    gives the same bits as the array path, over a whole run with switching and a gain change."""
+    cfg = load_config(SIM, scheme=scheme, duration=3.0)
+    runs = []
+    for floats in (True, False):
+        plant, ctrl = PlantBackend(cfg), ControllerBackend(cfg)
+        assert ctrl._floats            # the scalar controller is picked for 4 robots
+        ctrl._floats = floats
+        frame = plant.measure(ctrl.ctrl.state.theta_hat)
+        rows = []
+        while not plant.done:
+            res = ctrl.step(frame.stamp_ns, frame.x, frame.y, frame.th, frame.v, frame.w)
+            res = ctrl.account()
+            rows.append(np.r_[res.tau_l, res.tau_r, res.u_s, res.u_r, res.phi, res.V,
+                              res.dissipated, res.theta_hat])
+            plant.advance(res.tau_l, res.tau_r)
+            frame = plant.measure(res.theta_hat)
+        runs.append((np.array(rows), ctrl.status()))
+    (a, st_a), (b, st_b) = runs
+    assert a.shape == b.shape and a.shape[0] == 720
+    np.testing.assert_array_equal(a, b)
+    assert st_a == st_b

@@ -26,6 +26,19 @@ def wheel_torques(u_s, u_r, wheel_radius, half_track):
     return tau_l, tau_r
 
 
+def wheel_torques_floats(u_s, u_r, wheel_radius, half_track):
+    """:func:`wheel_torques` on Python floats (sequences of N values; the same operations
+    in the same order, so the same bits): lists (tau_L, tau_R) [N m]. For small fleets,
+    where numpy's per-call overhead dominates (the controller node's per-frame path)."""
+    tau_l, tau_r = [], []
+    for us, ur, r, c in zip(u_s, u_r, wheel_radius, half_track):
+        h = 0.5 * r
+        q = ur / c
+        tau_r.append(h * (us + q))
+        tau_l.append(h * (us - q))
+    return tau_l, tau_r
+
+
 def body_wrench(tau_l, tau_r, wheel_radius, half_track):
     """(u_s, u_r) produced by wheel torques (tau_L, tau_R)."""
     tau_l = np.asarray(tau_l, dtype=float)

@@ -30,7 +30,7 @@ import numpy as np
 from pbc_formation.core import dynamics as dyn
 from pbc_formation.core.config import Config
 from pbc_formation.core.controllers import make_controller
-from pbc_formation.core.drive import body_wrench, wheel_torques
+from pbc_formation.core.drive import body_wrench, wheel_torques, wheel_torques_floats
 from pbc_formation.core.energy import EnergyLedger, lyapunov
 from pbc_formation.core.estimation import VelocityEstimator, add_pose_noise
 
@@ -278,6 +278,7 @@ class ControllerBackend:
         self.mass_hat = est.mass
         self.ctrl = make_controller(cfg.scheme, cfg.gains(), cfg.formation, est.theta,
                                     mass_hat=est.mass)
+        self._float_setup()
         self._make_estimator()
         self.t0_ns = None
         self.last_ns = None
@@ -287,6 +288,15 @@ class ControllerBackend:
         self.steps = 0
         self.last = None
         self._pending = None
+
+    def _float_setup(self):
+        """Use the controller's float step (and float wheel map and energy) when it has one."""
+        n = self.cfg.fleet.n
+        self._floats = hasattr(self.ctrl, 'step_floats')
+        fl = self.cfg.fleet
+        self._radius = np.broadcast_to(np.asarray(fl.wheel_radius, float), (n,)).tolist()
+        self._half_track = np.broadcast_to(np.asarray(fl.half_track, float), (n,)).tolist()
+        self._mass_hat = np.broadcast_to(np.asarray(self.mass_hat, float), (n,)).tolist()
 
     def _make_estimator(self):
         v = self.cfg.values
@@ -314,6 +324,7 @@ class ControllerBackend:
             self.ctrl.reset(self.t)
         else:
             self.ctrl.set_gains(cfg.gains())
+        self._float_setup()
         ov, nv = old.values, cfg.values
         keys = ('velocity.source', 'velocity.filter_hz', 'velocity.window')
         if any(ov.get(k) != nv.get(k) for k in keys):
@@ -331,17 +342,29 @@ class ControllerBackend:
             v, w = self.estimator.update(x, y, th, dt_meas)
         elif v is None or w is None:
             raise ValueError('velocity.source is plant but the frame has no twist')
-        v = np.asarray(v, float)
-        w = np.asarray(w, float)
-        out = self.ctrl.step(t, x, y, th, v, w, dt)
         fl = cfg.fleet
-        tau_l, tau_r = wheel_torques(out.u_s, out.u_r, fl.wheel_radius, fl.half_track)
+        if self._floats:
+            # small fleet, scalar controller: the step on Python floats (same bits as the
+            # array step, see core.controllers.scalar), arrays built once for the result
+            v = np.asarray(v, float).tolist()
+            w = np.asarray(w, float).tolist()
+            u_s, u_r, phi, _, _ = self.ctrl.step_floats(
+                t, np.asarray(x, float).tolist(), np.asarray(y, float).tolist(),
+                np.asarray(th, float).tolist(), v, w, dt)
+            tau_l, tau_r = wheel_torques_floats(u_s, u_r, self._radius, self._half_track)
+            tau_l, tau_r, u_s, u_r = (np.array(q, float) for q in (tau_l, tau_r, u_s, u_r))
+        else:
+            v = np.asarray(v, float)
+            w = np.asarray(w, float)
+            out = self.ctrl.step(t, x, y, th, v, w, dt)
+            u_s, u_r, phi = out.u_s, out.u_r, out.phi
+            tau_l, tau_r = wheel_torques(u_s, u_r, fl.wheel_radius, fl.half_track)
         first = self.last_ns is None
         self.last_ns = stamp_ns
         self.t = t
         self.steps += 1
         self._pending = (v, first)
-        self.last = StepResult(stamp_ns, t, tau_l, tau_r, out.u_s, out.u_r, float(out.phi),
+        self.last = StepResult(stamp_ns, t, tau_l, tau_r, u_s, u_r, float(phi),
                                math.nan, math.nan, self.dissipated,
                                self.ctrl.state.theta_hat.copy())
         return self.last
@@ -355,9 +378,18 @@ class ControllerBackend:
         v, first = self._pending
         self._pending = None
         gains = self.ctrl.gains
-        kappa = float(0.5 * np.sum(self.mass_hat * v * v))
+        if self._floats:
+            kappa = 0.0
+            vv = 0.0
+            for m, q in zip(self._mass_hat, v):
+                kappa += m * q * q
+                vv += q * q
+            kappa *= 0.5
+        else:
+            kappa = float(0.5 * np.sum(self.mass_hat * v * v))
+            vv = float(np.sum(v * v))
         if not first:
-            self.dissipated += gains.b_s * float(np.sum(v * v)) * self.cfg.control_period
+            self.dissipated += gains.b_s * vv * self.cfg.control_period
         if self.t_conv is None and res.phi <= gains.phi_stop:
             self.t_conv = res.t
         res.kappa_s, res.V, res.dissipated = kappa, kappa + res.phi, self.dissipated
