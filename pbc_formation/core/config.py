@@ -255,6 +255,24 @@ for _q in [
 ]:
     PARAMETERS[_q.name] = _q
 
+# Fault handling (pbc_formation.nodes): mocap jitter, the motor drivers' brake in the
+# simulator, the controller's stale-input timeout. README: Faults and safe stop.
+for _q in [
+    _p('mocap.jitter', 'float', 0.0, 'simulator: age of each mocap measurement, uniform in '
+       '[0, jitter) (seeded, at most one control period); the frame keeps its nominal stamp',
+       's', 0.0, 1.0),
+    _p('brake.damping', 'float', 0.05, 'simulator: motor drivers\' brake on a stop (zero) '
+       'command or a command timeout, tau = -damping * wheel speed, limited by '
+       'wheel_torque_limit (0: coast)', 'N m s/rad', 0.0, 10.0),
+    _p('pose_timeout', 'float', 0.05, 'controller: zero torque and stale_input in '
+       'formation/diagnostics once no new pose frame came for this long (node clock)', 's',
+       0.0, 10.0, lo_open=True),
+    _p('driver_timeout', 'float', 0.5, 'controller: a driver whose driver_status heartbeat '
+       '(10 Hz) is older than this is missing; the fleet is held at rest', 's', 0.0, 60.0,
+       lo_open=True),
+]:
+    PARAMETERS[_q.name] = _q
+
 
 def _flatten(tree, prefix=''):
     out = {}

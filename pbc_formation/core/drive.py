@@ -14,7 +14,7 @@ from __future__ import annotations
 import numpy as np
 
 __all__ = ['wheel_torques', 'body_wrench', 'motor_torques', 'saturate_pair',
-           'wheel_speeds', 'body_velocity']
+           'wheel_speeds', 'body_velocity', 'brake_torques']
 
 
 def wheel_torques(u_s, u_r, wheel_radius, half_track):
@@ -62,3 +62,22 @@ def body_velocity(omega_l, omega_r, wheel_radius, half_track):
     omega_r = np.asarray(omega_r)
     return wheel_radius * (omega_r + omega_l) / 2, \
         wheel_radius * (omega_r - omega_l) / (2 * half_track)
+
+
+def brake_torques(v, w, wheel_radius, half_track, damping, limit=None):
+    """Wheel torques (tau_L, tau_R) [N m] of the motor drivers' brake: a wheel-speed loop
+    to zero, tau = -damping * omega_wheel on each wheel, both wheels scaled together to
+    max |tau| <= ``limit`` [N m] (None or 0: no limit).
+
+    ``damping`` [N m s/rad] at the wheel shaft. On the body this is viscous in both
+    coordinates: u_s = -2 damping v / r_w^2, u_r = -2 damping c^2 w / r_w^2, so a robot
+    comes to rest with the time constants m r_w^2 / (2 damping) and
+    I r_w^2 / (2 damping c^2) (held over a control period dt, stable while
+    2 damping dt / (m r_w^2) < 1).
+    """
+    om_l, om_r = wheel_speeds(v, w, wheel_radius, half_track)
+    tau_l = -damping * np.asarray(om_l, dtype=float)
+    tau_r = -damping * np.asarray(om_r, dtype=float)
+    if limit:
+        tau_l, tau_r, _ = saturate_pair(tau_l, tau_r, limit)
+    return tau_l, tau_r

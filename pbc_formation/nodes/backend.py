@@ -30,7 +30,8 @@ import numpy as np
 from pbc_formation.core import dynamics as dyn
 from pbc_formation.core.config import Config
 from pbc_formation.core.controllers import make_controller
-from pbc_formation.core.drive import body_wrench, wheel_torques
+from pbc_formation.core.drive import body_wrench, brake_torques, wheel_torques
+from pbc_formation.core.errors import ConfigError
 from pbc_formation.core.energy import EnergyLedger, lyapunov
 from pbc_formation.core.estimation import VelocityEstimator, add_pose_noise
 
@@ -72,13 +73,18 @@ class PlantBackend:
 
     Parameters: a :class:`Config` (fleet, formation, scheme's ``k_s`` and ``gamma``, seed,
     initial poses, mocap noise) plus ``latency_frames`` (delay of published measurements, in
-    frames) and ``drop_rate`` (probability of a dropped frame, seeded). Inputs: wheel torques
-    (tau_L, tau_R) (N,) [N m] held over one control period. Outputs: :class:`Frame` (or
-    None when the frame is dropped / still in the latency queue) and the energy tuple
-    (V, kappa_s, phi, dissipated, residual) [J].
+    frames), ``drop_rate`` (probability of a dropped frame, seeded), ``jitter`` [s] (the
+    measurement of frame k is the plant at t_k - j_k, j_k uniform in [0, jitter), seeded,
+    linear interpolation between the states at the frame boundaries; at most one control
+    period; the frame keeps its nominal stamp, so the controller does not know the age)
+    and ``brake_damping`` [N m s/rad] (the motor drivers' brake, see :meth:`advance`).
+    Inputs: wheel torques (tau_L, tau_R) (N,) [N m] held over one control period, and a
+    brake mask (N,). Outputs: :class:`Frame` (or None when the frame is dropped / still in
+    the latency queue) and the energy tuple (V, kappa_s, phi, dissipated, residual) [J].
     """
 
-    def __init__(self, cfg: Config, latency_frames: int = 0, drop_rate: float = 0.0):
+    def __init__(self, cfg: Config, latency_frames: int = 0, drop_rate: float = 0.0,
+                 jitter: float = 0.0, brake_damping: float = 0.0):
         v = cfg.values
         self.cfg = cfg
         self.scheme = cfg.scheme
@@ -103,6 +109,15 @@ class PlantBackend:
         self._drop_rng = np.random.default_rng([self.seed, 104729])
         self.latency_frames = int(latency_frames)
         self.drop_rate = float(drop_rate)
+        self.jitter = float(jitter)
+        if not 0.0 <= self.jitter <= self.dt * (1 + 1e-9):
+            raise ConfigError('mocap.jitter', jitter,
+                              f'a number in [0, {self.dt:g}] [s] (at most one control period)')
+        self._jitter_rng = np.random.default_rng([self.seed, 15485863])
+        self._prev_state = self.state.copy()
+        self.brake_damping = float(brake_damping)
+        self.brake_limit = v.get('wheel_torque_limit')
+        self.braked = np.zeros(self.n, dtype=bool)   # robots braked in the last period
         self._queue = collections.deque()
         self._z_prev = None
         self.ledger = None
@@ -164,11 +179,17 @@ class PlantBackend:
         rec['V'].append(val)
         rec['D'].append(dis)
         rec['residual'].append(res)
-        mx, my, mth = add_pose_noise(self._rng, x, y, th, *self._noise)
+        meas = st
+        if self.jitter > 0:
+            # the pose is j_k old: a = j_k / dt of the way back to the previous frame's state
+            a = self._jitter_rng.uniform(0.0, self.jitter, self.n) / self.dt
+            meas = st - a * (st - self._prev_state)
+        mx, my, mth = add_pose_noise(self._rng, meas[dyn.X], meas[dyn.Y], meas[dyn.TH],
+                                     *self._noise)
         stamp = self.stamp_ns() if stamp_ns is None else int(stamp_ns)
         frame = Frame(self.k, stamp, np.array(mx, float), np.array(my, float),
                       np.array(mth, float), x.copy(), y.copy(), th.copy(),
-                      st[dyn.V].copy(), st[dyn.W].copy())
+                      meas[dyn.V].copy(), meas[dyn.W].copy())
         if self.drop_rate > 0 and self._drop_rng.random() < self.drop_rate:
             self.dropped += 1
             frame = None
@@ -177,9 +198,24 @@ class PlantBackend:
             return self._queue.popleft()
         return None
 
-    def advance(self, tau_l, tau_r) -> None:
-        """Hold wheel torques (N,) [N m] over one control period; k -> k + 1."""
+    def advance(self, tau_l, tau_r, brake=None) -> None:
+        """Hold wheel torques (N,) [N m] over one control period; k -> k + 1.
+
+        ``brake`` (N,) bool: these robots' motor drivers brake instead (stop command or
+        command timeout): the wheel-speed loop of
+        :func:`pbc_formation.core.drive.brake_torques` with ``brake_damping`` and the
+        scenario's ``wheel_torque_limit``, evaluated at the start of the period and held
+        (zero torque, i.e. coasting, when ``brake_damping`` is 0).
+        """
         fl = self.fleet
+        self.braked = np.zeros(self.n, bool) if brake is None else np.asarray(brake, bool)
+        if self.braked.any():
+            st = self.state
+            b_l, b_r = brake_torques(st[dyn.V], st[dyn.W], fl.wheel_radius, fl.half_track,
+                                     self.brake_damping, self.brake_limit)
+            tau_l = np.where(self.braked, b_l, tau_l)
+            tau_r = np.where(self.braked, b_r, tau_r)
+        self._prev_state = self.state
         u_s, u_r = body_wrench(tau_l, tau_r, fl.wheel_radius, fl.half_track)
         integrate = dyn.integrate_hold_scalar if self.n <= SCALAR_MAX_ROBOTS else \
             dyn.integrate_hold

@@ -66,6 +66,7 @@ class Suite:
         ctrl_extra = [Parameter(k, value=v) for k, v in (controller_overrides or {}).items()]
         # the controller takes its time from the frame stamps: no /clock subscription
         self.controller = ControllerNode(context=context, namespace=ns or '/',
+                                         external_clock=bool(lockstep),
                                          parameter_overrides=common + ctrl_extra)
         # lock-step: the drivers' watchdogs run on the simulator's clock, handed to them in
         # process (DriverNode.tick) instead of four /clock subscriptions and timers; this is
@@ -75,6 +76,8 @@ class Suite:
                         for robot in self.simulator.robots]
         if lockstep:
             self.simulator.time_listeners.extend(d.tick for d in self.drivers)
+            # and the controller's stale-input check (faults) on the same clock
+            self.simulator.time_listeners.append(self.controller.tick)
         self.nodes = [self.simulator, self.controller] + self.drivers
         self.executor_kind = executor or default_executor()
         self.executor = make_executor(self.executor_kind, context)

@@ -19,11 +19,23 @@ phi, dissipated [J], the controller's own estimate with m_hat); at ``diagnostics
 frame-stamp time): ``formation/diagnostics`` (one status ``pbc_formation/controller``) and
 ``formation/markers`` (targets and graph edges).
 
+Faults (README: Faults and safe stop), checked on the node clock (system time; sim time
+with ``use_sim_time``; the simulator's frame time handed to :meth:`ControllerNode.tick` in
+the in-process lock-step bring-up) every max(control period, ``pose_timeout`` / 4):
+no new complete pose frame for ``pose_timeout`` -> zero torque to every robot at each check
+and ``stale_input: true`` (level ERROR) in ``formation/diagnostics``, published at
+``diagnostics_rate`` on the node clock meanwhile; the next frame resumes control. A driver
+whose heartbeat (``<robot>/driver_status``, 10 Hz) was seen and is older than
+``driver_timeout`` is listed in ``missing_drivers`` (level ERROR), and the whole fleet is
+held at rest (zero torque to every robot) until it is back: the formation is a joint task,
+and a robot without a driver cannot keep its place.
+
 Parameters: the scenario table of :mod:`pbc_formation.core.config` plus ``pose_input``,
-``sync_tolerance``, ``diagnostics_rate``. A change goes through ``Param.check`` and a full
-:class:`~pbc_formation.core.config.Config` rebuild; an invalid one is rejected with the reason
-and changes nothing; a valid one takes effect on the next control step (gains via
-``Controller.set_gains``; a new ``scheme`` starts a new controller that keeps theta_hat).
+``sync_tolerance``, ``diagnostics_rate``, ``pose_timeout``, ``driver_timeout``. A change goes
+through ``Param.check`` and a full :class:`~pbc_formation.core.config.Config` rebuild; an
+invalid one is rejected with the reason and changes nothing; a valid one takes effect on the
+next control step (gains via ``Controller.set_gains``; a new ``scheme`` starts a new controller
+that keeps theta_hat).
 Structure (robots, masses, graph, shape, rates) is read-only.
 """
 
@@ -53,16 +65,20 @@ from pbc_formation.nodes.simulator import SCENARIO_PARAMETERS
 
 __all__ = ['ControllerNode', 'CONTROLLER_PARAMETERS', 'main']
 
+FAULT_PARAMETERS = ('pose_timeout', 'driver_timeout')
 CONTROLLER_PARAMETERS = SCENARIO_PARAMETERS + ('pose_input', 'sync_tolerance',
-                                               'diagnostics_rate')
+                                               'diagnostics_rate') + FAULT_PARAMETERS
 STATUS_NAME = 'pbc_formation/controller'
 
 
 class ControllerNode(Node):
     """See the module docstring. ``**kwargs`` go to :class:`rclpy.node.Node`."""
 
-    def __init__(self, node_name: str = 'controller', **kwargs):
+    def __init__(self, node_name: str = 'controller', *, external_clock: bool = False,
+                 **kwargs):
         super().__init__(node_name, **kwargs)
+        self.external_clock = external_clock   # in-process lock-step: time from tick()
+        self._ext_ns = 0
         declare_from_table(self, CONTROLLER_PARAMETERS)
         self.values = read_values(self, CONTROLLER_PARAMETERS)
         self.cfg = Config(dict(self.values))
@@ -105,11 +121,90 @@ class ControllerNode(Node):
         # odometry only while velocity.source is plant (each message costs a callback)
         self.sub_odom = []
         self._subscribe_odometry()
+        self._init_faults()
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.get_logger().info(
             f'{n} robots, scheme {self.backend.scheme}, input '
             f'{"per-robot pose topics" if self.per_robot else tp.POSE_ARRAY}, velocity '
             f'{v["velocity.source"]}')
+
+    # -- faults: stale input, missing drivers ------------------------------------------------
+    def _init_faults(self):
+        n = len(self.robots)
+        self.last_frame_ns = None      # node clock at the last processed frame [ns]
+        self.stale_input = False
+        self.stale_events = 0          # times the input went stale
+        self.zero_published = 0        # zero-torque frames sent by the fault handling
+        self.driver_last_ns = np.zeros(n, dtype=np.int64)   # node clock at the heartbeat
+        self.driver_seen = np.zeros(n, dtype=bool)
+        self.missing = []              # robots whose driver was seen and is gone
+        self._last_xy = None
+        self._last_graph_ns = None
+        self._last_stale_diag_ns = None
+        self.sub_status = [self.create_subscription(
+            DiagnosticArray, tp.robot_topic(r, tp.DRIVER_STATUS),
+            lambda msg, i=i: self._on_driver_status(i), tp.HEARTBEAT, raw=True,
+            **tp.QUIET_SUB) for i, r in enumerate(self.robots)]
+        period = max(self.cfg.control_period, self.values['pose_timeout'] / 4)
+        self.check_timer = None if self.external_clock else self.create_timer(period,
+                                                                              self._check)
+
+    def _now_ns(self) -> int:
+        return self._ext_ns if self.external_clock else self.get_clock().now().nanoseconds
+
+    def tick(self, now_ns: int) -> None:
+        """External clock (in-process lock-step bring-up): time is ``now_ns``; run the
+        fault checks. Replaces the timer on the node clock."""
+        self._ext_ns = int(now_ns)
+        self._check()
+
+    def _on_driver_status(self, i: int):
+        self.driver_last_ns[i] = self._now_ns()
+        self.driver_seen[i] = True
+        if self.robots[i] in self.missing:
+            self._update_missing(self._now_ns())
+
+    def _update_missing(self, now: int):
+        late = now - self.driver_last_ns > int(self.values['driver_timeout'] * 1e9)
+        missing = [r for r, seen, old in zip(self.robots, self.driver_seen, late)
+                   if seen and old]
+        if missing != self.missing:
+            if missing:
+                self.get_logger().error(f'driver missing: {", ".join(missing)}; holding the '
+                                        f'fleet at rest')
+            else:
+                self.get_logger().info('all drivers back; control resumes')
+            self.missing = missing
+
+    @property
+    def holding(self) -> bool:
+        """True while the controller commands zero torque (stale input, missing driver)."""
+        return self.stale_input or bool(self.missing)
+
+    def _check(self):
+        """Fault checks on the node clock: missing drivers; zero torque while stale."""
+        now = self._now_ns()
+        self._update_missing(now)
+        if self.last_frame_ns is None:
+            return
+        age = (now - self.last_frame_ns) * 1e-9
+        if age <= self.values['pose_timeout']:
+            return
+        if not self.stale_input:
+            self.stale_input = True
+            self.stale_events += 1
+            self.get_logger().error(f'no pose frame for {age * 1e3:.1f} ms (pose_timeout '
+                                    f'{self.values["pose_timeout"]:g} s): zero torque')
+        self._publish_zero(now)
+        period = 1e9 / self.values['diagnostics_rate']
+        if self._last_stale_diag_ns is None or now - self._last_stale_diag_ns >= period - 1:
+            self._last_stale_diag_ns = now
+            self.publish_diagnostics(now, *self._last_xy)
+
+    def _publish_zero(self, stamp_ns: int):
+        for pub in self.pub_torque:
+            pub.publish(self._c_wheel.encode(0.0, 0.0, stamp_ns))
+        self.zero_published += 1
 
     def _subscribe_odometry(self):
         want = self.cfg.values['velocity.source'] == 'plant'
@@ -185,10 +280,18 @@ class ControllerNode(Node):
             return
         t_in = time.perf_counter()
         stamp, x, y, th, v, w = frame
+        self.last_frame_ns = self._now_ns()
+        self._last_xy = (x, y)
+        if self.stale_input:
+            self.stale_input = False
+            self.get_logger().info('pose frames back: control resumes')
         res = self.backend.step(stamp, x, y, th, v, w)
-        tau_l, tau_r = res.tau_l.tolist(), res.tau_r.tolist()
-        for i, pub in enumerate(self.pub_torque):
-            pub.publish(self._c_wheel.encode(tau_l[i], tau_r[i], stamp))
+        if self.missing:   # policy: hold the whole fleet at rest while a driver is missing
+            self._publish_zero(stamp)
+        else:
+            tau_l, tau_r = res.tau_l.tolist(), res.tau_r.tolist()
+            for i, pub in enumerate(self.pub_torque):
+                pub.publish(self._c_wheel.encode(tau_l[i], tau_r[i], stamp))
         self.latency_ns.append(time.time_ns() - stamp)
         self.compute_s.append(time.perf_counter() - t_in)
         # one theta_hat per frame (the lock-step simulator audits V with it, APBVC)
@@ -209,13 +312,24 @@ class ControllerNode(Node):
                 'sigma': st['sigma'], 'switches': st['switches'],
                 'converged': st['converged'], 't_conv': st['t_conv'],
                 'stopped': st['stopped'], 'phi': st['phi'], 'rejected_inputs': self.rejected,
-                'stale_inputs': self.assembler.stale, 'robots': self.robots}
+                'stale_inputs': self.assembler.stale, 'robots': self.robots,
+                'stale_input': self.stale_input, 'pose_age': self._pose_age(),
+                'missing_drivers': list(self.missing), 'holding': self.holding}
+
+    def _pose_age(self):
+        if self.last_frame_ns is None:
+            return None
+        return (self._now_ns() - self.last_frame_ns) * 1e-9
 
     def publish_diagnostics(self, stamp, x, y):
         """Publish diagnostics and markers for the frame at ``stamp``."""
         d = self.diagnostics()
         level = 0 if not (d['rejected_inputs'] or d['stale_inputs']) else 1
         msg = 'converged' if d['converged'] else 'running'
+        if d['missing_drivers']:
+            level, msg = 2, f'driver missing: {",".join(d["missing_drivers"])}; fleet held'
+        if d['stale_input']:
+            level, msg = 2, 'stale pose input: zero torque'
         self.pub_diag.publish(cv.diagnostics_msg(STATUS_NAME, d, stamp, level, msg))
         form = self.cfg.formation
         cx = float(np.mean(x - form.ox))

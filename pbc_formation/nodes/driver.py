@@ -17,6 +17,11 @@ with NaN/Inf, a wrong length or unknown wheel names is rejected and never reache
 than ``driver.watchdog_periods`` periods a zero command is sent (so within three periods of
 the last valid input with the default 2), and again on every later check.
 
+Heartbeat: ``driver_status`` (diagnostic_msgs/DiagnosticArray: estopped, zeroed, rejected,
+saturated), every 0.1 s of the node clock (:data:`~pbc_formation.nodes.topics.HEARTBEAT_PERIOD_S`)
+and on every change of the e-stop or watchdog state; the controller declares this robot's
+driver missing when it stops (``driver_timeout``).
+
 Parameters: ``robots``, ``gear_ratio``, ``control_rate`` (read-only structure, from the
 scenario), ``wheel_torque_limit`` (the scenario's wheel-shaft limit, which ``simulate``
 applies too), ``driver.torque_constant``, ``driver.current_limit``, ``driver.torque_limit``,
@@ -30,6 +35,7 @@ import sys
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.node import Node
 
+from diagnostic_msgs.msg import DiagnosticArray
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool
 
@@ -91,6 +97,22 @@ class DriverNode(Node):
         self.timer = None if external_clock else self.create_timer(self.period,
                                                                    self._watchdog)
         self.add_on_set_parameters_callback(self._on_set_parameters)
+        self.pub_status = self.create_publisher(DiagnosticArray, tp.DRIVER_STATUS, tp.HEARTBEAT)
+        self._next_status_ns = 0
+        self.status_timer = None if external_clock else self.create_timer(
+            tp.HEARTBEAT_PERIOD_S, self._publish_status)
+        self._publish_status()
+
+    def _publish_status(self):
+        """The heartbeat topic's message (its liveliness is what the controller watches)."""
+        now = self._now_ns()
+        self._next_status_ns = now + int(tp.HEARTBEAT_PERIOD_S * 1e9)
+        level = 2 if self.estopped else (1 if self.zeroed else 0)
+        text = 'e-stop' if self.estopped else ('watchdog: zero torque' if self.zeroed else 'ok')
+        self.pub_status.publish(cv.diagnostics_msg(
+            f'pbc_formation/driver/{self.robot}',
+            {'estopped': self.estopped, 'zeroed': self.zeroed, 'rejected': self.rejected,
+             'saturated': self.saturated}, now, level, text, self.robot))
 
     def _timeout(self) -> float:
         return self.values['driver.watchdog_periods'] / self.values['control_rate']
@@ -115,12 +137,16 @@ class DriverNode(Node):
 
     # -- callbacks ----------------------------------------------------------------------------
     def _on_estop(self, msg):
+        was = self.estopped
         self.estopped = bool(msg.data)
         if self.estopped:
+            # zero at once, not at the next input: within one control period of the e-stop
             self.get_logger().warning(f'e-stop engaged on {self.estop_name}')
             self._send(0.0, 0.0, self._now_ns())
         else:
             self.get_logger().info('e-stop released')
+        if was != self.estopped:
+            self._publish_status()
 
     def _on_torques(self, msg):
         try:
@@ -131,7 +157,9 @@ class DriverNode(Node):
                                       throttle_duration_sec=1.0)
             return
         self.last_valid = self._now_ns()
-        self.zeroed = False
+        if self.zeroed:
+            self.zeroed = False
+            self._publish_status()
         if self.estopped:
             self._send(0.0, 0.0, stamp)
             return
@@ -147,6 +175,8 @@ class DriverNode(Node):
         watchdog. Replaces the timer and the /clock subscription of ``use_sim_time``."""
         self._ext_ns = int(now_ns)
         self._watchdog()
+        if self._ext_ns >= self._next_status_ns:
+            self._publish_status()
 
     def _watchdog(self):
         """Every control period: zero once the last valid input is older than the timeout."""
@@ -159,7 +189,8 @@ class DriverNode(Node):
             self.get_logger().warning(
                 f'watchdog: no valid wheel_torques for {age * 1e3:.1f} ms, zero torque',
                 throttle_duration_sec=1.0)
-        self.zeroed = True
+            self.zeroed = True
+            self._publish_status()
         self._send(0.0, 0.0, self._now_ns())
 
     def _send(self, tau_l, tau_r, stamp_ns):

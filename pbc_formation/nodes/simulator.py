@@ -6,8 +6,10 @@ stamp, the latest ``formation/theta_hat``.
 
 Inputs: ``<robot>/wheel_cmd`` (sensor_msgs/JointState, effort [tau_L, tau_R] wheel torques
 [N m]; the command is held; a robot whose command is older than ``cmd_timeout`` (sim time,
-from the command's stamp) gets zero torque), ``formation/theta_hat`` (only for the APBVC
-term of the audited V).
+from the command's stamp), or whose command is a stop (exactly zero on both wheels, as a
+driver sends on watchdog and e-stop), is braked by its motor drivers: a wheel-speed loop
+to rest, ``brake.damping``, limited by ``wheel_torque_limit``), ``formation/theta_hat``
+(only for the APBVC term of the audited V).
 
 Outputs, once per frame (``control_rate``, default 240 Hz): ``/clock`` (sim time),
 ``mocap/poses`` (PoseArray, robots in config order), ``<robot>/pose`` (PoseStamped),
@@ -25,9 +27,10 @@ after ``lockstep_timeout`` of wall time; runs are deterministic and faster than 
 summary; ``main`` then exits).
 
 Parameters: the scenario table of :mod:`pbc_formation.core.config` plus ``mocap.latency``,
-``mocap.drop_rate``, ``lockstep``, ``lockstep_timeout``, ``cmd_timeout``; see
-:mod:`pbc_formation.nodes.parameters` for how ``config_file`` / ``--params-file`` are read.
-Live: ``mocap.position_noise``, ``mocap.yaw_noise``, ``cmd_timeout``, ``lockstep_timeout``;
+``mocap.drop_rate``, ``mocap.jitter``, ``lockstep``, ``lockstep_timeout``, ``cmd_timeout``,
+``brake.damping``; see :mod:`pbc_formation.nodes.parameters` for how ``config_file`` /
+``--params-file`` are read. Live: ``mocap.position_noise``, ``mocap.yaw_noise``,
+``cmd_timeout``, ``lockstep_timeout``, ``brake.damping``;
 a change of any other parameter is refused with a reason (it is read at start only).
 """
 
@@ -58,14 +61,17 @@ from pbc_formation.nodes.parameters import (check_changes, declare_from_table, r
 
 __all__ = ['SimulatorNode', 'SIMULATOR_PARAMETERS', 'main']
 
+FAULT_PARAMETERS = ('mocap.jitter', 'brake.damping')   # the simulator's fault models
 NODE_ONLY = {'pose_input', 'sync_tolerance', 'diagnostics_rate', 'mocap.latency',
              'mocap.drop_rate', 'lockstep', 'lockstep_timeout', 'cmd_timeout'} | \
-    {n for n in PARAMETERS if n.startswith('driver.')}
+    {n for n in PARAMETERS if n.startswith('driver.')} | \
+    set(FAULT_PARAMETERS) | {'pose_timeout', 'driver_timeout'}
 SCENARIO_PARAMETERS = tuple(n for n in PARAMETERS if n not in NODE_ONLY)
 SIMULATOR_PARAMETERS = SCENARIO_PARAMETERS + ('mocap.latency', 'mocap.drop_rate', 'lockstep',
-                                              'lockstep_timeout', 'cmd_timeout')
+                                              'lockstep_timeout', 'cmd_timeout') + \
+    FAULT_PARAMETERS
 LIVE = frozenset({'mocap.position_noise', 'mocap.yaw_noise', 'cmd_timeout',
-                  'lockstep_timeout'})   # parameters the running simulator applies at once
+                  'lockstep_timeout', 'brake.damping'})   # applied at once by a running node
 START_SETTLE_S = 0.5   # wall time between "all endpoints matched" and frame 0 (auto start)
 
 
@@ -81,7 +87,8 @@ class SimulatorNode(Node):
         self.cfg = Config(dict(self.values))
         v = self.cfg.values
         latency = int(round(v['mocap.latency'] * v['control_rate']))
-        self.backend = PlantBackend(self.cfg, latency, v['mocap.drop_rate'])
+        self.backend = PlantBackend(self.cfg, latency, v['mocap.drop_rate'], v['mocap.jitter'],
+                                    v['brake.damping'])
         self.robots = list(self.cfg.fleet.names)
         n = self.backend.n
         self.lockstep = bool(v['lockstep'])
@@ -157,6 +164,7 @@ class SimulatorNode(Node):
             self.values = new
             v = cfg.values
             self.backend.set_noise(v['mocap.position_noise'], v['mocap.yaw_noise'])
+            self.backend.brake_damping = v['brake.damping']
             self.cfg = cfg
         return result
 
@@ -174,8 +182,8 @@ class SimulatorNode(Node):
             return
         self.started = True
         self.backend.wall0 = time.perf_counter()
-        if self.lockstep:
-            self._publish_frame()
+        if self.lockstep and not self._publish_frame():
+            self._advance()   # frame 0 dropped or delayed (mocap faults): go on to the next
 
     def _maybe_autostart(self) -> None:
         if self.started or not self.autostart:
@@ -254,22 +262,28 @@ class SimulatorNode(Node):
 
     # -- stepping -------------------------------------------------------------------------
     def _held_torques(self):
-        """Commands to hold: in lock-step the ones stamped with the frame (deterministic),
-        else (and for robots that missed the frame) the latest, zero once too old."""
+        """Commands to hold and the brake mask: in lock-step the ones stamped with the frame
+        (deterministic), else (and for robots that missed the frame) the latest.
+
+        The motor drivers brake (:meth:`PlantBackend.advance`) a robot whose command is
+        older than ``cmd_timeout`` (or none came yet) or is a stop command: exactly zero
+        on both wheels, which is what a driver sends on its watchdog and on e-stop."""
         age = (self._last_stamp - self.cmd_stamp) * 1e-9
         fresh = (self.cmd_stamp >= 0) & (age <= self.values['cmd_timeout'])
         tau_l = np.where(fresh, self.cmd_l, 0.0)
         tau_r = np.where(fresh, self.cmd_r, 0.0)
         if self.lockstep:
+            fresh = fresh | self.got
             tau_l = np.where(self.got, self.frame_l, tau_l)
             tau_r = np.where(self.got, self.frame_r, tau_r)
-        return tau_l, tau_r
+        brake = ~fresh | ((tau_l == 0.0) & (tau_r == 0.0))
+        return tau_l, tau_r, brake
 
     def _advance(self):
         """Hold the commands over one period, then publish the next frame(s)."""
         while True:
-            tau_l, tau_r = self._held_torques()
-            self.backend.advance(tau_l, tau_r)
+            tau_l, tau_r, brake = self._held_torques()
+            self.backend.advance(tau_l, tau_r, brake)
             published = self._publish_frame()
             if published or self.finished or not self.lockstep:
                 return

@@ -19,9 +19,15 @@ topic                       type                                QoS             
 ``formation/diagnostics``   diagnostic_msgs/DiagnosticArray     reliable, 10       10 Hz
 ``formation/markers``       visualization_msgs/MarkerArray      reliable, 10       10 Hz
 ``formation/estop``         std_msgs/Bool                       reliable, 1, TL    on event
+``<robot>/driver_status``   diagnostic_msgs/DiagnosticArray     reliable, 1        10 Hz
 ==========================  ==================================  =================  =========
 
 (TL: transient local, so a driver that starts after the e-stop was pressed still sees it.)
+``driver_status`` is the drivers' heartbeat: the controller learns within ``driver_timeout``
+that a driver process died, where the graph (the DDS participant lease) takes 20 s. DDS
+liveliness QoS would do it without messages across processes, but Fast DDS does not assert
+it for a reader in the same participant (in-process bring-up): alive_count drops to 0 after
+one lease and stays there.
 The reliable mocap/command topics keep lock-step runs lossless; the per-robot pose topics use
 the sensor-data profile that ROS 2 mocap drivers use (best effort, depth 5).
 """
@@ -34,7 +40,8 @@ from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityP
 
 __all__ = ['POSE', 'POSE_ARRAY', 'ODOM', 'CLOCK', 'SIM_ENERGY', 'WHEEL_CMD', 'WHEEL_TORQUES',
            'ENERGY', 'THETA_HAT', 'DIAGNOSTICS', 'MARKERS', 'ESTOP', 'RELIABLE', 'SENSOR',
-           'LATCHED', 'robot_topic', 'estop_topic', 'QUIET_PUB', 'QUIET_SUB']
+           'LATCHED', 'robot_topic', 'estop_topic', 'QUIET_PUB', 'QUIET_SUB', 'DRIVER_STATUS',
+           'HEARTBEAT', 'HEARTBEAT_PERIOD_S']
 
 POSE = 'pose'
 POSE_ARRAY = 'mocap/poses'
@@ -48,6 +55,7 @@ THETA_HAT = 'formation/theta_hat'
 DIAGNOSTICS = 'formation/diagnostics'
 MARKERS = 'formation/markers'
 ESTOP = 'formation/estop'
+DRIVER_STATUS = 'driver_status'
 
 RELIABLE = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
                       reliability=ReliabilityPolicy.RELIABLE,
@@ -56,6 +64,10 @@ SENSOR = qos_profile_sensor_data
 LATCHED = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
                      reliability=ReliabilityPolicy.RELIABLE,
                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
+HEARTBEAT_PERIOD_S = 0.1    # drivers' driver_status period (node clock)
+HEARTBEAT = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                       reliability=ReliabilityPolicy.RELIABLE,
+                       durability=DurabilityPolicy.VOLATILE)
 
 # Links inside the suite (both ends are ours, QoS fixed above) are created without rclpy's
 # default QoS-event handlers: each handler is one more waitable that the single-threaded

@@ -1,0 +1,263 @@
+"""Faults injected into the node suite in lock-step (sim time, deterministic), issue 6:
+mocap frames dropped, delayed, jittered and noisy; a driver's input stops; the simulator's
+command timeout; the e-stop; the motor drivers' brake that brings the robots to rest.
+
+Times asserted here are sim-time stamps (deterministic); wall-clock figures are printed
+(``pytest -s``) and quoted in README.md (Faults and safe stop), never asserted.
+"""
+
+from pathlib import Path
+import time
+
+import numpy as np
+import pytest
+import rclpy
+
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Bool
+
+from pbc_formation.core import dynamics as dyn
+from pbc_formation.core.config import load_config
+from pbc_formation.core.errors import ConfigError
+from pbc_formation.nodes import convert as cv
+from pbc_formation.nodes import topics as tp
+from pbc_formation.nodes.backend import PlantBackend, period_ns
+from pbc_formation.nodes.bringup import Suite
+
+ROOT = Path(__file__).resolve().parents[1]
+SIM = ROOT / 'config' / 'thesis_sim.yaml'
+PERIOD_NS = period_ns(240.0)
+# experiment levels (config/thesis_experiment.yaml): 0.5 mm, 0.1 deg
+NOISE = {'mocap.position_noise': 0.0005, 'mocap.yaw_noise': float(np.radians(0.1))}
+FAULTS = {'mocap.drop_rate': 0.2, 'mocap.latency': 1 / 240, 'mocap.jitter': 1 / 240, **NOISE}
+REST_V, REST_W = 1e-3, 1e-2     # m/s, rad/s: "at rest"
+
+
+# -- the brake and the jitter model (PlantBackend, no ROS) ------------------------------------
+def _moving_plant(**kw):
+    cfg = load_config(SIM)
+    plant = PlantBackend(cfg, **kw)
+    plant.state[dyn.V] = [1.0, -0.8, 0.6, 1.2]
+    plant.state[dyn.W] = [2.0, -3.0, 1.5, 2.5]
+    return plant
+
+
+def test_brake_brings_the_plant_to_rest_and_coasting_does_not():
+    braked = _moving_plant(brake_damping=0.05)
+    coast = _moving_plant(brake_damping=0.0)
+    kappa0 = sum(dyn.kinetic_energy(coast.state, coast.fleet.mass, coast.fleet.inertia))
+    for _ in range(480):                                  # 2 s
+        braked.advance(np.zeros(4), np.zeros(4), np.ones(4, bool))
+        coast.advance(np.zeros(4), np.zeros(4), np.ones(4, bool))
+    assert np.max(np.abs(braked.state[dyn.V])) < 1e-4
+    assert np.max(np.abs(braked.state[dyn.W])) < 1e-3
+    # zero torque on the frictionless plant: the robots coast (energy conserved)
+    kappa = sum(dyn.kinetic_energy(coast.state, coast.fleet.mass, coast.fleet.inertia))
+    assert kappa == pytest.approx(kappa0, rel=1e-6)
+    assert np.max(np.abs(coast.state[dyn.V])) > 0.5
+
+
+def test_brake_respects_the_wheel_torque_limit():
+    from pbc_formation.core.drive import brake_torques
+    tau_l, tau_r = brake_torques(np.array([2.0, 0.01]), np.array([-4.0, 0.0]), 0.0325, 0.135,
+                                 0.05, 1.5)
+    assert np.max(np.abs(np.r_[tau_l, tau_r])) <= 1.5 + 1e-12
+    assert tau_l[0] / tau_r[0] == pytest.approx((2.0 + 0.135 * 4.0) / (2.0 - 0.135 * 4.0))
+    assert tau_l[1] == pytest.approx(-0.05 * 0.01 / 0.0325)   # below the limit: linear
+
+
+def test_jitter_measures_between_the_frame_boundaries():
+    dt = 1 / 240
+    plant = _moving_plant(jitter=dt)
+    plant.measure(plant.theta_hat0)
+    prev = plant.state.copy()
+    plant.advance(np.zeros(4), np.zeros(4))
+    fr = plant.measure(plant.theta_hat0)
+    lo = np.minimum(prev[dyn.X], plant.state[dyn.X])
+    hi = np.maximum(prev[dyn.X], plant.state[dyn.X])
+    assert np.all((fr.x >= lo - 1e-15) & (fr.x <= hi + 1e-15))
+    assert not np.allclose(fr.x, plant.state[dyn.X])      # the measurement is older
+    assert fr.stamp_ns == plant.stamp_ns()                 # with the nominal stamp
+    with pytest.raises(ConfigError, match='mocap.jitter'):
+        _moving_plant(jitter=2 * dt)
+
+
+# -- the node suite ---------------------------------------------------------------------------
+class Probe:
+    """Records wheel_torques / wheel_cmd (stamp, tau_L, tau_R) per robot; can press e-stop."""
+
+    def __init__(self, suite, ctx):
+        self.node = rclpy.create_node('fault_probe', context=ctx)
+        self.torques = {r: [] for r in suite.simulator.robots}
+        self.cmds = {r: [] for r in suite.simulator.robots}
+        self.cmd_wall = {r: [] for r in suite.simulator.robots}
+        for r in suite.simulator.robots:
+            self.node.create_subscription(
+                JointState, f'/{r}/wheel_torques',
+                lambda m, r=r: self.torques[r].append(cv.wheel_efforts(m)), tp.RELIABLE)
+            self.node.create_subscription(JointState, f'/{r}/wheel_cmd',
+                                          lambda m, r=r: self._on_cmd(r, m), tp.RELIABLE)
+        self.estop = self.node.create_publisher(Bool, '/formation/estop', tp.LATCHED)
+        suite.executor.add_node(self.node)
+        suite.nodes.append(self.node)
+
+    def _on_cmd(self, r, msg):
+        self.cmds[r].append(cv.wheel_efforts(msg))
+        self.cmd_wall[r].append(time.perf_counter())
+
+
+def _braking_log(suite):
+    """Record (t, braked mask) of every plant period."""
+    plant = suite.simulator.backend
+    log = []
+    advance = plant.advance
+
+    def logged(tau_l, tau_r, brake=None):
+        t = plant.t
+        advance(tau_l, tau_r, brake)
+        log.append((t, plant.braked.copy()))
+    plant.advance = logged
+    return log
+
+
+def _at_rest(plant) -> bool:
+    return bool(np.max(np.abs(plant.state[dyn.V])) < REST_V and
+                np.max(np.abs(plant.state[dyn.W])) < REST_W)
+
+
+def _kill(suite, node):
+    """As if the node's process died: no more callbacks, ticks or messages (the node is
+    destroyed after the suite, so that no queued event of it runs on a destroyed handle)."""
+    listeners = suite.simulator.time_listeners
+    if node.tick in listeners:
+        listeners.remove(node.tick)
+    suite.executor.remove_node(node)
+    suite.nodes.remove(node)
+    suite.killed.append(node)
+
+
+@pytest.fixture
+def make_suite(ctx):
+    made = []
+
+    def make(**overrides):
+        suite = Suite(SIM, ctx, overrides={'duration': 60.0, **overrides})
+        suite.killed = []
+        made.append(suite)
+        return suite, Probe(suite, ctx)
+    yield make
+    for suite in made:
+        suite.close()
+        for node in suite.killed:
+            node.destroy_node()
+
+
+@pytest.mark.parametrize('scheme,extra', [
+    ('apbvc', {}),
+    # the switching supervisor needs tolerances above the noise: 0.1 deg = 1.7e-3 rad > the
+    # thesis_sim heading_tol 1e-3 rad (the experiment file's values)
+    ('rpbsc', {'switching.heading_tol': 1e-2, 'switching.delta_m': 1e-3}),
+])
+def test_formation_converges_with_dropped_delayed_jittered_noisy_frames(make_suite, scheme,
+                                                                       extra):
+    duration = 20.0
+    suite, _ = make_suite(scheme=scheme, **FAULTS, **extra, duration=duration)
+    wall = time.perf_counter()
+    summary = suite.run()
+    wall = time.perf_counter() - wall
+    frames = int(round(duration * 240)) + 1
+    print(f'\n{scheme} with faults: t_conv {summary["t_conv"]} s, phi_final '
+          f'{summary["phi_final"]:.2e} J, error {summary["formation_error_m"] * 1e3:.2f} mm, '
+          f'dropped {summary["frames_dropped"]} / {frames}, wall {wall:.1f} s')
+    assert summary['converged'], summary
+    assert 0.15 < summary['frames_dropped'] / frames < 0.25
+    assert summary['lockstep_timeouts'] == 0 and summary['rejected_inputs'] == 0
+    assert summary['stale_inputs'] == 0
+    assert summary['controller_steps'] < 0.85 * frames     # the controller saw fewer frames
+
+
+def test_driver_input_stops_zero_within_three_periods_then_rest(make_suite):
+    suite, probe = make_suite(lockstep_timeout=0.005)
+    sim = suite.simulator
+    log = _braking_log(suite)
+    suite.start()
+    assert suite.spin_until(lambda: sim.backend.t >= 1.0, 30.0)
+    _kill(suite, suite.controller)
+    t_kill = sim.backend.t
+    assert suite.spin_until(lambda: sim.backend.t >= t_kill + 2.0, 60.0)
+    for r in sim.robots:
+        last = max(s for s, tl, tr in probe.torques[r])
+        zeros = [s for s, tl, tr in probe.cmds[r] if s > last and tl == 0.0 and tr == 0.0]
+        assert zeros, f'{r}: no zero command after the last torque'
+        gap = zeros[0] - last
+        print(f'\n{r}: last torque -> first zero command {gap / PERIOD_NS:.2f} periods')
+        assert gap <= 3 * PERIOD_NS + 1
+        assert all(tl == 0.0 and tr == 0.0 for s, tl, tr in probe.cmds[r] if s > last)
+    # the zero command is a stop: the motor drivers brake, every later period
+    t_brake = min(t for t, b in log if t > t_kill and b.all())
+    assert all(b.all() for t, b in log if t >= t_brake)
+    assert t_brake - t_kill <= 4 / 240 + 1e-9
+    assert _at_rest(sim.backend), sim.backend.state[[dyn.V, dyn.W]]
+
+
+def test_simulator_command_timeout_brakes_the_robots(make_suite):
+    suite, probe = make_suite(lockstep_timeout=0.005)
+    sim = suite.simulator
+    log = _braking_log(suite)
+    suite.start()
+    assert suite.spin_until(lambda: sim.backend.t >= 1.0, 30.0)
+    for drv in list(suite.drivers):
+        _kill(suite, drv)
+    # the commands that reached the simulator before the drivers died
+    suite.spin_until(lambda: False, 0.1)
+    last = max(s for r in sim.robots for s, _, _ in probe.cmds[r]) * 1e-9
+    assert suite.spin_until(lambda: sim.backend.t >= last + 2.0, 60.0)
+    t_brake = min(t for t, b in log if t > last and b.all())
+    print(f'\ncommand timeout: last command -> brake {(t_brake - last) * 1e3:.1f} ms '
+          f'(cmd_timeout {sim.values["cmd_timeout"] * 1e3:g} ms)')
+    # held until cmd_timeout, braked from the first period after it, and every later one
+    assert not any(b.any() for t, b in log if last < t <= last + sim.values['cmd_timeout'])
+    assert t_brake - last <= sim.values['cmd_timeout'] + 1 / 240 + 1e-9
+    assert all(b.all() for t, b in log if t >= t_brake)
+    assert _at_rest(sim.backend), sim.backend.state[[dyn.V, dyn.W]]
+
+
+def test_estop_zero_within_one_period_until_released(make_suite):
+    suite, probe = make_suite()
+    sim = suite.simulator
+    log = _braking_log(suite)
+    suite.start()
+    assert suite.spin_until(lambda: sim.backend.t >= 1.0, 30.0)
+    n0 = {r: len(probe.cmds[r]) for r in sim.robots}
+    wall0 = time.perf_counter()
+    probe.estop.publish(Bool(data=True))
+
+    def zero_from_all():
+        return all(any(tl == 0.0 and tr == 0.0 for _, tl, tr in probe.cmds[r][n0[r]:])
+                   for r in sim.robots)
+    assert suite.spin_until(zero_from_all, 10.0)
+    t_e = {}
+    lat = []
+    for r in sim.robots:
+        k = next(i for i in range(n0[r], len(probe.cmds[r]))
+                 if probe.cmds[r][i][1:] == (0.0, 0.0))
+        t_e[r] = probe.cmds[r][k][0]           # the driver's sim time when the e-stop came
+        lat.append(probe.cmd_wall[r][k] - wall0)
+    print(f'\ne-stop -> zero command of every driver: {max(lat) * 1e3:.2f} ms wall '
+          f'(one period {1e3 / 240:.2f} ms)')
+    t_stop = max(t_e.values())
+    assert suite.spin_until(lambda: sim.backend.t >= t_stop * 1e-9 + 1.5, 60.0)
+    for r in sim.robots:   # stays zero, frame after frame, while the controller keeps going
+        after = [c for c in probe.cmds[r] if c[0] > t_e[r]]
+        assert len(after) > 300 and all(c[1:] == (0.0, 0.0) for c in after)
+    # the plant is braked from the period after the e-stop on
+    assert all(b.all() for t, b in log if t >= t_stop * 1e-9 + 1 / 240 - 1e-9)
+    assert _at_rest(sim.backend)
+    assert all(d.estopped for d in suite.drivers)
+    # released: commands follow the controller again and the robots move
+    t_rel = sim.backend.t
+    probe.estop.publish(Bool(data=False))
+    assert suite.spin_until(lambda: sim.backend.t >= t_rel + 0.5, 30.0)
+    for r in sim.robots:
+        assert any(c[1:] != (0.0, 0.0) for c in probe.cmds[r] if c[0] * 1e-9 > t_rel)
+    assert not _at_rest(sim.backend)
