@@ -152,15 +152,16 @@ def make_suite(ctx):
             node.destroy_node()
 
 
-@pytest.mark.parametrize('scheme,extra', [
-    ('apbvc', {}),
-    # the switching supervisor needs tolerances above the noise: 0.1 deg = 1.7e-3 rad > the
-    # thesis_sim heading_tol 1e-3 rad (the experiment file's values)
-    ('rpbsc', {'switching.heading_tol': 1e-2, 'switching.delta_m': 1e-3}),
-])
-def test_formation_converges_with_dropped_delayed_jittered_noisy_frames(make_suite, scheme,
-                                                                       extra):
-    duration = 20.0
+# the switching supervisor needs tolerances above the noise (0.1 deg = 1.7e-3 rad is above
+# the thesis_sim heading_tol of 1e-3 rad): the values of config/thesis_experiment.yaml
+EXP_SWITCHING = {'switching.delta_m': 1e-3, 'switching.eps_v': 1e-2,
+                 'switching.heading_tol': 1e-2, 'switching.rate_tol': 0.1}
+
+
+@pytest.mark.parametrize('scheme,extra,duration', [('apbvc', {}, 15.0),
+                                                   ('rpbsc', EXP_SWITCHING, 14.0)])
+def test_formation_converges_with_dropped_delayed_jittered_noisy_frames(
+        make_suite, scheme, extra, duration):
     suite, _ = make_suite(scheme=scheme, **FAULTS, **extra, duration=duration)
     wall = time.perf_counter()
     summary = suite.run()
