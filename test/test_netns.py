@@ -1,0 +1,132 @@
+"""Across machines (issue 6): the robot side (simulator + four drivers, one process) in one
+network namespace, the ground station (controller) in another, joined by a veth pair with
+private addresses 10.213.<k>.1/30 and .2/30. Each namespace has only ``lo`` and its veth end,
+so DDS discovery and data can only cross that link; Fast DDS is limited to UDPv4
+(``FASTDDS_BUILTIN_TRANSPORTS=UDPv4``: the namespaces share /dev/shm, and shared memory
+would bypass the link) and discovers over the subnet (``ROS_AUTOMATIC_DISCOVERY_RANGE=SUBNET``,
+SPDP multicast routed onto the veth) plus the peer as a static unicast peer
+(``ROS_STATIC_PEERS``). The run is lock-step (sim time), so the formation must converge
+exactly as the headless ``simulate`` does. The robot side prints its summary as JSON.
+
+Needs root (CAP_SYS_ADMIN, CAP_NET_ADMIN); skips with the reason when ``ip netns add`` is
+refused. The namespaces (names with this process id) are deleted in ``finally``.
+"""
+
+import json
+import os
+from pathlib import Path
+import shutil
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+from pbc_formation.core.config import load_config
+from pbc_formation.core.scenario import simulate
+
+ROOT = Path(__file__).resolve().parents[1]
+SIM = ROOT / 'config' / 'thesis_sim.yaml'
+DURATION = 13.0     # APBVC converges at 12.41 s on the thesis scenario
+
+ROBOT_SIDE = textwrap.dedent('''
+    import json, sys
+    import rclpy
+    from rclpy.parameter import Parameter
+    from pbc_formation.nodes.bringup import make_executor
+    from pbc_formation.nodes.driver import DriverNode
+    from pbc_formation.nodes.simulator import SimulatorNode
+    config, duration = sys.argv[1], float(sys.argv[2])
+    rclpy.init()
+    common = [Parameter('config_file', value=config), Parameter('duration', value=duration)]
+    sim = SimulatorNode(parameter_overrides=common + [Parameter('lockstep', value=True)])
+    drivers = [DriverNode(namespace='/' + r, external_clock=True, parameter_overrides=common)
+               for r in sim.robots]
+    sim.time_listeners.extend(d.tick for d in drivers)
+    executor = make_executor('events', rclpy.get_default_context())
+    for node in [sim] + drivers:
+        executor.add_node(node)
+    executor.spin_until_future_complete(sim.done, timeout_sec=120.0)
+    summary = sim.done.result() if sim.done.done() else {'error': 'timeout', 't': sim.backend.t}
+    print('SUMMARY ' + json.dumps(summary), flush=True)
+    executor.shutdown()
+    for node in [sim] + drivers:
+        node.destroy_node()
+    rclpy.try_shutdown()
+''')
+
+
+def _ip(*args, check=True):
+    return subprocess.run(['ip', *args], capture_output=True, text=True, timeout=20,
+                          check=check)
+
+
+@pytest.fixture
+def link():
+    """Two namespaces joined by a veth pair; yields (robot ns, ground ns, robot ip, ground ip)."""
+    if shutil.which('ip') is None:
+        pytest.skip('no `ip` command (iproute2)')
+    pid = os.getpid()
+    robot, ground = f'pbc_robot_{pid}', f'pbc_ground_{pid}'
+    veth_r, veth_g = f'pbr{pid % 10**8}', f'pbg{pid % 10**8}'   # <= 15 characters
+    k = pid % 250 + 1
+    ip_r, ip_g = f'10.213.{k}.1', f'10.213.{k}.2'
+    res = _ip('netns', 'add', robot, check=False)
+    if res.returncode != 0:
+        pytest.skip(f'`ip netns add` refused (needs root / CAP_SYS_ADMIN): '
+                    f'{res.stderr.strip()}')
+    try:
+        _ip('netns', 'add', ground)
+        _ip('link', 'add', veth_r, 'type', 'veth', 'peer', 'name', veth_g)
+        _ip('link', 'set', veth_r, 'netns', robot)
+        _ip('link', 'set', veth_g, 'netns', ground)
+        for ns, dev, addr in ((robot, veth_r, ip_r), (ground, veth_g, ip_g)):
+            _ip('-n', ns, 'addr', 'add', f'{addr}/30', 'dev', dev)
+            _ip('-n', ns, 'link', 'set', 'lo', 'up')
+            _ip('-n', ns, 'link', 'set', dev, 'up')
+            # SPDP multicast (239.255.0.1) out of the veth: there is no default route
+            _ip('-n', ns, 'route', 'add', '224.0.0.0/4', 'dev', dev)
+        yield robot, ground, ip_r, ip_g
+    finally:
+        for ns in (robot, ground):
+            _ip('netns', 'del', ns, check=False)   # removes the veth pair with it
+
+
+def _env(peer: str) -> dict:
+    env = dict(os.environ)
+    env.update(ROS_AUTOMATIC_DISCOVERY_RANGE='SUBNET', ROS_STATIC_PEERS=peer,
+               FASTDDS_BUILTIN_TRANSPORTS='UDPv4', RMW_IMPLEMENTATION='rmw_fastrtps_cpp',
+               PYTHONPATH=os.pathsep.join([str(ROOT)] + [p for p in
+                                          env.get('PYTHONPATH', '').split(os.pathsep) if p]))
+    return env
+
+
+def test_formation_converges_across_two_network_namespaces(link, tmp_path):
+    robot, ground, ip_r, ip_g = link
+    links = _ip('-n', robot, '-o', 'link', 'show').stdout
+    assert 'lo' in links and 'pbr' in links and len(links.splitlines()) == 2   # lo + veth
+    log = open(tmp_path / 'controller.log', 'w')
+    ctrl = subprocess.Popen(['ip', 'netns', 'exec', ground, sys.executable, '-m',
+                             'pbc_formation.nodes.controller', '--ros-args', '--params-file',
+                             str(SIM)], env=_env(ip_r), stdout=log, stderr=subprocess.STDOUT)
+    try:
+        side = subprocess.run(['ip', 'netns', 'exec', robot, sys.executable, '-c', ROBOT_SIDE,
+                               str(SIM), str(DURATION)], env=_env(ip_g), capture_output=True,
+                              text=True, timeout=150)
+    finally:
+        ctrl.terminate()
+        try:
+            ctrl.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            ctrl.kill()
+            ctrl.wait()
+        log.close()
+    lines = [ln for ln in side.stdout.splitlines() if ln.startswith('SUMMARY ')]
+    assert side.returncode == 0 and lines, side.stdout[-2000:] + side.stderr[-2000:]
+    summary = json.loads(lines[-1][len('SUMMARY '):])
+    ref = simulate(load_config(SIM, duration=DURATION)).summaries[0]
+    print(f'\nacross the veth link: t_conv {summary["t_conv"]} s (headless {ref["t_conv"]} s), '
+          f'lock-step timeouts {summary["lockstep_timeouts"]}, wall {summary["wall_s"]:.1f} s')
+    assert summary['converged'], summary
+    assert summary['lockstep_timeouts'] <= 1     # at most frame 0, before every match settled
+    assert abs(summary['t_conv'] - ref['t_conv']) <= 0.02 * ref['t_conv']
