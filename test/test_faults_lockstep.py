@@ -1,6 +1,7 @@
 """Faults injected into the node suite in lock-step (sim time, deterministic), issue 6:
 mocap frames dropped, delayed, jittered and noisy; a driver's input stops; the simulator's
-command timeout; the e-stop; the motor drivers' brake that brings the robots to rest.
+command timeout; the e-stop; the motor drivers' brake that brings the robots to rest. Last,
+stale pose input to a controller alone, in real time (system-clock stamps).
 
 Times asserted here are sim-time stamps (deterministic); wall-clock figures are printed
 (``pytest -s``) and quoted in README.md (Faults and safe stop), never asserted.
@@ -152,14 +153,18 @@ def make_suite(ctx):
             node.destroy_node()
 
 
-# the switching supervisor needs tolerances above the noise (0.1 deg = 1.7e-3 rad is above
-# the thesis_sim heading_tol of 1e-3 rad): the values of config/thesis_experiment.yaml
+# The switching supervisor needs tolerances above the noise (0.1 deg = 1.7e-3 rad is above
+# the thesis_sim heading_tol of 1e-3 rad): the values of config/thesis_experiment.yaml; and
+# a stop threshold above the noise floor of the measured phi, 0.5 k_s sigma^2 tr(L kron I_2)
+# = 4e-4 J at k_s = 200 and 0.5 mm (with 2e-5 J the controller never sees phi <= phi_stop:
+# the true phi passes 2e-5 at t = 13.14 s and leaves it with the next switch).
 EXP_SWITCHING = {'switching.delta_m': 1e-3, 'switching.eps_v': 1e-2,
-                 'switching.heading_tol': 1e-2, 'switching.rate_tol': 0.1}
+                 'switching.heading_tol': 1e-2, 'switching.rate_tol': 0.1,
+                 'switching.phi_stop': 1e-3}
 
 
 @pytest.mark.parametrize('scheme,extra,duration', [('apbvc', {}, 15.0),
-                                                   ('rpbsc', EXP_SWITCHING, 14.0)])
+                                                   ('rpbsc', EXP_SWITCHING, 12.0)])
 def test_formation_converges_with_dropped_delayed_jittered_noisy_frames(
         make_suite, scheme, extra, duration):
     suite, _ = make_suite(scheme=scheme, **FAULTS, **extra, duration=duration)
@@ -171,6 +176,9 @@ def test_formation_converges_with_dropped_delayed_jittered_noisy_frames(
           f'{summary["phi_final"]:.2e} J, error {summary["formation_error_m"] * 1e3:.2f} mm, '
           f'dropped {summary["frames_dropped"]} / {frames}, wall {wall:.1f} s')
     assert summary['converged'], summary
+    # and stays there: at the end phi is within 10 phi_stop, the formation within 2 mm
+    assert summary['phi_final'] <= 10 * summary['phi_stop']
+    assert summary['formation_error_m'] < 2e-3
     assert 0.15 < summary['frames_dropped'] / frames < 0.25
     assert summary['lockstep_timeouts'] == 0 and summary['rejected_inputs'] == 0
     assert summary['stale_inputs'] == 0
@@ -262,3 +270,70 @@ def test_estop_zero_within_one_period_until_released(make_suite):
     for r in sim.robots:
         assert any(c[1:] != (0.0, 0.0) for c in probe.cmds[r] if c[0] * 1e-9 > t_rel)
     assert not _at_rest(sim.backend)
+
+
+# -- stale pose input (controller alone, real time: system-clock stamps) ----------------------
+def test_stale_pose_input_zero_torque_reported_then_resumed(ctx):
+    from diagnostic_msgs.msg import DiagnosticArray
+    from geometry_msgs.msg import PoseArray
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.parameter import Parameter
+
+    from pbc_formation.nodes.controller import ControllerNode
+    ctrl = ControllerNode(context=ctx, parameter_overrides=[
+        Parameter('config_file', value=str(SIM)),
+        Parameter('velocity.source', value='differentiate')])
+    node = rclpy.create_node('fake_mocap', context=ctx)
+    pub = node.create_publisher(PoseArray, '/mocap/poses', tp.RELIABLE)
+    torques = {r: [] for r in ctrl.robots}
+    diag = []
+    for r in ctrl.robots:
+        node.create_subscription(JointState, f'/{r}/wheel_torques',
+                                 lambda m, r=r: torques[r].append(cv.wheel_efforts(m)),
+                                 tp.RELIABLE)
+    node.create_subscription(DiagnosticArray, '/formation/diagnostics', lambda m: diag.append(
+        (m.header.stamp.sec * 10**9 + m.header.stamp.nanosec, m.status[0].level[0],
+         {kv.key: kv.value for kv in m.status[0].values})), tp.RELIABLE)
+    ex = SingleThreadedExecutor(context=ctx)
+    ex.add_node(ctrl)
+    ex.add_node(node)
+    x, y, th = [0.3, 1.4, 1.1, -0.2], [-0.1, 0.2, 1.3, 0.9], [0.1, -0.4, 2.0, -2.5]
+
+    def run(seconds, publish):
+        end = time.monotonic() + seconds
+        last = None
+        while time.monotonic() < end:
+            if publish:
+                last = time.time_ns()
+                pub.publish(cv.pose_array_msg(x, y, th, last))
+            ex.spin_once(timeout_sec=0.01)
+        return last
+    try:
+        deadline = time.monotonic() + 10
+        while pub.get_subscription_count() == 0 or not ctrl.pub_torque[0].get_subscription_count():
+            assert time.monotonic() < deadline
+            ex.spin_once(timeout_sec=0.05)
+        last_frame = run(0.5, True)
+        n = {r: len(torques[r]) for r in ctrl.robots}
+        run(0.5, False)                                        # the mocap stops
+        assert ctrl.stale_input and ctrl.stale_events == 1
+        gap = []
+        for r in ctrl.robots:
+            zeros = [s for s, tl, tr in torques[r][n[r]:] if (tl, tr) == (0.0, 0.0)]
+            assert len(zeros) >= 5, r                          # zero at every check
+            assert zeros[0] - last_frame >= ctrl.values['pose_timeout'] * 1e9
+            gap.append((zeros[0] - last_frame) * 1e-6)
+        print(f'\nlast pose frame -> first zero torque {min(gap):.1f}-{max(gap):.1f} ms '
+              f'(pose_timeout {ctrl.values["pose_timeout"] * 1e3:g} ms)')
+        stale = [d for d in diag if d[0] > last_frame]
+        assert stale and all(d[1] == 2 and d[2]['stale_input'] == 'true' for d in stale)
+        k = {r: len(torques[r]) for r in ctrl.robots}
+        run(0.3, True)                                         # frames come back
+        assert not ctrl.stale_input
+        for r in ctrl.robots:
+            assert any((tl, tr) != (0.0, 0.0) for _, tl, tr in torques[r][k[r]:])
+        assert diag[-1][2]['stale_input'] == 'false' and diag[-1][1] in (0, 1)
+    finally:
+        ex.shutdown()
+        ctrl.destroy_node()
+        node.destroy_node()
