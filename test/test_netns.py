@@ -76,6 +76,9 @@ def link():
         pytest.skip(f'`ip netns add` refused (needs root / CAP_SYS_ADMIN): '
                     f'{res.stderr.strip()}')
     try:
+        res = _ip('netns', 'exec', robot, 'true', check=False)
+        if res.returncode != 0:
+            pytest.skip(f'`ip netns exec` refused: {res.stderr.strip()}')
         _ip('netns', 'add', ground)
         _ip('link', 'add', veth_r, 'type', 'veth', 'peer', 'name', veth_g)
         _ip('link', 'set', veth_r, 'netns', robot)
