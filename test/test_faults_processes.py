@@ -3,8 +3,8 @@ mid-run; a driver process is killed and restarted.
 
 The simulator, the other drivers and a probe run in this process (real-time mode, wall-clock
 stamps, an EventsExecutor spun by the test's deadline loops); the killed node runs as its own
-process
-(``python -m pbc_formation.nodes.<node> --ros-args --params-file ...``) and gets SIGKILL.
+process (``python -m pbc_formation.nodes.<node> --ros-args --params-file ...``) and gets
+SIGKILL.
 Asserted: outcomes (zero commands, robots at rest, the missing driver reported, the
 formation converging after the restart). Wall-clock figures are printed (``pytest -s``) and
 quoted in README.md (Faults and safe stop), never asserted: the machine is shared.
