@@ -144,7 +144,14 @@ def test_controller_killed_and_restarted(ctx, tmp_path):
         def converged():
             phi = sim.backend.records['phi'][k_restart:]
             return bool(phi) and min(phi) <= phi_stop
-        t_conv = rig.wait_for(converged, 60.0, 'formation converged after the restart', procs)
+        try:
+            t_conv = rig.wait_for(converged, 60.0, 'formation converged after the restart',
+                                  procs)
+        except AssertionError as exc:
+            phi = sim.backend.records['phi'][k_restart:]
+            raise AssertionError(f'{exc}; sim t {sim.backend.t:.2f} s, {len(phi)} frames '
+                                 f'since the restart, min phi {min(phi, default=None)}, '
+                                 f'last phi {phi[-1] if phi else None}') from None
         print(f'restart -> converged: {t_conv - t_restart:.1f} s wall '
               f'({(sim.backend.k - k_restart) / 240:.1f} s sim)')
         assert sim.backend.summary()['formation_error_m'] < 0.01

@@ -132,4 +132,5 @@ def test_formation_converges_across_two_network_namespaces(link, tmp_path):
           f'lock-step timeouts {summary["lockstep_timeouts"]}, wall {summary["wall_s"]:.1f} s')
     assert summary['converged'], summary
     assert summary['lockstep_timeouts'] <= 1     # at most frame 0, before every match settled
-    assert abs(summary['t_conv'] - ref['t_conv']) <= 0.02 * ref['t_conv']
+    # the same loop as simulate (lock-step): the same convergence frame, give or take one
+    assert abs(summary['t_conv'] - ref['t_conv']) <= 1 / 240 + 1e-9

@@ -25,7 +25,8 @@ the in-process lock-step bring-up) every max(control period, ``pose_timeout`` / 
 no new complete pose frame for ``pose_timeout`` -> zero torque to every robot at each check
 and ``stale_input: true`` (level ERROR) in ``formation/diagnostics``, published at
 ``diagnostics_rate`` on the node clock meanwhile; the next frame resumes control. A driver
-whose heartbeat (``<robot>/driver_status``, 10 Hz) was seen and is older than
+whose heartbeat (``<robot>/driver_status``, 10 Hz, aged on the steady clock; a driver in
+this process is never missing: it dies with the controller) was seen and is older than
 ``driver_timeout`` is listed in ``missing_drivers`` (level ERROR), and the whole fleet is
 held at rest (zero torque to every robot) until it is back: the formation is a joint task,
 and a robot without a driver cannot keep its place.
@@ -42,6 +43,7 @@ Structure (robots, masses, graph, shape, rates) is read-only.
 from __future__ import annotations
 
 import collections
+import os
 import sys
 import time
 
@@ -135,16 +137,17 @@ class ControllerNode(Node):
         self.stale_input = False
         self.stale_events = 0          # times the input went stale
         self.zero_published = 0        # zero-torque frames sent by the fault handling
-        self.driver_last_ns = np.zeros(n, dtype=np.int64)   # node clock at the heartbeat
+        self.driver_last_ns = np.zeros(n, dtype=np.int64)   # steady clock at the heartbeat
         self.driver_seen = np.zeros(n, dtype=bool)
+        self.driver_local = np.zeros(n, dtype=bool)   # in this process: dies with us
         self.missing = []              # robots whose driver was seen and is gone
         self._last_xy = None
         self._last_graph_ns = None
         self._last_stale_diag_ns = None
         self.sub_status = [self.create_subscription(
             DiagnosticArray, tp.robot_topic(r, tp.DRIVER_STATUS),
-            lambda msg, i=i: self._on_driver_status(i), tp.HEARTBEAT, raw=True,
-            **tp.QUIET_SUB) for i, r in enumerate(self.robots)]
+            lambda msg, i=i: self._on_driver_status(i, msg), tp.HEARTBEAT, **tp.QUIET_SUB)
+            for i, r in enumerate(self.robots)]
         period = max(self.cfg.control_period, self.values['pose_timeout'] / 4)
         self.check_timer = None if self.external_clock else self.create_timer(period,
                                                                               self._check)
@@ -158,16 +161,24 @@ class ControllerNode(Node):
         self._ext_ns = int(now_ns)
         self._check()
 
-    def _on_driver_status(self, i: int):
-        self.driver_last_ns[i] = self._now_ns()
+    def _on_driver_status(self, i: int, msg):
+        """Heartbeat of robot i's driver, aged on the steady clock (process liveness is a
+        wall-time matter, also in lock-step); a driver in this process dies with it."""
+        self.driver_last_ns[i] = time.monotonic_ns()
         self.driver_seen[i] = True
+        try:
+            pid = int(next(kv.value for kv in msg.status[0].values if kv.key == 'pid'))
+        except (IndexError, StopIteration, ValueError):
+            pid = None
+        self.driver_local[i] = pid == os.getpid()
         if self.robots[i] in self.missing:
-            self._update_missing(self._now_ns())
+            self._update_missing()
 
-    def _update_missing(self, now: int):
-        late = now - self.driver_last_ns > int(self.values['driver_timeout'] * 1e9)
-        missing = [r for r, seen, old in zip(self.robots, self.driver_seen, late)
-                   if seen and old]
+    def _update_missing(self):
+        late = time.monotonic_ns() - self.driver_last_ns > \
+            int(self.values['driver_timeout'] * 1e9)
+        watched = self.driver_seen & ~self.driver_local & late
+        missing = [r for r, w in zip(self.robots, watched) if w]
         if missing != self.missing:
             if missing:
                 self.get_logger().error(f'driver missing: {", ".join(missing)}; holding the '
@@ -184,7 +195,7 @@ class ControllerNode(Node):
     def _check(self):
         """Fault checks on the node clock: missing drivers; zero torque while stale."""
         now = self._now_ns()
-        self._update_missing(now)
+        self._update_missing()
         if self.last_frame_ns is None:
             return
         age = (now - self.last_frame_ns) * 1e-9

@@ -18,8 +18,9 @@ than ``driver.watchdog_periods`` periods a zero command is sent (so within three
 the last valid input with the default 2), and again on every later check.
 
 Heartbeat: ``driver_status`` (diagnostic_msgs/DiagnosticArray: estopped, zeroed, rejected,
-saturated), every 0.1 s of the node clock (:data:`~pbc_formation.nodes.topics.HEARTBEAT_PERIOD_S`)
-and on every change of the e-stop or watchdog state; the controller declares this robot's
+saturated, pid), every 0.1 s of the steady clock (also in lock-step:
+:data:`~pbc_formation.nodes.topics.HEARTBEAT_PERIOD_S`) and on every change of the e-stop or
+watchdog state; the controller declares this robot's
 driver missing when it stops (``driver_timeout``).
 
 Parameters: ``robots``, ``gear_ratio``, ``control_rate`` (read-only structure, from the
@@ -30,9 +31,11 @@ applies too), ``driver.torque_constant``, ``driver.current_limit``, ``driver.tor
 
 from __future__ import annotations
 
+import os
 import sys
 
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
+from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 
 from diagnostic_msgs.msg import DiagnosticArray
@@ -98,21 +101,20 @@ class DriverNode(Node):
                                                                    self._watchdog)
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.pub_status = self.create_publisher(DiagnosticArray, tp.DRIVER_STATUS, tp.HEARTBEAT)
-        self._next_status_ns = 0
-        self.status_timer = None if external_clock else self.create_timer(
-            tp.HEARTBEAT_PERIOD_S, self._publish_status)
+        # on the steady clock, also in lock-step: the heartbeat says the process lives
+        self.status_timer = self.create_timer(tp.HEARTBEAT_PERIOD_S, self._publish_status,
+                                              clock=Clock(clock_type=ClockType.STEADY_TIME))
         self._publish_status()
 
     def _publish_status(self):
         """The heartbeat topic's message (its liveliness is what the controller watches)."""
         now = self._now_ns()
-        self._next_status_ns = now + int(tp.HEARTBEAT_PERIOD_S * 1e9)
         level = 2 if self.estopped else (1 if self.zeroed else 0)
         text = 'e-stop' if self.estopped else ('watchdog: zero torque' if self.zeroed else 'ok')
         self.pub_status.publish(cv.diagnostics_msg(
             f'pbc_formation/driver/{self.robot}',
             {'estopped': self.estopped, 'zeroed': self.zeroed, 'rejected': self.rejected,
-             'saturated': self.saturated}, now, level, text, self.robot))
+             'saturated': self.saturated, 'pid': os.getpid()}, now, level, text, self.robot))
 
     def _timeout(self) -> float:
         return self.values['driver.watchdog_periods'] / self.values['control_rate']
@@ -175,8 +177,6 @@ class DriverNode(Node):
         watchdog. Replaces the timer and the /clock subscription of ``use_sim_time``."""
         self._ext_ns = int(now_ns)
         self._watchdog()
-        if self._ext_ns >= self._next_status_ns:
-            self._publish_status()
 
     def _watchdog(self):
         """Every control period: zero once the last valid input is older than the timeout."""
