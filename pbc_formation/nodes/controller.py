@@ -142,7 +142,6 @@ class ControllerNode(Node):
         self.driver_local = np.zeros(n, dtype=bool)   # in this process: dies with us
         self.missing = []              # robots whose driver was seen and is gone
         self._last_xy = None
-        self._last_graph_ns = None
         self._last_stale_diag_ns = None
         self.sub_status = [self.create_subscription(
             DiagnosticArray, tp.robot_topic(r, tp.DRIVER_STATUS),
