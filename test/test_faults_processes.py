@@ -35,14 +35,19 @@ ROOT = Path(__file__).resolve().parents[1]
 SIM = ROOT / 'config' / 'thesis_sim.yaml'
 ROBOTS = ['wmr1', 'wmr2', 'wmr3', 'wmr4']
 PERIOD = 1 / 240
+# The restart test's convergence threshold: 1e-3 J instead of thesis_sim's 1e-5 (headless
+# t_conv 8.8-11.8 s instead of 12.4-15.4 s over seeds 0-3), so that it stays bounded when
+# the real-time simulator falls behind the wall clock on a loaded machine.
+RESTART_PHI_STOP = 1e-3
 REST_V, REST_W = 1e-3, 1e-2     # m/s, rad/s: "at rest"
 
 
 class Rig:
     """Real-time simulator + in-process drivers (+ controller) + probe on one executor."""
 
-    def __init__(self, ctx, drivers, controller: bool = False):
-        common = [Parameter('config_file', value=str(SIM)), Parameter('duration', value=300.0)]
+    def __init__(self, ctx, drivers, controller: bool = False, overrides=()):
+        common = [Parameter('config_file', value=str(SIM)), Parameter('duration', value=300.0),
+                  *(Parameter(k, value=v) for k, v in overrides)]
         self.sim = SimulatorNode(context=ctx, parameter_overrides=common + [
             Parameter('lockstep', value=False)])
         self.drivers = [DriverNode(context=ctx, namespace=f'/{r}', parameter_overrides=common)
@@ -113,8 +118,10 @@ def stop(proc):
 
 def test_controller_killed_and_restarted(ctx, tmp_path):
     log = open(tmp_path / 'controller.log', 'w')
-    rig = Rig(ctx, ROBOTS)
-    procs = [start_node('controller', log)]
+    stop_override = ('time_varying.phi_stop', RESTART_PHI_STOP)
+    rig = Rig(ctx, ROBOTS, overrides=[stop_override])
+    procs = [start_node('controller', log, '-p',
+                        'time_varying.phi_stop:=%g' % RESTART_PHI_STOP)]
     try:
         sim = rig.sim
         rig.wait_for(lambda: sim.started and sim.backend.t >= 2.0, 40.0, 'first run', procs)
@@ -135,7 +142,8 @@ def test_controller_killed_and_restarted(ctx, tmp_path):
               f'{min(gaps):.2f}-{max(gaps):.2f} periods; at rest after '
               f'{t_rest - t_kill:.2f} s wall ({(sim.backend.k - k_kill) / 240:.2f} s sim)')
         # restart: a fresh controller (new theta_hat, new time origin) takes over
-        procs[0] = start_node('controller', log)
+        procs[0] = start_node('controller', log, '-p',
+                              'time_varying.phi_stop:=%g' % RESTART_PHI_STOP)
         t_restart = time.monotonic()
         k_restart = sim.backend.k
         phi_stop = sim.backend.gains.phi_stop
