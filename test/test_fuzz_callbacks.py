@@ -439,7 +439,7 @@ def test_fuzz_simulator_wheel_cmd(ctx):
             if stamp >= held.get(i, -1):
                 held[i] = stamp
                 assert (node.cmd_l[i], node.cmd_r[i]) == want
-        tau_l, tau_r = node._held_torques()
+        tau_l, tau_r, _ = node._held_torques()     # (tau_L, tau_R, brake mask)
         assert np.all(np.isfinite(tau_l)) and np.all(np.isfinite(tau_r))
 
     example()

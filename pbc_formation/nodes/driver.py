@@ -31,6 +31,12 @@ dynamics with the nominal parameters of this robot
 (:class:`~pbc_formation.core.velocity_base.NominalIntegrator`, limits ``driver.max_*``);
 e-stop and watchdog send a zero twist and reset the integrator to rest.
 
+Heartbeat: ``driver_status`` (diagnostic_msgs/DiagnosticArray: estopped, zeroed, rejected,
+saturated, pid), every 0.1 s of the steady clock (also in lock-step:
+:data:`~pbc_formation.nodes.topics.HEARTBEAT_PERIOD_S`) and on every change of the e-stop or
+watchdog state; the controller declares this robot's
+driver missing when it stops (``driver_timeout``).
+
 Parameters: ``robots``, ``gear_ratio``, ``control_rate`` (read-only structure, from the
 scenario), ``wheel_torque_limit`` (the scenario's wheel-shaft limit, which ``simulate``
 applies too), ``driver.torque_constant``, ``driver.current_limit``, ``driver.torque_limit``,
@@ -42,10 +48,12 @@ last namespace token); velocity mode: ``driver.output`` (start-up only), ``drive
 
 from __future__ import annotations
 
+import os
 import sys
 import time
 
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
+from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 
 from diagnostic_msgs.msg import DiagnosticArray
@@ -127,6 +135,21 @@ class DriverNode(CheckedParameters, Node):
         self.timer = None if external_clock else self.create_timer(self.period,
                                                                    self._watchdog)
         self.add_on_set_parameters_callback(self._on_set_parameters)
+        self.pub_status = self.create_publisher(DiagnosticArray, tp.DRIVER_STATUS, tp.HEARTBEAT)
+        # on the steady clock, also in lock-step: the heartbeat says the process lives
+        self.status_timer = self.create_timer(tp.HEARTBEAT_PERIOD_S, self._publish_status,
+                                              clock=Clock(clock_type=ClockType.STEADY_TIME))
+        self._publish_status()
+
+    def _publish_status(self):
+        """The heartbeat topic's message (its liveliness is what the controller watches)."""
+        now = self._now_ns()
+        level = 2 if self.estopped else (1 if self.zeroed else 0)
+        text = 'e-stop' if self.estopped else ('watchdog: zero torque' if self.zeroed else 'ok')
+        self.pub_status.publish(cv.diagnostics_msg(
+            f'pbc_formation/driver/{self.robot}',
+            {'estopped': self.estopped, 'zeroed': self.zeroed, 'rejected': self.rejected,
+             'saturated': self.saturated, 'pid': os.getpid()}, now, level, text, self.robot))
 
     def _subscribe_torques(self):
         """``torque_input``: this robot's ``wheel_torques``, or its entry of the fleet
@@ -232,12 +255,16 @@ class DriverNode(CheckedParameters, Node):
 
     # -- callbacks ----------------------------------------------------------------------------
     def _on_estop(self, msg):
+        was = self.estopped
         self.estopped = bool(msg.data)
         if self.estopped:
+            # zero at once, not at the next input: within one control period of the e-stop
             self.get_logger().warning(f'e-stop engaged on {self.estop_name}')
             self._send(0.0, 0.0, self._now_ns())
         else:
             self.get_logger().info('e-stop released')
+        if was != self.estopped:
+            self._publish_status()
 
     def _on_torques(self, msg):
         try:
@@ -256,7 +283,9 @@ class DriverNode(CheckedParameters, Node):
     def _apply(self, stamp, tau_l, tau_r):
         """A valid torque request for the frame at ``stamp``: motor model, then wheel_cmd."""
         self.last_valid = self._now_ns()
-        self.zeroed = False
+        if self.zeroed:
+            self.zeroed = False
+            self._publish_status()
         if self.estopped:
             self._send(0.0, 0.0, stamp)
             return
@@ -303,7 +332,8 @@ class DriverNode(CheckedParameters, Node):
             self.get_logger().warning(
                 f'watchdog: no valid wheel_torques for {age * 1e3:.1f} ms, zero torque',
                 throttle_duration_sec=1.0)
-        self.zeroed = True
+            self.zeroed = True
+            self._publish_status()
         self._send(0.0, 0.0, self._now_ns())
 
     def _send(self, tau_l, tau_r, stamp_ns):
