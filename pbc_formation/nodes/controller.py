@@ -277,6 +277,7 @@ class ControllerNode(CheckedParameters, Node):
 
     def _make_input_codecs(self):
         self.limits = cv.InputLimits.from_values(self.values)
+        self._future_bound_ns = -1      # node clock + input.max_future at the last reading
         self._c_array = cv.PoseArrayCodec(len(self.robots), limits=self.limits)
         self._c_pose = cv.PoseStampedCodec(limits=self.limits)
         self._c_odom = [cv.OdometryCodec(r, limits=self.limits) for r in self.robots]
@@ -331,13 +332,22 @@ class ControllerNode(CheckedParameters, Node):
     def _check_stamp(self, stamp: int, what: str) -> None:
         """Out of order: not after the last processed frame. Future: later than the node
         clock plus ``input.max_future`` (once the clock runs; relative to the clock, not to
-        the last frame, so a pause in the mocap stream does not lock the input out)."""
+        the last frame, so a pause in the mocap stream does not lock the input out). If the
+        node clock steps back (a restarted simulator's sim time), the bound of the last reading
+        stays until a stamp passes it: lenient by at most the step."""
         last = self.assembler.last_ns
         if last is not None and stamp <= last:
             raise cv.MessageError(f'{what}: stamp {stamp} ns not after the last processed '
                                   f'frame {last} ns', 'out_of_order')
+        # the clock is read (~6 us) only when the stamp passes the bound of the last reading:
+        # about once per max_future in a healthy stream instead of for every message
+        if stamp <= self._future_bound_ns:
+            return
         now = self.get_clock().now().nanoseconds
-        if now > 0 and stamp > now + self.limits.max_future_ns:
+        if now <= 0:        # sim time before the first /clock: no bound yet
+            return
+        self._future_bound_ns = now + self.limits.max_future_ns
+        if stamp > self._future_bound_ns:
             raise cv.MessageError(f'{what}: stamp {stamp} ns more than input.max_future '
                                   f'ahead of the clock ({now} ns)', 'future')
 
