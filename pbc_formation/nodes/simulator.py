@@ -388,20 +388,19 @@ class SimulatorNode(CheckedParameters, Node):
         if frame is not None and not self.lockstep and be.latency_frames == 0:
             frame.stamp_ns = stamp
         self._last_stamp = stamp
-        self.got[:] = False
-        self.got_theta = False
-        self.waiting_ns = None
-        if frame is not None:
-            self._send(frame)
-        # after the frame (nothing else runs in between in this callback): the stamp-to-
-        # pose latency is that of a mocap driver, not of the simulator's bookkeeping
+        # /clock before the frame: a recorder on sim time logs frame k at k's clock
         clock = self._fast('pub_clock')
         if clock.subscription_count() > 0:    # in process nobody needs /clock
             clock.publish(self._c_clock.encode(stamp))
         for listener in self.time_listeners:
             listener(stamp)
+        self.got[:] = False
+        self.got_theta = False
+        self.waiting_ns = None
         if self._diag_pending:
             self._report_rejections()
+        if frame is not None:
+            self._send(frame)
         energy = self._fast('pub_energy')
         if energy.subscription_count() > 0:
             energy.publish(self._c_energy.encode(be.energy))
