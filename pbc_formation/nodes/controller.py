@@ -71,6 +71,7 @@ from pbc_formation.nodes import convert as cv
 from pbc_formation.nodes import topics as tp
 from pbc_formation.nodes.backend import ControllerBackend, FrameAssembler
 from pbc_formation.nodes.mocap import MocapMonitor, pose_topics
+from pbc_formation.nodes.rejections import InputRejections
 from pbc_formation.nodes.parameters import (CheckedParameters, check_changes,
                                             declare_from_table, read_values, run_executable)
 from pbc_formation.nodes.simulator import SCENARIO_PARAMETERS
@@ -85,7 +86,7 @@ CONTROLLER_PARAMETERS = SCENARIO_PARAMETERS + ('pose_input', 'sync_tolerance',
 STATUS_NAME = 'pbc_formation/controller'
 
 
-class ControllerNode(CheckedParameters, Node):
+class ControllerNode(CheckedParameters, InputRejections, Node):
     """See the module docstring. ``**kwargs`` go to :class:`rclpy.node.Node`."""
 
     def __init__(self, node_name: str = 'controller', *, external_clock: bool = False,
@@ -102,8 +103,7 @@ class ControllerNode(CheckedParameters, Node):
         n = len(self.robots)
         self.per_robot = v['pose_input'] == 'per_robot'
         self._make_assembler()
-        self.rejected = 0
-        self.rejected_by = dict.fromkeys(cv.REJECT_REASONS + ('non_finite_output',), 0)
+        self._init_rejections(('non_finite_output',))   # reported in diagnostics()
         self.latency_ns = collections.deque(maxlen=100_000)  # system clock - frame stamp
         self.compute_s = collections.deque(maxlen=100_000)   # frame complete -> published
         self._last_diag_ns = None
@@ -322,13 +322,6 @@ class ControllerNode(CheckedParameters, Node):
     # -- inputs -----------------------------------------------------------------------------
     # Every input is decoded and validated by its codec (convert.InputLimits) and its stamp
     # checked here; a rejected message is counted by reason and changes nothing.
-    def _reject(self, what: str, exc: Exception):
-        reason = getattr(exc, 'reason', 'malformed')
-        self.rejected += 1
-        self.rejected_by[reason] = self.rejected_by.get(reason, 0) + 1
-        self.get_logger().warning(f'{what} rejected ({reason}): {exc}',
-                                  throttle_duration_sec=1.0)
-
     def _check_stamp(self, stamp: int, what: str) -> None:
         """Out of order: not after the last processed frame. Future: later than the node
         clock plus ``input.max_future`` (once the clock runs; relative to the clock, not to

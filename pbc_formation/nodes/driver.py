@@ -50,7 +50,6 @@ from __future__ import annotations
 
 import os
 import sys
-import time
 
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.clock import Clock, ClockType
@@ -68,6 +67,7 @@ from pbc_formation.core.velocity_base import NominalIntegrator, limits_from_conf
 from pbc_formation.nodes import convert as cv
 from pbc_formation.nodes import topics as tp
 from pbc_formation.nodes.backend import MotorModel
+from pbc_formation.nodes.rejections import InputRejections
 from pbc_formation.nodes.parameters import (CheckedParameters, check_changes,
                                             declare_from_table, read_values, run_executable)
 
@@ -84,7 +84,7 @@ DRIVER_PARAMETERS = ('robots', 'gear_ratio', 'control_rate', 'wheel_torque_limit
 CMD_VEL = 'cmd_vel'
 
 
-class DriverNode(CheckedParameters, Node):
+class DriverNode(CheckedParameters, InputRejections, Node):
     """See the module docstring. ``**kwargs`` go to :class:`rclpy.node.Node`."""
 
     def __init__(self, node_name: str = 'driver', *, external_clock: bool = False, **kwargs):
@@ -108,10 +108,8 @@ class DriverNode(CheckedParameters, Node):
         self.estopped = False
         self.last_valid = None       # time of the last valid input [ns]
         self.zeroed = False
-        self.rejected = 0
-        self.rejected_by = dict.fromkeys(cv.REJECT_REASONS, 0)
-        self._diag_wall = None        # time.monotonic() of the last rejection report
-        self._diag_pending = False
+        self.rejection_status = f'pbc_formation/driver/{self.robot}'
+        self._init_rejections()
         self.saturated = 0
         self.published = 0
         self.pub_cmd = self.create_publisher(JointState, tp.WHEEL_CMD, tp.RELIABLE, **tp.QUIET_PUB)
@@ -174,13 +172,7 @@ class DriverNode(CheckedParameters, Node):
         try:
             stamp, tau_l, tau_r = self._c_fleet.decode_robot(msg, self.robot)
         except Exception as exc:  # noqa: BLE001 -- an input boundary: count, never raise
-            reason = getattr(exc, 'reason', 'malformed')
-            self.rejected += 1
-            self.rejected_by[reason] = self.rejected_by.get(reason, 0) + 1
-            self.get_logger().warning(f'{tp.FLEET_TORQUES} rejected ({reason}): {exc}',
-                                      throttle_duration_sec=1.0)
-            self._diag_pending = True
-            self._report_rejections()
+            self._reject(tp.FLEET_TORQUES, exc)
             return
         self._apply(stamp, tau_l, tau_r)
 
@@ -270,13 +262,7 @@ class DriverNode(CheckedParameters, Node):
         try:
             stamp, tau_l, tau_r = self._codec.decode(msg)
         except Exception as exc:  # noqa: BLE001 -- an input boundary: count, never raise
-            reason = getattr(exc, 'reason', 'malformed')
-            self.rejected += 1
-            self.rejected_by[reason] = self.rejected_by.get(reason, 0) + 1
-            self.get_logger().warning(f'wheel_torques rejected ({reason}): {exc}',
-                                      throttle_duration_sec=1.0)
-            self._diag_pending = True
-            self._report_rejections()
+            self._reject(tp.WHEEL_TORQUES, exc)
             return
         self._apply(stamp, tau_l, tau_r)
 
@@ -308,16 +294,8 @@ class DriverNode(CheckedParameters, Node):
                 **{f'rejected.{k}': n for k, n in self.rejected_by.items()},
                 'saturated': self.saturated, 'zeroed': self.zeroed, 'estopped': self.estopped}
 
-    def _report_rejections(self):
-        now = time.monotonic()
-        if not self._diag_pending or (self._diag_wall is not None and
-                                      now - self._diag_wall < 1.0):
-            return
-        self._diag_wall = now
-        self._diag_pending = False
-        self.pub_diag.publish(cv.diagnostics_msg(
-            f'pbc_formation/driver/{self.robot}', self.diagnostics(), self._now_ns(), 1,
-            f'{self.rejected} wheel_torques messages rejected'))
+    def _rejection_stamp(self) -> int:
+        return self._now_ns()       # rejection reports (InputRejections)
 
     def _watchdog(self):
         """Every control period: zero once the last valid input is older than the timeout."""

@@ -67,6 +67,7 @@ from pbc_formation.nodes import convert as cv
 from pbc_formation.nodes import topics as tp
 from pbc_formation.nodes.backend import PlantBackend
 from pbc_formation.nodes.mocap import pose_topics
+from pbc_formation.nodes.rejections import InputRejections
 from pbc_formation.nodes.parameters import (CheckedParameters, check_changes,
                                             declare_from_table, read_values, run_executable)
 
@@ -90,7 +91,7 @@ CMD_VEL = 'cmd_vel'   # velocity base input, geometry_msgs/TwistStamped (issue 7
 START_SETTLE_S = 0.5   # wall time between "all endpoints matched" and frame 0 (auto start)
 
 
-class SimulatorNode(CheckedParameters, Node):
+class SimulatorNode(CheckedParameters, InputRejections, Node):
     """See the module docstring. ``**kwargs`` go to :class:`rclpy.node.Node`."""
 
     def __init__(self, node_name: str = 'simulator', *, autostart: bool = True, **kwargs):
@@ -122,10 +123,8 @@ class SimulatorNode(CheckedParameters, Node):
         self.autostart = autostart
         self._ready_since = None
         self.finished = False
-        self.rejected = 0
-        self.rejected_by = dict.fromkeys(cv.REJECT_REASONS, 0)
-        self._diag_wall = None        # time.monotonic() of the last rejection report
-        self._diag_pending = False
+        self.rejection_status = 'pbc_formation/simulator'
+        self._init_rejections()
         self.lockstep_timeouts = 0
         self.done = Future()
         self.time_listeners = []   # in process: callables(now_ns) told each new frame time
@@ -287,33 +286,14 @@ class SimulatorNode(CheckedParameters, Node):
         else:
             self.backend.advance(a, b, brake)
 
-    def _reject(self, what: str, exc: Exception):
-        reason = getattr(exc, 'reason', 'malformed')
-        self.rejected += 1
-        self.rejected_by[reason] = self.rejected_by.get(reason, 0) + 1
-        self.get_logger().warning(f'{what} rejected ({reason}): {exc}',
-                                  throttle_duration_sec=1.0)
-        self._diag_pending = True
-        self._report_rejections()
-
     def diagnostics(self) -> dict:
         """The KeyValues of the simulator's status on ``formation/diagnostics``."""
         return {'rejected_inputs': self.rejected,
                 **{f'rejected.{k}': n for k, n in self.rejected_by.items()},
                 'lockstep_timeouts': self.lockstep_timeouts, 't': self.backend.t}
 
-    def _report_rejections(self):
-        """Publish the rejection counters (status pbc_formation/simulator), at most once a
-        second; checked on each rejection and each frame."""
-        now = time.monotonic()
-        if not self._diag_pending or (self._diag_wall is not None and
-                                      now - self._diag_wall < 1.0):
-            return
-        self._diag_wall = now
-        self._diag_pending = False
-        self.pub_diag.publish(cv.diagnostics_msg(
-            'pbc_formation/simulator', self.diagnostics(), self._last_stamp, 1,
-            f'{self.rejected} input messages rejected'))
+    def _rejection_stamp(self) -> int:
+        return self._last_stamp     # rejection reports (InputRejections) in frame time
 
     def _maybe_advance(self):
         if self.got.all() and (self.got_theta or not self.need_theta):

@@ -175,14 +175,11 @@ class _ScalarMixin:
         return stopped
 
     def step(self, t, x, y, th, v, w, dt):
-        """Controller.step: the :class:`ControlOutput` of :meth:`step_floats`."""
+        """Controller.step: the :class:`ControlOutput` of ``step_floats``, which each scheme's
+        class defines: the step on Python floats, inputs lists (or arrays) of N values,
+        returning (u_s, u_r, phi, ref, g): u_s, u_r and g lists, phi and the heading
+        reference floats; it updates the state as ``step`` does."""
         return self._output(*self.step_floats(t, x, y, th, v, w, dt))
-
-    def step_floats(self, t, x, y, th, v, w, dt):
-        """The step on Python floats: inputs lists (or arrays) of N values, returns
-        (u_s, u_r, g) as lists, phi and the heading reference as floats, in the order
-        (u_s, u_r, phi, ref, g). Updates the state as :meth:`step` does."""
-        raise NotImplementedError
 
     def _output(self, u_s, u_r, phi, ref, g):
         n = self._n
