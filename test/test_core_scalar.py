@@ -53,6 +53,7 @@ def _compare_states(vec, sca):
         x, y = getattr(a, name), getattr(b, name)
         assert np.shape(x) == np.shape(y), name
         np.testing.assert_array_equal(x, y, err_msg=name)
+    _close(a.pose_f, np.reshape(b.pose_f, np.shape(a.pose_f)), 'pose_f')
     if 'leak' in a.extra:
         _close(a.extra['leak'], np.reshape(b.extra['leak'], np.shape(a.extra['leak'])),
                'leak')
@@ -73,6 +74,9 @@ gains_st = st.fixed_dictionaries({
     'leak_norm': st.sampled_from(['robot', 'stacked']),
     'predict': st.booleans(),
     'headings': st.sampled_from([(0.0, np.pi / 2), (0.0, np.pi / 4, -1.0)]),
+    # the supervisor on averaged poses (declared mocap noise, core/noise.py)
+    'pose_filter': st.sampled_from([1.0, 0.0165, 0.3]),
+    'phi_bias': st.sampled_from([0.0, 1e-6, -1e-6]),
 })
 
 

@@ -153,36 +153,58 @@ def make_suite(ctx):
             node.destroy_node()
 
 
-# The switching supervisor needs tolerances above the noise (0.1 deg = 1.7e-3 rad is above
-# the thesis_sim heading_tol of 1e-3 rad): the values of config/thesis_experiment.yaml; and
-# a stop threshold above the noise floor of the measured phi, 0.5 k_s sigma^2 tr(L kron I_2)
-# = 4e-4 J at k_s = 200 and 0.5 mm (with 2e-5 J the controller never sees phi <= phi_stop:
-# the true phi passes 2e-5 at t = 13.14 s and leaves it with the next switch).
+# Pose noise alone is allowed for by the controller from the declared mocap.position_noise /
+# mocap.yaw_noise (core/noise.py: the supervisor tests averaged poses, tolerances widened
+# by what is left of the noise), so RPBSC runs with the thesis tolerances under noise plus
+# any one of the frame faults (test below). All faults together on the thesis_sim heading
+# gains (k_p 50, k_d 8): RPBSC plateaus at phi ~ 5e-4 to 1e-2 J with 10-11 switches in
+# 30 s (4 of 4 seeds; each turn between set-points, under 1-2 periods of delay, disturbs the
+# formation more than the next phase recovers; see README, Faults and safe stop), so that
+# case runs with the switching tolerances of config/thesis_experiment.yaml and a stop
+# threshold of 1e-3 J.
 EXP_SWITCHING = {'switching.delta_m': 1e-3, 'switching.eps_v': 1e-2,
                  'switching.heading_tol': 1e-2, 'switching.rate_tol': 0.1,
                  'switching.phi_stop': 1e-3}
 
 
-@pytest.mark.parametrize('scheme,extra,duration', [('apbvc', {}, 15.0),
-                                                   ('rpbsc', EXP_SWITCHING, 12.0)])
-def test_formation_converges_with_dropped_delayed_jittered_noisy_frames(
-        make_suite, scheme, extra, duration):
-    suite, _ = make_suite(scheme=scheme, **FAULTS, **extra, duration=duration)
+def _run_with_faults(make_suite, scheme, faults, duration):
+    suite, _ = make_suite(scheme=scheme, **faults, duration=duration)
     wall = time.perf_counter()
     summary = suite.run()
     wall = time.perf_counter() - wall
     frames = int(round(duration * 240)) + 1
-    print(f'\n{scheme} with faults: t_conv {summary["t_conv"]} s, phi_final '
-          f'{summary["phi_final"]:.2e} J, error {summary["formation_error_m"] * 1e3:.2f} mm, '
+    print(f'\n{scheme} with {sorted(k for k in faults if k.startswith("mocap."))}: t_conv '
+          f'{summary["t_conv"]} s, t_stop {summary["t_stop"]} s, {summary["switches"]} '
+          f'switches, phi_final {summary["phi_final"]:.2e} J (phi_stop '
+          f'{summary["phi_stop"]:.2e}), error {summary["formation_error_m"] * 1e3:.2f} mm, '
           f'dropped {summary["frames_dropped"]} / {frames}, wall {wall:.1f} s')
     assert summary['converged'], summary
+    assert summary['lockstep_timeouts'] == 0 and summary['rejected_inputs'] == 0
+    assert summary['stale_inputs'] == 0
+    return summary, frames
+
+
+@pytest.mark.parametrize('scheme,extra,duration', [('apbvc', {}, 15.0),
+                                                   ('rpbsc', EXP_SWITCHING, 16.0)])
+def test_formation_converges_with_dropped_delayed_jittered_noisy_frames(
+        make_suite, scheme, extra, duration):
+    summary, frames = _run_with_faults(make_suite, scheme, {**FAULTS, **extra}, duration)
     # and stays there: at the end phi is within 10 phi_stop, the formation within 2 mm
     assert summary['phi_final'] <= 10 * summary['phi_stop']
     assert summary['formation_error_m'] < 2e-3
     assert 0.15 < summary['frames_dropped'] / frames < 0.25
-    assert summary['lockstep_timeouts'] == 0 and summary['rejected_inputs'] == 0
-    assert summary['stale_inputs'] == 0
     assert summary['controller_steps'] < 0.85 * frames     # the controller saw fewer frames
+
+
+@pytest.mark.parametrize('fault,duration', [({'mocap.drop_rate': 0.2}, 24.0),
+                                            ({'mocap.latency': 1 / 240}, 20.0),
+                                            ({'mocap.jitter': 1 / 240}, 20.0)])
+def test_rpbsc_converges_on_the_thesis_tolerances_with_noise_and_a_frame_fault(
+        make_suite, fault, duration):
+    summary, _ = _run_with_faults(make_suite, 'rpbsc', {**NOISE, **fault}, duration)
+    assert summary['stopped'] and summary['switches'] <= 10
+    assert summary['phi_final'] <= summary['phi_stop'] < 5 * 2e-5
+    assert summary['formation_error_m'] < 1e-3
 
 
 def test_driver_input_stops_zero_within_three_periods_then_rest(make_suite):

@@ -28,7 +28,7 @@ def _reference(scheme, duration, seed=0, config=SIM):
 
 
 @pytest.mark.parametrize('config,scheme,duration', [(SIM, 'apbvc', 13.0), (SIM, 'rpbsc', 13.5),
-                                                    (EXP, 'rpbsc', 20.5)],
+                                                    (EXP, 'rpbsc', 25.0)],
                          ids=['thesis_sim-apbvc', 'thesis_sim-rpbsc', 'thesis_experiment-rpbsc'])
 def test_scheme_converges_through_the_nodes_and_agrees_with_simulate(ctx, config, scheme,
                                                                      duration):

@@ -114,7 +114,7 @@ def test_velocity_config_is_the_effort_config_with_the_documented_differences():
 def test_velocity_chain_converges_on_the_experiment(scheme):
     """Acceptance: the velocity chain converges on the experiment configuration (U = 0.8)."""
     cfg = load_config(VEL)
-    res = simulate_velocity_batch(cfg, scheme, [0.8], [0], 21.0, record=False)
+    res = simulate_velocity_batch(cfg, scheme, [0.8], [0], 25.0, record=False)
     s = res.summaries[0]
     print(f'\nvelocity chain {scheme}: t_conv {s["t_conv"]}, error '
           f'{s["formation_error_m"] * 100:.3f} cm, base {s["base"]}')

@@ -22,6 +22,7 @@ from pbc_formation.core.controllers import SCHEMES, Gains
 from pbc_formation.core.errors import ConfigError
 from pbc_formation.core.formation import (GRAPH_PRESETS, SHAPE_PRESETS, Formation,
                                           edges_for, laplacian, shape_offsets)
+from pbc_formation.core.noise import widen_for_noise
 from pbc_formation.core.params import Estimates, Fleet, as_robot_array
 
 __all__ = ['Param', 'PARAMETERS', 'Config', 'load_config', 'parse_parameters',
@@ -173,8 +174,10 @@ PARAMETERS = {p.name: p for p in [
        '(0: never)', '', 0.0),
     _p('zoh_compensation', 'bool', True, 'evaluate position/heading terms at mid-period '
        '(second-order accurate zero-order hold)'),
-    _p('mocap.position_noise', 'float', 0.0, 'mocap position noise (std)', 'm', 0.0, 1.0),
-    _p('mocap.yaw_noise', 'float', 0.0, 'mocap yaw noise (std)', 'rad', 0.0, 1.0),
+    _p('mocap.position_noise', 'float', 0.0, 'mocap position noise (std): the simulator '
+       'adds it, the stop and switching tests allow for it', 'm', 0.0, 1.0),
+    _p('mocap.yaw_noise', 'float', 0.0, 'mocap yaw noise (std): the simulator adds it, the '
+       'switching tests allow for it', 'rad', 0.0, 1.0),
     _p('velocity.source', 'str', 'plant', 'plant (ground truth / odometry) or differentiate '
        '(from mocap poses)', choices=('plant', 'differentiate')),
     _p('velocity.window', 'int', 2, 'poses in the least-squares derivative window (2: '
@@ -482,7 +485,9 @@ class Config:
                   leak_norm=v['robust.leak_norm'], restart_ratio=v['restart_ratio'],
                   final_heading=v.get('final_heading', float('nan')),
                   predict=v['zoh_compensation'], sliding=v['robust.sliding'])
-        return Gains(**kw)
+        # the stop and switching tests see measured poses: allow for the declared noise
+        return widen_for_noise(Gains(**kw), self.formation.lap, v['mocap.position_noise'],
+                               v['mocap.yaw_noise'], self.control_period)
 
     def initial_poses(self, seed: int | None = None):
         """Initial (x, y, yaw), each (N,): from the file, else drawn from ``seed``.

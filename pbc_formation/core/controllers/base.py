@@ -52,6 +52,11 @@ class Gains:
     ``predict``: evaluate the position- and heading-dependent terms at the middle of the
     hold interval, s(t + dt/2) ~ s + D_s v dt/2, th + w dt/2 (ZOH compensation; the held
     output is then second-order accurate in dt). False evaluates them at the sample.
+    ``pose_filter``, ``phi_bias`` [J]: the practical stop, the restart and the switching
+    supervisor test the exponential average of the measured poses, p_f += pose_filter
+    (p - p_f), and its phi less ``phi_bias``; the control law always uses the poses as
+    measured (1 and 0: no average; set from the declared mocap noise by
+    :func:`pbc_formation.core.noise.widen_for_noise`).
     """
 
     k_s: float = 500.0
@@ -78,6 +83,8 @@ class Gains:
     leak_norm: str = 'robot'
     predict: bool = True
     sliding: str = 'equivalent'
+    pose_filter: float = 1.0
+    phi_bias: float = 0.0
 
     def replace(self, **changes) -> 'Gains':
         """A copy with ``changes`` applied."""
@@ -96,6 +103,7 @@ class ControllerState:
     ref_heading: np.ndarray
     ref_t0: np.ndarray
     t_last_switch: np.ndarray
+    pose_f: np.ndarray = None    # (3, ..., N) supervisor's average x, y, th (NaN: none yet)
     extra: dict = field(default_factory=dict)
 
     def copy(self) -> 'ControllerState':
@@ -144,6 +152,7 @@ class Controller(abc.ABC):
             ref_heading=np.full(b, float(self._initial_heading())),
             ref_t0=np.full(b, float(t0)),
             t_last_switch=np.full(b, float(t0)),
+            pose_f=np.full((3,) + b + (self.formation.n,), np.nan),
         )
 
     def _initial_heading(self) -> float:
@@ -172,6 +181,22 @@ class Controller(abc.ABC):
         phi = self.formation.potential(x, y, self.gains.k_s)
         g = projected_gradient(ex, ey, th, self.gains.k_s)
         return ex, ey, phi, g
+
+    def _supervised(self, x, y, th, ex, ey, phi):
+        """(ex, ey, phi, th) of the pose the stop and switching tests see: the measured
+        one, or its average when ``Gains.pose_filter`` < 1 (phi then less ``phi_bias``)."""
+        gn = self.gains
+        if gn.pose_filter >= 1.0:
+            return ex, ey, phi, th
+        a = gn.pose_filter
+        f = self.state.pose_f
+        first = np.isnan(f[0])
+        f[0] = np.where(first, x, f[0] + a * (x - f[0]))
+        f[1] = np.where(first, y, f[1] + a * (y - f[1]))
+        f[2] = np.where(first, th, f[2] + a * wrap_angle(th - f[2]))
+        exf, eyf = self.formation.errors(f[0], f[1])
+        phif = self.formation.potential(f[0], f[1], gn.k_s) - gn.phi_bias
+        return exf, eyf, phif, f[2]
 
     def _practical_stop(self, t, phi, v, hold_heading):
         """Latch the practical stop (end of Sec. 3.2 / 4.2) and re-arm if phi grew back."""

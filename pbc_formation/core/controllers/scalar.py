@@ -154,6 +154,25 @@ class _ScalarMixin:
         g = [k_s * (cos(t) * a + sin(t) * b) for t, a, b in zip(th, ex, ey)]
         return ex, ey, phi, g
 
+    def _supervised_scalar(self, x, y, th, ex, ey, phi):
+        """As Controller._supervised, on lists of floats."""
+        gn = self.gains
+        if gn.pose_filter >= 1.0:
+            return ex, ey, phi, th
+        a = gn.pose_filter
+        f = self.state.pose_f.reshape(3, self._n)
+        if f[0, 0] != f[0, 0]:
+            fx, fy, ft = list(x), list(y), list(th)
+        else:
+            fx, fy, ft = f.tolist()
+            fx = [p + a * (q - p) for p, q in zip(fx, x)]
+            fy = [p + a * (q - p) for p, q in zip(fy, y)]
+            ft = [p + a * _wrap(q - p) for p, q in zip(ft, th)]
+        self.state.pose_f = np.array((fx, fy, ft), dtype=float).reshape(
+            (3,) + self._nshape)
+        exf, eyf, phif, _ = self._common_scalar(fx, fy, ft)
+        return exf, eyf, phif - gn.phi_bias, ft
+
     def _stop_scalar(self, t, phi, v, hold, stopped):
         """Practical stop and restart (as Controller._practical_stop); returns stopped."""
         gn = self.gains
@@ -208,11 +227,12 @@ class _ScalarTimeVarying(_ScalarMixin):
             st.theta_hat = self._out_array(th_hat)
         x, y, th, v, w = self._inputs(x, y, th, v_in, w_in, dt)
         t = t + (0.5 * dt if gn.predict else 0.0)
-        _, _, phi, g = self._common_scalar(x, y, th)
+        ex, ey, phi, g = self._common_scalar(x, y, th)
+        phi_s = self._supervised_scalar(x, y, th, ex, ey, phi)[2]
         stopped = bool(_item(st.stopped))
         omega = 0.0 if stopped else gn.omega_o
         ref = _item(st.ref_heading) + omega * (t - _item(st.ref_t0))
-        stopped = self._stop_scalar(t, phi, v, ref, stopped)
+        stopped = self._stop_scalar(t, phi_s, v, ref, stopped)
         omega = 0.0 if stopped else gn.omega_o
         ref = _item(st.ref_heading) + omega * (t - _item(st.ref_t0))
         b_s, k_d, k_p = gn.b_s, gn.k_d, gn.k_p
@@ -255,9 +275,10 @@ class _ScalarSwitching(_ScalarMixin):
         _, hdgs, chs, shs, pinv = self._dist_data()
         sigma = int(_item(st.sigma))
         hd = hdgs[sigma]
-        stopped = self._stop_scalar(t, phi, v, hd, bool(_item(st.stopped)))
+        exs, eys, phi_s, ths = self._supervised_scalar(x, y, th, ex, ey, phi)
+        stopped = self._stop_scalar(t, phi_s, v, hd, bool(_item(st.stopped)))
         ch, sh = chs[sigma], shs[sigma]
-        h = [ch * a + sh * b for a, b in zip(ex, ey)]
+        h = [ch * a + sh * b for a, b in zip(exs, eys)]
         d2 = 0.0
         for hi, row in zip(h, pinv[sigma]):
             acc = 0.0
@@ -265,12 +286,12 @@ class _ScalarSwitching(_ScalarMixin):
                 acc += pij * hj
             d2 += hi * acc
         dist = math.sqrt(d2) if d2 > 0.0 else (0.0 if d2 == d2 else d2)
-        if (not stopped) and phi > gn.phi_stop and dist <= gn.delta_m:
+        if (not stopped) and phi_s > gn.phi_stop and dist <= gn.delta_m:
             ss = 0.0
             for a in v:
                 ss += a * a
             if (math.sqrt(ss) <= gn.eps_v
-                    and _max_abs(_wrap(ti - hd) for ti in th) <= gn.heading_tol
+                    and _max_abs(_wrap(ti - hd) for ti in ths) <= gn.heading_tol
                     and _max_abs(w) <= gn.rate_tol
                     and t - _item(st.t_last_switch) >= gn.min_dwell):
                 sigma = (sigma + 1) % len(gn.headings)

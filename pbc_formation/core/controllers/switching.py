@@ -85,7 +85,7 @@ class PBSC(Controller):
         st = self.state
         x, y, th = self._predict(x, y, th, v, w, dt)
         ex, ey, phi, g = self._common(x, y, th)
-        self._supervise(t, ex, ey, phi, th, v, w)
+        self._supervise(t, *self._supervised(x, y, th, ex, ey, phi), v, w)
         ref = self.target_heading()[..., None]
         u_s = -st.theta_hat * w * w - gn.b_s * v - g - self._sliding_s(v, w, dt)
         u_r = (v * w) * (st.theta_hat + self._sliding_r(v, w)) - gn.k_d * w \
