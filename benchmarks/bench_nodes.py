@@ -157,7 +157,7 @@ def _helper(*args):
                             text=True)
 
 
-def _controller_fleet(n: int, output: str, frames: int, directory) -> dict:
+def _controller_fleet(n: int, output: str, frames: int, directory, priority: int = 0) -> dict:
     """The controller node alone in this process (events executor), ``n`` robots, fed whole
     mocap frames at 240 Hz wall clock by a feeder process, its torques read by a sink
     process (the drivers' stand-in), velocities differentiated from the poses.
@@ -167,6 +167,9 @@ def _controller_fleet(n: int, output: str, frames: int, directory) -> dict:
     the first ``WARMUP_FRAMES`` (0.1 s) are not counted.
     CPU per cycle = this process's CPU time (all threads: executor, DDS) over the run /
     frames answered. Compute = frame complete -> torques published (controller node code).
+    ``priority`` > 0: the controller's ``realtime.priority`` and the helpers' SCHED_FIFO
+    priority (the mocap and the robots' drivers have machines of their own in the lab).
+    ``feeder_slow``: frames whose stamp -> publish in the feeder alone took over a period.
     """
     import json
     import signal
@@ -185,15 +188,17 @@ def _controller_fleet(n: int, output: str, frames: int, directory) -> dict:
     rclpy.init(context=ctx, args=[])
     # both helpers start at once (their imports overlap); the feeder waits for the
     # controller's subscription and the sink's match is awaited below before frame 0 matters
+    prio = ['--priority', str(priority)]
     sink = _helper('sink', '--config', str(path), '--topics',
-                   'per_robot' if per_robot else 'fleet')
-    feeder = _helper('feed', '--config', str(path), '--frames', str(frames))
+                   'per_robot' if per_robot else 'fleet', *prio)
+    feeder = _helper('feed', '--config', str(path), '--frames', str(frames), *prio)
     ctrl = None
     try:
         ctrl = ControllerNode(context=ctx, parameter_overrides=[
             Parameter('config_file', value=str(path)),
             Parameter('velocity.source', value='differentiate'),
-            Parameter('torque_output', value=output)])
+            Parameter('torque_output', value=output),
+            Parameter('realtime.priority', value=int(priority))])
         period_ns = int(round(1e9 / ctrl.cfg.values['control_rate']))
         executor = make_executor('events', ctx)
         executor.add_node(ctrl)
@@ -236,13 +241,20 @@ def _controller_fleet(n: int, output: str, frames: int, directory) -> dict:
         if ctrl is not None:
             ctrl.destroy_node()
         rclpy.try_shutdown(context=ctx)
+        if priority:        # the benchmark process's threads back to normal scheduling
+            for tid in os.listdir('/proc/self/task'):
+                try:
+                    os.sched_setscheduler(int(tid), os.SCHED_OTHER, os.sched_param(0))
+                except OSError:
+                    pass
     lat = np.asarray(ctrl.latency_ns, float)[WARMUP_FRAMES:]
     comp = np.asarray(ctrl.compute_s, float)[WARMUP_FRAMES:] * 1e3
     answered = int(lat.size) + WARMUP_FRAMES
     late = int(np.sum(lat > period_ns)) + max(fed['frames'] - answered, 0)
     steps = max(cpu['steps1'] - cpu.get('steps0', 0), 1)
     lat_ms = lat * 1e-6
-    return {'mode': f'controller N={n}', 'executor': 'events',
+    return {'mode': f'controller N={n}' + (f', FIFO {priority}' if priority else ''),
+            'executor': 'events',
             'torques': 'per_robot' if per_robot else 'fleet', 'frames': fed['frames'],
             'answered': answered,
             'late_pct': 100.0 * late / max(fed['frames'] - WARMUP_FRAMES, 1),
@@ -252,7 +264,8 @@ def _controller_fleet(n: int, output: str, frames: int, directory) -> dict:
             'latency_max_ms': float(lat_ms.max()),
             'compute_p50_ms': float(np.percentile(comp, 50)),
             'sink_received': got['received'],
-            'feeder_late_p99_ms': fed['feeder_late_p99_ms']}
+            'feeder_late_p99_ms': fed['feeder_late_p99_ms'],
+            'feeder_own_p99_ms': fed['feeder_own_p99_ms'], 'feeder_slow': fed['feeder_slow']}
 
 
 def main(smoke: bool | None = None, parts=('lockstep', 'realtime', 'controller')):
@@ -291,14 +304,15 @@ def main(smoke: bool | None = None, parts=('lockstep', 'realtime', 'controller')
                 rows.append(_realtime_mocap_process(10.0))
         if 'controller' in parts:
             specs = [(16, 'fleet', 1)] if smoke else FLEET_ROWS
-            for n, output, seconds in specs:
-                rows.append(_controller_fleet(n, output, int(240 * seconds), tmp))
+            for n, output, seconds, *prio in specs:
+                rows.append(_controller_fleet(n, output, int(240 * seconds), tmp, *prio))
     return rows
 
 
-#: (robots, torque_output, seconds at 240 Hz) of the controller-node rows
+#: (robots, torque_output, seconds at 240 Hz[, SCHED_FIFO priority]) of the controller rows
 FLEET_ROWS = [(4, 'per_robot', 10), (4, 'fleet', 10), (16, 'per_robot', 10), (16, 'fleet', 10),
-              (64, 'per_robot', 10), (64, 'fleet', 10), (100, 'fleet', 20)]
+              (64, 'per_robot', 10), (64, 'fleet', 10), (100, 'fleet', 20),
+              (100, 'fleet', 20, 50)]   # the last: realtime.priority 50 (helpers too)
 LOCKSTEP_16_S = 10.0      # simulated seconds of the 16-robot lock-step rows
 WARMUP_FRAMES = 24        # the controller rows skip the first 0.1 s (imports, first calls)
 

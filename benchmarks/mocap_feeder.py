@@ -9,7 +9,9 @@ torque sink, each its own rclpy process as a mocap driver and the robots' driver
     publication (as a mocap driver does). The poses: the config's formation, 20 % too large,
     turning about its centre at 0.2 rad/s, robots heading along their path (smooth, so the
     differentiated velocities are sane). Prints one JSON line: frames, wall time, the feeder's
-    own lateness (publication time - schedule) p50 / p99 / max [ms].
+    own lateness (publication time - schedule) p50 / p99 / max [ms], and its own part of
+    the latency (stamp -> ``publish`` returned) p99 / max [ms] and the frames where that
+    alone exceeded one period (``feeder_slow``: late through no fault of the controller).
 
 ``python -m benchmarks.mocap_feeder sink --config FILE --topics fleet|per_robot``
     subscribes to the controller's wheel torques (``formation/wheel_torques`` or every
@@ -17,6 +19,9 @@ torque sink, each its own rclpy process as a mocap driver and the robots' driver
     prints one JSON line: messages received.
 
 Both loops are bounded in count and time (at most ``--timeout`` seconds, default 120).
+Both freeze their start-up heap (``gc.freeze()``, no collection traverses it) once set up;
+``--priority P`` runs a helper at SCHED_FIFO priority P (:mod:`pbc_formation.nodes.realtime`;
+a mocap driver or a robot's driver has a machine of its own, which this stands in for).
 """
 
 from __future__ import annotations
@@ -32,6 +37,17 @@ import time
 def _config(path):
     from pbc_formation.core.config import load_config
     return load_config(path)
+
+
+def _settle(priority: int) -> None:
+    """After set-up: freeze the heap, and SCHED_FIFO at ``priority`` (0: none)."""
+    import gc
+
+    from pbc_formation.nodes.realtime import set_fifo_priority
+    gc.freeze()
+    problem = set_fifo_priority(priority)
+    if problem:
+        print(f'mocap_feeder: priority {priority}: {problem}', file=sys.stderr)
 
 
 def feed(args) -> dict:
@@ -58,7 +74,9 @@ def feed(args) -> dict:
     while pub.get_subscription_count() == 0 and time.monotonic() < give_up:
         time.sleep(0.05)
     time.sleep(0.5)      # let the reader side of the match settle
+    _settle(args.priority)
     late = []
+    own = []            # stamp -> publish returned [ns]
     t0 = time.time_ns()
     nxt = t0
     for k in range(args.frames):
@@ -73,6 +91,7 @@ def feed(args) -> dict:
         th = a + math.pi / 2
         stamp = time.time_ns()
         pub.publish(codec.encode(x, y, th, stamp))
+        own.append(time.time_ns() - stamp)
         late.append(stamp - nxt)
         # a feeder descheduled by other load must not burst: frames closer than the
         # controller's sync tolerance would count as one; keep at least half a period
@@ -84,10 +103,14 @@ def feed(args) -> dict:
     node.destroy_node()
     rclpy.try_shutdown()
     lat = np.asarray(late, float) * 1e-6
+    own = np.asarray(own, float)
     return {'frames': len(late), 'wall_s': wall,
             'feeder_late_p50_ms': float(np.percentile(lat, 50)),
             'feeder_late_p99_ms': float(np.percentile(lat, 99)),
-            'feeder_late_max_ms': float(lat.max())}
+            'feeder_late_max_ms': float(lat.max()),
+            'feeder_own_p99_ms': float(np.percentile(own, 99)) * 1e-6,
+            'feeder_own_max_ms': float(own.max()) * 1e-6,
+            'feeder_slow': int(np.sum(own > period_ns))}
 
 
 def sink(args) -> dict:
@@ -116,6 +139,7 @@ def sink(args) -> dict:
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
     give_up = time.monotonic() + args.timeout
+    _settle(args.priority)
     try:
         while not stop[0] and time.monotonic() < give_up:
             rclpy.spin_once(node, timeout_sec=0.1)
@@ -136,10 +160,12 @@ def main(argv=None) -> int:
     f.add_argument('--frames', type=int, required=True)
     f.add_argument('--rate', type=float, default=None)
     f.add_argument('--timeout', type=float, default=120.0)
+    f.add_argument('--priority', type=int, default=0)
     s = sub.add_parser('sink')
     s.add_argument('--config', required=True)
     s.add_argument('--topics', choices=('fleet', 'per_robot'), required=True)
     s.add_argument('--timeout', type=float, default=120.0)
+    s.add_argument('--priority', type=int, default=0)
     args = parser.parse_args(argv)
     out = feed(args) if args.role == 'feed' else sink(args)
     print(json.dumps(out), flush=True)

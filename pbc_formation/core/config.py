@@ -339,6 +339,21 @@ for _q in [
 ]:
     PARAMETERS[_q.name] = _q
 
+# Scheduling of the controller process (pbc_formation.nodes.realtime): the stalls of a 240 Hz
+# Python loop on a busy machine are scheduling and garbage collection, not compute.
+for _q in [
+    _p('realtime.priority', 'int', 0, 'controller: SCHED_FIFO priority of the controller '
+       'process\'s threads at start-up (0: normal scheduling; needs CAP_SYS_NICE or an '
+       'rtprio limit, else a warning and normal scheduling; children do not inherit it)',
+       '', 0, 99, read_only=True),
+    _p('realtime.gc', 'str', 'freeze', 'controller: Python garbage collection; freeze: '
+       'gc.freeze() after start-up (the start-up heap is never traversed again); frame: '
+       'also automatic collection off, the young generation collected right after a '
+       "frame's torques are published (and by the fault check while no frame comes); "
+       'auto: Python\'s default', choices=('freeze', 'frame', 'auto'), read_only=True),
+]:
+    PARAMETERS[_q.name] = _q
+
 
 def _flatten(tree, prefix=''):
     out = {}

@@ -71,18 +71,20 @@ from pbc_formation.nodes import convert as cv
 from pbc_formation.nodes import topics as tp
 from pbc_formation.nodes.backend import ControllerBackend, FrameAssembler
 from pbc_formation.nodes.mocap import MocapMonitor, pose_topics
-from pbc_formation.nodes.rejections import InputRejections
 from pbc_formation.nodes.parameters import (CheckedParameters, check_changes,
                                             declare_from_table, read_values, run_executable)
+from pbc_formation.nodes.realtime import GcPolicy, set_fifo_priority
+from pbc_formation.nodes.rejections import InputRejections
 from pbc_formation.nodes.simulator import SCENARIO_PARAMETERS
 
 __all__ = ['ControllerNode', 'CONTROLLER_PARAMETERS', 'main']
 
 FAULT_PARAMETERS = ('pose_timeout', 'driver_timeout')
+REALTIME_PARAMETERS = ('realtime.priority', 'realtime.gc')
 CONTROLLER_PARAMETERS = SCENARIO_PARAMETERS + ('pose_input', 'sync_tolerance',
                                                'diagnostics_rate',
                                                'torque_output') + cv.INPUT_PARAMETERS + \
-    FAULT_PARAMETERS
+    FAULT_PARAMETERS + REALTIME_PARAMETERS
 STATUS_NAME = 'pbc_formation/controller'
 
 
@@ -134,6 +136,7 @@ class ControllerNode(CheckedParameters, InputRejections, Node):
         self._subscribe_odometry()
         self._init_faults()
         self.add_on_set_parameters_callback(self._on_set_parameters)
+        self._init_realtime()
         self.get_logger().info(
             f'{n} robots, scheme {self.backend.scheme}, input '
             f'{", ".join(self.pose_topics) if self.per_robot else tp.POSE_ARRAY}, velocity '
@@ -149,6 +152,26 @@ class ControllerNode(CheckedParameters, InputRejections, Node):
         self.sub_pose = [self.create_subscription(
             PoseStamped, name, lambda msg, i=i: self._on_pose(i, msg), tp.SENSOR, raw=True)
             for i, name in enumerate(self.pose_topics)]
+
+    # -- scheduling: real-time priority, garbage collection (pbc_formation.nodes.realtime) --
+    def _init_realtime(self):
+        """``realtime.priority``: SCHED_FIFO for this process's threads (a warning if not
+        permitted); ``realtime.gc``: the collector policy, applied last (after the set-up
+        of the node, whose objects it freezes)."""
+        v = self.cfg.values
+        problem = set_fifo_priority(v['realtime.priority'])
+        if problem:
+            self.get_logger().warning(f'realtime.priority {v["realtime.priority"]}: '
+                                      f'{problem}; normal scheduling')
+        self.realtime_priority = 0 if problem else v['realtime.priority']
+        self.gc_policy = GcPolicy(v['realtime.gc'])
+        self.gc_policy.apply()
+
+    def destroy_node(self):
+        policy = getattr(self, 'gc_policy', None)
+        if policy is not None:
+            policy.release()
+        return super().destroy_node()
 
     # -- torque outputs ---------------------------------------------------------------------
     def _make_torque_publishers(self):
@@ -242,6 +265,7 @@ class ControllerNode(CheckedParameters, InputRejections, Node):
     def _check(self):
         """Fault checks on the node clock: missing drivers; zero torque while stale."""
         now = self._now_ns()
+        self.gc_policy.idle()
         self._update_missing()
         if self.last_frame_ns is None:
             return
@@ -447,6 +471,7 @@ class ControllerNode(CheckedParameters, InputRejections, Node):
             if self._fast('pub_diag').subscription_count() > 0 or \
                     self._fast('pub_markers').subscription_count() > 0:
                 self.publish_diagnostics(stamp, x, y)
+        self.gc_policy.after_frame()      # realtime.gc frame: the frame is out, collect now
 
     def diagnostics(self) -> dict:
         """The KeyValues of ``formation/diagnostics`` as a dict."""

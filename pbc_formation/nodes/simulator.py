@@ -77,7 +77,7 @@ FAULT_PARAMETERS = ('mocap.jitter', 'brake.damping')   # the simulator's fault m
 NODE_ONLY = {'pose_input', 'sync_tolerance', 'diagnostics_rate', 'mocap.latency',
              'mocap.drop_rate', 'lockstep', 'lockstep_timeout', 'cmd_timeout',
              'torque_output', 'torque_input'} | \
-    {n for n in PARAMETERS if n.startswith(('driver.', 'input.', 'base.'))} | \
+    {n for n in PARAMETERS if n.startswith(('driver.', 'input.', 'base.', 'realtime.'))} | \
     set(FAULT_PARAMETERS) | {'pose_timeout', 'driver_timeout'}
 # the base the simulated robots have: torque (effort) or a velocity loop on cmd_vel (issue 7)
 VELOCITY_BASE_PARAMETERS = ('driver.output', 'base.bandwidth', 'base.torque_limit')
