@@ -318,6 +318,11 @@ for _q in [
     _p('torque_input', 'str', 'auto', 'driver: read wheel_torques (per_robot) or its entry of '
        'formation/wheel_torques (fleet); auto: as the controller\'s auto',
        choices=('auto', 'per_robot', 'fleet'), read_only=True),
+    _p('velocity.topic', 'str', 'auto', 'controller, with velocity.source plant: the '
+       'velocities from <robot>/odom (per_robot) or from the fleet\'s wheel speeds on '
+       'formation/wheel_states (fleet, JointState, converted with wheel_radius and '
+       'half_track); auto: per_robot up to 8 robots, fleet above (as torque_output)',
+       choices=('auto', 'per_robot', 'fleet'), read_only=True),
 ]:
     PARAMETERS[_q.name] = _q
 

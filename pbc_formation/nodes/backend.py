@@ -564,6 +564,20 @@ class FrameAssembler:
             fr.n_pose += 1
         return self._complete(fr)
 
+    def add_twists(self, stamp_ns, v, w):
+        """Every robot's (v, w) (N,) at once (the fleet wheel-state message); returns a
+        complete frame tuple or None."""
+        if not self.need_twist:
+            return None
+        fr = self._slot(stamp_ns)
+        if fr is None:
+            return None
+        fr.v = [float(a) for a in v]
+        fr.w = [float(b) for b in w]
+        fr.have_twist = [True] * self.n
+        fr.n_twist = self.n
+        return self._complete(fr)
+
     def add_twist(self, i: int, stamp_ns, v, w):
         """Robot ``i``'s (v, w); returns a complete frame tuple or None."""
         if not self.need_twist:

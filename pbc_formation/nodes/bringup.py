@@ -2,7 +2,7 @@
 
 ``pbc-formation run --config FILE [--scheme S] [--uncertainty U] [--seed K] [--duration S]
 [--lockstep | --realtime] [--record DIR] [--json] [--executor events|single|multi]
-[--torques auto|per_robot|fleet]``
+[--torques auto|per_robot|fleet] [--velocities auto|per_robot|fleet]``
 starts the simulator, the controller and one driver per robot (namespace = robot name) in
 one process, on one executor, in a private rclpy context; runs for ``duration``; prints
 the summary of ``simulate`` (same text and JSON fields, plus ``mode``, ``real_time_factor``
@@ -14,7 +14,9 @@ from the simulator in process), deterministic and faster than real time.
 ``--realtime``: wall-clock pacing, stamps from the system clock.
 ``--executor``: see :func:`default_executor`. ``--torques``: the wheel-torque topics between
 controller and drivers (``torque_output`` / ``torque_input``; auto: per-robot topics up to
-8 robots, the fleet message ``formation/wheel_torques`` above).
+8 robots, the fleet message ``formation/wheel_torques`` above). ``--velocities``: the
+controller's velocity input (``velocity.topic``: ``<robot>/odom`` or the fleet's wheel
+speeds ``formation/wheel_states``).
 
 The nodes read the same file through their ``config_file`` parameter; the command-line
 overrides are passed as parameter overrides. :func:`run_suite` is the library entry point
@@ -98,6 +100,8 @@ class Suite:
         else:
             poses = sim.pub_array.get_subscription_count() > 0
         odom = not ctrl.sub_odom or all(p.get_subscription_count() > 0 for p in sim.pub_odom)
+        odom = odom and (ctrl.sub_wheel_states is None or
+                         sim.pub_wheel_states.get_subscription_count() > 0)
         torques = all(p.get_subscription_count() > 0 for p in ctrl.pub_torque) and (
             ctrl.pub_fleet is None or ctrl.pub_fleet.get_subscription_count() >=
             sum(d.fleet_input for d in self.drivers))
@@ -235,14 +239,15 @@ def _recorder_class():
 def run_suite(config, *, context=None, lockstep: bool = True, scheme=None, uncertainty=None,
               seed=None, duration=None, executor: str | None = None, record: str | None = None,
               controller_overrides=None, keep_suite: bool = False, driver_output=None,
-              torques: str | None = None):
+              torques: str | None = None, velocities: str | None = None):
     """Bring the suite up, run it, return ``(summary, (t, phi))`` (and the suite if kept).
 
     With ``context=None`` a private context is initialised and shut down here; a given
     context is left running (the caller owns it). ``driver_output='velocity'`` runs the
     velocity chain (drivers publish ``cmd_vel``, the simulator's base tracks it; issue 7).
     ``torques`` (auto, per_robot, fleet) sets the controller's ``torque_output`` and the
-    drivers' ``torque_input`` together (None: the config file's values, auto by default).
+    drivers' ``torque_input`` together (None: the config file's values, auto by default);
+    ``velocities`` (auto, per_robot, fleet) the controller's ``velocity.topic``.
     """
     import rclpy
     from rclpy.context import Context
@@ -262,7 +267,8 @@ def run_suite(config, *, context=None, lockstep: bool = True, scheme=None, uncer
                       controller_overrides=controller_overrides,
                       overrides={'scheme': scheme, 'uncertainty': uncertainty, 'seed': seed,
                                  'duration': duration, 'driver.output': driver_output,
-                                 'torque_output': torques, 'torque_input': torques})
+                                 'torque_output': torques, 'torque_input': torques,
+                                 'velocity.topic': velocities})
         if record:
             cls = _recorder_class()
             if cls is None:
@@ -306,6 +312,11 @@ def register(subparsers) -> None:
                           '(<robot>/wheel_torques), fleet (formation/wheel_torques, one '
                           'message per frame), auto (per_robot up to 8 robots; default: the '
                           'config file\'s torque_output / torque_input)')
+    run.add_argument('--velocities', choices=TORQUE_TOPICS, default=None,
+                     help='odometry topics from simulator to controller: per_robot '
+                          '(<robot>/odom), fleet (formation/wheel_states, the fleet\'s wheel '
+                          'speeds in one message per frame), auto (per_robot up to 8 robots; '
+                          'default: the config file\'s velocity.topic)')
     run.add_argument('--json', action='store_true', help='print one JSON object')
     run.add_argument('--driver-output', choices=('effort', 'velocity'), default=None,
                      help='drivers command torques (effort) or cmd_vel twists to a '
@@ -322,7 +333,8 @@ def _cmd_run(args) -> int:
     summary, _ = run_suite(args.config, lockstep=args.lockstep, scheme=args.scheme,
                            uncertainty=args.uncertainty, seed=args.seed,
                            duration=args.duration, executor=args.executor, record=args.record,
-                           driver_output=args.driver_output, torques=args.torques)
+                           driver_output=args.driver_output, torques=args.torques,
+                           velocities=args.velocities)
     if args.record:
         summary['record'] = args.record
     if args.json:

@@ -83,7 +83,8 @@ FAULT_PARAMETERS = ('pose_timeout', 'driver_timeout')
 REALTIME_PARAMETERS = ('realtime.priority', 'realtime.gc')
 CONTROLLER_PARAMETERS = SCENARIO_PARAMETERS + ('pose_input', 'sync_tolerance',
                                                'diagnostics_rate',
-                                               'torque_output') + cv.INPUT_PARAMETERS + \
+                                               'torque_output', 'velocity.topic') + \
+    cv.INPUT_PARAMETERS + \
     FAULT_PARAMETERS + REALTIME_PARAMETERS
 STATUS_NAME = 'pbc_formation/controller'
 
@@ -133,6 +134,7 @@ class ControllerNode(CheckedParameters, InputRejections, Node):
                                                       raw=True)]
         # odometry only while velocity.source is plant (each message costs a callback)
         self.sub_odom = []
+        self.sub_wheel_states = None
         self._subscribe_odometry()
         self._init_faults()
         self.add_on_set_parameters_callback(self._on_set_parameters)
@@ -289,8 +291,11 @@ class ControllerNode(CheckedParameters, InputRejections, Node):
         self.zero_published += 1
 
     def _subscribe_odometry(self):
+        """With ``velocity.source: plant``: every ``<robot>/odom`` or, ``velocity.topic``
+        fleet, the one ``formation/wheel_states``; none otherwise."""
         want = self.cfg.values['velocity.source'] == 'plant'
-        if want and not self.sub_odom:
+        per_robot, _ = tp.torque_mode(self.values['velocity.topic'], len(self.robots))
+        if want and per_robot and not self.sub_odom:
             self.sub_odom = [self.create_subscription(
                 Odometry, tp.robot_topic(r, tp.ODOM), lambda msg, i=i: self._on_odom(i, msg),
                 tp.RELIABLE, raw=True) for i, r in enumerate(self.robots)]
@@ -298,6 +303,12 @@ class ControllerNode(CheckedParameters, InputRejections, Node):
             for sub in self.sub_odom:
                 self.destroy_subscription(sub)
             self.sub_odom = []
+        if want and not per_robot and self.sub_wheel_states is None:
+            self.sub_wheel_states = self.create_subscription(
+                JointState, tp.WHEEL_STATES, self._on_wheel_states, tp.RELIABLE, raw=True)
+        elif not want and self.sub_wheel_states is not None:
+            self.destroy_subscription(self.sub_wheel_states)
+            self.sub_wheel_states = None
 
     def _make_input_codecs(self):
         self.limits = cv.InputLimits.from_values(self.values)
@@ -305,6 +316,9 @@ class ControllerNode(CheckedParameters, InputRejections, Node):
         self._c_array = cv.PoseArrayCodec(len(self.robots), limits=self.limits)
         self._c_pose = cv.PoseStampedCodec(limits=self.limits)
         self._c_odom = [cv.OdometryCodec(r, limits=self.limits) for r in self.robots]
+        fl = self.cfg.fleet
+        self._c_states = cv.FleetWheelStateCodec(self.robots, fl.wheel_radius, fl.half_track,
+                                                 limits=self.limits)
 
     def _make_assembler(self):
         v = self.cfg.values
@@ -399,6 +413,24 @@ class ControllerNode(CheckedParameters, InputRejections, Node):
             self._reject(f'{self.robots[i]}/odom', exc)
             return
         self._process(self.assembler.add_twist(i, stamp, v, w))
+
+    def _on_wheel_states(self, msg):
+        """``formation/wheel_states``: every robot's (v, w) from its wheel speeds."""
+        try:
+            stamp, v, w = self._c_states.decode(msg)
+            if self.assembler.need_twist:
+                self._check_stamp(stamp, tp.WHEEL_STATES)
+        except Exception as exc:  # noqa: BLE001
+            self._reject(tp.WHEEL_STATES, exc)
+            return
+        if not self.assembler.need_twist:      # velocity.odom_sync latest
+            if self.cfg.values['velocity.source'] == 'plant':
+                latest = self.latest_odom
+                for i in range(len(self.robots)):
+                    if i not in latest or stamp >= latest[i][0]:
+                        latest[i] = (stamp, v[i], w[i])
+            return
+        self._process(self.assembler.add_twists(stamp, v, w))
 
     # -- control step -----------------------------------------------------------------------
     def _keep_latest_odom(self, i, msg):

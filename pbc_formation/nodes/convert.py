@@ -453,6 +453,11 @@ class CdrLayout:
         end = _cdr_walk(prototype, 4, data)
         if end > self.size:
             raise RuntimeError('CdrLayout: layout walk longer than the serialized message')
+        # the serializer's buffer may end in bytes past the data (uninitialised, different
+        # in every template): zero them, so that two codecs of one layout encode the same
+        # bytes (a driver's FleetWheelCodec compares the controller's tail in one test)
+        raw = raw[:end] + bytes(self.size - end)
+        self.template = raw
         const = sorted(data - slot_bytes)
         runs = []
         for b in const:
@@ -911,3 +916,94 @@ class FleetWheelCodec:
         for i, robot in enumerate(self.robots):
             stamp, out_l[i], out_r[i] = self.decode_robot(raw, robot)
         return stamp, out_l, out_r
+
+
+# -- fleet-level wheel states (the velocity input in one message) ----------------------------
+def fleet_wheel_state_msg(robots: Sequence[str], omega_l, omega_r,
+                          stamp_ns: int) -> JointState:
+    """``sensor_msgs/JointState`` of the whole fleet's wheel speeds, like a robot's
+    ``joint_states``: names from :func:`fleet_wheel_names`, velocity [omega_L1, omega_R1,
+    omega_L2, ...] [rad/s], position and effort empty, stamp = the pose frame's."""
+    msg = JointState()
+    msg.name = fleet_wheel_names(robots)
+    _set_stamp(msg.header, stamp_ns)
+    vel = np.empty(2 * len(robots))
+    vel[0::2] = np.asarray(omega_l, float)
+    vel[1::2] = np.asarray(omega_r, float)
+    msg.velocity = array.array('d', vel.tolist())
+    return msg
+
+
+class FleetWheelStateCodec:
+    """``formation/wheel_states`` (:func:`fleet_wheel_state_msg`) as CDR bytes, converted with
+    the drive geometry (wheel radius r_w, half track c, (N,) each; SPEC.md sec. 1):
+
+        omega_L = (v - c w) / r_w,  omega_R = (v + c w) / r_w     (:meth:`encode`)
+        v = r_w (omega_R + omega_L) / 2,  w = r_w (omega_R - omega_L) / (2 c)   (:meth:`decode`)
+
+    (the operations of :func:`pbc_formation.core.drive.wheel_speeds` / ``body_velocity``, on
+    floats). :meth:`decode` validates like odometry (``input.max_speed``,
+    ``input.max_yaw_rate``, finite) and needs every robot's two entries; a message of another
+    layout (other names, order or robots, position or effort filled) is deserialized and
+    read by name (``<robot>/left``, ``<robot>/right``).
+    """
+
+    def __init__(self, robots: Sequence[str], wheel_radius, half_track,
+                 limits: InputLimits | None = None):
+        self.robots = list(robots)
+        n = self.n = len(self.robots)
+        self.wheel_radius = [float(r) for r in np.broadcast_to(wheel_radius, (n,))]
+        self.half_track = [float(c) for c in np.broadcast_to(half_track, (n,))]
+        self.limits = limits
+        self.layout = CdrLayout(fleet_wheel_state_msg(self.robots, np.zeros(n), np.zeros(n), 0),
+                                _STAMP + [('d', ('velocity', k)) for k in range(2 * n)])
+        self._geometry = list(zip(self.wheel_radius, self.half_track))
+
+    def encode(self, v, w, stamp_ns: int) -> bytes:
+        """Serialized wheel speeds of body velocities v [m/s], w [rad/s] (N,)."""
+        vel = []
+        for vi, wi, (r, c) in zip(v, w, self._geometry):
+            vel.append((vi - c * wi) / r)
+            vel.append((vi + c * wi) / r)
+        return self.layout.encode(*_split(int(stamp_ns)), *vel)
+
+    def decode(self, raw: bytes):
+        """(stamp_ns, v list (N,) [m/s], w list (N,) [rad/s]) in this codec's robot order;
+        MessageError (reason malformed, non_finite, out_of_range) otherwise."""
+        vals = self.layout.decode(raw)
+        if vals is None:
+            from rclpy.serialization import deserialize_message
+            stamp, vel = self._lookup(deserialize_message(raw, JointState))
+        else:
+            stamp, vel = _stamp_ns(vals[0], vals[1], 'wheel states'), vals[2:]
+        v, w = [], []
+        for i, (r, c) in enumerate(self._geometry):
+            om_l, om_r = vel[2 * i], vel[2 * i + 1]
+            vi, wi = _checked_twist(r * (om_r + om_l) / 2, r * (om_r - om_l) / (2 * c),
+                                    self.limits)
+            v.append(vi)
+            w.append(wi)
+        return stamp, v, w
+
+    def _lookup(self, msg: JointState):
+        names = list(msg.name)
+        vel = msg.velocity
+        if len(vel) != len(names):
+            raise MessageError(f'wheel states: {len(names)} names but {len(vel)} velocities')
+        index = {}
+        for k, name in enumerate(names):
+            if name in index:
+                raise MessageError(f'wheel states: {name} listed twice')
+            index[name] = k
+        out = []
+        for robot in self.robots:
+            try:
+                out += [float(vel[index[f'{robot}/left']]), float(vel[index[f'{robot}/right']])]
+            except KeyError:
+                raise MessageError(f'wheel states: no {robot}/left and {robot}/right among '
+                                   f'{len(names)} names') from None
+        st = msg.header.stamp
+        return _stamp_ns(st.sec, st.nanosec, 'wheel states'), out
+
+
+__all__ += ['fleet_wheel_state_msg', 'FleetWheelStateCodec']

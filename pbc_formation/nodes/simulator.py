@@ -21,7 +21,9 @@ Per-robot poses go out under ``mocap.topic_pattern`` / ``mocap.bodies`` (e.g.
 Outputs, once per frame (``control_rate``, default 240 Hz): ``/clock`` (sim time; while
 subscribed),
 ``mocap/poses`` (PoseArray, robots in config order), ``<robot>/pose`` (PoseStamped),
-``<robot>/odom`` (true pose and twist; these two only while someone subscribes),
+``<robot>/odom`` (true pose and twist), ``formation/wheel_states`` (JointState of every
+robot's true wheel speeds, velocity [omega_L, omega_R, ...] rad/s; these three only while
+someone subscribes),
 ``sim/energy`` (the
 true audit: V, kappa_s, phi, dissipated, residual [J]); after a rejected input, at most once
 a second, ``formation/diagnostics`` (status ``pbc_formation/simulator``, rejection counts).
@@ -76,7 +78,7 @@ __all__ = ['SimulatorNode', 'SIMULATOR_PARAMETERS', 'main']
 FAULT_PARAMETERS = ('mocap.jitter', 'brake.damping')   # the simulator's fault models
 NODE_ONLY = {'pose_input', 'sync_tolerance', 'diagnostics_rate', 'mocap.latency',
              'mocap.drop_rate', 'lockstep', 'lockstep_timeout', 'cmd_timeout',
-             'torque_output', 'torque_input'} | \
+             'torque_output', 'torque_input', 'velocity.topic'} | \
     {n for n in PARAMETERS if n.startswith(('driver.', 'input.', 'base.', 'realtime.'))} | \
     set(FAULT_PARAMETERS) | {'pose_timeout', 'driver_timeout'}
 # the base the simulated robots have: torque (effort) or a velocity loop on cmd_vel (issue 7)
@@ -135,6 +137,8 @@ class SimulatorNode(CheckedParameters, InputRejections, Node):
         self._c_array = cv.PoseArrayCodec(n)
         self._c_pose = cv.PoseStampedCodec()
         self._c_odom = [cv.OdometryCodec(r) for r in self.robots]
+        fl = self.cfg.fleet
+        self._c_states = cv.FleetWheelStateCodec(self.robots, fl.wheel_radius, fl.half_track)
         self._c_wheel = cv.WheelCodec()
         self._c_theta = cv.ArrayCodec(','.join(self.robots), n)
         # publishers
@@ -151,6 +155,8 @@ class SimulatorNode(CheckedParameters, InputRejections, Node):
                                               **tp.QUIET_PUB)
         self.pub_odom = [self.create_publisher(Odometry, tp.robot_topic(r, tp.ODOM),
                                                tp.RELIABLE, **tp.QUIET_PUB) for r in self.robots]
+        self.pub_wheel_states = self.create_publisher(JointState, tp.WHEEL_STATES, tp.RELIABLE,
+                                                      **tp.QUIET_PUB)
         # the per-frame publish path (topics.RawPublisher: no per-call Python checks)
         self._fast = tp.FastPublishers(self)
         # subscriptions
@@ -393,6 +399,9 @@ class SimulatorNode(CheckedParameters, InputRejections, Node):
         # the pose frame first (all a controller on differentiated velocities waits for),
         # then the odometry, sent only while someone subscribes
         self._fast('pub_array').publish(self._c_array.encode(fr.x, fr.y, fr.th, stamp))
+        states = self._fast('pub_wheel_states')
+        if states.subscription_count() > 0:
+            states.publish(self._c_states.encode(fr.v.tolist(), fr.w.tolist(), stamp))
         raw_odom, raw_pose = self._fast('pub_odom'), self._fast('pub_pose')
         odom = [i for i, pub in enumerate(raw_odom) if pub.subscription_count() > 0]
         if odom:

@@ -15,6 +15,7 @@ topic                       type                                QoS             
 ``<robot>/wheel_cmd``       sensor_msgs/JointState              reliable, 10       control
 ``<robot>/wheel_torques``   sensor_msgs/JointState              reliable, 10       control
 ``formation/wheel_torques`` sensor_msgs/JointState (fleet)      reliable, 10       control
+``formation/wheel_states``  sensor_msgs/JointState (fleet)      reliable, 10       mocap
 ``formation/energy``        std_msgs/Float64MultiArray          reliable, 10       control
 ``formation/theta_hat``     std_msgs/Float64MultiArray          reliable, 10       control
 ``formation/diagnostics``   diagnostic_msgs/DiagnosticArray     reliable, 10       10 Hz
@@ -27,7 +28,10 @@ topic                       type                                QoS             
 ``formation/wheel_torques`` carries the whole fleet in one message (name
 ``['<robot>/left', '<robot>/right', ...]`` in config order, effort [tau_L, tau_R, ...] N m);
 which of the two torque topics the controller publishes and a driver reads is
-``torque_output`` / ``torque_input`` (:func:`torque_mode`).
+``torque_output`` / ``torque_input`` (:func:`torque_mode`). ``formation/wheel_states`` is
+the fleet's wheel speeds (velocity [omega_L, omega_R, ...] rad/s, the same names), the
+simulator's ground truth like a robot's ``joint_states``; the controller reads it instead of
+every ``<robot>/odom`` with ``velocity.topic`` fleet (auto: the same rule as the torques).
 
 ``driver_status`` is the drivers' heartbeat: the controller learns within ``driver_timeout``
 that a driver process died, where the graph (the DDS participant lease) takes 20 s. DDS
@@ -46,7 +50,8 @@ from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityP
                        qos_profile_sensor_data)
 
 __all__ = ['POSE', 'POSE_ARRAY', 'ODOM', 'CLOCK', 'SIM_ENERGY', 'WHEEL_CMD', 'WHEEL_TORQUES',
-           'FLEET_TORQUES', 'PER_ROBOT_TORQUES_MAX', 'torque_mode', 'suite_topic', 'ENERGY',
+           'FLEET_TORQUES', 'WHEEL_STATES', 'PER_ROBOT_TORQUES_MAX', 'torque_mode',
+           'suite_topic', 'ENERGY',
            'THETA_HAT', 'DIAGNOSTICS', 'MARKERS', 'ESTOP', 'RELIABLE', 'SENSOR', 'LATCHED',
            'robot_topic', 'estop_topic', 'QUIET_PUB', 'QUIET_SUB', 'RawPublisher',
            'FastPublishers', 'DRIVER_STATUS', 'HEARTBEAT', 'HEARTBEAT_PERIOD_S']
@@ -59,6 +64,7 @@ SIM_ENERGY = 'sim/energy'
 WHEEL_CMD = 'wheel_cmd'
 WHEEL_TORQUES = 'wheel_torques'
 FLEET_TORQUES = 'formation/wheel_torques'
+WHEEL_STATES = 'formation/wheel_states'
 ENERGY = 'formation/energy'
 THETA_HAT = 'formation/theta_hat'
 DIAGNOSTICS = 'formation/diagnostics'
