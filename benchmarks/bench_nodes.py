@@ -4,8 +4,10 @@ the controller node at N = 4..100 robots.
 Rows:
 
 * ``lockstep N=4``: ``pbc-formation run --lockstep`` on config/thesis_sim.yaml (APBVC,
-  U = 0.8, seed 0, the file's 30 s), per executor and torque topics (auto = per-robot for 4
-  robots, fleet = ``formation/wheel_torques``); real-time factor = simulated / wall time of
+  U = 0.8, seed 0, the file's 30 s), per executor and torque / velocity topics (auto = the
+  fleet messages ``formation/wheel_torques`` and ``formation/wheel_states`` in this
+  one-process run; per_robot = ``<robot>/wheel_torques`` and ``<robot>/odom``); real-time
+  factor = simulated / wall time of
   the run (discovery and start-up excluded); CPU per cycle = process CPU time of the run
   (all threads) / frames, less sensitive to other load on the machine than wall time.
 * ``lockstep N=16``: the same for 16 robots (:func:`fleet_config`), 10 s.
@@ -41,13 +43,15 @@ def _env_smoke() -> bool:
     return os.environ.get('PBC_BENCH_SMOKE', '').strip() not in ('', '0', 'false', 'no')
 
 
-def _lockstep(executor: str, duration: float | None, config=CONFIG, torques=None) -> dict:
+def _lockstep(executor: str, duration: float | None, config=CONFIG, torques=None,
+              velocities=None) -> dict:
     from pbc_formation.nodes.bringup import run_suite
     s, _ = run_suite(config, lockstep=True, duration=duration, executor=executor,
-                     torques=torques)
+                     torques=torques, velocities=velocities)
     frames = max(s['controller_steps'], 1)
     return {'mode': f'lockstep N={len(s["theta_true"])}', 'executor': executor,
-            'torques': torques or 'auto', 'sim_s': s['duration'], 'wall_s': s['wall_s'],
+            'torques': torques or 'auto', 'velocities': velocities or 'auto',
+            'sim_s': s['duration'], 'wall_s': s['wall_s'],
             'real_time_factor': s['real_time_factor'],
             'cpu_per_cycle_ms': 1e3 * s['cpu_s'] / frames,
             'converged': s['converged'], 't_conv_s': s['t_conv'] or float('nan')}
@@ -282,8 +286,8 @@ def main(smoke: bool | None = None, parts=('lockstep', 'realtime', 'controller')
             if smoke:
                 rows.append(_lockstep(ev, 1.0))
             else:
-                for torques in ('auto', 'fleet'):
-                    rows.append(_lockstep(ev, None, torques=torques))
+                rows.append(_lockstep(ev, None))            # auto: the fleet messages
+                rows.append(_lockstep(ev, None, torques='per_robot', velocities='per_robot'))
                 rows.append(_lockstep('single', None))
                 cfg16 = fleet_config(16, tmp)
                 for torques in ('per_robot', 'fleet'):

@@ -162,3 +162,14 @@ def test_lockstep_on_either_velocity_topic_gives_the_same_run(ctx):
 def test_auto_velocity_topic_follows_the_torque_rule():
     assert tp.torque_mode('auto', tp.PER_ROBOT_TORQUES_MAX) == (True, False)
     assert tp.torque_mode('auto', tp.PER_ROBOT_TORQUES_MAX + 1) == (False, True)
+
+
+def test_one_process_lockstep_run_defaults_to_the_fleet_messages(ctx):
+    _, _, suite = run_suite(SIM, context=ctx, duration=0.1, keep_suite=True)
+    try:
+        ctrl = suite.controller
+        assert ctrl.sub_odom == [] and ctrl.sub_wheel_states is not None
+        assert ctrl.pub_torque == [] and ctrl.pub_fleet is not None
+        assert all(d.fleet_input for d in suite.drivers)
+    finally:
+        suite.close()

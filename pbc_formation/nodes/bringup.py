@@ -246,8 +246,10 @@ def run_suite(config, *, context=None, lockstep: bool = True, scheme=None, uncer
     context is left running (the caller owns it). ``driver_output='velocity'`` runs the
     velocity chain (drivers publish ``cmd_vel``, the simulator's base tracks it; issue 7).
     ``torques`` (auto, per_robot, fleet) sets the controller's ``torque_output`` and the
-    drivers' ``torque_input`` together (None: the config file's values, auto by default);
-    ``velocities`` (auto, per_robot, fleet) the controller's ``velocity.topic``.
+    drivers' ``torque_input`` together, ``velocities`` (auto, per_robot, fleet) the
+    controller's ``velocity.topic``; None: the config file's values, where ``auto`` (the
+    default) means the fleet messages in a lock-step run without ``record`` (nothing outside
+    the process reads the per-robot topics) and the per-robot topics up to 8 robots else.
     """
     import rclpy
     from rclpy.context import Context
@@ -257,6 +259,16 @@ def run_suite(config, *, context=None, lockstep: bool = True, scheme=None, uncer
     cfg = load_config(config, scheme=scheme, uncertainty=uncertainty, seed=seed,
                       duration=duration, **{'driver.output': driver_output})
     # (validates the file and the overrides up front)
+    # the one-process lock-step run: nothing outside this process reads the per-robot torque
+    # and odometry topics, so `auto` means the fleet messages (2 x (N - 1) fewer messages
+    # per frame: CPU per cycle 1.02 -> 0.90 ms at 4 robots); recording or real time keep
+    # the file's rule (per-robot topics up to 8 robots, as the robots and a bag show them)
+    fast = lockstep and not record
+    if torques is None and fast and cfg.values['torque_output'] == 'auto' and \
+            cfg.values['torque_input'] == 'auto':
+        torques = 'fleet'
+    if velocities is None and fast and cfg.values['velocity.topic'] == 'auto':
+        velocities = 'fleet'
     own = context is None
     if own:
         context = Context()
