@@ -214,6 +214,7 @@ class ControllerNode(CheckedParameters, InputRejections, Node):
         self.driver_seen = np.zeros(n, dtype=bool)
         self.driver_local = np.zeros(n, dtype=bool)   # in this process: dies with us
         self.missing = []              # robots whose driver was seen and is gone
+        self._remote_driver = False    # a heartbeat from another process was seen
         self._last_xy = None
         self._last_stale_diag_ns = None
         self.sub_status = [self.create_subscription(
@@ -243,10 +244,14 @@ class ControllerNode(CheckedParameters, InputRejections, Node):
         except (IndexError, StopIteration, ValueError):
             pid = None
         self.driver_local[i] = pid == os.getpid()
+        if not self.driver_local[i]:
+            self._remote_driver = True
         if self.robots[i] in self.missing:
             self._update_missing()
 
     def _update_missing(self):
+        if not self._remote_driver and not self.missing:
+            return      # no driver outside this process ever seen: none can be missing
         late = time.monotonic_ns() - self.driver_last_ns > \
             int(self.values['driver_timeout'] * 1e9)
         watched = self.driver_seen & ~self.driver_local & late
