@@ -10,11 +10,14 @@ real mocap drivers: poses whose source stamps lie within ``sync_tolerance`` form
 named by ``mocap.topic_pattern`` (default ``<robot>/pose``; e.g. ``/vrpn_mocap/{body}/pose``)
 with ``mocap.bodies`` (see :mod:`pbc_formation.nodes.mocap`); bodies missing from dropped
 frames, or late, are counted per body in ``formation/diagnostics``.
-Velocities: ``velocity.source: plant`` takes (v, w) from ``<robot>/odom`` of the same stamp;
-``differentiate`` differentiates and low-pass filters the poses. A frame is processed when
-complete; older incomplete frames are dropped and counted as stale; malformed, non-finite,
-out-of-range, wrong-frame, out-of-order or far-future messages are rejected and counted by
-reason (``input.*`` parameters, :class:`~pbc_formation.nodes.convert.InputLimits`).
+Velocities: ``velocity.source: plant`` takes (v, w) from ``<robot>/odom`` of the same stamp
+or, ``velocity.topic`` fleet (auto: above 8 robots), from the fleet's wheel speeds on
+``formation/wheel_states`` (one JointState, converted with ``wheel_radius`` and
+``half_track``); ``differentiate`` differentiates and low-pass filters the poses. A frame
+is processed when complete; older incomplete frames are dropped and counted as stale;
+malformed, non-finite, out-of-range, wrong-frame, out-of-order or far-future messages are
+rejected and counted by reason (``input.*`` parameters,
+:class:`~pbc_formation.nodes.convert.InputLimits`).
 
 Outputs per processed frame: ``<robot>/wheel_torques`` (JointState, effort [tau_L, tau_R]
 [N m] from :func:`pbc_formation.core.drive.wheel_torques`, header stamp = the frame's stamp)
@@ -41,8 +44,10 @@ held at rest (zero torque to every robot) until it is back: the formation is a j
 and a robot without a driver cannot keep its place.
 
 Parameters: the scenario table of :mod:`pbc_formation.core.config` plus ``pose_input``,
-``sync_tolerance``, ``diagnostics_rate``, ``torque_output`` (start-up only),
-``pose_timeout``, ``driver_timeout``. A change goes through ``Param.check`` and a full
+``sync_tolerance``, ``diagnostics_rate``, ``torque_output``, ``velocity.topic`` (start-up
+only), ``pose_timeout``, ``driver_timeout``, ``realtime.priority`` and ``realtime.gc``
+(start-up only; SCHED_FIFO for the process's threads and the garbage-collector policy,
+:mod:`pbc_formation.nodes.realtime`). A change goes through ``Param.check`` and a full
 :class:`~pbc_formation.core.config.Config` rebuild; an invalid one is rejected with the reason
 and changes nothing; a valid one takes effect on the next control step (gains via
 ``Controller.set_gains``; a new ``scheme`` starts a new controller that keeps theta_hat).
