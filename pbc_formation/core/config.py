@@ -321,6 +321,11 @@ for _q in [
     _p('torque_input', 'str', 'auto', 'driver: read wheel_torques (per_robot) or its entry of '
        'formation/wheel_torques (fleet); auto: as the controller\'s auto',
        choices=('auto', 'per_robot', 'fleet'), read_only=True),
+    _p('velocity.topic', 'str', 'auto', 'controller, with velocity.source plant: the '
+       'velocities from <robot>/odom (per_robot) or from the fleet\'s wheel speeds on '
+       'formation/wheel_states (fleet, JointState, converted with wheel_radius and '
+       'half_track); auto: per_robot up to 8 robots, fleet above (as torque_output)',
+       choices=('auto', 'per_robot', 'fleet'), read_only=True),
 ]:
     PARAMETERS[_q.name] = _q
 
@@ -339,6 +344,21 @@ for _q in [
     _p('driver_timeout', 'float', 0.5, 'controller: a driver whose driver_status heartbeat '
        '(10 Hz) is older than this is missing; the fleet is held at rest', 's', 0.0, 60.0,
        lo_open=True),
+]:
+    PARAMETERS[_q.name] = _q
+
+# Scheduling of the controller process (pbc_formation.nodes.realtime): the stalls of a 240 Hz
+# Python loop on a busy machine are scheduling and garbage collection, not compute.
+for _q in [
+    _p('realtime.priority', 'int', 0, 'controller: SCHED_FIFO priority of the controller '
+       'process\'s threads at start-up (0: normal scheduling; needs CAP_SYS_NICE or an '
+       'rtprio limit, else a warning and normal scheduling; children do not inherit it)',
+       '', 0, 99, read_only=True),
+    _p('realtime.gc', 'str', 'freeze', 'controller: Python garbage collection; freeze: '
+       'gc.freeze() after start-up (the start-up heap is never traversed again); frame: '
+       'also automatic collection off, the young generation collected right after a '
+       "frame's torques are published (and by the fault check while no frame comes); "
+       'auto: Python\'s default', choices=('freeze', 'frame', 'auto'), read_only=True),
 ]:
     PARAMETERS[_q.name] = _q
 

@@ -10,11 +10,14 @@ real mocap drivers: poses whose source stamps lie within ``sync_tolerance`` form
 named by ``mocap.topic_pattern`` (default ``<robot>/pose``; e.g. ``/vrpn_mocap/{body}/pose``)
 with ``mocap.bodies`` (see :mod:`pbc_formation.nodes.mocap`); bodies missing from dropped
 frames, or late, are counted per body in ``formation/diagnostics``.
-Velocities: ``velocity.source: plant`` takes (v, w) from ``<robot>/odom`` of the same stamp;
-``differentiate`` differentiates and low-pass filters the poses. A frame is processed when
-complete; older incomplete frames are dropped and counted as stale; malformed, non-finite,
-out-of-range, wrong-frame, out-of-order or far-future messages are rejected and counted by
-reason (``input.*`` parameters, :class:`~pbc_formation.nodes.convert.InputLimits`).
+Velocities: ``velocity.source: plant`` takes (v, w) from ``<robot>/odom`` of the same stamp
+or, ``velocity.topic`` fleet (auto: above 8 robots), from the fleet's wheel speeds on
+``formation/wheel_states`` (one JointState, converted with ``wheel_radius`` and
+``half_track``); ``differentiate`` differentiates and low-pass filters the poses. A frame
+is processed when complete; older incomplete frames are dropped and counted as stale;
+malformed, non-finite, out-of-range, wrong-frame, out-of-order or far-future messages are
+rejected and counted by reason (``input.*`` parameters,
+:class:`~pbc_formation.nodes.convert.InputLimits`).
 
 Outputs per processed frame: ``<robot>/wheel_torques`` (JointState, effort [tau_L, tau_R]
 [N m] from :func:`pbc_formation.core.drive.wheel_torques`, header stamp = the frame's stamp)
@@ -41,8 +44,10 @@ held at rest (zero torque to every robot) until it is back: the formation is a j
 and a robot without a driver cannot keep its place.
 
 Parameters: the scenario table of :mod:`pbc_formation.core.config` plus ``pose_input``,
-``sync_tolerance``, ``diagnostics_rate``, ``torque_output`` (start-up only),
-``pose_timeout``, ``driver_timeout``. A change goes through ``Param.check`` and a full
+``sync_tolerance``, ``diagnostics_rate``, ``torque_output``, ``velocity.topic`` (start-up
+only), ``pose_timeout``, ``driver_timeout``, ``realtime.priority`` and ``realtime.gc``
+(start-up only; SCHED_FIFO for the process's threads and the garbage-collector policy,
+:mod:`pbc_formation.nodes.realtime`). A change goes through ``Param.check`` and a full
 :class:`~pbc_formation.core.config.Config` rebuild; an invalid one is rejected with the reason
 and changes nothing; a valid one takes effect on the next control step (gains via
 ``Controller.set_gains``; a new ``scheme`` starts a new controller that keeps theta_hat).
@@ -71,18 +76,21 @@ from pbc_formation.nodes import convert as cv
 from pbc_formation.nodes import topics as tp
 from pbc_formation.nodes.backend import ControllerBackend, FrameAssembler
 from pbc_formation.nodes.mocap import MocapMonitor, pose_topics
-from pbc_formation.nodes.rejections import InputRejections
 from pbc_formation.nodes.parameters import (CheckedParameters, check_changes,
                                             declare_from_table, read_values, run_executable)
+from pbc_formation.nodes.realtime import GcPolicy, set_fifo_priority
+from pbc_formation.nodes.rejections import InputRejections
 from pbc_formation.nodes.simulator import SCENARIO_PARAMETERS
 
 __all__ = ['ControllerNode', 'CONTROLLER_PARAMETERS', 'main']
 
 FAULT_PARAMETERS = ('pose_timeout', 'driver_timeout')
+REALTIME_PARAMETERS = ('realtime.priority', 'realtime.gc')
 CONTROLLER_PARAMETERS = SCENARIO_PARAMETERS + ('pose_input', 'sync_tolerance',
                                                'diagnostics_rate',
-                                               'torque_output') + cv.INPUT_PARAMETERS + \
-    FAULT_PARAMETERS
+                                               'torque_output', 'velocity.topic') + \
+    cv.INPUT_PARAMETERS + \
+    FAULT_PARAMETERS + REALTIME_PARAMETERS
 STATUS_NAME = 'pbc_formation/controller'
 
 
@@ -131,9 +139,11 @@ class ControllerNode(CheckedParameters, InputRejections, Node):
                                                       raw=True)]
         # odometry only while velocity.source is plant (each message costs a callback)
         self.sub_odom = []
+        self.sub_wheel_states = None
         self._subscribe_odometry()
         self._init_faults()
         self.add_on_set_parameters_callback(self._on_set_parameters)
+        self._init_realtime()
         self.get_logger().info(
             f'{n} robots, scheme {self.backend.scheme}, input '
             f'{", ".join(self.pose_topics) if self.per_robot else tp.POSE_ARRAY}, velocity '
@@ -149,6 +159,26 @@ class ControllerNode(CheckedParameters, InputRejections, Node):
         self.sub_pose = [self.create_subscription(
             PoseStamped, name, lambda msg, i=i: self._on_pose(i, msg), tp.SENSOR, raw=True)
             for i, name in enumerate(self.pose_topics)]
+
+    # -- scheduling: real-time priority, garbage collection (pbc_formation.nodes.realtime) --
+    def _init_realtime(self):
+        """``realtime.priority``: SCHED_FIFO for this process's threads (a warning if not
+        permitted); ``realtime.gc``: the collector policy, applied last (after the set-up
+        of the node, whose objects it freezes)."""
+        v = self.cfg.values
+        problem = set_fifo_priority(v['realtime.priority'])
+        if problem:
+            self.get_logger().warning(f'realtime.priority {v["realtime.priority"]}: '
+                                      f'{problem}; normal scheduling')
+        self.realtime_priority = 0 if problem else v['realtime.priority']
+        self.gc_policy = GcPolicy(v['realtime.gc'])
+        self.gc_policy.apply()
+
+    def destroy_node(self):
+        policy = getattr(self, 'gc_policy', None)
+        if policy is not None:
+            policy.release()
+        return super().destroy_node()
 
     # -- torque outputs ---------------------------------------------------------------------
     def _make_torque_publishers(self):
@@ -189,6 +219,7 @@ class ControllerNode(CheckedParameters, InputRejections, Node):
         self.driver_seen = np.zeros(n, dtype=bool)
         self.driver_local = np.zeros(n, dtype=bool)   # in this process: dies with us
         self.missing = []              # robots whose driver was seen and is gone
+        self._remote_driver = False    # a heartbeat from another process was seen
         self._last_xy = None
         self._last_stale_diag_ns = None
         self.sub_status = [self.create_subscription(
@@ -218,10 +249,14 @@ class ControllerNode(CheckedParameters, InputRejections, Node):
         except (IndexError, StopIteration, ValueError):
             pid = None
         self.driver_local[i] = pid == os.getpid()
+        if not self.driver_local[i]:
+            self._remote_driver = True
         if self.robots[i] in self.missing:
             self._update_missing()
 
     def _update_missing(self):
+        if not self._remote_driver and not self.missing:
+            return      # no driver outside this process ever seen: none can be missing
         late = time.monotonic_ns() - self.driver_last_ns > \
             int(self.values['driver_timeout'] * 1e9)
         watched = self.driver_seen & ~self.driver_local & late
@@ -242,6 +277,7 @@ class ControllerNode(CheckedParameters, InputRejections, Node):
     def _check(self):
         """Fault checks on the node clock: missing drivers; zero torque while stale."""
         now = self._now_ns()
+        self.gc_policy.idle()
         self._update_missing()
         if self.last_frame_ns is None:
             return
@@ -265,8 +301,11 @@ class ControllerNode(CheckedParameters, InputRejections, Node):
         self.zero_published += 1
 
     def _subscribe_odometry(self):
+        """With ``velocity.source: plant``: every ``<robot>/odom`` or, ``velocity.topic``
+        fleet, the one ``formation/wheel_states``; none otherwise."""
         want = self.cfg.values['velocity.source'] == 'plant'
-        if want and not self.sub_odom:
+        per_robot, _ = tp.torque_mode(self.values['velocity.topic'], len(self.robots))
+        if want and per_robot and not self.sub_odom:
             self.sub_odom = [self.create_subscription(
                 Odometry, tp.robot_topic(r, tp.ODOM), lambda msg, i=i: self._on_odom(i, msg),
                 tp.RELIABLE, raw=True) for i, r in enumerate(self.robots)]
@@ -274,6 +313,12 @@ class ControllerNode(CheckedParameters, InputRejections, Node):
             for sub in self.sub_odom:
                 self.destroy_subscription(sub)
             self.sub_odom = []
+        if want and not per_robot and self.sub_wheel_states is None:
+            self.sub_wheel_states = self.create_subscription(
+                JointState, tp.WHEEL_STATES, self._on_wheel_states, tp.RELIABLE, raw=True)
+        elif not want and self.sub_wheel_states is not None:
+            self.destroy_subscription(self.sub_wheel_states)
+            self.sub_wheel_states = None
 
     def _make_input_codecs(self):
         self.limits = cv.InputLimits.from_values(self.values)
@@ -281,6 +326,9 @@ class ControllerNode(CheckedParameters, InputRejections, Node):
         self._c_array = cv.PoseArrayCodec(len(self.robots), limits=self.limits)
         self._c_pose = cv.PoseStampedCodec(limits=self.limits)
         self._c_odom = [cv.OdometryCodec(r, limits=self.limits) for r in self.robots]
+        fl = self.cfg.fleet
+        self._c_states = cv.FleetWheelStateCodec(self.robots, fl.wheel_radius, fl.half_track,
+                                                 limits=self.limits)
 
     def _make_assembler(self):
         v = self.cfg.values
@@ -376,6 +424,24 @@ class ControllerNode(CheckedParameters, InputRejections, Node):
             return
         self._process(self.assembler.add_twist(i, stamp, v, w))
 
+    def _on_wheel_states(self, msg):
+        """``formation/wheel_states``: every robot's (v, w) from its wheel speeds."""
+        try:
+            stamp, v, w = self._c_states.decode(msg)
+            if self.assembler.need_twist:
+                self._check_stamp(stamp, tp.WHEEL_STATES)
+        except Exception as exc:  # noqa: BLE001
+            self._reject(tp.WHEEL_STATES, exc)
+            return
+        if not self.assembler.need_twist:      # velocity.odom_sync latest
+            if self.cfg.values['velocity.source'] == 'plant':
+                latest = self.latest_odom
+                for i in range(len(self.robots)):
+                    if i not in latest or stamp >= latest[i][0]:
+                        latest[i] = (stamp, v[i], w[i])
+            return
+        self._process(self.assembler.add_twists(stamp, v, w))
+
     # -- control step -----------------------------------------------------------------------
     def _keep_latest_odom(self, i, msg):
         """``velocity.odom_sync: latest``: keep each robot's newest (stamp, v, w)."""
@@ -447,6 +513,7 @@ class ControllerNode(CheckedParameters, InputRejections, Node):
             if self._fast('pub_diag').subscription_count() > 0 or \
                     self._fast('pub_markers').subscription_count() > 0:
                 self.publish_diagnostics(stamp, x, y)
+        self.gc_policy.after_frame()      # realtime.gc frame: the frame is out, collect now
 
     def diagnostics(self) -> dict:
         """The KeyValues of ``formation/diagnostics`` as a dict."""
