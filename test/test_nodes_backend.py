@@ -146,6 +146,28 @@ def test_scalar_plant_integration_is_the_core_rk4():
     np.testing.assert_allclose(out, ref, rtol=1e-14, atol=1e-14)
 
 
+@pytest.mark.parametrize('scheme', ['apbvc', 'rpbsc'])
+def test_plant_audit_on_floats_equals_the_array_audit(scheme, monkeypatch):
+    """The small-fleet energy audit (Python floats) against the array audit: V, kappa_s, phi
+    and D to 1e-12 relative, the residual (a difference of those) to 1e-12 of V(0)."""
+    import pbc_formation.nodes.backend as be
+    cfg = load_config(SIM, scheme=scheme)
+    fast, ref = PlantBackend(cfg), PlantBackend(cfg)
+    rng = np.random.default_rng(11)
+    theta = cfg.estimates().theta
+    for k in range(120):
+        tau_l, tau_r = rng.normal(size=4), rng.normal(size=4)
+        th_hat = theta * (1.0 + 0.02 * k)
+        a = fast.audit(th_hat)
+        monkeypatch.setattr(be, 'SCALAR_MAX_ROBOTS', 0)
+        b = ref.audit(th_hat)
+        monkeypatch.setattr(be, 'SCALAR_MAX_ROBOTS', 24)
+        np.testing.assert_allclose(a[:4], b[:4], rtol=1e-12, atol=0.0)
+        assert abs(a[4] - b[4]) <= 1e-12 * ref.ledger.v0
+        fast.advance(tau_l, tau_r)
+        ref.advance(tau_l, tau_r)
+
+
 def test_cdr_codecs_are_rclpys_serialization():
     from rclpy.serialization import deserialize_message, serialize_message
     from geometry_msgs.msg import PoseArray

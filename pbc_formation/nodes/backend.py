@@ -121,6 +121,7 @@ class PlantBackend:
         self.braked = np.zeros(self.n, dtype=bool)   # robots braked in the last period
         self._queue = collections.deque()
         self._z_prev = None
+        self._audit_data = None
         self.ledger = None
         self.records = {name: [] for name in ('t', 'phi', 'V', 'D', 'residual')}
         self.dropped = 0
@@ -153,18 +154,67 @@ class PlantBackend:
     def audit(self, theta_hat) -> tuple:
         """True energy of the current state; ``theta_hat`` enters V for APBVC only."""
         st = self.state
-        kappa, _ = dyn.kinetic_energy(st, self.fleet.mass, self.fleet.inertia)
-        phi = float(self.formation.potential(st[dyn.X], st[dyn.Y], self.gains.k_s))
-        val = float(lyapunov(kappa, phi, self.fleet.theta, theta_hat, self.gamma))
+        if self.n <= SCALAR_MAX_ROBOTS:
+            kappa, phi, val, dz = self._audit_floats(theta_hat)
+        else:
+            kappa, _ = dyn.kinetic_energy(st, self.fleet.mass, self.fleet.inertia)
+            kappa = float(kappa)
+            phi = float(self.formation.potential(st[dyn.X], st[dyn.Y], self.gains.k_s))
+            val = float(lyapunov(kappa, phi, self.fleet.theta, theta_hat, self.gamma))
+            dz = None if self._z_prev is None else float(np.sum(st[dyn.Z] - self._z_prev))
+            self._z_prev = st[dyn.Z].copy()
         if self.ledger is None:
             self.ledger = EnergyLedger(val)
             res = 0.0
         else:
-            res = float(self.ledger.update(val, float(np.sum(st[dyn.Z] - self._z_prev)),
-                                           self.gains.b_s))
-        self._z_prev = st[dyn.Z].copy()
-        self.energy = (val, float(kappa), phi, float(self.ledger.dissipated), res)
+            res = float(self.ledger.update(val, dz, self.gains.b_s))
+        self.energy = (val, kappa, phi, float(self.ledger.dissipated), res)
         return self.energy
+
+    def _audit_floats(self, theta_hat) -> tuple:
+        """(kappa_s, phi, V, sum dz) on Python floats: the same sums as the array audit
+        (kinetic_energy, potential, lyapunov) for a small fleet, a few times faster."""
+        if self._audit_data is None:
+            fl, form = self.fleet, self.formation
+            lap = form.lap.tolist()
+            n = self.n
+            cols = [[(i, lap[i][j]) for i in range(n) if lap[i][j] != 0.0] for j in range(n)]
+            self._audit_data = (np.broadcast_to(fl.mass, (n,)).tolist(), cols,
+                                form.ox.tolist(), form.oy.tolist(),
+                                np.broadcast_to(fl.theta, (n,)).tolist())
+        mass, cols, ox, oy, theta = self._audit_data
+        x, y, _, v, _, z = self.state.tolist()
+        kappa = 0.0
+        for m, q in zip(mass, v):
+            kappa += m * q * q
+        kappa *= 0.5
+        erx = [a - b for a, b in zip(x, ox)]
+        ery = [a - b for a, b in zip(y, oy)]
+        qx = 0.0
+        qy = 0.0
+        for j, col in enumerate(cols):
+            sx = 0.0
+            sy = 0.0
+            for i, lij in col:
+                sx += erx[i] * lij
+                sy += ery[i] * lij
+            qx += erx[j] * sx
+            qy += ery[j] * sy
+        phi = 0.5 * self.gains.k_s * (qx + qy)
+        val = kappa + phi
+        if self.gamma is not None:
+            est = 0.0
+            for a, b in zip(theta, np.asarray(theta_hat, float).ravel().tolist()):
+                est += (a - b) * (a - b)
+            val += est / (2.0 * self.gamma)
+        zp = self._z_prev
+        dz = None
+        if zp is not None:
+            dz = 0.0
+            for a, b in zip(z, zp):
+                dz += a - b
+        self._z_prev = z
+        return kappa, phi, val, dz
 
     def measure(self, theta_hat, stamp_ns: int | None = None) -> Frame | None:
         """Audit and measure frame ``k``; returns the frame to publish now (or None).
