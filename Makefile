@@ -26,8 +26,9 @@ ROS_ENV = ROS_DOMAIN_ID="$${ROS_DOMAIN_ID:-$$(( $$$$ % 100 + 1 ))}" \
 
 venv: $(STAMP)
 
-# Re-run only when the dependency declarations change; a second `make venv` is a no-op.
-$(STAMP): requirements.txt requirements-lock.txt setup.py setup.cfg
+# Re-run only when the dependency declarations or the C plant kernel change (the editable
+# install builds pbc_formation/core/_plant*.so in place); a second `make venv` is a no-op.
+$(STAMP): requirements.txt requirements-lock.txt setup.py setup.cfg pbc_formation/core/_plant.c
 	@test -x $(VPY) || { echo "creating $(VENV) with $(PYTHON)"; $(PYTHON) -m venv $(VENV); }
 	@$(VPY) -c 'import sys; sys.version_info[:2] == (3, 11) or print("warning: $(VENV) is Python %d.%d; the pins are for 3.11" % sys.version_info[:2])'
 	$(VPY) -m pip install $(PIP_FLAGS) --upgrade pip -c requirements-lock.txt
@@ -77,4 +78,4 @@ clean:
 	find . -path ./$(VENV) -prune -o -name __pycache__ -type d -prune -exec rm -rf {} +
 
 distclean: clean
-	rm -rf $(VENV)
+	rm -rf $(VENV) pbc_formation/core/_plant*.so

@@ -11,20 +11,48 @@ Reduced dynamics per robot (SPEC.md section 1)::
     x' = v cos th,  y' = v sin th,  th' = w
     m v' - m d w^2 = u_s          (H_s = m, Q_sr = -m d w)
     I w' + m d w v = u_r          (H_r = I, Q_rs = +m d w)
+
+Plant kernel: :func:`integrate_hold` runs the C extension ``_plant`` (built by setup.py
+when a C compiler is there) and falls back to the numpy form :func:`integrate_hold_numpy`
+when the module is missing. :data:`PLANT_KERNEL` says which one, and the environment
+variable ``PBC_FORMATION_PLANT`` chooses it at import:
+
+* ``'c'`` (default when built): the RK4 operations of :func:`integrate_hold_numpy` in the
+  same order, four robots at a time, with the kernel's own vectorised sin/cos (fdlibm
+  polynomials, Cody-Waite reduction; within 1 ulp of libm for |th| <= 1e3, 2 ulp to
+  1e5, libm beyond). Equal to the numpy form to 1e-12 relative per hold period (tested);
+  3-8x faster than the numpy form at B = 500, N = 4.
+* ``'c-libm'``: the same kernel robot by robot with libm's cos/sin, bit for bit the numpy
+  form wherever numpy's cos/sin are libm's (tested); about 3x faster than numpy.
+* ``'numpy'``: :func:`integrate_hold_numpy`.
 """
 
 from __future__ import annotations
 
 import math
+import os
 
 import numpy as np
 
-__all__ = ['X', 'Y', 'TH', 'V', 'W', 'Z', 'NSTATE', 'make_state', 'reduced_rhs', 'rk4_step',
-           'integrate_hold', 'integrate_hold_scalar',
+try:
+    from pbc_formation.core import _plant
+except ImportError:     # not built (no compiler): the numpy integrator
+    _plant = None
+PLANT_KERNELS = ('c', 'c-libm', 'numpy')
+_wanted = os.environ.get('PBC_FORMATION_PLANT', 'c')
+if _wanted not in PLANT_KERNELS:
+    raise ValueError(f'PBC_FORMATION_PLANT: invalid value {_wanted!r}; '
+                     f'allowed: {", ".join(PLANT_KERNELS)}')
+
+__all__ = ['X', 'Y', 'TH', 'V', 'W', 'Z', 'NSTATE', 'PLANT_KERNEL', 'PLANT_KERNELS',
+           'make_state', 'reduced_rhs', 'rk4_step', 'integrate_hold', 'integrate_hold_numpy',
+           'integrate_hold_c', 'integrate_hold_scalar',
            'integrate_hold_floats', 'integrate_hold_rows', 'full_matrices', 'kinetic_energy']
 
 X, Y, TH, V, W, Z = range(6)
 NSTATE = 6
+#: the plant kernel :func:`integrate_hold` uses: 'c', 'c-libm' (extension) or 'numpy'
+PLANT_KERNEL = 'numpy' if _plant is None else _wanted
 
 
 def make_state(x, y, th, v=None, w=None) -> np.ndarray:
@@ -67,7 +95,62 @@ def rk4_step(state, u_s, u_r, dt, mass, inertia, theta):
 
 
 def integrate_hold(state, u_s, u_r, period, substeps, mass, inertia, theta):
-    """Advance ``state`` by one control ``period`` [s] in ``substeps`` RK4 steps (ZOH).
+    """Advance ``state`` (..., 6, N) by one control ``period`` [s] in ``substeps`` RK4 steps
+    with the inputs ``u_s``, ``u_r`` (..., N) held (ZOH); returns the new state.
+
+    The C kernel (:func:`integrate_hold_c`) when it is built, else
+    :func:`integrate_hold_numpy` (see :data:`PLANT_KERNEL`).
+    """
+    kernel = 'numpy' if _plant is None else PLANT_KERNEL
+    if kernel == 'numpy':
+        return integrate_hold_numpy(state, u_s, u_r, period, substeps, mass, inertia, theta)
+    return integrate_hold_c(state, u_s, u_r, period, substeps, mass, inertia, theta,
+                            trig='libm' if kernel == 'c-libm' else 'fast')
+
+
+def _as_robot_arrays(shape, arrays):
+    """Contiguous float64 copies (views when already so) broadcast to ``shape`` (..., N);
+    a parameter of shape (N,) stays (N,) (the kernel shares it over the batch)."""
+    n = shape[-1]
+    out = []
+    for a in arrays:
+        a = np.asarray(a, dtype=float)
+        if a.shape != (n,) and a.shape != shape:
+            a = np.broadcast_to(a, shape)
+        out.append(np.ascontiguousarray(a))
+    return out
+
+
+def integrate_hold_c(state, u_s, u_r, period, substeps, mass, inertia, theta, out=None,
+                     trig='fast'):
+    """:func:`integrate_hold_numpy` in the C extension: all sub-steps of the whole batch in
+    one call, no fused multiply-add. ``trig``: ``'fast'`` (the kernel's 4-wide sin/cos) or
+    ``'libm'`` (bit for bit the numpy form where numpy uses libm). ``out``: optional
+    contiguous float64 array of the state's shape to write to (may be ``state`` itself).
+
+    Raises RuntimeError when the extension is not built.
+    """
+    if _plant is None:
+        raise RuntimeError('the C plant kernel (pbc_formation.core._plant) is not built')
+    state = np.ascontiguousarray(state, dtype=float)
+    if state.ndim < 2 or state.shape[-2] != NSTATE:
+        raise ValueError(f'state: shape (..., 6, N) expected, got {state.shape}')
+    shape = state.shape[:-2] + state.shape[-1:]
+    u_s, u_r = (np.ascontiguousarray(np.broadcast_to(np.asarray(u, dtype=float), shape))
+                for u in (u_s, u_r))
+    mass, inertia, theta = _as_robot_arrays(shape, (mass, inertia, theta))
+    if out is None:
+        out = np.empty_like(state)
+    h = period / substeps
+    if trig not in ('fast', 'libm'):
+        raise ValueError(f"trig: invalid value {trig!r}; allowed: 'fast', 'libm'")
+    _plant.integrate_hold(state, out, u_s, u_r, mass, inertia, theta, shape[-1],
+                          h, 0.5 * h, h / 6.0, int(substeps), trig == 'fast')
+    return out
+
+
+def integrate_hold_numpy(state, u_s, u_r, period, substeps, mass, inertia, theta):
+    """:func:`integrate_hold` on numpy arrays (the reference and the fallback).
 
     The same classical RK4 as :func:`rk4_step`, operation for operation (results are bit
     for bit equal), written on the rows of the state: x, y and z do not feed back into the

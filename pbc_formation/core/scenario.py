@@ -109,6 +109,8 @@ def simulate_batch(cfg: Config, scheme: str | None = None, uncertainties=None, s
     of a small fleet (B = 1, scalar controller) runs the loop on Python floats with the
     scalar plant (:func:`~pbc_formation.core.dynamics.integrate_hold_floats`), the same
     operations in the same order as the array loop, so the results agree to rounding.
+    ``meta['plant']`` names the plant integrator: ``'floats'`` (that loop), else
+    :data:`~pbc_formation.core.dynamics.PLANT_KERNEL` (``'c'`` or ``'numpy'``).
     """
     scheme = scheme or cfg.scheme
     v = cfg.values
@@ -122,8 +124,10 @@ def simulate_batch(cfg: Config, scheme: str | None = None, uncertainties=None, s
     wall0 = time.perf_counter()
     if b == 1 and su.ctrl.impl == 'scalar':
         fin = _loop_single(su, record)
+        plant = 'floats'
     else:
         fin = _loop_batch(su, record)
+        plant = dyn.PLANT_KERNEL
     wall = time.perf_counter() - wall0
     ctrl, gains, fleet = su.ctrl, su.gains, su.fleet
     theta = fleet.theta
@@ -158,7 +162,8 @@ def simulate_batch(cfg: Config, scheme: str | None = None, uncertainties=None, s
     return SimResult(scheme=scheme, t=tgrid, series=fin['series'], summaries=summaries,
                      wall_s=wall,
                      meta={'robots': list(fleet.names), 'control_rate': v['control_rate'],
-                           'substeps': su.sub, 'k_s': gains.k_s, 'phi_stop': gains.phi_stop})
+                           'substeps': su.sub, 'k_s': gains.k_s, 'phi_stop': gains.phi_stop,
+                           'plant': plant})
 
 
 _VEC_NAMES = ('x', 'y', 'th', 'v', 'w', 'theta_hat', 'u_s', 'u_r')

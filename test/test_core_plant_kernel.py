@@ -1,0 +1,221 @@
+"""The C plant kernel (core/_plant.c) against the numpy integrator, and the fallback.
+
+Both kernels do the RK4 operations of ``integrate_hold_numpy`` in the same order with no
+fused multiply-add. Tolerances, over one hold period:
+
+* ``trig='libm'``: libm's cos/sin, so where numpy's cos/sin are libm's (checked here on a
+  sample; true on the development machines) the result is equal bit for bit, asserted.
+  Elsewhere (a numpy with its own SIMD cos/sin) 1e-12 relative, absolute floor 1e-12.
+* ``trig='fast'`` (the default kernel): its own sin/cos, within 1 ulp of libm's for
+  |x| <= 1e3 and 2 ulp to 1e5 (asserted on a sample), libm's beyond; the state then
+  agrees with the numpy form to 1e-12 relative with an absolute floor of 1e-12 (state
+  units; the differences seen are ~1e-16 relative).
+"""
+
+import math
+import os
+from pathlib import Path
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from pbc_formation.core import dynamics as dyn
+
+REPO = Path(__file__).resolve().parents[1]
+REL = 1e-12
+ABS = 1e-12
+
+needs_c = pytest.mark.skipif(dyn._plant is None, reason='C plant kernel not built')
+
+
+def _numpy_trig_is_libm() -> bool:
+    a = np.random.default_rng(5).uniform(-200.0, 200.0, 4000)
+    c, s = np.cos(a), np.sin(a)
+    return all(c[i] == math.cos(q) and s[i] == math.sin(q) for i, q in enumerate(a.tolist()))
+
+
+BIT_EXACT = _numpy_trig_is_libm()
+
+
+def _check(c_out, np_out, trig='libm'):
+    if BIT_EXACT and trig == 'libm':
+        np.testing.assert_array_equal(c_out, np_out)
+    else:
+        np.testing.assert_allclose(c_out, np_out, rtol=REL, atol=ABS)
+
+
+finite = dict(allow_nan=False, allow_infinity=False)
+
+
+@needs_c
+@settings(max_examples=200, deadline=None)
+@given(b=st.integers(1, 6), n=st.integers(1, 7), substeps=st.integers(1, 12),
+       period=st.floats(1e-4, 0.05), seed=st.integers(0, 2**32 - 1),
+       scale_th=st.sampled_from([1.0, 10.0, 1e3]), per_scenario=st.booleans(),
+       trig=st.sampled_from(['fast', 'libm']))
+def test_c_kernel_equals_numpy(b, n, substeps, period, seed, scale_th, per_scenario, trig):
+    rng = np.random.default_rng(seed)
+    shape = (b, n)
+    state = dyn.make_state(rng.normal(size=shape) * 3, rng.normal(size=shape) * 3,
+                           rng.normal(size=shape) * scale_th, rng.normal(size=shape),
+                           rng.normal(size=shape) * 3)
+    state[:, dyn.Z] = rng.uniform(0, 10, size=shape)
+    u_s, u_r = rng.normal(size=shape) * 20, rng.normal(size=shape) * 2
+    pshape = shape if per_scenario else (n,)
+    mass = rng.uniform(0.1, 10.0, pshape)
+    inertia = rng.uniform(0.01, 1.0, pshape)
+    theta = mass * rng.uniform(0.0, 0.3, pshape)
+    with np.errstate(all='ignore'):     # a fast spin may overflow; NaN equals NaN here
+        ref = dyn.integrate_hold_numpy(state, u_s, u_r, period, substeps, mass, inertia,
+                                       theta)
+    out = dyn.integrate_hold_c(state, u_s, u_r, period, substeps, mass, inertia, theta,
+                               trig=trig)
+    assert out.shape == ref.shape
+    _check(out, ref, trig)
+    # in place gives the same
+    work = state.copy()
+    dyn.integrate_hold_c(work, u_s, u_r, period, substeps, mass, inertia, theta, out=work,
+                         trig=trig)
+    np.testing.assert_array_equal(work, out)
+
+
+@needs_c
+@given(th=st.floats(-1e4, 1e4, **finite), v=st.floats(-5, 5, **finite),
+       w=st.floats(-20, 20, **finite), u_s=st.floats(-100, 100, **finite),
+       u_r=st.floats(-10, 10, **finite), m=st.floats(0.05, 20, **finite),
+       inertia=st.floats(0.005, 2, **finite), d=st.floats(0, 0.5, **finite))
+@settings(max_examples=300, deadline=None)
+def test_c_kernel_equals_numpy_one_robot(th, v, w, u_s, u_r, m, inertia, d):
+    """Unbatched (6, N) state, scalar parameters broadcast."""
+    state = dyn.make_state([0.5], [-1.0], [th], [v], [w])
+    args = (np.array([u_s]), np.array([u_r]), 1 / 240, 5, m, inertia, m * d)
+    with np.errstate(all='ignore'):
+        ref = dyn.integrate_hold_numpy(state, *args)
+    for trig in ('fast', 'libm'):
+        _check(dyn.integrate_hold_c(state, *args, trig=trig), ref, trig)
+
+
+def _ulps(a, ref):
+    """|a - ref| in units of the last place of ref (elementwise)."""
+    return np.abs(a - ref) / np.spacing(np.abs(ref))
+
+
+def _sincos(x, fast):
+    s, c = np.empty_like(x), np.empty_like(x)
+    dyn._plant.sincos(x, s, c, fast)
+    return s, c
+
+
+@needs_c
+@pytest.mark.parametrize('limit,ulp', [(1.0, 1.0), (1e3, 1.0), (1e5, 2.0)])
+def test_fast_trig_within_ulps_of_libm(limit, ulp):
+    x = np.random.default_rng(9).uniform(-limit, limit, 200001)
+    s, c = _sincos(x, True)
+    ls, lc = _sincos(x, False)
+    for fast, ref in ((s, ls), (c, lc)):
+        err = np.abs(fast - ref) / np.spacing(np.abs(ref))
+        assert err.max() <= ulp
+        assert np.mean(err > 0) < 0.1      # mostly the same bits
+    # and the libm path is numpy's wherever numpy uses libm
+    if BIT_EXACT:
+        np.testing.assert_array_equal(ls, np.sin(x))
+        np.testing.assert_array_equal(lc, np.cos(x))
+
+
+@needs_c
+def test_fast_trig_outside_its_range_uses_libm():
+    x = np.array([2e5, -3e7, 1e300, np.inf, -np.inf, np.nan, -1e5 - 1.0, 0.25, 7.0, -0.0])
+    s, c = _sincos(x, True)
+    ls, lc = _sincos(x, False)
+    big = ~(np.abs(x) <= 1e5)
+    np.testing.assert_array_equal(s[big], ls[big])
+    np.testing.assert_array_equal(c[big], lc[big])
+    np.testing.assert_allclose(s[~big], ls[~big], rtol=2.3e-16, atol=0)
+    np.testing.assert_allclose(c[~big], lc[~big], rtol=2.3e-16, atol=0)
+    # the plant kernel takes the same path: a lane out of range next to lanes in range
+    n = x.size
+    state = dyn.make_state(np.zeros(n), np.zeros(n), x, np.ones(n), np.zeros(n))
+    zero, one = np.zeros(n), np.ones(n)
+    fast = dyn.integrate_hold_c(state, zero, zero, 0.01, 1, one, one, zero, trig='fast')
+    libm = dyn.integrate_hold_c(state, zero, zero, 0.01, 1, one, one, zero, trig='libm')
+    np.testing.assert_array_equal(fast[:, big], libm[:, big])
+
+
+@needs_c
+def test_c_kernel_rejects_bad_buffers():
+    state = np.zeros((2, 6, 4))
+    u = np.zeros((2, 4))
+    p = np.ones(4)
+    out = np.empty_like(state)
+    with pytest.raises(ValueError):
+        dyn._plant.integrate_hold(state, out, u, u, np.ones(3), p, p, 4, 0.1, 0.05, 0.1 / 6, 1)
+    with pytest.raises(TypeError):
+        dyn._plant.integrate_hold(state, out.astype(np.float32), u, u, p, p, p, 4, 0.1, 0.05,
+                                  0.1 / 6, 1)
+    with pytest.raises(ValueError):
+        dyn.integrate_hold_c(np.zeros((2, 5, 4)), u, u, 0.1, 1, p, p, p)
+    with pytest.raises(ValueError):
+        dyn.integrate_hold_c(state, u, u, 0.1, 1, p, p, p, trig='exact')
+
+
+def test_dispatch_follows_kernel(monkeypatch):
+    """integrate_hold is the C kernel when built, the numpy form when the module is gone."""
+    rng = np.random.default_rng(2)
+    state = dyn.make_state(*(rng.normal(size=(3, 4)) for _ in range(5)))
+    args = (rng.normal(size=(3, 4)), rng.normal(size=(3, 4)), 1 / 240, 5,
+            np.array([6.7, 3.4, 3.4, 4.2]), np.array([.1, .4, .075, .2]),
+            np.array([.67, .85, .408, .315]))
+    ref = dyn.integrate_hold_numpy(state, *args)
+    trig = 'libm' if dyn.PLANT_KERNEL == 'c-libm' else 'fast'
+    _check(dyn.integrate_hold(state, *args), ref, trig)
+    if dyn._plant is not None:
+        np.testing.assert_array_equal(dyn.integrate_hold(state, *args),
+                                      dyn.integrate_hold_c(state, *args, trig=trig))
+    monkeypatch.setattr(dyn, '_plant', None)
+    np.testing.assert_array_equal(dyn.integrate_hold(state, *args), ref)
+    with pytest.raises(RuntimeError):
+        dyn.integrate_hold_c(state, *args)
+
+
+FALLBACK = '''
+import sys
+sys.modules['pbc_formation.core._plant'] = None     # the extension cannot be imported
+from pbc_formation.core import dynamics as dyn
+from pbc_formation.core.config import load_config
+from pbc_formation.core.scenario import simulate_batch
+assert dyn.PLANT_KERNEL == 'numpy', dyn.PLANT_KERNEL
+assert sys.argv[2] == 'env' or dyn._plant is None
+cfg = load_config(sys.argv[1])
+res = simulate_batch(cfg, 'apbvc', [0.8, 0.2], [0, 1], 0.5, record=False)
+print(dyn.PLANT_KERNEL, res.meta['plant'], res.summaries[0]['phi_final'])
+'''
+
+
+@pytest.mark.parametrize('how', ['missing', 'env'])
+def test_fallback_without_extension(how, tmp_path):
+    """No module (or PBC_FORMATION_PLANT=numpy): the numpy plant, no error, same results."""
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(REPO)] + [
+        p for p in os.environ.get('PYTHONPATH', '').split(os.pathsep) if p]))
+    code = FALLBACK
+    if how == 'env':
+        env['PBC_FORMATION_PLANT'] = 'numpy'
+        code = code.replace("sys.modules['pbc_formation.core._plant'] = None", 'pass')
+    config = str(REPO / 'config' / 'thesis_sim.yaml')
+    proc = subprocess.run([sys.executable, '-c', code, config, how], cwd=tmp_path, env=env,
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    kernel, meta, phi = proc.stdout.split()
+    assert kernel == meta == 'numpy'
+    from pbc_formation.core.config import load_config
+    from pbc_formation.core.scenario import simulate_batch
+    here = simulate_batch(load_config(REPO / 'config' / 'thesis_sim.yaml'), 'apbvc',
+                          [0.8, 0.2], [0, 1], 0.5, record=False)
+    assert here.meta['plant'] == dyn.PLANT_KERNEL
+    if BIT_EXACT and dyn.PLANT_KERNEL in ('c-libm', 'numpy'):
+        assert float(phi) == here.summaries[0]['phi_final']
+    else:
+        assert float(phi) == pytest.approx(here.summaries[0]['phi_final'], rel=1e-9)
