@@ -85,3 +85,23 @@ def test_manifold_distance_is_exact(heading):
 def test_wrap_angle():
     np.testing.assert_allclose(wrap_angle([0, np.pi + 0.1, -np.pi - 0.1, 4 * np.pi + 0.2]),
                                [0, -np.pi + 0.1, np.pi - 0.1, 0.2], atol=1e-12)
+
+
+def test_wrap_angle_equals_numpy_remainder():
+    """The fast path of wrap_angle is numpy's (a + pi) % (2 pi) - pi bit for bit."""
+    from pbc_formation.core.formation import wrap_angle
+    rng = np.random.default_rng(4)
+    two_pi = 2.0 * np.pi
+    a = np.concatenate([rng.uniform(-4, 4, 20000), rng.uniform(-100, 100, 20000),
+                        np.array([0.0, -0.0, np.pi, -np.pi, -np.pi - 1e-16, np.pi + 1e-16,
+                                  two_pi - np.pi, -two_pi - np.pi, 3 * np.pi, np.inf, -np.inf,
+                                  np.nan, 1e300, -5e-324, np.nextafter(-np.pi, 0.0),
+                                  np.nextafter(np.pi, 0.0)])])
+    with np.errstate(invalid='ignore'):
+        ref = (a + np.pi) % two_pi - np.pi
+        out = wrap_angle(a)
+        np.testing.assert_array_equal(out, ref)
+        assert np.array_equal(np.signbit(out), np.signbit(ref))
+        np.testing.assert_array_equal(wrap_angle(a.reshape(4, -1)), ref.reshape(4, -1))
+        for q in a[-16:]:
+            np.testing.assert_array_equal(wrap_angle(q), (q + np.pi) % two_pi - np.pi)

@@ -25,6 +25,8 @@ variable ``PBC_FORMATION_PLANT`` chooses it at import:
 * ``'c-libm'``: the same kernel robot by robot with libm's cos/sin, bit for bit the numpy
   form wherever numpy's cos/sin are libm's (tested); about 3x faster than numpy.
 * ``'numpy'``: :func:`integrate_hold_numpy`.
+
+:func:`cos_sin` gives the vectorised controllers the same choice of cos/sin (one pass).
 """
 
 from __future__ import annotations
@@ -45,14 +47,30 @@ if _wanted not in PLANT_KERNELS:
                      f'allowed: {", ".join(PLANT_KERNELS)}')
 
 __all__ = ['X', 'Y', 'TH', 'V', 'W', 'Z', 'NSTATE', 'PLANT_KERNEL', 'PLANT_KERNELS',
-           'make_state', 'reduced_rhs', 'rk4_step', 'integrate_hold', 'integrate_hold_numpy',
-           'integrate_hold_c', 'integrate_hold_scalar',
+           'make_state', 'cos_sin', 'reduced_rhs', 'rk4_step', 'integrate_hold',
+           'integrate_hold_numpy', 'integrate_hold_c', 'integrate_hold_scalar',
            'integrate_hold_floats', 'integrate_hold_rows', 'full_matrices', 'kinetic_energy']
 
 X, Y, TH, V, W, Z = range(6)
 NSTATE = 6
 #: the plant kernel :func:`integrate_hold` uses: 'c', 'c-libm' (extension) or 'numpy'
 PLANT_KERNEL = 'numpy' if _plant is None else _wanted
+
+
+def cos_sin(a):
+    """(cos a, sin a) for an array ``a`` [rad], in one pass with the plant kernel's trig:
+    the kernel's 4-wide sin/cos for ``PLANT_KERNEL == 'c'`` (within 1 ulp of libm for
+    |a| <= 1e3, see the module docstring), libm's for ``'c-libm'`` (numpy's bits where numpy
+    uses libm), ``np.cos``, ``np.sin`` for ``'numpy'``.
+    """
+    a = np.asarray(a, dtype=float)
+    if PLANT_KERNEL == 'numpy' or _plant is None:
+        return np.cos(a), np.sin(a)
+    a = np.ascontiguousarray(a)
+    c = np.empty_like(a)
+    s = np.empty_like(a)
+    _plant.sincos(a, s, c, PLANT_KERNEL == 'c')
+    return c, s
 
 
 def make_state(x, y, th, v=None, w=None) -> np.ndarray:
@@ -108,14 +126,15 @@ def integrate_hold(state, u_s, u_r, period, substeps, mass, inertia, theta):
                             trig='libm' if kernel == 'c-libm' else 'fast')
 
 
-def _as_robot_arrays(shape, arrays):
-    """Contiguous float64 copies (views when already so) broadcast to ``shape`` (..., N);
-    a parameter of shape (N,) stays (N,) (the kernel shares it over the batch)."""
+def _as_robot_arrays(shape, arrays, shared=True):
+    """Contiguous float64 copies (the arrays themselves when already so) broadcast to
+    ``shape`` (..., N); with ``shared``, one of shape (N,) stays (N,) (the kernel shares it
+    over the batch)."""
     n = shape[-1]
     out = []
     for a in arrays:
         a = np.asarray(a, dtype=float)
-        if a.shape != (n,) and a.shape != shape:
+        if a.shape != shape and not (shared and a.shape == (n,)):
             a = np.broadcast_to(a, shape)
         out.append(np.ascontiguousarray(a))
     return out
@@ -136,8 +155,7 @@ def integrate_hold_c(state, u_s, u_r, period, substeps, mass, inertia, theta, ou
     if state.ndim < 2 or state.shape[-2] != NSTATE:
         raise ValueError(f'state: shape (..., 6, N) expected, got {state.shape}')
     shape = state.shape[:-2] + state.shape[-1:]
-    u_s, u_r = (np.ascontiguousarray(np.broadcast_to(np.asarray(u, dtype=float), shape))
-                for u in (u_s, u_r))
+    u_s, u_r = _as_robot_arrays(shape, (u_s, u_r), shared=False)
     mass, inertia, theta = _as_robot_arrays(shape, (mass, inertia, theta))
     if out is None:
         out = np.empty_like(state)

@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from pbc_formation.core.arrays import sum_robots
+
 __all__ = ['lyapunov', 'EnergyLedger']
 
 
@@ -22,7 +24,7 @@ def lyapunov(kappa_s, phi, theta_true, theta_hat, gamma=None):
     value = np.asarray(kappa_s) + np.asarray(phi)
     if gamma is not None:
         err = np.asarray(theta_true) - np.asarray(theta_hat)
-        value = value + np.sum(err * err, axis=-1) / (2.0 * gamma)
+        value = value + sum_robots(err * err) / (2.0 * gamma)
     return value
 
 

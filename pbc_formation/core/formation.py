@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from pbc_formation.core.arrays import sum_robots
+from pbc_formation.core.dynamics import cos_sin
 from pbc_formation.core.errors import ConfigError
 
 __all__ = ['GRAPH_PRESETS', 'SHAPE_PRESETS', 'edges_for', 'laplacian', 'shape_offsets',
@@ -114,7 +116,7 @@ def _err(x, y, ox, oy):
 def potential(x, y, ox, oy, lap, k_s):
     """phi = 1/2 k_s [ex^T L ex + ey^T L ey] [J], shape (...)."""
     ex, ey = _err(x, y, ox, oy)
-    return 0.5 * k_s * (np.sum(ex * (ex @ lap), axis=-1) + np.sum(ey * (ey @ lap), axis=-1))
+    return 0.5 * k_s * (sum_robots(ex * (ex @ lap)) + sum_robots(ey * (ey @ lap)))
 
 
 def gradient(x, y, ox, oy, lap):
@@ -127,8 +129,11 @@ def gradient(x, y, ox, oy, lap):
 
 
 def projected_gradient(ex, ey, th, k_s):
-    """g_i = k_s (cos th_i e_x,i + sin th_i e_y,i) [N], D_s^T (dphi/ds)^T of (3.1)."""
-    return k_s * (np.cos(th) * ex + np.sin(th) * ey)
+    """g_i = k_s (cos th_i e_x,i + sin th_i e_y,i) [N], D_s^T (dphi/ds)^T of (3.1).
+
+    cos and sin by :func:`~pbc_formation.core.dynamics.cos_sin` (the plant kernel's)."""
+    c, s = cos_sin(th)
+    return k_s * (c * ex + s * ey)
 
 
 def formation_error(x, y, ox, oy):
@@ -195,11 +200,34 @@ class Formation:
         """phi(s) [J], shape (...)."""
         return potential(x, y, self.ox, self.oy, self.lap, k_s)
 
+    def errors_and_potential(self, x, y, k_s):
+        """(e_x, e_y, phi): :meth:`errors` and :meth:`potential` sharing s - o_d and the
+        products with L (the same operations, so the same bits as the two calls)."""
+        rx, ry = _err(x, y, self.ox, self.oy)
+        ex, ey = rx @ self.lap, ry @ self.lap
+        return ex, ey, 0.5 * k_s * (sum_robots(rx * ex) + sum_robots(ry * ey))
+
     def error(self, x, y):
         """Formation error [m], translation removed, shape (...)."""
         return formation_error(x, y, self.ox, self.oy)
 
 
+_TWO_PI = 2.0 * np.pi
+
+
 def wrap_angle(a):
-    """Wrap angles [rad] to [-pi, pi)."""
-    return (np.asarray(a) + np.pi) % (2.0 * np.pi) - np.pi
+    """Wrap angles [rad] to [-pi, pi): (a + pi) mod 2 pi - pi, numpy's ``%``, bit for bit.
+
+    numpy's float ``%`` is fmod plus a sign fix, and fmod(r, 2 pi) = r exactly for
+    |r| < 2 pi; so there the result is r, or r + 2 pi for r < 0 (a -0.0 that numpy turns
+    into +0.0 gives the same -pi after the shift). Only the other entries (|r| >= 2 pi,
+    NaN, inf) take numpy's ``%``, which costs ~20 ns an entry.
+    """
+    r = np.asarray(a) + np.pi
+    if r.ndim == 0:
+        return r % _TWO_PI - np.pi
+    out = np.where(r < 0.0, r + _TWO_PI, r)
+    far = ~(np.abs(r) < _TWO_PI)
+    if far.any():
+        out[far] = r[far] % _TWO_PI
+    return out - np.pi

@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from pbc_formation.core import drive
+from pbc_formation.core.arrays import sum_robots
 from pbc_formation.core import dynamics as dyn
 from pbc_formation.core.config import Config
 from pbc_formation.core.controllers import make_controller
@@ -177,11 +178,23 @@ def _loop_batch(su: _Setup, record: bool) -> dict:
     mass, inertia, theta = fleet.mass, fleet.inertia, fleet.theta
     gamma, rng, estimator = su.gamma, su.rng, su.estimator
     state = su.state
+    k_s = gains.k_s
+    noisy = su.pos_std > 0 or su.yaw_std > 0
 
     def true_energy(st, theta_hat):
-        kappa, _ = dyn.kinetic_energy(st, mass, inertia)
-        phi = form.potential(st[:, dyn.X], st[:, dyn.Y], gains.k_s)
+        # kappa_s of dyn.kinetic_energy (the same operations), phi of the true positions
+        v = st[:, dyn.V]
+        kappa = 0.5 * sum_robots(mass * v * v)
+        phi = form.potential(st[:, dyn.X], st[:, dyn.Y], k_s)
         return phi, lyapunov(kappa, phi, theta, theta_hat, gamma)
+
+    def not_finite(st):
+        # a finite sum means every entry is finite; only other rows are looked at entry by
+        # entry (a sum can overflow), so this is ~isfinite(st).all(axis=(-2, -1))
+        bad = ~np.isfinite(np.add.reduce(st.reshape(b, -1), axis=-1))
+        if bad.any():
+            bad[bad] = ~np.isfinite(st[bad]).all(axis=(-2, -1))
+        return bad
 
     phi0, v0 = true_energy(state, ctrl.state.theta_hat)
     ledger = EnergyLedger(v0)
@@ -204,18 +217,21 @@ def _loop_batch(su: _Setup, record: bool) -> dict:
             x, y, th = state[:, dyn.X], state[:, dyn.Y], state[:, dyn.TH]
             phi, val = true_energy(state, ctrl.state.theta_hat)
             z = state[:, dyn.Z]
-            res = ledger.update(val, np.sum(z - z_prev, axis=-1), ctrl.gains.b_s)
+            res = ledger.update(val, sum_robots(z - z_prev), ctrl.gains.b_s)
             z_prev = z
             hit = (phi <= phi_stop) & np.isnan(t_conv)
             if hit.any():
                 t_conv[hit] = t
-            bad = ~np.isfinite(state).all(axis=(-2, -1)) | (np.abs(phi) > 1e12)
+            bad = not_finite(state) | (np.abs(phi) > 1e12)
             newly = bad & ~diverged
             if newly.any():
                 t_div[newly] = t
                 diverged |= newly
             # measurement and control for this instant
-            mx, my, mth = add_pose_noise(rng, x, y, th, su.pos_std, su.yaw_std)
+            if noisy:
+                mx, my, mth = add_pose_noise(rng, x, y, th, su.pos_std, su.yaw_std)
+            else:
+                mx, my, mth = x, y, th
             if estimator is not None:
                 mv, mw = estimator.update(mx, my, mth, dt if k > 0 else 0.0)
             else:

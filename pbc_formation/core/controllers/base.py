@@ -25,6 +25,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from pbc_formation.core.arrays import sum_robots
+from pbc_formation.core.dynamics import cos_sin
 from pbc_formation.core.formation import Formation, projected_gradient, wrap_angle
 
 __all__ = ['Gains', 'ControllerState', 'ControlOutput', 'Controller']
@@ -165,11 +167,12 @@ class Controller(abc.ABC):
             return x, y, th
         h = 0.5 * dt
         thm = th + 0.5 * h * w
-        return x + h * v * np.cos(thm), y + h * v * np.sin(thm), th + h * w
+        hv = h * v
+        c, s = cos_sin(thm)
+        return x + hv * c, y + hv * s, th + h * w
 
     def _common(self, x, y, th):
-        ex, ey = self.formation.errors(x, y)
-        phi = self.formation.potential(x, y, self.gains.k_s)
+        ex, ey, phi = self.formation.errors_and_potential(x, y, self.gains.k_s)
         g = projected_gradient(ex, ey, th, self.gains.k_s)
         return ex, ey, phi, g
 
@@ -177,9 +180,9 @@ class Controller(abc.ABC):
         """Latch the practical stop (end of Sec. 3.2 / 4.2) and re-arm if phi grew back."""
         gn = self.gains
         st = self.state
-        speed = np.sqrt(np.sum(v * v, axis=-1))
+        speed = np.sqrt(sum_robots(v * v))
         newly = (~st.stopped) & (phi <= gn.phi_stop) & (speed <= gn.stop_speed)
-        if np.any(newly):
+        if newly.any():
             final = hold_heading if np.isnan(gn.final_heading) else np.full_like(
                 hold_heading, gn.final_heading)
             st.ref_heading = np.where(newly, final, st.ref_heading)
@@ -187,7 +190,7 @@ class Controller(abc.ABC):
             st.stopped = st.stopped | newly
         if gn.restart_ratio > 0:
             resume = st.stopped & (phi > gn.restart_ratio * gn.phi_stop)
-            if np.any(resume):
+            if resume.any():
                 st.stopped = st.stopped & ~resume
                 st.ref_t0 = np.where(resume, t, st.ref_t0)
                 st.t_last_switch = np.where(resume, t, st.t_last_switch)

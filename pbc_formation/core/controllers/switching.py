@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from pbc_formation.core.arrays import max_robots, sum_robots
 from pbc_formation.core.controllers.base import ControlOutput, Controller
 from pbc_formation.core.formation import ManifoldDistance
 
@@ -55,21 +56,38 @@ class PBSC(Controller):
         return np.where(self.state.stopped, self.state.ref_heading, hd)
 
     def _supervise(self, t, ex, ey, phi, th, v, w):
+        """Practical stop and the switching rule; returns the switch flags (...).
+
+        The cheap conditions (not stopped, phi, speed, dwell) are taken first; the settled
+        headings and dist(s, G_sigma) only for the scenarios that pass them (the same
+        decisions as evaluating all of them everywhere)."""
         gn = self.gains
         st = self.state
         hd = np.asarray(gn.headings, dtype=float)[st.sigma]
         self._practical_stop(t, phi, v, hd)
-        dist = self._dist(ex, ey, st.sigma)
-        speed = np.sqrt(np.sum(v * v, axis=-1))
-        settled = (np.max(np.abs(self.heading_error(th, hd[..., None])), axis=-1)
-                   <= gn.heading_tol) & (np.max(np.abs(w), axis=-1) <= gn.rate_tol)
-        switch = ((~st.stopped) & (phi > gn.phi_stop) & (dist <= gn.delta_m)
-                  & (speed <= gn.eps_v) & settled & (t - st.t_last_switch >= gn.min_dwell))
-        if np.any(switch):
+        speed = np.sqrt(sum_robots(v * v))
+        switch = ((~st.stopped) & (phi > gn.phi_stop) & (speed <= gn.eps_v)
+                  & (t - st.t_last_switch >= gn.min_dwell))
+        if not switch.any():
+            return switch
+        if switch.ndim:     # the candidates only
+            cand = switch
+            ex, ey, th, w, hd, sigma = ex[cand], ey[cand], th[cand], w[cand], hd[cand], \
+                st.sigma[cand]
+        else:
+            sigma = st.sigma
+        ok = (max_robots(np.abs(self.heading_error(th, hd[..., None]))) <= gn.heading_tol) \
+            & (max_robots(np.abs(w)) <= gn.rate_tol) & (self._dist(ex, ey, sigma) <= gn.delta_m)
+        if switch.ndim:
+            switch = switch.copy()
+            switch[cand] = ok
+        else:
+            switch = switch & ok
+        if switch.any():
             st.sigma = np.where(switch, (st.sigma + 1) % len(gn.headings), st.sigma)
             st.switches = st.switches + switch
             st.t_last_switch = np.where(switch, t, st.t_last_switch)
-        return dist
+        return switch
 
     def _sliding_s(self, v, w, dt):
         return 0.0
@@ -157,5 +175,5 @@ class RPBSC(PBSC):
     def _sliding_r(self, v, w):
         gn = self.gains
         y = v * w * w
-        norm = np.sqrt(np.sum(y * y, axis=-1, keepdims=True))
+        norm = np.sqrt(sum_robots(y * y))[..., None]
         return -gn.rho * y / np.maximum(norm, gn.eps_r)
