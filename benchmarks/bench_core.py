@@ -13,6 +13,11 @@
    -0.8 to 0.8) over the machine's cores: wall time, runs per second, aggregate real-time
    factor and peak memory (max RSS of the workers and of this process).
 
+Each row names the plant integrator that ran (``plant``): ``floats`` for the single run's
+float loop, else ``pbc_formation.core.dynamics.PLANT_KERNEL`` (``c`` the C kernel,
+``c-libm`` the C kernel with libm trig, ``numpy`` the fallback; ``PBC_FORMATION_PLANT``
+chooses).
+
 ``PBC_BENCH_SMOKE=1``: 2 s runs and a 16-run sweep (for the test suite; numbers, no targets).
 """
 
@@ -76,6 +81,7 @@ def bench_single(smoke: bool) -> dict:
     array_loop = time.perf_counter() - t0
     phi = res.summaries[0]['phi_final']
     return {'benchmark': f'single thesis run ({duration:g} s, APBVC, U=0.8)',
+            'plant': f"{res.meta['plant']} (array loop: {arr.meta['plant']})",
             'core_wall_s': ours, 'solve_ivp_wall_s': ref, 'speed-up': ref / ours,
             'phi_final_core': phi, 'phi_final_solve_ivp': phi_ref,
             'array_loop_wall_s': array_loop,
@@ -84,6 +90,7 @@ def bench_single(smoke: bool) -> dict:
 
 
 def bench_sweep(smoke: bool) -> dict:
+    from pbc_formation.core.dynamics import PLANT_KERNEL
     from pbc_formation.sweep import run_sweep
     jobs = os.cpu_count() or 1
     if smoke:
@@ -96,6 +103,7 @@ def bench_sweep(smoke: bool) -> dict:
                resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) / 1024.0
     n = len(rows)
     return {'benchmark': f'sweep of {n} runs x {duration:g} s ({jobs} processes)',
+            'plant': PLANT_KERNEL,
             'wall_s': wall, 'runs_per_s': n / wall, 'real_time_factor': n * duration / wall,
             'peak_rss_mb': peak, 'converged': sum(r['converged'] for r in rows),
             'target': '<= 10 s for 1000 runs (>= 3000x real time)'}

@@ -289,13 +289,21 @@ done:
 FAST_TARGETS
 static void sincos_fast(const double *x, double *s, double *c, Py_ssize_t total)
 {
-    for (Py_ssize_t e0 = 0; e0 < total; e0 += 4) {
+    Py_ssize_t e0 = 0;
+    for (; e0 + 4 <= total; e0 += 4) {
+        v4d a, sn, cs;
+        memcpy(&a, x + e0, sizeof a);
+        vsincos_safe(a, &sn, &cs);
+        memcpy(s + e0, &sn, sizeof sn);
+        memcpy(c + e0, &cs, sizeof cs);
+    }
+    if (e0 < total) {       /* the last 1-3 values, the lanes beyond repeat the last one */
         v4d a, sn, cs;
         for (int l = 0; l < 4; l++) {
             a[l] = x[e0 + l < total ? e0 + l : total - 1];
         }
         vsincos_safe(a, &sn, &cs);
-        for (int l = 0; l < 4 && e0 + l < total; l++) {
+        for (int l = 0; e0 + l < total; l++) {
             s[e0 + l] = sn[l];
             c[e0 + l] = cs[l];
         }
