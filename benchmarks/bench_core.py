@@ -11,7 +11,8 @@
    timed too, for the old-vs-new ratio in one process.
 2. A sweep of 1000 runs (4 robots, 30 s each: 10 seeds x 2 schemes x 50 uncertainties from
    -0.8 to 0.8) over the machine's cores: wall time, runs per second, aggregate real-time
-   factor and peak memory (max RSS of the workers and of this process).
+   factor, the workers' CPU time (user + system; less sensitive to other load than the
+   wall time) and peak memory (max RSS of the workers and of this process).
 
 Each row names the plant integrator that ran (``plant``): ``floats`` for the single run's
 float loop, else ``pbc_formation.core.dynamics.PLANT_KERNEL`` (``c`` the C kernel,
@@ -98,14 +99,18 @@ def bench_sweep(smoke: bool) -> dict:
     else:
         schemes, us, seeds, duration = ['apbvc', 'rpbsc'], list(np.linspace(-0.8, 0.8, 50)), \
             list(range(10)), 30.0
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     rows, wall = run_sweep(CONFIG, schemes, us, seeds, duration, jobs=jobs)
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = (after.ru_utime + after.ru_stime) - (before.ru_utime + before.ru_stime)
     peak = max(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss,
                resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) / 1024.0
     n = len(rows)
     return {'benchmark': f'sweep of {n} runs x {duration:g} s ({jobs} processes)',
             'plant': PLANT_KERNEL,
             'wall_s': wall, 'runs_per_s': n / wall, 'real_time_factor': n * duration / wall,
-            'peak_rss_mb': peak, 'converged': sum(r['converged'] for r in rows),
+            'workers_cpu_s': cpu, 'peak_rss_mb': peak,
+            'converged': sum(r['converged'] for r in rows),
             'target': '<= 10 s for 1000 runs (>= 3000x real time)'}
 
 
