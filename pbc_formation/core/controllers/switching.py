@@ -148,7 +148,7 @@ class RPBSC(PBSC):
         else:
             wn = np.abs(w)
         force = gn.eta * wn
-        turning = np.abs(w) > gn.rate_tol
+        turning = (wn if gn.leak_norm != 'stacked' else np.abs(w)) > gn.rate_tol
         mass = self.mass_hat
         if gn.sliding == 'sgn' or mass is None:
             sgn = np.where(turning, np.sign(v), np.clip(v / gn.eps_s, -1.0, 1.0))
@@ -158,7 +158,9 @@ class RPBSC(PBSC):
             sgn = np.clip(v / np.where(turning, layer, np.maximum(layer, gn.eps_s)), -1, 1)
             return force * sgn
         prev = self.state.extra.get('prev')
-        leak = self.state.extra.get('leak', np.zeros_like(v))
+        leak = self.state.extra.get('leak')
+        if leak is None:
+            leak = np.zeros_like(v)
         if prev is not None:
             pv, pu, pff = prev
             leak = leak + self.LEAK_GAIN * (mass * (v - pv) / dt - (pu + pff) - leak)
