@@ -7,7 +7,8 @@ fused multiply-add. Tolerances, over one hold period:
   sample; true on the development machines) the result is equal bit for bit, asserted.
   Elsewhere (a numpy with its own SIMD cos/sin) 1e-12 relative, absolute floor 1e-12.
 * ``trig='fast'`` (the default kernel): its own sin/cos, within 1 ulp of libm's for
-  |x| <= 1e3 and 2 ulp to 1e5 (asserted on a sample), libm's beyond; the state then
+  |x| <= 1e5 (asserted on random arguments and next to the multiples of pi/2), libm's
+  beyond; the state then
   agrees with the numpy form to 1e-12 relative with an absolute floor of 1e-12 (state
   units; the differences seen are ~1e-16 relative).
 """
@@ -111,15 +112,36 @@ def _sincos(x, fast):
 
 
 @needs_c
-@pytest.mark.parametrize('limit,ulp', [(1.0, 1.0), (1e3, 1.0), (1e5, 2.0)])
-def test_fast_trig_within_ulps_of_libm(limit, ulp):
-    x = np.random.default_rng(9).uniform(-limit, limit, 200001)
+def _near_multiples_of_half_pi(limit):
+    """The doubles next to k pi/2 (k pi/2 rounded and its 3 neighbours each side), where a
+    reduction short of precision loses everything."""
+    k = np.arange(-int(limit / (np.pi / 2)), int(limit / (np.pi / 2)) + 1)
+    base = k * (np.pi / 2)
+    out = [base]
+    up = down = base
+    for _ in range(3):
+        up = np.nextafter(up, np.inf)
+        down = np.nextafter(down, -np.inf)
+        out += [up, down]
+    x = np.concatenate(out)
+    return x[np.abs(x) <= limit]
+
+
+@pytest.mark.parametrize('limit', [1.0, 1e3, 1e5])
+@pytest.mark.parametrize('where', ['random', 'near k pi/2'])
+def test_fast_trig_within_one_ulp_of_libm(limit, where):
+    if where == 'random':
+        x = np.random.default_rng(9).uniform(-limit, limit, 200001)
+    else:
+        x = _near_multiples_of_half_pi(limit)
+    ulp = 1.0
     s, c = _sincos(x, True)
     ls, lc = _sincos(x, False)
     for fast, ref in ((s, ls), (c, lc)):
         err = np.abs(fast - ref) / np.spacing(np.abs(ref))
         assert err.max() <= ulp
-        assert np.mean(err > 0) < 0.1      # mostly the same bits
+        if where == 'random':
+            assert np.mean(err > 0) < 0.1      # mostly the same bits
     # and the libm path is numpy's wherever numpy uses libm
     if BIT_EXACT:
         np.testing.assert_array_equal(ls, np.sin(x))

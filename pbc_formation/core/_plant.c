@@ -1,16 +1,22 @@
 /* Batched WMR plant kernel: all RK4 sub-steps of one zero-order-hold period in one call.
  *
  * The C form of pbc_formation.core.dynamics.integrate_hold_numpy, operation for operation
- * (same products, sums and divisions in the same order, libm cos/sin): on a machine where
- * numpy's cos/sin are libm's, the result is bit for bit the numpy integrator's. Built with
- * -ffp-contract=off so that no multiply-add is fused (that would change the rounding).
+ * (same products, sums and divisions in the same order). Built with -ffp-contract=off so
+ * that no multiply-add is fused (that would change the rounding). Two variants:
+ *   kernel()      robot by robot with libm cos/sin: on a machine where numpy's cos/sin are
+ *                 libm's, bit for bit the numpy integrator's;
+ *   kernel_fast() four robots at a time (GCC vector extensions; an AVX2 clone where the
+ *                 CPU has it, same bits: no FMA either way) with vsincos below, within
+ *                 1 ulp of libm for |x| <= 1e5, libm's beyond.
  *
- * integrate_hold(state, out, u_s, u_r, mass, inertia, theta, n, h, hh, h6, substeps)
+ * integrate_hold(state, out, u_s, u_r, mass, inertia, theta, n, h, hh, h6, substeps,
+ *                fast=False)
  *   state, out: C-contiguous float64 buffers of shape (B, 6, N) (rows x, y, th, v, w, z);
  *               out may be state (in place).
  *   u_s, u_r:   float64 (B, N), held inputs [N], [N m].
  *   mass, inertia, theta: float64, N values (shared by the batch) or B * N values.
  *   n:          robots per scenario N; h, hh, h6: sub-step, h / 2, h / 6 [s].
+ * sincos(x, s, c, fast=False): sin and cos of a float64 buffer, either trig.
  * Plain buffers (no numpy C API), so the module builds without numpy headers.
  */
 #define PY_SSIZE_T_CLEAN
@@ -94,7 +100,8 @@ typedef long long v4l __attribute__((vector_size(32)));
 
 #define VSEL(m, a, b) ((v4d)(((v4l)(a) & (m)) | ((v4l)(b) & ~(m))))
 
-/* |x| <= SINCOS_LIMIT: the reduction below is good to ~1e-30 absolute */
+/* |x| <= SINCOS_LIMIT: |fn| <= 2^16, so fn * pio2_1 and fn * pio2_2 are exact; within 1 ulp
+ * of glibc's sin/cos there (random arguments and the doubles next to k pi/2, measured) */
 #define SINCOS_LIMIT 1.0e5
 
 static inline __attribute__((always_inline)) void vsincos(v4d x, v4d *s_out, v4d *c_out)
@@ -103,7 +110,8 @@ static inline __attribute__((always_inline)) void vsincos(v4d x, v4d *s_out, v4d
                          6.36619772367581382433e-01, 6.36619772367581382433e-01};
     const double shifter = 0x1.8p52;
     const double pio2_1 = 1.57079632673412561417e+00;  /* first 33 bits of pi/2 */
-    const double pio2_1t = 6.07710050650619224932e-11; /* pi/2 - pio2_1 */
+    const double pio2_2 = 6.07710050630396597660e-11;  /* the next 33 bits */
+    const double pio2_2t = 2.02226624879595063154e-21; /* pi/2 - pio2_1 - pio2_2 */
     const double S1 = -1.66666666666666324348e-01, S2 = 8.33333333332248946124e-03,
                  S3 = -1.98412698298579493134e-04, S4 = 2.75573137070700676789e-06,
                  S5 = -2.50507602534068634195e-08, S6 = 1.58969099521155010221e-10;
@@ -113,8 +121,13 @@ static inline __attribute__((always_inline)) void vsincos(v4d x, v4d *s_out, v4d
     v4d big = x * invpio2 + shifter;                 /* nearest integer in the low bits */
     v4d fn = big - shifter;
     v4l n = (v4l)big;                                /* low two bits: the quadrant */
-    v4d r = x - fn * pio2_1;                         /* exact */
-    v4d w = fn * pio2_1t;
+    /* fdlibm's second round (__ieee754_rem_pio2, medium case), always: with one round the
+     * reduced argument is off by |fn| 3.5e-27, billions of ulp next to a zero of sin or
+     * cos; with two, by |fn| 1e-37 */
+    v4d t = x - fn * pio2_1;                         /* exact */
+    v4d w = fn * pio2_2;                             /* exact */
+    v4d r = t - w;
+    w = fn * pio2_2t - ((t - r) - w);
     v4d y0 = r - w;
     v4d y1 = (r - y0) - w;                           /* y0 + y1 = x - fn pi/2 */
     v4d z = y0 * y0;
@@ -136,7 +149,7 @@ static inline __attribute__((always_inline)) void vsincos(v4d x, v4d *s_out, v4d
     *c_out = (v4d)((v4l)c ^ (neg_c & sign));
 }
 
-#if defined(__GNUC__) && defined(__x86_64__) && !defined(__clang__)
+#if defined(__GNUC__) && defined(__x86_64__) && !defined(__clang__) && defined(__GLIBC__)
 #define FAST_TARGETS __attribute__((target_clones("avx2", "default")))
 #else
 #define FAST_TARGETS

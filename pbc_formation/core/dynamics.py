@@ -19,8 +19,8 @@ variable ``PBC_FORMATION_PLANT`` chooses it at import:
 
 * ``'c'`` (default when built): the RK4 operations of :func:`integrate_hold_numpy` in the
   same order, four robots at a time, with the kernel's own vectorised sin/cos (fdlibm
-  polynomials, Cody-Waite reduction; within 1 ulp of libm for |th| <= 1e3, 2 ulp to
-  1e5, libm beyond). Equal to the numpy form to 1e-12 relative per hold period (tested);
+  polynomials, Cody-Waite reduction; within 1 ulp of libm for |th| <= 1e5, libm
+  beyond). Equal to the numpy form to 1e-12 relative per hold period (tested);
   3-8x faster than the numpy form at B = 500, N = 4.
 * ``'c-libm'``: the same kernel robot by robot with libm's cos/sin, bit for bit the numpy
   form wherever numpy's cos/sin are libm's (tested); about 3x faster than numpy.
@@ -60,7 +60,7 @@ PLANT_KERNEL = 'numpy' if _plant is None else _wanted
 def cos_sin(a):
     """(cos a, sin a) for an array ``a`` [rad], in one pass with the plant kernel's trig:
     the kernel's 4-wide sin/cos for ``PLANT_KERNEL == 'c'`` (within 1 ulp of libm for
-    |a| <= 1e3, see the module docstring), libm's for ``'c-libm'`` (numpy's bits where numpy
+    |a| <= 1e5, see the module docstring), libm's for ``'c-libm'`` (numpy's bits where numpy
     uses libm), ``np.cos``, ``np.sin`` for ``'numpy'``.
     """
     a = np.asarray(a, dtype=float)
