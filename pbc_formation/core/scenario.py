@@ -111,7 +111,7 @@ def simulate_batch(cfg: Config, scheme: str | None = None, uncertainties=None, s
     scalar plant (:func:`~pbc_formation.core.dynamics.integrate_hold_floats`), the same
     operations in the same order as the array loop, so the results agree to rounding.
     ``meta['plant']`` names the plant integrator: ``'floats'`` (that loop), else
-    :data:`~pbc_formation.core.dynamics.PLANT_KERNEL` (``'c'`` or ``'numpy'``).
+    :data:`~pbc_formation.core.dynamics.PLANT_KERNEL` (``'c'``, ``'c-libm'`` or ``'numpy'``).
     """
     scheme = scheme or cfg.scheme
     v = cfg.values
