@@ -176,11 +176,14 @@ class Controller(abc.ABC):
         g = projected_gradient(ex, ey, th, self.gains.k_s)
         return ex, ey, phi, g
 
-    def _practical_stop(self, t, phi, v, hold_heading):
-        """Latch the practical stop (end of Sec. 3.2 / 4.2) and re-arm if phi grew back."""
+    def _practical_stop(self, t, phi, v, hold_heading, speed=None):
+        """Latch the practical stop (end of Sec. 3.2 / 4.2) and re-arm if phi grew back.
+
+        ``speed``: ||v|| (...) when the caller has it already."""
         gn = self.gains
         st = self.state
-        speed = np.sqrt(sum_robots(v * v))
+        if speed is None:
+            speed = np.sqrt(sum_robots(v * v))
         newly = (~st.stopped) & (phi <= gn.phi_stop) & (speed <= gn.stop_speed)
         if newly.any():
             final = hold_heading if np.isnan(gn.final_heading) else np.full_like(

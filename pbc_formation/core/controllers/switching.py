@@ -64,8 +64,8 @@ class PBSC(Controller):
         gn = self.gains
         st = self.state
         hd = np.asarray(gn.headings, dtype=float)[st.sigma]
-        self._practical_stop(t, phi, v, hd)
         speed = np.sqrt(sum_robots(v * v))
+        self._practical_stop(t, phi, v, hd, speed)
         switch = ((~st.stopped) & (phi > gn.phi_stop) & (speed <= gn.eps_v)
                   & (t - st.t_last_switch >= gn.min_dwell))
         if not switch.any():
@@ -166,8 +166,10 @@ class RPBSC(PBSC):
             leak = leak + self.LEAK_GAIN * (mass * (v - pv) / dt - (pu + pff) - leak)
         self.state.extra['leak'] = leak
         want = leak + self.DEADBEAT * mass * v / dt
-        slide = np.clip(want, -force, force)
-        settled = np.clip(v / gn.eps_s, -1.0, 1.0) * force
+        # np.clip(a, lo, hi) as minimum(maximum(a, lo), hi): the same values (NaN and
+        # signed zeros included), without np.clip's Python-level wrapper
+        slide = np.minimum(np.maximum(want, -force), force)
+        settled = np.minimum(np.maximum(v / gn.eps_s, -1.0), 1.0) * force
         return np.where(turning, slide, settled)
 
     def _remember(self, v, w, u_s):
