@@ -11,20 +11,66 @@ Reduced dynamics per robot (SPEC.md section 1)::
     x' = v cos th,  y' = v sin th,  th' = w
     m v' - m d w^2 = u_s          (H_s = m, Q_sr = -m d w)
     I w' + m d w v = u_r          (H_r = I, Q_rs = +m d w)
+
+Plant kernel: :func:`integrate_hold` runs the C extension ``_plant`` (built by setup.py
+when a C compiler is there) and falls back to the numpy form :func:`integrate_hold_numpy`
+when the module is missing. :data:`PLANT_KERNEL` says which one, and the environment
+variable ``PBC_FORMATION_PLANT`` chooses it at import:
+
+* ``'c'`` (default when built): the RK4 operations of :func:`integrate_hold_numpy` in the
+  same order, four robots at a time, with the kernel's own vectorised sin/cos (fdlibm
+  polynomials, Cody-Waite reduction; within 1 ulp of libm for |th| <= 1e5, libm
+  beyond). Equal to the numpy form to 1e-12 relative per hold period (tested);
+  3-8x faster than the numpy form at B = 500, N = 4.
+* ``'c-libm'``: the same kernel robot by robot with libm's cos/sin, bit for bit the numpy
+  form wherever numpy's cos/sin are libm's (tested); about 3x faster than numpy.
+* ``'numpy'``: :func:`integrate_hold_numpy`.
+
+:func:`cos_sin` gives the vectorised controllers the same choice of cos/sin (one pass).
 """
 
 from __future__ import annotations
 
 import math
+import os
 
 import numpy as np
 
-__all__ = ['X', 'Y', 'TH', 'V', 'W', 'Z', 'NSTATE', 'make_state', 'reduced_rhs', 'rk4_step',
-           'integrate_hold', 'integrate_hold_scalar',
+try:
+    from pbc_formation.core import _plant
+except ImportError:     # not built (no compiler): the numpy integrator
+    _plant = None
+PLANT_KERNELS = ('c', 'c-libm', 'numpy')
+_wanted = os.environ.get('PBC_FORMATION_PLANT', 'c')
+if _wanted not in PLANT_KERNELS:
+    raise ValueError(f'PBC_FORMATION_PLANT: invalid value {_wanted!r}; '
+                     f'allowed: {", ".join(PLANT_KERNELS)}')
+
+__all__ = ['X', 'Y', 'TH', 'V', 'W', 'Z', 'NSTATE', 'PLANT_KERNEL', 'PLANT_KERNELS',
+           'make_state', 'cos_sin', 'reduced_rhs', 'rk4_step', 'integrate_hold',
+           'integrate_hold_numpy', 'integrate_hold_c', 'integrate_hold_scalar',
            'integrate_hold_floats', 'integrate_hold_rows', 'full_matrices', 'kinetic_energy']
 
 X, Y, TH, V, W, Z = range(6)
 NSTATE = 6
+#: the plant kernel :func:`integrate_hold` uses: 'c', 'c-libm' (extension) or 'numpy'
+PLANT_KERNEL = 'numpy' if _plant is None else _wanted
+
+
+def cos_sin(a):
+    """(cos a, sin a) for an array ``a`` [rad], in one pass with the plant kernel's trig:
+    the kernel's 4-wide sin/cos for ``PLANT_KERNEL == 'c'`` (within 1 ulp of libm for
+    |a| <= 1e5, see the module docstring), libm's for ``'c-libm'`` (numpy's bits where numpy
+    uses libm), ``np.cos``, ``np.sin`` for ``'numpy'``.
+    """
+    a = np.asarray(a, dtype=float)
+    if PLANT_KERNEL == 'numpy' or _plant is None:
+        return np.cos(a), np.sin(a)
+    a = np.ascontiguousarray(a)
+    c = np.empty_like(a)
+    s = np.empty_like(a)
+    _plant.sincos(a, s, c, PLANT_KERNEL == 'c')
+    return c, s
 
 
 def make_state(x, y, th, v=None, w=None) -> np.ndarray:
@@ -67,7 +113,62 @@ def rk4_step(state, u_s, u_r, dt, mass, inertia, theta):
 
 
 def integrate_hold(state, u_s, u_r, period, substeps, mass, inertia, theta):
-    """Advance ``state`` by one control ``period`` [s] in ``substeps`` RK4 steps (ZOH).
+    """Advance ``state`` (..., 6, N) by one control ``period`` [s] in ``substeps`` RK4 steps
+    with the inputs ``u_s``, ``u_r`` (..., N) held (ZOH); returns the new state.
+
+    The C kernel (:func:`integrate_hold_c`) when it is built, else
+    :func:`integrate_hold_numpy` (see :data:`PLANT_KERNEL`).
+    """
+    kernel = 'numpy' if _plant is None else PLANT_KERNEL
+    if kernel == 'numpy':
+        return integrate_hold_numpy(state, u_s, u_r, period, substeps, mass, inertia, theta)
+    return integrate_hold_c(state, u_s, u_r, period, substeps, mass, inertia, theta,
+                            trig='libm' if kernel == 'c-libm' else 'fast')
+
+
+def _as_robot_arrays(shape, arrays, shared=True):
+    """Contiguous float64 copies (the arrays themselves when already so) broadcast to
+    ``shape`` (..., N); with ``shared``, one of shape (N,) stays (N,) (the kernel shares it
+    over the batch)."""
+    n = shape[-1]
+    out = []
+    for a in arrays:
+        a = np.asarray(a, dtype=float)
+        if a.shape != shape and not (shared and a.shape == (n,)):
+            a = np.broadcast_to(a, shape)
+        out.append(np.ascontiguousarray(a))
+    return out
+
+
+def integrate_hold_c(state, u_s, u_r, period, substeps, mass, inertia, theta, out=None,
+                     trig='fast'):
+    """:func:`integrate_hold_numpy` in the C extension: all sub-steps of the whole batch in
+    one call, no fused multiply-add. ``trig``: ``'fast'`` (the kernel's 4-wide sin/cos) or
+    ``'libm'`` (bit for bit the numpy form where numpy uses libm). ``out``: optional
+    contiguous float64 array of the state's shape to write to (may be ``state`` itself).
+
+    Raises RuntimeError when the extension is not built.
+    """
+    if _plant is None:
+        raise RuntimeError('the C plant kernel (pbc_formation.core._plant) is not built')
+    state = np.ascontiguousarray(state, dtype=float)
+    if state.ndim < 2 or state.shape[-2] != NSTATE:
+        raise ValueError(f'state: shape (..., 6, N) expected, got {state.shape}')
+    shape = state.shape[:-2] + state.shape[-1:]
+    u_s, u_r = _as_robot_arrays(shape, (u_s, u_r), shared=False)
+    mass, inertia, theta = _as_robot_arrays(shape, (mass, inertia, theta))
+    if out is None:
+        out = np.empty_like(state)
+    h = period / substeps
+    if trig not in ('fast', 'libm'):
+        raise ValueError(f"trig: invalid value {trig!r}; allowed: 'fast', 'libm'")
+    _plant.integrate_hold(state, out, u_s, u_r, mass, inertia, theta, shape[-1],
+                          h, 0.5 * h, h / 6.0, int(substeps), trig == 'fast')
+    return out
+
+
+def integrate_hold_numpy(state, u_s, u_r, period, substeps, mass, inertia, theta):
+    """:func:`integrate_hold` on numpy arrays (the reference and the fallback).
 
     The same classical RK4 as :func:`rk4_step`, operation for operation (results are bit
     for bit equal), written on the rows of the state: x, y and z do not feed back into the

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from pbc_formation.core.arrays import max_robots, sum_robots
 from pbc_formation.core.controllers.base import ControlOutput, Controller
 from pbc_formation.core.formation import ManifoldDistance
 
@@ -55,21 +56,38 @@ class PBSC(Controller):
         return np.where(self.state.stopped, self.state.ref_heading, hd)
 
     def _supervise(self, t, ex, ey, phi, th, v, w):
+        """Practical stop and the switching rule; returns the switch flags (...).
+
+        The cheap conditions (not stopped, phi, speed, dwell) are taken first; the settled
+        headings and dist(s, G_sigma) only for the scenarios that pass them (the same
+        decisions as evaluating all of them everywhere)."""
         gn = self.gains
         st = self.state
         hd = np.asarray(gn.headings, dtype=float)[st.sigma]
-        self._practical_stop(t, phi, v, hd)
-        dist = self._dist(ex, ey, st.sigma)
-        speed = np.sqrt(np.sum(v * v, axis=-1))
-        settled = (np.max(np.abs(self.heading_error(th, hd[..., None])), axis=-1)
-                   <= gn.heading_tol) & (np.max(np.abs(w), axis=-1) <= gn.rate_tol)
-        switch = ((~st.stopped) & (phi > gn.phi_stop) & (dist <= gn.delta_m)
-                  & (speed <= gn.eps_v) & settled & (t - st.t_last_switch >= gn.min_dwell))
-        if np.any(switch):
+        speed = np.sqrt(sum_robots(v * v))
+        self._practical_stop(t, phi, v, hd, speed)
+        switch = ((~st.stopped) & (phi > gn.phi_stop) & (speed <= gn.eps_v)
+                  & (t - st.t_last_switch >= gn.min_dwell))
+        if not switch.any():
+            return switch
+        if switch.ndim:     # the candidates only
+            cand = switch
+            ex, ey, th, w, hd, sigma = ex[cand], ey[cand], th[cand], w[cand], hd[cand], \
+                st.sigma[cand]
+        else:
+            sigma = st.sigma
+        ok = (max_robots(np.abs(self.heading_error(th, hd[..., None]))) <= gn.heading_tol) \
+            & (max_robots(np.abs(w)) <= gn.rate_tol) & (self._dist(ex, ey, sigma) <= gn.delta_m)
+        if switch.ndim:
+            switch = switch.copy()
+            switch[cand] = ok
+        else:
+            switch = switch & ok
+        if switch.any():
             st.sigma = np.where(switch, (st.sigma + 1) % len(gn.headings), st.sigma)
             st.switches = st.switches + switch
             st.t_last_switch = np.where(switch, t, st.t_last_switch)
-        return dist
+        return switch
 
     def _sliding_s(self, v, w, dt):
         return 0.0
@@ -130,7 +148,7 @@ class RPBSC(PBSC):
         else:
             wn = np.abs(w)
         force = gn.eta * wn
-        turning = np.abs(w) > gn.rate_tol
+        turning = (wn if gn.leak_norm != 'stacked' else np.abs(w)) > gn.rate_tol
         mass = self.mass_hat
         if gn.sliding == 'sgn' or mass is None:
             sgn = np.where(turning, np.sign(v), np.clip(v / gn.eps_s, -1.0, 1.0))
@@ -140,14 +158,18 @@ class RPBSC(PBSC):
             sgn = np.clip(v / np.where(turning, layer, np.maximum(layer, gn.eps_s)), -1, 1)
             return force * sgn
         prev = self.state.extra.get('prev')
-        leak = self.state.extra.get('leak', np.zeros_like(v))
+        leak = self.state.extra.get('leak')
+        if leak is None:
+            leak = np.zeros_like(v)
         if prev is not None:
             pv, pu, pff = prev
             leak = leak + self.LEAK_GAIN * (mass * (v - pv) / dt - (pu + pff) - leak)
         self.state.extra['leak'] = leak
         want = leak + self.DEADBEAT * mass * v / dt
-        slide = np.clip(want, -force, force)
-        settled = np.clip(v / gn.eps_s, -1.0, 1.0) * force
+        # np.clip(a, lo, hi) as minimum(maximum(a, lo), hi): the same values (NaN and
+        # signed zeros included), without np.clip's Python-level wrapper
+        slide = np.minimum(np.maximum(want, -force), force)
+        settled = np.minimum(np.maximum(v / gn.eps_s, -1.0), 1.0) * force
         return np.where(turning, slide, settled)
 
     def _remember(self, v, w, u_s):
@@ -157,5 +179,5 @@ class RPBSC(PBSC):
     def _sliding_r(self, v, w):
         gn = self.gains
         y = v * w * w
-        norm = np.sqrt(np.sum(y * y, axis=-1, keepdims=True))
+        norm = np.sqrt(sum_robots(y * y))[..., None]
         return -gn.rho * y / np.maximum(norm, gn.eps_r)
