@@ -268,8 +268,9 @@ class PlantBackend:
             tau_r = np.where(self.braked, b_r, tau_r)
         self._prev_state = self.state
         u_s, u_r = body_wrench(tau_l, tau_r, fl.wheel_radius, fl.half_track)
-        integrate = dyn.integrate_hold_scalar if self.n <= SCALAR_MAX_ROBOTS else \
-            dyn.integrate_hold
+        # the C kernel when built (9 us at N = 4), else floats for a small fleet (65 us)
+        integrate = dyn.integrate_hold_scalar if self.n <= SCALAR_MAX_ROBOTS and \
+            dyn.PLANT_KERNEL == 'numpy' else dyn.integrate_hold
         self.state = integrate(self.state, u_s, u_r, self.dt, self.substeps, fl.mass,
                                fl.inertia, fl.theta)
         if not np.all(np.isfinite(self.state)):
