@@ -15,8 +15,9 @@ from pbc_formation.core.dynamics import cos_sin
 from pbc_formation.core.errors import ConfigError
 
 __all__ = ['GRAPH_PRESETS', 'SHAPE_PRESETS', 'edges_for', 'laplacian', 'shape_offsets',
-           'potential', 'gradient', 'projected_gradient', 'formation_error',
-           'ManifoldDistance', 'Formation', 'wrap_angle']
+           'potential', 'potential_floats', 'laplacian_columns', 'gradient',
+           'projected_gradient', 'formation_error', 'ManifoldDistance', 'Formation',
+           'wrap_angle']
 
 GRAPH_PRESETS = ('ring', 'complete', 'path')
 SHAPE_PRESETS = ('polygon', 'line', 'isosceles', 'explicit')
@@ -142,6 +143,32 @@ def formation_error(x, y, ox, oy):
     ex = ex - ex.mean(axis=-1, keepdims=True)
     ey = ey - ey.mean(axis=-1, keepdims=True)
     return np.sqrt(np.sum(ex * ex + ey * ey, axis=-1))
+
+
+def laplacian_columns(lap) -> list:
+    """Column j of L as the pairs (i, L_ij) with L_ij != 0 in increasing i (the order of the
+    sums in ``ex @ L``), for the float paths of small fleets."""
+    lap = np.asarray(lap, dtype=float).tolist()
+    n = len(lap)
+    return [[(i, lap[i][j]) for i in range(n) if lap[i][j] != 0.0] for j in range(n)]
+
+
+def potential_floats(x, y, ox, oy, cols, k_s) -> float:
+    """:func:`potential` of one scenario on Python floats (lists of N), ``cols`` from
+    :func:`laplacian_columns`: the same products and sums in the same order."""
+    erx = [a - c for a, c in zip(x, ox)]
+    ery = [a - c for a, c in zip(y, oy)]
+    qx = 0.0
+    qy = 0.0
+    for j, col in enumerate(cols):
+        sx = 0.0
+        sy = 0.0
+        for i, lij in col:
+            sx += erx[i] * lij
+            sy += ery[i] * lij
+        qx += erx[j] * sx
+        qy += ery[j] * sy
+    return 0.5 * k_s * (qx + qy)
 
 
 class ManifoldDistance:

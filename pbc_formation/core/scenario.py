@@ -28,6 +28,7 @@ from pbc_formation.core.config import Config
 from pbc_formation.core.controllers import make_controller
 from pbc_formation.core.energy import EnergyLedger, lyapunov
 from pbc_formation.core.estimation import VelocityEstimator, add_pose_noise
+from pbc_formation.core.formation import laplacian_columns, potential_floats
 
 __all__ = ['SimResult', 'simulate', 'simulate_batch', 'first_crossing']
 
@@ -276,25 +277,12 @@ def _loop_single(su: _Setup, record: bool) -> dict:
     gamma, rng, estimator = su.gamma, su.rng, su.estimator
     k_s, phi_stop = gains.k_s, gains.phi_stop
     ox, oy = form.ox.tolist(), form.oy.tolist()
-    lap = form.lap.tolist()
-    lap_cols = [[(i, lap[i][j]) for i in range(n) if lap[i][j] != 0.0] for j in range(n)]
+    lap_cols = laplacian_columns(form.lap)
     noisy = su.pos_std > 0 or su.yaw_std > 0
     isfinite = math.isfinite
 
     def potential(xs, ys):
-        erx = [a - c for a, c in zip(xs, ox)]
-        ery = [a - c for a, c in zip(ys, oy)]
-        qx = 0.0
-        qy = 0.0
-        for j, col in enumerate(lap_cols):
-            sx = 0.0
-            sy = 0.0
-            for i, lij in col:
-                sx += erx[i] * lij
-                sy += ery[i] * lij
-            qx += erx[j] * sx
-            qy += ery[j] * sy
-        return 0.5 * k_s * (qx + qy)
+        return potential_floats(xs, ys, ox, oy, lap_cols, k_s)
 
     def error(xs, ys):
         erx = [a - c for a, c in zip(xs, ox)]

@@ -35,6 +35,7 @@ from pbc_formation.core.drive import (body_wrench, brake_torques, wheel_torques,
 from pbc_formation.core.errors import ConfigError
 from pbc_formation.core.energy import EnergyLedger, lyapunov
 from pbc_formation.core.estimation import VelocityEstimator, add_pose_noise
+from pbc_formation.core.formation import laplacian_columns, potential_floats
 
 __all__ = ['Frame', 'PlantBackend', 'ControllerBackend', 'StepResult', 'MotorModel',
            'FrameAssembler', 'period_ns', 'SCALAR_MAX_ROBOTS']
@@ -176,10 +177,9 @@ class PlantBackend:
         (kinetic_energy, potential, lyapunov) for a small fleet, a few times faster."""
         if self._audit_data is None:
             fl, form = self.fleet, self.formation
-            lap = form.lap.tolist()
             n = self.n
-            cols = [[(i, lap[i][j]) for i in range(n) if lap[i][j] != 0.0] for j in range(n)]
-            self._audit_data = (np.broadcast_to(fl.mass, (n,)).tolist(), cols,
+            self._audit_data = (np.broadcast_to(fl.mass, (n,)).tolist(),
+                                laplacian_columns(form.lap),
                                 form.ox.tolist(), form.oy.tolist(),
                                 np.broadcast_to(fl.theta, (n,)).tolist())
         mass, cols, ox, oy, theta = self._audit_data
@@ -188,19 +188,7 @@ class PlantBackend:
         for m, q in zip(mass, v):
             kappa += m * q * q
         kappa *= 0.5
-        erx = [a - b for a, b in zip(x, ox)]
-        ery = [a - b for a, b in zip(y, oy)]
-        qx = 0.0
-        qy = 0.0
-        for j, col in enumerate(cols):
-            sx = 0.0
-            sy = 0.0
-            for i, lij in col:
-                sx += erx[i] * lij
-                sy += ery[i] * lij
-            qx += erx[j] * sx
-            qy += ery[j] * sy
-        phi = 0.5 * self.gains.k_s * (qx + qy)
+        phi = potential_floats(x, y, ox, oy, cols, self.gains.k_s)
         val = kappa + phi
         if self.gamma is not None:
             est = 0.0

@@ -25,6 +25,7 @@ import numpy as np
 from pbc_formation.core.controllers.base import ControlOutput
 from pbc_formation.core.controllers.switching import PBSC, RPBSC
 from pbc_formation.core.controllers.time_varying import APBVC, PBVC
+from pbc_formation.core.formation import laplacian_columns
 
 __all__ = ['SCALAR_MAX_ROBOTS', 'ScalarPBVC', 'ScalarAPBVC', 'ScalarPBSC', 'ScalarRPBSC',
            'SCALAR_SCHEMES']
@@ -93,12 +94,8 @@ class _ScalarMixin:
 
     def _scalar_setup(self):
         form = self.formation
-        self._n = form.n
-        lap = form.lap.tolist()
-        n = self._n
-        # column j of L: the (i, L_ij) with L_ij != 0, in increasing i (the order of ex @ L)
-        self._lap_cols = [[(i, lap[i][j]) for i in range(n) if lap[i][j] != 0.0]
-                          for j in range(n)]
+        self._n = n = form.n
+        self._lap_cols = laplacian_columns(form.lap)
         self._ox = form.ox.tolist()
         self._oy = form.oy.tolist()
         self._bshape = self.batch_shape
