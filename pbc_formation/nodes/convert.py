@@ -802,13 +802,19 @@ def fleet_wheel_names(robots: Sequence[str]) -> list:
 def fleet_wheel_msg(robots: Sequence[str], tau_l, tau_r, stamp_ns: int) -> JointState:
     """``sensor_msgs/JointState`` of the whole fleet: effort [tau_L1, tau_R1, tau_L2, ...]
     [N m], names from :func:`fleet_wheel_names`, stamp = the pose frame's."""
+    return _fleet_joint_state(robots, tau_l, tau_r, stamp_ns, 'effort')
+
+
+def _fleet_joint_state(robots, left, right, stamp_ns: int, field: str) -> JointState:
+    """JointState named ``<robot>/left|right`` with ``field`` (effort or velocity) set to
+    [left_1, right_1, left_2, ...]."""
     msg = JointState()
     msg.name = fleet_wheel_names(robots)
     _set_stamp(msg.header, stamp_ns)
-    eff = np.empty(2 * len(robots))
-    eff[0::2] = np.asarray(tau_l, float)
-    eff[1::2] = np.asarray(tau_r, float)
-    msg.effort = array.array('d', eff.tolist())
+    vals = np.empty(2 * len(robots))
+    vals[0::2] = np.asarray(left, float)
+    vals[1::2] = np.asarray(right, float)
+    setattr(msg, field, array.array('d', vals.tolist()))
     return msg
 
 
@@ -924,14 +930,7 @@ def fleet_wheel_state_msg(robots: Sequence[str], omega_l, omega_r,
     """``sensor_msgs/JointState`` of the whole fleet's wheel speeds, like a robot's
     ``joint_states``: names from :func:`fleet_wheel_names`, velocity [omega_L1, omega_R1,
     omega_L2, ...] [rad/s], position and effort empty, stamp = the pose frame's."""
-    msg = JointState()
-    msg.name = fleet_wheel_names(robots)
-    _set_stamp(msg.header, stamp_ns)
-    vel = np.empty(2 * len(robots))
-    vel[0::2] = np.asarray(omega_l, float)
-    vel[1::2] = np.asarray(omega_r, float)
-    msg.velocity = array.array('d', vel.tolist())
-    return msg
+    return _fleet_joint_state(robots, omega_l, omega_r, stamp_ns, 'velocity')
 
 
 class FleetWheelStateCodec:
