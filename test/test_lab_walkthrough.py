@@ -20,6 +20,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from pbc_formation.core.config import load_config
@@ -136,7 +137,12 @@ def test_documented_lab_session_in_rehearsal(tmp_path):
     ref = simulate(load_config(ROOT / 'config' / 'thesis_experiment.yaml', duration=DURATION))
     phi_ref = float(ref.series['phi'][-1, 0])
     assert summary['phi_final'] == pytest.approx(phi_ref, rel=0.05), (summary, phi_ref)
-    assert summary['energy']['V0'] == pytest.approx(ref.summaries[0]['energy']['V0'],
-                                                    rel=1e-9)
+    # V0 of the bag is the first sim/energy message recorded: exactly the true V of the
+    # frame at which the recorder, a process of its own that the simulator does not wait
+    # for, started to receive; that was frame 0 in most runs, a later one in 1 of 5 on the
+    # idle machine (V0 1001.21 J against frame 0's 1003.57 J): any frame of the first 0.5 s
+    v_ref = np.asarray(ref.series['V'])[:121, 0]
+    rel = np.abs(v_ref - summary['energy']['V0']) / v_ref
+    assert np.min(rel) <= 1e-9, (summary['energy'], v_ref)
     assert summary['phi_final'] < PHI_DROP * summary['energy']['V0'], summary
     assert (plots / 'session1.png').is_file()
