@@ -89,6 +89,12 @@ def test_allowances_match_monte_carlo(n, graph):
     assert np.mean(np.abs(meas - al.phi_bias - phi_true) <= al.phi_margin) >= 0.99
 
 
+def test_noise_allowance_false_keeps_the_raw_tests():
+    g = load_config(SIM, scheme='rpbsc', noise_allowance=False, **NOISE).gains()
+    assert (g.phi_stop, g.delta_m, g.heading_tol, g.pose_filter, g.phi_bias) == \
+        (2e-5, 1e-4, 1e-3, 1.0, 0.0)
+
+
 def test_config_widens_the_thesis_tolerances_for_its_noise():
     cfg = load_config(SIM, scheme='rpbsc', **NOISE)
     g = cfg.gains()

@@ -178,6 +178,8 @@ PARAMETERS = {p.name: p for p in [
        'adds it, the stop and switching tests allow for it', 'm', 0.0, 1.0),
     _p('mocap.yaw_noise', 'float', 0.0, 'mocap yaw noise (std): the simulator adds it, the '
        'switching tests allow for it', 'rad', 0.0, 1.0),
+    _p('noise_allowance', 'bool', True, 'the stop and switching tests allow for the '
+       'declared mocap noise (core/noise.py); false: they test the poses as measured'),
     _p('velocity.source', 'str', 'plant', 'plant (ground truth / odometry) or differentiate '
        '(from mocap poses)', choices=('plant', 'differentiate')),
     _p('velocity.window', 'int', 2, 'poses in the least-squares derivative window (2: '
@@ -505,6 +507,8 @@ class Config:
                   leak_norm=v['robust.leak_norm'], restart_ratio=v['restart_ratio'],
                   final_heading=v.get('final_heading', float('nan')),
                   predict=v['zoh_compensation'], sliding=v['robust.sliding'])
+        if not v['noise_allowance']:
+            return Gains(**kw)
         # the stop and switching tests see measured poses: allow for the declared noise
         return widen_for_noise(Gains(**kw), self.formation.lap, v['mocap.position_noise'],
                                v['mocap.yaw_noise'], self.control_period)
