@@ -172,6 +172,20 @@ _VEC_NAMES = ('x', 'y', 'th', 'v', 'w', 'theta_hat', 'u_s', 'u_r')
 _SCAL_NAMES = ('phi', 'V', 'D', 'residual', 'error', 'sigma', 'stopped')
 
 
+def record_step(series, k, fields, phi, val, ledger, res, error, cstate) -> None:
+    """Row ``k`` of the batched series: the (name, array) ``fields``, the energy audit
+    (phi, V, D, residual), the formation ``error`` and the controller's sigma / stopped."""
+    for nm, arr in fields:
+        series[nm][k] = arr
+    series['phi'][k] = phi
+    series['V'][k] = val
+    series['D'][k] = ledger.dissipated
+    series['residual'][k] = res
+    series['error'][k] = error
+    series['sigma'][k] = cstate.sigma
+    series['stopped'][k] = cstate.stopped
+
+
 def _loop_batch(su: _Setup, record: bool) -> dict:
     """The closed loop on arrays (B, N) for a batch of scenarios."""
     b, n, dt, steps = su.b, su.n, su.dt, su.steps
@@ -244,17 +258,11 @@ def _loop_batch(su: _Setup, record: bool) -> dict:
                     u_s = np.where(diverged[:, None], 0.0, u_s)
                     u_r = np.where(diverged[:, None], 0.0, u_r)
             if record:
-                for nm, arr in (('x', x), ('y', y), ('th', th), ('v', state[:, dyn.V]),
-                                ('w', state[:, dyn.W]), ('theta_hat', ctrl.state.theta_hat),
-                                ('u_s', u_s), ('u_r', u_r)):
-                    series[nm][k] = arr
-                series['phi'][k] = phi
-                series['V'][k] = val
-                series['D'][k] = ledger.dissipated
-                series['residual'][k] = res
-                series['error'][k] = form.error(x, y)
-                series['sigma'][k] = ctrl.state.sigma
-                series['stopped'][k] = ctrl.state.stopped
+                record_step(series, k, (('x', x), ('y', y), ('th', th),
+                                        ('v', state[:, dyn.V]), ('w', state[:, dyn.W]),
+                                        ('theta_hat', ctrl.state.theta_hat), ('u_s', u_s),
+                                        ('u_r', u_r)),
+                            phi, val, ledger, res, form.error(x, y), ctrl.state)
             if k == steps:
                 break
             new = dyn.integrate_hold(state, u_s, u_r, dt, su.sub, mass, inertia, theta)

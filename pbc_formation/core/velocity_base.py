@@ -245,7 +245,7 @@ def simulate_velocity_batch(cfg, scheme: str | None = None, uncertainties=None, 
     from pbc_formation.core.controllers import make_controller
     from pbc_formation.core.energy import EnergyLedger, lyapunov
     from pbc_formation.core.estimation import VelocityEstimator, add_pose_noise
-    from pbc_formation.core.scenario import SimResult, first_crossing
+    from pbc_formation.core.scenario import SimResult, first_crossing, record_step
 
     scheme = scheme or cfg.scheme
     v = cfg.values
@@ -333,19 +333,12 @@ def simulate_velocity_batch(cfg, scheme: str | None = None, uncertainties=None, 
                 tr = np.where(diverged[:, None] | ~np.isfinite(tr), 0.0, tr)
                 u_s, u_r = drive.body_wrench(tl, tr, fleet.wheel_radius, fleet.half_track)
                 v_cmd, w_cmd = integ.step(tl, tr, dt)
-            if record:
-                for nm, arr in (('x', x), ('y', y), ('th', th), ('v', state[:, dyn.V]),
-                                ('w', state[:, dyn.W]), ('theta_hat', ctrl.state.theta_hat),
-                                ('u_s', u_s), ('u_r', u_r), ('v_cmd', v_cmd),
-                                ('w_cmd', w_cmd)):
-                    series[nm][k] = arr
-            series['phi'][k] = phi
-            series['V'][k] = val
-            series['D'][k] = ledger.dissipated
-            series['residual'][k] = res
-            series['error'][k] = form.error(x, y)
-            series['sigma'][k] = ctrl.state.sigma
-            series['stopped'][k] = ctrl.state.stopped
+            fields = () if not record else (
+                ('x', x), ('y', y), ('th', th), ('v', state[:, dyn.V]),
+                ('w', state[:, dyn.W]), ('theta_hat', ctrl.state.theta_hat), ('u_s', u_s),
+                ('u_r', u_r), ('v_cmd', v_cmd), ('w_cmd', w_cmd))
+            record_step(series, k, fields, phi, val, ledger, res, form.error(x, y),
+                        ctrl.state)
             if k == steps:
                 break
             if b == 1:   # one scenario: the plant's scalar RK4 (same operations, faster)
