@@ -47,6 +47,11 @@
       heading_tol: 1.0e-3
       rate_tol: 1.0e-2
       min_dwell: 0.5
+      # ours (0: the thesis's step set-point (4.1)): each set-point change is followed as a
+      # 0.6 s minimum-jerk transition, peak turn rate 4.9 instead of 8.8 rad/s, so the
+      # leak RPBSC's sliding term absorbs is smaller; converges under delayed mocap frames
+      # (README, Faults and safe stop)
+      turn_time: 0.6
       stop_speed: 0.01
     robust:
       eta: 10.0

@@ -22,7 +22,7 @@ from pbc_formation.core.scenario import simulate_batch
 REL = 1e-12
 ABS = 1e-12
 DISCRETE = ('sigma', 'switches', 'stopped', 't_stop', 'ref_heading', 'ref_t0',
-            't_last_switch')
+            't_last_switch', 'pose_f_t', 'turn_to', 'turn_t0')
 
 
 def _close(a, b, what):
@@ -37,10 +37,11 @@ def _formation(n, graph):
     return Formation(laplacian(n, edges_for(graph, n)), *shape_offsets(shape, n, 1.0))
 
 
-def _pair(scheme, gains, form, theta_hat, mass_hat, batch):
+def _pair(scheme, gains, form, theta_hat, mass_hat, batch, inertia_hat=None):
     vec = make_controller(scheme, gains, form, theta_hat, batch, mass_hat=mass_hat,
-                          impl='vector')
-    sca = make_controller(scheme, gains, form, theta_hat, batch, mass_hat=mass_hat)
+                          impl='vector', inertia_hat=inertia_hat)
+    sca = make_controller(scheme, gains, form, theta_hat, batch, mass_hat=mass_hat,
+                          inertia_hat=inertia_hat)
     assert type(sca) is SCALAR_SCHEMES[scheme]
     assert isinstance(sca, type(vec)) and sca.scheme == vec.scheme
     return vec, sca
@@ -54,6 +55,7 @@ def _compare_states(vec, sca):
         assert np.shape(x) == np.shape(y), name
         np.testing.assert_array_equal(x, y, err_msg=name)
     _close(a.pose_f, np.reshape(b.pose_f, np.shape(a.pose_f)), 'pose_f')
+    _close(a.turn_from, np.reshape(b.turn_from, np.shape(a.turn_from)), 'turn_from')
     if 'leak' in a.extra:
         _close(a.extra['leak'], np.reshape(b.extra['leak'], np.shape(a.extra['leak'])),
                'leak')
@@ -77,6 +79,10 @@ gains_st = st.fixed_dictionaries({
     # the supervisor on averaged poses (declared mocap noise, core/noise.py)
     'pose_filter': st.sampled_from([1.0, 0.0165, 0.3]),
     'phi_bias': st.sampled_from([0.0, 1e-6, -1e-6]),
+    # carried forward with the twist between steps (velocities not from the poses)
+    'pose_predict': st.booleans(),
+    # shaped set-points: transitions shorter and longer than the sequence (0.17 s)
+    'turn_time': st.sampled_from([0.0, 0.02, 0.1, 0.6]),
 })
 
 
@@ -91,7 +97,8 @@ def _run_sequence(scheme, g, n, graph, batch, with_mass, seed, steps=40):
     form = _formation(n, graph)
     theta_hat = rng.uniform(-1.0, 2.0, batch + (n,))
     mass_hat = rng.uniform(0.5, 7.0, batch + (n,)) if with_mass else None
-    vec, sca = _pair(scheme, g, form, theta_hat, mass_hat, batch)
+    inertia_hat = rng.uniform(0.01, 0.5, batch + (n,)) if with_mass else None
+    vec, sca = _pair(scheme, g, form, theta_hat, mass_hat, batch, inertia_hat)
     dt = 1.0 / 240.0
     for k in range(steps):
         phase = (k // 10) % 3
@@ -125,10 +132,10 @@ def test_scalar_step_equals_vector_step(scheme, gains, n, graph, batch, with_mas
 @pytest.mark.parametrize('leak_norm', ['robot', 'stacked'])
 def test_every_mode_on_thesis_like_gains(scheme, sliding, leak_norm):
     """Every scheme x sliding mode x leak norm, with and without ZOH prediction."""
-    for predict in (True, False):
+    for predict, turn_time in ((True, 0.0), (False, 0.0), (True, 0.05)):
         g = Gains(sliding=sliding, leak_norm=leak_norm, predict=predict, eta=10.0,
                   min_dwell=0.0, delta_m=0.5, eps_v=0.5, heading_tol=4.0, rate_tol=0.05,
-                  restart_ratio=3.0, phi_stop=1e-3, stop_speed=0.05)
+                  restart_ratio=3.0, phi_stop=1e-3, stop_speed=0.05, turn_time=turn_time)
         for seed in range(2):
             _run_sequence(scheme, g, 4, 'ring', (), True, seed, steps=60)
 
@@ -211,10 +218,11 @@ def test_whole_runs_float_loop_equals_array_loop(scheme, duration):
         assert sa['switches'] > 0
 
 
-@pytest.mark.parametrize('name', ['thesis_experiment.yaml'])
+@pytest.mark.parametrize('name', ['thesis_experiment.yaml', 'thesis_experiment_velocity.yaml'])
 def test_whole_run_with_noise_and_differentiation(name):
-    """Mocap noise and velocity differentiation (the experiment config) go through the
-    same random draws in both loops."""
+    """Mocap noise and velocity differentiation (the experiment config; the plain pose
+    average) or measured velocities (the velocity-base config: the average carried forward
+    with the twist) go through the same random draws in both loops."""
     cfg = load_config(SIM / name)
     assert cfg.values['mocap.position_noise'] > 0
     a = simulate_batch(cfg, 'rpbsc', [0.8], [1], 4.0)

@@ -153,27 +153,22 @@ def make_suite(ctx):
             node.destroy_node()
 
 
-# Pose noise alone is allowed for by the controller from the declared mocap.position_noise /
-# mocap.yaw_noise (core/noise.py: the supervisor tests averaged poses, tolerances widened
-# by what is left of the noise), so RPBSC runs with the thesis tolerances under noise plus
-# any one of the frame faults (test below). All faults together on the thesis_sim heading
-# gains (k_p 50, k_d 8): RPBSC plateaus at phi ~ 5e-4 to 1e-2 J with 10-11 switches in
-# 30 s (4 of 4 seeds; each turn between set-points, under 1-2 periods of delay, disturbs the
-# formation more than the next phase recovers; see README, Faults and safe stop), so that
-# case runs with the switching tolerances of config/thesis_experiment.yaml and a stop
-# threshold of 1e-3 J.
-EXP_SWITCHING = {'switching.delta_m': 1e-3, 'switching.eps_v': 1e-2,
-                 'switching.heading_tol': 1e-2, 'switching.rate_tol': 0.1,
-                 'switching.phi_stop': 1e-3}
+# Pose noise is allowed for by the controller from the declared mocap.position_noise /
+# mocap.yaw_noise (core/noise.py: the supervisor tests averaged poses, carried forward with
+# the measured twist, tolerances widened by what is left of the noise). On thesis_sim each
+# set-point change is a 0.6 s minimum-jerk transition (switching.turn_time): with the
+# thesis's step set-point, each turn under 1-2 periods of delay disturbed the formation more
+# than the next phase recovered and RPBSC plateaued at phi ~ 5e-4 to 1e-2 J with all faults
+# together (README, Faults and safe stop).
 
 
-def _run_with_faults(make_suite, scheme, faults, duration):
-    suite, _ = make_suite(scheme=scheme, **faults, duration=duration)
+def _run_with_faults(make_suite, scheme, faults, duration, seed=0):
+    suite, _ = make_suite(scheme=scheme, **faults, duration=duration, seed=seed)
     wall = time.perf_counter()
     summary = suite.run()
     wall = time.perf_counter() - wall
     frames = int(round(duration * 240)) + 1
-    print(f'\n{scheme} with {sorted(k for k in faults if k.startswith("mocap."))}: t_conv '
+    print(f'\n{scheme} seed {seed} with {sorted(k for k in faults if k.startswith("mocap."))}: t_conv '
           f'{summary["t_conv"]} s, t_stop {summary["t_stop"]} s, {summary["switches"]} '
           f'switches, phi_final {summary["phi_final"]:.2e} J (phi_stop '
           f'{summary["phi_stop"]:.2e}), error {summary["formation_error_m"] * 1e3:.2f} mm, '
@@ -184,21 +179,26 @@ def _run_with_faults(make_suite, scheme, faults, duration):
     return summary, frames
 
 
-@pytest.mark.parametrize('scheme,extra,duration', [('apbvc', {}, 15.0),
-                                                   ('rpbsc', EXP_SWITCHING, 16.0)])
+@pytest.mark.parametrize('scheme,seed,duration', [('apbvc', 0, 15.0), ('rpbsc', 0, 16.0),
+                                                  ('rpbsc', 3, 20.0)])
 def test_formation_converges_with_dropped_delayed_jittered_noisy_frames(
-        make_suite, scheme, extra, duration):
-    summary, frames = _run_with_faults(make_suite, scheme, {**FAULTS, **extra}, duration)
+        make_suite, scheme, seed, duration):
+    """All four faults together on config/thesis_sim.yaml, its tolerances as they are."""
+    summary, frames = _run_with_faults(make_suite, scheme, FAULTS, duration, seed)
     # and stays there: at the end phi is within 10 phi_stop, the formation within 2 mm
     assert summary['phi_final'] <= 10 * summary['phi_stop']
     assert summary['formation_error_m'] < 2e-3
     assert 0.15 < summary['frames_dropped'] / frames < 0.25
     assert summary['controller_steps'] < 0.85 * frames     # the controller saw fewer frames
+    if scheme == 'rpbsc':   # the thesis tolerances widened for the declared noise only
+        assert summary['stopped'] and summary['switches'] <= 12
+        assert summary['phi_final'] <= summary['phi_stop'] < 5 * 2e-5
+        assert summary['formation_error_m'] < 1e-3
 
 
-@pytest.mark.parametrize('fault,duration', [({'mocap.drop_rate': 0.2}, 24.0),
-                                            ({'mocap.latency': 1 / 240}, 20.0),
-                                            ({'mocap.jitter': 1 / 240}, 20.0)])
+@pytest.mark.parametrize('fault,duration', [({'mocap.drop_rate': 0.2}, 16.0),
+                                            ({'mocap.latency': 1 / 240}, 16.0),
+                                            ({'mocap.jitter': 1 / 240}, 16.0)])
 def test_rpbsc_converges_on_the_thesis_tolerances_with_noise_and_a_frame_fault(
         make_suite, fault, duration):
     summary, _ = _run_with_faults(make_suite, 'rpbsc', {**NOISE, **fault}, duration)

@@ -26,6 +26,7 @@ from pbc_formation.nodes.controller import ControllerNode
 
 ROOT = Path(__file__).resolve().parents[1]
 SIM = ROOT / 'config' / 'thesis_sim.yaml'
+STEP = {'switching.turn_time': 0.0}
 X = [0.3, 1.4, 1.1, -0.2]
 Y = [-0.1, 0.2, 1.3, 0.9]
 TH = [0.1, -0.4, 2.0, -2.5]
@@ -60,8 +61,10 @@ MOCAP = textwrap.dedent(f'''
 
 
 def _expected():
-    """Torques for the static frame: v = w = 0 (differentiated), PBSC set-point 0."""
-    cfg = load_config(SIM, scheme='pbsc')
+    """Torques for the static frame: v = w = 0 (differentiated), PBSC set-point 0 as a
+    step (turn_time 0: the same torque at every frame; shaped, it would follow the
+    transition from the first frame's headings)."""
+    cfg = load_config(SIM, scheme='pbsc', **STEP)
     est = cfg.estimates()
     ctrl = make_controller('pbsc', cfg.gains(), cfg.formation, est.theta, mass_hat=est.mass)
     zero = np.zeros(4)
@@ -73,6 +76,7 @@ def _expected():
 def test_per_robot_pose_topics_from_another_process(ctx):
     ctrl = ControllerNode(context=ctx, parameter_overrides=[
         Parameter('config_file', value=str(SIM)), Parameter('scheme', value='pbsc'),
+        Parameter('switching.turn_time', value=STEP['switching.turn_time']),
         Parameter('pose_input', value='per_robot'),
         Parameter('velocity.source', value='differentiate')])
     probe = rclpy.create_node('torque_probe', context=ctx)
@@ -148,6 +152,7 @@ VRPN = textwrap.dedent(f'''
 def test_vrpn_mocap_topics_from_another_process_drive_the_controller(ctx):
     ctrl = ControllerNode(context=ctx, parameter_overrides=[
         Parameter('config_file', value=str(SIM)), Parameter('scheme', value='pbsc'),
+        Parameter('switching.turn_time', value=STEP['switching.turn_time']),
         Parameter('pose_input', value='per_robot'),
         Parameter('velocity.source', value='differentiate'),
         Parameter('sync_tolerance', value=0.001),

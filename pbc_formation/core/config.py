@@ -222,6 +222,9 @@ _gain_params('switching', 200.0, 2e-5, [
     _p('switching.rate_tol', 'float', 1e-2, 'max |w| to switch; sgn -> sat below it',
        'rad/s', 0, lo_open=True),
     _p('switching.min_dwell', 'float', 0.5, 'min time between switches', 's', 0.0),
+    _p('switching.turn_time', 'float', 0.0, 'each set-point change followed as a '
+       'minimum-jerk transition of this duration (0: a step, as in the thesis)', 's', 0.0,
+       10.0),
 ])
 for _q in [
     _p('robust.eta', 'float', 5.0, 'RPBSC sliding gain eta (4.5), >= |Theta_tilde| |w|',
@@ -506,7 +509,9 @@ class Config:
                   rho=v['robust.rho'], eps_r=v['robust.eps_r'], eps_s=v['robust.eps_s'],
                   leak_norm=v['robust.leak_norm'], restart_ratio=v['restart_ratio'],
                   final_heading=v.get('final_heading', float('nan')),
-                  predict=v['zoh_compensation'], sliding=v['robust.sliding'])
+                  predict=v['zoh_compensation'], sliding=v['robust.sliding'],
+                  turn_time=v['switching.turn_time'],
+                  pose_predict=v['velocity.source'] != 'differentiate')
         if not v['noise_allowance']:
             return Gains(**kw)
         # the stop and switching tests see measured poses: allow for the declared noise

@@ -74,7 +74,8 @@ class _Setup:
         est = [cfg.estimates(u) for u in uncertainties]
         theta_hat0 = np.stack([e.theta for e in est])
         self.ctrl = make_controller(scheme, gains, cfg.formation, theta_hat0, (b,),
-                                    mass_hat=np.stack([e.mass for e in est]), impl=impl)
+                                    mass_hat=np.stack([e.mass for e in est]), impl=impl,
+                                    inertia_hat=np.stack([e.inertia for e in est]))
         poses = [cfg.initial_poses(s) for s in seeds]
         self.state = dyn.make_state(np.stack([p[0] for p in poses]),
                                     np.stack([p[1] for p in poses]),

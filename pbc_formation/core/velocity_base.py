@@ -261,8 +261,10 @@ def simulate_velocity_batch(cfg, scheme: str | None = None, uncertainties=None, 
     est = [cfg.estimates(u) for u in uncertainties]
     theta_hat0 = np.stack([e.theta for e in est])
     mass_hat = np.stack([e.mass for e in est])
-    ctrl = make_controller(scheme, gains, cfg.formation, theta_hat0, (b,), mass_hat=mass_hat)
-    integ = NominalIntegrator(mass_hat, np.stack([e.inertia for e in est]), theta_hat0.copy(),
+    inertia_hat = np.stack([e.inertia for e in est])
+    ctrl = make_controller(scheme, gains, cfg.formation, theta_hat0, (b,), mass_hat=mass_hat,
+                           inertia_hat=inertia_hat)
+    integ = NominalIntegrator(mass_hat, inertia_hat, theta_hat0.copy(),
                               fleet.wheel_radius, fleet.half_track, limits_from_config(v))
     omega_b, base_limit = base_from_config(v)
     poses = [cfg.initial_poses(s) for s in seeds]

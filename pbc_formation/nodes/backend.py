@@ -353,7 +353,7 @@ class ControllerBackend:
         est = cfg.estimates()
         self.mass_hat = est.mass
         self.ctrl = make_controller(cfg.scheme, cfg.gains(), cfg.formation, est.theta,
-                                    mass_hat=est.mass)
+                                    mass_hat=est.mass, inertia_hat=est.inertia)
         self._float_setup()
         self._make_estimator()
         self.t0_ns = None
@@ -396,7 +396,8 @@ class ControllerBackend:
             st = self.ctrl.state
             est = cfg.estimates()
             self.ctrl = make_controller(cfg.scheme, cfg.gains(), cfg.formation,
-                                        st.theta_hat.copy(), mass_hat=est.mass)
+                                        st.theta_hat.copy(), mass_hat=est.mass,
+                                        inertia_hat=est.inertia)
             self.ctrl.reset(self.t)
         else:
             self.ctrl.set_gains(cfg.gains())

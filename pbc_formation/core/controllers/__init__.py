@@ -15,9 +15,11 @@ IMPLS = ('auto', 'vector', 'scalar')
 
 
 def make_controller(scheme: str, gains: Gains, formation, theta_hat0, batch_shape=(),
-                    mass_hat=None, impl: str = 'auto'):
+                    mass_hat=None, impl: str = 'auto', inertia_hat=None):
     """Controller for ``scheme`` (pbvc, apbvc, pbsc, rpbsc); ``mass_hat`` [kg] (..., N)
-    sets RPBSC's implicit signum boundary.
+    sets RPBSC's implicit signum boundary and equivalent control; ``inertia_hat``
+    [kg m^2] (..., N) the feedforward I_hat r_o'' of shaped set-points (``turn_time``).
+
 
     ``impl``: ``'vector'`` (numpy over the batch and robots), ``'scalar'`` (Python floats,
     one scenario: batch shape () or (1,); see :mod:`~pbc_formation.core.controllers.scalar`)
@@ -36,4 +38,4 @@ def make_controller(scheme: str, gains: Gains, formation, theta_hat0, batch_shap
         raise ConfigError('impl', impl, "'scalar' only for batch shape () or (1,)")
     if impl == 'scalar' or (impl == 'auto' and single and formation.n <= SCALAR_MAX_ROBOTS):
         cls = SCALAR_SCHEMES[scheme]
-    return cls(gains, formation, theta_hat0, batch_shape, mass_hat)
+    return cls(gains, formation, theta_hat0, batch_shape, mass_hat, inertia_hat)

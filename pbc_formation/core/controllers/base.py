@@ -59,6 +59,18 @@ class Gains:
     (p - p_f), and its phi less ``phi_bias``; the control law always uses the poses as
     measured (1 and 0: no average; set from the declared mocap noise by
     :func:`pbc_formation.core.noise.widen_for_noise`).
+    ``pose_predict``: between two updates the average is first carried forward with the
+    measured twist, p_f += h (v cos th_m, v sin th_m, w), th_m = th_f + h w / 2, h the time
+    between the steps (a
+    complementary filter: no lag behind the motion, the noise averaged as before). Only
+    for velocities that do not come from the same poses (``velocity.source: plant``,
+    ground truth or odometry); with differentiated poses the plain average is used.
+    ``turn_time`` [s] (switching schemes; 0: a step, (4.1) as in the thesis): every change
+    of the heading set-point (a switch, the stop's r_d, a restart, and the first set-point
+    from each robot's own heading) is followed over ``turn_time`` as a minimum-jerk
+    reference r_o(t) with its rate and acceleration, tracked as in (3.5):
+    u_r = Q_rs,hat v + I_hat r_o'' - k_d (w - r_o') - k_p (th - r_o). The supervisor does
+    not switch during such a transition.
     """
 
     k_s: float = 500.0
@@ -87,6 +99,8 @@ class Gains:
     sliding: str = 'equivalent'
     pose_filter: float = 1.0
     phi_bias: float = 0.0
+    pose_predict: bool = False
+    turn_time: float = 0.0
 
     def replace(self, **changes) -> 'Gains':
         """A copy with ``changes`` applied."""
@@ -106,6 +120,10 @@ class ControllerState:
     ref_t0: np.ndarray
     t_last_switch: np.ndarray
     pose_f: np.ndarray = None    # (3, ..., N) supervisor's average x, y, th (NaN: none yet)
+    pose_f_t: np.ndarray = None  # (...) time of its last update [s]
+    turn_from: np.ndarray = None  # (..., N) set-point transition: start heading [rad],
+    turn_to: np.ndarray = None    # (...) its target [rad] (NaN: no set-point yet)
+    turn_t0: np.ndarray = None    # (...) and its start time [s]
     extra: dict = field(default_factory=dict)
 
     def copy(self) -> 'ControllerState':
@@ -132,9 +150,11 @@ class Controller(abc.ABC):
     impl = 'vector'     # 'scalar' for the fast path of controllers/scalar.py
 
     def __init__(self, gains: Gains, formation: Formation, theta_hat0, batch_shape=(),
-                 mass_hat=None):
+                 mass_hat=None, inertia_hat=None):
         self.gains = gains
         self.mass_hat = None if mass_hat is None else np.asarray(mass_hat, dtype=float)
+        self.inertia_hat = (None if inertia_hat is None
+                            else np.asarray(inertia_hat, dtype=float))
         self.formation = formation
         self.batch_shape = tuple(batch_shape)
         self._theta_hat0 = np.broadcast_to(np.asarray(theta_hat0, dtype=float),
@@ -155,6 +175,10 @@ class Controller(abc.ABC):
             ref_t0=np.full(b, float(t0)),
             t_last_switch=np.full(b, float(t0)),
             pose_f=np.full((3,) + b + (self.formation.n,), np.nan),
+            pose_f_t=np.full(b, np.nan),
+            turn_from=np.full(b + (self.formation.n,), np.nan),
+            turn_to=np.full(b, np.nan),
+            turn_t0=np.full(b, np.nan),
         )
 
     def _initial_heading(self) -> float:
@@ -185,15 +209,25 @@ class Controller(abc.ABC):
         g = projected_gradient(ex, ey, th, self.gains.k_s)
         return ex, ey, phi, g
 
-    def _supervised(self, x, y, th, ex, ey, phi):
+    def _supervised(self, t, x, y, th, v, w, ex, ey, phi):
         """(ex, ey, phi, th) of the pose the stop and switching tests see: the measured
-        one, or its average when ``Gains.pose_filter`` < 1 (phi then less ``phi_bias``)."""
+        one, or its average when ``Gains.pose_filter`` < 1 (phi then less ``phi_bias``),
+        carried forward with the twist (v, w) between steps when ``Gains.pose_predict``."""
         gn = self.gains
         if gn.pose_filter >= 1.0:
             return ex, ey, phi, th
         a = gn.pose_filter
-        f = self.state.pose_f
+        st = self.state
+        f = st.pose_f
         first = np.isnan(f[0])
+        if gn.pose_predict:
+            h = np.where(np.isnan(st.pose_f_t), 0.0, t - st.pose_f_t)[..., None]
+            c, s = cos_sin(f[2] + 0.5 * h * w)      # midpoint: second order in h
+            hv = h * v
+            f[0] = f[0] + hv * c
+            f[1] = f[1] + hv * s
+            f[2] = f[2] + h * w
+            st.pose_f_t = np.full(np.shape(st.pose_f_t), float(t))
         f[0] = np.where(first, x, f[0] + a * (x - f[0]))
         f[1] = np.where(first, y, f[1] + a * (y - f[1]))
         f[2] = np.where(first, th, f[2] + a * wrap_angle(th - f[2]))

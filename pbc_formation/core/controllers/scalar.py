@@ -101,6 +101,7 @@ class _ScalarMixin:
         self._bshape = self.batch_shape
         self._nshape = self.batch_shape + (n,)
         self._mass_list = None if self.mass_hat is None else _flat(self.mass_hat, n)
+        self._inertia_list = None if self.inertia_hat is None else _flat(self.inertia_hat, n)
 
     def _out_array(self, vals):
         return np.array(vals, dtype=float).reshape(self._nshape)
@@ -151,22 +152,33 @@ class _ScalarMixin:
         g = [k_s * (cos(t) * a + sin(t) * b) for t, a, b in zip(th, ex, ey)]
         return ex, ey, phi, g
 
-    def _supervised_scalar(self, x, y, th, ex, ey, phi):
+    def _supervised_scalar(self, t, x, y, th, v, w, ex, ey, phi):
         """As Controller._supervised, on lists of floats."""
         gn = self.gains
         if gn.pose_filter >= 1.0:
             return ex, ey, phi, th
         a = gn.pose_filter
-        f = self.state.pose_f.reshape(3, self._n)
+        st = self.state
+        f = st.pose_f.reshape(3, self._n)
         if f[0, 0] != f[0, 0]:
             fx, fy, ft = list(x), list(y), list(th)
         else:
             fx, fy, ft = f.tolist()
+            if gn.pose_predict:
+                t0 = _item(st.pose_f_t)
+                h = 0.0 if t0 != t0 else t - t0
+                cos, sin = math.cos, math.sin
+                hh = 0.5 * h
+                fm = [q + hh * wi for q, wi in zip(ft, w)]
+                fx = [p + h * vi * cos(q) for p, vi, q in zip(fx, v, fm)]
+                fy = [p + h * vi * sin(q) for p, vi, q in zip(fy, v, fm)]
+                ft = [p + h * wi for p, wi in zip(ft, w)]
             fx = [p + a * (q - p) for p, q in zip(fx, x)]
             fy = [p + a * (q - p) for p, q in zip(fy, y)]
             ft = [p + a * _wrap(q - p) for p, q in zip(ft, th)]
-        self.state.pose_f = np.array((fx, fy, ft), dtype=float).reshape(
-            (3,) + self._nshape)
+        st.pose_f = np.array((fx, fy, ft), dtype=float).reshape((3,) + self._nshape)
+        if gn.pose_predict:
+            self._set_scalar('pose_f_t', t)
         exf, eyf, phif, _ = self._common_scalar(fx, fy, ft)
         return exf, eyf, phif - gn.phi_bias, ft
 
@@ -199,7 +211,8 @@ class _ScalarMixin:
 
     def _output(self, u_s, u_r, phi, ref, g):
         n = self._n
-        arr = np.array((u_s, u_r, g, [ref] * n), dtype=float).reshape((4,) + self._nshape)
+        refs = ref if isinstance(ref, list) else [ref] * n
+        arr = np.array((u_s, u_r, g, refs), dtype=float).reshape((4,) + self._nshape)
         phi_out = np.float64(phi) if not self._bshape else np.full(self._bshape, phi)
         return ControlOutput(u_s=arr[0], u_r=arr[1], phi=phi_out, heading_ref=arr[3], g=arr[2])
 
@@ -225,7 +238,7 @@ class _ScalarTimeVarying(_ScalarMixin):
         x, y, th, v, w = self._inputs(x, y, th, v_in, w_in, dt)
         t = t + (0.5 * dt if gn.predict else 0.0)
         ex, ey, phi, g = self._common_scalar(x, y, th)
-        phi_s = self._supervised_scalar(x, y, th, ex, ey, phi)[2]
+        phi_s = self._supervised_scalar(t, x, y, th, v, w, ex, ey, phi)[2]
         stopped = bool(_item(st.stopped))
         omega = 0.0 if stopped else gn.omega_o
         ref = _item(st.ref_heading) + omega * (t - _item(st.ref_t0))
@@ -272,7 +285,7 @@ class _ScalarSwitching(_ScalarMixin):
         _, hdgs, chs, shs, pinv = self._dist_data()
         sigma = int(_item(st.sigma))
         hd = hdgs[sigma]
-        exs, eys, phi_s, ths = self._supervised_scalar(x, y, th, ex, ey, phi)
+        exs, eys, phi_s, ths = self._supervised_scalar(t, x, y, th, v, w, ex, ey, phi)
         stopped = self._stop_scalar(t, phi_s, v, hd, bool(_item(st.stopped)))
         ch, sh = chs[sigma], shs[sigma]
         h = [ch * a + sh * b for a, b in zip(exs, eys)]
@@ -290,7 +303,8 @@ class _ScalarSwitching(_ScalarMixin):
             if (math.sqrt(ss) <= gn.eps_v
                     and _max_abs(_wrap(ti - hd) for ti in ths) <= gn.heading_tol
                     and _max_abs(w) <= gn.rate_tol
-                    and t - _item(st.t_last_switch) >= gn.min_dwell):
+                    and t - _item(st.t_last_switch) >= gn.min_dwell
+                    and not (t - _item(st.turn_t0) < gn.turn_time)):
                 sigma = (sigma + 1) % len(gn.headings)
                 self._set_scalar('sigma', sigma, int)
                 self._set_scalar('switches', int(_item(st.switches)) + 1, int)
@@ -303,15 +317,52 @@ class _ScalarSwitching(_ScalarMixin):
             slide_r = self._sliding_r_scalar(v, w)
             u_s = [-q * wi * wi - b_s * vi - gi - si
                    for q, wi, vi, gi, si in zip(th_hat, w, v, g, slide_s)]
-            u_r = [(vi * wi) * (q + ri) - k_d * wi - k_p * _wrap(ti - ref)
-                   for vi, wi, q, ri, ti in zip(v, w, th_hat, slide_r, th)]
+            cross = [(vi * wi) * (q + ri) for vi, wi, q, ri in zip(v, w, th_hat, slide_r)]
             # RPBSC._remember
             st.extra['prev'] = (v, u_s, [q * wi * wi for q, wi in zip(th_hat, w)])
         else:
             u_s = [-q * wi * wi - b_s * vi - gi for q, wi, vi, gi in zip(th_hat, w, v, g)]
-            u_r = [(vi * wi) * q - k_d * wi - k_p * _wrap(ti - ref)
-                   for vi, wi, q, ti in zip(v, w, th_hat, th)]
-        return u_s, u_r, phi, ref, g
+            cross = [(vi * wi) * q for vi, wi, q in zip(v, w, th_hat)]
+        if gn.turn_time <= 0:
+            u_r = [c - k_d * wi - k_p * _wrap(ti - ref) for c, wi, ti in zip(cross, w, th)]
+            return u_s, u_r, phi, ref, g
+        refs, rates, accs = self._reference_scalar(t, th, ref)
+        u_r = [c - k_d * (wi - ri) - k_p * _wrap(ti - r)
+               for c, wi, ri, ti, r in zip(cross, w, rates, th, refs)]
+        if self._inertia_list is not None:
+            u_r = [u + ji * ai for u, ji, ai in zip(u_r, self._inertia_list, accs)]
+        return u_s, u_r, phi, refs, g
+
+    def _transition_scalar(self, t, frm, to, t0):
+        """PBSC.transition on floats: (r_o, r_o', r_o'') lists."""
+        big_t = self.gains.turn_time
+        tau = _clip((t - t0) / big_t, 0.0, 1.0)
+        one = 1.0 - tau
+        p = tau * tau * tau * (10.0 - 15.0 * tau + 6.0 * tau * tau)
+        dp = 30.0 * tau * tau * one * one / big_t
+        ddp = 60.0 * tau * one * (1.0 - 2.0 * tau) / (big_t * big_t)
+        ds = [_wrap(to - f) for f in frm]
+        if tau >= 1.0:
+            r = [to] * len(frm)
+        else:
+            r = [f + d * p for f, d in zip(frm, ds)]
+        return r, [d * dp for d in ds], [d * ddp for d in ds]
+
+    def _reference_scalar(self, t, th, target):
+        """PBSC._reference on floats, for the set-point ``target``."""
+        st = self.state
+        to = _item(st.turn_to)
+        if not to == target:
+            if to != to:
+                cur = list(th)
+            else:
+                cur = self._transition_scalar(t, _flat(st.turn_from, self._n), to,
+                                              _item(st.turn_t0))[0]
+            st.turn_from = self._out_array(cur)
+            self._set_scalar('turn_t0', t)
+            self._set_scalar('turn_to', target)
+        return self._transition_scalar(t, _flat(st.turn_from, self._n), _item(st.turn_to),
+                                       _item(st.turn_t0))
 
     def _sliding_mode(self):
         return 'sgn' if self._mass_list is None else self.gains.sliding

@@ -15,6 +15,21 @@ have settled (max |th - th_sigma| <= heading_tol, max |w| <= rate_tol), at least
 ``min_dwell`` after the previous switch. The settling condition is applied to PBSC too: it
 is the "s stabilises on G_sigma" premise of Th. 3. When phi <= phi_stop (and ||v|| <=
 stop_speed) the last switch goes to r_d (default: keep th_sigma).
+
+Shaped set-points (``Gains.turn_time`` T > 0, our extension; T = 0 is the thesis's step):
+each change of the set-point r_sigma (a switch, r_d, a restart, and the first set-point
+from each robot's measured heading) is followed as the minimum-jerk transition
+r_o(t) = r_from + wrap(r_sigma - r_from) p(tau), p = tau^3 (10 - 15 tau + 6 tau^2),
+tau = (t - t_0) / T in [0, 1], tracked as in (3.5)::
+
+    u_r = (v w) Theta_hat [+ du_r] + I_hat r_o'' - k_d (w - r_o') - k_p wrap(th - r_o)
+
+The s-side law and its energetics do not depend on how r moves (the decoupling term
+cancels Q_sr r'); what the shaping changes is the size of the leak (Theta - Theta_hat) w^2
+that RPBSC's sliding term must absorb: a step of pi/2 under k_p = 50, k_d = 8 turns at up to
+9 rad/s, a transition of 0.6 s at most 1.875 (pi/2) / T = 4.9 rad/s, so about 3.4x less
+leak, spread over the transition instead of a few periods. No switch is taken during a
+transition.
 """
 
 from __future__ import annotations
@@ -23,7 +38,7 @@ import numpy as np
 
 from pbc_formation.core.arrays import max_robots, sum_robots
 from pbc_formation.core.controllers.base import ControlOutput, Controller
-from pbc_formation.core.formation import ManifoldDistance
+from pbc_formation.core.formation import ManifoldDistance, wrap_angle
 
 __all__ = ['PBSC', 'RPBSC']
 
@@ -35,9 +50,10 @@ class PBSC(Controller):
     switching = True
     robust = False
 
-    def __init__(self, gains, formation, theta_hat0, batch_shape=(), mass_hat=None):
+    def __init__(self, gains, formation, theta_hat0, batch_shape=(), mass_hat=None,
+                 inertia_hat=None):
         self._dist = ManifoldDistance(formation.lap, gains.headings)
-        super().__init__(gains, formation, theta_hat0, batch_shape, mass_hat)
+        super().__init__(gains, formation, theta_hat0, batch_shape, mass_hat, inertia_hat)
 
     def _initial_heading(self) -> float:
         return float(self.gains.headings[0])
@@ -68,6 +84,8 @@ class PBSC(Controller):
         self._practical_stop(t, phi, v, hd, speed)
         switch = ((~st.stopped) & (phi > gn.phi_stop) & (speed <= gn.eps_v)
                   & (t - st.t_last_switch >= gn.min_dwell))
+        if gn.turn_time > 0:     # not during a set-point transition
+            switch = switch & ~(t - st.turn_t0 < gn.turn_time)
         if not switch.any():
             return switch
         if switch.ndim:     # the candidates only
@@ -98,16 +116,54 @@ class PBSC(Controller):
     def _remember(self, v, w, u_s):
         pass
 
+    def transition(self, t):
+        """The shaped reference at ``t`` (``Gains.turn_time`` > 0): r_o, r_o', r_o''
+        [rad, rad/s, rad/s^2], each (..., N), from the state's transition (NaN before the
+        first set-point)."""
+        st = self.state
+        big_t = self.gains.turn_time
+        tau = np.minimum(np.maximum((t - st.turn_t0) / big_t, 0.0), 1.0)[..., None]
+        to = st.turn_to[..., None]
+        d = wrap_angle(to - st.turn_from)
+        one = 1.0 - tau
+        p = tau * tau * tau * (10.0 - 15.0 * tau + 6.0 * tau * tau)
+        dp = 30.0 * tau * tau * one * one / big_t
+        ddp = 60.0 * tau * one * (1.0 - 2.0 * tau) / (big_t * big_t)
+        r = np.where(tau >= 1.0, to, st.turn_from + d * p)
+        return r, d * dp, d * ddp
+
+    def _reference(self, t, th):
+        """The heading reference of this step (..., N); with shaping also its rate and
+        acceleration (else None): a new set-point starts a transition from the reference
+        of this instant (the measured heading for the first one)."""
+        target = self.target_heading()
+        if self.gains.turn_time <= 0:
+            return target[..., None], None, None
+        st = self.state
+        new = ~(st.turn_to == target)
+        if new.any():
+            cur = np.where(np.isnan(st.turn_to)[..., None], th, self.transition(t)[0])
+            st.turn_from = np.where(new[..., None], cur, st.turn_from)
+            st.turn_t0 = np.where(new, t, st.turn_t0)
+            st.turn_to = np.where(new, target, st.turn_to)
+        return self.transition(t)
+
     def step(self, t, x, y, th, v, w, dt):
         gn = self.gains
         st = self.state
         x, y, th = self._predict(x, y, th, v, w, dt)
         ex, ey, phi, g = self._common(x, y, th)
-        self._supervise(t, *self._supervised(x, y, th, ex, ey, phi), v, w)
-        ref = self.target_heading()[..., None]
+        self._supervise(t, *self._supervised(t, x, y, th, v, w, ex, ey, phi), v, w)
+        ref, rate, acc = self._reference(t, th)
         u_s = -st.theta_hat * w * w - gn.b_s * v - g - self._sliding_s(v, w, dt)
-        u_r = (v * w) * (st.theta_hat + self._sliding_r(v, w)) - gn.k_d * w \
-            - gn.k_p * self.heading_error(th, ref)
+        if rate is None:
+            u_r = (v * w) * (st.theta_hat + self._sliding_r(v, w)) - gn.k_d * w \
+                - gn.k_p * self.heading_error(th, ref)
+        else:
+            u_r = (v * w) * (st.theta_hat + self._sliding_r(v, w)) - gn.k_d * (w - rate) \
+                - gn.k_p * self.heading_error(th, ref)
+            if self.inertia_hat is not None:
+                u_r = u_r + self.inertia_hat * acc
         self._remember(v, w, u_s)
         return ControlOutput(u_s=u_s, u_r=u_r, phi=phi,
                              heading_ref=np.broadcast_to(ref, th.shape), g=g)

@@ -47,7 +47,8 @@ class PBVC(Controller):
         ex, ey, phi, g = self._common(x, y, th)
         ref, _ = self.reference(t)
         # latch the stop with the reference heading of this instant
-        self._practical_stop(t, self._supervised(x, y, th, ex, ey, phi)[2], v, ref)
+        phi_s = self._supervised(t, x, y, th, v, w, ex, ey, phi)[2]
+        self._practical_stop(t, phi_s, v, ref)
         ref, omega = self.reference(t)
         ref_n = ref[..., None]
         u_s = -st.theta_hat * w * w - gn.b_s * v - g
