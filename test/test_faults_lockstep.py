@@ -168,7 +168,8 @@ def _run_with_faults(make_suite, scheme, faults, duration, seed=0):
     summary = suite.run()
     wall = time.perf_counter() - wall
     frames = int(round(duration * 240)) + 1
-    print(f'\n{scheme} seed {seed} with {sorted(k for k in faults if k.startswith("mocap."))}: t_conv '
+    faulty = sorted(k for k in faults if k.startswith('mocap.'))
+    print(f'\n{scheme} seed {seed} with {faulty}: t_conv '
           f'{summary["t_conv"]} s, t_stop {summary["t_stop"]} s, {summary["switches"]} '
           f'switches, phi_final {summary["phi_final"]:.2e} J (phi_stop '
           f'{summary["phi_stop"]:.2e}), error {summary["formation_error_m"] * 1e3:.2f} mm, '

@@ -323,10 +323,14 @@ class _ScalarSwitching(_ScalarMixin):
         else:
             u_s = [-q * wi * wi - b_s * vi - gi for q, wi, vi, gi in zip(th_hat, w, v, g)]
             cross = [(vi * wi) * q for vi, wi, q in zip(v, w, th_hat)]
-        if gn.turn_time <= 0:
+        if gn.turn_time > 0:
+            shaped = self._reference_scalar(t, th, ref)
+            if shaped is None:      # the transition is over: the set-point, as a step
+                ref = _item(st.turn_to)
+        if gn.turn_time <= 0 or shaped is None:
             u_r = [c - k_d * wi - k_p * _wrap(ti - ref) for c, wi, ti in zip(cross, w, th)]
             return u_s, u_r, phi, ref, g
-        refs, rates, accs = self._reference_scalar(t, th, ref)
+        refs, rates, accs = shaped
         u_r = [c - k_d * (wi - ri) - k_p * _wrap(ti - r)
                for c, wi, ri, ti, r in zip(cross, w, rates, th, refs)]
         if self._inertia_list is not None:
@@ -349,7 +353,8 @@ class _ScalarSwitching(_ScalarMixin):
         return r, [d * dp for d in ds], [d * ddp for d in ds]
 
     def _reference_scalar(self, t, th, target):
-        """PBSC._reference on floats, for the set-point ``target``."""
+        """PBSC._reference on floats, for the set-point ``target``: (r_o, r_o', r_o'')
+        lists, or None once the transition is over."""
         st = self.state
         to = _item(st.turn_to)
         if not to == target:
@@ -361,6 +366,8 @@ class _ScalarSwitching(_ScalarMixin):
             st.turn_from = self._out_array(cur)
             self._set_scalar('turn_t0', t)
             self._set_scalar('turn_to', target)
+        elif not t - _item(st.turn_t0) < self.gains.turn_time:
+            return None
         return self._transition_scalar(t, _flat(st.turn_from, self._n), _item(st.turn_to),
                                        _item(st.turn_t0))
 

@@ -133,9 +133,9 @@ class PBSC(Controller):
         return r, d * dp, d * ddp
 
     def _reference(self, t, th):
-        """The heading reference of this step (..., N); with shaping also its rate and
-        acceleration (else None): a new set-point starts a transition from the reference
-        of this instant (the measured heading for the first one)."""
+        """The heading reference of this step (..., N); during a transition also its rate
+        and acceleration (else None): a new set-point starts a transition from the
+        reference of this instant (the measured heading for the first one)."""
         target = self.target_heading()
         if self.gains.turn_time <= 0:
             return target[..., None], None, None
@@ -146,6 +146,10 @@ class PBSC(Controller):
             st.turn_from = np.where(new[..., None], cur, st.turn_from)
             st.turn_t0 = np.where(new, t, st.turn_t0)
             st.turn_to = np.where(new, target, st.turn_to)
+        elif not (t - st.turn_t0 < self.gains.turn_time).any():
+            # every transition is over: r_o is the set-point, its rate and acceleration
+            # zero (the values of transition(t) up to the sign of zeros, at less cost)
+            return target[..., None], None, None
         return self.transition(t)
 
     def step(self, t, x, y, th, v, w, dt):
