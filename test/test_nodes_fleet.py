@@ -61,6 +61,31 @@ def test_fleet_codec_matches_rclpy_and_reads_foreign_layouts():
         cv.FleetWheelCodec(['a', 'b']).decode_robot(serialize_message(msg), 'a')
 
 
+def test_layout_ignores_stale_bytes_in_padding_and_tail(monkeypatch):
+    """rclpy's serializer leaves CDR padding and the buffer past the data uninitialised:
+    they may hold bytes of an earlier message, even a sentinel of an earlier template
+    (found in 1 of 3 runs of the 40-robot codec in one process). The layout searches its
+    sentinels among data bytes only and zeroes the rest of its template."""
+    import rclpy.serialization as rs
+    import struct
+    real = rs.serialize_message
+    stale = struct.pack('<d', cv._sentinel('d', 2)) * 3      # efforts' sentinels
+
+    def dirty(msg):
+        raw = real(msg)
+        return raw + stale      # a tail past the data with stale sentinels
+    robots = [f'r{i}' for i in range(40)]
+    clean = cv.FleetWheelCodec(robots)
+    monkeypatch.setattr(rs, 'serialize_message', dirty)
+    codec = cv.FleetWheelCodec(robots)       # raised 'cannot locate slot' before
+    monkeypatch.setattr(rs, 'serialize_message', real)
+    assert codec.size == clean.size + len(stale)
+    tl, tr = np.arange(40.0), -np.arange(40.0)
+    enc = codec.encode(tl, tr, 7)
+    assert enc[:clean.size] == clean.encode(tl, tr, 7) and not any(enc[clean.size:])
+    assert codec.decode_all(enc)[1].tolist() == tl.tolist()
+
+
 class FleetBench:
     """Drivers for ROBOTS on the fleet topic and on per-robot topics, and a probe node."""
 

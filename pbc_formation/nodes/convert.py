@@ -425,13 +425,25 @@ class CdrLayout:
         for i, (code, path) in enumerate(slots):
             _set_path(prototype, path, _sentinel(code, i))
         raw = serialize_message(prototype)
+        # the data bytes (strings, sequence lengths, numbers): alignment padding and the
+        # buffer's tail past the data are uninitialised and may hold stale bytes, even a
+        # sentinel of an earlier template, so the slots are searched among data bytes only
+        data = set()
+        end = _cdr_walk(prototype, 4, data)
+        if end > len(raw):
+            raise RuntimeError('CdrLayout: layout walk longer than the serialized message')
         offsets = []
         for i, code in enumerate(codes):
             pattern = struct.pack('<' + code, _sentinel(code, i))
-            at = raw.find(pattern)
-            if at < 0 or raw.find(pattern, at + 1) >= 0:
+            found = []
+            at = raw.find(pattern, 0, end)
+            while at >= 0:
+                if all(b in data for b in range(at, at + len(pattern))):
+                    found.append(at)
+                at = raw.find(pattern, at + 1, end)
+            if len(found) != 1:
                 raise RuntimeError(f'CdrLayout: cannot locate slot {slots[i][1]}')
-            offsets.append(at)
+            offsets.append(found[0])
         order = sorted(range(len(codes)), key=offsets.__getitem__)
         if order != list(range(len(codes))):
             raise RuntimeError('CdrLayout: slots must be listed in serialization order')
@@ -448,15 +460,15 @@ class CdrLayout:
             slot_bytes.update(range(at, pos))
         self._struct = struct.Struct(fmt)
         # the constant part: every data byte (strings, sequence lengths, fixed numbers)
-        # that is not a slot; alignment padding is excluded, its content is unspecified
-        data = set()
-        end = _cdr_walk(prototype, 4, data)
-        if end > self.size:
-            raise RuntimeError('CdrLayout: layout walk longer than the serialized message')
-        # the serializer's buffer may end in bytes past the data (uninitialised, different
-        # in every template): zero them, so that two codecs of one layout encode the same
-        # bytes (a driver's FleetWheelCodec compares the controller's tail in one test)
-        raw = raw[:end] + bytes(self.size - end)
+        # that is not a slot; alignment padding is excluded, its content is unspecified.
+        # The padding and the bytes past the data are uninitialised, different in every
+        # template: zero them, so that two codecs of one layout encode the same bytes (a
+        # driver's FleetWheelCodec compares the controller's head, middle and tail)
+        clean = bytearray(self.size)
+        clean[:4] = raw[:4]
+        for b in data:
+            clean[b] = raw[b]
+        raw = bytes(clean)
         self.template = raw
         const = sorted(data - slot_bytes)
         runs = []
