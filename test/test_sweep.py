@@ -40,6 +40,31 @@ def test_sweep_rows_equal_single_runs():
         ('rpbsc', 0.8, 2), ('rpbsc', -0.8, 2)}
 
 
+@pytest.mark.parametrize('name,schemes,seeds,duration', [
+    ('thesis_experiment.yaml', ['apbvc', 'rpbsc'], [0, 4], 25.0),
+    ('thesis_experiment_velocity.yaml', ['rpbsc'], [1, 3], 15.0)])
+def test_noisy_sweep_rows_equal_single_runs(name, schemes, seeds, duration):
+    """With mocap noise too: each scenario draws its noise from its own generator, so a
+    batch of 2 gives each seed the run it has alone (the torque loop and the velocity-base
+    chain; t_conv and switches exactly, terminal error to 1e-9 relative). Before, the batch
+    shared one generator seeded by all its seeds."""
+    from pbc_formation.core.velocity_base import simulate_velocity_batch
+    path = SIM.parent / name
+    cfg = load_config(path)
+    assert cfg.values['mocap.position_noise'] > 0 and cfg.values['mocap.yaw_noise'] > 0
+    rows, _ = run_sweep(path, schemes, [0.8], seeds, duration=duration, jobs=2, batch=2)
+    assert len(rows) == 2 * len(schemes)
+    alone = simulate_velocity_batch if cfg.values['driver.output'] == 'velocity' else \
+        lambda c, sch, us, ss, d, record: simulate(c, sch, us[0], ss[0], d)
+    for r in rows:
+        one = alone(cfg, r['scheme'], [0.8], [r['seed']], duration, record=False)
+        one = one.summaries[0]
+        assert r['converged'], r          # the comparison is of converging runs
+        assert r['t_conv'] == one['t_conv'], r
+        assert r['switches'] == one['switches']
+        assert r['terminal_error_m'] == pytest.approx(one['formation_error_m'], rel=1e-9)
+
+
 def test_sweep_cli(tmp_path, capsys):
     out = tmp_path / 'r.csv'
     rc = main(['sweep', '--config', str(SIM), '--schemes', 'apbvc,pbsc', '--uncertainties',

@@ -17,7 +17,7 @@ import numpy as np
 
 from pbc_formation.core.formation import wrap_angle
 
-__all__ = ['VelocityEstimator', 'add_pose_noise']
+__all__ = ['VelocityEstimator', 'add_pose_noise', 'PoseNoise', 'noise_rng']
 
 
 class VelocityEstimator:
@@ -65,6 +65,50 @@ class VelocityEstimator:
         self.vel = self.vel + alpha * (raw - self.vel)
         vx, vy, w = self.vel
         return np.cos(th) * vx + np.sin(th) * vy, w.copy()
+
+
+def noise_rng(file_seed: int, seed: int):
+    """The mocap-noise generator of the scenario ``seed`` (``file_seed``: the
+    configuration's ``seed``; the simulator node, configured with one seed, uses it for
+    both)."""
+    return np.random.default_rng([int(file_seed), int(seed), 7919])
+
+
+class PoseNoise:
+    """Mocap noise for a batch of scenarios, each from its own generator
+    (:func:`noise_rng`), so that a scenario's noise does not depend on the batch it runs in:
+    a sweep's row is the run alone, noise included. The draws are those of
+    :func:`add_pose_noise` on that scenario alone (x, y, then yaw, N values each, per
+    frame), taken in blocks of :data:`BLOCK` frames per scenario (the same numbers: a
+    Generator's normal draws do not depend on how they are grouped)."""
+
+    BLOCK = 256
+
+    def __init__(self, file_seed: int, seeds, n: int, position_std: float, yaw_std: float):
+        self.rngs = [noise_rng(file_seed, s) for s in seeds]
+        self.n = int(n)
+        self.position_std = float(position_std)
+        self.yaw_std = float(yaw_std)
+        self.kinds = (2 if self.position_std > 0 else 0) + (1 if self.yaw_std > 0 else 0)
+        self._buf = None
+        self._k = self.BLOCK
+
+    def apply(self, x, y, th):
+        """Noisy (x, y, th) of the true poses, each (B, N), for the next frame."""
+        if self.kinds == 0:
+            return x, y, th
+        if self._k == self.BLOCK:
+            self._buf = np.stack([r.standard_normal((self.BLOCK, self.kinds, self.n))
+                                  for r in self.rngs], axis=1)     # (BLOCK, B, kinds, N)
+            self._k = 0
+        z = self._buf[self._k]
+        self._k += 1
+        if self.position_std > 0:
+            x = x + self.position_std * z[:, 0]
+            y = y + self.position_std * z[:, 1]
+        if self.yaw_std > 0:
+            th = wrap_angle(th + self.yaw_std * z[:, self.kinds - 1])
+        return x, y, th
 
 
 def add_pose_noise(rng, x, y, th, position_std: float, yaw_std: float):

@@ -27,7 +27,7 @@ from pbc_formation.core import dynamics as dyn
 from pbc_formation.core.config import Config
 from pbc_formation.core.controllers import make_controller
 from pbc_formation.core.energy import EnergyLedger, lyapunov
-from pbc_formation.core.estimation import VelocityEstimator, add_pose_noise
+from pbc_formation.core.estimation import PoseNoise, VelocityEstimator, add_pose_noise, noise_rng
 from pbc_formation.core.formation import laplacian_columns, potential_floats
 
 __all__ = ['SimResult', 'simulate', 'simulate_batch', 'first_crossing']
@@ -85,7 +85,10 @@ class _Setup:
         self.steps = int(round(duration / self.dt))
         self.gamma = gains.gamma if scheme == 'apbvc' else None
         self.pos_std, self.yaw_std = v['mocap.position_noise'], v['mocap.yaw_noise']
-        self.rng = np.random.default_rng([v['seed'], *seeds, 7919])
+        # per scenario: its noise does not depend on the batch (a batch of one: the float
+        # loop's generator, the same draws)
+        self.noise = PoseNoise(v['seed'], seeds, cfg.fleet.n, self.pos_std, self.yaw_std)
+        self.rng = noise_rng(v['seed'], seeds[0]) if len(seeds) == 1 else None
         self.differentiate = v['velocity.source'] == 'differentiate'
         self.estimator = VelocityEstimator(v['velocity.filter_hz'], v['velocity.window']) \
             if self.differentiate else None
@@ -192,7 +195,7 @@ def _loop_batch(su: _Setup, record: bool) -> dict:
     b, n, dt, steps = su.b, su.n, su.dt, su.steps
     fleet, gains, ctrl, form = su.fleet, su.gains, su.ctrl, su.form
     mass, inertia, theta = fleet.mass, fleet.inertia, fleet.theta
-    gamma, rng, estimator = su.gamma, su.rng, su.estimator
+    gamma, estimator = su.gamma, su.estimator
     state = su.state
     k_s = gains.k_s
     noisy = su.pos_std > 0 or su.yaw_std > 0
@@ -245,7 +248,7 @@ def _loop_batch(su: _Setup, record: bool) -> dict:
                 diverged |= newly
             # measurement and control for this instant
             if noisy:
-                mx, my, mth = add_pose_noise(rng, x, y, th, su.pos_std, su.yaw_std)
+                mx, my, mth = su.noise.apply(x, y, th)
             else:
                 mx, my, mth = x, y, th
             if estimator is not None:

@@ -244,7 +244,7 @@ def simulate_velocity_batch(cfg, scheme: str | None = None, uncertainties=None, 
     """
     from pbc_formation.core.controllers import make_controller
     from pbc_formation.core.energy import EnergyLedger, lyapunov
-    from pbc_formation.core.estimation import VelocityEstimator, add_pose_noise
+    from pbc_formation.core.estimation import PoseNoise, VelocityEstimator
     from pbc_formation.core.scenario import SimResult, first_crossing, record_step
 
     scheme = scheme or cfg.scheme
@@ -276,7 +276,7 @@ def simulate_velocity_batch(cfg, scheme: str | None = None, uncertainties=None, 
     mass, inertia, theta = fleet.mass, fleet.inertia, fleet.theta
     gamma = gains.gamma if scheme == 'apbvc' else None
     pos_std, yaw_std = v['mocap.position_noise'], v['mocap.yaw_noise']
-    rng = np.random.default_rng([v['seed'], *seeds, 7919])
+    noise = PoseNoise(v['seed'], seeds, fleet.n, pos_std, yaw_std)   # per scenario
     differentiate = v['velocity.source'] == 'differentiate'
     estimator = VelocityEstimator(v['velocity.filter_hz'], v['velocity.window']) \
         if differentiate else None
@@ -320,7 +320,7 @@ def simulate_velocity_batch(cfg, scheme: str | None = None, uncertainties=None, 
                 diverged |= newly
             track_v = np.fmax(track_v, np.max(np.abs(v_cmd - state[:, dyn.V]), axis=-1))
             track_w = np.fmax(track_w, np.max(np.abs(w_cmd - state[:, dyn.W]), axis=-1))
-            mx, my, mth = add_pose_noise(rng, x, y, th, pos_std, yaw_std)
+            mx, my, mth = noise.apply(x, y, th)
             if differentiate:
                 mv, mw = estimator.update(mx, my, mth, dt if k > 0 else 0.0)
             else:

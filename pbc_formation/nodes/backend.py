@@ -34,7 +34,7 @@ from pbc_formation.core.drive import (body_wrench, brake_torques, wheel_torques,
                                       wheel_torques_floats)
 from pbc_formation.core.errors import ConfigError
 from pbc_formation.core.energy import EnergyLedger, lyapunov
-from pbc_formation.core.estimation import VelocityEstimator, add_pose_noise
+from pbc_formation.core.estimation import VelocityEstimator, add_pose_noise, noise_rng
 from pbc_formation.core.formation import laplacian_columns, potential_floats
 
 __all__ = ['Frame', 'PlantBackend', 'ControllerBackend', 'StepResult', 'MotorModel',
@@ -107,7 +107,7 @@ class PlantBackend:
         self.k = 0
         self._noise = (float(v['mocap.position_noise']), float(v['mocap.yaw_noise']))
         # the same generator (and draw order) as simulate(), so noisy runs agree too
-        self._rng = np.random.default_rng([self.seed, self.seed, 7919])
+        self._rng = noise_rng(self.seed, self.seed)     # as simulate() with this seed
         self._drop_rng = np.random.default_rng([self.seed, 104729])
         self.latency_frames = int(latency_frames)
         self.drop_rate = float(drop_rate)
