@@ -27,7 +27,7 @@ from pbc_formation.core import dynamics as dyn
 from pbc_formation.core.config import Config
 from pbc_formation.core.controllers import make_controller
 from pbc_formation.core.energy import EnergyLedger, lyapunov
-from pbc_formation.core.estimation import PoseNoise, VelocityEstimator, add_pose_noise, noise_rng
+from pbc_formation.core.estimation import PoseNoise, VelocityEstimator
 from pbc_formation.core.formation import laplacian_columns, potential_floats
 
 __all__ = ['SimResult', 'simulate', 'simulate_batch', 'first_crossing']
@@ -85,10 +85,8 @@ class _Setup:
         self.steps = int(round(duration / self.dt))
         self.gamma = gains.gamma if scheme == 'apbvc' else None
         self.pos_std, self.yaw_std = v['mocap.position_noise'], v['mocap.yaw_noise']
-        # per scenario: its noise does not depend on the batch (a batch of one: the float
-        # loop's generator, the same draws)
+        # per scenario: its noise does not depend on the batch (both loops)
         self.noise = PoseNoise(v['seed'], seeds, cfg.fleet.n, self.pos_std, self.yaw_std)
-        self.rng = noise_rng(v['seed'], seeds[0]) if len(seeds) == 1 else None
         self.differentiate = v['velocity.source'] == 'differentiate'
         self.estimator = VelocityEstimator(v['velocity.filter_hz'], v['velocity.window']) \
             if self.differentiate else None
@@ -286,7 +284,7 @@ def _loop_single(su: _Setup, record: bool) -> dict:
     n, dt, steps, sub = su.n, su.dt, su.steps, su.sub
     fleet, gains, ctrl, form = su.fleet, su.gains, su.ctrl, su.form
     mass, inertia, theta = (a.tolist() for a in (fleet.mass, fleet.inertia, fleet.theta))
-    gamma, rng, estimator = su.gamma, su.rng, su.estimator
+    gamma, estimator = su.gamma, su.estimator
     k_s, phi_stop = gains.k_s, gains.phi_stop
     ox, oy = form.ox.tolist(), form.oy.tolist()
     lap_cols = laplacian_columns(form.lap)
@@ -359,8 +357,7 @@ def _loop_single(su: _Setup, record: bool) -> dict:
                     diverged = True
                     t_div = t
             if noisy:
-                mx, my, mth = add_pose_noise(rng, np.array([xs]), np.array([ys]),
-                                             np.array([ths]), su.pos_std, su.yaw_std)
+                mx, my, mth = su.noise.apply(np.array([xs]), np.array([ys]), np.array([ths]))
             else:
                 mx, my, mth = xs, ys, ths
             if estimator is not None:

@@ -323,11 +323,9 @@ class _ScalarSwitching(_ScalarMixin):
         else:
             u_s = [-q * wi * wi - b_s * vi - gi for q, wi, vi, gi in zip(th_hat, w, v, g)]
             cross = [(vi * wi) * q for vi, wi, q in zip(v, w, th_hat)]
-        if gn.turn_time > 0:
-            shaped = self._reference_scalar(t, th, ref)
-            if shaped is None:      # the transition is over: the set-point, as a step
-                ref = _item(st.turn_to)
-        if gn.turn_time <= 0 or shaped is None:
+        # None: no shaping, or the transition is over (the set-point, as a step)
+        shaped = self._reference_scalar(t, th, ref) if gn.turn_time > 0 else None
+        if shaped is None:
             u_r = [c - k_d * wi - k_p * _wrap(ti - ref) for c, wi, ti in zip(cross, w, th)]
             return u_s, u_r, phi, ref, g
         refs, rates, accs = shaped
