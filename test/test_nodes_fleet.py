@@ -40,7 +40,7 @@ def test_fleet_codec_matches_rclpy_and_reads_foreign_layouts():
         stamp = 1_234_567_890_123
         ours = codec.encode(tl, tr, stamp)
         theirs = serialize_message(cv.fleet_wheel_msg(robots, tl, tr, stamp))
-        assert len(ours) == len(theirs)
+        assert len(ours) <= len(theirs)     # the CDR length (test_interop.py)
         for raw in (ours, theirs):
             s, got_l, got_r = codec.decode_all(raw)
             assert s == stamp
@@ -65,7 +65,7 @@ def test_layout_ignores_stale_bytes_in_padding_and_tail(monkeypatch):
     """rclpy's serializer leaves CDR padding and the buffer past the data uninitialised:
     they may hold bytes of an earlier message, even a sentinel of an earlier template
     (found in 1 of 3 runs of the 40-robot codec in one process). The layout searches its
-    sentinels among data bytes only and zeroes the rest of its template."""
+    sentinels among data bytes only, zeroes the padding and drops the tail."""
     import rclpy.serialization as rs
     import struct
     real = rs.serialize_message
@@ -79,10 +79,10 @@ def test_layout_ignores_stale_bytes_in_padding_and_tail(monkeypatch):
     monkeypatch.setattr(rs, 'serialize_message', dirty)
     codec = cv.FleetWheelCodec(robots)       # raised 'cannot locate slot' before
     monkeypatch.setattr(rs, 'serialize_message', real)
-    assert codec.size == clean.size + len(stale)
+    assert codec.size == clean.size      # the tail past the CDR data is not kept
     tl, tr = np.arange(40.0), -np.arange(40.0)
     enc = codec.encode(tl, tr, 7)
-    assert enc[:clean.size] == clean.encode(tl, tr, 7) and not any(enc[clean.size:])
+    assert enc == clean.encode(tl, tr, 7)
     assert codec.decode_all(enc)[1].tolist() == tl.tolist()
 
 

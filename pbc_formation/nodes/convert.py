@@ -400,10 +400,11 @@ def formation_markers(tx, ty, edges, x, y, stamp_ns: int,
 # its C representation costs 20-80 us each (Odometry carries two 36-double covariances).
 # The suite's own per-frame messages have a fixed layout once their strings and sequence
 # lengths are fixed, so they are published and read as CDR bytes: a template serialized by
-# rclpy itself (rclpy.serialization, with sentinel values to find where each number sits)
-# is patched with struct. A received message that does not match the template exactly (other
-# strings or lengths, e.g. from a foreign mocap driver) falls back to rclpy's deserializer,
-# so every valid message is still read.
+# rclpy itself (rclpy.serialization, with sentinel values to find where each number sits),
+# cut to its CDR length (the layout walk, :func:`_cdr_walk`), is patched with struct. A
+# received message that does not match the template exactly (other strings or lengths, e.g.
+# from a foreign mocap driver) falls back to rclpy's deserializer, so every valid message is
+# still read.
 _SENTINEL_BASE = 0x3FF0A5A5_00000000
 _CONST_LOOP_MAX = 32    # constant spans compared in a Python loop; more: one numpy gather
 
@@ -427,11 +428,16 @@ class CdrLayout:
         raw = serialize_message(prototype)
         # the data bytes (strings, sequence lengths, numbers): alignment padding and the
         # buffer's tail past the data are uninitialised and may hold stale bytes, even a
-        # sentinel of an earlier template, so the slots are searched among data bytes only
+        # sentinel of an earlier template, so the slots are searched among data bytes only.
+        # The message is the CDR data, up to ``end`` (the walked length): rclpy's buffer can
+        # be longer (92 bytes for an 84-byte wheel JointState, the size estimate counts
+        # alignment for empty sequences), and a reader that checks the length (rosbags)
+        # rejects those extra bytes; a normal publish sends ``end`` bytes
         data = set()
         end = _cdr_walk(prototype, 4, data)
         if end > len(raw):
             raise RuntimeError('CdrLayout: layout walk longer than the serialized message')
+        raw = raw[:end]
         offsets = []
         for i, code in enumerate(codes):
             pattern = struct.pack('<' + code, _sentinel(code, i))
@@ -447,8 +453,7 @@ class CdrLayout:
         order = sorted(range(len(codes)), key=offsets.__getitem__)
         if order != list(range(len(codes))):
             raise RuntimeError('CdrLayout: slots must be listed in serialization order')
-        self.template = raw
-        self.size = len(raw)
+        self.size = end                 # the CDR length: encapsulation header + data
         self.offsets = offsets          # byte offset of each slot in the serialized message
         fmt, pos = '<', 0
         slot_bytes = set()
@@ -461,8 +466,8 @@ class CdrLayout:
         self._struct = struct.Struct(fmt)
         # the constant part: every data byte (strings, sequence lengths, fixed numbers)
         # that is not a slot; alignment padding is excluded, its content is unspecified.
-        # The padding and the bytes past the data are uninitialised, different in every
-        # template: zero them, so that two codecs of one layout encode the same bytes (a
+        # The padding is uninitialised, different in every template: zero it (as rosbags'
+        # serializer does), so that two codecs of one layout encode the same bytes (a
         # driver's FleetWheelCodec compares the controller's head, middle and tail)
         clean = bytearray(self.size)
         clean[:4] = raw[:4]
