@@ -67,7 +67,7 @@ def test_recorded_equals_published_on_every_topic(run60):
         stamps = [m.header.stamp.sec * 10**9 + m.header.stamp.nanosec
                   for _, _, m in reader.decoded(['/mocap/poses'])]
     assert [round(v * 240 / 1e9) for v in stamps] == list(range(frames))
-    for name in ['/mocap/poses', '/sim/energy', '/clock'] + [
+    for name in ['/mocap/poses', '/sim/energy', '/clock', '/formation/wheel_states'] + [
             f'/{r}/{k}' for r in robots for k in ('pose', 'odom')]:
         assert counts[name] == frames, (name, counts[name], frames)
     for name in ['/formation/energy', '/formation/theta_hat'] + [
@@ -76,4 +76,4 @@ def test_recorded_equals_published_on_every_topic(run60):
     for r in robots:
         assert steps - 1 <= counts[f'/{r}/wheel_cmd'] <= steps
     assert counts['/formation/diagnostics'] >= 10 * DURATION - 1
-    assert len(counts) == 23
+    assert len(counts) == 24

@@ -53,6 +53,7 @@ SUITE_TOPICS = (
     ('/wheel_cmd', 'sensor_msgs/msg/JointState'),
     ('/cmd_vel', 'geometry_msgs/msg/TwistStamped'),   # driver velocity mode (issue 7)
     ('/wheel_torques', 'sensor_msgs/msg/JointState'),
+    ('/formation/wheel_states', 'sensor_msgs/msg/JointState'),   # fleet velocities
     ('/formation/energy', 'std_msgs/msg/Float64MultiArray'),
     ('/formation/theta_hat', 'std_msgs/msg/Float64MultiArray'),
     ('/formation/diagnostics', 'diagnostic_msgs/msg/DiagnosticArray'),
