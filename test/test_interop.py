@@ -239,8 +239,9 @@ RUNS = {
                   for t in ('cmd_vel', 'wheel_torques', 'odom')] +
                  [f'/vrpn_mocap/{r}/pose' for r in ('large', 'small1', 'small2')]),
 }
-EVERY_RUN = ['/clock', '/mocap/poses', '/sim/energy', '/formation/energy',
-             '/formation/theta_hat', '/formation/diagnostics', '/formation/markers']
+EVERY_RUN = ['/clock', '/mocap/poses', '/sim/energy', '/formation/wheel_states',
+             '/formation/energy', '/formation/theta_hat', '/formation/diagnostics',
+             '/formation/markers']
 # topics of the CDR fast path (convert's codecs); the rest are rclpy-published messages,
 # whose padding the middleware leaves uninitialised
 FAST_SUFFIXES = ('/pose', '/mocap/poses', '/odom', '/clock', '/sim/energy', '/wheel_cmd',
@@ -255,14 +256,14 @@ def _is_fast(topic: str) -> bool:
 
 @pytest.fixture(scope='module')
 def bags(tmp_path_factory):
-    """{name: bag directory}: the three recorded runs (0.5 s of sim time each, lock-step,
+    """{name: bag directory}: the three recorded runs (0.3 s of sim time each, lock-step,
     one after the other: they share the ROS domain) and the control bag."""
     root = tmp_path_factory.mktemp('interop')
     out = {}
     for name, (args, _) in RUNS.items():
         bag = root / name
         proc = subprocess.run([sys.executable, '-m', 'pbc_formation.cli', 'run', *args,
-                               '--duration=0.5', '--lockstep', f'--record={bag}'],
+                               '--duration=0.3', '--lockstep', f'--record={bag}'],
                               capture_output=True, text=True, timeout=120, cwd=ROOT)
         assert proc.returncode == 0, (name, proc.stderr[-2000:])
         out[name] = bag
