@@ -60,7 +60,7 @@ from pbc_formation.nodes import convert as cv
 ROOT = Path(__file__).resolve().parents[1]
 JS_DIR = Path(__file__).resolve().parent / 'interop_js'
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
-NPM_TIMEOUT_S = 300
+NPM_TIMEOUT_S = 240        # npm ci from the registry took 22 s here; a first install only
 
 # -- an independent CDR walker (XCDR1, little endian) over rosbags' message definitions -----
 _SIZES = {'bool': 1, 'byte': 1, 'char': 1, 'int8': 1, 'uint8': 1, 'int16': 2, 'uint16': 2,
