@@ -55,7 +55,6 @@ setup(
     maintainer_email='pbc_formation@example.com',
     description='Passivity-based formation control of differential-drive robots on ROS 2.',
     license='Apache-2.0',
-    tests_require=['pytest'],
     entry_points={
         'console_scripts': [
             'pbc-formation = pbc_formation.cli:main',

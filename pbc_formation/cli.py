@@ -96,12 +96,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _summary_text(s: dict) -> str:
+    from pbc_formation.core.textfmt import number, seconds, signed
     e = s['energy']
-    conv = f"yes, t_conv = {s['t_conv']:.3f} s" if s['converged'] else 'no'
+    conv = f"yes, t_conv = {seconds(s['t_conv'])}" if s['converged'] else 'no'
     lines = [
-        f"scheme {s['scheme']}  uncertainty {s['uncertainty']:+.2f}  seed {s['seed']}  "
-        f"duration {s['duration']:g} s  (wall {s['wall_s']:.2f} s)",
-        f"converged (phi <= {s['phi_stop']:g}): {conv}",
+        f"scheme {s['scheme']}  uncertainty {signed(s['uncertainty'])}  seed "
+        f"{number(s['seed'], 'd')}  duration {number(s['duration'], 'g', 's')}  "
+        f"(wall {number(s['wall_s'], '.2f', 's')})",
+        f"converged (phi <= {number(s['phi_stop'], 'g', 'J')}): {conv}",
         f"phi_final {s['phi_final']:.3e} J  formation error {s['formation_error_m'] * 1000:.3f}"
         f" mm  switches {s['switches']}",
         'Theta_hat / Theta: ' + '  '.join(f'{h:.4f}/{t:.4f}' for h, t in
@@ -111,7 +113,7 @@ def _summary_text(s: dict) -> str:
         f"{e['max_leak']:.3g} J ({100 * e['max_leak'] / e['V0']:.3f} % of V0)",
     ]
     if s.get('diverged'):
-        lines.append(f"DIVERGED at t = {s['t_diverged']} s")
+        lines.append(f"DIVERGED at t = {seconds(s['t_diverged'], 'unknown')}")
     return '\n'.join(lines)
 
 

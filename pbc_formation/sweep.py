@@ -281,18 +281,22 @@ def register(sub) -> None:
     """Add the ``sweep`` sub-command."""
     from pbc_formation.cli import _finite
     p = sub.add_parser('sweep', help='Monte-Carlo sweep over schemes, uncertainties, seeds')
-    p.add_argument('--config', required=True, metavar='FILE')
+    p.add_argument('--config', required=True, metavar='FILE',
+                   help='ROS 2 parameter YAML file (e.g. config/thesis_sim.yaml)')
     p.add_argument('--schemes', default='apbvc,rpbsc', help='comma-separated schemes')
     p.add_argument('--uncertainties', metavar='U,U,...', help='default: the file\'s U')
     p.add_argument('--seeds', default='0-9', help="e.g. '0-99' or '1,5,7'")
     p.add_argument('--duration', type=_finite('--duration', 0.0, 86400.0, lo_open=True),
-                   metavar='S')
+                   metavar='S', help='simulated time of every run [s] (default: the file\'s '
+                   'duration)')
     p.add_argument('--jobs', type=int, default=os.cpu_count() or 1, metavar='J',
                    help='worker processes (default: CPU count)')
     p.add_argument('--batch', type=int, default=None, metavar='B',
                    help='scenarios advanced together per core call (default: as many as '
                    'give every worker one task, at most %d)' % MAX_AUTO_BATCH)
-    p.add_argument('--out', metavar='results.csv')
-    p.add_argument('--plots', metavar='DIR')
-    p.add_argument('--json', action='store_true')
+    p.add_argument('--out', metavar='results.csv', help='write one CSV row per run')
+    p.add_argument('--plots', metavar='DIR',
+                   help='write t_conv distributions and convergence rates (sweep.png) to DIR')
+    p.add_argument('--json', action='store_true',
+                   help='print one JSON object (summary, runs, wall time)')
     p.set_defaults(func=_cmd)

@@ -124,9 +124,3 @@ def test_simulate_json_fields(capsys):
         assert key in out
     assert set(out['energy']) >= {'V0', 'V_final', 'dissipated', 'residual', 'max_leak'}
     assert out['scheme'] == 'apbvc' and out['duration'] == 0.5 and out['t_conv'] is None
-
-
-def test_readme_parameter_table_is_current():
-    """README.md shows the parameter table generated from PARAMETERS (keep README true)."""
-    from pbc_formation.core.config import parameters_markdown
-    assert parameters_markdown() in (ROOT / 'README.md').read_text()

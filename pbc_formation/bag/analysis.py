@@ -30,6 +30,7 @@ import numpy as np
 
 from pbc_formation.bag.errors import BagError
 from pbc_formation.bag.reader import BagReader
+from pbc_formation.core.textfmt import number, seconds
 
 __all__ = ['analyze_bag', 'load_run', 'summary_table', 'summary_text', 'BagRun']
 
@@ -200,10 +201,15 @@ class BagRun:
         self.t = (stamps - self.t0_ns) / 1e9
         self.x, self.y, self.th = arr[:, :, 0], arr[:, :, 1], arr[:, :, 2]
         n = self.x.shape[1]
-        robots = [r for r in info.get('robots', '').split(',') if r]
-        if not robots and last_diag and last_diag.get('robots'):
-            robots = last_diag['robots'].split(',')
-        self.robots = robots if len(robots) == n else [f'robot{i + 1}' for i in range(n)]
+        # robot names: the run info, else the controller's diagnostics, else the labels of
+        # formation/theta_hat; None (unknown) when none of them names n robots
+        candidates = [info.get('robots', ''), (last_diag or {}).get('robots', ''),
+                      ','.join(th_labels or [])]
+        self.robots = next((names for names in ([r for r in c.split(',') if r]
+                                                 for c in candidates) if len(names) == n),
+                           None)
+        self.n_robots = n
+        self.scheme = info.get('scheme') or (last_diag or {}).get('scheme') or None
         clock_log = np.asarray(clock_log, dtype=np.int64)
         clock_val = np.asarray(clock_val, dtype=np.int64)
 
@@ -280,8 +286,8 @@ class BagRun:
                  'phi_t': phi_t, 'phi': phi, 'phi_stop': self.phi_stop,
                  'robots': self.robots, 'edges': self.edges or [],
                  'theta_true': self.theta_true, 'error': self.formation_error(),
-                 'title': f"{self.run_info.get('scheme', '?').upper()}, "
-                          f"U = {self.run_info.get('uncertainty', '?')}, {self.path.name}"}
+                 'title': f"{self.scheme.upper() if self.scheme else 'scheme unknown'}, U = "
+                          f"{number(self.run_info.get('uncertainty'))}, {self.path.name}"}
         if self.theta_hat is not None and self.theta_hat.ndim == 2 and \
                 self.theta_hat.shape[1] == self.x.shape[1]:
             trace['theta_hat'], trace['theta_t'] = self.theta_hat, self.theta_t
@@ -333,10 +339,12 @@ def analyze_bag(path, run: BagRun | None = None) -> dict:
         float(phi_e[-1]) if phi_e is not None and len(phi_e) else None)
     return {
         'bag': str(run.path),
-        'scheme': info.get('scheme') or run.diagnostics.get('scheme'),
-        'uncertainty': _float(info.get('uncertainty'), info.get('uncertainty')),
+        'scheme': run.scheme,
+        'uncertainty': _float(info.get('uncertainty') or run.diagnostics.get('uncertainty'),
+                              info.get('uncertainty')),
         'seed': int(info['seed']) if str(info.get('seed', '')).lstrip('-').isdigit() else None,
         'robots': run.robots,
+        'n_robots': run.n_robots,
         'pose_source': run.pose_source,
         'duration': duration,
         'phi_stop': phi_stop,
@@ -358,27 +366,31 @@ def analyze_bag(path, run: BagRun | None = None) -> dict:
 
 
 def _fmt(value, spec='.4g', scale=1.0, unit=''):
-    if value is None:
-        return '-'
-    if isinstance(value, (int, float)):
-        return f'{value * scale:{spec}}{unit}'
-    return str(value)
+    if isinstance(value, int) and not isinstance(value, bool) and scale == 1.0:
+        spec = 'd'                                   # counts: every digit
+    return number(value, spec, unit, missing='-', scale=scale)
 
 
 def summary_text(s: dict) -> str:
     """Human-readable summary of one bag."""
-    conv = f"yes, t_conv = {s['t_conv']:.3f} s ({s['t_conv_source']})" if s['converged'] \
-        else 'no'
-    lines = [f"{s['bag']}: scheme {s['scheme']}  uncertainty {s['uncertainty']}  seed "
-             f"{s['seed']}  robots {','.join(s['robots'])}  duration {s['duration']:.3f} s",
-             f"converged (phi <= {_fmt(s['phi_stop'])}): {conv}",
-             f"phi_final {_fmt(s['phi_final'], '.3e')} J  formation error "
-             f"{_fmt(s['formation_error_m'], '.3f', 1000)} mm  mean over last 5 s "
-             f"{_fmt(s['mean_error_last5_m'], '.3f', 1000)} mm  switches {_fmt(s['switches'])}"]
+    if s['converged']:
+        conv = f"yes, t_conv = {seconds(s['t_conv'])} ({s['t_conv_source']})"
+    else:
+        conv = 'no' if s['phi_stop'] is not None else 'unknown (no phi_stop in the bag)'
+    robots = ','.join(s['robots']) if s['robots'] else f"{s['n_robots']} (names unknown)"
+    lines = [f"{s['bag']}: scheme {s['scheme'] or 'unknown'}  uncertainty "
+             f"{number(s['uncertainty'], '+.2f')}  seed {number(s['seed'], 'd')}  robots "
+             f"{robots}  duration {seconds(s['duration'], 'unknown')}",
+             (f"converged (phi <= {number(s['phi_stop'], '.3g', 'J')}): {conv}"
+              if s['phi_stop'] is not None else f'converged: {conv}'),
+             f"phi_final {number(s['phi_final'], '.3e', 'J')}  formation error "
+             f"{number(s['formation_error_m'], '.3f', 'mm', scale=1000)}  mean over last 5 s "
+             f"{number(s['mean_error_last5_m'], '.3f', 'mm', scale=1000)}  switches "
+             f"{number(s['switches'], 'd')}"]
     if s['theta_hat_final'] is not None:
         true = s['theta_true'] or [None] * len(s['theta_hat_final'])
         lines.append('Theta_hat / Theta: ' + '  '.join(
-            f'{h:.4f}/{_fmt(t, ".4f")}' for h, t in zip(s['theta_hat_final'], true)))
+            f'{h:.4f}/{number(t, ".4f")}' for h, t in zip(s['theta_hat_final'], true)))
     e = s['energy']
     if e:
         lines.append(f"energy ({e['source']}): V0 {e['V0']:.4g} J  V_final {e['V_final']:.4g}"
@@ -411,7 +423,7 @@ def summary_table(summaries: list[dict]) -> str:
         row = []
         for s in summaries:
             if label == 'robots':
-                value = len(s['robots'])
+                value = s['n_robots']
             elif label == 'energy residual [J]':
                 value = s['energy']['residual'] if s['energy'] else None
             elif label == 'messages':

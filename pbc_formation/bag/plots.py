@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ['plot_run', 'plot_compare', 'missing_panels']
+__all__ = ['plot_run', 'plot_compare', 'missing_panels', 'settled_limits']
 
 
 def _polygon(ax, x, y, edges, style, label=None):
@@ -34,6 +34,31 @@ def missing_panels(trace: dict) -> list[str]:
     return out
 
 
+def settled_limits(t, values, true=None):
+    """y-limits (lo, hi) that show where the series ``values`` (K, N) settle: the 2nd and
+    98th percentiles of the second half of the run (t >= t_end / 2), with the ``true``
+    values, widened by a quarter of their span on each side. None when the whole series
+    already fits (nothing to clip) or there is nothing to go by."""
+    t = np.asarray(t, dtype=float)
+    values = np.asarray(values, dtype=float)
+    if values.ndim != 2 or len(t) < 4 or len(t) != len(values):
+        return None
+    late = values[t >= t[0] + (t[-1] - t[0]) / 2]
+    late = late[np.isfinite(late)]
+    if late.size == 0:
+        return None
+    points = [np.percentile(late, 2), np.percentile(late, 98)]
+    if true is not None:
+        points += [float(v) for v in true]
+    lo, hi = min(points), max(points)
+    pad = max(0.25 * (hi - lo), 0.05 * max(abs(lo), abs(hi)), 1e-6)
+    lo, hi = lo - pad, hi + pad
+    finite = values[np.isfinite(values)]
+    if finite.size and finite.min() >= lo and finite.max() <= hi:
+        return None
+    return lo, hi
+
+
 def _no_data(ax, what):
     ax.text(0.5, 0.5, f'no data: {what}', transform=ax.transAxes, ha='center', va='center',
             color='r')
@@ -41,7 +66,8 @@ def _no_data(ax, what):
 
 def plot_run(trace: dict, path) -> Path:
     """Write a 3x2 figure: trajectories with formation at start and end, x(t), th(t),
-    phi(t) on a log scale with phi_stop, Theta_hat(t) against Theta, V(t) and D(t)."""
+    phi(t) on a log scale with phi_stop, Theta_hat(t) against Theta (the y-axis clipped to
+    where the estimates settle, :func:`settled_limits`), V(t) and D(t)."""
     import matplotlib
     matplotlib.use('Agg')
     import matplotlib.pyplot as plt
@@ -49,7 +75,7 @@ def plot_run(trace: dict, path) -> Path:
     t = np.asarray(trace['t'])
     x, y, th = (np.asarray(trace[k]) for k in ('x', 'y', 'th'))
     n = x.shape[1]
-    names = trace.get('robots') or [f'robot {i + 1}' for i in range(n)]
+    names = trace.get('robots') or [f'robot #{i + 1}' for i in range(n)]
     fig, axes = plt.subplots(3, 2, figsize=(12, 12))
     ax = axes[0, 0]
     for i in range(n):
@@ -70,12 +96,14 @@ def plot_run(trace: dict, path) -> Path:
     ax.set_xlabel('t [s]')
     ax.set_ylabel('x [m]')
     ax.set_title('x-positions')
+    ax.legend(fontsize=7, loc='best')
     ax = axes[1, 0]
     for i in range(n):
         ax.plot(t, np.unwrap(th[:, i]), lw=1.0, label=names[i])
     ax.set_xlabel('t [s]')
     ax.set_ylabel('heading [rad]')
     ax.set_title('headings')
+    ax.legend(fontsize=7, loc='best')
     ax = axes[1, 1]
     phi = np.asarray(trace['phi'])
     ax.semilogy(np.asarray(trace.get('phi_t', t)), np.maximum(phi, 1e-300), 'b-', lw=1.0,
@@ -84,21 +112,28 @@ def plot_run(trace: dict, path) -> Path:
         ax.axhline(trace['phi_stop'], color='r', ls='--', lw=1.0, label='phi_stop')
     ax.set_xlabel('t [s]')
     ax.set_ylabel('phi [J]')
-    ax.set_title('navigation potential')
+    ax.set_title('formation potential')
     ax.legend(fontsize=7)
     ax = axes[2, 0]
+    title = 'Theta_hat (solid) and true Theta (dashed)'
     if trace.get('theta_hat') is not None:
         th_hat = np.asarray(trace['theta_hat'])
         t_th = np.asarray(trace.get('theta_t', t))
+        true = trace.get('theta_true')
         for i in range(n):
-            line, = ax.plot(t_th, th_hat[:, i], lw=1.0, label=f'{names[i]} estimate')
-            if trace.get('theta_true') is not None:
-                ax.axhline(trace['theta_true'][i], color=line.get_color(), ls='--', lw=0.8)
+            line, = ax.plot(t_th, th_hat[:, i], lw=1.0, label=names[i])
+            if true is not None:
+                ax.axhline(true[i], color=line.get_color(), ls='--', lw=0.8)
+        limits = settled_limits(t_th, th_hat, true)
+        if limits is not None:
+            ax.set_ylim(*limits)
+            title += '\ny-range: second half of the run, transient clipped'
+        ax.legend(fontsize=7, loc='best')
     else:
         _no_data(ax, 'Theta_hat')
     ax.set_xlabel('t [s]')
     ax.set_ylabel('Theta = m d [kg m]')
-    ax.set_title('Theta_hat (solid) and true Theta (dashed)')
+    ax.set_title(title)
     ax = axes[2, 1]
     if trace.get('V') is not None and trace.get('D') is not None:
         t_e = np.asarray(trace.get('energy_t', t))
@@ -109,7 +144,8 @@ def plot_run(trace: dict, path) -> Path:
             residual = np.asarray(trace['V']) - trace['V'][0] + np.asarray(trace['D'])
         ax.plot(t_e, residual, 'r-', lw=1.0, label='residual V - V(0) + D')
         ax.set_yscale('symlog', linthresh=1e-3)
-        ax.legend(fontsize=7)
+        # below the axes, so that it never hides a curve
+        ax.legend(fontsize=7, loc='upper center', bbox_to_anchor=(0.5, -0.14), ncol=3)
     else:
         _no_data(ax, 'V and dissipation')
     ax.set_xlabel('t [s]')
@@ -134,7 +170,8 @@ def _save(fig, path) -> Path:
 
 
 def plot_compare(traces: list[dict], path) -> Path:
-    """Side-by-side comparison of several runs: phi(t) (log) and formation error(t)."""
+    """Side-by-side comparison of several runs: phi(t) with each run's phi_stop in the
+    run's colour, and the formation error(t) [mm], both on log scales."""
     import matplotlib
     matplotlib.use('Agg')
     import matplotlib.pyplot as plt
@@ -142,19 +179,20 @@ def plot_compare(traces: list[dict], path) -> Path:
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.5))
     for trace in traces:
         label = trace.get('title', '')
-        axes[0].semilogy(np.asarray(trace.get('phi_t', trace['t'])),
-                         np.maximum(np.asarray(trace['phi']), 1e-300), lw=1.0, label=label)
+        line, = axes[0].semilogy(np.asarray(trace.get('phi_t', trace['t'])),
+                                 np.maximum(np.asarray(trace['phi']), 1e-300), lw=1.0,
+                                 label=label)
+        if trace.get('phi_stop'):      # each run's phi_stop in the colour of its run
+            axes[0].axhline(trace['phi_stop'], color=line.get_color(), ls='--', lw=1.0)
         if trace.get('error') is not None:
-            axes[1].plot(trace['t'], np.asarray(trace['error']) * 100, lw=1.0, label=label)
-    stops = {tr.get('phi_stop') for tr in traces if tr.get('phi_stop')}
-    for stop in stops:
-        axes[0].axhline(stop, color='r', ls='--', lw=1.0)
+            axes[1].semilogy(trace['t'], np.maximum(np.asarray(trace['error']) * 1000, 1e-6),
+                             lw=1.0, color=line.get_color(), label=label)
     axes[0].set_xlabel('t [s]')
     axes[0].set_ylabel('phi [J]')
-    axes[0].set_title('navigation potential (phi_stop dashed)')
+    axes[0].set_title('formation potential (phi_stop dashed, colour of its run)')
     axes[1].set_xlabel('t [s]')
-    axes[1].set_ylabel('formation error [cm]')
-    axes[1].set_title('formation error (translation removed)')
+    axes[1].set_ylabel('formation error [mm]')
+    axes[1].set_title('formation error (translation removed, log scale)')
     for ax in axes:
         ax.legend(fontsize=7)
     return _save(fig, path)

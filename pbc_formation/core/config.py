@@ -549,20 +549,3 @@ def load_config(path, node: str | None = None, **overrides) -> Config:
     raw = parse_parameters(load_yaml_parameters(path, node))
     raw.update(parse_parameters({k: val for k, val in overrides.items() if val is not None}))
     return Config(raw)
-
-
-def parameters_markdown() -> str:
-    """The parameter table of README.md (``python -m pbc_formation.core.config``)."""
-    rows = ['| parameter | type | default | allowed | description |', '|---|---|---|---|---|']
-    for p in PARAMETERS.values():
-        default = '(required)' if p.default is None and p.name in (
-            'robots', 'mass', 'inertia', 'com_offset') else (
-            '(absent)' if p.default is None else repr(p.default))
-        ro = ' (read-only in nodes)' if p.read_only else ''
-        rows.append(f'| `{p.name}` | {p.kind} | {default} | {p.allowed()} | '
-                    f'{p.description}{ro} |')
-    return '\n'.join(rows)
-
-
-if __name__ == '__main__':
-    print(parameters_markdown())

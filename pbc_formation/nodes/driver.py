@@ -23,7 +23,7 @@ after a rejection). Watchdog: checked every control period; once the last valid 
 than ``driver.watchdog_periods`` periods a zero command is sent (so within three periods of
 the last valid input with the default 2), and again on every later check.
 
-Velocity mode (``driver.output: velocity``, issue 7): instead of ``wheel_cmd`` the driver
+Velocity mode (``driver.output: velocity``): instead of ``wheel_cmd`` the driver
 publishes ``cmd_vel`` (geometry_msgs/TwistStamped, linear.x = v, angular.z = w, the input's
 stamp) for a velocity-controlled base (ros2_control's diff_drive_controller): the commanded
 torques, after the motor model, are integrated over one control period through the reduced

@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import difflib
 import math
+import re
 
 from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
                                 SetParametersResult)
@@ -213,6 +214,21 @@ class CheckedParameters:
         return super().set_parameters_atomically(checked)
 
 
+_ROLE = re.compile(r':[a-z]+:`~?([^`<]*?)\s*(?:<[^>]*>)?`')
+
+
+def plain_text(doc: str) -> str:
+    """``doc`` (a module docstring in reST) as plain text for ``--help``: roles such as
+    :class:`~a.b.C` become ``C`` (the target's last part with ``~``), double and single
+    backquotes are dropped."""
+    def role(m):
+        text = m.group(0)
+        target = m.group(1)
+        return target.rsplit('.', 1)[-1] if ':`~' in text else target
+    text = _ROLE.sub(role, doc)
+    return text.replace('``', '').replace('`', '')
+
+
 def usage_requested(args=None) -> bool:
     """True when ``-h``/``--help`` is among the non-ROS arguments of an executable."""
     import sys
@@ -238,7 +254,7 @@ def run_executable(name: str, usage: str, doc: str, make_node, args=None, spin=N
 
     from pbc_formation import PbcError
     if usage_requested(args):
-        print(f'usage: {usage}\n\n{doc}')
+        print(f'usage: {usage}\n\n{plain_text(doc)}')
         return 0
     rclpy.init(args=args)
     node = None

@@ -11,7 +11,7 @@ driver sends on watchdog and e-stop), is braked by its motor drivers: a wheel-sp
 to rest, ``brake.damping``, limited by ``wheel_torque_limit``), ``formation/theta_hat``
 (only for the APBVC term of the audited V).
 
-Velocity base (``driver.output: velocity``, issue 7): ``<robot>/cmd_vel`` (TwistStamped)
+Velocity base (``driver.output: velocity``): ``<robot>/cmd_vel`` (TwistStamped)
 replaces ``wheel_cmd``; the held twist (zero once older than ``cmd_timeout``) is tracked by
 the base's wheel-speed loop (``base.bandwidth``, ``base.torque_limit``;
 :func:`~pbc_formation.core.velocity_base.base_hold`) at the plant rate.
@@ -65,6 +65,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
 from pbc_formation.core.config import PARAMETERS, Config
+from pbc_formation.core.textfmt import number, seconds
 from pbc_formation.nodes import convert as cv
 from pbc_formation.nodes import topics as tp
 from pbc_formation.nodes.backend import PlantBackend
@@ -426,8 +427,9 @@ class SimulatorNode(CheckedParameters, InputRejections, Node):
         summary = self.backend.summary()
         summary['lockstep_timeouts'] = self.lockstep_timeouts
         self.get_logger().info(
-            f'done: t = {self.backend.t:g} s, phi_final {summary["phi_final"]:.3e} J, '
-            f't_conv {summary["t_conv"]}, wall {summary["wall_s"]:.2f} s')
+            f'done: t = {number(self.backend.t, ".3f", "s")}, phi_final '
+            f'{number(summary["phi_final"], ".3e", "J")}, t_conv {seconds(summary["t_conv"])}'
+            f', wall {number(summary["wall_s"], ".2f", "s")}')
         if not self.done.done():
             self.done.set_result(summary)
 

@@ -1,0 +1,1 @@
+"""Developer tools (documentation generators); nothing here is needed at run time."""
