@@ -6,6 +6,7 @@ publishes, serialized.
 
 import json
 import math
+import re
 
 import numpy as np
 import pytest
@@ -29,14 +30,16 @@ class _Capture:
         self.writer.write(self.topic, serialize_message(msg), self.clock[0])
 
 
-def _synthetic_bag(path, seconds=8.0, rate_hz=60.0, drop=(), scheme='apbvc', tau=0.5):
+def _synthetic_bag(path, seconds=8.0, rate_hz=60.0, drop=(), scheme='apbvc', tau=0.5,
+                   info=None):
     ctx = rclpy.context.Context()
     rclpy.init(context=ctx)
     try:
         suite = SyntheticSuite(context=ctx, rate_hz=rate_hz, tau=tau, k_s=200.0,
                                phi_stop=2e-5)
-        info = suite.run_info()
-        info['scheme'] = scheme
+        if info is None:       # else the given run information (a recorder's without a config)
+            info = suite.run_info()
+            info['scheme'] = scheme
         clock = [0]
         with BagWriter(path, run_info=info) as w:
             for name, pub in list(suite._pubs.items()):
@@ -97,6 +100,37 @@ def test_analyze_several_bags_table_and_plots(bags, tmp_path, capsys):
     assert 'pbvc_run' in out.out and 'incomplete' not in out.err
     for name in ('apbvc_run.png', 'pbvc_run.png', 'compare.png'):
         assert (tmp_path / 'plots' / name).stat().st_size > 10_000
+
+
+def test_analyze_of_a_bag_without_run_info_reads_the_bag_or_says_unknown(tmp_path, capsys):
+    """A bag as `pbc-formation record` writes it without --run-info: the scheme and the robot
+    names come from the controller's diagnostics; without those, from the theta_hat labels;
+    without either they are unknown, never None or made-up names."""
+    bag, _ = _synthetic_bag(tmp_path / 'recorded', seconds=2.0, info={})
+    assert main(['analyze', str(bag), '--json']) == 0
+    s = json.loads(capsys.readouterr().out)
+    assert s['scheme'] == 'synthetic' and s['robots'] == ['r1', 'r2', 'r3', 'r4']
+    assert s['uncertainty'] == 0.0 and s['seed'] is None and s['phi_stop'] is None
+
+    bag, _ = _synthetic_bag(tmp_path / 'labels', seconds=2.0, info={},
+                            drop=('/formation/diagnostics',))
+    assert main(['analyze', str(bag), '--json']) == 0
+    s = json.loads(capsys.readouterr().out)
+    assert s['scheme'] is None and s['robots'] == ['r1', 'r2', 'r3', 'r4']
+
+    bag, _ = _synthetic_bag(tmp_path / 'bare', seconds=2.0, info={},
+                            drop=('/formation/diagnostics', '/formation/theta_hat'))
+    assert main(['analyze', str(bag), '--json']) == 0
+    s = json.loads(capsys.readouterr().out)
+    assert s['robots'] is None and s['n_robots'] == 4
+    assert main(['analyze', str(bag), '--plots', str(tmp_path / 'plots')]) == 0
+    out = capsys.readouterr().out
+    first = out.splitlines()[:3]
+    assert 'scheme unknown' in first[0] and 'robots 4 (names unknown)' in first[0], first
+    assert 'seed unknown' in first[0] and 'uncertainty unknown' in first[0], first
+    assert first[1] == 'converged: unknown (no phi_stop in the bag)', first
+    assert 'None' not in out and 'robot1' not in out
+    assert re.search(r'duration 2\.000 s', first[0]), first
 
 
 def test_analyze_from_per_robot_pose_topics(bags, tmp_path, capsys):

@@ -1,9 +1,9 @@
-"""The README's lab walk-through, followed as a new user would (issue 7).
+"""The lab walk-through of docs/real-robots.md, followed as a new user would.
 
-The command lines come from the README's two code blocks (marked ``lab-walkthrough``), so
+The command lines come from the page's two code blocks (marked ``lab-walkthrough``), so
 the documentation cannot drift from what is tested: the simulator stands in for the robots
 and vrpn_mocap, and the controller, three drivers and the recorder run as separate
-processes with exactly the documented arguments. Substitutions, all stated in the README:
+processes with exactly the documented arguments. Substitutions, all stated on the page:
 ``ros2 run pbc_formation <exe>`` / ``pbc-formation`` -> ``python -m`` of the same module,
 the bag directory -> a temporary one, ``-p use_sim_time:=true`` on the drivers (rehearsal),
 ``-p duration:=8.0`` on the simulator (bounded test). Then the documented ``analyze`` runs
@@ -27,7 +27,7 @@ from pbc_formation.core.config import load_config
 from pbc_formation.core.scenario import simulate
 
 ROOT = Path(__file__).resolve().parents[1]
-README = ROOT / 'README.md'
+PAGE = ROOT / 'docs' / 'real-robots.md'
 DURATION = 8.0
 PHI_DROP = 0.02
 MODULES = {'simulator': 'pbc_formation.nodes.simulator',
@@ -37,10 +37,10 @@ MODULES = {'simulator': 'pbc_formation.nodes.simulator',
 
 
 def _block(marker: str) -> list:
-    text = README.read_text()
+    text = PAGE.read_text()
     m = re.search(re.escape(f'<!-- lab-walkthrough: {marker} -->') + r'\n```sh\n(.*?)```',
                   text, re.S)
-    assert m, f'README: no code block after <!-- lab-walkthrough: {marker} -->'
+    assert m, f'docs/real-robots.md: no code block after <!-- lab-walkthrough: {marker} -->'
     return [ln.strip() for ln in m.group(1).splitlines()
             if ln.strip() and not ln.strip().startswith('#')]
 

@@ -205,9 +205,8 @@ class BagRun:
         # formation/theta_hat; None (unknown) when none of them names n robots
         candidates = [info.get('robots', ''), (last_diag or {}).get('robots', ''),
                       ','.join(th_labels or [])]
-        self.robots = next((names for names in ([r for r in c.split(',') if r]
-                                                 for c in candidates) if len(names) == n),
-                           None)
+        named = ([r for r in c.split(',') if r] for c in candidates)
+        self.robots = next((names for names in named if len(names) == n), None)
         self.n_robots = n
         self.scheme = info.get('scheme') or (last_diag or {}).get('scheme') or None
         clock_log = np.asarray(clock_log, dtype=np.int64)
