@@ -1,9 +1,9 @@
 # Thesis experiment, Sec. 5.2: one large and two small WMRs, ring graph, isosceles triangle.
 # Measured parameters from the thesis; mocap at 240 Hz with pose noise, velocities from
 # numerical differentiation and filtering, as in the experiment. k_s and phi_stop as in the
-# thesis (65 / 75, 0.01); the other gains are our choice (README.md, Configuration).
+# thesis (65 / 75, 0.01); the other gains are our choice (docs/theory.md, gains).
 #
-# Also the lab configuration, torque (effort) drivers: README.md, "Real robots: the lab
+# Also the lab configuration, torque (effort) drivers: docs/real-robots.md, "The lab
 # walk-through". The same file configures every node (--params-file); the controller reads
 # the vrpn_mocap topics with `-p pose_input:=per_robot`. Velocity-controlled bases
 # (diff_drive_controller, cmd_vel): config/thesis_experiment_velocity.yaml.

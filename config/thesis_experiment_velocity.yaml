@@ -3,8 +3,8 @@
 #   driver.output: velocity, driver.max_*: the driver integrates the controller's torques
 #     with the nominal model into <robot>/cmd_vel (geometry_msgs/TwistStamped);
 #   velocity.source: plant: velocities from the base's wheel odometry (<robot>/odom), because
-#     the 15 ms delay of differentiated mocap velocities destabilises the chain (README.md,
-#     "Velocity-controlled bases");
+#     the 15 ms delay of differentiated mocap velocities destabilises the chain (docs/real-robots.md,
+#     "How the passivity guarantees degrade");
 #   base.*: the simulator's model of the base (wheel-speed loop bandwidth, torque limit).
 /**:
   ros__parameters:

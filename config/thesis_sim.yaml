@@ -1,7 +1,7 @@
 # Thesis simulation, Sec. 5.1: four WMRs, ring graph, 1 m square.
 # k_s and phi_stop per scheme family as in the thesis (500 / 1e-5 time-varying,
 # 200 / 2e-5 switching). The other gains are not given in the thesis; they are our choice,
-# explained in README.md (Configuration) and reproduced by `make test`.
+# explained in docs/theory.md (gains) and reproduced by `make test`.
 /**:
   ros__parameters:
     robots: [wmr1, wmr2, wmr3, wmr4]
@@ -50,7 +50,7 @@
       # ours (0: the thesis's step set-point (4.1)): each set-point change is followed as a
       # 0.6 s minimum-jerk transition, peak turn rate 4.9 instead of 8.8 rad/s, so the
       # leak RPBSC's sliding term absorbs is smaller; converges under delayed mocap frames
-      # (README, Faults and safe stop)
+      # (docs/theory.md, discrete-time choices)
       turn_time: 0.6
       stop_speed: 0.01
     robust:

@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from pbc_formation.core.errors import ConfigError
+from pbc_formation.core.textfmt import number
 
 __all__ = ['ROW_FIELDS', 'parse_seeds', 'parse_floats', 'auto_batch', 'run_sweep', 'summarise',
            'register']
@@ -173,7 +174,7 @@ def summarise(rows) -> list:
 
 
 def _fmt(v, scale=1.0, fmt='.2f'):
-    return '-' if v is None else format(v * scale, fmt)
+    return number(v, fmt, missing='-', scale=scale)
 
 
 def summary_table(summary) -> str:

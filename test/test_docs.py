@@ -438,3 +438,27 @@ def test_setup_py_warns_of_nothing_deprecated():
                          text=True, timeout=120, cwd=ROOT)
     assert out.returncode == 0, out.stderr
     assert 'tests_require' not in out.stderr + out.stdout
+
+
+# -- numbers for people ----------------------------------------------------------------------
+
+def test_numbers_for_people():
+    from pbc_formation.core.textfmt import number, seconds, signed
+    assert seconds(14.804166666666667) == '14.804 s' and seconds(None) == 'not reached'
+    assert number(None) == 'unknown' and number(float('nan'), missing='-') == '-'
+    assert number(3.0, 'd') == '3' and number('0.8', '+.2f') == '+0.80'
+    assert number(0.00123, '.3f', 'mm', scale=1000) == '1.230 mm' and signed(-0.8) == '-0.80'
+    assert number(True) == 'yes' and number('apbvc') == 'apbvc'
+
+
+def test_simulate_summary_has_no_raw_values():
+    from pbc_formation.cli import _summary_text
+    s = {'scheme': 'pbvc', 'uncertainty': 0.8, 'seed': 3, 'duration': 20.0, 'wall_s': 1.2345,
+         'converged': False, 't_conv': None, 'phi_stop': 1e-5, 'phi_final': 0.0123,
+         'formation_error_m': 0.0034, 'switches': 0, 'theta_hat_final': [0.1],
+         'theta_true': [0.5], 'diverged': True, 't_diverged': 14.804166666666667,
+         'energy': {'V0': 100.0, 'V_final': 1.0, 'dissipated': 98.0, 'residual': -1.0,
+                    'max_leak': 0.5}}
+    text = _summary_text(s)
+    assert 'None' not in text and '14.804166' not in text, text
+    assert 'DIVERGED at t = 14.804 s' in text and 'converged (phi <= 1e-05 J): no' in text

@@ -4,7 +4,7 @@ command timeout; the e-stop; the motor drivers' brake that brings the robots to 
 stale pose input to a controller alone, in real time (system-clock stamps).
 
 Times asserted here are sim-time stamps (deterministic); wall-clock figures are printed
-(``pytest -s``) and quoted in README.md (Faults and safe stop), never asserted.
+(``pytest -s``) and quoted in docs/nodes.md (Faults and safe stop), never asserted.
 """
 
 from pathlib import Path
@@ -159,7 +159,7 @@ def make_suite(ctx):
 # set-point change is a 0.6 s minimum-jerk transition (switching.turn_time): with the
 # thesis's step set-point, each turn under 1-2 periods of delay disturbed the formation more
 # than the next phase recovered and RPBSC plateaued at phi ~ 5e-4 to 1e-2 J with all faults
-# together (README, Faults and safe stop).
+# together (docs/nodes.md, Faults and safe stop).
 
 
 def _run_with_faults(make_suite, scheme, faults, duration, seed=0):

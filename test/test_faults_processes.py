@@ -7,7 +7,7 @@ process (``python -m pbc_formation.nodes.<node> --ros-args --params-file ...``) 
 SIGKILL.
 Asserted: outcomes (zero commands, robots at rest, the missing driver reported, the
 formation converging after the restart). Wall-clock figures are printed (``pytest -s``) and
-quoted in README.md (Faults and safe stop), never asserted: the machine is shared.
+quoted in docs/nodes.md (Faults and safe stop), never asserted: the machine is shared.
 """
 
 from pathlib import Path

@@ -4,7 +4,7 @@ Real node objects in a test Context; serialized messages (rclpy.serialization, a
 raw=True subscriptions receive them) go straight into the callbacks, 1000 examples per entry
 point, derandomized (CI is reproducible). The publishers are replaced by recorders, whose
 messages are decoded. For each example an oracle applies the documented semantics
-(README, ROS 2 node suite, "Input validation"; :class:`pbc_formation.nodes.convert.
+(docs/nodes.md, "Input validation"; :class:`pbc_formation.nodes.convert.
 InputLimits`) and the test asserts: no exception escapes a callback; a message is rejected
 exactly when the oracle says so, and then counted (total and by reason) and nothing is
 published for it; every published torque is finite (and, from the driver, within its motor

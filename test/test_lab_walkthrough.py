@@ -98,7 +98,7 @@ def test_documented_lab_session_in_rehearsal(tmp_path):
             time.sleep(0.2)
         assert procs['simulator'].returncode == 0, log('simulator')
         sim_log = log('simulator')
-        assert 'done: t = 8 s' in sim_log, sim_log
+        assert 'done: t = 8.000 s' in sim_log, sim_log
         time.sleep(0.5)                       # the last commands reach the recorder
         procs['recorder'].send_signal(signal.SIGINT)
         procs['recorder'].wait(timeout=20)

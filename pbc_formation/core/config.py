@@ -300,7 +300,7 @@ for _q in [
 ]:
     PARAMETERS[_q.name] = _q
 
-# Input validation of the nodes' message callbacks (README, ROS 2 node suite: bad input).
+# Input validation of the nodes' message callbacks (docs/nodes.md, Input validation).
 for _q in [
     _p('input.frame_id', 'str', 'world', 'frame_id every pose input must carry (others are '
        'rejected)'),
@@ -335,7 +335,7 @@ for _q in [
     PARAMETERS[_q.name] = _q
 
 # Fault handling (pbc_formation.nodes): mocap jitter, the motor drivers' brake in the
-# simulator, the controller's stale-input timeout. README: Faults and safe stop.
+# simulator, the controller's stale-input timeout. docs/nodes.md: Faults and safe stop.
 for _q in [
     _p('mocap.jitter', 'float', 0.0, 'simulator: age of each mocap measurement, uniform in '
        '[0, jitter) (seeded, at most one control period); the frame keeps its nominal stamp',
@@ -386,7 +386,7 @@ def parse_parameters(raw: dict, schema: dict = PARAMETERS) -> dict:
         if name not in schema:
             close = difflib.get_close_matches(name, list(schema), n=1, cutoff=0.5)
             hint = f'a known parameter (did you mean {close[0]!r}?)' if close else \
-                'a known parameter (see README, Configuration)'
+                'a known parameter (see docs/configuration.md)'
             raise ConfigError(name, value, hint)
         out[name] = schema[name].check(value)
     return out

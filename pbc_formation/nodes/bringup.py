@@ -40,7 +40,7 @@ def default_executor() -> str:
     The node suite moves ~35 messages per 240 Hz frame; the Python SingleThreadedExecutor
     rebuilds its wait set (every subscription, timer, parameter service and QoS-event
     handler of all nodes) for each wake-up, which makes a lock-step run 2-3x slower than
-    with the EventsExecutor (figures in README.md, ROS 2 node suite).
+    with the EventsExecutor (figures in docs/performance.md).
     ``--executor single|multi`` selects the classic executors.
     """
     try:

@@ -31,7 +31,7 @@ m_hat; while subscribed); at ``diagnostics_rate`` (in frame-stamp time, while ei
 subscriber): ``formation/diagnostics`` (one status ``pbc_formation/controller``) and
 ``formation/markers`` (targets and graph edges).
 
-Faults (README: Faults and safe stop), checked on the node clock (system time; sim time
+Faults (docs/nodes.md: Faults and safe stop), checked on the node clock (system time; sim time
 with ``use_sim_time``; the simulator's frame time handed to :meth:`ControllerNode.tick` in
 the in-process lock-step bring-up) every max(control period, ``pose_timeout`` / 4):
 no new complete pose frame for ``pose_timeout`` -> zero torque to every robot at each check

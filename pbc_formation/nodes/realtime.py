@@ -3,7 +3,7 @@
 The controller node's frame path needs ~0.75 ms of CPU per 4.17 ms period at 100 robots, so
 its late cycles on a shared machine are scheduling delays (another runnable process holds
 the core for a time slice, ~4 ms at 2 cores) and, in a long run, pauses of Python's cyclic
-garbage collector, not compute (README: Measured). Two start-up settings address them
+garbage collector, not compute (docs/performance.md). Two start-up settings address them
 (parameters ``realtime.priority`` and ``realtime.gc``):
 
 * :func:`set_fifo_priority`: SCHED_FIFO for every thread of the process (the executor, the
