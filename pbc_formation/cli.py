@@ -12,6 +12,8 @@ import argparse
 import importlib
 import json
 import math
+import os
+import select
 import sys
 
 __all__ = ['main', 'build_parser']
@@ -150,18 +152,57 @@ def _cmd_simulate(args) -> int:
     return 0
 
 
-def main(argv=None) -> int:
-    """Entry point; returns the exit status."""
-    from pbc_formation import PbcError
-    parser = build_parser()
-    args = parser.parse_args(argv)
+SIGPIPE_STATUS = 141
+"""Exit status when the reader of stdout went away (``| head``): 128 + SIGPIPE, what a
+process that the shell's pipeline closed on reports."""
+
+
+def _stdout_closed() -> bool:
+    """Whether stdout is a pipe or socket whose reader has gone (poll: error or hang-up)."""
     try:
-        return int(args.func(args))
-    except PbcError as exc:
-        print(f'pbc-formation: error: {exc}', file=sys.stderr)
-        return 2
+        poller = select.poll()
+        poller.register(sys.stdout.fileno(), select.POLLOUT)
+        return any(ev & (select.POLLERR | select.POLLHUP) for _, ev in poller.poll(0))
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
+def _quiet_stdout() -> None:
+    """Point stdout at /dev/null, so that the interpreter's final flush of what could not be
+    written raises nothing more."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+    except (OSError, ValueError, AttributeError):
+        pass
+
+
+def main(argv=None) -> int:
+    """Entry point; returns the exit status.
+
+    Any verb: a ``PbcError`` is one line on stderr and status 2; the reader of stdout going
+    away (``pbc-formation analyze BAG | head -3``) ends the command quietly with
+    :data:`SIGPIPE_STATUS`, as for other command-line tools in a pipeline.
+    """
+    from pbc_formation import PbcError
+    try:
+        parser = build_parser()
+        args = parser.parse_args(argv)
+        try:
+            status = int(args.func(args))
+        except PbcError as exc:
+            print(f'pbc-formation: error: {exc}', file=sys.stderr)
+            return 2
+        sys.stdout.flush()
+        return status
     except KeyboardInterrupt:
         return 130
+    except BrokenPipeError:
+        if not _stdout_closed():
+            raise           # another pipe (not the user's stdout): a real error
+        _quiet_stdout()
+        return SIGPIPE_STATUS
 
 
 if __name__ == '__main__':

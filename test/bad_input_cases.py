@@ -9,7 +9,16 @@ parameter the file loader's ConfigError must name. The same change goes through
   is one parameter whose value a ROS parameter can hold (:func:`runtime_change`): there the
   reason must name the parameter set, its value and what is allowed, and structure is
   refused as read-only.
+
+:func:`run_measured` runs a child process and measures it alone (wall time, CPU time, peak
+RSS from ``wait4``), for the corpora that bound a failing child's time and memory.
 """
+
+import os
+import subprocess
+import threading
+import time
+from dataclasses import dataclass
 
 from rclpy.parameter import Parameter
 
@@ -180,3 +189,47 @@ def runtime_change(change: dict):
 
 
 RUNTIME_CASES = [rc for rc in (runtime_change(c) for c, _ in BAD_FILES) if rc is not None]
+
+
+@dataclass
+class Measured:
+    """A finished child: exit status, output, wall and CPU time [s], peak RSS [MB]."""
+
+    returncode: int
+    stdout: str
+    stderr: str
+    wall_s: float
+    cpu_s: float
+    peak_rss_mb: float
+
+
+def run_measured(argv, timeout: float = 120.0, **popen) -> Measured:
+    """Run ``argv`` to its end and measure that child alone: its resource usage comes from
+    ``os.wait4`` on its pid (``RUSAGE_CHILDREN`` would be the maximum over every child this
+    process ever waited for). A child still running after ``timeout`` is killed (the result
+    then says so: returncode -9 and the time it ran)."""
+    start = time.monotonic()
+    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, **popen)
+    out = {}
+
+    def drain(name, stream):
+        out[name] = stream.read()
+        stream.close()
+
+    readers = [threading.Thread(target=drain, args=(n, s), daemon=True)
+               for n, s in (('stdout', proc.stdout), ('stderr', proc.stderr))]
+    for r in readers:
+        r.start()
+    timer = threading.Timer(timeout, proc.kill)
+    timer.start()
+    try:
+        _, status, usage = os.wait4(proc.pid, 0)
+    finally:
+        timer.cancel()
+    wall = time.monotonic() - start
+    proc.returncode = os.waitstatus_to_exitcode(status)
+    for r in readers:
+        r.join()
+    return Measured(proc.returncode, out['stdout'].decode(errors='replace'),
+                    out['stderr'].decode(errors='replace'), wall,
+                    usage.ru_utime + usage.ru_stime, usage.ru_maxrss / 1024.0)

@@ -19,14 +19,15 @@ from pathlib import Path
 import numpy as np
 
 from pbc_formation.core.controllers import SCHEMES, Gains
-from pbc_formation.core.errors import ConfigError
+from pbc_formation.core.errors import ConfigError, bounded_repr
 from pbc_formation.core.formation import (GRAPH_PRESETS, SHAPE_PRESETS, Formation,
                                           edges_for, laplacian, shape_offsets)
 from pbc_formation.core.noise import widen_for_noise
 from pbc_formation.core.params import Estimates, Fleet, as_robot_array
 
 __all__ = ['Param', 'PARAMETERS', 'Config', 'load_config', 'parse_parameters',
-           'load_yaml_parameters', 'TIME_VARYING', 'SWITCHING']
+           'load_yaml_parameters', 'read_yaml', 'check_fleet_size', 'fleet_bytes',
+           'max_robots', 'MAX_ROBOTS', 'TIME_VARYING', 'SWITCHING']
 
 TIME_VARYING = ('pbvc', 'apbvc')
 SWITCHING = ('pbsc', 'rpbsc')
@@ -392,20 +393,302 @@ def parse_parameters(raw: dict, schema: dict = PARAMETERS) -> dict:
     return out
 
 
-def load_yaml_parameters(path, node: str | None = None) -> dict:
-    """Read the flat parameters of ``/**`` (and of the section ``node``) from a YAML file."""
+# -- limits of a configuration (issue 19, item 7) -------------------------------------------
+FLEET_MEMORY_BYTES = 512 * 2**20
+"""What the matrices of one fleet may take: the Laplacian, its eigen-decomposition and the
+switching manifold's projection per heading are dense N x N float64 matrices (measured:
+about 10 + P of them at once for P headings), and each edge of the graph takes about 200
+bytes (edge lists of the config and the formation)."""
+EDGE_BYTES = 200
+MAX_FILE_BYTES = 4 * 2**20
+"""The largest parameter file read (larger: refused before it is read)."""
+MAX_YAML_VALUES = 100_000
+"""YAML nodes (scalars, lists, maps) of one file, aliases counted as what they expand to."""
+MAX_ALIAS_VALUES = 10_000
+"""YAML nodes that aliases may add in all (an alias counts as the nodes it stands for)."""
+MAX_YAML_DEPTH = 32
+"""Nesting of lists and maps in a file (aliases counted at the depth they expand to)."""
+
+
+def fleet_bytes(n: int, headings: int = 2, edges: int = 0) -> int:
+    """Memory [bytes] the dense matrices and the edge lists of ``n`` robots take with
+    ``headings`` switching headings and ``edges`` edges (see :data:`FLEET_MEMORY_BYTES`)."""
+    return 8 * (10 + headings) * n * n + EDGE_BYTES * edges
+
+
+def graph_edge_count(graph: str | None, n: int, edges=None) -> int:
+    """Edges of a preset graph of ``n`` robots (or of an explicit flat list), not built;
+    0 for ``graph=None`` (no graph known: a lower bound)."""
+    if graph is None:
+        return 0
+    if graph == 'complete':
+        return n * (n - 1) // 2
+    if graph == 'path':
+        return max(n - 1, 0)
+    if graph == 'explicit':
+        return len(edges) // 2 if isinstance(edges, (list, tuple)) else 0
+    return n if n >= 3 else int(n == 2)
+
+
+def max_robots(graph: str | None = None, headings: int = 2, edges=None) -> int:
+    """The largest fleet whose :func:`fleet_bytes` fits :data:`FLEET_MEMORY_BYTES` (``graph``
+    None: whatever the graph, the edges not counted)."""
+    lo, hi = 0, math.isqrt(FLEET_MEMORY_BYTES // (8 * (10 + headings))) + 1
+    while lo < hi:          # the largest n that fits (fleet_bytes grows with n)
+        mid = (lo + hi + 1) // 2
+        if fleet_bytes(mid, headings, graph_edge_count(graph, mid, edges)) <= \
+                FLEET_MEMORY_BYTES:
+            lo = mid
+        else:
+            hi = mid - 1
+    return lo
+
+
+MAX_ROBOTS = max_robots()
+"""No configuration has more robots (two headings, no edges counted); a list longer than
+this in a file (other than ``edges``) is refused while the file is read."""
+
+
+def _size_text(nbytes: float) -> str:
+    for unit, scale in (('GiB', 2**30), ('MiB', 2**20), ('KiB', 2**10)):
+        if nbytes >= scale:
+            return f'{nbytes / scale:.3g} {unit}'
+    return f'{int(nbytes)} bytes'
+
+
+def fleet_allowed(n: int | None = None, graph: str | None = None, headings: int = 2,
+                  edges=None) -> str:
+    """What a fleet too large for memory is allowed (``n`` robots: and what they need)."""
+    which = f' with the {graph} graph' if graph else ''
+    text = (f'at most {max_robots(graph, headings, edges)} robots{which} and {headings} '
+            f'headings (a fleet holds about {10 + headings} N x N matrices of 8-byte floats '
+            f'and {EDGE_BYTES} bytes per edge; limit {_size_text(FLEET_MEMORY_BYTES)}')
+    if n:
+        need = fleet_bytes(n, headings, graph_edge_count(graph, n, edges))
+        text += f'; {n} robots need {_size_text(need)}'
+    return text + ')'
+
+
+def check_fleet_size(n: int, graph: str | None = 'ring', edges=None,
+                     headings: int = 2) -> None:
+    """Raise ConfigError('robots', ...) when ``n`` robots would not fit
+    :data:`FLEET_MEMORY_BYTES` (checked before anything of size N x N is allocated)."""
+    if fleet_bytes(n, headings, graph_edge_count(graph, n, edges)) > FLEET_MEMORY_BYTES:
+        raise ConfigError('robots', _Excerpt(f'[... {n} robots]'),
+                          fleet_allowed(n, graph, headings, edges))
+
+
+class _Excerpt(str):
+    """A value shown as it is in a message (an excerpt of a value too long to show)."""
+
+    def __repr__(self):
+        return str(self)
+
+
+def _scalar_excerpt(nodes, limit: int) -> _Excerpt:
+    """``[a, b, c, ... more than LIMIT items]`` from the first composed items of a list."""
+    shown = []
+    for node in nodes[:3]:
+        text = node.value if isinstance(node.value, str) else f'<{node.id}>'
+        shown.append(text if len(text) <= 24 else text[:21] + '...')
+    return _Excerpt('[' + ', '.join(shown) + f', ... more than {limit} items]')
+
+
+_LOADERS = {}
+
+
+def _loader_classes():
+    """The YAML loaders of :func:`load_yaml_parameters` (yaml is imported only here):
+    PyYAML's safe loader with bounded composition and strict maps, over libyaml's event
+    parser when PyYAML has it (about 10 times faster), else over PyYAML's Python parser."""
+    if _LOADERS:
+        return _LOADERS
+    import yaml
+    from yaml.composer import Composer
+    from yaml.events import AliasEvent
+    from yaml.nodes import MappingNode, ScalarNode, SequenceNode
+
+    class _Limit(yaml.YAMLError):
+        """A file beyond a limit: ``name`` (a parameter, else None: the file), value, allowed."""
+
+        def __init__(self, name, value, allowed):
+            super().__init__(allowed)
+            self.parts = (name, value, allowed)
+
+    class Bounded(Composer):
+        """Composition that counts what it builds (values, aliases, depth, list lengths) and
+        refuses a file beyond the limits; maps whose keys repeat are refused."""
+
+        def _bounds_init(self):
+            self._values = 0          # nodes composed, aliases counted as they expand
+            self._aliased = 0         # nodes added by aliases
+            self._depth = 0           # collections open around the current node
+            self._deepest = 0         # deepest level reached in the current subtree
+            self._keys = []           # the key of each open collection (None: no key)
+            self._open = set()        # anchors whose node is still being composed
+            self._sizes = {}          # id(anchored node) -> (values, height)
+
+        def compose_node(self, parent, index):
+            if isinstance(parent, SequenceNode):
+                self._count_item(parent, index)
+            if self.check_event(AliasEvent):
+                event = self.peek_event()
+                node = self.anchors.get(event.anchor)
+                if node is not None:
+                    if event.anchor in self._open:
+                        raise _Limit(None, None, 'no alias inside its own anchor (line '
+                                     f'{event.start_mark.line + 1} refers to *'
+                                     f'{event.anchor[:40]} before its end)')
+                    size, height = self._sizes[id(node)]
+                    self._aliased += size
+                    if self._aliased > MAX_ALIAS_VALUES:
+                        raise _Limit(None, None, f'aliases that expand to at most '
+                                     f'{MAX_ALIAS_VALUES} values in all (the alias on line '
+                                     f'{event.start_mark.line + 1} goes beyond)')
+                    self._add_values(size, event)
+                    self._reach(self._depth + height, event)
+                return super().compose_node(parent, index)
+            event = self.peek_event()
+            self._add_values(1, event)
+            collection = not isinstance(event, yaml.ScalarEvent)
+            start, outer = self._values - 1, self._deepest
+            level = self._depth + 1
+            self._deepest = level
+            self._reach(level, event)
+            if collection:
+                self._depth = level
+                self._keys.append(index.value if isinstance(index, ScalarNode) else None)
+            if event.anchor is not None:
+                self._open.add(event.anchor)
+            try:
+                node = super().compose_node(parent, index)
+            finally:
+                if collection:
+                    self._depth -= 1
+                    self._keys.pop()
+            if event.anchor is not None:
+                self._open.discard(event.anchor)
+                self._sizes[id(node)] = (self._values - start, self._deepest - level + 1)
+            self._deepest = max(outer, self._deepest)
+            return node
+
+        def _add_values(self, count, event):
+            self._values += count
+            if self._values > MAX_YAML_VALUES:
+                raise _Limit(None, None, f'at most {MAX_YAML_VALUES} values in all, aliases '
+                             f'expanded (line {event.start_mark.line + 1} goes beyond)')
+
+        def _reach(self, level, event):
+            self._deepest = max(self._deepest, level)
+            if level > MAX_YAML_DEPTH:
+                raise _Limit(None, None, f'lists and maps nested at most {MAX_YAML_DEPTH} '
+                             f'deep (line {event.start_mark.line + 1} is deeper)')
+
+        def _count_item(self, parent, index):
+            key = self._keys[-1] if self._keys else None
+            if index < MAX_ROBOTS or key == 'edges':
+                return
+            sample = _scalar_excerpt(parent.value, MAX_ROBOTS)
+            name = key if isinstance(key, str) else '--config'
+            if key == 'robots':
+                raise _Limit('robots', sample, fleet_allowed())
+            raise _Limit(name, sample, f'a list of at most {MAX_ROBOTS} items (one per '
+                         f'robot, at most {MAX_ROBOTS} robots)')
+
+        def construct_mapping(self, node, deep=False):
+            if isinstance(node, MappingNode):
+                seen = {}
+                for key_node, _ in node.value:
+                    if key_node.tag == 'tag:yaml.org,2002:merge':
+                        continue    # merged keys are overridden by the map's own, as meant
+                    key = self.construct_object(key_node, deep=True)
+                    try:
+                        first = seen.setdefault(key, key_node)
+                    except TypeError:       # unhashable: PyYAML's own error below
+                        continue
+                    if first is not key_node:
+                        raise _Limit(None, None, f'each key once per map: {bounded_repr(key)} '
+                                     f'is on lines {first.start_mark.line + 1} and '
+                                     f'{key_node.start_mark.line + 1}')
+            return super().construct_mapping(node, deep=deep)
+
+    class PyLoader(Bounded, yaml.SafeLoader):
+        def __init__(self, stream):
+            yaml.SafeLoader.__init__(self, stream)
+            self._bounds_init()
+
+    _LOADERS['python'] = PyLoader
+    _LOADERS['limit'] = _Limit
+    if getattr(yaml, '__with_libyaml__', False):
+        class CLoader(Bounded, yaml.CSafeLoader):
+            def __init__(self, stream):
+                yaml.CSafeLoader.__init__(self, stream)
+                Composer.__init__(self)
+                self._bounds_init()
+
+        _LOADERS['libyaml'] = CLoader
+    return _LOADERS
+
+
+def read_yaml(path, parser: str | None = None, option: str = '--config'):
+    """The document of the YAML file ``path``, read within the limits above; a file beyond
+    them, or not YAML, raises one ConfigError naming ``option`` (the command-line option
+    that gave the file) or the parameter at fault.
+
+    ``parser``: 'libyaml' or 'python' (default: libyaml when PyYAML has it)."""
     import yaml
     path = Path(path)
-    if not path.is_file():
-        raise ConfigError('--config', str(path), 'an existing YAML parameter file')
     try:
-        doc = yaml.safe_load(path.read_text())
+        exists = path.is_file()
+    except (OSError, ValueError):       # a name too long, a NUL byte
+        exists = False
+    if not exists:
+        raise ConfigError(option, str(path), 'an existing YAML parameter file')
+    try:
+        with path.open('rb') as fh:         # never more than the limit in memory
+            data = fh.read(MAX_FILE_BYTES + 1)
+        size = max(path.stat().st_size, len(data))
+    except OSError as exc:
+        raise ConfigError(option, str(path), f'a readable file ({exc.strerror})') from None
+    if len(data) > MAX_FILE_BYTES:
+        raise ConfigError(option, str(path), f'a file of at most '
+                          f'{_size_text(MAX_FILE_BYTES)} (this one: {_size_text(size)})')
+    try:
+        text = data.decode('utf-8')
+    except UnicodeDecodeError as exc:
+        raise ConfigError(option, str(path), f'UTF-8 text (byte {exc.start} is '
+                          'not)') from None
+    loaders = _loader_classes()
+    loader = loaders[parser or ('libyaml' if 'libyaml' in loaders else 'python')](text)
+    try:
+        return loader.get_single_data()
+    except loaders['limit'] as exc:
+        name, value, allowed = exc.parts
+        if name is None:
+            name, value = option, str(path)
+        raise ConfigError(name, value, allowed) from None
     except yaml.YAMLError as exc:
         mark = getattr(exc, 'problem_mark', None)
-        where = f' (line {mark.line + 1})' if mark else ''
-        raise ConfigError('--config', str(path), f'valid YAML{where}') from None
+        problem = str(getattr(exc, 'problem', None) or '')[:80]
+        where = ', '.join(([f'line {mark.line + 1}'] if mark else []) +
+                          ([problem] if problem else []))
+        raise ConfigError(option, str(path), f'valid YAML ({where})' if where else
+                          'valid YAML') from None
+    except (ValueError, TypeError, OverflowError) as exc:   # e.g. an int of 5000 digits
+        raise ConfigError(option, str(path), f'valid YAML values ({str(exc)[:80]})') \
+            from None
+    finally:
+        loader.dispose()
+
+
+def load_yaml_parameters(path, node: str | None = None, option: str = '--config') -> dict:
+    """Read the flat parameters of ``/**`` (and of the section ``node``) from a YAML file
+    (:func:`read_yaml`: bounded size, values, aliases and depth, no repeated key); errors
+    about the file name ``option`` (``--config``, or ``--params-file`` for a node)."""
+    doc = read_yaml(path, option=option)
+    path = Path(path)
     if not isinstance(doc, dict) or not doc:
-        raise ConfigError('--config', str(path), "a map '/**: {ros__parameters: {...}}'")
+        raise ConfigError(option, str(path), "a map '/**: {ros__parameters: {...}}'")
     flat = {}
     for section in ['/**'] + ([node] if node else []):
         if section not in doc:
@@ -416,7 +699,7 @@ def load_yaml_parameters(path, node: str | None = None) -> dict:
             raise ConfigError(section, body, "a map with the single key 'ros__parameters'")
         flat.update(_flatten(body['ros__parameters']))
     if '/**' not in doc:
-        raise ConfigError('--config', str(path), "a '/**:' section with ros__parameters")
+        raise ConfigError(option, str(path), "a '/**:' section with ros__parameters")
     return flat
 
 
@@ -437,6 +720,7 @@ class Config:
             if name not in v:
                 raise ConfigError(name, None, f'required: {PARAMETERS[name].allowed()}')
         n = len(v['robots'])
+        check_fleet_size(n, v['graph'], v.get('edges'), len(v['switching.headings']))
         per = {}
         for name in ('mass', 'inertia', 'com_offset', 'wheel_radius', 'half_track',
                      'gear_ratio'):
