@@ -402,7 +402,7 @@ bytes (edge lists of the config and the formation)."""
 EDGE_BYTES = 200
 MAX_FILE_BYTES = 4 * 2**20
 """The largest parameter file read (larger: refused before it is read)."""
-MAX_YAML_VALUES = 100_000
+MAX_YAML_VALUES = 50_000
 """YAML nodes (scalars, lists, maps) of one file, aliases counted as what they expand to."""
 MAX_ALIAS_VALUES = 10_000
 """YAML nodes that aliases may add in all (an alias counts as the nodes it stands for)."""
