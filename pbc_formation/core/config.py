@@ -7,6 +7,12 @@ listed in :data:`PARAMETERS` with its type, default, range, unit and description
 nodes declare their ROS parameters from the same table. A wrong value raises
 :class:`~pbc_formation.core.errors.ConfigError` naming the parameter, the value and what is
 allowed; an unknown key names the closest valid key.
+
+Every file is read by :func:`read_yaml` (the CLI's ``--config`` and the nodes' parameter
+files alike), within limits checked before the cost they bound is paid: the file's size,
+the number of values and what aliases add, the nesting depth, the length of per-robot
+lists, no repeated key in a map; and the fleet's size against the memory its N x N
+matrices take (:func:`check_fleet_size`), before any is built.
 """
 
 from __future__ import annotations
@@ -500,7 +506,7 @@ _LOADERS = {}
 def _loader_classes():
     """The YAML loaders of :func:`load_yaml_parameters` (yaml is imported only here):
     PyYAML's safe loader with bounded composition and strict maps, over libyaml's event
-    parser when PyYAML has it (about 10 times faster), else over PyYAML's Python parser."""
+    parser when PyYAML has it (3 to 10 times faster), else over PyYAML's Python parser."""
     if _LOADERS:
         return _LOADERS
     import yaml
