@@ -60,6 +60,32 @@ parameter: [nodes.md](nodes.md#parameters); why the shipped gains are what they 
 """
 
 
+_LIMITS = """\
+## Limits on parameter files
+
+Every parameter file (`--config` of `simulate`, `run` and `sweep`, and the node executables'
+`--ros-args --params-file`) is read by one loader (`pbc_formation.core.config.read_yaml`). It
+refuses a hostile or broken file with one line on stderr and exit status 2, before paying the
+cost the limit guards against:
+
+| limit | value |
+|---|---|
+| file size (not read past it) | 4 MiB |
+| YAML values in all, aliases counted as what they expand to | 50,000 |
+| values added by aliases | 10,000 |
+| nesting of lists and maps (an alias counts at the depth it expands to) | 32 |
+| items of a list other than `edges` (one entry per robot) | 2,364 |
+| fleet memory: about 10 + P dense N x N float64 matrices (P switching headings) and ~200 B per edge | 512 MiB |
+
+The fleet check allows at most 2,363 robots on a ring or path graph with two headings and 1,655
+on a complete graph; its message states the limit and what the requested fleet would need. A
+key may appear only once in a map (the message gives both line numbers); merge keys (`<<:`)
+still work, and the map's own keys win. An alias may not be used inside its own anchor. Error
+messages show at most 240 characters of a value and 120 of a name. Anchors and aliases used in
+the ordinary way (a shared list, a shared block) load as before.
+"""
+
+
 def _range(p) -> str:
     """The allowed values of ``p`` without the unit (the table has a unit column)."""
     text = p.allowed()
@@ -128,6 +154,7 @@ def configuration_markdown(root: Path = ROOT) -> str:
             meaning = _cell(p.description) + (' *(start-up)*' if p.read_only else '')
             lines.append(f'| `{p.name}` | {p.kind} | {_cell(_default(p))} | {_range(p)} | '
                          f'{_cell(p.unit) or "-"} | {meaning} |')
+    lines += ['', _LIMITS.rstrip('\n')]
     return '\n'.join(lines) + '\n'
 
 
