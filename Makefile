@@ -18,9 +18,11 @@ PIP_FLAGS := -q --disable-pip-version-check
 PYTEST_ARGS ?=
 LOCK_VENV := build/lock-venv
 
-# DDS stays on this host; the domain is the user's ROS_DOMAIN_ID, else 1..100 from the PID.
+# The domain is the user's ROS_DOMAIN_ID, else 1..100 from the PID. DDS stays on this host:
+# `pbc-formation run` applies the host-only policy (pbc_formation/nodes/dds.py) unless the
+# user opted in; the test session (test/conftest.py) applies it whatever the user set.
 ROS_ENV = ROS_DOMAIN_ID="$${ROS_DOMAIN_ID:-$$(( $$$$ % 100 + 1 ))}" \
-	ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST RMW_IMPLEMENTATION=rmw_fastrtps_cpp
+	RMW_IMPLEMENTATION=rmw_fastrtps_cpp
 
 .PHONY: venv demo test bench lint lock clean distclean
 

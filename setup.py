@@ -45,7 +45,12 @@ setup(
             [os.path.join('resource', package_name)]),
         (os.path.join('share', package_name), ['package.xml']),
         (os.path.join('share', package_name, 'config'), sorted(glob('config/*.yaml'))),
+        # the host-only Fast DDS profile (pbc_formation/nodes/dds.py), for `ros2 run` users
+        # and other tools: FASTRTPS_DEFAULT_PROFILES_FILE=<share>/pbc_formation/dds/...
+        (os.path.join('share', package_name, 'dds'), ['pbc_formation/nodes/host_only.xml']),
     ],
+    # ... and next to the module that points Fast DDS at it (pip and colcon installs)
+    package_data={'pbc_formation.nodes': ['host_only.xml']},
     ext_modules=[plant_kernel],
     cmdclass={'build_ext': OptionalBuildExt},
     python_requires='>=3.11',

@@ -82,7 +82,8 @@ def main() -> list[dict]:
     rates = [float(r) for r in os.environ.get('PBC_BENCH_RATES', '').split(',') if r] or (
         [500.0] if smoke else list(RATES))
     seconds = float(os.environ.get('PBC_BENCH_SECONDS', 1.0 if smoke else SECONDS))
-    os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    from pbc_formation.nodes.dds import apply_policy
+    apply_policy()     # DDS on this host only unless the user opted in
     os.environ.setdefault('RMW_IMPLEMENTATION', 'rmw_fastrtps_cpp')
     rows = []
     with tempfile.TemporaryDirectory(prefix='bench_recorder_') as tmp:

@@ -20,6 +20,9 @@ __all__ = ['main', 'build_parser']
 # parsers with ``set_defaults(func=callable(args) -> exit status)``.
 _COMMAND_MODULES = ('pbc_formation.nodes.bringup', 'pbc_formation.bag.commands',
                     'pbc_formation.sweep')
+# Sub-commands that start DDS participants: the host-only policy of
+# :mod:`pbc_formation.nodes.dds` applies before they run.
+DDS_COMMANDS = ('run', 'record', 'replay')
 
 
 class _Parser(argparse.ArgumentParser):
@@ -156,6 +159,9 @@ def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
+        if args.command in DDS_COMMANDS:
+            from pbc_formation.nodes.dds import apply_policy
+            apply_policy()
         return int(args.func(args))
     except PbcError as exc:
         print(f'pbc-formation: error: {exc}', file=sys.stderr)

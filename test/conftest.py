@@ -5,7 +5,10 @@ imported: the middleware reads these variables when a context is initialised.
 
 - ``ROS_DOMAIN_ID``: kept if set (``make test`` sets one per run), else 1..100 from this
   process id, so that concurrent test runs on one machine do not discover each other.
-- ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``: discovery stays on loopback.
+- DDS on this host only, whatever the user set: the policy of every entry point
+  (:func:`pbc_formation.nodes.dds.apply_policy`, forced: ``ROS_AUTOMATIC_DISCOVERY_RANGE=
+  LOCALHOST``, the host-only Fast DDS profile, no ``ROS_STATIC_PEERS``); tests that need
+  other settings give their subprocesses their own environment (test_netns.py).
 - ``RMW_IMPLEMENTATION=rmw_fastrtps_cpp``: the only RMW the PyPI wheels provide.
 """
 
@@ -13,14 +16,16 @@ import os
 
 import pytest
 
+from pbc_formation.nodes.dds import apply_policy
+
 _DEFAULTS = {
     'ROS_DOMAIN_ID': str(os.getpid() % 100 + 1),
-    'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST',
     'RMW_IMPLEMENTATION': 'rmw_fastrtps_cpp',
 }
 for _name, _value in _DEFAULTS.items():
     if not os.environ.get(_name):  # unset or empty
         os.environ[_name] = _value
+apply_policy(force=True)
 
 
 @pytest.fixture

@@ -97,6 +97,26 @@ def test_share_has_package_xml_and_config(colcon_install: Path) -> None:
     assert marker.is_file()
 
 
+def test_host_only_dds_profile_installed(colcon_install: Path, tmp_path: Path) -> None:
+    """The Fast DDS profile of the host-only default: in share/ and where the policy points
+    (next to pbc_formation/nodes/dds.py in the installed package), both the source's."""
+    source = (REPO / 'pbc_formation' / 'nodes' / 'host_only.xml').read_bytes()
+    share = colcon_install / 'share' / PACKAGE / 'dds' / 'host_only.xml'
+    assert share.is_file() and share.read_bytes() == source
+    site = _site_packages(colcon_install)
+    code = ('from pbc_formation.nodes import dds\n'
+            'env = {}\n'
+            'dds.apply_policy(env)\n'
+            'print(env[dds.PROFILE_VARIABLE])\n')
+    proc = subprocess.run(
+        [sys.executable, '-c', code], cwd=tmp_path, env=_clean_env(PYTHONPATH=str(site)),
+        stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=RUN_TIMEOUT_S)
+    assert proc.returncode == 0, proc.stderr
+    installed = Path(proc.stdout.strip())
+    assert installed.is_relative_to(site), installed
+    assert installed.read_bytes() == source
+
+
 def test_ament_index_resolves_package(colcon_install: Path, tmp_path: Path) -> None:
     code = ('from ament_index_python.packages import get_package_prefix, '
             'get_package_share_directory\n'

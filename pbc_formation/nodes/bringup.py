@@ -337,11 +337,8 @@ def register(subparsers) -> None:
 
 
 def _cmd_run(args) -> int:
-    import os
-
     from pbc_formation.cli import _summary_text
-    # Safe default: DDS discovery stays on this host unless the user set a range.
-    os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    # (DDS on this host only unless the user opted in: cli.main, pbc_formation.nodes.dds)
     summary, _ = run_suite(args.config, lockstep=args.lockstep, scheme=args.scheme,
                            uncertainty=args.uncertainty, seed=args.seed,
                            duration=args.duration, executor=args.executor, record=args.record,

@@ -222,14 +222,62 @@ def usage_requested(args=None) -> bool:
     return any(a in ('-h', '--help') for a in remove_ros_args(args=argv)[1:])
 
 
+def params_files(argv) -> list[str]:
+    """The ``--params-file`` arguments among the ROS arguments (``--ros-args ... [--]``)."""
+    files, in_ros, i = [], False, 0
+    while i < len(argv):
+        arg = argv[i]
+        if arg == '--ros-args':
+            in_ros = True
+        elif arg == '--':
+            in_ros = False
+        elif in_ros and arg == '--params-file' and i + 1 < len(argv):
+            files.append(argv[i + 1])
+            i += 1
+        i += 1
+    return files
+
+
+def check_ros_arguments(argv) -> None:
+    """Before rclpy parses them: every params file exists (as ``--config`` must), and the
+    ROS arguments parse; else a :class:`ConfigError` (one line)."""
+    from pathlib import Path
+
+    from rclpy.impl.implementation_singleton import rclpy_implementation
+    from rclpy.utilities import remove_ros_args
+    for path in params_files(argv):
+        if not Path(path).is_file():
+            raise ConfigError('--params-file', path, 'an existing YAML parameter file')
+    try:
+        remove_ros_args(args=argv)
+    except rclpy_implementation.RCLInvalidROSArgsError as exc:
+        reason = str(exc).split(', at ', 1)[0]
+        raise ConfigError('--ros-args', ' '.join(argv[argv.index('--ros-args') + 1:]
+                                                 if '--ros-args' in argv else []),
+                          f'valid ROS arguments ({reason})') from None
+
+
+def _prepare(args):
+    """Host-only DDS policy and the ROS arguments checked, before ``rclpy.init``."""
+    import sys
+
+    from pbc_formation.nodes.dds import apply_policy
+    apply_policy()
+    argv = list(sys.argv if args is None else args)
+    check_ros_arguments(argv)
+    return argv
+
+
 def run_executable(name: str, usage: str, doc: str, make_node, args=None, spin=None) -> int:
     """The ``main()`` of every executable (ros2/examples pattern).
 
-    ``-h``/``--help`` prints ``usage`` and ``doc``; otherwise ``rclpy.init(args=args)``,
-    build the node with ``make_node()``, spin it (``spin(node)`` if given, else
-    ``rclpy.spin``), and on KeyboardInterrupt / ExternalShutdownException destroy the node
-    and ``rclpy.try_shutdown()``. A :class:`~pbc_formation.PbcError` (bad parameter) is one
-    line on stderr and exit status 2.
+    The DDS policy (:func:`pbc_formation.nodes.dds.apply_policy`) and the ROS arguments
+    (:func:`check_ros_arguments`) first; ``-h``/``--help`` prints ``usage`` and ``doc``;
+    otherwise ``rclpy.init(args=args)``, build the node with ``make_node()`` (which rejects,
+    like the CLI, unknown parameters and bad values: :func:`declare_from_table`), spin it
+    (``spin(node)`` if given, else ``rclpy.spin``), and on KeyboardInterrupt /
+    ExternalShutdownException destroy the node and ``rclpy.try_shutdown()``. A
+    :class:`~pbc_formation.PbcError` (bad parameter) is one line on stderr and exit status 2.
     """
     import sys
 
@@ -237,10 +285,15 @@ def run_executable(name: str, usage: str, doc: str, make_node, args=None, spin=N
     from rclpy.executors import ExternalShutdownException
 
     from pbc_formation import PbcError
-    if usage_requested(args):
+    try:
+        argv = _prepare(args)
+    except PbcError as exc:
+        print(f'{name}: error: {exc}', file=sys.stderr)
+        return 2
+    if usage_requested(argv):
         print(f'usage: {usage}\n\n{doc}')
         return 0
-    rclpy.init(args=args)
+    rclpy.init(args=argv)
     node = None
     try:
         node = make_node()
@@ -258,15 +311,20 @@ def run_executable(name: str, usage: str, doc: str, make_node, args=None, spin=N
 
 
 def run_argparse_executable(name: str, build_parser, run, args=None) -> int:
-    """``main()`` of an executable with its own flags (recorder, replay): the non-ROS
-    arguments go to ``build_parser()``, then ``run(parsed, ros_args=argv)``; a
+    """``main()`` of an executable with its own flags (recorder, replay): the DDS policy and
+    the ROS arguments checked as in :func:`run_executable`, the non-ROS arguments go to
+    ``build_parser()``, then ``run(parsed, ros_args=argv)``; a
     :class:`~pbc_formation.PbcError` is one line on stderr and exit status 2."""
     import sys
 
     from rclpy.utilities import remove_ros_args
 
     from pbc_formation import PbcError
-    argv = list(sys.argv if args is None else args)
+    try:
+        argv = _prepare(args)
+    except PbcError as exc:
+        print(f'{name}: error: {exc}', file=sys.stderr)
+        return 2
     parsed = build_parser().parse_args(remove_ros_args(argv)[1:])
     try:
         return run(parsed, ros_args=argv)
