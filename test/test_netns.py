@@ -8,6 +8,12 @@ SPDP multicast routed onto the veth) plus the peer as a static unicast peer
 (``ROS_STATIC_PEERS``). The run is lock-step (sim time), so the formation must converge
 exactly as the headless ``simulate`` does. The robot side prints its summary as JSON.
 
+Host-only by default (issue 19): ``pbc-formation run`` with no DDS variables in one
+namespace, a remote probe in the other with ``ROS_STATIC_PEERS=<the suite's veth address>``
+(UDPv4 only, as a second machine would be): the probe must see no node and receive no
+``mocap/poses``; when the user opts in (``ROS_AUTOMATIC_DISCOVERY_RANGE=SUBNET`` and static
+peers) it must see the suite's nodes and receive the poses.
+
 Needs root (CAP_SYS_ADMIN, CAP_NET_ADMIN); skips with the reason when ``ip netns add`` is
 refused. The namespaces (names with this process id) are deleted in ``finally``.
 """
@@ -134,3 +140,84 @@ def test_formation_converges_across_two_network_namespaces(link, tmp_path):
     assert summary['lockstep_timeouts'] <= 1     # at most frame 0, before every match settled
     # the same loop as simulate (lock-step): the same convergence frame, give or take one
     assert abs(summary['t_conv'] - ref['t_conv']) <= 1 / 240 + 1e-9
+
+
+# A second machine on the lab network: lists the nodes it discovers and counts mocap/poses
+# for at most WINDOW seconds (stops early once it has seen `want` nodes and messages).
+PROBE = textwrap.dedent('''
+    import json, sys, time
+    import rclpy
+    from geometry_msgs.msg import PoseArray
+    from rclpy.qos import qos_profile_sensor_data
+    window, want = float(sys.argv[1]), int(sys.argv[2])
+    rclpy.init()
+    node = rclpy.create_node('remote_probe')
+    got = []
+    node.create_subscription(PoseArray, '/mocap/poses', lambda m: got.append(1),
+                             qos_profile_sensor_data)
+    seen = set()
+    end = time.monotonic() + window
+    while time.monotonic() < end:
+        rclpy.spin_once(node, timeout_sec=0.1)
+        seen.update(ns.rstrip('/') + '/' + n for n, ns in node.get_node_names_and_namespaces()
+                    if n != 'remote_probe')
+        if want and len(seen) >= want and len(got) >= want:
+            break
+    print('PROBE ' + json.dumps({'nodes': sorted(seen), 'messages': len(got)}), flush=True)
+    node.destroy_node()
+    rclpy.try_shutdown()
+''')
+SUITE_NODES = ['/controller', '/simulator', '/wmr1/driver', '/wmr2/driver', '/wmr3/driver',
+               '/wmr4/driver']
+WINDOW = 6.0            # s the probe listens (the suite runs longer, in real time)
+DDS_VARS = ('ROS_AUTOMATIC_DISCOVERY_RANGE', 'ROS_STATIC_PEERS', 'FASTRTPS_DEFAULT_PROFILES_FILE',
+            'FASTDDS_BUILTIN_TRANSPORTS')
+
+
+def _suite_and_probe(link, suite_env: dict, want: int):
+    """``pbc-formation run --realtime`` in the robot namespace, the probe in the other one
+    (static peer: the suite's veth address); returns (probe report, suite process)."""
+    robot, ground, ip_r, ip_g = link
+    env = {k: v for k, v in _env(ip_r).items() if k not in DDS_VARS}
+    probe_env = dict(env, ROS_AUTOMATIC_DISCOVERY_RANGE='SUBNET', ROS_STATIC_PEERS=ip_r,
+                     FASTDDS_BUILTIN_TRANSPORTS='UDPv4')
+    suite = subprocess.Popen(
+        ['ip', 'netns', 'exec', robot, sys.executable, '-m', 'pbc_formation.cli', 'run',
+         '--config', str(SIM), '--realtime', '--duration', str(WINDOW + 4.0), '--json'],
+        env=dict(env, **suite_env), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        probe = subprocess.run(['ip', 'netns', 'exec', ground, sys.executable, '-c', PROBE,
+                                str(WINDOW), str(want)], env=probe_env, capture_output=True,
+                               text=True, timeout=WINDOW + 30)
+        out, err = suite.communicate(timeout=WINDOW + 60)
+    finally:
+        if suite.poll() is None:
+            suite.kill()
+            suite.communicate()
+    lines = [ln for ln in probe.stdout.splitlines() if ln.startswith('PROBE ')]
+    assert probe.returncode == 0 and lines, probe.stdout[-2000:] + probe.stderr[-2000:]
+    assert suite.returncode == 0, err[-2000:]
+    summary = json.loads(out.strip().splitlines()[-1])
+    assert summary['mode'] == 'realtime' and summary['controller_steps'] > 0, summary
+    return json.loads(lines[-1][len('PROBE '):]), summary
+
+
+def test_default_suite_is_invisible_to_a_remote_peer(link):
+    """No DDS variable set: the probe, though it names the suite's host as its static
+    peer, discovers no node and receives no pose; the suite runs normally meanwhile."""
+    report, summary = _suite_and_probe(link, {}, want=0)
+    print(f'\nhost-only default: remote probe saw {report}, suite ran '
+          f'{summary["controller_steps"]} control steps')
+    assert report == {'nodes': [], 'messages': 0}
+
+
+def test_opted_in_suite_is_seen_by_the_remote_peer(link):
+    """ROS_AUTOMATIC_DISCOVERY_RANGE=SUBNET + ROS_STATIC_PEERS (the lab network): the probe
+    discovers every node of the suite and receives mocap/poses."""
+    robot, ground, ip_r, ip_g = link
+    report, _ = _suite_and_probe(link, {'ROS_AUTOMATIC_DISCOVERY_RANGE': 'SUBNET',
+                                        'ROS_STATIC_PEERS': ip_g}, want=len(SUITE_NODES))
+    print(f'\nopted in: remote probe saw {len(report["nodes"])} nodes, '
+          f'{report["messages"]} pose messages')
+    assert set(SUITE_NODES) <= set(report['nodes']), report
+    assert report['messages'] >= len(SUITE_NODES)
