@@ -91,7 +91,7 @@ class DriverNode(CheckedParameters, InputRejections, Node):
         super().__init__(node_name, **kwargs)
         self.external_clock = external_clock   # in-process lock-step: time from tick()
         self._ext_ns = 0
-        declare_from_table(self, DRIVER_PARAMETERS)
+        declare_from_table(self, DRIVER_PARAMETERS, own=('robot',))
         self.values = read_values(self, DRIVER_PARAMETERS)
         if 'robots' not in self.values:
             raise ConfigError('robots', None, f'required: {PARAMETERS["robots"].allowed()}')

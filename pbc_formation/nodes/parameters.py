@@ -37,13 +37,16 @@ from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescr
 from rclpy.exceptions import ParameterUninitializedException
 from rclpy.parameter import Parameter
 
-from pbc_formation.core.config import PARAMETERS, Config, load_yaml_parameters
+from pbc_formation.core.config import PARAMETERS, Config, load_yaml_parameters, parse_parameters
 from pbc_formation.core.errors import ConfigError
 
 __all__ = ['TYPES', 'descriptor', 'declare_from_table', 'read_values', 'check_changes',
-           'CONFIG_FILE', 'usage_requested', 'CheckedParameters', 'precheck']
+           'CONFIG_FILE', 'usage_requested', 'CheckedParameters', 'precheck', 'check_overrides',
+           'check_ros_arguments']
 
 CONFIG_FILE = 'config_file'
+# parameters rclpy declares on every node (not in the table; rclpy checks them)
+ROS_PARAMETERS = ('use_sim_time', 'start_type_description_service')
 
 TYPES = {
     'float': Parameter.Type.DOUBLE, 'int': Parameter.Type.INTEGER,
@@ -80,13 +83,29 @@ def _to_ros(p, value):
     return value
 
 
-def declare_from_table(node, names, extra_defaults: dict | None = None) -> None:
+def check_overrides(node, own=()) -> None:
+    """Validate, as the CLI validates a ``--config`` file (:func:`parse_parameters`), every
+    parameter given to ``node`` (params files, ``-p``, ``parameter_overrides``): an unknown
+    name (with the closest known one) or a bad value raises :class:`ConfigError`, also for
+    table parameters this node does not use. ``own``: the node's parameters outside the
+    table (rclpy checks them when they are declared)."""
+    overrides = getattr(node, '_parameter_overrides', {})
+    skip = {CONFIG_FILE, *ROS_PARAMETERS, *own}
+    parse_parameters({name: _plain(prm.value) for name, prm in overrides.items()
+                      if name not in skip and not name.startswith('qos_overrides.')})
+
+
+def declare_from_table(node, names, extra_defaults: dict | None = None, own=()) -> None:
     """Declare ``names`` (keys of PARAMETERS) on ``node`` with descriptors (see module doc).
 
     Also declares ``config_file`` (read-only string). ``extra_defaults`` replace table
-    defaults (e.g. values a node needs that the table leaves unset).
+    defaults (e.g. values a node needs that the table leaves unset). First, like the CLI,
+    every parameter given to the node and every parameter of its ``config_file`` must be a
+    known one with a valid value (:func:`check_overrides`; ``own``: the node's parameters
+    outside the table), else :class:`ConfigError`.
     """
     overrides = getattr(node, '_parameter_overrides', {})
+    check_overrides(node, own)
     path = node.declare_parameter(
         CONFIG_FILE, '', ParameterDescriptor(
             description='optional ROS parameter YAML file; its values are the defaults of '
@@ -94,6 +113,7 @@ def declare_from_table(node, names, extra_defaults: dict | None = None) -> None:
     from_file = {}
     if path:
         from_file = load_yaml_parameters(path, node.get_fully_qualified_name())
+        parse_parameters(from_file)      # as load_config: unknown names, bad values
     defaults = dict(extra_defaults or {})
     for name in names:
         p = PARAMETERS[name]

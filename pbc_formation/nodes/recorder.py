@@ -40,6 +40,7 @@ from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityP
 from pbc_formation.bag.runinfo import complete_run_info
 from pbc_formation.bag.schema import message_class
 from pbc_formation.bag.writer import BagWriter, qos_dict
+from pbc_formation.nodes.parameters import check_overrides
 
 __all__ = ['Recorder', 'SUITE_TOPICS', 'is_suite_topic', 'main']
 
@@ -78,6 +79,9 @@ def _policy_name(value) -> str:
     return getattr(value, 'name', str(value)).lower()
 
 
+RECORDER_PARAMETERS = ('output', 'topics', 'discovery_period', 'flush_period', 'queue_depth')
+
+
 def _descriptor(text, **kw):
     return ParameterDescriptor(description=text, **kw)
 
@@ -88,6 +92,7 @@ class Recorder(Node):
     def __init__(self, *, output: str | None = None, run_info: Mapping | None = None,
                  topics: Iterable[str] | None = None, node_name: str = 'recorder', **kwargs):
         super().__init__(node_name, **kwargs)
+        check_overrides(self, own=RECORDER_PARAMETERS)   # unknown names, bad values: as the CLI
         self.declare_parameter('output', '', _descriptor(
             'bag directory to create (empty: rosbag2_<date>-<time>)', read_only=True))
         self.declare_parameter('topics', [''], _descriptor(
