@@ -288,21 +288,30 @@ def _prepare(args):
     return argv
 
 
-def run_executable(name: str, usage: str, doc: str, make_node, args=None, spin=None) -> int:
+def run_executable(name: str, usage: str, doc: str, make_node, args=None, done=None) -> int:
     """The ``main()`` of every executable (ros2/examples pattern).
 
     The DDS policy (:func:`pbc_formation.nodes.dds.apply_policy`) and the ROS arguments
     (:func:`check_ros_arguments`) first; ``-h``/``--help`` prints ``usage`` and ``doc``;
     otherwise ``rclpy.init(args=args)``, build the node with ``make_node()`` (which rejects,
-    like the CLI, unknown parameters and bad values: :func:`declare_from_table`), spin it
-    (``spin(node)`` if given, else ``rclpy.spin``), and on KeyboardInterrupt /
-    ExternalShutdownException destroy the node and ``rclpy.try_shutdown()``. A
-    :class:`~pbc_formation.PbcError` (bad parameter) is one line on stderr and exit status 2.
+    like the CLI, unknown parameters and bad values: :func:`declare_from_table`) and spin it
+    until SIGINT / SIGTERM, or until ``done(node)``. A :class:`~pbc_formation.PbcError` (bad
+    parameter) is one line on stderr and exit status 2.
+
+    Shutdown order: the signals only set a flag (rclpy's own handlers, which shut the context
+    down at once, are off), so no callback is running or will run when the loop ends; then
+    the node is destroyed (its timers and publishers), then the context is shut down. With
+    rclpy's handlers a callback still publishing (the controller's zero torques while its
+    input is stale) met a shut-down context: "publisher's context is invalid", a traceback
+    about one Ctrl-C in seven.
     """
+    import signal
     import sys
+    import threading
 
     import rclpy
-    from rclpy.executors import ExternalShutdownException
+    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+    from rclpy.signals import SignalHandlerOptions
 
     from pbc_formation import PbcError
     try:
@@ -313,20 +322,31 @@ def run_executable(name: str, usage: str, doc: str, make_node, args=None, spin=N
     if usage_requested(argv):
         print(f'usage: {usage}\n\n{doc}')
         return 0
-    rclpy.init(args=argv)
-    node = None
+    stop = threading.Event()
+    previous = {sig: signal.signal(sig, lambda *_: stop.set())
+                for sig in (signal.SIGINT, signal.SIGTERM)}
+    rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
+    node = executor = None
     try:
         node = make_node()
-        (spin or rclpy.spin)(node)
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        # a signal is seen within one wait (0.1 s) even when nothing else wakes the executor
+        while not stop.is_set() and rclpy.ok() and not (done is not None and done(node)):
+            executor.spin_once(timeout_sec=0.1)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except PbcError as exc:
         print(f'{name}: error: {exc}', file=sys.stderr)
         return 2
     finally:
+        if executor is not None:
+            executor.shutdown()
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
     return 0
 
 

@@ -52,7 +52,6 @@ import sys
 import time
 
 import numpy as np
-import rclpy
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from rclpy.task import Future
@@ -442,8 +441,7 @@ def main(args=None) -> int:
     """``ros2 run pbc_formation simulator [--ros-args --params-file FILE]``."""
     return run_executable('simulator',
                           'simulator [--ros-args --params-file FILE [-p lockstep:=true]]',
-                          __doc__, SimulatorNode, args,
-                          spin=lambda node: rclpy.spin_until_future_complete(node, node.done))
+                          __doc__, SimulatorNode, args, done=lambda node: node.done.done())
 
 
 if __name__ == '__main__':
