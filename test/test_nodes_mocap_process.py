@@ -1,7 +1,10 @@
 """Per-robot pose input from another process, as a real mocap driver publishes it
 (acceptance 4): one geometry_msgs/PoseStamped topic per rigid body, sensor-data QoS, every
 body of a frame with the frame's stamp. The controller assembles the frames by stamp and
-answers each with wheel torques stamped like the frame."""
+answers each with wheel torques stamped like the frame. When the mocap process stalls for
+longer than ``pose_timeout`` (on purpose in the first test; under load in any), the
+controller holds the fleet with zero torques stamped with its own clock, then resumes: the
+tests tell the two kinds of message apart and check each (issue 19)."""
 
 import subprocess
 import sys
@@ -32,6 +35,7 @@ Y = [-0.1, 0.2, 1.3, 0.9]
 TH = [0.1, -0.4, 2.0, -2.5]
 STAMP0 = 1_700_000_000_000_000_000
 PERIOD = 10_000_000            # the fake mocap runs at 100 Hz
+STALL_FRAME, STALL_S = 20, 0.2  # ... and stalls once (test 1), 4 x pose_timeout
 
 MOCAP = textwrap.dedent(f'''
     import sys, time
@@ -51,7 +55,7 @@ MOCAP = textwrap.dedent(f'''
             for i, pub in enumerate(pubs):
                 pub.publish(pose_stamped_msg({X}[i], {Y}[i], {TH}[i], stamp))
             k += 1
-            time.sleep(0.01)
+            time.sleep(0.01 if k != {STALL_FRAME} else {STALL_S})   # one stall: stale input
     except KeyboardInterrupt:
         pass
     finally:
@@ -73,6 +77,46 @@ def _expected():
     return wheel_torques(out.u_s, out.u_r, cfg.fleet.wheel_radius, cfg.fleet.half_track)
 
 
+FRAMES_END = STAMP0 + 3001 * PERIOD      # past every stamp the fake mocap processes send
+
+
+def _answers(ctrl, got, wall0, wall1):
+    """{robot: [(stamp, tau_l, tau_r)]} of the answers to mocap frames, after checking the
+    rest: what the design promises under a stall of the mocap process (no complete frame
+    for ``pose_timeout``, e.g. 52.8 ms under load): zero torque to every robot, stamped
+    with the controller's own clock (system time, within this test's run, increasing),
+    exactly as many per robot as the fault check published (``zero_published``), and only
+    after the input went stale (``stale_events``)."""
+    answers = {}
+    for r, msgs in got.items():
+        holds = [m for m in msgs if m[0] >= FRAMES_END]
+        answers[r] = [m for m in msgs if m[0] < FRAMES_END]
+        assert all(tl == 0.0 and tr == 0.0 for _, tl, tr in holds), holds
+        stamps = [st for st, _, _ in holds]
+        assert all(wall0 <= st <= wall1 for st in stamps), (stamps, wall0, wall1)
+        assert stamps == sorted(stamps)
+        # (keep-last 10: a busy probe may miss some)
+        assert len(holds) <= ctrl.zero_published, (r, len(holds), ctrl.zero_published)
+    assert (ctrl.zero_published > 0) == (ctrl.stale_events > 0)
+    if ctrl.stale_events:
+        print(f'\nmocap stalls: {ctrl.stale_events}, zero-torque holds '
+              f'{ctrl.zero_published} per robot')
+    return answers
+
+
+def _resumed(got) -> bool:
+    """Every robot got a zero-torque hold and, after it, an answer to a frame again."""
+    for msgs in got.values():
+        first = next((j for j, m in enumerate(msgs) if m[0] >= FRAMES_END), None)
+        if first is None or not any(m[0] < FRAMES_END for m in msgs[first:]):
+            return False
+    return True
+
+
+def _enough(ctrl, got, n) -> bool:
+    return min(sum(1 for m in msgs if m[0] < FRAMES_END) for msgs in got.values()) >= n
+
+
 def test_per_robot_pose_topics_from_another_process(ctx):
     ctrl = ControllerNode(context=ctx, parameter_overrides=[
         Parameter('config_file', value=str(SIM)), Parameter('scheme', value='pbsc'),
@@ -88,11 +132,12 @@ def test_per_robot_pose_topics_from_another_process(ctx):
     executor = SingleThreadedExecutor(context=ctx)
     executor.add_node(ctrl)
     executor.add_node(probe)
+    wall0 = time.time_ns()
     mocap = subprocess.Popen([sys.executable, '-c', MOCAP], stdout=subprocess.PIPE,
                              stderr=subprocess.STDOUT)
     try:
         deadline = time.monotonic() + 30.0
-        while min(len(v) for v in got.values()) < 20:
+        while not _enough(ctrl, got, 20) or not _resumed(got):
             assert mocap.poll() is None, mocap.stdout.read().decode()
             assert time.monotonic() < deadline, f'torques received: {got}'
             executor.spin_once(timeout_sec=0.05)
@@ -103,15 +148,20 @@ def test_per_robot_pose_topics_from_another_process(ctx):
         except subprocess.TimeoutExpired:
             mocap.kill()
         executor.shutdown()
-        ctrl.destroy_node()
         probe.destroy_node()
+    try:
+        answers = _answers(ctrl, got, wall0, time.time_ns())
+    finally:
+        ctrl.destroy_node()
+    # the stall: the fleet was held at rest, then control resumed with the next frames
+    assert ctrl.stale_events >= 1 and _resumed(got)
     tau_l, tau_r = _expected()
     for i, r in enumerate(ctrl.robots):
-        stamps = [s for s, _, _ in got[r]]
+        stamps = [s for s, _, _ in answers[r]]
         # each answer carries the stamp of a frame the mocap process published
         assert all((s - STAMP0) % PERIOD == 0 for s in stamps)
         assert stamps == sorted(stamps)
-        _, tl, tr = got[r][-1]
+        _, tl, tr = answers[r][-1]
         assert (tl, tr) == pytest.approx((tau_l[i], tau_r[i]), rel=1e-9, abs=1e-12)
     assert ctrl.rejected == 0
     assert ctrl.backend.steps >= 20
@@ -119,6 +169,7 @@ def test_per_robot_pose_topics_from_another_process(ctx):
 
 # -- issue 7: vrpn_mocap-style names, configurable bodies, the missing/late report ----------
 BODIES = ['rb_alpha', 'rb_beta', 'rb_gamma', 'rb_delta']
+BODY_OFFSETS = {100_000 * i for i in range(len(BODIES))}   # the bodies' stamps in a frame
 VRPN = textwrap.dedent(f'''
     import time
     import rclpy
@@ -168,11 +219,12 @@ def test_vrpn_mocap_topics_from_another_process_drive_the_controller(ctx):
     executor = SingleThreadedExecutor(context=ctx)
     executor.add_node(ctrl)
     executor.add_node(probe)
+    wall0 = time.time_ns()
     mocap = subprocess.Popen([sys.executable, '-c', VRPN], stdout=subprocess.PIPE,
                              stderr=subprocess.STDOUT)
     try:
         deadline = time.monotonic() + 30.0
-        while min(len(v) for v in got.values()) < 40 or ctrl.mocap.missing[2] < 3 or \
+        while not _enough(ctrl, got, 40) or ctrl.mocap.missing[2] < 3 or \
                 ctrl.mocap.late[3] < 3:
             assert mocap.poll() is None, mocap.stdout.read().decode()
             assert time.monotonic() < deadline, f'torques {got}, diag {ctrl.diagnostics()}'
@@ -186,17 +238,27 @@ def test_vrpn_mocap_topics_from_another_process_drive_the_controller(ctx):
         executor.shutdown()
         probe.destroy_node()
     try:
+        answers = _answers(ctrl, got, wall0, time.time_ns())
         tau_l, tau_r = _expected()
         for i, r in enumerate(ctrl.robots):
-            stamps = [s for s, _, _ in got[r]]
-            # the source stamp of the frame's first body is kept; no frame without rb_gamma
-            assert all((s - STAMP0) % PERIOD == 0 for s in stamps)
+            stamps = [s for s, _, _ in answers[r]]
+            # the source stamp of the frame's first body to arrive is kept (topics are not
+            # ordered with each other: under load another body can come first); no frame
+            # without rb_gamma
+            assert all((s - STAMP0) % PERIOD in BODY_OFFSETS for s in stamps), \
+                [((s - STAMP0) // PERIOD, (s - STAMP0) % PERIOD) for s in stamps
+                 if (s - STAMP0) % PERIOD not in BODY_OFFSETS]
             assert all((s - STAMP0) // PERIOD % 5 != 4 for s in stamps)
-            _, tl, tr = got[r][-1]
+            _, tl, tr = answers[r][-1]
             assert (tl, tr) == pytest.approx((tau_l[i], tau_r[i]), rel=1e-9, abs=1e-12)
         d = ctrl.diagnostics()
-        # only the occluded body is reported missing, only the repeated one late
-        assert d['mocap_missing'].startswith('rb_gamma:') and ',' not in d['mocap_missing']
+        # only the occluded body is reported missing, only the repeated one late; after a
+        # stall of this process (the input went stale) a body's poses beyond the sensor-data
+        # depth (5) are lost, and their frames are reported missing those bodies as well
+        missing = dict(item.split(':') for item in d['mocap_missing'].split(','))
+        assert int(missing.get('rb_gamma', 0)) >= 3
+        if ctrl.stale_events == 0:
+            assert set(missing) == {'rb_gamma'}, d['mocap_missing']
         assert d['mocap_late'].startswith('rb_delta:') and ',' not in d['mocap_late']
         assert d['mocap_late_total'] >= 3 and d['mocap_missing_total'] >= 3
         # the late poses are the input check's out-of-order rejections, nothing else
