@@ -55,6 +55,8 @@ def format_table(result: object) -> str | None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    from pbc_formation.nodes.dds import apply_policy
+    apply_policy()     # the node benchmarks: DDS on this host only unless the user opted in
     args = list(sys.argv[1:] if argv is None else argv)
     names = discover()
     if args:
