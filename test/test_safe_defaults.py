@@ -207,3 +207,27 @@ def test_every_entry_point_applies_the_policy_before_rclpy_init(tmp_path):
         user = OPT_INS[i % len(OPT_INS)]       # each entry point, one opt-in variable
         got = _dds_env_at_init(argv, user)
         assert got['env'] == {k: user.get(k) for k in DDS_VARS}, (label, user, got)
+
+
+@pytest.mark.parametrize('argv', [['pbc-formation', 'run', '--config', str(SIM)],
+                                  ['controller', '--ros-args', '--params-file', str(SIM)]],
+                         ids=['run', 'controller'])
+def test_security_enabled_without_security_plugins_is_one_line(argv):
+    """ROS_SECURITY_ENABLE=true: the PyPI Fast DDS has no security plugins (rcl would run
+    unsecured with the permissive default, or fail with a traceback with Enforce)."""
+    from pbc_formation.nodes.dds import _fastdds_libraries, _has_security
+    libs = _fastdds_libraries(os.environ)
+    if not libs or any(_has_security(p) for p in libs):
+        pytest.skip(f'this Fast DDS has security plugins or was not found ({libs})')
+    for strategy in ('', 'Enforce'):
+        env = _env_without('ROS_SECURITY_STRATEGY', ROS_SECURITY_ENABLE='true')
+        if strategy:
+            env['ROS_SECURITY_STRATEGY'] = strategy
+        proc = subprocess.run([sys.executable, '-c', ENTRY] + argv, env=env,
+                              capture_output=True, text=True, timeout=60, cwd=ROOT)
+        assert proc.returncode == 2, proc.stdout[-1000:] + proc.stderr[-2000:]
+        err = proc.stderr.strip()
+        assert len(err.splitlines()) == 1 and 'Traceback' not in err, err
+        assert err.startswith(f'{argv[0]}: error: ROS_SECURITY_ENABLE=true') and \
+            'no DDS security plugins' in err
+        assert '"at": "init"' not in proc.stdout     # refused before rclpy is initialised
