@@ -102,7 +102,8 @@ def link():
 
 
 def _env(peer: str) -> dict:
-    env = dict(os.environ)
+    # the lab setup: the user's opt-in, without the host-only profile of the test session
+    env = {k: v for k, v in os.environ.items() if k != 'FASTRTPS_DEFAULT_PROFILES_FILE'}
     env.update(ROS_AUTOMATIC_DISCOVERY_RANGE='SUBNET', ROS_STATIC_PEERS=peer,
                FASTDDS_BUILTIN_TRANSPORTS='UDPv4', RMW_IMPLEMENTATION='rmw_fastrtps_cpp',
                PYTHONPATH=os.pathsep.join([str(ROOT)] + [p for p in

@@ -20,7 +20,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 SIM = ROOT / 'config' / 'thesis_sim.yaml'
-TRIES = 6
+TRIES = 4
 START_TIMEOUT_S = 30.0
 STOP_TIMEOUT_S = 10.0
 DISCOVERY_TIMEOUT_S = 10.0

@@ -3,6 +3,7 @@ point (``pbc-formation run``, ``record``, ``replay`` and each node executable), 
 policy of :mod:`pbc_formation.nodes.dds`; `make demo` and `make test` use a ROS_DOMAIN_ID the
 user can set, and the test session is host-only whatever the user set."""
 
+from concurrent.futures import ThreadPoolExecutor
 import json
 import os
 from pathlib import Path
@@ -198,15 +199,20 @@ def test_every_entry_point_applies_the_policy_before_rclpy_init(tmp_path):
     entries = _entry_points(tmp_path)
     # every console script of setup.py is covered (pbc-formation by its DDS sub-commands)
     assert {argv[0] for argv in entries.values()} == _setup_py_scripts()
+    cases = []
     for i, (label, argv) in enumerate(entries.items()):
-        got = _dds_env_at_init(argv, {})
-        assert got['env'] == {'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST',
-                              'ROS_STATIC_PEERS': None,
-                              'FASTRTPS_DEFAULT_PROFILES_FILE': str(PROFILE)}, (label, got)
-        assert got['at'] == 'init' or label.endswith('replay'), (label, got)
-        user = OPT_INS[i % len(OPT_INS)]       # each entry point, one opt-in variable
-        got = _dds_env_at_init(argv, user)
-        assert got['env'] == {k: user.get(k) for k in DDS_VARS}, (label, user, got)
+        cases.append((label, argv, {}))
+        cases.append((label, argv, OPT_INS[i % len(OPT_INS)]))  # one opt-in variable each
+    with ThreadPoolExecutor(max_workers=3) as pool:
+        results = list(pool.map(lambda c: _dds_env_at_init(c[1], c[2]), cases))
+    for (label, argv, user), got in zip(cases, results):
+        if not user:
+            assert got['env'] == {'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST',
+                                  'ROS_STATIC_PEERS': None,
+                                  'FASTRTPS_DEFAULT_PROFILES_FILE': str(PROFILE)}, (label, got)
+            assert got['at'] == 'init' or label.endswith('replay'), (label, got)
+        else:
+            assert got['env'] == {k: user.get(k) for k in DDS_VARS}, (label, user, got)
 
 
 @pytest.mark.parametrize('argv', [['pbc-formation', 'run', '--config', str(SIM)],
