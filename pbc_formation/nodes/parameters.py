@@ -38,13 +38,16 @@ from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescr
 from rclpy.exceptions import ParameterUninitializedException
 from rclpy.parameter import Parameter
 
-from pbc_formation.core.config import PARAMETERS, Config, load_yaml_parameters
+from pbc_formation.core.config import PARAMETERS, Config, load_yaml_parameters, parse_parameters
 from pbc_formation.core.errors import ConfigError
 
 __all__ = ['TYPES', 'descriptor', 'declare_from_table', 'read_values', 'check_changes',
-           'CONFIG_FILE', 'usage_requested', 'CheckedParameters', 'precheck']
+           'CONFIG_FILE', 'usage_requested', 'CheckedParameters', 'precheck', 'check_overrides',
+           'check_ros_arguments']
 
 CONFIG_FILE = 'config_file'
+# parameters rclpy declares on every node (not in the table; rclpy checks them)
+ROS_PARAMETERS = ('use_sim_time', 'start_type_description_service')
 
 TYPES = {
     'float': Parameter.Type.DOUBLE, 'int': Parameter.Type.INTEGER,
@@ -81,13 +84,29 @@ def _to_ros(p, value):
     return value
 
 
-def declare_from_table(node, names, extra_defaults: dict | None = None) -> None:
+def check_overrides(node, own=()) -> None:
+    """Validate, as the CLI validates a ``--config`` file (:func:`parse_parameters`), every
+    parameter given to ``node`` (params files, ``-p``, ``parameter_overrides``): an unknown
+    name (with the closest known one) or a bad value raises :class:`ConfigError`, also for
+    table parameters this node does not use. ``own``: the node's parameters outside the
+    table (rclpy checks them when they are declared)."""
+    overrides = getattr(node, '_parameter_overrides', {})
+    skip = {CONFIG_FILE, *ROS_PARAMETERS, *own}
+    parse_parameters({name: _plain(prm.value) for name, prm in overrides.items()
+                      if name not in skip and not name.startswith('qos_overrides.')})
+
+
+def declare_from_table(node, names, extra_defaults: dict | None = None, own=()) -> None:
     """Declare ``names`` (keys of PARAMETERS) on ``node`` with descriptors (see module doc).
 
     Also declares ``config_file`` (read-only string). ``extra_defaults`` replace table
-    defaults (e.g. values a node needs that the table leaves unset).
+    defaults (e.g. values a node needs that the table leaves unset). First, like the CLI,
+    every parameter given to the node and every parameter of its ``config_file`` must be a
+    known one with a valid value (:func:`check_overrides`; ``own``: the node's parameters
+    outside the table), else :class:`ConfigError`.
     """
     overrides = getattr(node, '_parameter_overrides', {})
+    check_overrides(node, own)
     path = node.declare_parameter(
         CONFIG_FILE, '', ParameterDescriptor(
             description='optional ROS parameter YAML file; its values are the defaults of '
@@ -95,6 +114,7 @@ def declare_from_table(node, names, extra_defaults: dict | None = None) -> None:
     from_file = {}
     if path:
         from_file = load_yaml_parameters(path, node.get_fully_qualified_name())
+        parse_parameters(from_file)      # as load_config: unknown names, bad values
     defaults = dict(extra_defaults or {})
     for name in names:
         p = PARAMETERS[name]
@@ -238,51 +258,129 @@ def usage_requested(args=None) -> bool:
     return any(a in ('-h', '--help') for a in remove_ros_args(args=argv)[1:])
 
 
-def run_executable(name: str, usage: str, doc: str, make_node, args=None, spin=None) -> int:
-    """The ``main()`` of every executable (ros2/examples pattern).
+def params_files(argv) -> list[str]:
+    """The ``--params-file`` arguments among the ROS arguments (``--ros-args ... [--]``)."""
+    files, in_ros, i = [], False, 0
+    while i < len(argv):
+        arg = argv[i]
+        if arg == '--ros-args':
+            in_ros = True
+        elif arg == '--':
+            in_ros = False
+        elif in_ros and arg == '--params-file' and i + 1 < len(argv):
+            files.append(argv[i + 1])
+            i += 1
+        i += 1
+    return files
 
-    ``-h``/``--help`` prints ``usage`` and ``doc``; otherwise ``rclpy.init(args=args)``,
-    build the node with ``make_node()``, spin it (``spin(node)`` if given, else
-    ``rclpy.spin``), and on KeyboardInterrupt / ExternalShutdownException destroy the node
-    and ``rclpy.try_shutdown()``. A :class:`~pbc_formation.PbcError` (bad parameter) is one
-    line on stderr and exit status 2.
-    """
+
+def check_ros_arguments(argv) -> None:
+    """Before rclpy parses them: every params file exists (as ``--config`` must), and the
+    ROS arguments parse; else a :class:`ConfigError` (one line)."""
+    from pathlib import Path
+
+    from rclpy.impl.implementation_singleton import rclpy_implementation
+    from rclpy.utilities import remove_ros_args
+    for path in params_files(argv):
+        if not Path(path).is_file():
+            raise ConfigError('--params-file', path, 'an existing YAML parameter file')
+    try:
+        remove_ros_args(args=argv)
+    except rclpy_implementation.RCLInvalidROSArgsError as exc:
+        reason = str(exc).split(', at ', 1)[0]
+        raise ConfigError('--ros-args', ' '.join(argv[argv.index('--ros-args') + 1:]
+                                                 if '--ros-args' in argv else []),
+                          f'valid ROS arguments ({reason})') from None
+
+
+def _prepare(args):
+    """Host-only DDS policy and the ROS arguments checked, before ``rclpy.init``."""
     import sys
 
+    from pbc_formation.nodes.dds import apply_policy
+    apply_policy()
+    argv = list(sys.argv if args is None else args)
+    check_ros_arguments(argv)
+    return argv
+
+
+def run_executable(name: str, usage: str, doc: str, make_node, args=None, done=None) -> int:
+    """The ``main()`` of every executable (ros2/examples pattern).
+
+    The DDS policy (:func:`pbc_formation.nodes.dds.apply_policy`) and the ROS arguments
+    (:func:`check_ros_arguments`) first; ``-h``/``--help`` prints ``usage`` and ``doc``;
+    otherwise ``rclpy.init(args=args)``, build the node with ``make_node()`` (which rejects,
+    like the CLI, unknown parameters and bad values: :func:`declare_from_table`) and spin it
+    until SIGINT / SIGTERM, or until ``done(node)``. A :class:`~pbc_formation.PbcError` (bad
+    parameter) is one line on stderr and exit status 2.
+
+    Shutdown order: the signals only set a flag (rclpy's own handlers, which shut the context
+    down at once, are off), so no callback is running or will run when the loop ends; then
+    the node is destroyed (its timers and publishers), then the context is shut down. With
+    rclpy's handlers a callback still publishing (the controller's zero torques while its
+    input is stale) met a shut-down context: "publisher's context is invalid", a traceback
+    about one Ctrl-C in seven.
+    """
+    import signal
+    import sys
+    import threading
+
     import rclpy
-    from rclpy.executors import ExternalShutdownException
+    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+    from rclpy.signals import SignalHandlerOptions
 
     from pbc_formation import PbcError
-    if usage_requested(args):
+    try:
+        argv = _prepare(args)
+    except PbcError as exc:
+        print(f'{name}: error: {exc}', file=sys.stderr)
+        return 2
+    if usage_requested(argv):
         print(f'usage: {usage}\n\n{plain_text(doc)}')
         return 0
-    rclpy.init(args=args)
-    node = None
+    stop = threading.Event()
+    previous = {sig: signal.signal(sig, lambda *_: stop.set())
+                for sig in (signal.SIGINT, signal.SIGTERM)}
+    rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
+    node = executor = None
     try:
         node = make_node()
-        (spin or rclpy.spin)(node)
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        # a signal is seen within one wait (0.1 s) even when nothing else wakes the executor
+        while not stop.is_set() and rclpy.ok() and not (done is not None and done(node)):
+            executor.spin_once(timeout_sec=0.1)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except PbcError as exc:
         print(f'{name}: error: {exc}', file=sys.stderr)
         return 2
     finally:
+        if executor is not None:
+            executor.shutdown()
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
     return 0
 
 
 def run_argparse_executable(name: str, build_parser, run, args=None) -> int:
-    """``main()`` of an executable with its own flags (recorder, replay): the non-ROS
-    arguments go to ``build_parser()``, then ``run(parsed, ros_args=argv)``; a
+    """``main()`` of an executable with its own flags (recorder, replay): the DDS policy and
+    the ROS arguments checked as in :func:`run_executable`, the non-ROS arguments go to
+    ``build_parser()``, then ``run(parsed, ros_args=argv)``; a
     :class:`~pbc_formation.PbcError` is one line on stderr and exit status 2."""
     import sys
 
     from rclpy.utilities import remove_ros_args
 
     from pbc_formation import PbcError
-    argv = list(sys.argv if args is None else args)
+    try:
+        argv = _prepare(args)
+    except PbcError as exc:
+        print(f'{name}: error: {exc}', file=sys.stderr)
+        return 2
     parsed = build_parser().parse_args(remove_ros_args(argv)[1:])
     try:
         return run(parsed, ros_args=argv)
