@@ -124,7 +124,7 @@ def _link_cases():
 # Pages that other branches add (docs/security.md: DDS defaults; docs/results.md: the thesis
 # comparison). The README links them already; until they are merged a link to one of them
 # is skipped, never passed. Delete this set once both files are in the repository.
-PENDING_PAGES = {'docs/security.md', 'docs/results.md'}
+PENDING_PAGES = {'docs/results.md'}
 
 
 @pytest.mark.parametrize('doc,target', _link_cases(),
