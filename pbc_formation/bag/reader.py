@@ -2,37 +2,53 @@
 
 Every problem with the input (missing path, not a bag, truncated or corrupt MCAP, unknown
 message type) raises :class:`~pbc_formation.bag.errors.BagError` with a one-line message; a
-truncated file's message suggests ``pbc-formation bag recover``.
+truncated or damaged file's message suggests ``pbc-formation bag recover``.
+
+Bags from other tools: an MCAP without a summary or without a Statistics record is read
+(counts and time range from a walk of the data); rosbag2 ``compression_mode`` ``file`` (the
+storage file decompressed to an anonymous temporary file) and ``message`` (each message's
+data decompressed as it is read), format zstd or lz4, and zstd or lz4 chunks. Every
+decompression is bounded by ``max_decompressed`` bytes
+(:data:`~pbc_formation.bag.walker.DEFAULT_MAX_DECOMPRESSED` unless raised).
+
+Damage: :meth:`BagReader.scan` and :meth:`BagReader.validate` walk the whole data section
+with :func:`pbc_formation.bag.walker.walk` (chunk and data CRCs, sizes, record framing) and
+compare what they find with the summary's counts; any difference is a BagError. Analysis
+scans; replay validates before it publishes anything.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+import mmap
 from pathlib import Path
+import tempfile
 from typing import Iterable, Iterator, NamedTuple
 
 from mcap.reader import make_reader
+import numpy as np
 import yaml
 
 from pbc_formation.bag.errors import BagError
 from pbc_formation.bag.schema import message_class
+from pbc_formation.bag.walker import (DEFAULT_MAX_DECOMPRESSED, DamagedData, decompress,
+                                      decompress_file, walk)
 from pbc_formation.bag.writer import METADATA_NAME
 
 __all__ = ['BagReader', 'TopicInfo', 'RawMessage', 'find_mcap']
 
 
-class _FallBack(Exception):
-    """The fast scan met a chunk it does not decode; use the general reader instead."""
-
-
 @dataclass(frozen=True)
 class TopicInfo:
-    """One recorded topic: type ('pkg/msg/Type'), message count and offered QoS profiles."""
+    """One recorded topic: type ('pkg/msg/Type'), message count, offered QoS profiles, and
+    the channel's message encoding (``cdr`` for ROS 2) and schema encoding (``ros2msg``)."""
 
     name: str
     type: str
     count: int
     qos: tuple
+    encoding: str = 'cdr'
+    schema_encoding: str = 'ros2msg'
 
 
 class RawMessage(NamedTuple):
@@ -87,38 +103,90 @@ def find_mcap(path) -> tuple[Path, Path, dict | None]:
     return path, mcaps[0], None
 
 
-class BagReader:
-    """Random-access reader of one bag. Use as a context manager or call :meth:`close`."""
+def compression_of(metadata: dict | None, path) -> tuple[str, str]:
+    """(compression_mode, compression_format) of a rosbag2 metadata dict: ('', '') for none;
+    BagError for a mode or format this reader does not handle."""
+    if not metadata:
+        return '', ''
+    info = metadata['rosbag2_bagfile_information']
+    mode = str(info.get('compression_mode') or '').lower()
+    fmt = str(info.get('compression_format') or '').lower()
+    if mode in ('', 'none'):
+        return '', ''
+    if mode not in ('file', 'message'):
+        raise BagError(f'{path}: compression_mode {mode!r} is not supported (file, message)')
+    if fmt not in ('zstd', 'lz4'):
+        raise BagError(f'{path}: compression_mode {mode} with compression_format {fmt!r} is '
+                       'not supported (zstd, lz4)')
+    return mode, fmt
 
-    def __init__(self, path):
+
+class BagReader:
+    """Random-access reader of one bag. Use as a context manager or call :meth:`close`.
+
+    ``max_decompressed`` [bytes] bounds every decompressed unit (chunk, message, file).
+    """
+
+    def __init__(self, path, max_decompressed: int = DEFAULT_MAX_DECOMPRESSED):
         self.directory, self.mcap_path, self.metadata = find_mcap(path)
         self.path = Path(path)
+        self.max_decompressed = int(max_decompressed)
+        self.compression_mode, self.compression_format = compression_of(
+            self.metadata, self.directory)
+        self._map = None
+        self._validated = False
         try:
             self._fh = open(self.mcap_path, 'rb')
         except OSError as exc:
             raise BagError(f'{self.mcap_path}: cannot open: {exc.strerror}') from None
         try:
-            self._reader = make_reader(self._fh)
+            self._open()
+        except BaseException:
+            self.close()
+            raise
+
+    def _open(self) -> None:
+        if self.compression_mode == 'file':
+            plain = tempfile.TemporaryFile()
+            try:
+                decompress_file(self._fh, plain, self.compression_format,
+                                self.max_decompressed)
+            except BagError as exc:
+                plain.close()
+                raise BagError(f'{self.mcap_path}: {exc}') from None
+            self._fh.close()
+            self._fh = plain
+            plain.seek(0)
+        try:
+            self._reader = make_reader(self._fh, validate_crcs=True)
             header = self._reader.get_header()
             summary = self._reader.get_summary()
         except Exception as exc:  # noqa: BLE001 - mcap raises many types for a broken file
-            self._fh.close()
             raise BagError(f'{self.mcap_path}: truncated or corrupt MCAP (no valid summary '
                            f'or footer: {type(exc).__name__}); {_recover_hint(self.directory)}'
                            ) from None
-        if summary is None or summary.statistics is None:
-            self._fh.close()
-            raise BagError(f'{self.mcap_path}: MCAP without summary (recording not finished?); '
-                           f'{_recover_hint(self.directory)}')
         self.profile = header.profile
         self._summary = summary
-        stats = summary.statistics
-        self.message_count = stats.message_count
-        self.start_ns = stats.message_start_time if stats.message_count else None
-        self.end_ns = stats.message_end_time if stats.message_count else None
+        if summary is None or summary.statistics is None:
+            # valid per the MCAP spec: counts, time range (and channels) from the data
+            found = self._walk()
+            schemas, channels = found.schemas, found.channels
+            if summary is not None and summary.channels:
+                schemas, channels = summary.schemas, summary.channels
+            counts = found.counts
+            self.message_count = sum(counts.values())
+            self.start_ns, self.end_ns = found.start_ns, found.end_ns
+        else:
+            schemas, channels = summary.schemas, summary.channels
+            stats = summary.statistics
+            counts = stats.channel_message_counts
+            self.message_count = stats.message_count
+            self.start_ns = stats.message_start_time if stats.message_count else None
+            self.end_ns = stats.message_end_time if stats.message_count else None
+        self._channels = channels
         topics = {}
-        for cid, channel in summary.channels.items():
-            schema = summary.schemas.get(channel.schema_id)
+        for cid, channel in channels.items():
+            schema = schemas.get(channel.schema_id)
             msgtype = schema.name if schema is not None else ''
             qos = ()
             text = channel.metadata.get('offered_qos_profiles', '')
@@ -127,12 +195,15 @@ class BagReader:
                     qos = tuple(yaml.safe_load(text) or ())
                 except yaml.YAMLError:
                     qos = ()
-            count = stats.channel_message_counts.get(cid, 0)
+            count = counts.get(cid, 0)
             if channel.topic in topics:   # the same topic on several channels
                 old = topics[channel.topic]
-                topics[channel.topic] = TopicInfo(old.name, old.type, old.count + count, old.qos)
+                topics[channel.topic] = TopicInfo(old.name, old.type, old.count + count,
+                                                  old.qos, old.encoding, old.schema_encoding)
             else:
-                topics[channel.topic] = TopicInfo(channel.topic, msgtype, count, qos)
+                topics[channel.topic] = TopicInfo(
+                    channel.topic, msgtype, count, qos, channel.message_encoding,
+                    schema.encoding if schema is not None else '')
         self.topics: dict[str, TopicInfo] = topics
         self._run_info = None
 
@@ -143,7 +214,84 @@ class BagReader:
         self.close()
 
     def close(self) -> None:
+        if self._map is not None:
+            try:
+                self._map.close()
+            except BufferError:     # a caller still holds a view: released with it
+                pass
+            self._map = None
         self._fh.close()
+
+    def _damaged(self, what: str) -> BagError:
+        return BagError(f'{self.mcap_path}: damaged MCAP ({what}); '
+                        f'{_recover_hint(self.directory)}')
+
+    def _walk(self, on_message=lambda *a: None):
+        """The strict walk of the data section: the first damage is a BagError."""
+        if self._map is None:
+            self._fh.seek(0, 2)
+            if self._fh.tell() == 0:
+                raise BagError(f'{self.mcap_path}: empty file')
+            self._map = mmap.mmap(self._fh.fileno(), 0, access=mmap.ACCESS_READ)
+
+        def damage(item):
+            raise self._damaged(str(item))
+        try:
+            found = walk(memoryview(self._map), on_message, damage, self.max_decompressed)
+        except DamagedData as exc:
+            raise self._damaged(str(exc)) from None
+        except BagError as exc:
+            if str(exc).startswith(str(self.mcap_path)):
+                raise
+            raise BagError(f'{self.mcap_path}: {exc}') from None
+        if found.cut_at is not None or not found.complete:
+            raise self._damaged(f'the data section ends at offset {found.cut_at} without '
+                                'a Data End record')
+        stats = None if self._summary is None else self._summary.statistics
+        if stats is not None:
+            total = sum(found.counts.values())
+            if total != stats.message_count or any(
+                    found.counts.get(cid, 0) != n
+                    for cid, n in stats.channel_message_counts.items()):
+                raise self._damaged(f'the summary counts {stats.message_count} messages, the '
+                                    f'data holds {total}')
+        return found
+
+    def validate(self) -> None:
+        """Walk the whole bag once (CRCs, sizes, framing, counts; with message compression,
+        every message decompressed): a BagError names the first damage."""
+        if self._validated:
+            return
+        if self.compression_mode != 'message':
+            self._walk()
+        else:
+            fmt, limit = self.compression_format, self.max_decompressed
+
+            def check(cid, seq, log, pub, data):
+                self._plain(data, fmt, limit, cid, log)
+            self._walk(check)
+        self._validated = True
+
+    def _plain(self, data, fmt, limit, cid, log) -> bytes:
+        try:
+            return decompress(data, fmt, limit)
+        except DamagedData as exc:
+            topic = self._channels[cid].topic if cid in self._channels else cid
+            raise self._damaged(f'a message on {topic} at log time {log}: {exc}') from None
+        except BagError as exc:
+            raise BagError(f'{self.mcap_path}: {exc}') from None
+
+    def require_cdr(self, topics: Iterable[str]) -> None:
+        """BagError unless every topic of ``topics`` is ROS 2 CDR with a ros2msg schema."""
+        for name in topics:
+            info = self.topics[name]
+            if info.encoding != 'cdr' or not info.type or info.schema_encoding not in (
+                    'ros2msg', 'ros2idl'):
+                schema = (f'schema {info.type!r} ({info.schema_encoding})' if info.type
+                          else 'no schema')
+                raise BagError(f'{self.path}: topic {name} has message encoding '
+                               f'{info.encoding!r} and {schema}, not ROS 2 CDR; '
+                               'leave it out (--topics)')
 
     @property
     def run_info(self) -> dict[str, str]:
@@ -165,14 +313,21 @@ class BagReader:
 
     def messages(self, topics: Iterable[str] | None = None, start_ns: int | None = None,
                  end_ns: int | None = None) -> Iterator[RawMessage]:
-        """Serialized messages in log-time order; ``end_ns`` exclusive."""
+        """Serialized messages in log-time order; ``end_ns`` exclusive. Call :meth:`validate`
+        first where damage must not go unnoticed (the mcap reader reads only the chunks it
+        needs and checks their CRCs)."""
         topics = None if topics is None else list(topics)
+        fmt = self.compression_format if self.compression_mode == 'message' else ''
+        limit = self.max_decompressed
         try:
             for schema, channel, message in self._reader.iter_messages(
                     topics=topics, starting_at=start_ns, ending_before=end_ns,
                     log_time_order=True):
+                data = message.data
+                if fmt:
+                    data = self._plain(data, fmt, limit, channel.id, message.log_time)
                 yield RawMessage(channel.topic, schema.name if schema else '',
-                                 message.log_time, message.publish_time, message.data)
+                                 message.log_time, message.publish_time, data)
         except BagError:
             raise
         except Exception as exc:  # noqa: BLE001
@@ -184,66 +339,30 @@ class BagReader:
         """Fast bulk read: {topic: (log times [ns] int64 array, [data bytes] or None)}.
 
         Each topic's messages in log-time order (stable); data only for ``with_data`` topics.
-        Walks the data section with struct (uncompressed or lz4 chunks), about 10x faster
-        than :meth:`messages` for whole-bag statistics; other compressions fall back to it.
+        One strict walk of the whole data section (it validates the bag, as
+        :meth:`validate`), about 10x faster than :meth:`messages` for whole-bag statistics.
         """
-        import struct
-
-        import numpy as np
         wanted = set(self.topics if topics is None else topics)
-        keep = set(with_data or ())
-        by_id = {cid: ch.topic for cid, ch in self._summary.channels.items()
-                 if ch.topic in wanted}
+        keep = set(with_data or ()) & wanted
+        by_id = {cid: ch.topic for cid, ch in self._channels.items() if ch.topic in wanted}
         times: dict[str, list] = {t: [] for t in wanted}
-        datas: dict[str, list] = {t: [] for t in keep & wanted}
-        head = struct.Struct('<BQ')
-        msg_head = struct.Struct('<HIQ')
+        datas: dict[str, list] = {t: [] for t in keep}
+        fmt = self.compression_format if self.compression_mode == 'message' else ''
+        limit = self.max_decompressed
 
-        def walk(buf, pos, end):
-            while pos + 9 <= end:
-                opcode, length = head.unpack_from(buf, pos)
-                body = pos + 9
-                if body + length > end:
-                    raise BagError(f'{self.mcap_path}: corrupt MCAP data (record past the '
-                                   f'end); {_recover_hint(self.directory)}')
-                if opcode == 0x05:
-                    cid, _, log = msg_head.unpack_from(buf, body)
-                    topic = by_id.get(cid)
-                    if topic is not None:
-                        times[topic].append(log)
-                        if topic in datas:
-                            datas[topic].append(bytes(buf[body + 22:body + length]))
-                elif opcode == 0x06:
-                    (clen,) = struct.unpack_from('<I', buf, body + 28)
-                    compression = bytes(buf[body + 32:body + 32 + clen])
-                    rpos = body + 32 + clen
-                    (rlen,) = struct.unpack_from('<Q', buf, rpos)
-                    records = buf[rpos + 8:rpos + 8 + rlen]
-                    if compression == b'lz4':
-                        import lz4.frame
-                        records = memoryview(lz4.frame.decompress(bytes(records)))
-                    elif compression:
-                        raise _FallBack(compression)
-                    walk(records, 0, len(records))
-                elif opcode == 0x0F:   # data end
-                    return True
-                pos = body + length
-            return False
-
-        try:
-            data = memoryview(self.mcap_path.read_bytes())
-            walk(data, 8, len(data))
-        except _FallBack:   # compression the fast scan does not handle: general reader
-            times = {t: [] for t in wanted}
-            datas = {t: [] for t in keep & wanted}
-            for raw in self.messages(wanted):
-                times[raw.topic].append(raw.log_time)
-                if raw.topic in datas:
-                    datas[raw.topic].append(raw.data)
-            # already in log-time order
-        except struct.error:
-            raise BagError(f'{self.mcap_path}: corrupt MCAP data; '
-                           f'{_recover_hint(self.directory)}') from None
+        def on_message(cid, seq, log, pub, data):
+            topic = by_id.get(cid)
+            if topic is not None:
+                times[topic].append(log)
+                if topic in datas:
+                    datas[topic].append(self._plain(data, fmt, limit, cid, log) if fmt
+                                        else bytes(data))
+                elif fmt:
+                    self._plain(data, fmt, limit, cid, log)
+            elif fmt:
+                self._plain(data, fmt, limit, cid, log)
+        self._walk(on_message)
+        self._validated = True
         out = {}
         for topic in wanted:
             t = np.asarray(times[topic], dtype=np.int64)

@@ -1,0 +1,366 @@
+"""The one walker of MCAP records, shared by the reader (scan, validation) and recover.
+
+:func:`walk` reads the data section of an MCAP file (a buffer: bytes, mmap or memoryview)
+record by record from the magic to the Data End record, and descends into chunks. Every
+chunk is checked before its records are used: its declared uncompressed size against the
+decompression limit (``max_decompressed`` bytes, :data:`DEFAULT_MAX_DECOMPRESSED` unless raised:
+over the limit is a :class:`~pbc_formation.bag.errors.BagError`, never an allocation), the
+decompressed size against the declared one (the output is bounded while decompressing, so a
+chunk that lies about its size costs at most the limit), and its CRC when it has one. The Data
+End record's data-section CRC is checked when set.
+
+What fails a check is *damage*: a record whose length runs past the end of its buffer or
+past the next record, an unknown opcode, a record body that does not parse, a chunk that
+does not decompress or whose CRC or size does not match. Each damage is given to
+``on_damage`` (offset, reason); a strict caller (scan, validation) raises from it, recover
+notes it and the walk resynchronises on the next valid record: the next position from which
+records parse one after another (a chunk counts when it decompresses and checks out in
+full). A record cut by the end of the file with nothing valid after it is the cut of a
+truncated file, not damage (:attr:`Walk.cut_at`); an uncompressed chunk cut in the middle
+still gives its complete records.
+
+Messages go to ``on_message(channel_id, sequence, log_time, publish_time, data)`` with
+``data`` a memoryview into the buffer (or into the decompressed chunk).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from io import BytesIO
+import re
+import struct
+from typing import Callable
+import zlib
+
+from mcap.data_stream import ReadDataStream
+from mcap.opcode import Opcode
+from mcap.records import Channel, Metadata, Schema
+
+from pbc_formation.bag.errors import BagError
+
+__all__ = ['walk', 'Walk', 'Damage', 'DamagedData', 'decompress', 'decompress_file', 'MAGIC',
+           'DEFAULT_MAX_DECOMPRESSED', 'limit_text']
+
+MAGIC = b'\x89MCAP0\r\n'
+#: Default bound [bytes] of any one decompressed unit (chunk, message or file).
+DEFAULT_MAX_DECOMPRESSED = 256 * 2**20
+_HEAD = struct.Struct('<BQ')
+_MSG = struct.Struct('<HIQQ')          # channel id, sequence, log time, publish time
+_CHUNK = struct.Struct('<QQQII')       # start, end, uncompressed size, crc, compression length
+_TOP = frozenset(int(op) for op in Opcode) - {int(Opcode.HEADER)}
+_INNER = frozenset((int(Opcode.SCHEMA), int(Opcode.CHANNEL), int(Opcode.MESSAGE)))
+# a record head: an opcode byte, then a length below 4 GiB (little-endian: 4 zero bytes last)
+_CANDIDATE = re.compile(rb'[\x01-\x10][\x00-\xff]{4}\x00\x00\x00\x00', re.DOTALL)
+_CHAIN = 3          # records that must parse in a row for a resynchronisation point
+
+
+@dataclass
+class Damage:
+    """A damaged region: the offset [bytes] of the first bad byte (in the file, or of the
+    chunk holding it), why, and how many bytes were skipped."""
+
+    offset: int
+    reason: str
+    skipped: int = 0
+
+    def __str__(self) -> str:
+        return f'offset {self.offset}: {self.reason}'
+
+
+@dataclass
+class Walk:
+    """What :func:`walk` found (schemas and channels by id, metadata records in order)."""
+
+    schemas: dict = field(default_factory=dict)
+    channels: dict = field(default_factory=dict)
+    metadata: list = field(default_factory=list)
+    counts: dict = field(default_factory=dict)       # messages per channel id
+    damage: list = field(default_factory=list)
+    chunks: int = 0
+    complete: bool = False      # the Data End record was reached
+    cut_at: int | None = None   # offset of the record cut by the end of the file
+    good_bytes: int = 0         # end offset of the last record read whole
+    start_ns: int | None = None
+    end_ns: int | None = None
+
+
+class DamagedData(Exception):
+    """A record that fails a check (becomes a :class:`Damage`)."""
+
+
+def limit_text(limit: int) -> str:
+    return (f'the decompression limit of {limit / 2**20:g} MiB (raise it with '
+            '--max-decompressed MIB)')
+
+
+def _bounded(read: Callable[[int], bytes], cap: int) -> bytes:
+    """Read from ``read`` until EOF, at most ``cap + 1`` bytes."""
+    parts, total = [], 0
+    while total <= cap:
+        part = read(min(1 << 20, cap + 1 - total))
+        if not part:
+            break
+        parts.append(part)
+        total += len(part)
+    return b''.join(parts)
+
+
+def decompress(data, fmt: str, limit: int, size: int | None = None) -> bytes:
+    """``data`` decompressed (``fmt`` zstd or lz4), at most ``limit`` bytes, else BagError.
+
+    With ``size`` (declared), a result of another size is damage (:class:`DamagedData`). Corrupt
+    data is damage too; an unknown format is a BagError.
+    """
+    cap = limit if size is None else size
+    try:
+        if fmt == 'zstd':
+            import zstandard
+            with zstandard.ZstdDecompressor().stream_reader(
+                    bytes(data), read_across_frames=True) as src:
+                out = _bounded(src.read, cap)
+        elif fmt == 'lz4':
+            import lz4.frame
+            dec = lz4.frame.LZ4FrameDecompressor()
+            out = dec.decompress(bytes(data), max_length=cap + 1)
+        else:
+            raise BagError(f'compression {fmt!r} is not supported (zstd, lz4)')
+    except BagError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - zstandard and lz4 raise their own types
+        raise DamagedData(f'corrupt {fmt} data ({type(exc).__name__})') from None
+    if size is None:
+        if len(out) > limit:
+            raise BagError(f'a {fmt} message decompresses to more than {limit_text(limit)}')
+    elif len(out) != size:
+        raise DamagedData(f'{fmt} data decompresses to {"more than " if len(out) > size else ""}'
+                   f'{len(out)} bytes, not the declared {size}')
+    return out
+
+
+def decompress_file(src, dst, fmt: str, limit: int) -> None:
+    """Decompress the file object ``src`` (rosbag2 file compression) into ``dst``, at most
+    ``limit`` bytes; BagError on corrupt data, an unknown format or over the limit."""
+    try:
+        if fmt == 'zstd':
+            import zstandard
+            reader = zstandard.ZstdDecompressor().stream_reader(src, read_across_frames=True)
+        elif fmt == 'lz4':
+            import lz4.frame
+            reader = lz4.frame.LZ4FrameFile(src, 'rb')
+        else:
+            raise BagError(f'compression_mode file with compression_format {fmt!r} is not '
+                           'supported (zstd, lz4)')
+        total = 0
+        with reader:
+            while True:
+                part = reader.read(1 << 20)
+                if not part:
+                    break
+                total += len(part)
+                if total > limit:
+                    raise BagError(f'the {fmt}-compressed file decompresses to more than '
+                                   f'{limit_text(limit)}')
+                dst.write(part)
+    except BagError:
+        raise
+    except Exception as exc:  # noqa: BLE001
+        raise BagError(f'the {fmt}-compressed file does not decompress ({type(exc).__name__}: '
+                       f'{exc})') from None
+
+
+def _parse(cls, body):
+    try:
+        return cls.read(ReadDataStream(BytesIO(bytes(body))))
+    except Exception as exc:  # noqa: BLE001 - a body that does not parse
+        raise DamagedData(f'{cls.__name__} record does not parse ({type(exc).__name__})') from None
+
+
+class _Walker:
+    def __init__(self, on_message, on_damage, limit):
+        self.on_message = on_message
+        self.on_damage = on_damage
+        self.limit = limit
+        self.out = Walk()
+
+    def damage(self, offset, reason, skipped=0):
+        item = Damage(offset, reason, skipped)
+        self.out.damage.append(item)
+        self.on_damage(item)
+
+    # --- chunks
+    def chunk_records(self, buf, body, end, cut=False):
+        """(records buffer, compression) of the chunk whose body is buf[body:end]."""
+        if end - body < _CHUNK.size:
+            raise DamagedData('chunk header cut short')
+        _, _, size, crc, clen = _CHUNK.unpack_from(buf, body)
+        pos = body + _CHUNK.size
+        if pos + clen + 8 > end:
+            raise DamagedData('chunk header does not fit the record')
+        try:
+            fmt = bytes(buf[pos:pos + clen]).decode()
+        except UnicodeDecodeError:
+            raise DamagedData('chunk compression name is not text') from None
+        pos += clen
+        (rlen,) = struct.unpack_from('<Q', buf, pos)
+        pos += 8
+        if fmt not in ('', 'zstd', 'lz4'):
+            raise BagError(f'chunk compression {fmt!r} is not supported (zstd, lz4)')
+        if size > self.limit:
+            raise BagError(f'a chunk declares {size} bytes uncompressed, over '
+                           f'{limit_text(self.limit)}')
+        if cut:
+            if fmt:
+                return None, fmt      # a cut compressed chunk cannot be decoded
+            return buf[pos:min(end, pos + rlen)], fmt
+        if pos + rlen != end:
+            raise DamagedData('chunk data length does not match the record')
+        data = buf[pos:end]
+        if fmt:
+            data = memoryview(decompress(data, fmt, self.limit, size))
+        elif rlen != size:
+            raise DamagedData(f'uncompressed chunk of {rlen} bytes declares {size}')
+        if crc and zlib.crc32(data) != crc:
+            raise DamagedData('chunk CRC mismatch')
+        return data, fmt
+
+    def chunk(self, buf, body, end, offset, cut=False):
+        data, _ = self.chunk_records(buf, body, end, cut)
+        self.out.chunks += 1
+        if data is not None:
+            self.records(data, 0, len(data), _INNER, offset, partial=cut)
+
+    # --- records
+    def check_chain(self, buf, pos, end, allowed, depth=_CHAIN, known=None):
+        """True if records parse from ``pos``: ``depth`` in a row, a chunk that checks out,
+        or up to the end of the buffer (or of the data section)."""
+        known = set(self.out.channels) if known is None else known
+        for _ in range(depth):
+            if pos == end:
+                return True
+            if pos + _HEAD.size > end:
+                return False
+            opcode, length = _HEAD.unpack_from(buf, pos)
+            body = pos + _HEAD.size
+            if opcode not in allowed or length > end - body:
+                return False
+            if opcode == Opcode.MESSAGE:
+                if length < _MSG.size or struct.unpack_from('<H', buf, body)[0] not in known:
+                    return False
+            elif opcode == Opcode.CHANNEL:
+                try:
+                    known.add(_parse(Channel, buf[body:body + length]).id)
+                except DamagedData:
+                    return False
+            elif opcode == Opcode.CHUNK:
+                try:
+                    data, _ = self.chunk_records(buf, body, body + length)
+                except (DamagedData, BagError):
+                    return False
+                return self.check_chain(data, 0, len(data), _INNER, len(data), known)
+            elif opcode in (Opcode.DATA_END, Opcode.FOOTER):
+                return True
+            pos = body + length
+        return True
+
+    def resync(self, buf, pos, end, allowed):
+        """The next position after ``pos`` where records parse again, or None."""
+        for match in _CANDIDATE.finditer(buf, pos + 1, end):
+            q = match.start()
+            if buf[q] in allowed and self.check_chain(buf, q, end, allowed):
+                return q
+        return None
+
+    def records(self, buf, pos, end, allowed, base=None, partial=False):
+        """Walk buf[pos:end]; ``base`` the chunk's file offset (None: top level)."""
+        top = base is None
+        while pos < end:
+            where = pos if top else base
+            if pos + _HEAD.size > end:
+                if top:
+                    self.out.cut_at = pos
+                elif not partial:
+                    self.damage(where, 'a record head cut short in the chunk')
+                return
+            opcode, length = _HEAD.unpack_from(buf, pos)
+            body = pos + _HEAD.size
+            nxt = body + length
+            again = False          # not searched yet
+            try:
+                if opcode not in allowed and not (top and opcode >= 0x80):
+                    raise DamagedData(f'unknown record opcode 0x{opcode:02x}')
+                if length > end - body:
+                    again = self.resync(buf, pos, end, allowed)
+                    if again is None:
+                        if top:
+                            self.out.cut_at = pos
+                            if opcode == Opcode.CHUNK:
+                                self.chunk(buf, body, end, pos, cut=True)
+                        elif not partial:
+                            self.damage(where, 'a record runs past the end of its chunk')
+                        return
+                    raise DamagedData(f'a record of {length} bytes runs past the next valid record')
+                if opcode == Opcode.MESSAGE:
+                    if length < _MSG.size:
+                        raise DamagedData('message record shorter than its header')
+                    cid, seq, log, pub = _MSG.unpack_from(buf, body)
+                    if cid not in self.out.channels:
+                        raise DamagedData(f'message on unknown channel {cid}')
+                    self.out.counts[cid] = self.out.counts.get(cid, 0) + 1
+                    out = self.out
+                    if out.start_ns is None or log < out.start_ns:
+                        out.start_ns = log
+                    if out.end_ns is None or log > out.end_ns:
+                        out.end_ns = log
+                    self.on_message(cid, seq, log, pub, buf[body + _MSG.size:nxt])
+                elif opcode == Opcode.CHUNK:
+                    self.chunk(buf, body, nxt, pos)
+                elif opcode == Opcode.SCHEMA:
+                    rec = _parse(Schema, buf[body:nxt])
+                    self.out.schemas[rec.id] = rec
+                elif opcode == Opcode.CHANNEL:
+                    rec = _parse(Channel, buf[body:nxt])
+                    self.out.channels[rec.id] = rec
+                elif opcode == Opcode.METADATA:
+                    self.out.metadata.append(_parse(Metadata, buf[body:nxt]))
+                elif opcode == Opcode.DATA_END:
+                    if length >= 4:
+                        (crc,) = struct.unpack_from('<I', buf, body)
+                        if crc and not self.out.damage and zlib.crc32(buf[:pos]) != crc:
+                            self.damage(pos, 'data section CRC mismatch')
+                    self.out.complete = True
+                    self.out.good_bytes = nxt
+                    return
+                elif opcode == Opcode.FOOTER:
+                    self.out.complete = True
+                    return
+            except DamagedData as exc:
+                if again is False:
+                    # a record that fits but fails a check is skipped whole (its content is
+                    # not to be trusted) when records go on after it; else search
+                    fits = length <= end - body and self.check_chain(buf, nxt, end, allowed)
+                    again = nxt if fits else self.resync(buf, pos, end, allowed)
+                self.damage(where, str(exc), (end if again is None else again) - pos)
+                if again is None:
+                    return
+                pos = again
+                continue
+            pos = nxt
+            if top:
+                self.out.good_bytes = pos
+
+
+def walk(buf, on_message: Callable = lambda *a: None, on_damage: Callable = lambda d: None,
+         max_decompressed: int = DEFAULT_MAX_DECOMPRESSED) -> Walk:
+    """Walk the MCAP file in ``buf``; see the module docstring. BagError if it is no MCAP
+    file, a chunk is over the decompression limit or uses an unknown compression."""
+    if len(buf) < len(MAGIC) or bytes(buf[:len(MAGIC)]) != MAGIC:
+        raise BagError('not an MCAP file (bad magic)')
+    walker = _Walker(on_message, on_damage, int(max_decompressed))
+    pos = len(MAGIC)
+    if len(buf) >= pos + _HEAD.size and buf[pos] == Opcode.HEADER:
+        (length,) = struct.unpack_from('<Q', buf, pos + 1)
+        if length <= len(buf) - pos - _HEAD.size:
+            pos += _HEAD.size + length
+    walker.out.good_bytes = pos
+    walker.records(buf, pos, len(buf), _TOP)
+    return walker.out
