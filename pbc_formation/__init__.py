@@ -4,6 +4,9 @@ The numerical core lives in :mod:`pbc_formation.core` (pure numpy); ROS 2 nodes 
 :mod:`pbc_formation.nodes`.
 """
 
+import argparse
+import math
+
 __version__ = '0.1.0'
 
 
@@ -11,4 +14,30 @@ class PbcError(Exception):
     """Base class of every error raised by pbc_formation."""
 
 
-__all__ = ['PbcError', '__version__']
+class OneLineParser(argparse.ArgumentParser):
+    """An argument parser whose errors are one line on stderr and exit status 2."""
+
+    def error(self, message):
+        self.exit(2, f'{self.prog}: error: {message}\n')
+
+
+def finite_argument(name, lo=-math.inf, hi=math.inf, lo_open=False, hi_open=False):
+    """An argparse ``type``: a finite number in the interval (NaN and inf refused)."""
+    def conv(text):
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f'{name}: invalid value {text!r}; allowed: a '
+                                             'number') from None
+        ok = math.isfinite(value) and (value > lo if lo_open else value >= lo) and \
+            (value < hi if hi_open else value <= hi)
+        if not ok:
+            lb = '(' if lo_open else '['
+            rb = ')' if hi_open else ']'
+            raise argparse.ArgumentTypeError(
+                f'{name}: invalid value {text!r}; allowed: a number in {lb}{lo:g}, {hi:g}{rb}')
+        return value
+    return conv
+
+
+__all__ = ['PbcError', 'OneLineParser', 'finite_argument', '__version__']

@@ -11,8 +11,9 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
-import math
 import sys
+
+from pbc_formation import OneLineParser, finite_argument
 
 __all__ = ['main', 'build_parser']
 
@@ -22,27 +23,8 @@ _COMMAND_MODULES = ('pbc_formation.nodes.bringup', 'pbc_formation.bag.commands',
                     'pbc_formation.sweep')
 
 
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):  # one line, exit 2
-        self.exit(2, f'{self.prog}: error: {message}\n')
-
-
-def _finite(name, lo=-math.inf, hi=math.inf, lo_open=False, hi_open=False):
-    def conv(text):
-        try:
-            value = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f'{name}: invalid value {text!r}; allowed: a '
-                                             'number') from None
-        ok = math.isfinite(value) and (value > lo if lo_open else value >= lo) and \
-            (value < hi if hi_open else value <= hi)
-        if not ok:
-            lb = '(' if lo_open else '['
-            rb = ')' if hi_open else ']'
-            raise argparse.ArgumentTypeError(
-                f'{name}: invalid value {text!r}; allowed: a number in {lb}{lo:g}, {hi:g}{rb}')
-        return value
-    return conv
+_Parser = OneLineParser
+_finite = finite_argument
 
 
 def _seed(text):

@@ -186,8 +186,11 @@ def test_bad_inputs_exit_2_with_one_line(bags, tmp_path, capsys):
     assert main(['bag', 'recover', str(tmp_path / 'junk')]) == 2
     assert 'not an MCAP file' in _one_error_line(capsys)
     # replay: bad rate, unknown topic; record: existing output
-    assert main(['replay', str(a), '--rate', '-1']) == 2
-    assert '--rate' in _one_error_line(capsys)
+    with pytest.raises(SystemExit) as info:      # refused by argparse, one line
+        main(['replay', str(a), '--rate', '-1'])
+    assert info.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith('pbc-formation replay: error: argument --rate')
     assert main(['replay', str(a), '--topics', '/nope']) == 2
     assert 'no topic /nope' in _one_error_line(capsys)
     assert main(['record', '-o', str(a), '--duration', '0.1']) == 2

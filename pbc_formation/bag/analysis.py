@@ -30,6 +30,7 @@ import numpy as np
 
 from pbc_formation.bag.errors import BagError
 from pbc_formation.bag.reader import BagReader
+from pbc_formation.bag.walker import DEFAULT_MAX_DECOMPRESSED
 
 __all__ = ['analyze_bag', 'load_run', 'summary_table', 'summary_text', 'BagRun']
 
@@ -109,9 +110,9 @@ def _decode(scanned, wanted, topics, bag):
 class BagRun:
     """The decoded series of one bag (arrays shaped (K,) or (K, N)); see the module doc."""
 
-    def __init__(self, path):
+    def __init__(self, path, max_decompressed: int = DEFAULT_MAX_DECOMPRESSED):
         self.path = Path(path)
-        with BagReader(path) as reader:
+        with BagReader(path, max_decompressed=max_decompressed) as reader:
             self._load(reader)
 
     def _load(self, reader: BagReader) -> None:
@@ -139,6 +140,7 @@ class BagRun:
         clock = '/clock' if '/clock' in topics else None
         self.energy_topic = energy
         wanted = [t for t in (mocap, energy, theta, diag, clock) if t] + list(pose_topics)
+        reader.require_cdr(wanted)
         frames, stamps = [], []
         per_robot: dict[int, dict] = {}
         clock_log, clock_val = [], []
@@ -291,9 +293,9 @@ class BagRun:
         return trace
 
 
-def load_run(path) -> BagRun:
+def load_run(path, max_decompressed: int = DEFAULT_MAX_DECOMPRESSED) -> BagRun:
     """Decode the series of the bag at ``path``."""
-    return BagRun(path)
+    return BagRun(path, max_decompressed)
 
 
 def analyze_bag(path, run: BagRun | None = None) -> dict:

@@ -9,7 +9,7 @@ import json
 from pathlib import Path
 import sys
 
-from pbc_formation.bag.errors import BagError
+from pbc_formation.bag.walker import add_max_decompressed
 
 __all__ = ['register']
 
@@ -21,8 +21,6 @@ def _cmd_record(args) -> int:
 
 def _cmd_replay(args) -> int:
     from pbc_formation.nodes import replay
-    if not args.rate > 0:
-        raise BagError(f'--rate: invalid value {args.rate!r}; allowed: a number > 0')
     return replay.run(args)
 
 
@@ -30,7 +28,7 @@ def _cmd_analyze(args) -> int:
     from pbc_formation.bag.analysis import analyze_bag, load_run, summary_table, summary_text
     runs, summaries = [], []
     for bag in args.bags:
-        run = load_run(bag)
+        run = load_run(bag, args.max_decompressed)
         runs.append(run)
         summaries.append(analyze_bag(bag, run))
     plots, incomplete = [], []
@@ -77,19 +75,30 @@ def _unique_names(runs) -> list[str]:
 
 def _cmd_recover(args) -> int:
     from pbc_formation.bag.recover import recover_bag
-    report = recover_bag(args.bag, args.output)
+    report = recover_bag(args.bag, args.output, args.max_decompressed)
     total = sum(report.counts.values())
     span = ((report.end_ns - report.start_ns) / 1e9) if total else 0.0
+    damage = report.damage
     if args.json:
         print(json.dumps({'output': str(report.output), 'counts': report.counts,
-                          'messages': total, 'seconds': span,
+                          'messages': total, 'messages_in_summary': report.expected,
+                          'seconds': span,
                           'bytes_kept': report.bytes_scanned,
                           'bytes_total': report.bytes_total,
-                          'was_complete': report.complete}))
+                          'was_complete': report.complete,
+                          'damage': [{'offset': d.offset, 'reason': d.reason,
+                                      'bytes_skipped': d.skipped} for d in damage]}))
     else:
-        print(f'recovered {total} messages on {len(report.counts)} topics ({span:.3f} s) into '
-              f'{report.output}; {report.bytes_total - report.bytes_scanned} bytes after the '
-              'last complete record dropped')
+        of = f' of {report.expected}' if report.expected is not None else ''
+        skipped = ''
+        if damage:
+            where = '; '.join(str(d) for d in damage[:3])
+            more = f'; {len(damage) - 3} more' if len(damage) > 3 else ''
+            skipped = (f'; skipped {len(damage)} damaged region(s) '
+                       f'({sum(d.skipped for d in damage)} bytes: {where}{more})')
+        print(f'recovered {total}{of} messages on {len(report.counts)} topics ({span:.3f} s) '
+              f'into {report.output}{skipped}; {report.bytes_total - report.bytes_scanned} '
+              'bytes after the last complete record dropped')
     return 0
 
 
@@ -109,6 +118,7 @@ def register(subparsers) -> None:
     ana.add_argument('--json', action='store_true',
                      help='print JSON (an object, or a list for several bags)')
     ana.add_argument('--plots', metavar='DIR', help='write thesis-style PNG plots to DIR')
+    add_max_decompressed(ana)
     ana.set_defaults(func=_cmd_analyze)
 
     bag = subparsers.add_parser('bag', help='bag maintenance')
@@ -122,4 +132,5 @@ def register(subparsers) -> None:
                          help='write the recovered bag here (default: in place, the damaged '
                               'file kept as <file>.damaged)')
     recover.add_argument('--json', action='store_true', help='print one JSON object')
+    add_max_decompressed(recover)
     recover.set_defaults(func=_cmd_recover)

@@ -1,11 +1,20 @@
-"""Rebuild a readable bag from a truncated MCAP file (``pbc-formation bag recover DIR``).
+"""Rebuild a readable bag from a truncated or damaged MCAP file (``pbc-formation bag recover``).
 
-The damaged file is read record by record from its start; the scan stops at the first record
-that does not fit in the file (the cut) or does not parse. Complete chunks give all their
-records; an uncompressed chunk cut in the middle gives its complete records too (a compressed
-one is dropped: its data cannot be decoded). Schemas, channels, messages and metadata records
-found this way are written to a new MCAP file with summary, index and footer, and a fresh
-``metadata.yaml`` (counts, time range, QoS from the channel metadata, run info) is written.
+The damaged file is walked with :func:`pbc_formation.bag.walker.walk`, the walker the reader
+uses, leniently: a chunk or record that fails a check (framing, decompression, size, CRC) is
+skipped, noted with its offset (:attr:`RecoveryReport.damage`), and the walk resynchronises on
+the next valid record; the cut of a truncated file ends it (an uncompressed chunk cut in the
+middle gives its complete records, a cut compressed one cannot be decoded). Decompression is
+bounded as in the reader (``max_decompressed``; over it is an error, not damage). A rosbag2 bag
+with ``compression_mode`` file is decompressed first; with ``message``, each message is
+decompressed (one that does not decompress is damage) and written plain.
+
+Schemas, channels, messages and metadata records found this way are written, in log-time
+order, to a new uncompressed MCAP file with summary, index and footer, with a fresh
+``metadata.yaml`` (counts, time range, QoS from the channel metadata, run info), first into a
+temporary directory beside the output. The new bag is then read back with
+:class:`~pbc_formation.bag.reader.BagReader` (validated, every message compared with what was
+written); only a bag that reads back is moved into place, else nothing is changed.
 
 In place (default), the damaged file is kept beside the new one as ``<file>.damaged``.
 """
@@ -13,29 +22,32 @@ In place (default), the damaged file is kept beside the new one as ``<file>.dama
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from io import BytesIO
+import mmap
 import os
 from pathlib import Path
-import struct
+import shutil
+import tempfile
+import zlib
 
-from mcap.data_stream import ReadDataStream
-from mcap.opcode import Opcode
-from mcap.records import Channel, Message, Metadata, Schema
+from mcap.reader import make_reader
+from mcap.records import Message
 from mcap.writer import CompressionType, Writer
 import yaml
 
 from pbc_formation.bag.errors import BagError
+from pbc_formation.bag.reader import BagReader, compression_of, find_mcap
+from pbc_formation.bag.walker import (DEFAULT_MAX_DECOMPRESSED, Damage, DamagedData,
+                                      decompress, decompress_file, walk)
 from pbc_formation.bag.writer import METADATA_NAME, _metadata, write_metadata_yaml
 
 __all__ = ['recover_bag', 'RecoveryReport', 'scan_mcap']
 
-_MAGIC = b'\x89MCAP0\r\n'
-_HEAD = struct.Struct('<BQ')
-
 
 @dataclass
 class RecoveryReport:
-    """What :func:`recover_bag` kept: counts per topic, time range [ns], bytes lost."""
+    """What :func:`recover_bag` kept: counts per topic, time range [ns], bytes lost, the
+    damaged regions skipped, and the message count of the damaged file's summary (None
+    when it has none)."""
 
     output: Path
     counts: dict = field(default_factory=dict)
@@ -44,6 +56,8 @@ class RecoveryReport:
     bytes_scanned: int = 0
     bytes_total: int = 0
     complete: bool = False
+    damage: list = field(default_factory=list)
+    expected: int | None = None
 
 
 @dataclass
@@ -52,90 +66,61 @@ class _Scan:
     channels: dict = field(default_factory=dict)
     messages: list = field(default_factory=list)
     metadata: list = field(default_factory=list)
+    damage: list = field(default_factory=list)
     good_bytes: int = 0
     complete: bool = False
+    expected: int | None = None
 
 
-def _records(buf: memoryview, pos: int, end: int):
-    """Yield (opcode, body, end offset) of the complete records in buf[pos:end]."""
-    while pos + _HEAD.size <= end:
-        opcode, length = _HEAD.unpack_from(buf, pos)
-        body_start = pos + _HEAD.size
-        if length > end - body_start:
-            return
-        yield opcode, buf[body_start:body_start + length], body_start + length
-        pos = body_start + length
+def _summary_count(fh) -> int | None:
+    try:
+        summary = make_reader(fh).get_summary()
+        return summary.statistics.message_count
+    except Exception:  # noqa: BLE001 - a damaged file's summary is optional
+        return None
 
 
-def _parse(opcode: int, body: memoryview, scan: _Scan) -> None:
-    stream = ReadDataStream(BytesIO(bytes(body)))
-    if opcode == Opcode.SCHEMA:
-        rec = Schema.read(stream)
-        scan.schemas[rec.id] = rec
-    elif opcode == Opcode.CHANNEL:
-        rec = Channel.read(stream)
-        scan.channels[rec.id] = rec
-    elif opcode == Opcode.MESSAGE:
-        scan.messages.append(Message.read(stream, len(body)))
-    elif opcode == Opcode.METADATA:
-        scan.metadata.append(Metadata.read(stream))
-
-
-def _chunk_records(body: memoryview, scan: _Scan, cut: bool) -> None:
-    # message_start u64, message_end u64, uncompressed_size u64, crc u32, compression str,
-    # records u64 length + bytes
-    (clen,) = struct.unpack_from('<I', body, 28)
-    compression = bytes(body[32:32 + clen]).decode()
-    pos = 32 + clen
-    if pos + 8 > len(body):
-        return
-    (rlen,) = struct.unpack_from('<Q', body, pos)
-    data = body[pos + 8:pos + 8 + rlen]
-    if compression == 'lz4' and not cut:
-        import lz4.frame
-        data = memoryview(lz4.frame.decompress(bytes(data)))
-    elif compression == 'zstd' and not cut:
+def scan_mcap(path, max_decompressed: int = DEFAULT_MAX_DECOMPRESSED,
+              message_compression: str = '', fh=None) -> _Scan:
+    """Every valid record of a possibly truncated or damaged MCAP file (``fh``: an open
+    file object to read instead of ``path``)."""
+    scan = _Scan()
+    own = fh is None
+    try:
+        fh = open(path, 'rb') if own else fh
+    except OSError as exc:
+        raise BagError(f'{path}: cannot open: {exc.strerror}') from None
+    try:
+        fh.seek(0, 2)
+        if fh.tell() == 0:
+            raise BagError(f'{path}: not an MCAP file (empty); nothing to recover')
+        fh.seek(0)
+        scan.expected = _summary_count(fh)
+        buf = mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ)
         try:
-            import zstandard
-        except ImportError:
-            raise BagError('the bag has zstd chunks and the zstandard module is not '
-                           'installed') from None
-        data = memoryview(zstandard.decompress(bytes(data)))
-    elif compression:
-        return   # a cut compressed chunk cannot be decoded
-    for opcode, rec, _ in _records(data, 0, len(data)):
-        _parse(opcode, rec, scan)
-
-
-def scan_mcap(path) -> _Scan:
-    """Read every complete record of a possibly truncated MCAP file."""
-    data = Path(path).read_bytes()
-    if len(data) < len(_MAGIC) or data[:len(_MAGIC)] != _MAGIC:
-        raise BagError(f'{path}: not an MCAP file (bad magic); nothing to recover')
-    buf = memoryview(data)
-    scan = _Scan(good_bytes=len(_MAGIC))
-    pos = len(_MAGIC)
-    while pos + _HEAD.size <= len(buf):
-        opcode, length = _HEAD.unpack_from(buf, pos)
-        body_start = pos + _HEAD.size
-        cut = length > len(buf) - body_start
-        body = buf[body_start:min(len(buf), body_start + length)]
-        try:
-            if opcode == Opcode.CHUNK:
-                _chunk_records(body, scan, cut)
-            elif opcode in (Opcode.DATA_END, Opcode.FOOTER):
-                scan.complete = True
-                break
-            elif not cut:
-                _parse(opcode, body, scan)
-        except BagError:
-            raise
-        except Exception:  # noqa: BLE001 - a garbled record ends the scan
-            break
-        if cut:
-            break
-        pos = body_start + length
-        scan.good_bytes = pos
+            def on_message(cid, seq, log, pub, data):
+                if message_compression:
+                    try:
+                        data = decompress(data, message_compression, max_decompressed)
+                    except DamagedData as exc:
+                        scan.damage.append(Damage(-1, f'a message on channel {cid} at log '
+                                                  f'time {log}: {exc}'))
+                        return
+                scan.messages.append(Message(channel_id=cid, sequence=seq, log_time=log,
+                                             publish_time=pub, data=bytes(data)))
+            try:
+                with memoryview(buf) as view:
+                    found = walk(view, on_message, max_decompressed=max_decompressed)
+            except BagError as exc:
+                raise BagError(f'{path}: {exc}; nothing to recover') from None
+        finally:
+            buf.close()
+    finally:
+        if own:
+            fh.close()
+    scan.schemas, scan.channels, scan.metadata = found.schemas, found.channels, found.metadata
+    scan.damage = found.damage + scan.damage
+    scan.good_bytes, scan.complete = found.good_bytes, found.complete
     return scan
 
 
@@ -147,11 +132,24 @@ def _old_custom(directory: Path) -> dict:
         return {}
 
 
-def recover_bag(path, output=None) -> RecoveryReport:
+def recover_bag(path, output=None, max_decompressed: int = DEFAULT_MAX_DECOMPRESSED
+                ) -> RecoveryReport:
     """Recover the bag at ``path`` (directory or .mcap) into ``output`` (default: in place)."""
-    from pbc_formation.bag.reader import find_mcap
-    src_dir, src, _ = _find_source(path, find_mcap)
-    scan = scan_mcap(src)
+    src_dir, src, metadata = _find_source(path)
+    mode, fmt = compression_of(metadata, src_dir)
+    with tempfile.TemporaryFile() as plain:
+        if mode == 'file':
+            try:
+                with open(src, 'rb') as fh:
+                    decompress_file(fh, plain, fmt, max_decompressed)
+            except OSError as exc:
+                raise BagError(f'{src}: cannot open: {exc.strerror}') from None
+            except BagError as exc:
+                raise BagError(f'{src}: {exc}; nothing to recover') from None
+            plain.flush()
+            scan = scan_mcap(src, max_decompressed, fh=plain)
+        else:
+            scan = scan_mcap(src, max_decompressed, fmt if mode == 'message' else '')
     if not scan.channels:
         raise BagError(f'{src}: no complete channel record before the cut; nothing to recover')
     out_dir = Path(output) if output is not None else src_dir
@@ -161,9 +159,32 @@ def recover_bag(path, output=None) -> RecoveryReport:
         out_dir.mkdir(parents=True, exist_ok=True)
         file_name = f'{out_dir.name}_0.mcap'
     else:
-        file_name = src.name
-    target = out_dir / file_name
-    tmp = out_dir / (file_name + '.recovering')
+        file_name = src.name if src.suffix == '.mcap' else src.name.rsplit('.mcap', 1)[0] + \
+            '.mcap'
+    work = Path(tempfile.mkdtemp(prefix='.recovering-', dir=out_dir))
+    try:
+        info, topics, start, end, digest = _write(scan, work / file_name, src_dir)
+        write_metadata_yaml(work, info)
+        _verify(work, topics, digest)
+        target = out_dir / file_name
+        damaged = src.with_name(src.name + '.damaged')
+        if output is None:
+            os.replace(src, damaged)
+        os.replace(work / file_name, target)
+        os.replace(work / 'metadata.yaml', out_dir / 'metadata.yaml')
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    report = RecoveryReport(output=out_dir, start_ns=start, end_ns=end,
+                            bytes_scanned=scan.good_bytes,
+                            bytes_total=(src if output is not None else damaged).stat().st_size,
+                            complete=scan.complete, damage=list(scan.damage),
+                            expected=scan.expected)
+    report.counts = {t['name']: t['count'] for t in topics}
+    return report
+
+
+def _write(scan: _Scan, target: Path, src_dir: Path):
+    """Write the scanned records to ``target``: (metadata, topics, start, end, digest)."""
     custom = _old_custom(src_dir)
     run_info = {}
     for rec in scan.metadata:
@@ -171,7 +192,8 @@ def recover_bag(path, output=None) -> RecoveryReport:
             run_info = dict(rec.metadata)
     counts: dict[int, int] = {}
     start = end = None
-    with open(tmp, 'wb') as fh:
+    digest = 0
+    with open(target, 'wb') as fh:
         writer = Writer(fh, compression=CompressionType.NONE)
         writer.start(profile='ros2', library='pbc_formation recover')
         if run_info:
@@ -191,8 +213,8 @@ def recover_bag(path, output=None) -> RecoveryReport:
             cid = channel_ids.get(msg.channel_id)
             if cid is None:
                 continue
-            writer.add_message(cid, msg.log_time, bytes(msg.data), msg.publish_time,
-                               msg.sequence)
+            writer.add_message(cid, msg.log_time, msg.data, msg.publish_time, msg.sequence)
+            digest = zlib.crc32(msg.data, digest)
             counts[msg.channel_id] = counts.get(msg.channel_id, 0) + 1
             start = msg.log_time if start is None else min(start, msg.log_time)
             end = msg.log_time if end is None else max(end, msg.log_time)
@@ -210,26 +232,39 @@ def recover_bag(path, output=None) -> RecoveryReport:
                            'count': counts.get(cid, 0)})
         custom.update(run_info)
         custom['pbc_formation.state'] = 'recovered'
-        info = _metadata(file_name, topics, start, end, custom)
+        info = _metadata(target.name, topics, start, end, custom)
         writer.add_metadata('rosbag2', {'serialized_metadata': yaml.safe_dump(
             info['rosbag2_bagfile_information'], sort_keys=False)})
         writer.finish()
         fh.flush()
         os.fsync(fh.fileno())
-    if output is None:
-        os.replace(src, src.with_name(src.name + '.damaged'))
-    os.replace(tmp, target)
-    write_metadata_yaml(out_dir, info)
-    report = RecoveryReport(output=out_dir, start_ns=start, end_ns=end,
-                            bytes_scanned=scan.good_bytes, bytes_total=src.stat().st_size
-                            if output is not None else
-                            src.with_name(src.name + '.damaged').stat().st_size,
-                            complete=scan.complete)
-    report.counts = {t['name']: t['count'] for t in topics}
-    return report
+    return info, topics, start, end, digest
 
 
-def _find_source(path, find_mcap):
+def _verify(work: Path, topics: list, digest: int) -> None:
+    """Read the new bag back: BagError (nothing moved into place) unless it validates and
+    holds exactly the messages written."""
+    try:
+        with BagReader(work) as reader:
+            reader.validate()
+            got = {t.name: t.count for t in reader.topics.values()}
+            back = 0
+            for raw in reader.messages():
+                back = zlib.crc32(raw.data, back)
+    except BagError as exc:
+        raise BagError(f'the recovered bag does not read back ({exc}); nothing written'
+                       ) from None
+    want = {}
+    for t in topics:
+        want[t['name']] = want.get(t['name'], 0) + t['count']
+    if got != want or back != digest:
+        raise BagError('the recovered bag does not read back the messages written; '
+                       'nothing written')
+
+
+def _find_source(path):
+    """(directory, file, metadata or None): a damaged bag's metadata.yaml may be gone or
+    garbage, then its one .mcap file."""
     path = Path(path)
     if path.is_dir() and not (path / 'metadata.yaml').is_file():
         mcaps = sorted(path.glob('*.mcap'))

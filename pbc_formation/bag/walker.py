@@ -25,6 +25,7 @@ Messages go to ``on_message(channel_id, sequence, log_time, publish_time, data)`
 
 from __future__ import annotations
 
+import argparse
 from dataclasses import dataclass, field
 from io import BytesIO
 import re
@@ -39,7 +40,7 @@ from mcap.records import Channel, Metadata, Schema
 from pbc_formation.bag.errors import BagError
 
 __all__ = ['walk', 'Walk', 'Damage', 'DamagedData', 'decompress', 'decompress_file', 'MAGIC',
-           'DEFAULT_MAX_DECOMPRESSED', 'limit_text']
+           'DEFAULT_MAX_DECOMPRESSED', 'limit_text', 'add_max_decompressed']
 
 MAGIC = b'\x89MCAP0\r\n'
 #: Default bound [bytes] of any one decompressed unit (chunk, message or file).
@@ -132,8 +133,9 @@ def decompress(data, fmt: str, limit: int, size: int | None = None) -> bytes:
         if len(out) > limit:
             raise BagError(f'a {fmt} message decompresses to more than {limit_text(limit)}')
     elif len(out) != size:
-        raise DamagedData(f'{fmt} data decompresses to {"more than " if len(out) > size else ""}'
-                   f'{len(out)} bytes, not the declared {size}')
+        more = 'more than ' if len(out) > size else ''
+        raise DamagedData(f'{fmt} data decompresses to {more}{len(out)} bytes, not the '
+                          f'declared {size}')
     return out
 
 
@@ -298,7 +300,8 @@ class _Walker:
                         elif not partial:
                             self.damage(where, 'a record runs past the end of its chunk')
                         return
-                    raise DamagedData(f'a record of {length} bytes runs past the next valid record')
+                    raise DamagedData(f'a record of {length} bytes runs past the next valid '
+                                      'record')
                 if opcode == Opcode.MESSAGE:
                     if length < _MSG.size:
                         raise DamagedData('message record shorter than its header')
@@ -364,3 +367,22 @@ def walk(buf, on_message: Callable = lambda *a: None, on_damage: Callable = lamb
     walker.out.good_bytes = pos
     walker.records(buf, pos, len(buf), _TOP)
     return walker.out
+
+
+def _mib(text):
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f'--max-decompressed: invalid value {text!r}; '
+                                         'allowed: a whole number of MiB > 0')
+    return value * 2**20
+
+
+def add_max_decompressed(parser) -> None:
+    """The ``--max-decompressed MIB`` flag (bytes in ``args.max_decompressed``)."""
+    parser.add_argument('--max-decompressed', type=_mib, metavar='MIB',
+                        default=DEFAULT_MAX_DECOMPRESSED,
+                        help='refuse a chunk, message or file that decompresses to more than '
+                             f'MIB MiB (default {DEFAULT_MAX_DECOMPRESSED >> 20})')

@@ -11,14 +11,23 @@ run is recorded faster than real time; this replays it at the pace of its sim ti
 time, ``loop`` starts over at the end. Messages are published raw (``Publisher.publish``
 with bytes): no deserialization.
 
+Safe by default: the command topics (:data:`~pbc_formation.nodes.topics.COMMAND_TOPICS`:
+torques, wheel commands, wheel states, e-stop, driver heartbeats) are left out unless
+``include_commands`` (``--include-commands``, which prints a one-line warning); naming one in
+``topics`` without it is refused. Before anything is published the bag is validated whole
+(:meth:`~pbc_formation.bag.reader.BagReader.validate`, the check analysis makes), and a topic
+that is not ROS 2 CDR with a schema (e.g. a JSON channel) is refused.
+
 ``pbc-formation replay BAG [--rate R] [--topics ...] [--start S] [--duration S] [--loop]
-[--clock]`` and the ``replay`` executable run :func:`main`.
+[--clock] [--include-commands] [--max-decompressed MIB]`` and the ``replay`` executable run
+:func:`main`.
 """
 
 from __future__ import annotations
 
 import argparse
 from dataclasses import dataclass, field
+import math
 import sys
 import threading
 import time
@@ -28,9 +37,12 @@ import rclpy
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 
+from pbc_formation import OneLineParser, finite_argument
 from pbc_formation.bag.errors import BagError
 from pbc_formation.bag.reader import BagReader
 from pbc_formation.bag.schema import message_class
+from pbc_formation.bag.walker import DEFAULT_MAX_DECOMPRESSED, add_max_decompressed
+from pbc_formation.nodes.topics import is_command_topic
 
 __all__ = ['Replayer', 'ReplayStats', 'build_parser', 'run', 'main']
 
@@ -65,18 +77,23 @@ class Replayer(Node):
     def __init__(self, bag, *, rate: float = 1.0, topics: Iterable[str] | None = None,
                  start: float = 0.0, duration: float | None = None, loop: bool = False,
                  clock: bool = False, clock_period: float = 0.01, log_order: bool = False,
-                 sim_time: bool = False, node_name: str = 'replay', **kwargs):
-        if not rate > 0:
+                 sim_time: bool = False, include_commands: bool = False,
+                 max_decompressed: int = DEFAULT_MAX_DECOMPRESSED, node_name: str = 'replay',
+                 **kwargs):
+        if not rate > 0 or not math.isfinite(rate):
             raise BagError(f'--rate: invalid value {rate!r}; allowed: a number > 0')
-        if start < 0 or (duration is not None and not duration > 0):
-            raise BagError('--start must be >= 0 and --duration > 0')
-        self.reader = BagReader(bag)
-        wanted = list(self.reader.topics) if topics is None else list(topics)
-        unknown = [t for t in wanted if t not in self.reader.topics]
-        if unknown:
+        if not 0 <= start < math.inf or (duration is not None and not 0 < duration < math.inf):
+            raise BagError('--start must be a number >= 0 and --duration a number > 0')
+        self.reader = BagReader(bag, max_decompressed=max_decompressed)
+        try:
+            wanted = self._select(bag, topics, include_commands)
+            self.reader.require_cdr(wanted)
+            self.reader.validate()
+        except BaseException:
             self.reader.close()
-            raise BagError(f'{bag}: no topic {", ".join(unknown)} in the bag; it has '
-                           f'{", ".join(sorted(self.reader.topics))}')
+            raise
+        #: the command topics this replay publishes (only with ``include_commands``)
+        self.commands = [t for t in wanted if is_command_topic(t)]
         super().__init__(node_name, **kwargs)
         self.rate = float(rate)
         self.loop = bool(loop)
@@ -101,6 +118,21 @@ class Replayer(Node):
         self.begin_ns = start_ns + int(start * 1e9)
         self.end_ns = (None if duration is None else self.begin_ns + int(duration * 1e9))
         self._stop = threading.Event()
+
+    def _select(self, bag, topics, include_commands) -> list:
+        have = self.reader.topics
+        if topics is None:
+            return [t for t in have if include_commands or not is_command_topic(t)]
+        wanted = list(topics)
+        unknown = [t for t in wanted if t not in have]
+        if unknown:
+            raise BagError(f'{bag}: no topic {", ".join(unknown)} in the bag; it has '
+                           f'{", ".join(sorted(have))}')
+        commands = [t for t in wanted if is_command_topic(t)]
+        if commands and not include_commands:
+            raise BagError(f'{", ".join(commands)}: command topic(s) drive robots; replay '
+                           'publishes them only with --include-commands')
+        return wanted
 
     def _load_clock_map(self, bag):
         """(log times, clock values) [ns] of the recorded /clock, for ``sim_time``."""
@@ -202,24 +234,32 @@ class Replayer(Node):
 def build_parser(prog: str = 'replay', parser=None) -> argparse.ArgumentParser:
     """Arguments of ``replay`` (also used by ``pbc-formation replay``)."""
     if parser is None:
-        parser = argparse.ArgumentParser(prog=prog)
-    parser.description = 'Republish a bag with its recorded timing.'
+        parser = OneLineParser(prog=prog)
+    parser.description = ('Republish a bag with its recorded timing: observations only '
+                          '(command topics need --include-commands).')
     parser.add_argument('bag', metavar='BAG', help='bag directory (or .mcap file)')
-    parser.add_argument('--rate', type=float, default=1.0, metavar='R',
+    parser.add_argument('--rate', type=finite_argument('--rate', lo=0.0, lo_open=True),
+                        default=1.0, metavar='R',
                         help='speed factor (2 = twice as fast); default 1')
     parser.add_argument('--topics', nargs='+', metavar='TOPIC', help='replay only these')
-    parser.add_argument('--start', type=float, default=0.0, metavar='S',
-                        help='skip the first S seconds of the bag')
-    parser.add_argument('--duration', type=float, metavar='S',
-                        help='replay S seconds of bag time')
+    parser.add_argument('--start', type=finite_argument('--start', lo=0.0), default=0.0,
+                        metavar='S', help='skip the first S seconds of the bag')
+    parser.add_argument('--duration', type=finite_argument('--duration', lo=0.0,
+                                                           lo_open=True),
+                        metavar='S', help='replay S seconds of bag time')
     parser.add_argument('--loop', action='store_true', help='start over at the end')
     parser.add_argument('--clock', action='store_true',
                         help='publish /clock (bag time) for nodes with use_sim_time')
     parser.add_argument('--sim-time', action='store_true',
                         help='follow the recorded /clock (sim time) instead of the log time, '
                              'e.g. for a lock-step run recorded faster than real time')
-    parser.add_argument('--wait-for-subscribers', type=float, default=0.0, metavar='S',
+    parser.add_argument('--wait-for-subscribers', type=finite_argument(
+                        '--wait-for-subscribers', lo=0.0), default=0.0, metavar='S',
                         help='wait up to S seconds for a subscriber on every topic first')
+    parser.add_argument('--include-commands', action='store_true',
+                        help='also publish the command topics (torques, wheel commands and '
+                             'states, e-stop, driver heartbeats): this can move robots')
+    add_max_decompressed(parser)
     return parser
 
 
@@ -233,7 +273,12 @@ def run(args, ros_args=None) -> int:
     try:
         node = Replayer(args.bag, rate=args.rate, topics=args.topics, start=args.start,
                         duration=args.duration, loop=args.loop, clock=args.clock,
-                        sim_time=args.sim_time, context=context)
+                        sim_time=args.sim_time, include_commands=args.include_commands,
+                        max_decompressed=args.max_decompressed, context=context)
+        if node.commands:
+            print(f'replay: warning: publishing {len(node.commands)} command topic(s) '
+                  f'({", ".join(node.commands)}): robots listening will act on them',
+                  file=sys.stderr)
         previous = {sig: signal.signal(sig, lambda *_: node.stop())
                     for sig in (signal.SIGINT, signal.SIGTERM)}
         if args.wait_for_subscribers > 0:

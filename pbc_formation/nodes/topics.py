@@ -54,7 +54,8 @@ __all__ = ['POSE', 'POSE_ARRAY', 'ODOM', 'CLOCK', 'SIM_ENERGY', 'WHEEL_CMD', 'WH
            'suite_topic', 'ENERGY',
            'THETA_HAT', 'DIAGNOSTICS', 'MARKERS', 'ESTOP', 'RELIABLE', 'SENSOR', 'LATCHED',
            'robot_topic', 'estop_topic', 'QUIET_PUB', 'QUIET_SUB', 'RawPublisher',
-           'FastPublishers', 'DRIVER_STATUS', 'HEARTBEAT', 'HEARTBEAT_PERIOD_S']
+           'FastPublishers', 'DRIVER_STATUS', 'HEARTBEAT', 'HEARTBEAT_PERIOD_S',
+           'COMMAND_TOPICS', 'is_command_topic']
 
 POSE = 'pose'
 POSE_ARRAY = 'mocap/poses'
@@ -71,6 +72,13 @@ DIAGNOSTICS = 'formation/diagnostics'
 MARKERS = 'formation/markers'
 ESTOP = 'formation/estop'
 DRIVER_STATUS = 'driver_status'
+
+#: The topics that act on robots or on the safety chain: what a driver, the simulator's plant
+#: or the controller's wheel-speed input takes as a command or state (torques, wheel
+#: commands, wheel states, the e-stop) and the drivers' heartbeat (a replayed one would hide a
+#: dead driver). ``replay`` leaves them out unless asked (``--include-commands``); a test
+#: checks that every topic a driver subscribes to is here.
+COMMAND_TOPICS = (WHEEL_CMD, WHEEL_TORQUES, FLEET_TORQUES, WHEEL_STATES, ESTOP, DRIVER_STATUS)
 
 RELIABLE = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
                       reliability=ReliabilityPolicy.RELIABLE,
@@ -176,3 +184,10 @@ def torque_mode(setting: str, n_robots: int) -> tuple[bool, bool]:
     if setting == 'auto':
         setting = 'per_robot' if n_robots <= PER_ROBOT_TORQUES_MAX else 'fleet'
     return setting in ('per_robot', 'both'), setting in ('fleet', 'both')
+
+
+def is_command_topic(name: str) -> bool:
+    """True if the (relative or absolute, possibly namespaced) topic ``name`` is one of
+    :data:`COMMAND_TOPICS`: equal to it or ending in ``/<it>``."""
+    name = name.strip('/')
+    return any(name == t or name.endswith('/' + t) for t in COMMAND_TOPICS)
