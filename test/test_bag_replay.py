@@ -116,3 +116,120 @@ def test_bad_arguments(ctx, tmp_path):
         Replayer(bag, rate=0.0, context=ctx)
     with pytest.raises(BagError, match='no topic /nope'):
         Replayer(bag, topics=['/nope'], context=ctx)
+
+
+def _command_bag(path, n=20):
+    """Observations (a pose, /fleet/formation/energy) and commands (per-robot and fleet
+    torques, wheel commands, the e-stop), n messages each, 10 ms apart."""
+    from geometry_msgs.msg import PoseStamped
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Bool
+    topics = {'/fleet/wmr1/pose': ('geometry_msgs/msg/PoseStamped', PoseStamped()),
+              '/fleet/formation/energy': ('std_msgs/msg/Float64MultiArray',
+                                          Float64MultiArray(data=[1.0])),
+              '/fleet/wmr1/wheel_torques': ('sensor_msgs/msg/JointState',
+                                            JointState(name=['l', 'r'], effort=[1.0, 1.0])),
+              '/fleet/wmr1/wheel_cmd': ('sensor_msgs/msg/JointState',
+                                        JointState(name=['l', 'r'], effort=[1.0, 1.0])),
+              '/fleet/formation/wheel_torques': ('sensor_msgs/msg/JointState',
+                                                 JointState(name=['l', 'r'], effort=[2.0, 2.0])),
+              '/fleet/formation/estop': ('std_msgs/msg/Bool', Bool(data=False))}
+    with BagWriter(path) as w:
+        for name, (typ, _) in topics.items():
+            w.add_topic(name, typ, [qos_dict()])
+        for i in range(n):
+            for k, (name, (_, msg)) in enumerate(topics.items()):
+                w.write(name, serialize_message(msg), T0 + i * 10_000_000 + k)
+    return path, {name: type(msg) for name, (_, msg) in topics.items()}
+
+
+def _listen(ctx, types, replayer):
+    """Subscribe to every topic of ``types``, play, and collect for up to 3 s (until every
+    replayed topic has all its messages): {topic: count}."""
+    node = rclpy.create_node('command_sink', context=ctx)
+    got = {name: 0 for name in types}
+    subs = []
+    for name, cls in types.items():
+        def count(_, name=name):
+            got[name] += 1
+        subs.append(node.create_subscription(cls, name, count, QoSProfile(depth=1000)))
+    ex = SingleThreadedExecutor(context=ctx)
+    ex.add_node(node)
+    try:
+        assert wait_matched(replayer.publishers_by_topic.values())
+        # the graph has a publisher exactly on the topics the replayer publishes
+        assert {n for n in types if node.count_publishers(n)} == set(
+            replayer.publishers_by_topic)
+        with BackgroundSpinner(ex, step=0.005):
+            stats = replayer.play()
+            deadline = time.monotonic() + 3
+            while time.monotonic() < deadline and any(
+                    got[t] < c for t, c in stats.counts.items()):
+                time.sleep(0.01)
+            time.sleep(0.2)                 # anything late would arrive now
+    finally:
+        ex.shutdown()
+        node.destroy_node()
+        replayer.destroy_node()
+    return got, stats
+
+
+def test_replay_publishes_no_command_by_default(ctx, tmp_path):
+    bag, types = _command_bag(tmp_path / 'bag')
+    rep = Replayer(bag, rate=4.0, context=ctx)
+    assert sorted(rep.publishers_by_topic) == ['/fleet/formation/energy', '/fleet/wmr1/pose']
+    assert rep.commands == []
+    got, stats = _listen(ctx, types, rep)
+    assert got == {'/fleet/wmr1/pose': 20, '/fleet/formation/energy': 20,
+                   '/fleet/wmr1/wheel_torques': 0, '/fleet/wmr1/wheel_cmd': 0,
+                   '/fleet/formation/wheel_torques': 0, '/fleet/formation/estop': 0}
+    # naming a command topic without the flag is refused
+    with pytest.raises(BagError, match='--include-commands'):
+        Replayer(bag, topics=['/fleet/wmr1/pose', '/fleet/formation/estop'], context=ctx)
+
+
+def test_replay_include_commands_publishes_them(ctx, tmp_path):
+    bag, types = _command_bag(tmp_path / 'bag')
+    rep = Replayer(bag, rate=4.0, include_commands=True, context=ctx)
+    assert sorted(rep.commands) == ['/fleet/formation/estop', '/fleet/formation/wheel_torques',
+                                    '/fleet/wmr1/wheel_cmd', '/fleet/wmr1/wheel_torques']
+    got, _ = _listen(ctx, types, rep)
+    assert got == {name: 20 for name in types}
+
+
+def test_replay_cli_warns_once_with_include_commands(tmp_path, capsys):
+    from pbc_formation.cli import main
+    bag, _ = _command_bag(tmp_path / 'bag', n=3)
+    assert main(['replay', str(bag)]) == 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith('replayed 6 messages of 2 topics'), err
+    assert main(['replay', str(bag), '--include-commands']) == 0
+    err = capsys.readouterr().err.strip().splitlines()
+    warnings = [line for line in err if 'warning' in line]
+    assert len(warnings) == 1 and warnings[0].startswith(
+        'replay: warning: publishing 4 command topic(s) (') and 'estop' in warnings[0]
+    assert any(line.startswith('replayed 18 messages of 6 topics') for line in err)
+    assert main(['replay', str(bag), '--topics', '/fleet/wmr1/wheel_cmd']) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and '--include-commands' in err[0]
+
+
+@pytest.mark.parametrize('torque_input', ['per_robot', 'fleet'])
+def test_every_topic_a_driver_subscribes_to_is_a_command_topic(ctx, torque_input):
+    from rclpy.parameter import Parameter
+
+    from pbc_formation.nodes.driver import DriverNode
+    from pbc_formation.nodes.topics import is_command_topic
+    driver = DriverNode(context=ctx, namespace='/fleet/wmr2', parameter_overrides=[
+        Parameter('robots', value=['wmr1', 'wmr2']), Parameter('torque_input',
+                                                               value=torque_input)])
+    try:
+        names = {s.topic_name for s in driver.subscriptions} - {'/clock', '/parameter_events'}
+        assert names and all(is_command_topic(n) for n in names), names
+        assert '/fleet/formation/estop' in names
+    finally:
+        driver.destroy_node()
+    assert not any(is_command_topic(t) for t in (
+        '/fleet/mocap/poses', '/fleet/wmr1/pose', '/fleet/wmr1/odom', '/clock',
+        '/fleet/sim/energy', '/fleet/formation/energy', '/fleet/formation/diagnostics',
+        '/fleet/formation/markers', '/fleet/formation/theta_hat'))
