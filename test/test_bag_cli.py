@@ -9,60 +9,12 @@ import math
 
 import numpy as np
 import pytest
-import rclpy
 from rclpy.serialization import serialize_message
 
-from pbc_formation.bag.synthetic import SyntheticSuite
-from pbc_formation.bag.writer import BagWriter, qos_dict
+from pbc_formation.bag.writer import BagWriter
 from pbc_formation.cli import main
 
-
-class _Capture:
-    """Stands in for a publisher: serializes into a BagWriter."""
-
-    def __init__(self, writer, topic, msgtype, clock):
-        self.writer, self.topic, self.clock = writer, topic, clock
-        self.topic_name = topic
-        writer.add_topic(topic, msgtype, [qos_dict()])
-
-    def publish(self, msg):
-        self.writer.write(self.topic, serialize_message(msg), self.clock[0])
-
-
-def _synthetic_bag(path, seconds=8.0, rate_hz=60.0, drop=(), scheme='apbvc', tau=0.5):
-    ctx = rclpy.context.Context()
-    rclpy.init(context=ctx)
-    try:
-        suite = SyntheticSuite(context=ctx, rate_hz=rate_hz, tau=tau, k_s=200.0,
-                               phi_stop=2e-5)
-        info = suite.run_info()
-        info['scheme'] = scheme
-        clock = [0]
-        with BagWriter(path, run_info=info) as w:
-            for name, pub in list(suite._pubs.items()):
-                topic = pub.topic_name
-                if any(topic.endswith(d) for d in drop):
-                    suite._pubs[name] = _Null(topic)
-                    continue
-                typ = pub.msg_type.__module__.split('.')[0] + '/msg/' + pub.msg_type.__name__
-                suite._pubs[name] = _Capture(w, topic, typ, clock)
-            while suite.k <= seconds * rate_hz:
-                clock[0] = 10**9 * 100 + int(suite.k / rate_hz * 1e9)
-                suite.step()
-        t_conv = suite.t_conv()
-        x, y, _ = suite.state(suite.k / rate_hz - 1 / rate_hz)
-        suite.destroy_node()
-    finally:
-        rclpy.try_shutdown(context=ctx)
-    return path, t_conv
-
-
-class _Null:
-    def __init__(self, topic):
-        self.topic_name = topic
-
-    def publish(self, msg):
-        pass
+from bag_fixtures import synthetic_bag as _synthetic_bag
 
 
 @pytest.fixture(scope='module')

@@ -96,9 +96,11 @@ def _cmd_recover(args) -> int:
             more = f'; {len(damage) - 3} more' if len(damage) > 3 else ''
             skipped = (f'; skipped {len(damage)} damaged region(s) '
                        f'({sum(d.skipped for d in damage)} bytes: {where}{more})')
+        tail = ('the data section was complete' if report.complete else
+                f'{report.bytes_total - report.bytes_scanned} bytes after the last complete '
+                'record dropped')
         print(f'recovered {total}{of} messages on {len(report.counts)} topics ({span:.3f} s) '
-              f'into {report.output}{skipped}; {report.bytes_total - report.bytes_scanned} '
-              'bytes after the last complete record dropped')
+              f'into {report.output}{skipped}; {tail}')
     return 0
 
 

@@ -45,9 +45,10 @@ __all__ = ['recover_bag', 'RecoveryReport', 'scan_mcap']
 
 @dataclass
 class RecoveryReport:
-    """What :func:`recover_bag` kept: counts per topic, time range [ns], bytes lost, the
-    damaged regions skipped, and the message count of the damaged file's summary (None
-    when it has none)."""
+    """What :func:`recover_bag` kept: counts per topic, time range [ns], the bytes of the file
+    read (decompressed, for rosbag2 file compression) and the end of its last record read
+    whole before the cut (the data section's end when ``complete``), the damaged regions
+    skipped, and the message count of the damaged file's summary (None when it has none)."""
 
     output: Path
     counts: dict = field(default_factory=dict)
@@ -70,12 +71,12 @@ class _Scan:
     good_bytes: int = 0
     complete: bool = False
     expected: int | None = None
+    size: int = 0               # bytes walked (the decompressed size of a compressed file)
 
 
-def _summary_count(fh) -> int | None:
+def _summary(fh):
     try:
-        summary = make_reader(fh).get_summary()
-        return summary.statistics.message_count
+        return make_reader(fh).get_summary()
     except Exception:  # noqa: BLE001 - a damaged file's summary is optional
         return None
 
@@ -95,8 +96,13 @@ def scan_mcap(path, max_decompressed: int = DEFAULT_MAX_DECOMPRESSED,
         if fh.tell() == 0:
             raise BagError(f'{path}: not an MCAP file (empty); nothing to recover')
         fh.seek(0)
-        scan.expected = _summary_count(fh)
+        summary = _summary(fh)
+        stats = None if summary is None else summary.statistics
+        scan.expected = None if stats is None else stats.message_count
+        known = {} if summary is None else {'schemas': summary.schemas,
+                                            'channels': summary.channels}
         buf = mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ)
+        scan.size = len(buf)
         try:
             def on_message(cid, seq, log, pub, data):
                 if message_compression:
@@ -110,7 +116,8 @@ def scan_mcap(path, max_decompressed: int = DEFAULT_MAX_DECOMPRESSED,
                                              publish_time=pub, data=bytes(data)))
             try:
                 with memoryview(buf) as view:
-                    found = walk(view, on_message, max_decompressed=max_decompressed)
+                    found = walk(view, on_message, max_decompressed=max_decompressed,
+                                 **known)
             except BagError as exc:
                 raise BagError(f'{path}: {exc}; nothing to recover') from None
         finally:
@@ -175,8 +182,7 @@ def recover_bag(path, output=None, max_decompressed: int = DEFAULT_MAX_DECOMPRES
     finally:
         shutil.rmtree(work, ignore_errors=True)
     report = RecoveryReport(output=out_dir, start_ns=start, end_ns=end,
-                            bytes_scanned=scan.good_bytes,
-                            bytes_total=(src if output is not None else damaged).stat().st_size,
+                            bytes_scanned=scan.good_bytes, bytes_total=scan.size,
                             complete=scan.complete, damage=list(scan.damage),
                             expected=scan.expected)
     report.counts = {t['name']: t['count'] for t in topics}

@@ -353,12 +353,19 @@ class _Walker:
 
 
 def walk(buf, on_message: Callable = lambda *a: None, on_damage: Callable = lambda d: None,
-         max_decompressed: int = DEFAULT_MAX_DECOMPRESSED) -> Walk:
+         max_decompressed: int = DEFAULT_MAX_DECOMPRESSED, schemas=None, channels=None
+         ) -> Walk:
     """Walk the MCAP file in ``buf``; see the module docstring. BagError if it is no MCAP
-    file, a chunk is over the decompression limit or uses an unknown compression."""
+    file, a chunk is over the decompression limit or uses an unknown compression.
+
+    ``schemas`` and ``channels`` (by id) are known before the walk (recover: from the
+    damaged file's summary, so a channel whose record was in a damaged chunk is not lost).
+    """
     if len(buf) < len(MAGIC) or bytes(buf[:len(MAGIC)]) != MAGIC:
         raise BagError('not an MCAP file (bad magic)')
     walker = _Walker(on_message, on_damage, int(max_decompressed))
+    walker.out.schemas.update(schemas or {})
+    walker.out.channels.update(channels or {})
     pos = len(MAGIC)
     if len(buf) >= pos + _HEAD.size and buf[pos] == Opcode.HEADER:
         (length,) = struct.unpack_from('<Q', buf, pos + 1)
