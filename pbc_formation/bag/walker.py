@@ -15,9 +15,10 @@ does not decompress or whose CRC or size does not match. Each damage is given to
 ``on_damage`` (offset, reason); a strict caller (scan, validation) raises from it, recover
 notes it and the walk resynchronises on the next valid record: the next position from which
 records parse one after another (a chunk counts when it decompresses and checks out in
-full). A record cut by the end of the file with nothing valid after it is the cut of a
-truncated file, not damage (:attr:`Walk.cut_at`); an uncompressed chunk cut in the middle
-still gives its complete records.
+full). A record cut by the end of a file that does not end with the closing magic (for a
+chunk: whose header agrees with its length) is the cut of a truncated file, not damage
+(:attr:`Walk.cut_at`); an uncompressed chunk cut in the middle still gives its complete
+records.
 
 Messages go to ``on_message(channel_id, sequence, log_time, publish_time, data)`` with
 ``data`` a memoryview into the buffer (or into the decompressed chunk).
@@ -177,6 +178,22 @@ def _parse(cls, body):
         raise DamagedData(f'{cls.__name__} record does not parse ({type(exc).__name__})') from None
 
 
+def _is_cut(buf, opcode, length, body, end) -> bool:
+    """True if a top-level record whose ``length`` runs past the end of the file is the cut
+    of a truncated file rather than a bad length: the file does not end with the closing
+    magic, and a chunk's own header agrees with its length (as far as the file holds it)."""
+    if end >= len(MAGIC) and bytes(buf[end - len(MAGIC):end]) == MAGIC:
+        return False
+    if opcode != Opcode.CHUNK or end - body < _CHUNK.size:
+        return True
+    clen = _CHUNK.unpack_from(buf, body)[4]
+    pos = body + _CHUNK.size + clen
+    if pos + 8 > end:
+        return clen < length
+    (rlen,) = struct.unpack_from('<Q', buf, pos)
+    return pos + 8 + rlen == body + length
+
+
 class _Walker:
     def __init__(self, on_message, on_damage, limit):
         self.on_message = on_message
@@ -291,6 +308,11 @@ class _Walker:
                 if opcode not in allowed and not (top and opcode >= 0x80):
                     raise DamagedData(f'unknown record opcode 0x{opcode:02x}')
                 if length > end - body:
+                    if top and _is_cut(buf, opcode, length, body, end):
+                        self.out.cut_at = pos
+                        if opcode == Opcode.CHUNK:
+                            self.chunk(buf, body, end, pos, cut=True)
+                        return
                     again = self.resync(buf, pos, end, allowed)
                     if again is None:
                         if top:
