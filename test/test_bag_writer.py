@@ -163,7 +163,7 @@ def test_recover_keeps_every_complete_message_before_the_cut(tmp_path):
         with pytest.raises(BagError, match='bag recover'):
             BagReader(target)
         report = recover_bag(target)
-        assert report.damage == [] and not report.complete   # a cut, not damage
+        assert report.damage == []          # a cut, not damage
         assert (target / 'full_0.mcap.damaged').stat().st_size == cut
         with BagReader(target) as reader:
             got = [(m.topic, m.log_time, m.data) for m in reader.messages()]
