@@ -268,3 +268,23 @@ def test_replay_refuses_damage_before_publishing(corpus, tmp_path, ctx):
     bag, _, _ = _damaged(corpus, tmp_path, 'src', 2, lambda p, o, n: bf.flip(p, o + n - 40))
     with pytest.raises(BagError, match='chunk CRC mismatch'):
         Replayer(bag, context=ctx)
+
+
+def test_recover_writes_nothing_that_does_not_read_back(corpus, tmp_path, monkeypatch):
+    from pbc_formation.bag import recover
+    write = recover._write
+
+    def damaging_write(scan, target, src_dir):          # a writer that damages its output
+        out = write(scan, target, src_dir)
+        offset, length, _ = bf.chunks(target.read_bytes())[1]
+        bf.flip(target, offset + length - 40)
+        return out
+    monkeypatch.setattr(recover, '_write', damaging_write)
+    bag = _copy(corpus[1]['src'], tmp_path / 'bag')
+    before = sorted((p.name, p.read_bytes()) for p in bag.iterdir())
+    with pytest.raises(BagError, match='the recovered bag does not read back .*CRC'):
+        recover.recover_bag(bag)
+    assert sorted((p.name, p.read_bytes()) for p in bag.iterdir()) == before
+    with pytest.raises(BagError, match='does not read back'):
+        recover.recover_bag(bag, tmp_path / 'out')
+    assert list((tmp_path / 'out').iterdir()) == []

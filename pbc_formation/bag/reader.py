@@ -169,13 +169,20 @@ class BagReader:
         self._summary = summary
         if summary is None or summary.statistics is None:
             # valid per the MCAP spec: counts, time range (and channels) from the data
-            found = self._walk()
+            span = [None, None]
+
+            def times(cid, seq, log, pub, data):
+                if span[0] is None or log < span[0]:
+                    span[0] = log
+                if span[1] is None or log > span[1]:
+                    span[1] = log
+            found = self._walk(times)
             schemas, channels = found.schemas, found.channels
             if summary is not None and summary.channels:
                 schemas, channels = summary.schemas, summary.channels
             counts = found.counts
             self.message_count = sum(counts.values())
-            self.start_ns, self.end_ns = found.start_ns, found.end_ns
+            self.start_ns, self.end_ns = span
         else:
             schemas, channels = summary.schemas, summary.channels
             stats = summary.statistics
@@ -226,7 +233,7 @@ class BagReader:
         return BagError(f'{self.mcap_path}: damaged MCAP ({what}); '
                         f'{_recover_hint(self.directory)}')
 
-    def _walk(self, on_message=lambda *a: None):
+    def _walk(self, on_message=lambda *a: None, wanted=None):
         """The strict walk of the data section: the first damage is a BagError."""
         if self._map is None:
             self._fh.seek(0, 2)
@@ -237,7 +244,8 @@ class BagReader:
         def damage(item):
             raise self._damaged(str(item))
         try:
-            found = walk(memoryview(self._map), on_message, damage, self.max_decompressed)
+            found = walk(memoryview(self._map), on_message, damage, self.max_decompressed,
+                         wanted=wanted)
         except DamagedData as exc:
             raise self._damaged(str(exc)) from None
         except BagError as exc:
@@ -361,7 +369,9 @@ class BagReader:
                     self._plain(data, fmt, limit, cid, log)
             elif fmt:
                 self._plain(data, fmt, limit, cid, log)
-        self._walk(on_message)
+        # with message compression every message is decompressed (checked); else only the
+        # wanted channels' messages come back
+        self._walk(on_message, None if fmt else by_id)
         self._validated = True
         out = {}
         for topic in wanted:

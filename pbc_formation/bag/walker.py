@@ -82,8 +82,6 @@ class Walk:
     complete: bool = False      # the Data End record was reached
     cut_at: int | None = None   # offset of the record cut by the end of the file
     good_bytes: int = 0         # end offset of the last record read whole
-    start_ns: int | None = None
-    end_ns: int | None = None
 
 
 class DamagedData(Exception):
@@ -195,8 +193,9 @@ def _is_cut(buf, opcode, length, body, end) -> bool:
 
 
 class _Walker:
-    def __init__(self, on_message, on_damage, limit):
+    def __init__(self, on_message, on_damage, limit, wanted=None):
         self.on_message = on_message
+        self.wanted = wanted
         self.on_damage = on_damage
         self.limit = limit
         self.out = Walk()
@@ -291,8 +290,27 @@ class _Walker:
 
     def records(self, buf, pos, end, allowed, base=None, partial=False):
         """Walk buf[pos:end]; ``base`` the chunk's file offset (None: top level)."""
-        top = base is None
+        self._records(buf, pos, end, allowed, base, partial, base is None)
+
+    def _records(self, buf, pos, end, allowed, base, partial, top):
+        out = self.out
+        channels, counts, on_message = out.channels, out.counts, self.on_message
+        wanted = self.wanted
+        head, msg, msg_size = _HEAD.unpack_from, _MSG.unpack_from, _MSG.size
         while pos < end:
+            if pos + 9 <= end:          # the fast path: a message of a known channel
+                opcode, length = head(buf, pos)
+                nxt = pos + 9 + length
+                if opcode == 5 and msg_size <= length and nxt <= end:
+                    cid, seq, log, pub = msg(buf, pos + 9)
+                    if cid in channels:
+                        counts[cid] = counts.get(cid, 0) + 1
+                        if wanted is None or cid in wanted:
+                            on_message(cid, seq, log, pub, buf[pos + 9 + msg_size:nxt])
+                        pos = nxt
+                        if top:
+                            out.good_bytes = pos
+                        continue
             where = pos if top else base
             if pos + _HEAD.size > end:
                 if top:
@@ -327,16 +345,8 @@ class _Walker:
                 if opcode == Opcode.MESSAGE:
                     if length < _MSG.size:
                         raise DamagedData('message record shorter than its header')
-                    cid, seq, log, pub = _MSG.unpack_from(buf, body)
-                    if cid not in self.out.channels:
-                        raise DamagedData(f'message on unknown channel {cid}')
-                    self.out.counts[cid] = self.out.counts.get(cid, 0) + 1
-                    out = self.out
-                    if out.start_ns is None or log < out.start_ns:
-                        out.start_ns = log
-                    if out.end_ns is None or log > out.end_ns:
-                        out.end_ns = log
-                    self.on_message(cid, seq, log, pub, buf[body + _MSG.size:nxt])
+                    cid = _MSG.unpack_from(buf, body)[0]
+                    raise DamagedData(f'message on unknown channel {cid}')
                 elif opcode == Opcode.CHUNK:
                     self.chunk(buf, body, nxt, pos)
                 elif opcode == Opcode.SCHEMA:
@@ -375,17 +385,20 @@ class _Walker:
 
 
 def walk(buf, on_message: Callable = lambda *a: None, on_damage: Callable = lambda d: None,
-         max_decompressed: int = DEFAULT_MAX_DECOMPRESSED, schemas=None, channels=None
-         ) -> Walk:
+         max_decompressed: int = DEFAULT_MAX_DECOMPRESSED, schemas=None, channels=None,
+         wanted=None) -> Walk:
     """Walk the MCAP file in ``buf``; see the module docstring. BagError if it is no MCAP
     file, a chunk is over the decompression limit or uses an unknown compression.
 
     ``schemas`` and ``channels`` (by id) are known before the walk (recover: from the
     damaged file's summary, so a channel whose record was in a damaged chunk is not lost).
+    ``wanted``: the channel ids whose messages go to ``on_message`` (None: all); every
+    message is checked and counted all the same.
     """
     if len(buf) < len(MAGIC) or bytes(buf[:len(MAGIC)]) != MAGIC:
         raise BagError('not an MCAP file (bad magic)')
-    walker = _Walker(on_message, on_damage, int(max_decompressed))
+    walker = _Walker(on_message, on_damage, int(max_decompressed),
+                     None if wanted is None else frozenset(wanted))
     walker.out.schemas.update(schemas or {})
     walker.out.channels.update(channels or {})
     pos = len(MAGIC)
