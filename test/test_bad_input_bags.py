@@ -13,14 +13,10 @@ so; it keeps every message that checks out and nothing that does not.
 """
 
 import json
-import os
 import shutil
 import struct
 import subprocess
 import sys
-import tempfile
-import threading
-import time
 
 from mcap.writer import CompressionType
 import pytest
@@ -29,6 +25,7 @@ from pbc_formation.bag.errors import BagError
 from pbc_formation.bag.reader import BagReader
 from pbc_formation.cli import main
 
+from bad_input_cases import run_measured
 import bag_fixtures as bf
 
 MAX_SECONDS = 20.0
@@ -37,23 +34,10 @@ MAX_RSS_MB = 400.0
 
 def run_child(*args, timeout=60.0):
     """``python -m pbc_formation.cli ARGS`` in a child: (status, stdout, stderr, wall time
-    [s], peak RSS [MB]) of that child alone (``wait4``); killed after ``timeout`` s."""
-    with tempfile.TemporaryFile() as out, tempfile.TemporaryFile() as err:
-        start = time.monotonic()
-        proc = subprocess.Popen([sys.executable, '-m', 'pbc_formation.cli', *map(str, args)],
-                                stdout=out, stderr=err, stdin=subprocess.DEVNULL)
-        timer = threading.Timer(timeout, proc.kill)
-        timer.start()
-        try:
-            _, status, usage = os.wait4(proc.pid, 0)
-        finally:
-            timer.cancel()
-        proc.returncode = os.waitstatus_to_exitcode(status)
-        seconds = time.monotonic() - start
-        out.seek(0)
-        err.seek(0)
-        return (proc.returncode, out.read().decode(), err.read().decode(), seconds,
-                usage.ru_maxrss / 1024)
+    [s], peak RSS [MB]) of that child alone; killed after ``timeout`` s."""
+    m = run_measured([sys.executable, '-m', 'pbc_formation.cli', *map(str, args)],
+                     timeout=timeout, stdin=subprocess.DEVNULL)
+    return m.returncode, m.stdout, m.stderr, m.wall_s, m.peak_rss_mb
 
 
 def refused(*args, match):

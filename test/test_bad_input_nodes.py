@@ -7,21 +7,15 @@ memory (measured on the child process by ``wait4``).
 """
 
 from concurrent.futures import ThreadPoolExecutor
-import os
 from pathlib import Path
-import signal
-import subprocess
 import sys
-import tempfile
-import threading
-import time
 
 import pytest
 import yaml
 
 from pbc_formation.cli import main
 
-from bad_input_cases import apply_change
+from bad_input_cases import apply_change, run_measured
 
 ROOT = Path(__file__).resolve().parents[1]
 SIM = ROOT / 'config' / 'thesis_sim.yaml'
@@ -46,23 +40,8 @@ CHANGES = {
 
 def run_bounded(argv, env=None):
     """(exit status, stdout, stderr, wall s, max RSS kB) of a child, killed after the limit."""
-    out_path = Path(tempfile.mkstemp(prefix='pbc_nodes_', suffix='.out')[1])
-    err_path = Path(tempfile.mkstemp(prefix='pbc_nodes_', suffix='.err')[1])
-    with open(out_path, 'w') as out, open(err_path, 'w') as err:
-        t0 = time.monotonic()
-        proc = subprocess.Popen(argv, stdout=out, stderr=err, env=env, cwd=ROOT)
-        timer = threading.Timer(TIME_LIMIT_S, lambda: os.kill(proc.pid, signal.SIGKILL))
-        timer.start()
-        try:
-            _, status, usage = os.wait4(proc.pid, 0)
-        finally:
-            timer.cancel()
-        proc.returncode = os.waitstatus_to_exitcode(status)
-        wall = time.monotonic() - t0
-    text_out, text_err = out_path.read_text(), err_path.read_text()
-    out_path.unlink()
-    err_path.unlink()
-    return proc.returncode, text_out, text_err, wall, usage.ru_maxrss
+    m = run_measured(argv, timeout=TIME_LIMIT_S, env=env, cwd=ROOT)
+    return m.returncode, m.stdout, m.stderr, m.wall_s, m.peak_rss_mb * 1024.0
 
 
 def _exe(name):
