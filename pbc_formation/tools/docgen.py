@@ -75,7 +75,7 @@ cost the limit guards against:
 | values added by aliases | 10,000 |
 | nesting of lists and maps (an alias counts at the depth it expands to) | 32 |
 | items of a list other than `edges` (one entry per robot) | 2,364 |
-| fleet memory: about 10 + P dense N x N float64 matrices (P switching headings) and ~200 B per edge | 512 MiB |
+| fleet memory: ~10 + P dense N x N float64 matrices (P headings), ~200 B per edge | 512 MiB |
 
 The fleet check allows at most 2,363 robots on a ring or path graph with two headings and 1,655
 on a complete graph; its message states the limit and what the requested fleet would need. A
