@@ -3,6 +3,8 @@
 #   make demo    the thesis scenario through the ROS 2 nodes, bag in out/demo_bag, plots in out/plots
 #   make test    the test suite, on a per-run ROS domain, loopback discovery only
 #   make bench   every benchmarks/bench_*.py
+#   make mutate  mutation check of the core (tools/mutate.py; long, not part of make test)
+#   make results the experiment and simulation tables of docs/results.md (tools/results.py)
 #   make lint    flake8, if installed in .venv
 #   make lock    regenerate requirements-lock.txt from a fresh venv
 #   make clean   build products (make distclean also removes .venv)
@@ -22,7 +24,7 @@ LOCK_VENV := build/lock-venv
 ROS_ENV = ROS_DOMAIN_ID="$${ROS_DOMAIN_ID:-$$(( $$$$ % 100 + 1 ))}" \
 	ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST RMW_IMPLEMENTATION=rmw_fastrtps_cpp
 
-.PHONY: venv demo test bench lint lock clean distclean
+.PHONY: venv demo test bench mutate results lint lock clean distclean
 
 venv: $(STAMP)
 
@@ -53,6 +55,15 @@ test: venv
 
 bench: venv
 	@if [ -d benchmarks ]; then $(VPY) -m benchmarks; else echo 'no benchmarks'; fi
+
+# Each mutation of tools/mutate.py on a temporary copy of the package; every one must make
+# the core tests fail (about 1-2 minutes per mutation on 2 cores).
+mutate: venv
+	$(VPY) tools/mutate.py $(MUTATE_ARGS)
+
+# The comparison tables with the thesis (docs/results.md), printed as markdown.
+results: venv
+	$(VPY) tools/results.py $(RESULTS_ARGS)
 
 lint: venv
 	@if [ -x $(VENV)/bin/flake8 ]; then \

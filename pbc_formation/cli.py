@@ -97,13 +97,15 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _summary_text(s: dict) -> str:
     e = s['energy']
-    conv = f"yes, t_conv = {s['t_conv']:.3f} s" if s['converged'] else 'no'
+    reach = f"yes, t_conv = {s['t_conv']:.3f} s" if s['reached'] else 'no'
+    conv = 'yes' if s['converged'] else 'no'
+    mean = '-' if s['mean_error_m'] is None else f"{s['mean_error_m'] * 1000:.3f}"
     lines = [
         f"scheme {s['scheme']}  uncertainty {s['uncertainty']:+.2f}  seed {s['seed']}  "
         f"duration {s['duration']:g} s  (wall {s['wall_s']:.2f} s)",
-        f"converged (phi <= {s['phi_stop']:g}): {conv}",
+        f"reached (phi <= {s['phi_stop']:g}): {reach}  converged (reached, stopped): {conv}",
         f"phi_final {s['phi_final']:.3e} J  formation error {s['formation_error_m'] * 1000:.3f}"
-        f" mm  switches {s['switches']}",
+        f" mm  mean over the last part {mean} mm  switches {s['switches']}",
         'Theta_hat / Theta: ' + '  '.join(f'{h:.4f}/{t:.4f}' for h, t in
                                           zip(s['theta_hat_final'], s['theta_true'])),
         f"energy: V0 {e['V0']:.4g} J  V_final {e['V_final']:.4g} J  dissipated "

@@ -10,8 +10,10 @@ each batch is one call of :func:`pbc_formation.core.scenario.simulate_batch` (th
 advance together as arrays, each with its own supervisor, stop flag and energy ledger), and
 batches are spread over ``J`` worker processes. A diverging scenario is reported in its row
 (``diverged``) and never stops the others. Output: one CSV row per run and a summary per
-(scheme, uncertainty): convergence rate, t_conv median and 90th percentile, terminal error
-median and max.
+(scheme, uncertainty): convergence rate (``converged``: phi reached phi_stop and the
+practical stop holds; ``reached``: phi crossed phi_stop once), t_conv median and 90th
+percentile, terminal error median and max, and the median of ``mean_error_m`` (the
+formation error averaged over the last 10 s, the thesis' metric for runs that float).
 """
 
 from __future__ import annotations
@@ -31,8 +33,8 @@ from pbc_formation.core.errors import ConfigError
 __all__ = ['ROW_FIELDS', 'parse_seeds', 'parse_floats', 'auto_batch', 'run_sweep', 'summarise',
            'register']
 
-ROW_FIELDS = ('scheme', 'uncertainty', 'seed', 'converged', 't_conv', 'terminal_error_m',
-              'switches', 'energy_residual_rel', 'max_leak_rel', 'theta_hat_error_rel',
+ROW_FIELDS = ('scheme', 'uncertainty', 'seed', 'reached', 'converged', 't_conv',
+              'terminal_error_m', 'mean_error_m', 'switches', 'energy_residual_rel', 'max_leak_rel', 'theta_hat_error_rel',
               'diverged', 't_diverged')
 
 
@@ -76,8 +78,9 @@ def _rows(result, theta_true) -> list:
         v0 = e['V0'] if e['V0'] > 0 else float('nan')
         rows.append({
             'scheme': s['scheme'], 'uncertainty': s['uncertainty'], 'seed': s['seed'],
-            'converged': s['converged'], 't_conv': s['t_conv'],
-            'terminal_error_m': s['formation_error_m'], 'switches': s['switches'],
+            'reached': s['reached'], 'converged': s['converged'], 't_conv': s['t_conv'],
+            'terminal_error_m': s['formation_error_m'], 'mean_error_m': s['mean_error_m'],
+            'switches': s['switches'],
             'energy_residual_rel': e['residual'] / v0, 'max_leak_rel': e['max_leak'] / v0,
             'theta_hat_error_rel': float(np.max(np.abs(th_hat / theta_true - 1.0))),
             'diverged': s['diverged'], 't_diverged': s['t_diverged'],
@@ -159,8 +162,11 @@ def summarise(rows) -> list:
     for (scheme, u), rs in groups.items():
         tc = np.array([r['t_conv'] for r in rs if r['converged']], dtype=float)
         err = np.array([r['terminal_error_m'] for r in rs if not r['diverged']], dtype=float)
+        mean = np.array([r['mean_error_m'] for r in rs if r['mean_error_m'] is not None],
+                        dtype=float)
         out.append({
             'scheme': scheme, 'uncertainty': u, 'runs': len(rs),
+            'reached': int(sum(r['reached'] for r in rs)),
             'converged': int(sum(r['converged'] for r in rs)),
             'convergence_rate': float(np.mean([r['converged'] for r in rs])),
             'diverged': int(sum(r['diverged'] for r in rs)),
@@ -168,6 +174,7 @@ def summarise(rows) -> list:
             't_conv_p90': float(np.percentile(tc, 90)) if tc.size else None,
             'error_median_m': float(np.median(err)) if err.size else None,
             'error_max_m': float(np.max(err)) if err.size else None,
+            'mean_error_median_m': float(np.median(mean)) if mean.size else None,
         })
     return out
 
@@ -178,14 +185,16 @@ def _fmt(v, scale=1.0, fmt='.2f'):
 
 def summary_table(summary) -> str:
     """The thesis comparison as a text table."""
-    lines = ['scheme  U      runs  conv   rate   div  t_conv med  t_conv p90  err med [mm]'
-             '  err max [mm]']
+    lines = ['scheme  U      runs  reach  conv   rate   div  t_conv med  t_conv p90  '
+             'err med [mm]  err max [mm]  mean err med [mm]']
     for s in summary:
         lines.append(f"{s['scheme']:<7} {s['uncertainty']:+.2f}  {s['runs']:>4}  "
-                     f"{s['converged']:>4}  {100 * s['convergence_rate']:5.1f}%  "
+                     f"{s['reached']:>5}  {s['converged']:>4}  "
+                     f"{100 * s['convergence_rate']:5.1f}%  "
                      f"{s['diverged']:>3}  {_fmt(s['t_conv_median']):>10}  "
                      f"{_fmt(s['t_conv_p90']):>10}  {_fmt(s['error_median_m'], 1e3, '.3f'):>12}"
-                     f"  {_fmt(s['error_max_m'], 1e3, '.3f'):>12}")
+                     f"  {_fmt(s['error_max_m'], 1e3, '.3f'):>12}"
+                     f"  {_fmt(s['mean_error_median_m'], 1e3, '.3f'):>17}")
     return '\n'.join(lines)
 
 

@@ -5,6 +5,8 @@ from the plant's true dynamics under each control law must equal (or bound) -b_s
 A sign error in any law or in the adaptation breaks these tests.
 """
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -15,6 +17,7 @@ from pbc_formation.core.formation import Formation, edges_for, laplacian, shape_
 MASS = np.array([6.7, 3.4, 3.4, 4.2])
 INERTIA = np.array([0.1, 0.4, 0.075, 0.2])
 THETA = MASS * np.array([0.1, 0.25, 0.12, 0.075])
+CONFIG = Path(__file__).resolve().parents[1] / 'config'
 
 
 def _formation():
@@ -28,6 +31,11 @@ def _dvdt(scheme, gains, theta_hat, rng):
                            mass_hat=MASS * 0.5)
     x, y, th = rng.normal(size=4), rng.normal(size=4), rng.uniform(-3, 3, 4)
     v, w = rng.normal(size=4), rng.normal(size=4) * 2
+    # the controller's own adaptation rate: its update over a unit step of a copy
+    probe = make_controller(scheme, gains.replace(predict=False), form, theta_hat,
+                            mass_hat=MASS * 0.5)
+    probe.step(0.3, x, y, th, v, w, 1.0)
+    theta_hat_dot = probe.state.theta_hat - theta_hat
     dt = 1e-9   # adaptation step negligible: Theta_hat is the value below
     out = ctrl.step(0.3, x, y, th, v, w, dt)
     th_hat = ctrl.state.theta_hat
@@ -38,8 +46,9 @@ def _dvdt(scheme, gains, theta_hat, rng):
     dkappa = np.sum(MASS * v * der[dyn.V])
     dv = dkappa + dphi
     if scheme == 'apbvc':
-        theta_hat_dot = gains.gamma * w * w * v          # the law under test, SPEC (3.10)
         dv += np.sum((THETA - th_hat) * (-theta_hat_dot)) / gains.gamma
+    else:
+        np.testing.assert_array_equal(theta_hat_dot, 0.0)   # nominal: no adaptation
     leak = np.sum(v * (THETA - th_hat) * w * w)
     return dv, -gains.b_s * np.sum(v * v), leak
 
@@ -52,13 +61,23 @@ def test_apbvc_energy_identity_exact():
         assert dv == pytest.approx(diss, rel=1e-9, abs=1e-9)
 
 
-def test_apbvc_opposite_sign_would_break_identity():
-    """Theta_hat' = -gamma w^2 v (the wrong sign) leaves a residual 2 v Theta_tilde w^2."""
-    rng = np.random.default_rng(1)
-    g = Gains(k_s=500, b_s=300, gamma=3.0)
-    dv, diss, leak = _dvdt('apbvc', g, THETA * 0.2, rng)
-    wrong = dv + 2 * leak     # the estimation term with the flipped sign
-    assert abs(wrong - diss) > 1e-3
+@pytest.mark.parametrize('impl', ['vector', 'scalar'])
+def test_apbvc_energy_audit_of_a_run(impl):
+    """The run's own energy ledger: V(t) - V(0) + D(t) stays within 1 % of V(0) for APBVC
+    (Theta_hat adapted by the controller's law), while the nominal PBVC with the same
+    estimates leaks (the audit is not tautological)."""
+    from pbc_formation.core.config import load_config
+    from pbc_formation.core.scenario import simulate_batch
+    cfg = load_config(CONFIG / 'thesis_sim.yaml', duration=4.0)
+    res = {}
+    for scheme in ('apbvc', 'pbvc'):
+        force = 'scalar' if impl == 'scalar' else 'vector'
+        s = simulate_batch(cfg, scheme, [0.8], [3], record=False, impl=force).summaries[0]
+        res[scheme] = s['energy']
+    assert abs(res['apbvc']['residual']) <= 0.01 * res['apbvc']['V0']
+    assert res['apbvc']['max_leak'] <= 0.01 * res['apbvc']['V0']
+    # measured: |residual| 0.27 J (APBVC) and 11.1 J (PBVC) of V0 = 2330 J
+    assert abs(res['pbvc']['residual']) > 10 * abs(res['apbvc']['residual'])
 
 
 @pytest.mark.parametrize('scheme', ['pbvc', 'pbsc'])

@@ -15,8 +15,11 @@ them (their log time when the bag has no ``/clock``).
 
 Summary: t_conv = first frame time with phi <= phi_stop, phi computed from the mocap frames
 (5.3) when the run info has k_s, offsets and edges (``t_conv_source = 'mocap'``), else from the
-energy topic; terminal formation error from the last mocap frame (translation removed) and its
-mean over the last 5 s [m]; switches from the last diagnostics; Theta_hat final vs true; the
+energy topic (``reached``); ``converged``: reached and the controller's last diagnostics say
+stopped (the practical stop holds; without diagnostics, reached); terminal formation error
+from the last mocap frame (translation removed), its mean over the last 5 s and
+``mean_error_m``, its mean over the last 10 s or the last quarter of a shorter run (the
+window of the simulator's summaries, core.scenario.mean_error_start) [m]; switches from the last diagnostics; Theta_hat final vs true; the
 energy balance from ``sim/energy``; message counts and rates (per second of sim time).
 """
 
@@ -30,6 +33,7 @@ import numpy as np
 
 from pbc_formation.bag.errors import BagError
 from pbc_formation.bag.reader import BagReader
+from pbc_formation.core.scenario import mean_error_start
 
 __all__ = ['analyze_bag', 'load_run', 'summary_table', 'summary_text', 'BagRun']
 
@@ -314,10 +318,12 @@ def analyze_bag(path, run: BagRun | None = None) -> dict:
                 run.energy_topic
     err = run.formation_error()
     duration = float(run.t[-1])
-    mean_last = None
+    mean_last = mean_err = None
     if err is not None:
         window = run.t >= duration - _LAST_WINDOW
         mean_last = float(np.mean(err[window]))
+        mean_err = float(np.mean(err[run.t >= mean_error_start(duration) - 1e-9]))
+    stopped = str(run.diagnostics.get('stopped', '')).lower()
     energy = None
     V, D, R = (run.energy_column(k) for k in ('V', 'dissipated', 'residual'))
     if V is not None and D is not None and len(V):
@@ -340,12 +346,14 @@ def analyze_bag(path, run: BagRun | None = None) -> dict:
         'pose_source': run.pose_source,
         'duration': duration,
         'phi_stop': phi_stop,
-        'converged': t_conv is not None,
+        'reached': t_conv is not None,
+        'converged': t_conv is not None and stopped != 'false',
         't_conv': t_conv,
         't_conv_source': source,
         'phi_final': phi_final,
         'formation_error_m': float(err[-1]) if err is not None else None,
         'mean_error_last5_m': mean_last,
+        'mean_error_m': mean_err,
         'switches': int(switches) if switches not in (None, '') and
         str(switches).isdigit() else None,
         'theta_hat_final': theta_hat,
@@ -367,14 +375,16 @@ def _fmt(value, spec='.4g', scale=1.0, unit=''):
 
 def summary_text(s: dict) -> str:
     """Human-readable summary of one bag."""
-    conv = f"yes, t_conv = {s['t_conv']:.3f} s ({s['t_conv_source']})" if s['converged'] \
+    conv = f"yes, t_conv = {s['t_conv']:.3f} s ({s['t_conv_source']})" if s['reached'] \
         else 'no'
+    conv += '; converged (stopped): ' + ('yes' if s['converged'] else 'no')
     lines = [f"{s['bag']}: scheme {s['scheme']}  uncertainty {s['uncertainty']}  seed "
              f"{s['seed']}  robots {','.join(s['robots'])}  duration {s['duration']:.3f} s",
-             f"converged (phi <= {_fmt(s['phi_stop'])}): {conv}",
+             f"reached (phi <= {_fmt(s['phi_stop'])}): {conv}",
              f"phi_final {_fmt(s['phi_final'], '.3e')} J  formation error "
              f"{_fmt(s['formation_error_m'], '.3f', 1000)} mm  mean over last 5 s "
-             f"{_fmt(s['mean_error_last5_m'], '.3f', 1000)} mm  switches {_fmt(s['switches'])}"]
+             f"{_fmt(s['mean_error_last5_m'], '.3f', 1000)} mm  mean_error_m "
+             f"{_fmt(s['mean_error_m'], '.3f', 1000)} mm  switches {_fmt(s['switches'])}"]
     if s['theta_hat_final'] is not None:
         true = s['theta_true'] or [None] * len(s['theta_hat_final'])
         lines.append('Theta_hat / Theta: ' + '  '.join(
@@ -394,10 +404,12 @@ def summary_text(s: dict) -> str:
 
 _ROWS = [('scheme', 'scheme', None), ('uncertainty', 'uncertainty', None),
          ('robots', 'robots', None), ('duration [s]', 'duration', '.3f'),
-         ('converged', 'converged', None), ('t_conv [s]', 't_conv', '.3f'),
+         ('reached', 'reached', None), ('converged', 'converged', None),
+         ('t_conv [s]', 't_conv', '.3f'),
          ('phi_final [J]', 'phi_final', '.3e'),
          ('terminal error [mm]', 'formation_error_m', '.3f'),
          ('mean error last 5 s [mm]', 'mean_error_last5_m', '.3f'),
+         ('mean error [mm]', 'mean_error_m', '.3f'),
          ('switches', 'switches', None), ('energy residual [J]', None, '+.3g'),
          ('messages', None, None)]
 

@@ -30,7 +30,13 @@ from pbc_formation.core.energy import EnergyLedger, lyapunov
 from pbc_formation.core.estimation import PoseNoise, VelocityEstimator
 from pbc_formation.core.formation import laplacian_columns, potential_floats
 
-__all__ = ['SimResult', 'simulate', 'simulate_batch', 'first_crossing']
+__all__ = ['SimResult', 'simulate', 'simulate_batch', 'first_crossing', 'MEAN_ERROR_WINDOW',
+           'mean_error_start', 'mean_error_first', 'run_metrics']
+
+#: The thesis' metric for runs that do not converge (Sec. 5.2): the average Euclidean norm
+#: of the formation error over the run's last part, the last 10 s (or the last quarter of a
+#: shorter run).
+MEAN_ERROR_WINDOW = 10.0
 
 
 @dataclass
@@ -58,6 +64,28 @@ def first_crossing(t, values, threshold):
     return np.where(found, t[idx], np.nan)
 
 
+def mean_error_start(duration: float) -> float:
+    """Start [s] of the window of ``mean_error_m``: the last :data:`MEAN_ERROR_WINDOW`
+    seconds of a run of ``duration``, or its last quarter if that is shorter."""
+    return float(duration) - min(MEAN_ERROR_WINDOW, 0.25 * float(duration))
+
+
+def mean_error_first(duration: float, dt: float) -> int:
+    """Index of the first sample (period ``dt``) in the window of ``mean_error_m``."""
+    return int(math.ceil(mean_error_start(duration) / dt - 1e-9))
+
+
+def run_metrics(t_conv, diverged, stopped, err_sum, err_count) -> dict:
+    """The thesis' metrics of one run: ``reached`` (phi crossed phi_stop at least once),
+    ``converged`` (reached, and the practical stop holds at the end: the supervisor
+    stopped and did not restart), ``mean_error_m`` (the formation error averaged over the
+    window of :func:`mean_error_start`, from its sum and sample count)."""
+    reached = bool(np.isfinite(t_conv)) and not bool(diverged)
+    mean = float(err_sum / err_count) if err_count > 0 else math.nan
+    return {'reached': reached, 'converged': reached and bool(stopped),
+            'mean_error_m': mean if math.isfinite(mean) and not diverged else None}
+
+
 class _Setup:
     """Everything a run needs, built once from the config (shared by both loops)."""
 
@@ -83,6 +111,7 @@ class _Setup:
         self.dt = cfg.control_period
         self.sub = cfg.substeps
         self.steps = int(round(duration / self.dt))
+        self.k_mean = mean_error_first(duration, self.dt)
         self.gamma = gains.gamma if scheme == 'apbvc' else None
         self.pos_std, self.yaw_std = v['mocap.position_noise'], v['mocap.yaw_noise']
         # per scenario: its noise does not depend on the batch (both loops)
@@ -144,7 +173,8 @@ def simulate_batch(cfg: Config, scheme: str | None = None, uncertainties=None, s
             'uncertainty': float(uncertainties[i]),
             'seed': int(seeds[i]),
             'duration': duration,
-            'converged': bool(np.isfinite(t_conv[i])) and not diverged[i],
+            **run_metrics(t_conv[i], diverged[i], ctrl.state.stopped[i], fin['err_sum'][i],
+                          fin['err_count']),
             't_conv': None if not np.isfinite(t_conv[i]) else float(t_conv[i]),
             'phi_final': float(fin['phi'][i]),
             'phi_stop': gains.phi_stop,
@@ -228,11 +258,16 @@ def _loop_batch(su: _Setup, record: bool) -> dict:
     u_r = np.zeros((b, n))
     z_prev = state[:, dyn.Z].copy()
     phi = val = None
+    err_sum = np.zeros(b)
+    k_mean = su.k_mean
     with np.errstate(all='ignore'):
         for k in range(k_rec):
             t = k * dt
             x, y, th = state[:, dyn.X], state[:, dyn.Y], state[:, dyn.TH]
             phi, val = true_energy(state, ctrl.state.theta_hat)
+            error = form.error(x, y) if record or k >= k_mean else None
+            if k >= k_mean:
+                err_sum = err_sum + error
             z = state[:, dyn.Z]
             res = ledger.update(val, sum_robots(z - z_prev), ctrl.gains.b_s)
             z_prev = z
@@ -256,6 +291,8 @@ def _loop_batch(su: _Setup, record: bool) -> dict:
             if k < steps:
                 out = ctrl.step(t, mx, my, mth, mv, mw, dt)
                 u_s, u_r = su.saturate(out.u_s, out.u_r)
+                if su.limit is not None:
+                    ctrl.applied(u_s)
                 if diverged.any():
                     u_s = np.where(diverged[:, None], 0.0, u_s)
                     u_r = np.where(diverged[:, None], 0.0, u_r)
@@ -264,7 +301,7 @@ def _loop_batch(su: _Setup, record: bool) -> dict:
                                         ('v', state[:, dyn.V]), ('w', state[:, dyn.W]),
                                         ('theta_hat', ctrl.state.theta_hat), ('u_s', u_s),
                                         ('u_r', u_r)),
-                            phi, val, ledger, res, form.error(x, y), ctrl.state)
+                            phi, val, ledger, res, error, ctrl.state)
             if k == steps:
                 break
             new = dyn.integrate_hold(state, u_s, u_r, dt, su.sub, mass, inertia, theta)
@@ -272,7 +309,7 @@ def _loop_batch(su: _Setup, record: bool) -> dict:
     return {'series': series, 't_conv': t_conv, 'diverged': diverged, 't_div': t_div,
             'phi': phi, 'V': val, 'error': form.error(state[:, dyn.X], state[:, dyn.Y]),
             'v0': ledger.v0, 'dissipated': ledger.dissipated, 'residual': ledger.residual,
-            'max_leak': ledger.max_leak}
+            'max_leak': ledger.max_leak, 'err_sum': err_sum, 'err_count': k_rec - k_mean}
 
 
 def _loop_single(su: _Setup, record: bool) -> dict:
@@ -335,10 +372,15 @@ def _loop_single(su: _Setup, record: bool) -> dict:
     rec = {nm: [] for nm in _VEC_NAMES + _SCAL_NAMES} if record else None
     val = v0
     step_floats = ctrl.step_floats if su.limit is None else None
+    err_sum = 0.0
+    k_mean = su.k_mean
     with np.errstate(all='ignore'):
         for k in range(steps + 1):
             t = k * dt
             phi, val = energy(xs, ys, vs, th_hat)
+            err_k = error(xs, ys) if record or k >= k_mean else None
+            if k >= k_mean:
+                err_sum += err_k
             dz = 0.0
             for a, c in zip(zs, z_prev):
                 dz += a - c
@@ -373,6 +415,7 @@ def _loop_single(su: _Setup, record: bool) -> dict:
                 else:
                     out = ctrl.step(t, mx, my, mth, mv, mw, dt)
                     u_s, u_r = su.saturate(out.u_s, out.u_r)
+                    ctrl.applied(u_s)
                     u_s, u_r = u_s.ravel().tolist(), u_r.ravel().tolist()
                 if diverged:
                     us = [0.0] * n
@@ -385,7 +428,7 @@ def _loop_single(su: _Setup, record: bool) -> dict:
                                 ('theta_hat', th_hat), ('u_s', us), ('u_r', ur)):
                     rec[nm].append(arr)
                 for nm, val_k in (('phi', phi), ('V', val), ('D', dissipated),
-                                  ('residual', residual), ('error', error(xs, ys)),
+                                  ('residual', residual), ('error', err_k),
                                   ('sigma', ctrl.state.sigma.item()),
                                   ('stopped', ctrl.state.stopped.item())):
                     rec[nm].append(val_k)
@@ -405,7 +448,7 @@ def _loop_single(su: _Setup, record: bool) -> dict:
     return {'series': series, 't_conv': one(t_conv), 'diverged': np.array([diverged]),
             't_div': one(t_div), 'phi': one(phi), 'V': one(val), 'error': one(error(xs, ys)),
             'v0': one(v0), 'dissipated': one(dissipated), 'residual': one(residual),
-            'max_leak': one(max_leak)}
+            'max_leak': one(max_leak), 'err_sum': one(err_sum), 'err_count': steps + 1 - k_mean}
 
 
 def simulate(cfg: Config, scheme: str | None = None, uncertainty: float | None = None,

@@ -245,7 +245,8 @@ def simulate_velocity_batch(cfg, scheme: str | None = None, uncertainties=None, 
     from pbc_formation.core.controllers import make_controller
     from pbc_formation.core.energy import EnergyLedger, lyapunov
     from pbc_formation.core.estimation import PoseNoise, VelocityEstimator
-    from pbc_formation.core.scenario import SimResult, first_crossing, record_step
+    from pbc_formation.core.scenario import (SimResult, first_crossing, mean_error_first,
+                                             record_step, run_metrics)
 
     scheme = scheme or cfg.scheme
     v = cfg.values
@@ -334,6 +335,8 @@ def simulate_velocity_batch(cfg, scheme: str | None = None, uncertainties=None, 
                 tl = np.where(diverged[:, None] | ~np.isfinite(tl), 0.0, tl)
                 tr = np.where(diverged[:, None] | ~np.isfinite(tr), 0.0, tr)
                 u_s, u_r = drive.body_wrench(tl, tr, fleet.wheel_radius, fleet.half_track)
+                if limit is not None:
+                    ctrl.applied(u_s)
                 v_cmd, w_cmd = integ.step(tl, tr, dt)
             fields = () if not record else (
                 ('x', x), ('y', y), ('th', th), ('v', state[:, dyn.V]),
@@ -357,13 +360,15 @@ def simulate_velocity_batch(cfg, scheme: str | None = None, uncertainties=None, 
     wall = time.perf_counter() - wall0
     tgrid = np.arange(k_rec) * dt
     t_conv = first_crossing(tgrid, series['phi'], gains.phi_stop)
+    k_mean = mean_error_first(duration, dt)
     limited = np.max(integ.limited, axis=-1) / max(steps, 1)
     summaries = []
     for i in range(b):
         summaries.append({
             'scheme': scheme, 'uncertainty': float(uncertainties[i]), 'seed': int(seeds[i]),
             'duration': duration,
-            'converged': bool(np.isfinite(t_conv[i])) and not diverged[i],
+            **run_metrics(t_conv[i], diverged[i], ctrl.state.stopped[i],
+                          np.sum(series['error'][k_mean:, i]), k_rec - k_mean),
             't_conv': None if not np.isfinite(t_conv[i]) else float(t_conv[i]),
             'phi_final': float(series['phi'][-1, i]), 'phi_stop': gains.phi_stop,
             'formation_error_m': float(series['error'][-1, i]),

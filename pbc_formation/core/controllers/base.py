@@ -257,6 +257,11 @@ class Controller(abc.ABC):
                 st.t_last_switch = np.where(resume, t, st.t_last_switch)
         return newly
 
+    def applied(self, u_s) -> None:
+        """The s-side force [N] (..., N) the plant received for the last step's output,
+        after the driver's saturation (``wheel_torque_limit``); schemes that estimate from
+        the applied force (RPBSC's equivalent control) use it. Others ignore it."""
+
     @abc.abstractmethod
     def step(self, t: float, x, y, th, v, w, dt: float) -> ControlOutput:
         """Compute (u_s, u_r) from the measurement at time ``t``; ``dt`` is the period."""

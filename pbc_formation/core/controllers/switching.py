@@ -236,6 +236,13 @@ class RPBSC(PBSC):
         self.state.extra['prev'] = (np.array(v, dtype=float), np.array(u_s, dtype=float),
                                     self.state.theta_hat * w * w)
 
+    def applied(self, u_s) -> None:
+        """The leak estimate of the next step uses the force the plant received (the
+        saturated u_s when a wheel torque limit is set), not the one computed."""
+        prev = self.state.extra.get('prev')
+        if prev is not None:
+            self.state.extra['prev'] = (prev[0], np.array(u_s, dtype=float), prev[2])
+
     def _sliding_r(self, v, w):
         gn = self.gains
         y = v * w * w
