@@ -186,7 +186,7 @@ class SyntheticSuite(Node):
         status = DiagnosticStatus(name='pbc_formation/controller', message='running')
         conv = phi <= self.phi_stop
         values = {'scheme': 'synthetic', 'uncertainty': '0.0', 'sigma': '0', 'switches': '0',
-                  'converged': str(conv).lower(), 't_conv': '', 'stopped': 'false',
+                  'converged': str(conv).lower(), 't_conv': '', 'stopped': str(conv).lower(),
                   'phi': repr(phi), 'robots': ','.join(self.robots)}
         status.values = [KeyValue(key=k, value=v) for k, v in values.items()]
         arr.status = [status]

@@ -145,6 +145,9 @@ PARAMETERS = {p.name: p for p in [
        'uncertainty)', 'kg m'),
     _p('uncertainty', 'float', 0.0, 'U: estimates = true * (1 - U); negative over-estimates',
        '', -9.0, 1.0, read_only=True, hi_open=True),
+    _p('uncertainty_scope', 'str', 'theta', 'what U applies to: theta (m, I and Theta = m d '
+       'each by (1 - U)) or parameters (m, I and the offset d each by (1 - U): Theta_hat = '
+       '(1 - U)^2 Theta)', choices=('theta', 'parameters'), read_only=True),
     _p('scheme', 'str', 'apbvc', 'control scheme', choices=tuple(SCHEMES)),
     _p('graph', 'str', 'ring', 'formation graph', choices=GRAPH_PRESETS + ('explicit',),
        read_only=True),
@@ -178,6 +181,10 @@ PARAMETERS = {p.name: p for p in [
        'adds it, the stop and switching tests allow for it', 'm', 0.0, 1.0),
     _p('mocap.yaw_noise', 'float', 0.0, 'mocap yaw noise (std): the simulator adds it, the '
        'switching tests allow for it', 'rad', 0.0, 1.0),
+    _p('supervisor.pose_predict', 'str', 'auto', 'the supervisor\'s pose average is carried '
+       'forward between steps with the measured twist (twist), or not (none); auto: twist '
+       'unless the velocities are differentiated from the same poses',
+       choices=('auto', 'twist', 'none')),
     _p('noise_allowance', 'bool', True, 'the stop and switching tests allow for the '
        'declared mocap noise (core/noise.py); false: they test the poses as measured'),
     _p('velocity.source', 'str', 'plant', 'plant (ground truth / odometry) or differentiate '
@@ -490,7 +497,8 @@ class Config:
         u = v['uncertainty'] if uncertainty is None else uncertainty
         return self.fleet.estimates(u, mass=v.get('estimated_mass'),
                                     inertia=v.get('estimated_inertia'),
-                                    theta=v.get('estimated_theta'))
+                                    theta=v.get('estimated_theta'),
+                                    scope=v['uncertainty_scope'])
 
     def gains(self, scheme: str | None = None) -> Gains:
         """The :class:`Gains` of ``scheme`` (default: the configured scheme)."""
@@ -511,7 +519,9 @@ class Config:
                   final_heading=v.get('final_heading', float('nan')),
                   predict=v['zoh_compensation'], sliding=v['robust.sliding'],
                   turn_time=v['switching.turn_time'],
-                  pose_predict=v['velocity.source'] != 'differentiate')
+                  pose_predict=v['velocity.source'] != 'differentiate'
+                  if v['supervisor.pose_predict'] == 'auto'
+                  else v['supervisor.pose_predict'] == 'twist')
         if not v['noise_allowance']:
             return Gains(**kw)
         # the stop and switching tests see measured poses: allow for the declared noise

@@ -90,11 +90,13 @@ class Fleet:
         return self.mass * self.com_offset
 
     def estimates(self, uncertainty: float = 0.0, *, mass=None, inertia=None,
-                  theta=None) -> 'Estimates':
+                  theta=None, scope: str = 'theta') -> 'Estimates':
         """Estimated inertial parameters: true value times (1 - U), unless given explicitly.
 
         ``uncertainty`` U in [-9, 1): U = 0.8 under-estimates by 80 %, U = -0.8
-        over-estimates by 80 %.
+        over-estimates by 80 %. ``scope`` 'theta': m, I and Theta = m d each by (1 - U) (d
+        exact); 'parameters': m, I and the offset d each by (1 - U), so that
+        Theta_hat = m_hat d_hat = (1 - U)^2 Theta.
         """
         u = float(uncertainty)
         if not np.isfinite(u) or u >= 1.0 or u < -9.0:
@@ -104,7 +106,8 @@ class Fleet:
             'estimated_mass', mass, self.n, positive=True)
         i_hat = self.inertia * f if inertia is None else as_robot_array(
             'estimated_inertia', inertia, self.n, positive=True)
-        th_hat = self.theta * f if theta is None else as_robot_array(
+        f_theta = f * f if scope == 'parameters' else f
+        th_hat = self.theta * f_theta if theta is None else as_robot_array(
             'estimated_theta', theta, self.n)
         return Estimates(mass=m_hat, inertia=i_hat, theta=th_hat)
 
