@@ -34,8 +34,8 @@ __all__ = ['ROW_FIELDS', 'parse_seeds', 'parse_floats', 'auto_batch', 'run_sweep
            'register']
 
 ROW_FIELDS = ('scheme', 'uncertainty', 'seed', 'reached', 'converged', 't_conv',
-              'terminal_error_m', 'mean_error_m', 'switches', 'energy_residual_rel', 'max_leak_rel', 'theta_hat_error_rel',
-              'diverged', 't_diverged')
+              'terminal_error_m', 'mean_error_m', 'switches', 'energy_residual_rel',
+              'max_leak_rel', 'theta_hat_error_rel', 'diverged', 't_diverged')
 
 
 def parse_seeds(text: str) -> list:

@@ -105,15 +105,29 @@ MUTATIONS = [
        'cross = [(vi * wi) * q for', 'cross = [0.0 * (vi * wi) * q for'),
 ]
 
-# the core tests, the benchmark left out (timing, not behaviour)
+# the core tests, the benchmark left out (timing, not behaviour), and the check that README
+# shows the current parameter table (documentation, not a law)
 TEST_GLOB = 'test_core_*.py'
 EXCLUDE = ('test_core_bench.py',)
+DESELECT = ('test/test_core_config.py::test_readme_parameter_table_is_current',)
+
+
+# run first (pytest -x stops at the first failure): the files that pin the laws and run in
+# seconds; the closed-loop tables last
+FIRST = ('test_core_supervisor.py', 'test_core_controllers.py', 'test_core_formation.py',
+         'test_core_dynamics.py', 'test_core_plant_kernel.py', 'test_core_scalar.py')
+LAST = ('test_core_thesis.py', 'test_core_experiment.py')
 
 
 def core_tests(root: Path = ROOT) -> list:
-    """Relative paths of the core test files."""
-    return sorted(f'test/{p.name}' for p in (root / 'test').glob(TEST_GLOB)
-                  if p.name not in EXCLUDE)
+    """Relative paths of the core test files, the fast law tests first."""
+    names = sorted(p.name for p in (root / 'test').glob(TEST_GLOB) if p.name not in EXCLUDE)
+
+    def rank(name):
+        if name in FIRST:
+            return (0, FIRST.index(name))
+        return (2, LAST.index(name)) if name in LAST else (1, name)
+    return [f'test/{n}' for n in sorted(names, key=rank)]
 
 
 def apply(text: str, mut: Mutation) -> str:
@@ -160,7 +174,7 @@ def run_tests(mut: Mutation | None, timeout: float) -> dict:
         _check_shadowing(copy)
         t0 = time.perf_counter()
         cmd = [sys.executable, '-m', 'pytest', '-x', '-q', '-p', 'no:cacheprovider',
-               '--no-header', '-rf'] + core_tests(copy)
+               '--no-header', '-rf'] + [f'--deselect={d}' for d in DESELECT] + core_tests(copy)
         try:
             proc = subprocess.run(cmd, cwd=copy, env=_env(copy), capture_output=True,
                                   text=True, timeout=timeout)
@@ -180,6 +194,7 @@ def main(argv=None) -> int:
     ap.add_argument('--only', help='comma-separated mutation names (substrings)')
     ap.add_argument('--no-baseline', action='store_true')
     ap.add_argument('--timeout', type=float, default=900.0, help='per run [s]')
+    ap.add_argument('--jobs', type=int, default=1, help='mutations run at once')
     args = ap.parse_args(argv)
     muts = MUTATIONS
     if args.only:
@@ -198,12 +213,13 @@ def main(argv=None) -> int:
             print(f'mutate: the unmutated core tests fail ({base["first_failure"]})',
                   file=sys.stderr)
             return 1
+    from concurrent.futures import ThreadPoolExecutor
     rows = []
-    for m in muts:
-        r = run_tests(m, args.timeout)
-        rows.append((m, r))
-        print(f'{"caught" if r["caught"] else "MISSED"}  {r["wall_s"]:5.0f} s  {m.name}  '
-              f'{r["first_failure"]}', flush=True)
+    with ThreadPoolExecutor(max_workers=max(1, args.jobs)) as pool:
+        for m, r in zip(muts, pool.map(lambda m: run_tests(m, args.timeout), muts)):
+            rows.append((m, r))
+            print(f'{"caught" if r["caught"] else "MISSED"}  {r["wall_s"]:5.0f} s  {m.name}  '
+                  f'{r["first_failure"]}', flush=True)
     print()
     print('| mutation | file | caught | first failing test | time [s] |')
     print('|---|---|---|---|---|')

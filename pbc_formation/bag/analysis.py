@@ -19,8 +19,9 @@ energy topic (``reached``); ``converged``: reached and the controller's last dia
 stopped (the practical stop holds; without diagnostics, reached); terminal formation error
 from the last mocap frame (translation removed), its mean over the last 5 s and
 ``mean_error_m``, its mean over the last 10 s or the last quarter of a shorter run (the
-window of the simulator's summaries, core.scenario.mean_error_start) [m]; switches from the last diagnostics; Theta_hat final vs true; the
-energy balance from ``sim/energy``; message counts and rates (per second of sim time).
+window of the simulator's summaries, core.scenario.mean_error_start) [m]; switches from the
+last diagnostics; Theta_hat final vs true; the energy balance from ``sim/energy``; message
+counts and rates (per second of sim time).
 """
 
 from __future__ import annotations
