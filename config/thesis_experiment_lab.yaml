@@ -57,7 +57,7 @@
     switching:
       k_s: 75.0                           # thesis
       phi_stop: 0.01                      # thesis
-      b_s: 10.0                           # fitted: PBSC average error (with turn_time)
+      b_s: 9.0                            # fitted: PBSC average error (with turn_time)
       k_p: 2.0
       k_d: 0.5
       turn_time: 1.0                      # fitted: PBSC average error (leak during the turn)

@@ -55,3 +55,14 @@ def test_adaptive_converges(lab):
     for s in _runs(lab, 'apbvc'):
         assert s['converged'] and s['formation_error_m'] < 0.01, s
         assert s['t_conv'] <= 8.0 * 1.5, s     # the thesis: about 8 s
+
+
+def test_nominal_switching_floats_and_robust_converges(lab):
+    """30 s: RPBSC converges below 1 cm; PBSC never converges and its average error is at
+    least of the thesis' order (3.44 cm / 1.5; at 30 s some runs are still far off, and
+    over 10 seeds at 40 s its error ranges 1.4-7.7 cm, docs/results.md)."""
+    for s in _runs(lab, 'rpbsc', 30.0):
+        assert s['converged'] and s['formation_error_m'] < 0.01, s
+    for s in _runs(lab, 'pbsc', 30.0):
+        assert not s['converged'], s
+        assert 100 * s['mean_error_m'] >= 3.44 / 1.5, s

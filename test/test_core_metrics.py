@@ -61,3 +61,27 @@ def test_simulate_json_and_sweep_rows(capsys, tmp_path):
     rows, _ = run_sweep(SIM, ['pbvc'], [0.8], [0], duration=2.0)
     assert {'reached', 'converged', 'mean_error_m', 'terminal_error_m'} <= set(ROW_FIELDS)
     assert rows[0]['mean_error_m'] == pytest.approx(s['mean_error_m'], rel=1e-9)
+
+
+def test_dissipation_state_balances_the_kinetic_energy():
+    """The plant's quadrature state z (D = b_s sum z) against its own kinetic energy: under
+    pure damping u_s = -b_s v (w = 0), kappa + b_s z stays at kappa(0) for the numpy
+    right-hand side (rk4_step) and for the plant kernel (integrate_hold)."""
+    from pbc_formation.core import dynamics as dyn
+    mass, inertia, theta = np.array([3.4, 4.2]), np.array([0.1, 0.2]), np.array([0.3, 0.2])
+    b_s, dt = 2.0, 1e-3
+    for step in ('rk4', 'kernel'):
+        st = dyn.make_state(np.zeros(2), np.zeros(2), np.zeros(2), np.array([2.0, -1.5]),
+                            np.zeros(2))
+        kappa0 = 0.5 * np.sum(mass * st[dyn.V] ** 2)
+        for _ in range(500):
+            u_s = -b_s * st[dyn.V]
+            if step == 'rk4':
+                st = dyn.rk4_step(st, u_s, np.zeros(2), dt, mass, inertia, theta)
+            else:
+                st = dyn.integrate_hold(st, u_s, np.zeros(2), dt, 1, mass, inertia, theta)
+        kappa = 0.5 * np.sum(mass * st[dyn.V] ** 2)
+        assert kappa < 0.8 * kappa0
+        # the held force leaves an O(dt) balance error (1.1e-4 measured); z = int |v| would
+        # be off by ~40 %
+        assert kappa + b_s * np.sum(st[dyn.Z]) == pytest.approx(kappa0, rel=1e-3), step

@@ -8,7 +8,7 @@ package, the tests and the configs are copied to a temporary directory, the muta
 applied to the copy (the working files are never edited), and the core tests
 (``test/test_core_*.py`` but the benchmark) run against the copy (``PYTHONPATH`` first, so the
 copy shadows the editable install; checked before the first run). A mutation is caught when
-pytest reports a failure. The table printed at the end names the first failing test.
+pytest reports a failure (a run that times out is not caught). The table printed at the end names the first failing test.
 The unmutated copy must pass first (``--no-baseline`` skips that run).
 
 Both implementations of a law are mutated where there are two (the vector controllers and the
@@ -185,7 +185,7 @@ def run_tests(mut: Mutation | None, timeout: float) -> dict:
     failed = [ln.split(' ', 1)[1].split(' - ')[0] for ln in out.splitlines()
               if ln.startswith('FAILED ') or ln.startswith('ERROR ')]
     return {'rc': rc, 'wall_s': wall, 'first_failure': failed[0] if failed else
-            ('timeout' if rc == -1 else ''), 'caught': rc != 0}
+            ('timeout' if rc == -1 else ''), 'caught': rc > 0}
 
 
 def main(argv=None) -> int:

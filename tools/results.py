@@ -125,6 +125,7 @@ DISTURBANCES = [
     ('no mocap noise', {'mocap.position_noise': 0.0, 'mocap.yaw_noise': 0.0}),
     ('velocities from the plant (no differentiation)', {'velocity.source': 'plant'}),
     ('no wheel torque limit', {'wheel_torque_limit': None}),
+    ('RPBSC sliding: the literal sgn (not the equivalent control)', {'robust.sliding': 'sgn'}),
 ]
 
 
