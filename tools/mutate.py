@@ -8,8 +8,9 @@ package, the tests and the configs are copied to a temporary directory, the muta
 applied to the copy (the working files are never edited), and the core tests
 (``test/test_core_*.py`` but the benchmark) run against the copy (``PYTHONPATH`` first, so the
 copy shadows the editable install; checked before the first run). A mutation is caught when
-pytest reports a failure (a run that times out is not caught). The table printed at the end names the first failing test.
-The unmutated copy must pass first (``--no-baseline`` skips that run).
+pytest reports a failure (a run that times out is not caught). The table printed at the end
+names the first failing test. The unmutated copy must pass first
+(``--no-baseline`` skips that run).
 
 Both implementations of a law are mutated where there are two (the vector controllers and the
 scalar fast path of ``controllers/scalar.py``; the plant's numpy right-hand side): a
