@@ -30,8 +30,8 @@ import numpy as np
 from pbc_formation.core import dynamics as dyn
 from pbc_formation.core.config import Config
 from pbc_formation.core.controllers import make_controller
-from pbc_formation.core.drive import (body_wrench, brake_torques, wheel_torques,
-                                      wheel_torques_floats)
+from pbc_formation.core.drive import (body_wrench, brake_torques, saturate_pair,
+                                      wheel_torques, wheel_torques_floats)
 from pbc_formation.core.errors import ConfigError
 from pbc_formation.core.energy import EnergyLedger, lyapunov
 from pbc_formation.core.estimation import VelocityEstimator, add_pose_noise, noise_rng
@@ -436,6 +436,12 @@ class ControllerBackend:
             out = self.ctrl.step(t, x, y, th, v, w, dt)
             u_s, u_r, phi = out.u_s, out.u_r, out.phi
             tau_l, tau_r = wheel_torques(u_s, u_r, fl.wheel_radius, fl.half_track)
+        limit = cfg.values.get('wheel_torque_limit')
+        if limit is not None:
+            # the drivers saturate (ratio kept): RPBSC's leak estimate uses the force the
+            # plant receives, as the headless loop does (core.controllers.Controller.applied)
+            sat_l, sat_r, _ = saturate_pair(tau_l, tau_r, limit)
+            self.ctrl.applied(body_wrench(sat_l, sat_r, fl.wheel_radius, fl.half_track)[0])
         first = self.last_ns is None
         self.last_ns = stamp_ns
         self.t = t
