@@ -85,14 +85,17 @@ def build_parser() -> argparse.ArgumentParser:
 def _summary_text(s: dict) -> str:
     from pbc_formation.core.textfmt import number, seconds, signed
     e = s['energy']
-    conv = f"yes, t_conv = {seconds(s['t_conv'])}" if s['converged'] else 'no'
+    reach = f"yes, t_conv = {seconds(s['t_conv'])}" if s['reached'] else 'no'
+    conv = 'yes' if s['converged'] else 'no'
     lines = [
         f"scheme {s['scheme']}  uncertainty {signed(s['uncertainty'])}  seed "
         f"{number(s['seed'], 'd')}  duration {number(s['duration'], 'g', 's')}  "
         f"(wall {number(s['wall_s'], '.2f', 's')})",
-        f"converged (phi <= {number(s['phi_stop'], 'g', 'J')}): {conv}",
+        f"reached (phi <= {number(s['phi_stop'], 'g', 'J')}): {reach}  converged (reached, "
+        f"stopped): {conv}",
         f"phi_final {s['phi_final']:.3e} J  formation error {s['formation_error_m'] * 1000:.3f}"
-        f" mm  switches {s['switches']}",
+        f" mm  mean over the last part {number(s['mean_error_m'], '.3f', 'mm', scale=1000)}"
+        f"  switches {s['switches']}",
         'Theta_hat / Theta: ' + '  '.join(f'{h:.4f}/{t:.4f}' for h, t in
                                           zip(s['theta_hat_final'], s['theta_true'])),
         f"energy: V0 {e['V0']:.4g} J  V_final {e['V_final']:.4g} J  dissipated "
