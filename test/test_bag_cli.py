@@ -78,7 +78,7 @@ def test_analyze_of_a_bag_without_run_info_reads_the_bag_or_says_unknown(tmp_pat
     first = out.splitlines()[:3]
     assert 'scheme unknown' in first[0] and 'robots 4 (names unknown)' in first[0], first
     assert 'seed unknown' in first[0] and 'uncertainty unknown' in first[0], first
-    assert first[1] == 'converged: unknown (no phi_stop in the bag)', first
+    assert first[1] == 'reached: unknown (no phi_stop in the bag)', first
     assert 'None' not in out and 'robot1' not in out
     assert re.search(r'duration 2\.000 s', first[0]), first
 

@@ -124,7 +124,7 @@ def _link_cases():
 # Pages that other branches add (docs/security.md: DDS defaults; docs/results.md: the thesis
 # comparison). The README links them already; until they are merged a link to one of them
 # is skipped, never passed. Delete this set once both files are in the repository.
-PENDING_PAGES = {'docs/results.md'}
+PENDING_PAGES = set()
 
 
 @pytest.mark.parametrize('doc,target', _link_cases(),
@@ -454,11 +454,13 @@ def test_numbers_for_people():
 def test_simulate_summary_has_no_raw_values():
     from pbc_formation.cli import _summary_text
     s = {'scheme': 'pbvc', 'uncertainty': 0.8, 'seed': 3, 'duration': 20.0, 'wall_s': 1.2345,
-         'converged': False, 't_conv': None, 'phi_stop': 1e-5, 'phi_final': 0.0123,
-         'formation_error_m': 0.0034, 'switches': 0, 'theta_hat_final': [0.1],
+         'reached': False, 'converged': False, 't_conv': None, 'phi_stop': 1e-5,
+         'phi_final': 0.0123, 'formation_error_m': 0.0034, 'mean_error_m': None,
+         'switches': 0, 'theta_hat_final': [0.1],
          'theta_true': [0.5], 'diverged': True, 't_diverged': 14.804166666666667,
          'energy': {'V0': 100.0, 'V_final': 1.0, 'dissipated': 98.0, 'residual': -1.0,
                     'max_leak': 0.5}}
     text = _summary_text(s)
     assert 'None' not in text and '14.804166' not in text, text
-    assert 'DIVERGED at t = 14.804 s' in text and 'converged (phi <= 1e-05 J): no' in text
+    assert 'DIVERGED at t = 14.804 s' in text and 'reached (phi <= 1e-05 J): no' in text
+    assert 'converged (reached, stopped): no' in text and 'last part unknown' in text
