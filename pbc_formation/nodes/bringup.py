@@ -90,6 +90,7 @@ class Suite:
         for node in self.nodes:
             self.executor.add_node(node)
         self.recorder = None
+        self.foxglove = None     # run --foxglove: the BridgeThread serving this suite
         self.cpu_s = None
 
     def ready(self) -> bool:
@@ -192,7 +193,11 @@ class Suite:
         return np.asarray(rec['t']), np.asarray(rec['phi'])
 
     def close(self) -> None:
-        """Close the recorder, destroy the nodes and shut the executor down."""
+        """Close the Foxglove server and the recorder, destroy the nodes and shut the
+        executor down."""
+        if self.foxglove is not None:
+            self.foxglove.close()
+            self.foxglove = None
         if self.recorder is not None:
             self.recorder.close()
             self.recorder = None
@@ -239,7 +244,7 @@ def _recorder_class():
 def run_suite(config, *, context=None, lockstep: bool = True, scheme=None, uncertainty=None,
               seed=None, duration=None, executor: str | None = None, record: str | None = None,
               controller_overrides=None, keep_suite: bool = False, driver_output=None,
-              torques: str | None = None, velocities: str | None = None):
+              torques: str | None = None, velocities: str | None = None, foxglove=None):
     """Bring the suite up, run it, return ``(summary, (t, phi))`` (and the suite if kept).
 
     With ``context=None`` a private context is initialised and shut down here; a given
@@ -250,6 +255,8 @@ def run_suite(config, *, context=None, lockstep: bool = True, scheme=None, uncer
     controller's ``velocity.topic``; None: the config file's values, where ``auto`` (the
     default) means the fleet messages in a lock-step run without ``record`` (nothing outside
     the process reads the per-robot topics) and the per-robot topics up to 8 robots else.
+    ``foxglove=(host, port)`` serves the run to the Foxglove app while it runs
+    (:class:`~pbc_formation.nodes.foxglove.BridgeThread`, kept as ``suite.foxglove``).
     """
     import rclpy
     from rclpy.context import Context
@@ -294,6 +301,10 @@ def run_suite(config, *, context=None, lockstep: bool = True, scheme=None, uncer
                                  'driver_output': cfg.values['driver.output']})
             suite.executor.add_node(suite.recorder)
             suite.nodes.append(suite.recorder)
+        if foxglove is not None:
+            from pbc_formation.nodes.foxglove import BridgeThread, announce
+            suite.foxglove = BridgeThread(context, *foxglove)
+            announce(suite.foxglove.url)
         summary = suite.run()
         series = suite.phi_series()
         if keep_suite:
@@ -333,6 +344,8 @@ def register(subparsers) -> None:
     run.add_argument('--driver-output', choices=('effort', 'velocity'), default=None,
                      help='drivers command torques (effort) or cmd_vel twists to a '
                           'velocity-controlled base (default: driver.output of the file)')
+    from pbc_formation.nodes.foxglove import add_foxglove_argument
+    add_foxglove_argument(run)
     run.set_defaults(func=_cmd_run)
 
 
@@ -346,7 +359,7 @@ def _cmd_run(args) -> int:
                            uncertainty=args.uncertainty, seed=args.seed,
                            duration=args.duration, executor=args.executor, record=args.record,
                            driver_output=args.driver_output, torques=args.torques,
-                           velocities=args.velocities)
+                           velocities=args.velocities, foxglove=args.foxglove)
     if args.record:
         summary['record'] = args.record
     if args.json:

@@ -41,7 +41,7 @@ from pbc_formation.bag.runinfo import complete_run_info
 from pbc_formation.bag.schema import message_class
 from pbc_formation.bag.writer import BagWriter, qos_dict
 
-__all__ = ['Recorder', 'SUITE_TOPICS', 'is_suite_topic', 'main']
+__all__ = ['Recorder', 'SUITE_TOPICS', 'is_suite_topic', 'subscription_qos', 'main']
 
 #: (name suffix, type) of every topic the suite publishes; '/clock' must match exactly.
 SUITE_TOPICS = (
@@ -72,6 +72,21 @@ def is_suite_topic(name: str, msgtype: str) -> bool:
         elif name.endswith(suffix):
             return True
     return False
+
+
+def subscription_qos(offered, depth: int) -> QoSProfile:
+    """The QoS that matches every publisher of ``offered`` (their QoS profiles): best effort
+    if any publisher is best effort, transient local if every one offers it; keep-last
+    ``depth``."""
+    best_effort = any(q.reliability == ReliabilityPolicy.BEST_EFFORT for q in offered)
+    latched = bool(offered) and all(q.durability == DurabilityPolicy.TRANSIENT_LOCAL
+                                    for q in offered)
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST, depth=depth,
+        reliability=(ReliabilityPolicy.BEST_EFFORT if best_effort
+                     else ReliabilityPolicy.RELIABLE),
+        durability=(DurabilityPolicy.TRANSIENT_LOCAL if latched
+                    else DurabilityPolicy.VOLATILE))
 
 
 def _policy_name(value) -> str:
@@ -171,15 +186,8 @@ class Recorder(Node):
             self.destroy_subscription(old)
 
     def _subscribe(self, name: str, msgtype: str, offered) -> None:
-        best_effort = any(q.reliability == ReliabilityPolicy.BEST_EFFORT for q in offered)
-        self._sub_best_effort[name] = best_effort
-        latched = all(q.durability == DurabilityPolicy.TRANSIENT_LOCAL for q in offered)
-        qos = QoSProfile(
-            history=HistoryPolicy.KEEP_LAST, depth=self._depth,
-            reliability=(ReliabilityPolicy.BEST_EFFORT if best_effort
-                         else ReliabilityPolicy.RELIABLE),
-            durability=(DurabilityPolicy.TRANSIENT_LOCAL if latched
-                        else DurabilityPolicy.VOLATILE))
+        qos = subscription_qos(offered, self._depth)
+        self._sub_best_effort[name] = qos.reliability == ReliabilityPolicy.BEST_EFFORT
         with self._lock:
             self.writer.add_topic(name, msgtype, [
                 qos_dict(_policy_name(q.reliability), _policy_name(q.durability),

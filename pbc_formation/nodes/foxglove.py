@@ -1,0 +1,495 @@
+"""Foxglove WebSocket server of the suite: ``pbc-formation run --foxglove`` and ``bridge``.
+
+``pbc-formation run ... --foxglove [HOST:]PORT`` serves the running suite;
+``pbc-formation bridge [--foxglove [HOST:]PORT] [--topics TOPIC ...] [--duration S]`` serves a
+suite running in other processes. Both are one :class:`FoxgloveBridge` node on the
+``foxglove-sdk`` server (Foxglove WebSocket protocol, subprotocol ``foxglove.sdk.v1``).
+
+State: one Foxglove channel per suite topic found in the ROS graph (a topic with a publisher
+and one type, :func:`~pbc_formation.nodes.recorder.is_suite_topic`, or the ``topics`` given),
+advertised with the topic's fully qualified name, encoding ``cdr`` and its ROS 2 message
+definition (schema encoding ``ros2msg``, the text rosbag2 embeds in a bag:
+:func:`pbc_formation.bag.schema.message_definition`); one raw DDS subscription per channel
+that a client subscribed to (``raw=True``: the CDR bytes the publisher sent go to the client
+undecoded; none while no client listens, so the controller's listener-only outputs stay off);
+one rclpy parameter client per ``controller`` and ``driver`` node of the graph.
+
+Parameters capability: a client lists (empty name list), reads and sets the parameters of
+those nodes, named ``<node's fully qualified name>.<parameter>`` (``/controller.
+time_varying.gamma``, ``/robot1/driver.driver.torque_limit``), over the nodes' standard
+``rcl_interfaces`` services: a set is the node's own ``set_parameters``, run on the node's
+executor between its callbacks, so it passes the node's validation (the YAML file's checks and
+the on-set callback); a refusal is a status message (level error) with the node's one-line
+reason, and the reply carries the value still in force.
+
+Binds 127.0.0.1 unless an address is given (``0.0.0.0``: every interface; anyone who reaches
+the port reads every topic and sets gains, the protocol has no authentication).
+"""
+
+from __future__ import annotations
+
+import argparse
+import ipaddress
+import sys
+import threading
+import time
+
+from rclpy.node import Node
+from rclpy.parameter import Parameter, parameter_value_to_python
+
+from pbc_formation import PbcError
+
+__all__ = ['FoxgloveBridge', 'BridgeThread', 'parse_address', 'register', 'DEFAULT_HOST',
+           'DEFAULT_PORT', 'PARAMETER_NODES', 'SUBPROTOCOL']
+
+DEFAULT_HOST = '127.0.0.1'
+DEFAULT_PORT = 8765
+PARAMETER_NODES = ('controller', 'driver')
+SUBPROTOCOL = 'foxglove.sdk.v1'
+MESSAGE_ENCODING = 'cdr'
+SCHEMA_ENCODING = 'ros2msg'
+SERVICE_TIMEOUT_S = 3.0      # one parameter service call
+QUEUE_DEPTH = 10             # of each forwarding subscription: a live view keeps the newest
+
+
+class FoxgloveError(PbcError):
+    """The server cannot start (address, port) or the SDK is missing."""
+
+
+def parse_address(text: str) -> tuple[str, int]:
+    """``[HOST:]PORT`` -> (host, port); argparse type of ``--foxglove``.
+
+    HOST: an IPv4 or IPv6 address (``[::1]:8765``) or ``localhost``; default 127.0.0.1.
+    PORT: 0..65535 (0: any free port, the one chosen is printed).
+    """
+    host, sep, port = text.rpartition(':')
+    if not sep:
+        host = DEFAULT_HOST
+    elif host.startswith('[') and host.endswith(']'):
+        host = host[1:-1]
+    if host == 'localhost':
+        host = DEFAULT_HOST
+    try:
+        ipaddress.ip_address(host)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f'--foxglove: invalid host {host!r} in {text!r}; allowed: an IP address or '
+            'localhost ([HOST:]PORT)') from None
+    try:
+        number = int(port)
+    except ValueError:
+        number = -1
+    if not 0 <= number <= 65535:
+        raise argparse.ArgumentTypeError(
+            f'--foxglove: invalid port {port!r} in {text!r}; allowed: an integer in '
+            '[0, 65535] ([HOST:]PORT)')
+    return host, number
+
+
+def url(host: str, port: int) -> str:
+    """``ws://host:port`` (IPv6 in brackets)."""
+    return f'ws://[{host}]:{port}' if ':' in host else f'ws://{host}:{port}'
+
+
+def _to_foxglove(foxglove, name: str, msg):
+    """A Foxglove parameter from an rcl_interfaces ParameterValue (floats keep their type)."""
+    from rcl_interfaces.msg import ParameterType as T
+    kind = msg.type
+    if kind == T.PARAMETER_NOT_SET:
+        return foxglove.Parameter(name)
+    value = parameter_value_to_python(msg)
+    if kind == T.PARAMETER_DOUBLE:
+        return foxglove.Parameter(name, value=float(value),
+                                  type=foxglove.ParameterType.Float64)
+    if kind == T.PARAMETER_DOUBLE_ARRAY:
+        return foxglove.Parameter(name, value=[float(v) for v in value],
+                                  type=foxglove.ParameterType.Float64Array)
+    if kind == T.PARAMETER_BYTE_ARRAY:
+        return foxglove.Parameter(name, value=bytes(value),
+                                  type=foxglove.ParameterType.ByteArray)
+    if isinstance(value, (list, tuple)) or hasattr(value, 'tolist'):
+        value = list(value)
+    return foxglove.Parameter(name, value=value)
+
+
+def _to_ros(name: str, value) -> Parameter:
+    """An rclpy Parameter from a Foxglove value; the node's checks judge it (an int for a
+    float parameter is converted there, as in files). TypeError: no ROS type holds it."""
+    if value is None:
+        return Parameter(name, Parameter.Type.NOT_SET)
+    if isinstance(value, list) and value and all(
+            isinstance(v, (int, float)) and not isinstance(v, bool) for v in value) and \
+            any(isinstance(v, float) for v in value):
+        value = [float(v) for v in value]      # [1, 2.5] from JSON: a float array
+    return Parameter(name, value=value)
+
+
+class _Listener:
+    """The foxglove-sdk ServerListener (its callbacks run on the SDK's threads)."""
+
+    def __init__(self, bridge):
+        self.bridge = bridge
+
+    def on_subscribe(self, client, channel):
+        self.bridge._client_subscribed(channel.topic, +1)
+
+    def on_unsubscribe(self, client, channel):
+        self.bridge._client_subscribed(channel.topic, -1)
+
+    def on_get_parameters(self, client, param_names, request_id=None):
+        return self.bridge.get_parameters(list(param_names))
+
+    def on_set_parameters(self, client, parameters, request_id=None):
+        return self.bridge.set_parameters(list(parameters))
+
+
+class FoxgloveBridge(Node):
+    """See the module docstring. ``topics``: names to serve (relative ones resolve in the
+    node's namespace; None: every suite topic); ``**kwargs`` go to :class:`rclpy.node.Node`.
+    The server listens once the constructor returns (:attr:`port`); :meth:`close` stops it.
+    """
+
+    def __init__(self, *, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT, topics=None,
+                 node_name: str = 'foxglove_bridge', discovery_period: float = 0.5,
+                 parameter_nodes=PARAMETER_NODES, **kwargs):
+        try:
+            import foxglove
+            from foxglove.websocket import Capability
+        except ImportError:
+            raise FoxgloveError('--foxglove: the foxglove-sdk package is not installed '
+                                '(pip install -r requirements.txt)') from None
+        super().__init__(node_name, **kwargs)
+        self._fg = foxglove
+        self._wanted = {self.resolve_topic_name(t) for t in topics} if topics else None
+        self._parameter_nodes = tuple(parameter_nodes)
+        self._lock = threading.Lock()
+        self._channels = {}           # topic -> foxglove Channel
+        self._types = {}              # topic -> ROS type
+        self._listeners = {}          # topic -> number of client subscriptions
+        self._subs = {}               # topic -> raw rclpy subscription
+        self._dirty = False
+        self._param_clients = {}      # node fully qualified name -> AsyncParameterClient
+        self._closed = False
+        self._fg_context = foxglove.Context()
+        self.host = host
+        try:
+            self.server = foxglove.start_server(
+                name='pbc_formation', host=host, port=int(port),
+                capabilities=[Capability.Parameters], server_listener=_Listener(self),
+                supported_encodings=[MESSAGE_ENCODING], context=self._fg_context)
+        except Exception as exc:  # noqa: BLE001 -- the SDK's bind errors: one line
+            super().destroy_node()
+            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            raise FoxgloveError(f'--foxglove {host}:{port}: cannot listen ({first})') from None
+        self.port = int(self.server.port)
+        self.url = url(host, self.port)
+        self._discover()
+        self._discovery_timer = self.create_timer(float(discovery_period), self._discover)
+        self._sync_timer = self.create_timer(0.05, self._sync_subscriptions)
+
+    # -- topics ------------------------------------------------------------------------------
+
+    @property
+    def advertised(self) -> dict:
+        """{topic: ROS type} of the channels advertised so far."""
+        with self._lock:
+            return dict(self._types)
+
+    def _discover(self) -> None:
+        """New suite topics (with a publisher) become channels; new nodes get clients."""
+        from pbc_formation.bag.schema import message_definition
+        from pbc_formation.nodes.recorder import is_suite_topic
+        if self._closed:
+            return
+        for name, types in self.get_topic_names_and_types():
+            if name in self._channels or len(types) != 1:
+                continue
+            msgtype = types[0]
+            if not (name in self._wanted if self._wanted is not None else
+                    is_suite_topic(name, msgtype)):
+                continue
+            if not self.get_publishers_info_by_topic(name):
+                continue
+            try:
+                text = message_definition(msgtype)
+            except PbcError as exc:
+                self.get_logger().warning(f'{name}: not served ({exc})',
+                                          throttle_duration_sec=10.0)
+                continue
+            schema = self._fg.Schema(name=msgtype, encoding=SCHEMA_ENCODING,
+                                     data=text.encode())
+            channel = self._fg.Channel(name, schema=schema, message_encoding=MESSAGE_ENCODING,
+                                       context=self._fg_context)
+            with self._lock:
+                self._channels[name] = channel
+                self._types[name] = msgtype
+        self._discover_nodes()
+
+    def _client_subscribed(self, topic: str, delta: int) -> None:
+        with self._lock:
+            self._listeners[topic] = max(0, self._listeners.get(topic, 0) + delta)
+            self._dirty = True
+
+    def _sync_subscriptions(self) -> None:
+        """Subscribe to the topics clients listen to, drop the others (executor thread)."""
+        from pbc_formation.bag.schema import message_class
+        from pbc_formation.nodes.recorder import subscription_qos
+        if not self._dirty or self._closed:
+            return
+        with self._lock:
+            self._dirty = False
+            wanted = {t for t, n in self._listeners.items() if n > 0 and t in self._channels}
+        for topic in list(self._subs):
+            if topic not in wanted:
+                self.destroy_subscription(self._subs.pop(topic))
+        for topic in wanted - set(self._subs):
+            offered = [p.qos_profile for p in self.get_publishers_info_by_topic(topic)]
+            qos = subscription_qos(offered, 1 if not offered else QUEUE_DEPTH)
+            log = self._channels[topic].log
+
+            def forward(data: bytes, log=log):
+                log(data)
+
+            self._subs[topic] = self.create_subscription(
+                message_class(self._types[topic]), topic, forward, qos, raw=True)
+
+    # -- parameters --------------------------------------------------------------------------
+
+    def _discover_nodes(self) -> None:
+        from rclpy.parameter_client import AsyncParameterClient
+        for name, namespace in self.get_node_names_and_namespaces():
+            if name not in self._parameter_nodes:
+                continue
+            fqn = f'{namespace.rstrip("/")}/{name}'
+            if fqn not in self._param_clients:
+                client = AsyncParameterClient(self, fqn)
+                with self._lock:
+                    self._param_clients[fqn] = client
+
+    def parameter_nodes(self) -> list[str]:
+        """Fully qualified names of the nodes whose parameters are served."""
+        with self._lock:
+            return sorted(self._param_clients)
+
+    def _client(self, node: str):
+        with self._lock:
+            return self._param_clients.get(node)
+
+    @staticmethod
+    def _wait(future, timeout_s: float = SERVICE_TIMEOUT_S):
+        """The result of a service future answered on the node's executor thread, or None."""
+        deadline = time.monotonic() + timeout_s
+        while not future.done():
+            if time.monotonic() > deadline:
+                future.cancel()
+                return None
+            time.sleep(0.002)
+        return future.result()
+
+    def _split(self, names) -> dict:
+        """{node: [parameter, ...]} of Foxglove names ``<node>.<parameter>`` (node names
+        have no dots); empty ``names``: every parameter of every node."""
+        out = {}
+        if not names:
+            for node in self.parameter_nodes():
+                client = self._client(node)
+                if client is None or not client.services_are_ready():
+                    continue
+                res = self._wait(client.list_parameters())
+                if res is not None:
+                    out[node] = sorted(res.result.names)
+            return out
+        for full in names:
+            node, sep, param = full.partition('.')
+            if sep and param:
+                out.setdefault(node, []).append(param)
+        return out
+
+    def get_parameters(self, names) -> list:
+        """Foxglove parameters of ``names`` (empty: all), read over the services (SDK
+        thread; blocks up to the service timeout per node)."""
+        out = []
+        for node, params in self._split(names).items():
+            client = self._client(node)
+            if client is None or not params:
+                continue
+            # the GetParameters service answers nothing at all when one name is declared
+            # but unset (optional parameters): ask for the types first, then the values
+            types = self._wait(client.get_parameter_types(params))
+            if types is None or len(types.types) != len(params):
+                continue        # an undeclared name: the service answers every type
+            have = [p for p, t in zip(params, types.types) if t != 0]
+            res = self._wait(client.get_parameters(have)) if have else None
+            values = dict(zip(have, res.values)) if res is not None else {}
+            for p in params:
+                if p in values:
+                    out.append(_to_foxglove(self._fg, f'{node}.{p}', values[p]))
+                elif p not in have:
+                    out.append(self._fg.Parameter(f'{node}.{p}'))
+        return out
+
+    def set_parameters(self, parameters) -> list:
+        """Set each parameter through its node's ``set_parameters`` service; a refusal is a
+        status message with the node's reason. Returns the values in force afterwards."""
+        names = []
+        for prm in parameters:
+            full = prm.name
+            names.append(full)
+            node, sep, param = full.partition('.')
+            client = self._client(node) if sep and param else None
+            if client is None:
+                self._refuse(f'{full}: no such parameter (served nodes: '
+                             f'{", ".join(self.parameter_nodes()) or "none yet"})')
+                continue
+            try:
+                ros = _to_ros(param, prm.get_value())
+            except (TypeError, ValueError):
+                self._refuse(f'{node}: {param}: invalid value {prm.get_value()!r}; allowed: '
+                             'a bool, integer, float, string or a list of one of them')
+                continue
+            res = self._wait(client.set_parameters([ros]))
+            if res is None or not res.results:
+                self._refuse(f'{node}: {param}: no answer from the node within '
+                             f'{SERVICE_TIMEOUT_S:g} s')
+                continue
+            result = res.results[0]
+            if not result.successful:
+                reason = (result.reason or 'refused').strip().splitlines()[0]
+                self._refuse(f'{node}: {reason}')
+        current = self.get_parameters(names)
+        if current:
+            self.server.publish_parameter_values(current)
+        return current
+
+    def _refuse(self, message: str) -> None:
+        self.get_logger().warning(f'parameter refused: {message}')
+        self.server.publish_status(message, self._fg.StatusLevel.Error)
+
+    # -- shutdown ----------------------------------------------------------------------------
+
+    def close(self) -> None:
+        """Stop the server (clients are disconnected) and drop the subscriptions
+        (idempotent)."""
+        if self._closed:
+            return
+        self._closed = True
+        self.server.stop()
+        for sub in self._subs.values():
+            self.destroy_subscription(sub)
+        self._subs.clear()
+        for channel in self._channels.values():
+            channel.close()
+
+    def destroy_node(self):
+        self.close()
+        return super().destroy_node()
+
+
+class BridgeThread:
+    """A :class:`FoxgloveBridge` in ``context`` spun by its own executor on a thread of its
+    own (``run --foxglove``): the forwarding callbacks stay off the suite's executor."""
+
+    def __init__(self, context, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT, **kwargs):
+        from pbc_formation.nodes.bringup import default_executor, make_executor
+        self.node = FoxgloveBridge(context=context, host=host, port=port, **kwargs)
+        self.context = context
+        self.executor = make_executor(default_executor(), context)
+        self.executor.add_node(self.node)
+        self._stop = threading.Event()
+        self.thread = threading.Thread(target=self._spin, name='foxglove-bridge', daemon=True)
+        self.thread.start()
+
+    @property
+    def url(self) -> str:
+        return self.node.url
+
+    def _spin(self) -> None:
+        while not self._stop.is_set() and self.context.ok():
+            try:
+                self.executor.spin_once(timeout_sec=0.1)
+            except Exception as exc:  # noqa: BLE001 -- context shut down under us
+                if self._stop.is_set() or not self.context.ok():
+                    return
+                self.node.get_logger().error(f'foxglove bridge: {exc}')
+
+    def close(self) -> None:
+        """Stop the server, then the thread, then destroy the node."""
+        self.node.server.stop()
+        self._stop.set()
+        self.thread.join(timeout=5.0)
+        self.executor.remove_node(self.node)
+        self.node.destroy_node()
+        self.executor.shutdown()
+
+
+def announce(bridge_url: str) -> None:
+    """The one parseable line on stderr: ``foxglove: serving ws://HOST:PORT``."""
+    print(f'foxglove: serving {bridge_url}', file=sys.stderr, flush=True)
+
+
+def add_foxglove_argument(parser, default=None) -> None:
+    """``--foxglove [HOST:]PORT`` (run, bridge)."""
+    parser.add_argument('--foxglove', type=parse_address, default=default,
+                        metavar='[HOST:]PORT',
+                        help='serve the topics and parameters to the Foxglove app over '
+                             f'WebSocket (host default {DEFAULT_HOST}; port 0: any free one)')
+
+
+def register(subparsers) -> None:
+    """Add ``bridge`` to the ``pbc-formation`` sub-commands."""
+    bridge = subparsers.add_parser(
+        'bridge', help='serve a suite running in other processes to the Foxglove app')
+    add_foxglove_argument(bridge, default=(DEFAULT_HOST, DEFAULT_PORT))
+    bridge.add_argument('--topics', nargs='+', metavar='TOPIC',
+                        help='topics to serve (default: every topic of the suite)')
+    bridge.add_argument('--duration', type=_positive_seconds, metavar='S',
+                        help='stop after S seconds of wall time (default: Ctrl-C / SIGTERM)')
+    bridge.set_defaults(func=_cmd_bridge)
+
+
+def _positive_seconds(text: str) -> float:
+    import math
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not (math.isfinite(value) and 0 < value <= 86400 * 365):
+        raise argparse.ArgumentTypeError(f'--duration: invalid value {text!r}; allowed: a '
+                                         'number of seconds in (0, 31536000]')
+    return value
+
+
+def _cmd_bridge(args) -> int:
+    import os
+    import signal
+
+    import rclpy
+    from rclpy.context import Context
+
+    from pbc_formation.nodes.bringup import default_executor, make_executor
+    os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    host, port = args.foxglove
+    context = Context()
+    rclpy.init(context=context, args=[])
+    stop = threading.Event()
+    previous = {sig: signal.signal(sig, lambda *_: stop.set())
+                for sig in (signal.SIGINT, signal.SIGTERM)}
+    node = executor = None
+    try:
+        node = FoxgloveBridge(context=context, host=host, port=port, topics=args.topics)
+        executor = make_executor(default_executor(), context)
+        executor.add_node(node)
+        announce(node.url)
+        deadline = None if args.duration is None else time.monotonic() + args.duration
+        while context.ok() and not stop.is_set() and (
+                deadline is None or time.monotonic() < deadline):
+            executor.spin_once(timeout_sec=0.1)
+    finally:
+        if node is not None:
+            node.destroy_node()
+        if executor is not None:
+            executor.shutdown()
+        rclpy.try_shutdown(context=context)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    return 0
