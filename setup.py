@@ -44,7 +44,9 @@ setup(
         (os.path.join('share', 'ament_index', 'resource_index', 'packages'),
             [os.path.join('resource', package_name)]),
         (os.path.join('share', package_name), ['package.xml']),
-        (os.path.join('share', package_name, 'config'), sorted(glob('config/*.yaml'))),
+        # parameter files and the Foxglove layout (config/foxglove_layout.json)
+        (os.path.join('share', package_name, 'config'),
+            sorted(glob('config/*.yaml') + glob('config/*.json'))),
     ],
     ext_modules=[plant_kernel],
     cmdclass={'build_ext': OptionalBuildExt},

@@ -89,10 +89,11 @@ def test_executables_installed_in_lib_package(colcon_install: Path) -> None:
 def test_share_has_package_xml_and_config(colcon_install: Path) -> None:
     share = colcon_install / 'share' / PACKAGE
     assert (share / 'package.xml').is_file()
-    expected = {p.name for p in (REPO / 'config').glob('*.yaml')}
-    assert expected, 'no config/*.yaml in the source tree'
-    installed = {p.name for p in (share / 'config').glob('*.yaml')}
-    assert installed == expected
+    for pattern in ('*.yaml', '*.json'):     # parameter files, the Foxglove layout
+        expected = {p.name for p in (REPO / 'config').glob(pattern)}
+        assert expected, f'no config/{pattern} in the source tree'
+        installed = {p.name for p in (share / 'config').glob(pattern)}
+        assert installed == expected
     marker = colcon_install / 'share' / 'ament_index' / 'resource_index' / 'packages' / PACKAGE
     assert marker.is_file()
 

@@ -6,7 +6,8 @@ suite running in other processes. Both are one :class:`FoxgloveBridge` node on t
 ``foxglove-sdk`` server (Foxglove WebSocket protocol, subprotocol ``foxglove.sdk.v1``).
 
 State: one Foxglove channel per suite topic found in the ROS graph (a topic with a publisher
-and one type, :func:`~pbc_formation.nodes.recorder.is_suite_topic`, or the ``topics`` given),
+and one type: the recorder's suite topics, ``formation/wheel_states`` and every
+``driver_status`` (:func:`served_topics`), or the ``topics`` given),
 advertised with the topic's fully qualified name, encoding ``cdr`` and its ROS 2 message
 definition (schema encoding ``ros2msg``, the text rosbag2 embeds in a bag:
 :func:`pbc_formation.bag.schema.message_definition`); one raw DDS subscription per channel
@@ -52,6 +53,14 @@ SERVICE_TIMEOUT_S = 3.0      # one parameter service call
 QUEUE_DEPTH = 10             # of each forwarding subscription: a live view keeps the newest
 
 
+def served_topics():
+    """(name suffix, type) of the topics served by default: the recorded suite topics plus
+    the fleet's wheel speeds and the drivers' heartbeats (live state, not recorded)."""
+    from pbc_formation.nodes.recorder import SUITE_TOPICS
+    return SUITE_TOPICS + (('/formation/wheel_states', 'sensor_msgs/msg/JointState'),
+                           ('/driver_status', 'diagnostic_msgs/msg/DiagnosticArray'))
+
+
 class FoxgloveError(PbcError):
     """The server cannot start (address, port) or the SDK is missing."""
 
@@ -63,18 +72,21 @@ def parse_address(text: str) -> tuple[str, int]:
     PORT: 0..65535 (0: any free port, the one chosen is printed).
     """
     host, sep, port = text.rpartition(':')
+    bracketed = host.startswith('[') and host.endswith(']')
     if not sep:
         host = DEFAULT_HOST
-    elif host.startswith('[') and host.endswith(']'):
+    elif bracketed:
         host = host[1:-1]
     if host == 'localhost':
         host = DEFAULT_HOST
     try:
+        if ':' in host and not bracketed:
+            raise ValueError('an IPv6 address needs brackets')
         ipaddress.ip_address(host)
     except ValueError:
         raise argparse.ArgumentTypeError(
-            f'--foxglove: invalid host {host!r} in {text!r}; allowed: an IP address or '
-            'localhost ([HOST:]PORT)') from None
+            f'--foxglove: invalid host {host!r} in {text!r}; allowed: an IP address '
+            '(IPv6 in brackets) or localhost ([HOST:]PORT)') from None
     try:
         number = int(port)
     except ValueError:
@@ -201,12 +213,13 @@ class FoxgloveBridge(Node):
         from pbc_formation.nodes.recorder import is_suite_topic
         if self._closed:
             return
+        table = served_topics()
         for name, types in self.get_topic_names_and_types():
             if name in self._channels or len(types) != 1:
                 continue
             msgtype = types[0]
             if not (name in self._wanted if self._wanted is not None else
-                    is_suite_topic(name, msgtype)):
+                    is_suite_topic(name, msgtype, table)):
                 continue
             if not self.get_publishers_info_by_topic(name):
                 continue

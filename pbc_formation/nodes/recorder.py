@@ -61,9 +61,10 @@ SUITE_TOPICS = (
 )
 
 
-def is_suite_topic(name: str, msgtype: str) -> bool:
-    """True if ``name`` (fully qualified) of ``msgtype`` is one of the suite's topics."""
-    for suffix, typ in SUITE_TOPICS:
+def is_suite_topic(name: str, msgtype: str, table=SUITE_TOPICS) -> bool:
+    """True if ``name`` (fully qualified) of ``msgtype`` is one of the suite's topics
+    (``table``: (name suffix, type) pairs)."""
+    for suffix, typ in table:
         if msgtype != typ:
             continue
         if suffix == '/clock':

@@ -7,7 +7,7 @@
 //        set: [{name, value}, ...]}. Connects offering both subprotocols (foxglove-sdk 0.30
 // accepts foxglove.sdk.v1 only, this client's library names foxglove.websocket.v1), waits for
 // the expected topics to be advertised, subscribes to every channel, decodes minMessages of
-// each `decode` topic with the advertised ros2msg schema, lists the parameters, applies each
+// each `decode` topic with the advertised ros2msg schema (and keeps the last one), lists the parameters, applies each
 // `set` (reply, statuses, readback), stays subscribed holdMs more, and prints one JSON
 // report on stdout. Every wait is bounded by timeoutMs; a failed wait ends the run with the
 // report so far and `error` set (exit status 1).
@@ -22,7 +22,7 @@ const plan = JSON.parse(process.argv[2]);
 const timeoutMs = plan.timeoutMs || 20000;
 const report = {
   subprotocol: null, serverInfo: null, channels: [], counts: {}, decoded: {},
-  parameters: null, sets: [], statuses: [], error: null,
+  parameters: null, sets: [], statuses: [], error: null, last: {},
 };
 const channels = new Map();     // channel id -> channel
 const subscriptions = new Map(); // subscription id -> channel
@@ -89,16 +89,21 @@ client.on('message', ({ subscriptionId, data }) => {
   if (!ch) { return; }
   report.counts[ch.topic] = (report.counts[ch.topic] || 0) + 1;
   const reader = readers.get(ch.topic);
-  const list = report.decoded[ch.topic];
-  if (reader && list.length < plan.minMessages) {
+  if (reader) {
+    let entry;
     try {
       const value = reader.readMessage(new Uint8Array(data.buffer, data.byteOffset,
         data.byteLength));
-      list.push({ bytes: data.byteLength, read: reader.lastReadByteLength(),
-        trailing: reader.lastReadHadTrailingBytes(), value });
+      const read = reader.lastReadByteLength();
+      const tail = Buffer.from(data.buffer, data.byteOffset + read, data.byteLength - read);
+      entry = { bytes: data.byteLength, read, trailing: reader.lastReadHadTrailingBytes(),
+        tail: tail.toString('hex'), value };
     } catch (err) {
-      list.push({ bytes: data.byteLength, error: String(err) });
+      entry = { bytes: data.byteLength, error: String(err) };
     }
+    const list = report.decoded[ch.topic];
+    if (list.length < plan.minMessages) { list.push(entry); }
+    report.last[ch.topic] = entry;
   }
   poke();
 });
