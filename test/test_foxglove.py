@@ -106,7 +106,7 @@ def _session(url: str, gamma: float) -> dict:
     return report
 
 
-def _check(report: dict, gamma: float, padded: bool = False) -> None:
+def _check(report: dict, gamma: float) -> None:
     assert report['subprotocol'] in ('foxglove.sdk.v1', 'foxglove.websocket.v1')
     assert 'parameters' in report['serverInfo']['capabilities']
     channels = {c['topic']: c for c in report['channels']}
@@ -119,16 +119,15 @@ def _check(report: dict, gamma: float, padded: bool = False) -> None:
         assert report['counts'][topic] >= 3
         for entry in report['decoded'][topic]:
             assert 'error' not in entry, (topic, entry)
-    # the CDR bytes as published: in process exactly the CDR length; across processes
-    # Fast DDS pads a serialized payload to a multiple of 4 bytes (markers: 773 -> 776),
-    # which the bridge forwards as it gets it (undecoded) -- nothing else may trail
+    # the CDR bytes as the bridge (a process of its own, also for run --foxglove) gets
+    # them, undecoded: Fast DDS pads a serialized payload to a multiple of 4 bytes between
+    # processes (markers: 773 -> 776); nothing else may trail
     for topic in ('/mocap/poses', '/formation/energy', '/formation/markers'):
         for e in report['decoded'][topic]:
-            if padded:
-                assert e['bytes'] % 4 == 0 and e['bytes'] - e['read'] < 4, (topic, e)
-                assert set(e['tail']) <= {'0'}, (topic, e)
-            else:
-                assert not e['trailing'], (topic, e)
+            assert e['bytes'] % 4 == 0 and e['bytes'] - e['read'] < 4, (topic, e)
+            assert set(e['tail']) <= {'0'}, (topic, e)
+    for topic in ('/mocap/poses', '/formation/energy'):      # fixed layouts: no padding
+        assert not any(e['trailing'] for e in report['decoded'][topic]), topic
     poses = report['decoded']['/mocap/poses'][0]['value']
     assert len(poses['poses']) == len(ROBOTS)
     assert poses['header']['frame_id'] == 'world'
@@ -168,7 +167,7 @@ def test_run_foxglove_serves_the_suite(servers):
 
 
 def test_bridge_serves_a_suite_in_another_process(servers):
-    _check(_session(servers['bridge'], 62.5), 62.5, padded=True)
+    _check(_session(servers['bridge'], 62.5), 62.5)
 
 
 def _listen_addresses(port: int) -> list[str]:
@@ -213,6 +212,7 @@ def test_server_binds_loopback_by_default(tmp_path):
     ['bridge', '--foxglove', '127.0.0.1:http'],
     ['bridge', '--foxglove', ':'],
     ['bridge', '--foxglove', '192.0.2.1:0', '--duration', '1'],     # not an address here
+    ['run', '--config', str(CONFIG), '--foxglove', '192.0.2.1:0'],
 ])
 def test_bad_foxglove_argument_is_one_line_exit_2(args):
     proc = subprocess.run(EXE + args, cwd=REPO, stdin=subprocess.DEVNULL, capture_output=True,

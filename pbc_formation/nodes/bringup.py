@@ -90,7 +90,7 @@ class Suite:
         for node in self.nodes:
             self.executor.add_node(node)
         self.recorder = None
-        self.foxglove = None     # run --foxglove: the BridgeThread serving this suite
+        self.foxglove = None     # run --foxglove: the BridgeProcess serving this suite
         self.cpu_s = None
 
     def ready(self) -> bool:
@@ -255,8 +255,8 @@ def run_suite(config, *, context=None, lockstep: bool = True, scheme=None, uncer
     controller's ``velocity.topic``; None: the config file's values, where ``auto`` (the
     default) means the fleet messages in a lock-step run without ``record`` (nothing outside
     the process reads the per-robot topics) and the per-robot topics up to 8 robots else.
-    ``foxglove=(host, port)`` serves the run to the Foxglove app while it runs
-    (:class:`~pbc_formation.nodes.foxglove.BridgeThread`, kept as ``suite.foxglove``).
+    ``foxglove=(host, port)`` serves the run to the Foxglove app while it runs (a bridge
+    process, :class:`~pbc_formation.nodes.foxglove.BridgeProcess`, kept as ``suite.foxglove``).
     """
     import rclpy
     from rclpy.context import Context
@@ -276,6 +276,10 @@ def run_suite(config, *, context=None, lockstep: bool = True, scheme=None, uncer
         torques = 'fleet'
     if velocities is None and fast and cfg.values['velocity.topic'] == 'auto':
         velocities = 'fleet'
+    bridge = None
+    if foxglove is not None:    # first: a bad address fails before any node starts
+        from pbc_formation.nodes.foxglove import BridgeProcess
+        bridge = BridgeProcess(*foxglove)
     own = context is None
     if own:
         context = Context()
@@ -288,6 +292,7 @@ def run_suite(config, *, context=None, lockstep: bool = True, scheme=None, uncer
                                  'duration': duration, 'driver.output': driver_output,
                                  'torque_output': torques, 'torque_input': torques,
                                  'velocity.topic': velocities})
+        suite.foxglove = bridge
         if record:
             cls = _recorder_class()
             if cls is None:
@@ -301,16 +306,14 @@ def run_suite(config, *, context=None, lockstep: bool = True, scheme=None, uncer
                                  'driver_output': cfg.values['driver.output']})
             suite.executor.add_node(suite.recorder)
             suite.nodes.append(suite.recorder)
-        if foxglove is not None:
-            from pbc_formation.nodes.foxglove import BridgeThread, announce
-            suite.foxglove = BridgeThread(context, *foxglove)
-            announce(suite.foxglove.url)
         summary = suite.run()
         series = suite.phi_series()
         if keep_suite:
             return summary, series, suite
         return summary, series
     finally:
+        if suite is None and bridge is not None:
+            bridge.close()
         if suite is not None and not keep_suite:
             suite.close()
         if own and not keep_suite:

@@ -40,7 +40,7 @@ from rclpy.parameter import Parameter, parameter_value_to_python
 
 from pbc_formation import PbcError
 
-__all__ = ['FoxgloveBridge', 'BridgeThread', 'parse_address', 'register', 'DEFAULT_HOST',
+__all__ = ['FoxgloveBridge', 'BridgeProcess', 'parse_address', 'register', 'DEFAULT_HOST',
            'DEFAULT_PORT', 'PARAMETER_NODES', 'SUBPROTOCOL']
 
 DEFAULT_HOST = '127.0.0.1'
@@ -398,46 +398,74 @@ class FoxgloveBridge(Node):
         return super().destroy_node()
 
 
-class BridgeThread:
-    """A :class:`FoxgloveBridge` in ``context`` spun by its own executor on a thread of its
-    own (``run --foxglove``): the forwarding callbacks stay off the suite's executor."""
+class BridgeProcess:
+    """``pbc-formation bridge`` in a child process, serving this process's suite over DDS
+    (``run --foxglove``). Forwarding ~5,000 messages/s through Python callbacks in the
+    control process would share its interpreter lock with the control loop (measured: p50
+    pose-to-torque latency 0.6 -> 1.6 ms with a thread); in a process of its own, the suite
+    pays only the DDS delivery to one more reader. The child's stderr is copied to ours;
+    the constructor returns once the server listens (:attr:`url`), or raises
+    :class:`FoxgloveError` with the child's one-line reason."""
 
-    def __init__(self, context, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT, **kwargs):
-        from pbc_formation.nodes.bringup import default_executor, make_executor
-        self.node = FoxgloveBridge(context=context, host=host, port=port, **kwargs)
-        self.context = context
-        self.executor = make_executor(default_executor(), context)
-        self.executor.add_node(self.node)
-        self._stop = threading.Event()
-        self.thread = threading.Thread(target=self._spin, name='foxglove-bridge', daemon=True)
-        self.thread.start()
+    def __init__(self, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT,
+                 timeout_s: float = 30.0):
+        import subprocess
+        address = f'[{host}]:{port}' if ':' in host else f'{host}:{port}'
+        self.proc = subprocess.Popen(
+            [sys.executable, '-m', 'pbc_formation.cli', 'bridge', '--foxglove', address],
+            stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+            text=True, errors='replace')
+        self.url = None
+        self._early = []             # the child's lines before it listens
+        self._ready = threading.Event()
+        self._copier = threading.Thread(target=self._copy, name='foxglove-stderr',
+                                        daemon=True)
+        self._copier.start()
+        if not self._ready.wait(timeout_s):
+            self.close()
+            raise FoxgloveError(f'--foxglove {address}: the server did not start within '
+                                f'{timeout_s:g} s')
+        if self.url is None:         # the child ended first: its one-line reason
+            self.proc.wait()
+            last = next((ln.strip() for ln in reversed(self._early) if ln.strip()), '')
+            raise FoxgloveError(last.split('error: ', 1)[-1] or
+                                f'--foxglove {address}: exit status {self.proc.returncode}')
 
-    @property
-    def url(self) -> str:
-        return self.node.url
+    def _copy(self) -> None:
+        """Copy the child's stderr to ours from the ``foxglove: serving`` line on (the lines
+        before it too, once it came; on a failed start they make the reason)."""
+        for line in self.proc.stderr:
+            if self.url is None:
+                if line.startswith(ANNOUNCE):
+                    sys.stderr.writelines(self._early + [line])
+                    sys.stderr.flush()
+                    self.url = line[len(ANNOUNCE):].strip()
+                    self._ready.set()
+                else:
+                    self._early = (self._early + [line])[-100:]
+                continue
+            sys.stderr.write(line)
+        self._ready.set()
 
-    def _spin(self) -> None:
-        while not self._stop.is_set() and self.context.ok():
+    def close(self, timeout_s: float = 10.0) -> None:
+        """SIGTERM (the bridge stops its server and exits), then wait; kill if it hangs."""
+        import subprocess
+        if self.proc.poll() is None:
+            self.proc.terminate()
             try:
-                self.executor.spin_once(timeout_sec=0.1)
-            except Exception as exc:  # noqa: BLE001 -- context shut down under us
-                if self._stop.is_set() or not self.context.ok():
-                    return
-                self.node.get_logger().error(f'foxglove bridge: {exc}')
+                self.proc.wait(timeout=timeout_s)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(timeout=timeout_s)
+        self._copier.join(timeout=timeout_s)
 
-    def close(self) -> None:
-        """Stop the server, then the thread, then destroy the node."""
-        self.node.server.stop()
-        self._stop.set()
-        self.thread.join(timeout=5.0)
-        self.executor.remove_node(self.node)
-        self.node.destroy_node()
-        self.executor.shutdown()
+
+ANNOUNCE = 'foxglove: serving '
 
 
 def announce(bridge_url: str) -> None:
     """The one parseable line on stderr: ``foxglove: serving ws://HOST:PORT``."""
-    print(f'foxglove: serving {bridge_url}', file=sys.stderr, flush=True)
+    print(f'{ANNOUNCE}{bridge_url}', file=sys.stderr, flush=True)
 
 
 def add_foxglove_argument(parser, default=None) -> None:
