@@ -3,13 +3,14 @@ connected Foxglove client subscribed to every topic, side by side in one run.
 
 Each row is ``pbc-formation run --realtime`` on config/thesis_sim.yaml (4 robots, 240 Hz,
 APBVC, U = 0.8) for ``DURATION_S`` seconds, once without a server and once with
-``--foxglove 127.0.0.1:<free port>`` (the bridge process it starts) and Foxglove's own npm client
-(test/foxglove_js/client.js, ``@foxglove/ws-protocol``) connected and subscribed to every
-advertised channel for the whole run; the pairs alternate ``PAIRS`` times so that load on the
-machine hits both alike. Latency: the controller's system-clock time when the wheel torques
-are published minus the stamp of the mocap frame they answer, over the frames after the first
-``SKIP_S`` seconds (the client connects and subscribes meanwhile); p50 / p99 / max, and the
-p99 ratio with / without of each pair (target: within 10 %).
+``--foxglove 127.0.0.1:<free port>`` (the bridge process it starts) and Foxglove's own npm
+client (test/foxglove_js/client.js, ``@foxglove/ws-protocol``) connected and subscribed to
+every advertised channel for the whole run; ``PAIRS`` pairs, the order alternating
+(without-with, with-without) so that load on the machine hits both alike. Latency: the
+controller's system-clock time when the wheel torques are published minus the stamp of the
+mocap frame they answer, over the frames after the first ``SKIP_S`` seconds (the client
+connects and subscribes meanwhile); p50 / p99 / max, and the p50 and p99 ratios
+with / without of each pair (target: p99 within 10 %).
 """
 
 from __future__ import annotations
@@ -95,11 +96,13 @@ def _run(with_client: bool) -> dict:
 def main():
     """Return the benchmark table (list of row dicts)."""
     rows = []
-    for _ in range(PAIRS):
-        without = _run(False)
-        with_client = _run(True)
+    for k in range(PAIRS):
+        first = k % 2 == 1          # alternate the order: without-with, with-without, ...
+        pair = [_run(first), _run(not first)]
+        without, with_client = sorted(pair, key=lambda r: r['foxglove client'] != 'none')
         with_client['p99_ratio'] = with_client['latency_p99_ms'] / without['latency_p99_ms']
-        rows += [without, with_client]
+        with_client['p50_ratio'] = with_client['latency_p50_ms'] / without['latency_p50_ms']
+        rows += pair
     return rows
 
 

@@ -77,11 +77,18 @@ def servers(tmp_path_factory):
     """{'run': url, 'bridge': url}: a lock-step run serving itself, and a bridge process
     serving that run's suite over DDS."""
     npm_modules()     # install first (a failure here fails the tests, never skips them)
+    import yaml
     tmp = tmp_path_factory.mktemp('foxglove')
+    # the thesis scenario without the practical stop: phi keeps falling while the sessions
+    # last (a lock-step run converges in a few seconds of wall time, then holds phi)
+    params = yaml.safe_load(CONFIG.read_text())
+    params['/**']['ros__parameters']['time_varying']['phi_stop'] = 1e-200
+    config = tmp / 'no_stop.yaml'
+    config.write_text(yaml.safe_dump(params))
     procs = []
     try:
         run_log = tmp / 'run.err'
-        run = _start(['run', '--config', str(CONFIG), '--duration', '600',
+        run = _start(['run', '--config', str(config), '--duration', '600',
                       '--foxglove', '127.0.0.1:0'], run_log)
         procs.append(run)
         host, port = _address(run, run_log)

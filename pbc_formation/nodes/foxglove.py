@@ -31,12 +31,14 @@ from __future__ import annotations
 
 import argparse
 import ipaddress
+import os
 import sys
 import threading
 import time
 
 from rclpy.node import Node
 from rclpy.parameter import Parameter, parameter_value_to_python
+from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
 
 from pbc_formation import PbcError
 
@@ -51,6 +53,7 @@ MESSAGE_ENCODING = 'cdr'
 SCHEMA_ENCODING = 'ros2msg'
 SERVICE_TIMEOUT_S = 3.0      # one parameter service call
 QUEUE_DEPTH = 10             # of each forwarding subscription: a live view keeps the newest
+BRIDGE_NICE = 10             # run --foxglove: the bridge process's nice value
 
 
 def served_topics():
@@ -257,7 +260,11 @@ class FoxgloveBridge(Node):
                 self.destroy_subscription(self._subs.pop(topic))
         for topic in wanted - set(self._subs):
             offered = [p.qos_profile for p in self.get_publishers_info_by_topic(topic)]
-            qos = subscription_qos(offered, 1 if not offered else QUEUE_DEPTH)
+            qos = subscription_qos(offered, QUEUE_DEPTH)
+            if qos.durability != DurabilityPolicy.TRANSIENT_LOCAL:
+                # a viewer: best effort, so the publishers (the control loop) never wait
+                # on it or resend to it; a latched topic (e-stop) stays reliable
+                qos.reliability = ReliabilityPolicy.BEST_EFFORT
             log = self._channels[topic].log
 
             def forward(data: bytes, log=log):
@@ -402,8 +409,9 @@ class BridgeProcess:
     """``pbc-formation bridge`` in a child process, serving this process's suite over DDS
     (``run --foxglove``). Forwarding ~5,000 messages/s through Python callbacks in the
     control process would share its interpreter lock with the control loop (measured: p50
-    pose-to-torque latency 0.6 -> 1.6 ms with a thread); in a process of its own, the suite
-    pays only the DDS delivery to one more reader. The child's stderr is copied to ours;
+    pose-to-torque latency 0.6 -> 1.6 ms with a thread); in a process of its own (nice
+    ``BRIDGE_NICE``), the suite pays only the DDS delivery to one more best-effort reader
+    per topic. The child's stderr is copied to ours;
     the constructor returns once the server listens (:attr:`url`), or raises
     :class:`FoxgloveError` with the child's one-line reason."""
 
@@ -415,6 +423,10 @@ class BridgeProcess:
             [sys.executable, '-m', 'pbc_formation.cli', 'bridge', '--foxglove', address],
             stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
             text=True, errors='replace')
+        try:        # a viewer yields the CPU to the control loop
+            os.setpriority(os.PRIO_PROCESS, self.proc.pid, BRIDGE_NICE)
+        except OSError:
+            pass
         self.url = None
         self._early = []             # the child's lines before it listens
         self._ready = threading.Event()
