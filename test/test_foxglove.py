@@ -273,3 +273,41 @@ def test_layout_names_served_topics():
                    '/formation/theta_hat', '/formation/wheel_torques'):
         assert wanted in served, wanted
     assert os.path.getsize(REPO / 'config' / 'foxglove_layout.json') < 100_000
+
+
+def test_status_once_json(servers):
+    """``pbc-formation status --once --json`` against the fixture's running suite."""
+    import json
+
+    import yaml
+    proc = subprocess.run(EXE + ['status', '--once', '--json', '--timeout', '30'], cwd=REPO,
+                          stdin=subprocess.DEVNULL, capture_output=True, text=True,
+                          timeout=90)
+    assert proc.returncode == 0, proc.stderr
+    snap = json.loads(proc.stdout)
+    rows = snap['robots']
+    assert [r['name'] for r in rows] == list(ROBOTS)
+    for r in rows:
+        assert all(math.isfinite(r[k]) for k in ('x', 'y', 'yaw', 'speed', 'tau_l', 'tau_r'))
+        assert r['driver']['armed'] is True and r['driver']['estop'] is False
+        assert r['driver']['heartbeat_age_s'] < 1.0
+    f = snap['formation']
+    assert math.isfinite(f['phi']) and f['phi'] >= 0 and math.isfinite(f['V'])
+    assert f['scheme'] == 'apbvc' and f['switches'] == 0
+    assert f['rejected_frames'] == 0
+    assert len(f['theta_hat']) == len(ROBOTS)
+    # Theta = m d of the controller's parameters (the file's masses and offsets)
+    fleet = yaml.safe_load(CONFIG.read_text())['/**']['ros__parameters']
+    expected = [m * d for m, d in zip(fleet['mass'], fleet['com_offset'])]
+    assert f['theta_true'] == pytest.approx(expected)
+    assert 0 <= f['formation_error_m'] < 5
+
+
+def test_status_without_a_suite_is_one_line_exit_2():
+    env = dict(os.environ, ROS_DOMAIN_ID='231')      # a domain no test uses
+    proc = subprocess.run(EXE + ['status', '--once', '--timeout', '1'], cwd=REPO, env=env,
+                          stdin=subprocess.DEVNULL, capture_output=True, text=True,
+                          timeout=60)
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and 'no suite seen' in lines[0], proc.stderr

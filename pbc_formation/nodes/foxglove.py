@@ -42,7 +42,8 @@ from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
 
 from pbc_formation import PbcError
 
-__all__ = ['FoxgloveBridge', 'BridgeProcess', 'parse_address', 'register', 'DEFAULT_HOST',
+__all__ = ['FoxgloveBridge', 'BridgeProcess', 'parse_address', 'register', 'remote_parameters',
+           'wait_future', 'DEFAULT_HOST',
            'DEFAULT_PORT', 'PARAMETER_NODES', 'SUBPROTOCOL']
 
 DEFAULT_HOST = '127.0.0.1'
@@ -137,6 +138,35 @@ def _to_ros(name: str, value) -> Parameter:
             any(isinstance(v, float) for v in value):
         value = [float(v) for v in value]      # [1, 2.5] from JSON: a float array
     return Parameter(name, value=value)
+
+
+def wait_future(future, timeout_s: float = SERVICE_TIMEOUT_S):
+    """The result of a service future answered on another thread's executor, or None."""
+    deadline = time.monotonic() + timeout_s
+    while not future.done():
+        if time.monotonic() > deadline:
+            future.cancel()
+            return None
+        time.sleep(0.002)
+    return future.result()
+
+
+def remote_parameters(client, names) -> dict | None:
+    """{name: rcl_interfaces ParameterValue} of ``names`` on the node of ``client`` (an
+    rclpy AsyncParameterClient; its node spun by another thread); an unset parameter's value
+    has type NOT_SET. None: no answer, or an undeclared name. (The GetParameters service
+    answers nothing at all when one name is declared but unset, optional parameters: the
+    types first, then the values of the set ones.)"""
+    from rcl_interfaces.msg import ParameterValue
+    types = wait_future(client.get_parameter_types(list(names)))
+    if types is None or len(types.types) != len(names):
+        return None         # an undeclared name: the service answers every type
+    have = [p for p, t in zip(names, types.types) if t != 0]
+    res = wait_future(client.get_parameters(have)) if have else None
+    if have and res is None:
+        return None
+    values = dict(zip(have, res.values)) if res is not None else {}
+    return {p: values.get(p, ParameterValue()) for p in names}
 
 
 class _Listener:
@@ -295,17 +325,6 @@ class FoxgloveBridge(Node):
         with self._lock:
             return self._param_clients.get(node)
 
-    @staticmethod
-    def _wait(future, timeout_s: float = SERVICE_TIMEOUT_S):
-        """The result of a service future answered on the node's executor thread, or None."""
-        deadline = time.monotonic() + timeout_s
-        while not future.done():
-            if time.monotonic() > deadline:
-                future.cancel()
-                return None
-            time.sleep(0.002)
-        return future.result()
-
     def _split(self, names) -> dict:
         """{node: [parameter, ...]} of Foxglove names ``<node>.<parameter>`` (node names
         have no dots); empty ``names``: every parameter of every node."""
@@ -315,7 +334,7 @@ class FoxgloveBridge(Node):
                 client = self._client(node)
                 if client is None or not client.services_are_ready():
                     continue
-                res = self._wait(client.list_parameters())
+                res = wait_future(client.list_parameters())
                 if res is not None:
                     out[node] = sorted(res.result.names)
             return out
@@ -333,19 +352,12 @@ class FoxgloveBridge(Node):
             client = self._client(node)
             if client is None or not params:
                 continue
-            # the GetParameters service answers nothing at all when one name is declared
-            # but unset (optional parameters): ask for the types first, then the values
-            types = self._wait(client.get_parameter_types(params))
-            if types is None or len(types.types) != len(params):
-                continue        # an undeclared name: the service answers every type
-            have = [p for p, t in zip(params, types.types) if t != 0]
-            res = self._wait(client.get_parameters(have)) if have else None
-            values = dict(zip(have, res.values)) if res is not None else {}
+            values = remote_parameters(client, params)
+            if values is None:
+                continue
             for p in params:
                 if p in values:
                     out.append(_to_foxglove(self._fg, f'{node}.{p}', values[p]))
-                elif p not in have:
-                    out.append(self._fg.Parameter(f'{node}.{p}'))
         return out
 
     def set_parameters(self, parameters) -> list:
@@ -367,7 +379,7 @@ class FoxgloveBridge(Node):
                 self._refuse(f'{node}: {param}: invalid value {prm.get_value()!r}; allowed: '
                              'a bool, integer, float, string or a list of one of them')
                 continue
-            res = self._wait(client.set_parameters([ros]))
+            res = wait_future(client.set_parameters([ros]))
             if res is None or not res.results:
                 self._refuse(f'{node}: {param}: no answer from the node within '
                              f'{SERVICE_TIMEOUT_S:g} s')
@@ -495,12 +507,12 @@ def register(subparsers) -> None:
     add_foxglove_argument(bridge, default=(DEFAULT_HOST, DEFAULT_PORT))
     bridge.add_argument('--topics', nargs='+', metavar='TOPIC',
                         help='topics to serve (default: every topic of the suite)')
-    bridge.add_argument('--duration', type=_positive_seconds, metavar='S',
+    bridge.add_argument('--duration', type=positive_seconds, metavar='S',
                         help='stop after S seconds of wall time (default: Ctrl-C / SIGTERM)')
     bridge.set_defaults(func=_cmd_bridge)
 
 
-def _positive_seconds(text: str) -> float:
+def positive_seconds(text: str) -> float:
     import math
     try:
         value = float(text)
