@@ -311,3 +311,32 @@ def test_status_without_a_suite_is_one_line_exit_2():
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and 'no suite seen' in lines[0], proc.stderr
+
+
+def test_bridge_ends_with_a_killed_run(tmp_path):
+    """``run --foxglove`` serves through a child bridge process: SIGKILL of the run (no
+    clean-up in it) still ends the bridge, within a few polls."""
+    log = tmp_path / 'run.err'
+    run = _start(['run', '--config', str(CONFIG), '--duration', '600', '--foxglove', '0'],
+                 log)
+    bridges = []
+    try:
+        _address(run, log)
+        children = Path(f'/proc/{run.pid}/task/{run.pid}/children').read_text().split()
+        bridges += [int(c) for c in children
+                    if b'bridge' in Path(f'/proc/{c}/cmdline').read_bytes()]
+        assert len(bridges) == 1, children
+        run.kill()
+        run.wait(timeout=10)
+        deadline = time.monotonic() + 15
+        while Path(f'/proc/{bridges[0]}').exists() and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not Path(f'/proc/{bridges[0]}').exists() or \
+            ') Z' in Path(f'/proc/{bridges[0]}/stat').read_text()
+    finally:
+        _stop(run)
+        for pid in bridges:         # a bridge left behind by a failure: end it
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except OSError:
+                pass

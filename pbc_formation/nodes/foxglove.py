@@ -55,6 +55,8 @@ SCHEMA_ENCODING = 'ros2msg'
 SERVICE_TIMEOUT_S = 3.0      # one parameter service call
 QUEUE_DEPTH = 10             # of each forwarding subscription: a live view keeps the newest
 BRIDGE_NICE = 10             # run --foxglove: the bridge process's nice value
+# run --foxglove: the run's pid; the bridge ends when its parent is gone (even SIGKILL-ed)
+PARENT_ENV = 'PBC_FORMATION_FOXGLOVE_PARENT'
 
 
 def served_topics():
@@ -434,7 +436,7 @@ class BridgeProcess:
         self.proc = subprocess.Popen(
             [sys.executable, '-m', 'pbc_formation.cli', 'bridge', '--foxglove', address],
             stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-            text=True, errors='replace')
+            text=True, errors='replace', env=dict(os.environ, **{PARENT_ENV: str(os.getpid())}))
         try:        # a viewer yields the CPU to the control loop
             os.setpriority(os.PRIO_PROCESS, self.proc.pid, BRIDGE_NICE)
         except OSError:
@@ -525,7 +527,6 @@ def positive_seconds(text: str) -> float:
 
 
 def _cmd_bridge(args) -> int:
-    import os
     import signal
 
     import rclpy
@@ -546,9 +547,12 @@ def _cmd_bridge(args) -> int:
         executor.add_node(node)
         announce(node.url)
         deadline = None if args.duration is None else time.monotonic() + args.duration
+        parent = os.environ.get(PARENT_ENV)
         while context.ok() and not stop.is_set() and (
                 deadline is None or time.monotonic() < deadline):
             executor.spin_once(timeout_sec=0.1)
+            if parent is not None and str(os.getppid()) != parent:
+                break           # the run that started this bridge is gone
     finally:
         if node is not None:
             node.destroy_node()
