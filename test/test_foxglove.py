@@ -219,28 +219,41 @@ def test_server_binds_loopback_by_default(tmp_path):
     ['bridge', '--foxglove', '127.0.0.1:http'],
     ['bridge', '--foxglove', ':'],
     ['bridge', '--foxglove', '192.0.2.1:0', '--duration', '1'],     # not an address here
-    ['run', '--config', str(CONFIG), '--foxglove', '192.0.2.1:0'],
 ])
-def test_bad_foxglove_argument_is_one_line_exit_2(args):
-    proc = subprocess.run(EXE + args, cwd=REPO, stdin=subprocess.DEVNULL, capture_output=True,
-                          text=True, timeout=60)
+def test_bad_foxglove_argument_is_one_line_exit_2(args, capsys):
+    from pbc_formation.cli import main
+    try:
+        status = main(args)
+    except SystemExit as exc:       # argparse
+        status = exc.code
+    err = capsys.readouterr().err
+    assert status == 2, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and '--foxglove' in lines[0], err
+    assert 'Traceback' not in err
+
+
+def test_run_with_a_foreign_address_is_one_line_exit_2():
+    """The run's bridge process cannot listen: one line, exit 2, before any node starts."""
+    proc = subprocess.run(EXE + ['run', '--config', str(CONFIG), '--foxglove', '192.0.2.1:0'],
+                          cwd=REPO, stdin=subprocess.DEVNULL, capture_output=True, text=True,
+                          timeout=60)
     assert proc.returncode == 2, proc.stderr
     lines = proc.stderr.strip().splitlines()
-    assert len(lines) == 1 and '--foxglove' in lines[0], proc.stderr
-    assert 'Traceback' not in proc.stderr
+    assert len(lines) == 1 and '192.0.2.1:0: cannot listen' in lines[0], proc.stderr
 
 
-def test_port_in_use_is_one_line_exit_2():
+def test_port_in_use_is_one_line_exit_2(capsys):
+    from pbc_formation.cli import main
     with socket.socket() as busy:
         busy.bind(('127.0.0.1', 0))
         busy.listen(1)
         port = busy.getsockname()[1]
-        proc = subprocess.run(EXE + ['bridge', '--foxglove', f'127.0.0.1:{port}'], cwd=REPO,
-                              stdin=subprocess.DEVNULL, capture_output=True, text=True,
-                              timeout=60)
-    assert proc.returncode == 2, proc.stderr
-    lines = proc.stderr.strip().splitlines()
-    assert len(lines) == 1 and f'127.0.0.1:{port}' in lines[0], proc.stderr
+        status = main(['bridge', '--foxglove', f'127.0.0.1:{port}'])
+    err = capsys.readouterr().err
+    assert status == 2, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and f'127.0.0.1:{port}' in lines[0], err
 
 
 def test_parse_address():

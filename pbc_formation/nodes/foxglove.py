@@ -334,7 +334,8 @@ class FoxgloveBridge(Node):
         if not names:
             for node in self.parameter_nodes():
                 client = self._client(node)
-                if client is None or not client.services_are_ready():
+                # a node just discovered: its services may match a moment later
+                if client is None or not client.wait_for_services(timeout_sec=2.0):
                     continue
                 res = wait_future(client.list_parameters())
                 if res is not None:
