@@ -52,7 +52,7 @@ PARAMETER_NODES = ('controller', 'driver')
 SUBPROTOCOL = 'foxglove.sdk.v1'
 MESSAGE_ENCODING = 'cdr'
 SCHEMA_ENCODING = 'ros2msg'
-SERVICE_TIMEOUT_S = 3.0      # one parameter service call
+SERVICE_TIMEOUT_S = 5.0      # one parameter service call
 QUEUE_DEPTH = 10             # of each forwarding subscription: a live view keeps the newest
 BRIDGE_NICE = 10             # run --foxglove: the bridge process's nice value
 # run --foxglove: the run's pid; the bridge ends when its parent is gone (even SIGKILL-ed)
@@ -230,6 +230,15 @@ class FoxgloveBridge(Node):
             raise FoxgloveError(f'--foxglove {host}:{port}: cannot listen ({first})') from None
         self.port = int(self.server.port)
         self.url = url(host, self.port)
+        # the parameter clients on a node and executor thread of their own: their answers
+        # never queue behind thousands of forwarded messages
+        from pbc_formation.nodes.bringup import make_executor
+        self._param_node = Node(f'{node_name}_parameters', context=self.context)
+        self._param_executor = make_executor('single', self.context)
+        self._param_executor.add_node(self._param_node)
+        self._param_thread = threading.Thread(target=self._spin_parameters, daemon=True,
+                                              name='foxglove-parameters')
+        self._param_thread.start()
         self._discover()
         self._discovery_timer = self.create_timer(float(discovery_period), self._discover)
         self._sync_timer = self.create_timer(0.05, self._sync_subscriptions)
@@ -314,9 +323,18 @@ class FoxgloveBridge(Node):
                 continue
             fqn = f'{namespace.rstrip("/")}/{name}'
             if fqn not in self._param_clients:
-                client = AsyncParameterClient(self, fqn)
+                client = AsyncParameterClient(self._param_node, fqn)
                 with self._lock:
                     self._param_clients[fqn] = client
+
+    def _spin_parameters(self) -> None:
+        while not self._closed and self.context.ok():
+            try:
+                self._param_executor.spin_once(timeout_sec=0.1)
+            except Exception:  # noqa: BLE001 -- the context shut down under us
+                if self._closed or not self.context.ok():
+                    return
+                raise
 
     def parameter_nodes(self) -> list[str]:
         """Fully qualified names of the nodes whose parameters are served."""
@@ -414,6 +432,9 @@ class FoxgloveBridge(Node):
         self._subs.clear()
         for channel in self._channels.values():
             channel.close()
+        self._param_thread.join(timeout=5.0)
+        self._param_executor.shutdown()
+        self._param_node.destroy_node()
 
     def destroy_node(self):
         self.close()
