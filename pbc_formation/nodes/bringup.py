@@ -2,7 +2,7 @@
 
 ``pbc-formation run --config FILE [--scheme S] [--uncertainty U] [--seed K] [--duration S]
 [--lockstep | --realtime] [--record DIR] [--json] [--executor events|single|multi]
-[--torques auto|per_robot|fleet] [--velocities auto|per_robot|fleet]``
+[--torques auto|per_robot|fleet] [--velocities auto|per_robot|fleet] [--foxglove [HOST:]PORT]``
 starts the simulator, the controller and one driver per robot (namespace = robot name) in
 one process, on one executor, in a private rclpy context; runs for ``duration``; prints
 the summary of ``simulate`` (same text and JSON fields, plus ``mode``, ``real_time_factor``
