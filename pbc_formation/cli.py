@@ -22,10 +22,11 @@ __all__ = ['main', 'build_parser']
 # Modules that add sub-commands: each defines ``register(subparsers)``, which adds its
 # parsers with ``set_defaults(func=callable(args) -> exit status)``.
 _COMMAND_MODULES = ('pbc_formation.nodes.bringup', 'pbc_formation.bag.commands',
-                    'pbc_formation.sweep')
+                    'pbc_formation.sweep', 'pbc_formation.nodes.foxglove',
+                    'pbc_formation.nodes.status')
 # Sub-commands that start DDS participants: the host-only policy of
 # :mod:`pbc_formation.nodes.dds` applies before they run.
-DDS_COMMANDS = ('run', 'record', 'replay')
+DDS_COMMANDS = ('run', 'record', 'replay', 'bridge', 'status')
 
 
 _Parser = OneLineParser

@@ -2,7 +2,7 @@
 
 ``pbc-formation run --config FILE [--scheme S] [--uncertainty U] [--seed K] [--duration S]
 [--lockstep | --realtime] [--record DIR] [--json] [--executor events|single|multi]
-[--torques auto|per_robot|fleet] [--velocities auto|per_robot|fleet]``
+[--torques auto|per_robot|fleet] [--velocities auto|per_robot|fleet] [--foxglove [HOST:]PORT]``
 starts the simulator, the controller and one driver per robot (namespace = robot name) in
 one process, on one executor, in a private rclpy context; runs for ``duration``; prints
 the summary of ``simulate`` (same text and JSON fields, plus ``mode``, ``real_time_factor``
@@ -90,6 +90,7 @@ class Suite:
         for node in self.nodes:
             self.executor.add_node(node)
         self.recorder = None
+        self.foxglove = None     # run --foxglove: the BridgeProcess serving this suite
         self.cpu_s = None
 
     def ready(self) -> bool:
@@ -192,7 +193,11 @@ class Suite:
         return np.asarray(rec['t']), np.asarray(rec['phi'])
 
     def close(self) -> None:
-        """Close the recorder, destroy the nodes and shut the executor down."""
+        """Close the Foxglove server and the recorder, destroy the nodes and shut the
+        executor down."""
+        if self.foxglove is not None:
+            self.foxglove.close()
+            self.foxglove = None
         if self.recorder is not None:
             self.recorder.close()
             self.recorder = None
@@ -239,7 +244,7 @@ def _recorder_class():
 def run_suite(config, *, context=None, lockstep: bool = True, scheme=None, uncertainty=None,
               seed=None, duration=None, executor: str | None = None, record: str | None = None,
               controller_overrides=None, keep_suite: bool = False, driver_output=None,
-              torques: str | None = None, velocities: str | None = None):
+              torques: str | None = None, velocities: str | None = None, foxglove=None):
     """Bring the suite up, run it, return ``(summary, (t, phi))`` (and the suite if kept).
 
     With ``context=None`` a private context is initialised and shut down here; a given
@@ -250,6 +255,8 @@ def run_suite(config, *, context=None, lockstep: bool = True, scheme=None, uncer
     controller's ``velocity.topic``; None: the config file's values, where ``auto`` (the
     default) means the fleet messages in a lock-step run without ``record`` (nothing outside
     the process reads the per-robot topics) and the per-robot topics up to 8 robots else.
+    ``foxglove=(host, port)`` serves the run to the Foxglove app while it runs (a bridge
+    process, :class:`~pbc_formation.nodes.foxglove.BridgeProcess`, kept as ``suite.foxglove``).
     """
     import rclpy
     from rclpy.context import Context
@@ -269,6 +276,10 @@ def run_suite(config, *, context=None, lockstep: bool = True, scheme=None, uncer
         torques = 'fleet'
     if velocities is None and fast and cfg.values['velocity.topic'] == 'auto':
         velocities = 'fleet'
+    bridge = None
+    if foxglove is not None:    # first: a bad address fails before any node starts
+        from pbc_formation.nodes.foxglove import BridgeProcess
+        bridge = BridgeProcess(*foxglove)
     own = context is None
     if own:
         context = Context()
@@ -281,6 +292,7 @@ def run_suite(config, *, context=None, lockstep: bool = True, scheme=None, uncer
                                  'duration': duration, 'driver.output': driver_output,
                                  'torque_output': torques, 'torque_input': torques,
                                  'velocity.topic': velocities})
+        suite.foxglove = bridge
         if record:
             cls = _recorder_class()
             if cls is None:
@@ -300,6 +312,8 @@ def run_suite(config, *, context=None, lockstep: bool = True, scheme=None, uncer
             return summary, series, suite
         return summary, series
     finally:
+        if suite is None and bridge is not None:
+            bridge.close()
         if suite is not None and not keep_suite:
             suite.close()
         if own and not keep_suite:
@@ -333,6 +347,8 @@ def register(subparsers) -> None:
     run.add_argument('--driver-output', choices=('effort', 'velocity'), default=None,
                      help='drivers command torques (effort) or cmd_vel twists to a '
                           'velocity-controlled base (default: driver.output of the file)')
+    from pbc_formation.nodes.foxglove import add_foxglove_argument
+    add_foxglove_argument(run)
     run.set_defaults(func=_cmd_run)
 
 
@@ -343,7 +359,7 @@ def _cmd_run(args) -> int:
                            uncertainty=args.uncertainty, seed=args.seed,
                            duration=args.duration, executor=args.executor, record=args.record,
                            driver_output=args.driver_output, torques=args.torques,
-                           velocities=args.velocities)
+                           velocities=args.velocities, foxglove=args.foxglove)
     if args.record:
         summary['record'] = args.record
     if args.json:

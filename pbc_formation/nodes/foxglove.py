@@ -1,0 +1,585 @@
+"""Foxglove WebSocket server of the suite: ``pbc-formation run --foxglove`` and ``bridge``.
+
+``pbc-formation run ... --foxglove [HOST:]PORT`` serves the running suite;
+``pbc-formation bridge [--foxglove [HOST:]PORT] [--topics TOPIC ...] [--duration S]`` serves a
+suite running in other processes. Both are one :class:`FoxgloveBridge` node on the
+``foxglove-sdk`` server (Foxglove WebSocket protocol, subprotocol ``foxglove.sdk.v1``).
+
+State: one Foxglove channel per suite topic found in the ROS graph (a topic with a publisher
+and one type: the recorder's suite topics, ``formation/wheel_states`` and every
+``driver_status`` (:func:`served_topics`), or the ``topics`` given),
+advertised with the topic's fully qualified name, encoding ``cdr`` and its ROS 2 message
+definition (schema encoding ``ros2msg``, the text rosbag2 embeds in a bag:
+:func:`pbc_formation.bag.schema.message_definition`); one raw DDS subscription per channel
+that a client subscribed to (``raw=True``: the CDR bytes the publisher sent go to the client
+undecoded; none while no client listens, so the controller's listener-only outputs stay off);
+one rclpy parameter client per ``controller`` and ``driver`` node of the graph.
+
+Parameters capability: a client lists (empty name list), reads and sets the parameters of
+those nodes, named ``<node's fully qualified name>.<parameter>`` (``/controller.
+time_varying.gamma``, ``/robot1/driver.driver.torque_limit``), over the nodes' standard
+``rcl_interfaces`` services: a set is the node's own ``set_parameters``, run on the node's
+executor between its callbacks, so it passes the node's validation (the YAML file's checks and
+the on-set callback); a refusal is a status message (level error) with the node's one-line
+reason, and the reply carries the value still in force.
+
+Binds 127.0.0.1 unless an address is given (``0.0.0.0``: every interface; anyone who reaches
+the port reads every topic and sets gains, the protocol has no authentication).
+"""
+
+from __future__ import annotations
+
+import argparse
+import ipaddress
+import os
+import sys
+import threading
+import time
+
+from rclpy.node import Node
+from rclpy.parameter import Parameter, parameter_value_to_python
+from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
+
+from pbc_formation import PbcError
+
+__all__ = ['FoxgloveBridge', 'BridgeProcess', 'parse_address', 'register', 'remote_parameters',
+           'wait_future', 'DEFAULT_HOST',
+           'DEFAULT_PORT', 'PARAMETER_NODES', 'SUBPROTOCOL']
+
+DEFAULT_HOST = '127.0.0.1'
+DEFAULT_PORT = 8765
+PARAMETER_NODES = ('controller', 'driver')
+SUBPROTOCOL = 'foxglove.sdk.v1'
+MESSAGE_ENCODING = 'cdr'
+SCHEMA_ENCODING = 'ros2msg'
+SERVICE_TIMEOUT_S = 5.0      # one parameter service call
+QUEUE_DEPTH = 10             # of each forwarding subscription: a live view keeps the newest
+BRIDGE_NICE = 10             # run --foxglove: the bridge process's nice value
+# run --foxglove: the run's pid; the bridge ends when its parent is gone (even SIGKILL-ed)
+PARENT_ENV = 'PBC_FORMATION_FOXGLOVE_PARENT'
+
+
+def served_topics():
+    """(name suffix, type) of the topics served by default: the recorded suite topics plus
+    the fleet's wheel speeds and the drivers' heartbeats (live state, not recorded)."""
+    from pbc_formation.nodes.recorder import SUITE_TOPICS
+    return SUITE_TOPICS + (('/formation/wheel_states', 'sensor_msgs/msg/JointState'),
+                           ('/driver_status', 'diagnostic_msgs/msg/DiagnosticArray'))
+
+
+class FoxgloveError(PbcError):
+    """The server cannot start (address, port) or the SDK is missing."""
+
+
+def parse_address(text: str) -> tuple[str, int]:
+    """``[HOST:]PORT`` -> (host, port); argparse type of ``--foxglove``.
+
+    HOST: an IPv4 or IPv6 address (``[::1]:8765``) or ``localhost``; default 127.0.0.1.
+    PORT: 0..65535 (0: any free port, the one chosen is printed).
+    """
+    host, sep, port = text.rpartition(':')
+    bracketed = host.startswith('[') and host.endswith(']')
+    if not sep:
+        host = DEFAULT_HOST
+    elif bracketed:
+        host = host[1:-1]
+    if host == 'localhost':
+        host = DEFAULT_HOST
+    try:
+        if ':' in host and not bracketed:
+            raise ValueError('an IPv6 address needs brackets')
+        ipaddress.ip_address(host)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f'--foxglove: invalid host {host!r} in {text!r}; allowed: an IP address '
+            '(IPv6 in brackets) or localhost ([HOST:]PORT)') from None
+    try:
+        number = int(port)
+    except ValueError:
+        number = -1
+    if not 0 <= number <= 65535:
+        raise argparse.ArgumentTypeError(
+            f'--foxglove: invalid port {port!r} in {text!r}; allowed: an integer in '
+            '[0, 65535] ([HOST:]PORT)')
+    return host, number
+
+
+def url(host: str, port: int) -> str:
+    """``ws://host:port`` (IPv6 in brackets)."""
+    return f'ws://[{host}]:{port}' if ':' in host else f'ws://{host}:{port}'
+
+
+def _to_foxglove(foxglove, name: str, msg):
+    """A Foxglove parameter from an rcl_interfaces ParameterValue (floats keep their type)."""
+    from rcl_interfaces.msg import ParameterType as T
+    kind = msg.type
+    if kind == T.PARAMETER_NOT_SET:
+        return foxglove.Parameter(name)
+    value = parameter_value_to_python(msg)
+    if kind == T.PARAMETER_DOUBLE:
+        return foxglove.Parameter(name, value=float(value),
+                                  type=foxglove.ParameterType.Float64)
+    if kind == T.PARAMETER_DOUBLE_ARRAY:
+        return foxglove.Parameter(name, value=[float(v) for v in value],
+                                  type=foxglove.ParameterType.Float64Array)
+    if kind == T.PARAMETER_BYTE_ARRAY:
+        return foxglove.Parameter(name, value=bytes(value),
+                                  type=foxglove.ParameterType.ByteArray)
+    if isinstance(value, (list, tuple)) or hasattr(value, 'tolist'):
+        value = list(value)
+    return foxglove.Parameter(name, value=value)
+
+
+def _to_ros(name: str, value) -> Parameter:
+    """An rclpy Parameter from a Foxglove value; the node's checks judge it (an int for a
+    float parameter is converted there, as in files). TypeError: no ROS type holds it."""
+    if value is None:
+        return Parameter(name, Parameter.Type.NOT_SET)
+    if isinstance(value, list) and value and all(
+            isinstance(v, (int, float)) and not isinstance(v, bool) for v in value) and \
+            any(isinstance(v, float) for v in value):
+        value = [float(v) for v in value]      # [1, 2.5] from JSON: a float array
+    return Parameter(name, value=value)
+
+
+def wait_future(future, timeout_s: float = SERVICE_TIMEOUT_S):
+    """The result of a service future answered on another thread's executor, or None."""
+    deadline = time.monotonic() + timeout_s
+    while not future.done():
+        if time.monotonic() > deadline:
+            future.cancel()
+            return None
+        time.sleep(0.002)
+    return future.result()
+
+
+def remote_parameters(client, names) -> dict | None:
+    """{name: rcl_interfaces ParameterValue} of ``names`` on the node of ``client`` (an
+    rclpy AsyncParameterClient; its node spun by another thread); an unset parameter's value
+    has type NOT_SET. None: no answer, or an undeclared name. (The GetParameters service
+    answers nothing at all when one name is declared but unset, optional parameters: the
+    types first, then the values of the set ones.)"""
+    from rcl_interfaces.msg import ParameterValue
+    types = wait_future(client.get_parameter_types(list(names)))
+    if types is None or len(types.types) != len(names):
+        return None         # an undeclared name: the service answers every type
+    have = [p for p, t in zip(names, types.types) if t != 0]
+    res = wait_future(client.get_parameters(have)) if have else None
+    if have and res is None:
+        return None
+    values = dict(zip(have, res.values)) if res is not None else {}
+    return {p: values.get(p, ParameterValue()) for p in names}
+
+
+class _Listener:
+    """The foxglove-sdk ServerListener (its callbacks run on the SDK's threads)."""
+
+    def __init__(self, bridge):
+        self.bridge = bridge
+
+    def on_subscribe(self, client, channel):
+        self.bridge._client_subscribed(channel.topic, +1)
+
+    def on_unsubscribe(self, client, channel):
+        self.bridge._client_subscribed(channel.topic, -1)
+
+    def on_get_parameters(self, client, param_names, request_id=None):
+        return self.bridge.get_parameters(list(param_names))
+
+    def on_set_parameters(self, client, parameters, request_id=None):
+        return self.bridge.set_parameters(list(parameters))
+
+
+class FoxgloveBridge(Node):
+    """See the module docstring. ``topics``: names to serve (relative ones resolve in the
+    node's namespace; None: every suite topic); ``**kwargs`` go to :class:`rclpy.node.Node`.
+    The server listens once the constructor returns (:attr:`port`); :meth:`close` stops it.
+    """
+
+    def __init__(self, *, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT, topics=None,
+                 node_name: str = 'foxglove_bridge', discovery_period: float = 0.5,
+                 parameter_nodes=PARAMETER_NODES, **kwargs):
+        try:
+            import foxglove
+            from foxglove.websocket import Capability
+        except ImportError:
+            raise FoxgloveError('--foxglove: the foxglove-sdk package is not installed '
+                                '(pip install -r requirements.txt)') from None
+        super().__init__(node_name, **kwargs)
+        self._fg = foxglove
+        self._wanted = {self.resolve_topic_name(t) for t in topics} if topics else None
+        self._parameter_nodes = tuple(parameter_nodes)
+        self._lock = threading.Lock()
+        self._channels = {}           # topic -> foxglove Channel
+        self._types = {}              # topic -> ROS type
+        self._listeners = {}          # topic -> number of client subscriptions
+        self._subs = {}               # topic -> raw rclpy subscription
+        self._dirty = False
+        self._param_clients = {}      # node fully qualified name -> AsyncParameterClient
+        self._closed = False
+        self._fg_context = foxglove.Context()
+        self.host = host
+        try:
+            self.server = foxglove.start_server(
+                name='pbc_formation', host=host, port=int(port),
+                capabilities=[Capability.Parameters], server_listener=_Listener(self),
+                supported_encodings=[MESSAGE_ENCODING], context=self._fg_context)
+        except Exception as exc:  # noqa: BLE001 -- the SDK's bind errors: one line
+            super().destroy_node()
+            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            raise FoxgloveError(f'--foxglove {host}:{port}: cannot listen ({first})') from None
+        self.port = int(self.server.port)
+        self.url = url(host, self.port)
+        # the parameter clients on a node and executor thread of their own: their answers
+        # never queue behind thousands of forwarded messages
+        from pbc_formation.nodes.bringup import make_executor
+        self._param_node = Node(f'{node_name}_parameters', context=self.context)
+        self._param_executor = make_executor('single', self.context)
+        self._param_executor.add_node(self._param_node)
+        self._param_thread = threading.Thread(target=self._spin_parameters, daemon=True,
+                                              name='foxglove-parameters')
+        self._param_thread.start()
+        self._discover()
+        self._discovery_timer = self.create_timer(float(discovery_period), self._discover)
+        self._sync_timer = self.create_timer(0.05, self._sync_subscriptions)
+
+    # -- topics ------------------------------------------------------------------------------
+
+    @property
+    def advertised(self) -> dict:
+        """{topic: ROS type} of the channels advertised so far."""
+        with self._lock:
+            return dict(self._types)
+
+    def _discover(self) -> None:
+        """New suite topics (with a publisher) become channels; new nodes get clients."""
+        from pbc_formation.bag.schema import message_definition
+        from pbc_formation.nodes.recorder import is_suite_topic
+        if self._closed:
+            return
+        table = served_topics()
+        for name, types in self.get_topic_names_and_types():
+            if name in self._channels or len(types) != 1:
+                continue
+            msgtype = types[0]
+            if not (name in self._wanted if self._wanted is not None else
+                    is_suite_topic(name, msgtype, table)):
+                continue
+            if not self.get_publishers_info_by_topic(name):
+                continue
+            try:
+                text = message_definition(msgtype)
+            except PbcError as exc:
+                self.get_logger().warning(f'{name}: not served ({exc})',
+                                          throttle_duration_sec=10.0)
+                continue
+            schema = self._fg.Schema(name=msgtype, encoding=SCHEMA_ENCODING,
+                                     data=text.encode())
+            channel = self._fg.Channel(name, schema=schema, message_encoding=MESSAGE_ENCODING,
+                                       context=self._fg_context)
+            with self._lock:
+                self._channels[name] = channel
+                self._types[name] = msgtype
+        self._discover_nodes()
+
+    def _client_subscribed(self, topic: str, delta: int) -> None:
+        with self._lock:
+            self._listeners[topic] = max(0, self._listeners.get(topic, 0) + delta)
+            self._dirty = True
+
+    def _sync_subscriptions(self) -> None:
+        """Subscribe to the topics clients listen to, drop the others (executor thread)."""
+        from pbc_formation.bag.schema import message_class
+        from pbc_formation.nodes.recorder import subscription_qos
+        if not self._dirty or self._closed:
+            return
+        with self._lock:
+            self._dirty = False
+            wanted = {t for t, n in self._listeners.items() if n > 0 and t in self._channels}
+        for topic in list(self._subs):
+            if topic not in wanted:
+                self.destroy_subscription(self._subs.pop(topic))
+        for topic in wanted - set(self._subs):
+            offered = [p.qos_profile for p in self.get_publishers_info_by_topic(topic)]
+            qos = subscription_qos(offered, QUEUE_DEPTH)
+            if qos.durability != DurabilityPolicy.TRANSIENT_LOCAL:
+                # a viewer: best effort, so the publishers (the control loop) never wait
+                # on it or resend to it; a latched topic (e-stop) stays reliable
+                qos.reliability = ReliabilityPolicy.BEST_EFFORT
+            log = self._channels[topic].log
+
+            def forward(data: bytes, log=log):
+                log(data)
+
+            self._subs[topic] = self.create_subscription(
+                message_class(self._types[topic]), topic, forward, qos, raw=True)
+
+    # -- parameters --------------------------------------------------------------------------
+
+    def _discover_nodes(self) -> None:
+        from rclpy.parameter_client import AsyncParameterClient
+        for name, namespace in self.get_node_names_and_namespaces():
+            if name not in self._parameter_nodes:
+                continue
+            fqn = f'{namespace.rstrip("/")}/{name}'
+            if fqn not in self._param_clients:
+                client = AsyncParameterClient(self._param_node, fqn)
+                with self._lock:
+                    self._param_clients[fqn] = client
+
+    def _spin_parameters(self) -> None:
+        while not self._closed and self.context.ok():
+            try:
+                self._param_executor.spin_once(timeout_sec=0.1)
+            except Exception:  # noqa: BLE001 -- the context shut down under us
+                if self._closed or not self.context.ok():
+                    return
+                raise
+
+    def parameter_nodes(self) -> list[str]:
+        """Fully qualified names of the nodes whose parameters are served."""
+        with self._lock:
+            return sorted(self._param_clients)
+
+    def _client(self, node: str):
+        with self._lock:
+            return self._param_clients.get(node)
+
+    def _split(self, names) -> dict:
+        """{node: [parameter, ...]} of Foxglove names ``<node>.<parameter>`` (node names
+        have no dots); empty ``names``: every parameter of every node."""
+        out = {}
+        if not names:
+            for node in self.parameter_nodes():
+                client = self._client(node)
+                # a node just discovered: its services may match a moment later
+                if client is None or not client.wait_for_services(timeout_sec=2.0):
+                    continue
+                res = wait_future(client.list_parameters())
+                if res is not None:
+                    out[node] = sorted(res.result.names)
+            return out
+        for full in names:
+            node, sep, param = full.partition('.')
+            if sep and param:
+                out.setdefault(node, []).append(param)
+        return out
+
+    def get_parameters(self, names) -> list:
+        """Foxglove parameters of ``names`` (empty: all), read over the services (SDK
+        thread; blocks up to the service timeout per node)."""
+        out = []
+        for node, params in self._split(names).items():
+            client = self._client(node)
+            if client is None or not params:
+                continue
+            values = remote_parameters(client, params)
+            if values is None:
+                continue
+            for p in params:
+                if p in values:
+                    out.append(_to_foxglove(self._fg, f'{node}.{p}', values[p]))
+        return out
+
+    def set_parameters(self, parameters) -> list:
+        """Set each parameter through its node's ``set_parameters`` service; a refusal is a
+        status message with the node's reason. Returns the values in force afterwards."""
+        names = []
+        for prm in parameters:
+            full = prm.name
+            names.append(full)
+            node, sep, param = full.partition('.')
+            client = self._client(node) if sep and param else None
+            if client is None:
+                self._refuse(f'{full}: no such parameter (served nodes: '
+                             f'{", ".join(self.parameter_nodes()) or "none yet"})')
+                continue
+            try:
+                ros = _to_ros(param, prm.get_value())
+            except (TypeError, ValueError):
+                self._refuse(f'{node}: {param}: invalid value {prm.get_value()!r}; allowed: '
+                             'a bool, integer, float, string or a list of one of them')
+                continue
+            res = wait_future(client.set_parameters([ros]))
+            if res is None or not res.results:
+                self._refuse(f'{node}: {param}: no answer from the node within '
+                             f'{SERVICE_TIMEOUT_S:g} s')
+                continue
+            result = res.results[0]
+            if not result.successful:
+                reason = (result.reason or 'refused').strip().splitlines()[0]
+                self._refuse(f'{node}: {reason}')
+        current = self.get_parameters(names)
+        if current:
+            self.server.publish_parameter_values(current)
+        return current
+
+    def _refuse(self, message: str) -> None:
+        self.get_logger().warning(f'parameter refused: {message}')
+        self.server.publish_status(message, self._fg.StatusLevel.Error)
+
+    # -- shutdown ----------------------------------------------------------------------------
+
+    def close(self) -> None:
+        """Stop the server (clients are disconnected) and drop the subscriptions
+        (idempotent)."""
+        if self._closed:
+            return
+        self._closed = True
+        self.server.stop()
+        for sub in self._subs.values():
+            self.destroy_subscription(sub)
+        self._subs.clear()
+        for channel in self._channels.values():
+            channel.close()
+        self._param_thread.join(timeout=5.0)
+        self._param_executor.shutdown()
+        self._param_node.destroy_node()
+
+    def destroy_node(self):
+        self.close()
+        return super().destroy_node()
+
+
+class BridgeProcess:
+    """``pbc-formation bridge`` in a child process, serving this process's suite over DDS
+    (``run --foxglove``). Forwarding ~5,000 messages/s through Python callbacks in the
+    control process would share its interpreter lock with the control loop (measured: p50
+    pose-to-torque latency 0.6 -> 1.6 ms with a thread); in a process of its own (nice
+    ``BRIDGE_NICE``), the suite pays only the DDS delivery to one more best-effort reader
+    per topic. The child's stderr is copied to ours;
+    the constructor returns once the server listens (:attr:`url`), or raises
+    :class:`FoxgloveError` with the child's one-line reason."""
+
+    def __init__(self, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT,
+                 timeout_s: float = 30.0):
+        import subprocess
+        address = f'[{host}]:{port}' if ':' in host else f'{host}:{port}'
+        self.proc = subprocess.Popen(
+            [sys.executable, '-m', 'pbc_formation.cli', 'bridge', '--foxglove', address],
+            stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+            text=True, errors='replace', env=dict(os.environ, **{PARENT_ENV: str(os.getpid())}))
+        try:        # a viewer yields the CPU to the control loop
+            os.setpriority(os.PRIO_PROCESS, self.proc.pid, BRIDGE_NICE)
+        except OSError:
+            pass
+        self.url = None
+        self._early = []             # the child's lines before it listens
+        self._ready = threading.Event()
+        self._copier = threading.Thread(target=self._copy, name='foxglove-stderr',
+                                        daemon=True)
+        self._copier.start()
+        if not self._ready.wait(timeout_s):
+            self.close()
+            raise FoxgloveError(f'--foxglove {address}: the server did not start within '
+                                f'{timeout_s:g} s')
+        if self.url is None:         # the child ended first: its one-line reason
+            self.proc.wait()
+            last = next((ln.strip() for ln in reversed(self._early) if ln.strip()), '')
+            raise FoxgloveError(last.split('error: ', 1)[-1] or
+                                f'--foxglove {address}: exit status {self.proc.returncode}')
+
+    def _copy(self) -> None:
+        """Copy the child's stderr to ours from the ``foxglove: serving`` line on (the lines
+        before it too, once it came; on a failed start they make the reason)."""
+        for line in self.proc.stderr:
+            if self.url is None:
+                if line.startswith(ANNOUNCE):
+                    sys.stderr.writelines(self._early + [line])
+                    sys.stderr.flush()
+                    self.url = line[len(ANNOUNCE):].strip()
+                    self._ready.set()
+                else:
+                    self._early = (self._early + [line])[-100:]
+                continue
+            sys.stderr.write(line)
+        self._ready.set()
+
+    def close(self, timeout_s: float = 10.0) -> None:
+        """SIGTERM (the bridge stops its server and exits), then wait; kill if it hangs."""
+        import subprocess
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout=timeout_s)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(timeout=timeout_s)
+        self._copier.join(timeout=timeout_s)
+
+
+ANNOUNCE = 'foxglove: serving '
+
+
+def announce(bridge_url: str) -> None:
+    """The one parseable line on stderr: ``foxglove: serving ws://HOST:PORT``."""
+    print(f'{ANNOUNCE}{bridge_url}', file=sys.stderr, flush=True)
+
+
+def add_foxglove_argument(parser, default=None) -> None:
+    """``--foxglove [HOST:]PORT`` (run, bridge)."""
+    parser.add_argument('--foxglove', type=parse_address, default=default,
+                        metavar='[HOST:]PORT',
+                        help='serve the topics and parameters to the Foxglove app over '
+                             f'WebSocket (host default {DEFAULT_HOST}; port 0: any free one)')
+
+
+def register(subparsers) -> None:
+    """Add ``bridge`` to the ``pbc-formation`` sub-commands."""
+    bridge = subparsers.add_parser(
+        'bridge', help='serve a suite running in other processes to the Foxglove app')
+    add_foxglove_argument(bridge, default=(DEFAULT_HOST, DEFAULT_PORT))
+    bridge.add_argument('--topics', nargs='+', metavar='TOPIC',
+                        help='topics to serve (default: every topic of the suite)')
+    bridge.add_argument('--duration', type=positive_seconds, metavar='S',
+                        help='stop after S seconds of wall time (default: Ctrl-C / SIGTERM)')
+    bridge.set_defaults(func=_cmd_bridge)
+
+
+def positive_seconds(text: str) -> float:
+    import math
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not (math.isfinite(value) and 0 < value <= 86400 * 365):
+        raise argparse.ArgumentTypeError(f'--duration: invalid value {text!r}; allowed: a '
+                                         'number of seconds in (0, 31536000]')
+    return value
+
+
+def _cmd_bridge(args) -> int:
+    import signal
+
+    import rclpy
+    from rclpy.context import Context
+
+    from pbc_formation.nodes.bringup import default_executor, make_executor
+    host, port = args.foxglove
+    context = Context()
+    rclpy.init(context=context, args=[])
+    stop = threading.Event()
+    previous = {sig: signal.signal(sig, lambda *_: stop.set())
+                for sig in (signal.SIGINT, signal.SIGTERM)}
+    node = executor = None
+    try:
+        node = FoxgloveBridge(context=context, host=host, port=port, topics=args.topics)
+        executor = make_executor(default_executor(), context)
+        executor.add_node(node)
+        announce(node.url)
+        deadline = None if args.duration is None else time.monotonic() + args.duration
+        parent = os.environ.get(PARENT_ENV)
+        while context.ok() and not stop.is_set() and (
+                deadline is None or time.monotonic() < deadline):
+            executor.spin_once(timeout_sec=0.1)
+            if parent is not None and str(os.getppid()) != parent:
+                break           # the run that started this bridge is gone
+    finally:
+        if node is not None:
+            node.destroy_node()
+        if executor is not None:
+            executor.shutdown()
+        rclpy.try_shutdown(context=context)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    return 0
