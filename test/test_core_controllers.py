@@ -1,4 +1,4 @@
-"""Control laws against the thesis equations and the energy identities (SPEC.md sec. 3-4).
+"""Control laws against the thesis equations and the energy identities (docs/theory.md).
 
 The continuous-time identities are checked pointwise: at a random state, dV/dt computed
 from the plant's true dynamics under each control law must equal (or bound) -b_s sum v^2.

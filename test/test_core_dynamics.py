@@ -1,4 +1,4 @@
-"""Plant checks against the full Lagrangian form (5.1) (SPEC.md section 1)."""
+"""Plant checks against the full Lagrangian form (5.1) (docs/theory.md: the plant)."""
 
 import numpy as np
 import pytest
@@ -120,7 +120,7 @@ def test_wheel_map_round_trip():
     rw, c = 0.0325, np.full(100, 0.135)
     tl, tr = drive.wheel_torques(u_s, u_r, rw, c)
     np.testing.assert_allclose(drive.body_wrench(tl, tr, rw, c), (u_s, u_r), atol=1e-12)
-    # definition of SPEC.md section 1
+    # definition of docs/theory.md (the plant)
     np.testing.assert_allclose((tr + tl) / rw, u_s, atol=1e-12)
     np.testing.assert_allclose(c * (tr - tl) / rw, u_r, atol=1e-12)
     # the float version (controller node's per-frame path): the same bits

@@ -141,7 +141,7 @@ def test_shaping_halves_the_turn_rate_and_the_leak_on_the_thesis_config():
     """RPBSC on thesis_sim (U = 0.8, seed 0): with the thesis's step the turns reach
     8.8 rad/s; shaped over 0.6 s at most 5.3 rad/s (1.875 (pi/2) / 0.6 = 4.9 plus the
     tracking error), the largest energy leak the sliding term let through (max of
-    V(t) - V(0) + D(t), SPEC.md sec. 4) falls, and the run converges at least as fast."""
+    V(t) - V(0) + D(t), docs/theory.md) falls, and the run converges at least as fast."""
     res = {}
     for big_t in (0.0, 0.6):
         cfg = load_config(SIM, **{'switching.turn_time': big_t})

@@ -129,11 +129,13 @@ def _check(report: dict, gamma: float) -> None:
     # the CDR bytes as the bridge (a process of its own, also for run --foxglove) gets
     # them, undecoded: Fast DDS pads a serialized payload to a multiple of 4 bytes between
     # processes (markers: 773 -> 776); nothing else may trail
-    for topic in ('/mocap/poses', '/formation/energy', '/formation/markers'):
+    for topic in ('/mocap/poses', '/formation/energy', '/formation/markers',
+                  '/formation/wheel_torques'):
         for e in report['decoded'][topic]:
             assert e['bytes'] % 4 == 0 and e['bytes'] - e['read'] < 4, (topic, e)
             assert set(e['tail']) <= {'0'}, (topic, e)
-    for topic in ('/mocap/poses', '/formation/energy'):      # fixed layouts: no padding
+    # fixed layouts (the nodes' CDR fast path, cut to the CDR length): no padding
+    for topic in ('/mocap/poses', '/formation/energy', '/formation/wheel_torques'):
         assert not any(e['trailing'] for e in report['decoded'][topic]), topic
     poses = report['decoded']['/mocap/poses'][0]['value']
     assert len(poses['poses']) == len(ROBOTS)

@@ -1,1 +1,1 @@
-"""Numerical core: pure numpy, never imports rclpy (see ../shared/STYLE.md)."""
+"""Numerical core: pure numpy, never imports rclpy (docs/architecture.md)."""

@@ -1,4 +1,4 @@
-"""Wheel and motor maps of a differential-drive robot (Fig. 5.1, SPEC.md section 1).
+"""Wheel and motor maps of a differential-drive robot (Fig. 5.1, docs/theory.md).
 
     u_s = (tau_R + tau_L) / r_w,   u_r = c (tau_R - tau_L) / r_w
     tau_R = r_w (u_s + u_r / c) / 2,   tau_L = r_w (u_s - u_r / c) / 2

@@ -6,7 +6,7 @@ State layout (explicit, batched): an array ``X`` of shape (..., 6, N) with rows
 Inputs: ``u_s`` [N] and ``u_r`` [N m], shape (..., N), held constant over a step
 (zero-order hold). Parameters: :class:`~pbc_formation.core.params.Fleet` (true values).
 
-Reduced dynamics per robot (SPEC.md section 1)::
+Reduced dynamics per robot (docs/theory.md)::
 
     x' = v cos th,  y' = v sin th,  th' = w
     m v' - m d w^2 = u_s          (H_s = m, Q_sr = -m d w)

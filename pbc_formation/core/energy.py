@@ -1,4 +1,4 @@
-"""Energy audit: the Lyapunov functions of the proofs, checked at run time (SPEC.md sec. 4).
+"""Energy audit: the Lyapunov functions of the proofs, checked at run time (docs/theory.md).
 
     APBVC      V = sum m v^2/2 + phi + sum (Theta - Theta_hat)^2 / (2 gamma),  dV/dt = -b_s sum v^2
     PBVC/PBSC  V = kappa_s + phi,  dV/dt = -b_s sum v^2 + sum v (Theta - Theta_hat) w^2 (leak)

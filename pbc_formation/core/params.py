@@ -1,6 +1,6 @@
 """Fleet parameters: true plant parameters and the controller's estimates.
 
-Robot i (SPEC.md section 1, thesis Sec. 5.1): mass ``m`` [kg], inertia ``I`` about the
+Robot i (docs/theory.md, thesis Sec. 5.1): mass ``m`` [kg], inertia ``I`` about the
 geometric centre [kg m^2], centre of mass ``d`` [m] ahead of the centre along the heading,
 wheel radius ``r_w`` [m], half track ``c`` [m] (centre to each wheel), gear ratio ``G``
 (motor turns per wheel turn). ``Theta = m d`` [kg m] is the only inertial quantity the

@@ -8,7 +8,7 @@ torques. The chain is then::
 
 * :class:`NominalIntegrator` (driver side). State: the commanded twist (v_c, w_c) (..., N).
   Input: wheel torques (tau_L, tau_R) [N m] held over one control period. Output: the twist
-  at the end of the period. It integrates the reduced dynamics of SPEC.md section 1 with
+  at the end of the period. It integrates the reduced dynamics of docs/theory.md with
   the NOMINAL parameters (m_hat, I_hat, Theta_hat = m_hat d_hat)::
 
       m_hat v_c' = u_s + Theta_hat w_c^2,    I_hat w_c' = u_r - Theta_hat w_c v_c

@@ -71,7 +71,7 @@ class Frame:
 
 
 class PlantBackend:
-    """The plant with the true parameters and the true energy audit (SPEC.md sec. 1, 4).
+    """The plant with the true parameters and the true energy audit (docs/theory.md).
 
     Parameters: a :class:`Config` (fleet, formation, scheme's ``k_s`` and ``gamma``, seed,
     initial poses, mocap noise) plus ``latency_frames`` (delay of published measurements, in

@@ -952,7 +952,7 @@ def fleet_wheel_state_msg(robots: Sequence[str], omega_l, omega_r,
 
 class FleetWheelStateCodec:
     """``formation/wheel_states`` (:func:`fleet_wheel_state_msg`) as CDR bytes, converted with
-    the drive geometry (wheel radius r_w, half track c, (N,) each; SPEC.md sec. 1):
+    the drive geometry (wheel radius r_w, half track c, (N,) each; docs/theory.md):
 
         omega_L = (v - c w) / r_w,  omega_R = (v + c w) / r_w     (:meth:`encode`)
         v = r_w (omega_R + omega_L) / 2,  w = r_w (omega_R - omega_L) / (2 c)   (:meth:`decode`)

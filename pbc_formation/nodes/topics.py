@@ -174,7 +174,7 @@ def estop_topic(node_namespace: str) -> str:
 # cycles growing to 36 %), the fleet message a flat ~0.6 ms for 4 to 100 robots. Up to 8
 # robots the per-robot topics (what a robot's own driver and `ros2 topic echo` expect) cost
 # at most ~0.15 ms, 4 % of the period; a node watching every robot's torques (recorder)
-# gets 240 N msg/s of the ~7,000 one rclpy subscriber takes (SPEC.md sec. 6).
+# gets 240 N msg/s of the ~7,000 msg/s one rclpy subscriber takes (measured on loopback).
 PER_ROBOT_TORQUES_MAX = 8
 
 
