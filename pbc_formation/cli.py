@@ -19,7 +19,7 @@ __all__ = ['main', 'build_parser']
 # Modules that add sub-commands: each defines ``register(subparsers)``, which adds its
 # parsers with ``set_defaults(func=callable(args) -> exit status)``.
 _COMMAND_MODULES = ('pbc_formation.nodes.bringup', 'pbc_formation.bag.commands',
-                    'pbc_formation.sweep')
+                    'pbc_formation.sweep', 'pbc_formation.tune')
 
 
 class _Parser(argparse.ArgumentParser):

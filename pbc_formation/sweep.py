@@ -12,13 +12,24 @@ batches are spread over ``J`` worker processes. A diverging scenario is reported
 (``diverged``) and never stops the others. Output: one CSV row per run and a summary per
 (scheme, uncertainty): convergence rate, t_conv median and 90th percentile, terminal error
 median and max.
+
+``--scheduler tcp://HOST:PORT`` sends the same batches to a Dask distributed cluster instead
+of local processes (:func:`connect`); a worker lost mid-sweep has its batches rerun by the
+scheduler on another worker. With ``--out``, rows are appended to the CSV as their batch
+completes, and the sweep's definition is kept beside it (``<out>.sweep.json``): ``--resume``
+reruns only the batches whose rows are not all in the file (same batches, so the same
+numbers), and the finished CSV is rewritten sorted by scheme, U, seed, like an
+uninterrupted sweep's.
 """
 
 from __future__ import annotations
 
 import csv
+import hashlib
+import io
 import json
 import os
+import re
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -29,11 +40,11 @@ import numpy as np
 from pbc_formation.core.errors import ConfigError
 
 __all__ = ['ROW_FIELDS', 'parse_seeds', 'parse_floats', 'auto_batch', 'run_sweep', 'summarise',
-           'register']
+           'plan_batches', 'connect', 'RowSink', 'read_csv_rows', 'register']
 
 ROW_FIELDS = ('scheme', 'uncertainty', 'seed', 'converged', 't_conv', 'terminal_error_m',
               'switches', 'energy_residual_rel', 'max_leak_rel', 'theta_hat_error_rel',
-              'diverged', 't_diverged')
+              'diverged', 't_diverged', 'peak_wheel_torque_nm')
 
 
 def parse_seeds(text: str) -> list:
@@ -81,15 +92,23 @@ def _rows(result, theta_true) -> list:
             'energy_residual_rel': e['residual'] / v0, 'max_leak_rel': e['max_leak'] / v0,
             'theta_hat_error_rel': float(np.max(np.abs(th_hat / theta_true - 1.0))),
             'diverged': s['diverged'], 't_diverged': s['t_diverged'],
+            'peak_wheel_torque_nm': s.get('peak_wheel_torque'),
         })
     return rows
 
 
-def _run_chunk(config_path: str, overrides: dict, scheme: str, pairs: list, duration):
-    from pbc_formation.core.config import load_config
+def _run_chunk(values: dict, overrides: dict, scheme: str, pairs: list, duration):
+    """One batch: the rows of ``pairs`` [(U, seed), ...] of ``scheme``, and its wall time.
+
+    ``values``: a loaded :class:`~pbc_formation.core.config.Config`'s values (the file is
+    read once, by the caller: a cluster's workers need not see it); ``overrides`` are
+    validated like the file's values."""
+    from pbc_formation.core.config import Config
     from pbc_formation.core.scenario import simulate_batch
     from pbc_formation.core.velocity_base import simulate_velocity_batch
-    cfg = load_config(config_path, **overrides)
+    cfg = Config(dict(values))
+    if overrides:
+        cfg = cfg.with_overrides(**overrides)
     us = [p[0] for p in pairs]
     seeds = [p[1] for p in pairs]
     # driver.output: velocity -> the velocity-controlled base chain (issue 7)
@@ -111,40 +130,123 @@ def auto_batch(n_pairs: int, n_schemes: int, jobs: int) -> int:
     return max(1, min(MAX_AUTO_BATCH, -(-n_pairs // per_scheme)))
 
 
-def run_sweep(config_path, schemes, uncertainties, seeds, duration=None, jobs=1, batch=None,
-              progress=None, overrides=None) -> tuple:
+def plan_batches(schemes, uncertainties, seeds, batch) -> list:
+    """The sweep's batches [(scheme, [(U, seed), ...]), ...], in a fixed order: a batch's
+    numbers depend on its members (the core advances them together), so local processes, a
+    cluster and a resumed sweep all run these same batches."""
+    pairs = [(float(u), int(s)) for u in uncertainties for s in seeds]
+    return [(scheme, pairs[k:k + batch]) for scheme in schemes
+            for k in range(0, len(pairs), batch)]
+
+
+def row_key(row) -> tuple:
+    """(scheme, U, seed): what identifies a run."""
+    return row['scheme'], float(row['uncertainty']), int(row['seed'])
+
+
+_ADDRESS = re.compile(r'(tcp|tls)://[A-Za-z0-9_.\-]+:[0-9]{1,5}|(tcp|tls)://\[[0-9A-Fa-f:]+\]'
+                      r':[0-9]{1,5}')
+
+
+def connect(address: str, timeout: float = 10.0):
+    """A :class:`distributed.Client` of the Dask scheduler at ``address`` (tcp://HOST:PORT);
+    ConfigError (``--scheduler``) if the address is malformed or nothing answers within
+    ``timeout`` seconds."""
+    if not isinstance(address, str) or not _ADDRESS.fullmatch(address) or \
+            not 0 < int(address.rsplit(':', 1)[1]) < 65536:
+        raise ConfigError('--scheduler', address, 'a Dask scheduler address tcp://HOST:PORT')
+    import logging
+    from distributed import Client
+    # the client logs its failed attempts; the one line below says it
+    logging.getLogger('distributed').setLevel(logging.CRITICAL)
+    try:
+        return Client(address, timeout=f'{timeout}s', set_as_default=False)
+    except (OSError, TimeoutError, ValueError):
+        raise ConfigError('--scheduler', address, f'a Dask scheduler answering within '
+                          f'{timeout:g} s (start one: dask scheduler --host 127.0.0.1)') \
+            from None
+
+
+def cluster_threads(client) -> int:
+    """Worker threads of the cluster (its parallelism, for :func:`auto_batch`)."""
+    return max(1, sum(client.nthreads().values()))
+
+
+def _execute(tasks, values, overrides, duration, jobs, client):
+    """Yield (task index, rows) as each batch completes: inline (jobs 1), on a process
+    pool, or on the Dask cluster of ``client``."""
+    if client is not None:
+        from distributed import as_completed as dask_completed
+        futs = {}
+        for i, (scheme, pairs) in enumerate(tasks):
+            fut = client.submit(_run_chunk, values, overrides, scheme, pairs, duration,
+                                pure=False)
+            futs[fut] = i
+        try:
+            for fut in dask_completed(list(futs), loop=client.loop):
+                yield futs[fut], fut.result()[0]
+        finally:
+            client.cancel(list(futs))
+        return
+    if jobs <= 1:
+        for i, (scheme, pairs) in enumerate(tasks):
+            yield i, _run_chunk(values, overrides, scheme, pairs, duration)[0]
+        return
+    pool = ProcessPoolExecutor(max_workers=jobs)
+    try:
+        futs = {pool.submit(_run_chunk, values, overrides, scheme, pairs, duration): i
+                for i, (scheme, pairs) in enumerate(tasks)}
+        for fut in as_completed(futs):
+            yield futs[fut], fut.result()[0]
+    finally:
+        # on an interrupt: drop the batches not started, wait only for the running ones
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _values_of(config):
+    from pbc_formation.core.config import Config, load_config
+    return (config if isinstance(config, Config) else load_config(config)).values
+
+
+def run_sweep(config, schemes, uncertainties, seeds, duration=None, jobs=1, batch=None,
+              progress=None, overrides=None, client=None, sink=None, done=None) -> tuple:
     """Run every (scheme, U, seed); return (rows sorted by scheme, U, seed; wall seconds).
 
-    ``batch``: scenarios per core call (None: :func:`auto_batch`)."""
+    ``config``: a parameter file or a loaded Config. ``batch``: scenarios per core call
+    (None: :func:`auto_batch` for ``jobs``, or for the cluster's threads with ``client``, a
+    :func:`connect` client). ``sink(rows)`` receives each batch's rows as it completes;
+    ``done``: rows already computed (a resumed sweep): the batches all of whose runs are
+    among them are not run again, and they are part of the result."""
+    values = _values_of(config)
     overrides = dict(overrides or {})
-    tasks = []
-    pairs = [(u, s) for u in uncertainties for s in seeds]
+    n_pairs = len(uncertainties) * len(seeds)
     if batch is None:
-        batch = auto_batch(len(pairs), len(schemes), jobs)
-    for scheme in schemes:
-        for k in range(0, len(pairs), batch):
-            tasks.append((scheme, pairs[k:k + batch]))
-    total = sum(len(p) for _, p in tasks)
+        batch = auto_batch(n_pairs, len(schemes),
+                           cluster_threads(client) if client is not None else jobs)
+    tasks = plan_batches(schemes, uncertainties, seeds, batch)
+    have = {row_key(r): r for r in (done or [])}
     rows = []
+    todo = []
+    for scheme, pairs in tasks:
+        kept = [have.get((scheme, u, s)) for u, s in pairs]
+        if all(r is not None for r in kept):
+            rows.extend(kept)
+        else:
+            todo.append((scheme, pairs))
+    total = sum(len(p) for _, p in tasks)
     wall0 = time.perf_counter()
-    done = 0
-    if jobs <= 1:
-        for scheme, pairs in tasks:
-            r, _ = _run_chunk(str(config_path), overrides, scheme, pairs, duration)
+    if progress and rows:
+        progress(len(rows), total)
+    batches = _execute(todo, values, overrides, duration, jobs, client)
+    try:
+        for _, r in batches:
+            if sink is not None:
+                sink(r)
             rows.extend(r)
-            done += len(pairs)
             if progress:
-                progress(done, total)
-    else:
-        with ProcessPoolExecutor(max_workers=jobs) as pool:
-            futs = [pool.submit(_run_chunk, str(config_path), overrides, scheme, pairs,
-                                duration) for scheme, pairs in tasks]
-            for fut in as_completed(futs):
-                r, _ = fut.result()
-                rows.extend(r)
-                done += len(r)
-                if progress:
-                    progress(done, total)
+                progress(len(rows), total)
+    finally:
+        batches.close()
     order = {s: i for i, s in enumerate(schemes)}
     rows.sort(key=lambda r: (order[r['scheme']], r['uncertainty'], r['seed']))
     return rows, time.perf_counter() - wall0
@@ -189,15 +291,80 @@ def summary_table(summary) -> str:
     return '\n'.join(lines)
 
 
+def _csv_text(rows, header: bool) -> str:
+    buf = io.StringIO()
+    wr = csv.DictWriter(buf, fieldnames=ROW_FIELDS)
+    if header:
+        wr.writeheader()
+    for r in rows:
+        wr.writerow({k: ('' if r[k] is None else r[k]) for k in ROW_FIELDS})
+    return buf.getvalue()
+
+
 def write_csv(rows, path) -> None:
-    """One row per run, columns :data:`ROW_FIELDS`; empty cells for None."""
+    """One row per run, columns :data:`ROW_FIELDS`; empty cells for None. Written to a
+    temporary file first, then renamed over ``path``."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    with path.open('w', newline='') as fh:
-        wr = csv.DictWriter(fh, fieldnames=ROW_FIELDS)
-        wr.writeheader()
-        for r in rows:
-            wr.writerow({k: ('' if r[k] is None else r[k]) for k in ROW_FIELDS})
+    tmp = path.with_name(path.name + '.tmp')
+    with tmp.open('w', newline='') as fh:
+        fh.write(_csv_text(rows, True))
+    os.replace(tmp, path)
+
+
+class RowSink:
+    """Appends each batch's rows to a CSV as they arrive: one write and flush per batch,
+    so an interrupted sweep leaves whole rows (a cut last line is dropped on resume)."""
+
+    def __init__(self, path, fresh: bool = True):
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        if fresh or not self.path.exists():
+            self.path.write_text(_csv_text([], True), newline='')
+        self.fh = self.path.open('a', newline='')
+
+    def __call__(self, rows) -> None:
+        self.fh.write(_csv_text(rows, False))
+        self.fh.flush()
+
+    def close(self) -> None:
+        self.fh.close()
+
+
+def _cell(text: str):
+    # the inverse of the CSV writer's str(): '' None, booleans, integers, floats, text
+    if text == '':
+        return None
+    if text in ('True', 'False'):
+        return text == 'True'
+    for conv in (int, float):
+        try:
+            return conv(text)
+        except ValueError:
+            pass
+    return text
+
+
+def read_csv_rows(path) -> list:
+    """The rows of a sweep CSV (typed as the sweep wrote them); a last line without its line
+    end (cut by an interrupt) is left out."""
+    path = Path(path)
+    try:
+        with path.open(newline='') as fh:
+            text = fh.read()
+    except (OSError, UnicodeDecodeError):
+        raise ConfigError('--resume', str(path), 'a readable sweep CSV') from None
+    if text and not text.endswith('\n'):
+        text = text[:text.rfind('\n') + 1]
+    reader = csv.DictReader(io.StringIO(text, newline=''))
+    if tuple(reader.fieldnames or ()) != ROW_FIELDS:
+        raise ConfigError('--resume', str(path), 'a CSV of this sweep version (columns '
+                          + ', '.join(ROW_FIELDS) + ')')
+    try:
+        return [{k: _cell(v) for k, v in r.items()} for r in reader
+                if None not in r and None not in r.values()]
+    except csv.Error:
+        raise ConfigError('--resume', str(path), 'a sweep CSV') from None
 
 
 def write_plots(rows, summary, directory) -> list:
@@ -228,6 +395,33 @@ def write_plots(rows, summary, directory) -> list:
     return [path]
 
 
+def _definition(cfg, schemes, us, seeds, duration, batch) -> dict:
+    digest = hashlib.sha256(json.dumps(cfg.values, sort_keys=True, default=str).encode())
+    return {'config_sha256': digest.hexdigest(), 'schemes': list(schemes),
+            'uncertainties': [float(u) for u in us], 'seeds': list(seeds),
+            'duration': duration, 'batch': batch}
+
+
+def _resume_state(out, definition, batch_given):
+    """(batch, rows already written) of the sweep ``out`` to resume; ConfigError if it is
+    not the same sweep."""
+    meta = Path(str(out) + '.sweep.json')
+    if not meta.is_file():
+        raise ConfigError('--resume', str(out), f'a sweep output with its {meta.name}')
+    try:
+        old = json.loads(meta.read_text())
+    except (OSError, ValueError):
+        raise ConfigError('--resume', str(meta), 'the JSON this sweep wrote') from None
+    for key, val in definition.items():
+        if key == 'batch' and not batch_given:
+            continue
+        if not isinstance(old, dict) or old.get(key) != val:
+            shown = 'the config file\'s values' if key == 'config_sha256' else key
+            raise ConfigError('--resume', str(out), f'the same sweep as before ({shown} '
+                              'differs)')
+    return old['batch'], read_csv_rows(out)
+
+
 def _cmd(args) -> int:
     from pbc_formation.core.config import load_config
     from pbc_formation.core.controllers import SCHEMES
@@ -242,34 +436,77 @@ def _cmd(args) -> int:
     if args.jobs < 1 or (args.batch is not None and args.batch < 1):
         raise ConfigError('--jobs' if args.jobs < 1 else '--batch',
                           args.jobs if args.jobs < 1 else args.batch, 'an integer >= 1')
-    tty = sys.stderr.isatty()
+    if args.resume and not args.out:
+        raise ConfigError('--resume', True, 'with --out (the CSV to resume)')
+    client = connect(args.scheduler, args.connect_timeout) if args.scheduler else None
+    sink = None
+    try:
+        batch = args.batch or auto_batch(len(us) * len(seeds), len(schemes),
+                                         cluster_threads(client) if client else args.jobs)
+        definition = _definition(cfg, schemes, us, seeds, args.duration, batch)
+        done = []
+        if args.out:
+            if args.resume and Path(args.out).exists():
+                batch, done = _resume_state(args.out, definition, args.batch is not None)
+                definition['batch'] = batch
+            sink = RowSink(args.out, fresh=not done)
+            Path(args.out + '.sweep.json').write_text(json.dumps(definition) + '\n')
+        return _sweep_and_report(args, cfg, schemes, us, seeds, batch, client, sink, done)
+    except KeyboardInterrupt:
+        if args.out:
+            print(f'pbc-formation: interrupted; rows so far in {args.out} (rerun with '
+                  '--resume to finish)', file=sys.stderr)
+        return 130
+    finally:
+        if sink is not None:
+            sink.close()
+        if client is not None:
+            client.close()
 
-    def progress(done, total):
+
+def _sweep_and_report(args, cfg, schemes, us, seeds, batch, client, sink, done) -> int:
+    tty = sys.stderr.isatty() and not args.json
+    t0 = time.perf_counter()
+    fresh = []
+
+    def take(rows):     # the rows run now (not taken from a resumed file)
+        fresh.extend(rows)
+        if sink is not None:
+            sink(rows)
+
+    def progress(n, total):
         if tty:
             width = 30
-            k = int(width * done / total)
-            print(f'\r[{"#" * k}{"." * (width - k)}] {done}/{total} runs', end='',
-                  file=sys.stderr, flush=True)
+            k = int(width * n / total)
+            rate = len(fresh) / max(time.perf_counter() - t0, 1e-9)
+            print(f'\r[{"#" * k}{"." * (width - k)}] {n}/{total} runs  {rate:.1f} runs/s',
+                  end='', file=sys.stderr, flush=True)
 
-    rows, wall = run_sweep(args.config, schemes, us, seeds, args.duration, args.jobs,
-                           args.batch, progress)
+    rows, wall = run_sweep(cfg, schemes, us, seeds, args.duration, args.jobs, batch,
+                           progress, client=client, sink=take, done=done)
     if tty:
         print(file=sys.stderr)
     summary = summarise(rows)
     if args.out:
+        sink.close()
         write_csv(rows, args.out)
     plots = write_plots(rows, summary, args.plots) if args.plots else []
     duration = args.duration or cfg.values['duration']
+    ran = len(fresh)
+    wall = max(wall, 1e-9)
+    where = f'Dask cluster {args.scheduler}' if client else f'{args.jobs} job(s)'
     if args.json:
-        print(json.dumps({'summary': summary, 'runs': len(rows), 'wall_s': wall,
-                          'runs_per_s': len(rows) / wall,
-                          'real_time_factor': len(rows) * duration / wall,
+        print(json.dumps({'summary': summary, 'runs': len(rows), 'ran': ran, 'wall_s': wall,
+                          'runs_per_s': ran / wall,
+                          'real_time_factor': ran * duration / wall, 'batch': batch,
+                          'scheduler': args.scheduler,
                           'csv': args.out, 'plots': [str(p) for p in plots]}))
     else:
         print(summary_table(summary))
-        print(f'{len(rows)} runs of {duration:g} s in {wall:.1f} s wall '
-              f'({len(rows) / wall:.1f} runs/s, {len(rows) * duration / wall:.0f}x real time, '
-              f'{args.jobs} job(s))')
+        resumed = f', {len(rows) - ran} from the file' if len(rows) > ran else ''
+        print(f'{ran} runs of {duration:g} s in {wall:.1f} s wall '
+              f'({ran / wall:.1f} runs/s, {ran * duration / wall:.0f}x real time, '
+              f'{where}, batches of {batch}{resumed})')
         if args.out:
             print(f'rows written to {args.out}')
         for p in plots:
@@ -295,4 +532,18 @@ def register(sub) -> None:
     p.add_argument('--out', metavar='results.csv')
     p.add_argument('--plots', metavar='DIR')
     p.add_argument('--json', action='store_true')
+    add_cluster_arguments(p)
+    p.add_argument('--resume', action='store_true',
+                   help='continue the sweep whose rows are in --out (same arguments)')
     p.set_defaults(func=_cmd)
+
+
+def add_cluster_arguments(p) -> None:
+    """--scheduler, --connect-timeout (sweep, tune)."""
+    from pbc_formation.cli import _finite
+    p.add_argument('--scheduler', metavar='tcp://HOST:PORT',
+                   help='run the batches on this Dask distributed scheduler\'s workers '
+                   '(default: local processes)')
+    p.add_argument('--connect-timeout', type=_finite('--connect-timeout', 0.0, 600.0,
+                                                     lo_open=True),
+                   default=10.0, metavar='S', help='give up on --scheduler after S seconds')

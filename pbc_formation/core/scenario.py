@@ -92,6 +92,8 @@ class _Setup:
             if self.differentiate else None
         self.form = cfg.formation
         self.limit = v.get('wheel_torque_limit')
+        # largest |wheel torque| the controller asked for, per scenario (limit set only)
+        self.peak_torque = np.zeros(b)
 
     def saturate(self, u_s, u_r):
         """The driver's saturation (ratio kept), if a wheel torque limit is set."""
@@ -99,6 +101,8 @@ class _Setup:
             return u_s, u_r
         fl = self.fleet
         tl, tr = drive.wheel_torques(u_s, u_r, fl.wheel_radius, fl.half_track)
+        self.peak_torque = np.fmax(self.peak_torque,
+                                   np.max(np.maximum(np.abs(tl), np.abs(tr)), axis=-1))
         tl, tr, _ = drive.saturate_pair(tl, tr, self.limit)
         return drive.body_wrench(tl, tr, fl.wheel_radius, fl.half_track)
 
@@ -161,6 +165,8 @@ def simulate_batch(cfg: Config, scheme: str | None = None, uncertainties=None, s
                        'max_leak': float(max(fin['max_leak'][i], 0.0))},
             'diverged': bool(diverged[i]),
             't_diverged': None if not np.isfinite(t_div[i]) else float(t_div[i]),
+            # the torque asked for before the driver's saturation (wheel_torque_limit set)
+            'peak_wheel_torque': None if su.limit is None else float(su.peak_torque[i]),
             'wall_s': wall / b,
         })
     return SimResult(scheme=scheme, t=tgrid, series=fin['series'], summaries=summaries,
