@@ -1,0 +1,139 @@
+"""Robust gain tuning: the objective's failures, seeded reproducibility, resuming a study,
+the tuned file read by simulate, the report, bad input."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import optuna
+import pytest
+
+from pbc_formation.cli import main
+from pbc_formation.core.config import load_config
+from pbc_formation.core.scenario import simulate_batch
+from pbc_formation.tune import (PENALTY_FACTOR, SEARCH_SPACE, bounds, robust_objective,
+                                run_scores, tune)
+
+ROOT = Path(__file__).resolve().parents[1]
+SIM = ROOT / 'config' / 'thesis_sim.yaml'
+EXP = ROOT / 'config' / 'thesis_experiment.yaml'
+
+
+def _row(t_conv, converged=True, diverged=False, peak=None):
+    return {'t_conv': t_conv, 'converged': converged, 'diverged': diverged,
+            'peak_wheel_torque_nm': peak}
+
+
+def test_objective_counts_every_failure():
+    ok = [_row(5.0 + i) for i in range(9)]
+    # p90 of 5, 6, ..., 13, 20 (linear interpolation): 13 + 0.1 x 7; nothing failed
+    assert robust_objective(ok + [_row(20.0)], 30.0, None) == pytest.approx(13.7)
+    for bad in (_row(None, converged=False), _row(None, converged=False, diverged=True),
+                _row(4.0, peak=1.6)):
+        scores = run_scores([bad], 30.0, 1.5)
+        assert scores[0] == PENALTY_FACTOR * 30.0
+        # one failure in ten: the p90 moves into the penalty's direction, plus 3 s
+        assert robust_objective(ok + [bad], 30.0, 1.5) > \
+            robust_objective(ok + [_row(13.0)], 30.0, 1.5) + 3.0
+    assert run_scores([_row(4.0, peak=1.4)], 30.0, 1.5)[0] == 4.0
+
+
+def test_peak_torque_is_what_the_controller_asked_for():
+    """The experiment file's limit (1.5 N m): a stiff k_s asks for more than the limit at the
+    start (the driver saturates it), the file's does not after that bound either way."""
+    cfg = load_config(EXP)
+    stiff = cfg.with_overrides(**{'time_varying.k_s': 650.0})
+    peak = [simulate_batch(c, 'apbvc', [0.8], [0], 0.5, record=False)
+            .summaries[0]['peak_wheel_torque'] for c in (cfg, stiff)]
+    assert peak[1] > 1.5 and peak[1] > 5 * peak[0]
+    assert simulate_batch(load_config(SIM), 'apbvc', [0.8], [0], 0.1,
+                          record=False).summaries[0]['peak_wheel_torque'] is None
+
+
+def test_search_space_reasons_and_ranges():
+    for scheme in SEARCH_SPACE:
+        cfg = load_config(SIM)
+        for name, lo, hi, _, why in bounds(cfg, scheme):
+            assert lo < cfg.values[name] < hi and len(why) > 20, name
+
+
+def _trials(storage):
+    study = optuna.load_study(study_name='s', storage=storage)
+    return [t.params for t in study.trials]
+
+
+def test_seed_reproduces_and_a_rerun_continues(tmp_path):
+    """Two studies with --seed 3: the same trials, the same best; rerunning the first with
+    more trials continues it (its first trials kept, two more run)."""
+    cfg = load_config(SIM)
+    common = dict(cfg=cfg, scheme='apbvc', us=[-0.8, 0.8], seeds=[0], study_name='s',
+                  seed=3, duration=4.0, jobs=1)
+    a = tune(trials=3, storage=f'sqlite:///{tmp_path / "a.db"}', **common)
+    b = tune(trials=3, storage=f'sqlite:///{tmp_path / "b.db"}', **common)
+    assert a['params'] == b['params'] and a['value'] == b['value']
+    first = _trials(f'sqlite:///{tmp_path / "a.db"}')
+    assert first == _trials(f'sqlite:///{tmp_path / "b.db"}')
+    assert len({json.dumps(p, sort_keys=True) for p in first}) == 3   # sampled, not fixed
+    c = tune(trials=5, storage=f'sqlite:///{tmp_path / "a.db"}', **common)
+    assert c['ran_now'] == 2 and c['trials'] == 5
+    assert _trials(f'sqlite:///{tmp_path / "a.db"}')[:3] == first
+    assert c['value'] <= a['value']
+    with pytest.raises(Exception, match='seeds differs'):
+        tune(trials=6, storage=f'sqlite:///{tmp_path / "a.db"}',
+             **dict(common, seeds=[1]))
+
+
+def test_tune_cli_writes_a_file_simulate_runs_and_a_report(tmp_path):
+    out = tmp_path / 'tuned.yaml'
+    proc = subprocess.run(
+        [sys.executable, '-m', 'pbc_formation.cli', 'tune', '--config', str(EXP),
+         '--scheme', 'rpbsc', '--uncertainties', '-0.8:0.8', '--u-points', '2', '--seeds',
+         '0', '--trials', '2', '--duration', '4', '--seed', '1', '--jobs', '1', '--out',
+         str(out), '--json'], cwd=ROOT, capture_output=True, text=True, timeout=180)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stderr == ''            # no progress when not a terminal
+    res = json.loads(proc.stdout)
+    cfg = load_config(out)
+    assert cfg.values['scheme'] == 'rpbsc'
+    for name, val in res['params'].items():
+        assert cfg.values[name] == pytest.approx(val, rel=1e-12)
+    src = load_config(EXP).values
+    assert {k: v for k, v in cfg.values.items() if k not in res['params'] and k != 'scheme'} \
+        == {k: v for k, v in src.items() if k not in res['params'] and k != 'scheme'}
+    assert res['holdout']['file:all']['runs'] == 2     # seed 1, never searched
+    md = Path(res['report']).read_text()
+    assert '| tuned | all |' in md and '| file | +0.80 |' in md
+    assert Path(res['plot']).stat().st_size > 10_000
+    assert res['storage'].startswith('sqlite:///')
+    sim = subprocess.run([sys.executable, '-m', 'pbc_formation.cli', 'simulate', '--config',
+                          str(out), '--duration', '1', '--json'], cwd=ROOT,
+                         capture_output=True, text=True, timeout=120)
+    assert sim.returncode == 0, sim.stderr
+    assert json.loads(sim.stdout)['scheme'] == 'rpbsc'
+
+
+@pytest.mark.parametrize('flags,what', [
+    (['--uncertainties', '0.8:-0.8'], '--uncertainties'),
+    (['--uncertainties', '-0.8'], '--uncertainties'),
+    (['--uncertainties', '0:1.5'], '--uncertainties'),
+    (['--seeds', '5-1'], '--seeds'),
+    (['--seeds', 'x'], '--seeds'),
+    (['--trials', '0'], '--trials'),
+    (['--scheme', 'lqr'], '--scheme'),
+    (['--storage', 'nosuchdb://x'], '--storage'),
+    (['--scheduler', 'tcp://127.0.0.1:1', '--connect-timeout', '1'], '--scheduler')])
+def test_tune_bad_input_one_line_exit_2(flags, what, tmp_path, capsys):
+    argv = ['tune', '--config', str(SIM), '--scheme', 'apbvc', '--seeds', '0', '--trials',
+            '1', '--duration', '1', '--out', str(tmp_path / 't.yaml')]
+    for i in range(0, len(flags), 2):
+        if flags[i] in argv:
+            j = argv.index(flags[i])
+            del argv[j:j + 2]
+    try:
+        rc = main(argv + flags)
+    except SystemExit as exc:       # argparse's own checks (--scheme choices)
+        rc = exc.code
+    err = capsys.readouterr().err
+    assert rc == 2 and len(err.strip().splitlines()) == 1 and what in err, err
+    assert 'Traceback' not in err and not (tmp_path / 't.yaml').exists()
