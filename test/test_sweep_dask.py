@@ -11,6 +11,7 @@ import sys
 import time
 from pathlib import Path
 
+import psutil
 import pytest
 
 from pbc_formation.cli import main
@@ -43,13 +44,14 @@ def cluster(tmp_path_factory):
     d = tmp_path_factory.mktemp('dask')
     log = (d / 'cluster.log').open('w')
     info = d / 'scheduler.json'
-    procs = [_spawn(['scheduler', '--host', '127.0.0.1', '--port', '0', '--no-dashboard',
-                     '--scheduler-file', str(info)], log)]
+    # --dashboard-address too: the HTTP servers bind 0.0.0.0 by default (--no-dashboard too)
+    procs = [_spawn(['scheduler', '--host', '127.0.0.1', '--port', '0', '--dashboard-address',
+                     '127.0.0.1:0', '--scheduler-file', str(info)], log)]
 
     def start_worker():
         procs.append(_spawn(['worker', '--scheduler-file', str(info), '--nthreads', '1',
-                             '--host', '127.0.0.1', '--no-nanny', '--no-dashboard',
-                             '--death-timeout', '60'], log))
+                             '--host', '127.0.0.1', '--no-nanny', '--dashboard-address',
+                             '127.0.0.1:0', '--death-timeout', '60'], log))
         return procs[-1]
     try:
         deadline = time.monotonic() + 60
@@ -60,7 +62,7 @@ def cluster(tmp_path_factory):
         assert address.startswith('tcp://127.0.0.1:')
         start_worker()
         start_worker()
-        yield address, start_worker
+        yield address, start_worker, procs
     finally:
         for p in reversed(procs):
             _stop(p)
@@ -75,10 +77,14 @@ def test_dask_rows_equal_local(cluster):
     """Same batches on the cluster's two worker processes as on local processes: the same
     rows, to the last digit (CSV text equal); the default batch for 2 worker threads is
     the local default for --jobs 2."""
-    address, _ = cluster
+    address, _, procs = cluster
     client = connect(address, timeout=20)
     try:
         _wait_workers(client, 2)
+        for p in procs:     # every server of the cluster listens on loopback only
+            listening = [c.laddr.ip for c in psutil.Process(p.pid).net_connections('tcp')
+                         if c.status == psutil.CONN_LISTEN]
+            assert listening and set(listening) == {'127.0.0.1'}, listening
         args = (EXP, ['apbvc', 'rpbsc'], [0.8, -0.8], [0, 1, 2], 2.0)
         remote, _ = run_sweep(*args, client=client)
         local, _ = run_sweep(*args, jobs=2)
@@ -92,7 +98,7 @@ def test_dask_rows_equal_local(cluster):
 def test_killed_worker_loses_no_rows(cluster):
     """A third worker is killed (SIGKILL) while it runs a batch: the scheduler reruns its
     batches on the others; every row arrives once and equals the local sweep's."""
-    address, start_worker = cluster
+    address, start_worker, _ = cluster
     victim = start_worker()
     client = connect(address, timeout=20)
     killed = []
