@@ -4,8 +4,10 @@
 from -0.8 to 0.8), first over ``--jobs 2`` local processes, then over a ``LocalCluster`` of 2
 worker processes with one thread each on 127.0.0.1 (the sweep's ``--scheduler`` path: the
 same batches, submitted through a ``distributed.Client``). Per mode: the sweep's wall time,
-runs per second, the ratio to the local speed, and the cluster's start-up (scheduler,
-workers, client; not part of the sweep's wall time). ``rows equal``: the cluster's rows are
+runs per second, the ratio to the local speed, the CPU time of the workers (user + system:
+less sensitive to other load on the machine than the wall time), the CPU time of this
+process (the client; with a LocalCluster the scheduler runs in it too), and the cluster's
+start-up (scheduler, workers, client; not part of the sweep's wall time). ``rows equal``: the cluster's rows are
 the local ones, to the last digit.
 
 Where the cluster's overhead goes: start-up (once per cluster, seconds), the tasks' pickling
@@ -18,6 +20,7 @@ per worker thread and scheme), and the rows' return (kilobytes).
 from __future__ import annotations
 
 import os
+import resource
 import time
 from pathlib import Path
 
@@ -35,7 +38,10 @@ def main():
     seeds = list(range(2 if smoke else 10))
     duration = 2.0 if smoke else 30.0
     args = (CONFIG, ['apbvc', 'rpbsc'], us, seeds, duration)
+    me0, kids0 = _cpu(resource.RUSAGE_SELF), _cpu(resource.RUSAGE_CHILDREN)
     local, wall_local = run_sweep(*args, jobs=2)
+    cpu_local = _cpu(resource.RUSAGE_CHILDREN) - kids0     # the pool's workers, reaped
+    me1 = _cpu(resource.RUSAGE_SELF)
     t0 = time.perf_counter()
     cluster = LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
                            host='127.0.0.1', dashboard_address='127.0.0.1:0',
@@ -43,7 +49,12 @@ def main():
     client = Client(cluster)
     startup = time.perf_counter() - t0
     try:
+        before = client.run(_cpu, resource.RUSAGE_SELF)
+        me2 = _cpu(resource.RUSAGE_SELF)
         remote, wall_dask = run_sweep(*args, client=client)
+        me3 = _cpu(resource.RUSAGE_SELF)
+        after = client.run(_cpu, resource.RUSAGE_SELF)
+        cpu_dask = sum(after[w] - before[w] for w in after)
     finally:
         client.close()
         cluster.close()
@@ -51,12 +62,20 @@ def main():
     n = len(local)
     return [
         {'mode': 'local processes (--jobs 2)', 'runs': n, 'wall_s': wall_local,
-         'runs_per_s': n / wall_local, 'vs_local': 1.0, 'startup_s': 0.0,
-         'rows_equal': True},
+         'runs_per_s': n / wall_local, 'vs_local': 1.0, 'workers_cpu_s': cpu_local,
+         'client_cpu_s': me1 - me0, 'startup_s': 0.0, 'rows_equal': True},
         {'mode': 'Dask LocalCluster (2 workers x 1 thread)', 'runs': n, 'wall_s': wall_dask,
          'runs_per_s': n / wall_dask, 'vs_local': wall_local / wall_dask,
-         'startup_s': startup, 'rows_equal': equal},
+         'workers_cpu_s': cpu_dask, 'client_cpu_s': me3 - me2, 'startup_s': startup,
+         'rows_equal': equal},
     ]
+
+
+def _cpu(who) -> float:
+    # user + system CPU seconds of this process (RUSAGE_SELF) or its reaped children
+    import resource
+    r = resource.getrusage(who)
+    return r.ru_utime + r.ru_stime
 
 
 if __name__ == '__main__':
