@@ -114,7 +114,8 @@ def _run_chunk(values: dict, overrides: dict, scheme: str, pairs: list, duration
     # driver.output: velocity -> the velocity-controlled base chain (issue 7)
     run = simulate_velocity_batch if cfg.values['driver.output'] == 'velocity' else \
         simulate_batch
-    res = run(cfg, scheme, us, seeds, duration, record=False)
+    with np.errstate(all='ignore'):     # a diverged run says so in its row
+        res = run(cfg, scheme, us, seeds, duration, record=False)
     return _rows(res, cfg.fleet.theta), res.wall_s
 
 
