@@ -398,9 +398,11 @@ def _cmd(args) -> int:
         f"{duration:g} s per trial), {res['trials']} trials, best trial {res['trial']}, "
         f"objective {res['value']:.4g}. Held-out: seeds {holdout[0]}-{holdout[-1]} "
         f'(never seen by the search) at the same U.', '',
-        f"Failed run: diverged, not converged, or asking for more than "
-        f"{'no limit' if limit is None else f'{limit:g} N m'} at a wheel; it counts as "
-        f'{PENALTY_FACTOR:g} x {duration:g} s in the p90.', '', *gains, '', *lines, '',
+        'Failed run: diverged, not converged' + (
+            ' (the file sets no wheel_torque_limit)' if limit is None else
+            f', or asking for more than {limit:g} N m at a wheel (wheel_torque_limit)') +
+        f'; it counts as {PENALTY_FACTOR:g} x {duration:g} s in the p90.', '', *gains, '',
+        *lines, '',
         f'Held-out p90 t_conv over all U: file {stats[("file", "all")]["p90"]:.2f} s, tuned '
         f'{stats[("tuned", "all")]["p90"]:.2f} s ({100 * better:+.1f} % lower).', '',
         f'![held-out comparison]({png.name})', '']))
