@@ -7,8 +7,8 @@ same batches, submitted through a ``distributed.Client``). Per mode: the sweep's
 runs per second, the ratio to the local speed, the CPU time of the workers (user + system:
 less sensitive to other load on the machine than the wall time), the CPU time of this
 process (the client; with a LocalCluster the scheduler runs in it too), and the cluster's
-start-up (scheduler, workers, client; not part of the sweep's wall time). ``rows equal``: the cluster's rows are
-the local ones, to the last digit.
+start-up (scheduler, workers, client; not part of the sweep's wall time). ``rows equal``:
+the cluster's rows are the local ones, to the last digit.
 
 Where the cluster's overhead goes: start-up (once per cluster, seconds), the tasks' pickling
 and the scheduler's round trips (milliseconds per batch; with the default batch, one batch
