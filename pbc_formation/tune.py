@@ -196,17 +196,24 @@ def _complete(study) -> list:
             if t.state == optuna.trial.TrialState.COMPLETE]
 
 
+_FILE_LIMIT = object()
+
+
 def tune(cfg, scheme, us, seeds, trials, storage, study_name, seed=None, duration=None,
-         jobs=1, client=None, progress=None) -> dict:
-    """Run the study up to ``trials`` complete trials; return {'params', 'value', ...}."""
+         jobs=1, client=None, progress=None, limit=_FILE_LIMIT) -> dict:
+    """Run the study up to ``trials`` complete trials; return {'params', 'value', ...}.
+
+    ``limit``: the wheel torque [N m] a run may not ask for (default: the file's
+    ``wheel_torque_limit``; None: no such failure)."""
     duration = float(duration or cfg.values['duration'])
-    limit = cfg.values.get('wheel_torque_limit')
+    if limit is _FILE_LIMIT:
+        limit = cfg.values.get('wheel_torque_limit')
     space = bounds(cfg, scheme)
     from pbc_formation.sweep import run_sweep
     attrs = {'config_sha256': hashlib.sha256(json.dumps(cfg.values, sort_keys=True,
                                                         default=str).encode()).hexdigest(),
              'scheme': scheme, 'uncertainties': list(us), 'seeds': list(seeds),
-             'duration': duration}
+             'duration': duration, 'torque_limit': limit}
     study = _study(storage, study_name, seed, attrs)
     before = len(_complete(study))
     if before == 0 and not study.get_trials(deepcopy=False):
@@ -349,7 +356,9 @@ def _cmd(args) -> int:
     storage = args.storage or f'sqlite:///{out.with_suffix(".optuna.db").resolve()}'
     study_name = args.study or f'{Path(args.config).stem}-{args.scheme}'
     duration = float(args.duration or cfg.values['duration'])
-    limit = cfg.values.get('wheel_torque_limit')
+    # --allow-saturation: the drivers clip at the limit (as the simulation does); asking for
+    # more is then not a failure
+    limit = None if args.allow_saturation else cfg.values.get('wheel_torque_limit')
     client = connect(args.scheduler, args.connect_timeout) if args.scheduler else None
     tty = sys.stderr.isatty() and not args.json
 
@@ -360,7 +369,7 @@ def _cmd(args) -> int:
 
     try:
         res = tune(cfg, args.scheme, us, seeds, args.trials, storage, study_name, args.seed,
-                   duration, args.jobs, client, progress)
+                   duration, args.jobs, client, progress, limit=limit)
         if tty and res['ran_now']:
             print(file=sys.stderr)
         labels = ('file', 'tuned')
@@ -399,7 +408,8 @@ def _cmd(args) -> int:
         f"objective {res['value']:.4g}. Held-out: seeds {holdout[0]}-{holdout[-1]} "
         f'(never seen by the search) at the same U.', '',
         'Failed run: diverged, not converged' + (
-            ' (the file sets no wheel_torque_limit)' if limit is None else
+            ' (no torque rule: no wheel_torque_limit, or --allow-saturation)' if limit is None
+            else
             f', or asking for more than {limit:g} N m at a wheel (wheel_torque_limit)') +
         f'; it counts as {PENALTY_FACTOR:g} x {duration:g} s in the p90.', '', *gains, '',
         *lines, '',
@@ -448,6 +458,9 @@ def register(sub) -> None:
     p.add_argument('--seed', type=_seed, metavar='K', help='sampler seed (reproducible)')
     p.add_argument('--jobs', type=int, default=os.cpu_count() or 1, metavar='J')
     p.add_argument('--out', required=True, metavar='tuned.yaml')
+    p.add_argument('--allow-saturation', action='store_true',
+                   help='a run that asks for more than wheel_torque_limit is not a failure '
+                   '(the drivers clip it, as the simulation does)')
     p.add_argument('--json', action='store_true')
     add_cluster_arguments(p)
     p.set_defaults(func=_cmd)

@@ -137,3 +137,18 @@ def test_tune_bad_input_one_line_exit_2(flags, what, tmp_path, capsys):
     err = capsys.readouterr().err
     assert rc == 2 and len(err.strip().splitlines()) == 1 and what in err, err
     assert 'Traceback' not in err and not (tmp_path / 't.yaml').exists()
+
+
+def test_allow_saturation_drops_the_torque_rule(tmp_path):
+    """The experiment file's own gains ask for more than its 1.5 N m at the start of every
+    run (the drivers clip it): failures under the file's limit, none with limit=None
+    (--allow-saturation), and a study keeps to the rule it was started with."""
+    from pbc_formation.core.errors import ConfigError
+    kw = dict(cfg=load_config(EXP), scheme='apbvc', us=[0.0, 0.8], seeds=[0], trials=1,
+              study_name='s', duration=0.5, jobs=1)
+    strict = tune(storage=f'sqlite:///{tmp_path / "a.db"}', **kw)
+    assert strict['failures']['over_torque_limit'] == 2
+    with pytest.raises(ConfigError, match='torque_limit differs'):
+        tune(storage=f'sqlite:///{tmp_path / "a.db"}', limit=None, **kw)
+    loose = tune(storage=f'sqlite:///{tmp_path / "b.db"}', limit=None, **kw)
+    assert loose['failures']['over_torque_limit'] == 0
