@@ -40,4 +40,17 @@ def finite_argument(name, lo=-math.inf, hi=math.inf, lo_open=False, hi_open=Fals
     return conv
 
 
-__all__ = ['PbcError', 'OneLineParser', 'finite_argument', '__version__']
+def seed_argument(text):
+    """argparse type of ``--seed``: an integer in [0, 2**31 - 1]."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f'--seed: invalid value {text!r}; allowed: an '
+                                         'integer in [0, 2147483647]') from None
+    if not 0 <= value <= 2**31 - 1:
+        raise argparse.ArgumentTypeError(f'--seed: invalid value {text!r}; allowed: an '
+                                         'integer in [0, 2147483647]')
+    return value
+
+
+__all__ = ['PbcError', 'OneLineParser', 'finite_argument', 'seed_argument', '__version__']

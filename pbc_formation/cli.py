@@ -15,14 +15,14 @@ import os
 import select
 import sys
 
-from pbc_formation import OneLineParser, finite_argument
+from pbc_formation import OneLineParser, finite_argument, seed_argument
 
 __all__ = ['main', 'build_parser']
 
 # Modules that add sub-commands: each defines ``register(subparsers)``, which adds its
 # parsers with ``set_defaults(func=callable(args) -> exit status)``.
 _COMMAND_MODULES = ('pbc_formation.nodes.bringup', 'pbc_formation.bag.commands',
-                    'pbc_formation.sweep', 'pbc_formation.nodes.foxglove',
+                    'pbc_formation.sweep', 'pbc_formation.tune', 'pbc_formation.nodes.foxglove',
                     'pbc_formation.nodes.status')
 # Sub-commands that start DDS participants: the host-only policy of
 # :mod:`pbc_formation.nodes.dds` applies before they run.
@@ -31,18 +31,7 @@ DDS_COMMANDS = ('run', 'record', 'replay', 'bridge', 'status')
 
 _Parser = OneLineParser
 _finite = finite_argument
-
-
-def _seed(text):
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f'--seed: invalid value {text!r}; allowed: an '
-                                         'integer in [0, 2147483647]') from None
-    if not 0 <= value <= 2**31 - 1:
-        raise argparse.ArgumentTypeError(f'--seed: invalid value {text!r}; allowed: an '
-                                         'integer in [0, 2147483647]')
-    return value
+_seed = seed_argument
 
 
 def add_scenario_arguments(parser) -> None:
