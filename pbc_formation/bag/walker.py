@@ -36,7 +36,7 @@ import zlib
 
 from mcap.data_stream import ReadDataStream
 from mcap.opcode import Opcode
-from mcap.records import Channel, Metadata, Schema
+from mcap.records import Attachment, Channel, Metadata, Schema
 
 from pbc_formation.bag.errors import BagError
 
@@ -54,6 +54,7 @@ _INNER = frozenset((int(Opcode.SCHEMA), int(Opcode.CHANNEL), int(Opcode.MESSAGE)
 # a record head: an opcode byte, then a length below 4 GiB (little-endian: 4 zero bytes last)
 _CANDIDATE = re.compile(rb'[\x01-\x10][\x00-\xff]{4}\x00\x00\x00\x00', re.DOTALL)
 _CHAIN = 3          # records that must parse in a row for a resynchronisation point
+_FOOTER_BODY = 20   # summary start, summary offset start, summary CRC
 
 
 @dataclass
@@ -192,6 +193,52 @@ def _is_cut(buf, opcode, length, body, end) -> bool:
     return pos + 8 + rlen == body + length
 
 
+def _checks_out(buf, opcode, body, length, known) -> bool:
+    """True if the data-section record buf[body:body + length] (not a chunk, Data End or
+    footer) checks out for a resynchronisation: a message or message index of a channel in
+    ``known`` (a channel record's id is added to it), a schema, channel, metadata or attachment
+    record that parses. Summary records do not belong in the data section."""
+    if opcode == Opcode.MESSAGE:
+        return length >= _MSG.size and struct.unpack_from('<H', buf, body)[0] in known
+    if opcode == Opcode.MESSAGE_INDEX:
+        if length < 6:
+            return False
+        cid, size = struct.unpack_from('<HI', buf, body)
+        return cid in known and size == length - 6 and size % 16 == 0
+    cls = {Opcode.CHANNEL: Channel, Opcode.SCHEMA: Schema, Opcode.METADATA: Metadata,
+           Opcode.ATTACHMENT: Attachment}.get(opcode)
+    if cls is None:
+        return False
+    try:
+        rec = _parse(cls, buf[body:body + length])
+    except DamagedData:
+        return False
+    if opcode == Opcode.CHANNEL:
+        known.add(rec.id)
+    return True
+
+
+def _closes(buf, opcode, body, length, end) -> bool:
+    """True if the Data End record or footer with body buf[body:body + length] closes the
+    file: a footer of 20 bytes followed by the closing magic at the end of the file; a Data
+    End record of 4 bytes that ends a truncated file, or is followed by the summary the
+    footer points to (or, without a summary, by the footer)."""
+    nxt = body + length
+    closed = end >= len(MAGIC) and bytes(buf[end - len(MAGIC):end]) == MAGIC
+    if opcode == Opcode.FOOTER:
+        return length == _FOOTER_BODY and closed and nxt + len(MAGIC) == end
+    if length != 4:
+        return False
+    if not closed:
+        return nxt == end
+    foot = end - len(MAGIC) - _HEAD.size - _FOOTER_BODY
+    if foot < nxt or buf[foot] != Opcode.FOOTER or \
+            struct.unpack_from('<Q', buf, foot + 1)[0] != _FOOTER_BODY:
+        return False
+    (summary,) = struct.unpack_from('<Q', buf, foot + _HEAD.size)
+    return summary == nxt if summary else foot == nxt
+
+
 class _Walker:
     def __init__(self, on_message, on_damage, limit, wanted=None):
         self.on_message = on_message
@@ -249,8 +296,9 @@ class _Walker:
 
     # --- records
     def check_chain(self, buf, pos, end, allowed, depth=_CHAIN, known=None):
-        """True if records parse from ``pos``: ``depth`` in a row, a chunk that checks out,
-        or up to the end of the buffer (or of the data section)."""
+        """True if records parse and check out from ``pos``: ``depth`` in a row, a chunk that
+        checks out, the Data End record or footer that closes the file, or up to the end of
+        the buffer (or of the data section)."""
         known = set(self.out.channels) if known is None else known
         for _ in range(depth):
             if pos == end:
@@ -261,22 +309,16 @@ class _Walker:
             body = pos + _HEAD.size
             if opcode not in allowed or length > end - body:
                 return False
-            if opcode == Opcode.MESSAGE:
-                if length < _MSG.size or struct.unpack_from('<H', buf, body)[0] not in known:
-                    return False
-            elif opcode == Opcode.CHANNEL:
-                try:
-                    known.add(_parse(Channel, buf[body:body + length]).id)
-                except DamagedData:
-                    return False
-            elif opcode == Opcode.CHUNK:
+            if opcode == Opcode.CHUNK:
                 try:
                     data, _ = self.chunk_records(buf, body, body + length)
                 except (DamagedData, BagError):
                     return False
                 return self.check_chain(data, 0, len(data), _INNER, len(data), known)
-            elif opcode in (Opcode.DATA_END, Opcode.FOOTER):
-                return True
+            if opcode in (Opcode.DATA_END, Opcode.FOOTER):
+                return _closes(buf, opcode, body, length, end)
+            if not _checks_out(buf, opcode, body, length, known):
+                return False
             pos = body + length
         return True
 
