@@ -23,6 +23,7 @@ import pytest
 
 from pbc_formation.bag.errors import BagError
 from pbc_formation.bag.reader import BagReader
+from pbc_formation.bag.recover import scan_mcap
 from pbc_formation.cli import main
 
 from bad_input_cases import run_measured
@@ -272,3 +273,33 @@ def test_recover_writes_nothing_that_does_not_read_back(corpus, tmp_path, monkey
     with pytest.raises(BagError, match='does not read back'):
         recover.recover_bag(bag, tmp_path / 'out')
     assert list((tmp_path / 'out').iterdir()) == []
+
+
+@pytest.mark.parametrize('compression, chunk_size', [(CompressionType.ZSTD, 16 * 1024),
+                                                     (CompressionType.LZ4, 4 * 1024)])
+@pytest.mark.parametrize('closer', [0x02, 0x0F])     # footer, Data End
+def test_bad_chunk_length_resyncs_on_the_next_valid_record(corpus, tmp_path, compression,
+                                                           chunk_size, closer):
+    # a compressed chunk whose length is bad is lost; the walk goes on with the message
+    # index after it, whatever the chunk's last byte: one that reads as a footer or Data End
+    # opcode (its length taken from the message index's head) closes nothing
+    mcap = bf.mcap_copy(corpus[1]['src'], tmp_path / 'copy', compression=compression,
+                        chunk_size=chunk_size)
+    data = mcap.read_bytes()
+    total = bf.message_count(mcap)
+    layout = bf.chunks(data)
+    assert len(layout) > 10
+    with BagReader(corpus[1]['src']) as reader:
+        orig = {(m.topic, m.log_time, m.data) for m in reader.messages()}
+    for index in (1, len(layout) // 2, len(layout) - 1):
+        offset, length, lost = layout[index]
+        bad = bytearray(data)
+        struct.pack_into('<Q', bad, offset + 1, length + 10**6)
+        bad[offset + 9 + length - 1] = closer
+        mcap.write_bytes(bytes(bad))
+        scan = scan_mcap(mcap)
+        assert len(scan.messages) == total - lost and 0 < lost < total / 10, index
+        assert [(d.offset, d.skipped) for d in scan.damage] == [(offset, 9 + length)]
+        assert scan.complete
+        assert {(scan.channels[m.channel_id].topic, m.log_time, m.data)
+                for m in scan.messages} <= orig and len(orig) == total

@@ -51,8 +51,9 @@ _MSG = struct.Struct('<HIQQ')          # channel id, sequence, log time, publish
 _CHUNK = struct.Struct('<QQQII')       # start, end, uncompressed size, crc, compression length
 _TOP = frozenset(int(op) for op in Opcode) - {int(Opcode.HEADER)}
 _INNER = frozenset((int(Opcode.SCHEMA), int(Opcode.CHANNEL), int(Opcode.MESSAGE)))
-# a record head: an opcode byte, then a length below 4 GiB (little-endian: 4 zero bytes last)
-_CANDIDATE = re.compile(rb'[\x01-\x10][\x00-\xff]{4}\x00\x00\x00\x00', re.DOTALL)
+# a record head: an opcode byte, then a length below 4 GiB (little-endian: 4 zero bytes last);
+# a lookahead, so that candidates may overlap (a false one must not hide the true one after it)
+_CANDIDATE = re.compile(rb'(?=[\x01-\x10][\x00-\xff]{4}\x00\x00\x00\x00)', re.DOTALL)
 _CHAIN = 3          # records that must parse in a row for a resynchronisation point
 _FOOTER_BODY = 20   # summary start, summary offset start, summary CRC
 
