@@ -23,16 +23,32 @@ from pbc_formation.bag.writer import BagWriter, METADATA_NAME, qos_dict
 MAGIC = b'\x89MCAP0\r\n'
 
 
-class _Capture:
-    """Stands in for a publisher: serializes into a BagWriter."""
+def _canonical_cdr():
+    """(data, msgtype) -> the same little-endian CDR message with zero alignment padding and
+    no trailing bytes: rclpy leaves those bytes uninitialised, so that without this the
+    synthetic bag's bytes (and its compressed copies) differ from one build to the next."""
+    from rosbags.typesys import Stores, get_typestore
+    store = get_typestore(Stores.ROS2_JAZZY)
 
-    def __init__(self, writer, topic, msgtype, clock):
+    def canonical(data, msgtype):
+        assert data[:4] == b'\x00\x01\x00\x00', data[:4]
+        msgdef = store.get_msgdef(msgtype)
+        msg, _ = msgdef.deserialize_cdr_le(data[4:], 0, msgdef.cls, store)
+        return bytes(store.serialize_cdr(msg, msgtype))
+    return canonical
+
+
+class _Capture:
+    """Stands in for a publisher: serializes into a BagWriter (canonical CDR)."""
+
+    def __init__(self, writer, topic, msgtype, clock, canonical):
         self.writer, self.topic, self.clock = writer, topic, clock
-        self.topic_name = topic
+        self.topic_name, self.msgtype, self.canonical = topic, msgtype, canonical
         writer.add_topic(topic, msgtype, [qos_dict()])
 
     def publish(self, msg):
-        self.writer.write(self.topic, serialize_message(msg), self.clock[0])
+        self.writer.write(self.topic, self.canonical(serialize_message(msg), self.msgtype),
+                          self.clock[0])
 
 
 def synthetic_bag(path, seconds=8.0, rate_hz=60.0, drop=(), scheme='apbvc', tau=0.5,
@@ -49,6 +65,7 @@ def synthetic_bag(path, seconds=8.0, rate_hz=60.0, drop=(), scheme='apbvc', tau=
             info = suite.run_info()
             info['scheme'] = scheme
         clock = [0]
+        canonical = _canonical_cdr()
         with BagWriter(path, run_info=info, **writer_options) as w:
             for name, pub in list(suite._pubs.items()):
                 topic = pub.topic_name
@@ -56,7 +73,7 @@ def synthetic_bag(path, seconds=8.0, rate_hz=60.0, drop=(), scheme='apbvc', tau=
                     suite._pubs[name] = _Null(topic)
                     continue
                 typ = pub.msg_type.__module__.split('.')[0] + '/msg/' + pub.msg_type.__name__
-                suite._pubs[name] = _Capture(w, topic, typ, clock)
+                suite._pubs[name] = _Capture(w, topic, typ, clock, canonical)
             while suite.k <= seconds * rate_hz:
                 clock[0] = 10**9 * 100 + int(suite.k / rate_hz * 1e9)
                 suite.step()

@@ -303,3 +303,17 @@ def test_bad_chunk_length_resyncs_on_the_next_valid_record(corpus, tmp_path, com
         assert scan.complete
         assert {(scan.channels[m.channel_id].topic, m.log_time, m.data)
                 for m in scan.messages} <= orig and len(orig) == total
+
+
+def test_corpus_bytes_do_not_depend_on_the_build(tmp_path):
+    # the damage tests aim at one known layout: the synthetic bag is chunked by size only
+    # (no flush by the wall clock) and its CDR has no uninitialised padding bytes
+    runs = []
+    for k in range(2):
+        bag, _ = bf.synthetic_bag(tmp_path / f'b{k}', seconds=0.5, chunk_size=8 * 1024,
+                                  flush_period=1e9)
+        mcap = next(bag.glob('*.mcap'))
+        with BagReader(bag) as reader:
+            runs.append(([(m.topic, m.log_time, m.data) for m in reader.messages()],
+                         [(o, n, c) for o, n, c in bf.chunks(mcap.read_bytes())]))
+    assert runs[0] == runs[1] and len(runs[0][1]) > 3
