@@ -14,8 +14,10 @@ past the next record, an unknown opcode, a record body that does not parse, a ch
 does not decompress or whose CRC or size does not match. Each damage is given to
 ``on_damage`` (offset, reason); a strict caller (scan, validation) raises from it, recover
 notes it and the walk resynchronises on the next valid record: the next position from which
-records parse one after another (a chunk counts when it decompresses and checks out in
-full). A record cut by the end of a file that does not end with the closing magic (for a
+records check out by content one after another (a message or message index of a known
+channel, a schema, channel, metadata or attachment record that parses, a chunk that
+decompresses and checks out in full, a Data End record or footer only where it closes the
+file). A record cut by the end of a file that does not end with the closing magic (for a
 chunk: whose header agrees with its length) is the cut of a truncated file, not damage
 (:attr:`Walk.cut_at`); an uncompressed chunk cut in the middle still gives its complete
 records.
