@@ -440,27 +440,33 @@ def register(sub) -> None:
     # (its matcher is an instance attribute; without it, write --uncertainties=-0.8:0.8)
     if hasattr(p, '_negative_number_matcher'):
         p._negative_number_matcher = re.compile(r'^-\d+$|^-\d*\.\d+$|^-[0-9.]+:-?[0-9.]+$')
-    p.add_argument('--config', required=True, metavar='FILE')
-    p.add_argument('--scheme', required=True, choices=sorted(SEARCH_SPACE))
+    p.add_argument('--config', required=True, metavar='FILE',
+                   help='ROS 2 parameter YAML file whose gains are the starting point')
+    p.add_argument('--scheme', required=True, choices=sorted(SEARCH_SPACE),
+                   help='the scheme whose gains are searched')
     p.add_argument('--uncertainties', default='-0.8:0.8', metavar='LO:HI',
                    help='range of U searched over (a grid of --u-points, ends included)')
-    p.add_argument('--u-points', type=int, default=HOLDOUT_U, metavar='N')
+    p.add_argument('--u-points', type=int, default=HOLDOUT_U, metavar='N',
+                   help='points of the U grid, both ends included (default: %(default)s)')
     p.add_argument('--seeds', default='0-49', help="search seeds, e.g. '0-49'")
     p.add_argument('--holdout-seeds', metavar='SEEDS',
                    help='seeds of the report (default: as many seeds above --seeds)')
     p.add_argument('--trials', type=int, required=True, metavar='N',
                    help='complete trials of the study (a rerun continues up to N)')
     p.add_argument('--duration', type=_finite('--duration', 0.0, 86400.0, lo_open=True),
-                   metavar='S')
+                   metavar='S', help='simulated time of each run [s] (default: the file\'s)')
     p.add_argument('--storage', metavar='URL',
                    help='Optuna RDB storage (default: sqlite:///<out>.optuna.db)')
     p.add_argument('--study', metavar='NAME', help='study name (default: <config>-<scheme>)')
     p.add_argument('--seed', type=_seed, metavar='K', help='sampler seed (reproducible)')
-    p.add_argument('--jobs', type=int, default=os.cpu_count() or 1, metavar='J')
-    p.add_argument('--out', required=True, metavar='tuned.yaml')
+    p.add_argument('--jobs', type=int, default=os.cpu_count() or 1, metavar='J',
+                   help='local worker processes (default: the number of cores)')
+    p.add_argument('--out', required=True, metavar='tuned.yaml',
+                   help='the tuned parameter file (the report is written beside it)')
     p.add_argument('--allow-saturation', action='store_true',
                    help='a run that asks for more than wheel_torque_limit is not a failure '
                    '(the drivers clip it, as the simulation does)')
-    p.add_argument('--json', action='store_true')
+    p.add_argument('--json', action='store_true',
+                   help='print one JSON object (best gains, objective, output paths, study)')
     add_cluster_arguments(p)
     p.set_defaults(func=_cmd)
