@@ -46,6 +46,9 @@ def test_backend_loop_reproduces_simulate(scheme):
     assert s['energy']['V0'] == pytest.approx(r['energy']['V0'], rel=1e-12)
     assert s['energy']['dissipated'] == pytest.approx(r['energy']['dissipated'], rel=1e-8)
     np.testing.assert_allclose(ctrl.ctrl.state.theta_hat, r['theta_hat_final'], rtol=1e-8)
+    # the thesis' metrics over the same window (the last quarter of this 1 s run)
+    assert s['reached'] == r['reached']
+    assert s['mean_error_m'] == pytest.approx(r['mean_error_m'], rel=1e-9)
 
 
 def test_backend_loop_through_messages_agrees():

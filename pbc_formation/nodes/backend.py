@@ -36,6 +36,7 @@ from pbc_formation.core.errors import ConfigError
 from pbc_formation.core.energy import EnergyLedger, lyapunov
 from pbc_formation.core.estimation import VelocityEstimator, add_pose_noise, noise_rng
 from pbc_formation.core.formation import laplacian_columns, potential_floats
+from pbc_formation.core.scenario import mean_error_first, run_metrics
 
 __all__ = ['Frame', 'PlantBackend', 'ControllerBackend', 'StepResult', 'MotorModel',
            'FrameAssembler', 'period_ns', 'SCALAR_MAX_ROBOTS']
@@ -100,6 +101,10 @@ class PlantBackend:
         self.dt = cfg.control_period
         self.substeps = cfg.substeps
         self.steps = int(round(self.duration / self.dt))
+        # the formation error summed over the window of mean_error_m (as simulate does)
+        self.k_mean = mean_error_first(self.duration, self.dt)
+        self._err_sum = 0.0
+        self._err_count = 0
         self.gamma = self.gains.gamma if self.scheme == 'apbvc' else None
         self.theta_hat0 = cfg.estimates().theta.copy()
         x, y, th = cfg.initial_poses(self.seed)
@@ -218,6 +223,9 @@ class PlantBackend:
         rec['V'].append(val)
         rec['D'].append(dis)
         rec['residual'].append(res)
+        if self.k >= self.k_mean and self.k <= self.steps:
+            self._err_sum += float(self.formation.error(x, y))
+            self._err_count += 1
         meas = st
         if self.jitter > 0:
             # the pose is j_k old: a = j_k / dt of the way back to the previous frame's state
@@ -298,7 +306,8 @@ class PlantBackend:
             'uncertainty': self.uncertainty,
             'seed': self.seed,
             'duration': self.duration,
-            'converged': t_conv is not None,
+            **run_metrics(math.nan if t_conv is None else t_conv, False,
+                          c.get('stopped', False), self._err_sum, self._err_count),
             't_conv': t_conv,
             'phi_final': float(phi[-1]) if phi.size else math.nan,
             'phi_stop': self.gains.phi_stop,
