@@ -4,7 +4,13 @@ body of a frame with the frame's stamp. The controller assembles the frames by s
 answers each with wheel torques stamped like the frame. When the mocap process stalls for
 longer than ``pose_timeout`` (on purpose in the first test; under load in any), the
 controller holds the fleet with zero torques stamped with its own clock, then resumes: the
-tests tell the two kinds of message apart and check each (issue 19)."""
+tests tell the two kinds of message apart and check each (issue 19).
+
+The stale check ages the input from the last frame the controller processed: a stall
+before its first frame (DDS discovery of another process can take seconds under load, one
+SPDP announcement period) is no stall it can see. So the first test stalls the mocap
+process on request (a line on its stdin) once the controller has answered frames, and
+lets it resume once every robot got a zero-torque hold: a handshake, not a timing guess."""
 
 import subprocess
 import sys
@@ -35,10 +41,10 @@ Y = [-0.1, 0.2, 1.3, 0.9]
 TH = [0.1, -0.4, 2.0, -2.5]
 STAMP0 = 1_700_000_000_000_000_000
 PERIOD = 10_000_000            # the fake mocap runs at 100 Hz
-STALL_FRAME, STALL_S = 20, 0.2  # ... and stalls once (test 1), 4 x pose_timeout
+STALL_MAX_S = 10.0             # ... stalls on request until told to resume, at most this long
 
 MOCAP = textwrap.dedent(f'''
-    import sys, time
+    import os, select, time
     import rclpy
     from rclpy.qos import qos_profile_sensor_data
     from geometry_msgs.msg import PoseStamped
@@ -55,7 +61,14 @@ MOCAP = textwrap.dedent(f'''
             for i, pub in enumerate(pubs):
                 pub.publish(pose_stamped_msg({X}[i], {Y}[i], {TH}[i], stamp))
             k += 1
-            time.sleep(0.01 if k != {STALL_FRAME} else {STALL_S})   # one stall: stale input
+            # 10 ms a frame; 'stall' on stdin: publish nothing until 'resume' (stale input)
+            if select.select([0], [], [], 0.01)[0]:
+                said = os.read(0, 64)
+                if not said:
+                    break                                   # the test is done
+                if said.split()[-1:] == [b'stall']:
+                    select.select([0], [], [], {STALL_MAX_S})
+                    os.read(0, 64)
     except KeyboardInterrupt:
         pass
     finally:
@@ -91,9 +104,11 @@ def _answers(ctrl, got, wall0, wall1):
     for r, msgs in got.items():
         holds = [m for m in msgs if m[0] >= FRAMES_END]
         answers[r] = [m for m in msgs if m[0] < FRAMES_END]
-        assert all(tl == 0.0 and tr == 0.0 for _, tl, tr in holds), holds
+        assert all(tl == 0.0 and tr == 0.0 for _, tl, tr in holds), \
+            [m for m in holds if m[1:] != (0.0, 0.0)][:3]
         stamps = [st for st, _, _ in holds]
-        assert all(wall0 <= st <= wall1 for st in stamps), (stamps, wall0, wall1)
+        assert all(wall0 <= st <= wall1 for st in stamps), \
+            ([st for st in stamps if not wall0 <= st <= wall1][:3], wall0, wall1)
         assert stamps == sorted(stamps)
         # (keep-last 10: a busy probe may miss some)
         assert len(holds) <= ctrl.zero_published, (r, len(holds), ctrl.zero_published)
@@ -104,10 +119,17 @@ def _answers(ctrl, got, wall0, wall1):
     return answers
 
 
-def _resumed(got) -> bool:
-    """Every robot got a zero-torque hold and, after it, an answer to a frame again."""
+def _held(got, since=FRAMES_END) -> bool:
+    """Every robot got a zero-torque hold stamped at or after ``since`` (controller clock)."""
+    return all(any(m[0] >= max(since, FRAMES_END) for m in msgs) for msgs in got.values())
+
+
+def _resumed(got, since=FRAMES_END) -> bool:
+    """Every robot got a zero-torque hold (stamped at or after ``since``) and, after it, an
+    answer to a frame again."""
+    since = max(since, FRAMES_END)
     for msgs in got.values():
-        first = next((j for j, m in enumerate(msgs) if m[0] >= FRAMES_END), None)
+        first = next((j for j, m in enumerate(msgs) if m[0] >= since), None)
         if first is None or not any(m[0] < FRAMES_END for m in msgs[first:]):
             return False
     return True
@@ -115,6 +137,23 @@ def _resumed(got) -> bool:
 
 def _enough(ctrl, got, n) -> bool:
     return min(sum(1 for m in msgs if m[0] < FRAMES_END) for msgs in got.values()) >= n
+
+
+def _summary(ctrl, got) -> str:
+    """A failure message of bounded size: per robot the counts of answers and holds and the
+    first and last two messages; the controller's fault counters."""
+    lines = [f'steps {ctrl.backend.steps}, stale_events {ctrl.stale_events}, '
+             f'zero_published {ctrl.zero_published}, rejected {ctrl.rejected}, '
+             f'stale frames {ctrl.assembler.stale}']
+    for r, msgs in got.items():
+        holds = sum(1 for m in msgs if m[0] >= FRAMES_END)
+        lines.append(f'{r}: {len(msgs) - holds} answers, {holds} holds, first {msgs[:2]}, '
+                     f'last {msgs[-2:]}')
+    return '\n'.join(lines)
+
+
+def _output(proc) -> str:
+    return proc.stdout.read().decode(errors='replace')[-2000:]
 
 
 def test_per_robot_pose_topics_from_another_process(ctx):
@@ -133,15 +172,30 @@ def test_per_robot_pose_topics_from_another_process(ctx):
     executor.add_node(ctrl)
     executor.add_node(probe)
     wall0 = time.time_ns()
-    mocap = subprocess.Popen([sys.executable, '-c', MOCAP], stdout=subprocess.PIPE,
-                             stderr=subprocess.STDOUT)
+    mocap = subprocess.Popen([sys.executable, '-c', MOCAP], stdin=subprocess.PIPE,
+                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+
+    def tell(line):
+        mocap.stdin.write(line.encode() + b'\n')
+        mocap.stdin.flush()
+
+    stall_ns = None         # controller clock when the stall was requested
+    resume_sent = False
     try:
         deadline = time.monotonic() + 30.0
-        while not _enough(ctrl, got, 20) or not _resumed(got):
-            assert mocap.poll() is None, mocap.stdout.read().decode()
-            assert time.monotonic() < deadline, f'torques received: {got}'
+        while not _enough(ctrl, got, 20) or stall_ns is None or not _resumed(got, stall_ns):
+            assert mocap.poll() is None, _output(mocap)
+            assert time.monotonic() < deadline, _summary(ctrl, got) + \
+                f'\nstall requested: {stall_ns is not None}, resume sent: {resume_sent}'
+            if stall_ns is None and _enough(ctrl, got, 5):
+                stall_ns = ctrl.get_clock().now().nanoseconds
+                tell('stall')
+            elif stall_ns is not None and not resume_sent and _held(got, stall_ns):
+                resume_sent = True
+                tell('resume')
             executor.spin_once(timeout_sec=0.05)
     finally:
+        mocap.stdin.close()
         mocap.terminate()
         try:
             mocap.wait(timeout=10)
@@ -154,7 +208,7 @@ def test_per_robot_pose_topics_from_another_process(ctx):
     finally:
         ctrl.destroy_node()
     # the stall: the fleet was held at rest, then control resumed with the next frames
-    assert ctrl.stale_events >= 1 and _resumed(got)
+    assert ctrl.stale_events >= 1 and _resumed(got, stall_ns)
     tau_l, tau_r = _expected()
     for i, r in enumerate(ctrl.robots):
         stamps = [s for s, _, _ in answers[r]]
@@ -226,8 +280,9 @@ def test_vrpn_mocap_topics_from_another_process_drive_the_controller(ctx):
         deadline = time.monotonic() + 30.0
         while not _enough(ctrl, got, 40) or ctrl.mocap.missing[2] < 3 or \
                 ctrl.mocap.late[3] < 3:
-            assert mocap.poll() is None, mocap.stdout.read().decode()
-            assert time.monotonic() < deadline, f'torques {got}, diag {ctrl.diagnostics()}'
+            assert mocap.poll() is None, _output(mocap)
+            assert time.monotonic() < deadline, \
+                f'{_summary(ctrl, got)}\ndiag {ctrl.diagnostics()}'
             executor.spin_once(timeout_sec=0.05)
     finally:
         mocap.terminate()
