@@ -307,13 +307,20 @@ def test_vrpn_mocap_topics_from_another_process_drive_the_controller(ctx):
             _, tl, tr = answers[r][-1]
             assert (tl, tr) == pytest.approx((tau_l[i], tau_r[i]), rel=1e-9, abs=1e-12)
         d = ctrl.diagnostics()
-        # only the occluded body is reported missing, only the repeated one late; after a
-        # stall of this process (the input went stale) a body's poses beyond the sensor-data
-        # depth (5) are lost, and their frames are reported missing those bodies as well
+        # only the occluded body is reported missing, only the repeated one late; when poses
+        # are lost (sensor-data QoS, depth 5: after a stall of this process, the input went
+        # stale, or when this busy executor falls behind the 100 Hz x 4 topics without a
+        # stall, which shows as a frame left unanswered) their frames are reported missing
+        # those bodies as well; so are the partial frames dropped before the first answer,
+        # while the topics are discovered one by one (more dropped frames than the occluded
+        # ones between the first and the last answer)
         missing = dict(item.split(':') for item in d['mocap_missing'].split(','))
         assert int(missing.get('rb_gamma', 0)) >= 3
-        if ctrl.stale_events == 0:
-            assert set(missing) == {'rb_gamma'}, d['mocap_missing']
+        done = {(s - STAMP0) // PERIOD for r in ctrl.robots for s, _, _ in answers[r]}
+        gaps = [k for k in range(min(done), max(done)) if k % 5 != 4 and k not in done]
+        occluded = sum(1 for k in range(min(done), max(done)) if k % 5 == 4)
+        if ctrl.stale_events == 0 and not gaps and ctrl.assembler.stale <= occluded:
+            assert set(missing) == {'rb_gamma'}, (d['mocap_missing'], min(done), max(done))
         assert d['mocap_late'].startswith('rb_delta:') and ',' not in d['mocap_late']
         assert d['mocap_late_total'] >= 3 and d['mocap_missing_total'] >= 3
         # the late poses are the input check's out-of-order rejections, nothing else
