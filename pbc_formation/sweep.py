@@ -40,7 +40,7 @@ from pathlib import Path
 import numpy as np
 
 from pbc_formation.core.errors import ConfigError
-from pbc_formation.core.textfmt import number
+from pbc_formation.core.textfmt import number, Progress
 
 __all__ = ['ROW_FIELDS', 'parse_seeds', 'parse_floats', 'auto_batch', 'run_sweep', 'summarise',
            'plan_batches', 'connect', 'RowSink', 'read_csv_rows', 'register']
@@ -477,7 +477,7 @@ def _cmd(args) -> int:
 
 
 def _sweep_and_report(args, cfg, schemes, us, seeds, batch, client, sink, done) -> int:
-    tty = sys.stderr.isatty() and not args.json
+    line = Progress(enabled=False if args.json else None)
     t0 = time.perf_counter()
     fresh = []
 
@@ -487,17 +487,17 @@ def _sweep_and_report(args, cfg, schemes, us, seeds, batch, client, sink, done) 
             sink(rows)
 
     def progress(n, total):
-        if tty:
+        if line.due():
             width = 30
             k = int(width * n / total)
             rate = len(fresh) / max(time.perf_counter() - t0, 1e-9)
-            print(f'\r[{"#" * k}{"." * (width - k)}] {n}/{total} runs  {rate:.1f} runs/s',
-                  end='', file=sys.stderr, flush=True)
+            line.show(f'[{"#" * k}{"." * (width - k)}] {n}/{total} runs  {rate:.1f} runs/s')
 
-    rows, wall = run_sweep(cfg, schemes, us, seeds, args.duration, args.jobs, batch,
-                           progress, client=client, sink=take, done=done)
-    if tty:
-        print(file=sys.stderr)
+    try:
+        rows, wall = run_sweep(cfg, schemes, us, seeds, args.duration, args.jobs, batch,
+                               progress, client=client, sink=take, done=done)
+    finally:
+        line.close()
     summary = summarise(rows)
     if args.out:
         sink.close()

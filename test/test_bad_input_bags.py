@@ -98,6 +98,8 @@ def test_bags_from_other_tools_read_analyze_replay_recover(corpus, name, tmp_pat
         b.validate()
     assert main(['replay', str(bag), '--rate', '1000']) == 0
     err = capsys.readouterr().err.strip().splitlines()
+    # (at 1000 x publishing lags the schedule: replay may say so, issue 14)
+    err = [ln for ln in err if not ln.startswith('replay: warning: ') or 'ms behind' not in ln]
     assert len(err) == 1 and err[0].startswith('replayed 3155 messages of 15 topics'), err
     out = tmp_path / 'recovered'
     assert main(['bag', 'recover', str(bag), '-o', str(out), '--json']) == 0

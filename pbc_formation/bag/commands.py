@@ -8,8 +8,10 @@ from __future__ import annotations
 import json
 from pathlib import Path
 import sys
+import time
 
 from pbc_formation.bag.walker import add_max_decompressed
+from pbc_formation.core.textfmt import Progress
 
 __all__ = ['register']
 
@@ -27,10 +29,17 @@ def _cmd_replay(args) -> int:
 def _cmd_analyze(args) -> int:
     from pbc_formation.bag.analysis import analyze_bag, load_run, summary_table, summary_text
     runs, summaries = [], []
-    for bag in args.bags:
-        run = load_run(bag, args.max_decompressed)
-        runs.append(run)
-        summaries.append(analyze_bag(bag, run))
+    t0 = time.monotonic()
+
+    def text():
+        i = min(len(runs) + 1, len(args.bags))
+        return (f'analyze: bag {i}/{len(args.bags)} ({Path(args.bags[i - 1]).name}), '
+                f'{time.monotonic() - t0:.1f} s')
+    with Progress(enabled=False if args.json else None).ticking(text):
+        for bag in args.bags:
+            run = load_run(bag, args.max_decompressed)
+            runs.append(run)
+            summaries.append(analyze_bag(bag, run))
     plots, incomplete = [], []
     if args.plots:
         from pbc_formation.bag.plots import missing_panels, plot_compare, plot_run

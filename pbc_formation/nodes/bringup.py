@@ -28,6 +28,8 @@ from __future__ import annotations
 import json
 import time
 
+from pbc_formation.core.textfmt import number, Progress
+
 __all__ = ['register', 'run_suite', 'Suite']
 
 EXECUTORS = ('events', 'single', 'multi')
@@ -143,13 +145,17 @@ class Suite:
         self.start()
         wall0 = time.perf_counter()
         cpu0 = time.process_time()
-        self.executor.spin_until_future_complete(sim.done, timeout_sec=timeout_s)
+        with self.progress.ticking(lambda: _progress_text(sim.backend, wall0)):
+            self.executor.spin_until_future_complete(sim.done, timeout_sec=timeout_s)
         self.cpu_s = time.process_time() - cpu0
         if not sim.done.done():
             raise PbcError(f'bring-up: run did not finish within {timeout_s:g} s wall '
                            f'(t = {sim.backend.t:.3f} s)')
         wall = time.perf_counter() - wall0
         return self.summary(wall)
+
+    #: the progress line of :meth:`run` (off unless ``run_suite(progress=True)``)
+    progress = Progress(enabled=False)
 
     def _wait_for_recorder(self, timeout_s: float = 15.0) -> None:
         """Spin until the recorder subscribed to the suite's main topics (no lost frames)."""
@@ -241,10 +247,21 @@ def _recorder_class():
     return None
 
 
+def _progress_text(backend, wall0: float) -> str:
+    """The ``run`` progress line: sim time, real-time factor, phi (read from the spinning
+    thread's backend; floats and a tuple, replaced whole)."""
+    t = backend.t
+    wall = max(time.perf_counter() - wall0, 1e-9)
+    phi = backend.energy[2]
+    return (f'run: t = {t:.2f} / {backend.duration:g} s sim, {t / wall:.2f}x real time, '
+            f'phi = {number(phi, ".3e", "J")}')
+
+
 def run_suite(config, *, context=None, lockstep: bool = True, scheme=None, uncertainty=None,
               seed=None, duration=None, executor: str | None = None, record: str | None = None,
               controller_overrides=None, keep_suite: bool = False, driver_output=None,
-              torques: str | None = None, velocities: str | None = None, foxglove=None):
+              torques: str | None = None, velocities: str | None = None, foxglove=None,
+              progress: bool = False):
     """Bring the suite up, run it, return ``(summary, (t, phi))`` (and the suite if kept).
 
     With ``context=None`` a private context is initialised and shut down here; a given
@@ -257,6 +274,7 @@ def run_suite(config, *, context=None, lockstep: bool = True, scheme=None, uncer
     the process reads the per-robot topics) and the per-robot topics up to 8 robots else.
     ``foxglove=(host, port)`` serves the run to the Foxglove app while it runs (a bridge
     process, :class:`~pbc_formation.nodes.foxglove.BridgeProcess`, kept as ``suite.foxglove``).
+    ``progress``: a progress line on stderr while it runs, when stderr is a terminal.
     """
     import rclpy
     from rclpy.context import Context
@@ -293,6 +311,8 @@ def run_suite(config, *, context=None, lockstep: bool = True, scheme=None, uncer
                                  'torque_output': torques, 'torque_input': torques,
                                  'velocity.topic': velocities})
         suite.foxglove = bridge
+        if progress:
+            suite.progress = Progress()
         if record:
             cls = _recorder_class()
             if cls is None:
@@ -359,7 +379,8 @@ def _cmd_run(args) -> int:
                            uncertainty=args.uncertainty, seed=args.seed,
                            duration=args.duration, executor=args.executor, record=args.record,
                            driver_output=args.driver_output, torques=args.torques,
-                           velocities=args.velocities, foxglove=args.foxglove)
+                           velocities=args.velocities, foxglove=args.foxglove,
+                           progress=not args.json)
     if args.record:
         summary['record'] = args.record
     if args.json:

@@ -42,9 +42,13 @@ from pbc_formation.bag.errors import BagError
 from pbc_formation.bag.reader import BagReader
 from pbc_formation.bag.schema import message_class
 from pbc_formation.bag.walker import DEFAULT_MAX_DECOMPRESSED, add_max_decompressed
+from pbc_formation.core.textfmt import Progress
 from pbc_formation.nodes.topics import is_command_topic
 
-__all__ = ['Replayer', 'ReplayStats', 'build_parser', 'run', 'main']
+__all__ = ['Replayer', 'ReplayStats', 'LAG_WARNING', 'build_parser', 'run', 'main']
+
+#: publishing this late after a message's due time [s] prints a warning
+LAG_WARNING = 0.05
 
 
 @dataclass
@@ -79,7 +83,7 @@ class Replayer(Node):
                  clock: bool = False, clock_period: float = 0.01, log_order: bool = False,
                  sim_time: bool = False, include_commands: bool = False,
                  max_decompressed: int = DEFAULT_MAX_DECOMPRESSED, node_name: str = 'replay',
-                 **kwargs):
+                 progress: Progress | None = None, **kwargs):
         if not rate > 0 or not math.isfinite(rate):
             raise BagError(f'--rate: invalid value {rate!r}; allowed: a number > 0')
         if not 0 <= start < math.inf or (duration is not None and not 0 < duration < math.inf):
@@ -118,6 +122,13 @@ class Replayer(Node):
         self.begin_ns = start_ns + int(start * 1e9)
         self.end_ns = (None if duration is None else self.begin_ns + int(duration * 1e9))
         self._stop = threading.Event()
+        #: progress line and lag warnings (None: neither)
+        self.progress = progress
+        last = self.reader.end_ns if not self.sim_time else int(self._clock_map[1][-1])
+        if self.end_ns is not None and last is not None:
+            last = min(last, self.end_ns)
+        self._span_s = max(((last or self.begin_ns) - self.begin_ns) / 1e9, 0.0)
+        self._next_lag_warning = 0.0
 
     def _select(self, bag, topics, include_commands) -> list:
         have = self.reader.topics
@@ -189,7 +200,9 @@ class Replayer(Node):
         return stats
 
     def _play_once(self, stats: ReplayStats) -> None:
-        w0 = time.monotonic()
+        # the schedule starts when the first message is read (decompressing its chunk is
+        # not lag)
+        w0 = None
         last_clock = None
         first = last = None
         window = {} if self.sim_time else {'start_ns': self.begin_ns, 'end_ns': self.end_ns}
@@ -202,6 +215,7 @@ class Replayer(Node):
                 continue
             if first is None:
                 first = t_bag
+                w0 = time.monotonic()
             due = w0 + (t_bag - self.begin_ns) / 1e9 / self.rate
             while True:
                 wait = due - time.monotonic()
@@ -215,6 +229,8 @@ class Replayer(Node):
                         last_clock = now_bag
                     wait = min(wait, self.clock_period / self.rate)
                 time.sleep(min(wait, 0.05))
+            if self.progress is not None:
+                self._report(stats, due, t_bag)
             if self.clock and (last_clock is None or t_bag > last_clock):
                 self._publish_clock(t_bag)
                 last_clock = t_bag
@@ -225,6 +241,21 @@ class Replayer(Node):
             last = t_bag
         if first is not None:
             stats.bag_seconds += (last - first) / 1e9
+
+    def _report(self, stats: ReplayStats, due: float, t_bag: int) -> None:
+        """The progress line, and a warning (at most every 10 s) when publishing lags the
+        schedule by more than :data:`LAG_WARNING` s."""
+        now = time.monotonic()
+        lag = now - due
+        if lag > LAG_WARNING and now >= self._next_lag_warning:
+            self._next_lag_warning = now + 10.0
+            self.progress.warn(f'replay: warning: {lag * 1e3:.0f} ms behind the bag\'s '
+                               f'timing (at {(t_bag - self.begin_ns) / 1e9:.3f} s of bag '
+                               f'time, --rate {self.rate:g})')
+        if self.progress.due():
+            self.progress.show(f'replay: {(t_bag - self.begin_ns) / 1e9:.1f} / '
+                               f'{self._span_s:.1f} s of bag time, '
+                               f'{sum(stats.counts.values())} messages')
 
     def destroy_node(self):
         self.reader.close()
@@ -274,7 +305,8 @@ def run(args, ros_args=None) -> int:
         node = Replayer(args.bag, rate=args.rate, topics=args.topics, start=args.start,
                         duration=args.duration, loop=args.loop, clock=args.clock,
                         sim_time=args.sim_time, include_commands=args.include_commands,
-                        max_decompressed=args.max_decompressed, context=context)
+                        max_decompressed=args.max_decompressed, context=context,
+                        progress=Progress())
         if node.commands:
             print(f'replay: warning: publishing {len(node.commands)} command topic(s) '
                   f'({", ".join(node.commands)}): robots listening will act on them',
@@ -283,7 +315,10 @@ def run(args, ros_args=None) -> int:
                     for sig in (signal.SIGINT, signal.SIGTERM)}
         if args.wait_for_subscribers > 0:
             node.wait_for_subscribers(args.wait_for_subscribers)
-        stats = node.play()
+        try:
+            stats = node.play()
+        finally:
+            node.progress.close()
         print(f'replayed {sum(stats.counts.values())} messages of {len(stats.counts)} topics, '
               f'{stats.bag_seconds:.3f} s of bag time in {stats.wall_seconds:.3f} s',
               file=sys.stderr)
