@@ -137,7 +137,9 @@ def test_formation_converges_across_two_network_namespaces(link, tmp_path):
     ref = simulate(load_config(SIM, duration=DURATION)).summaries[0]
     print(f'\nacross the veth link: t_conv {summary["t_conv"]} s (headless {ref["t_conv"]} s), '
           f'lock-step timeouts {summary["lockstep_timeouts"]}, wall {summary["wall_s"]:.1f} s')
-    assert summary['converged'], summary
+    # reached: phi crossed phi_stop (the robot side runs no controller, so it cannot know
+    # whether the controller's practical stop held: 'converged' needs that)
+    assert summary['reached'], summary
     assert summary['lockstep_timeouts'] <= 1     # at most frame 0, before every match settled
     # the same loop as simulate (lock-step): the same convergence frame, give or take one
     assert abs(summary['t_conv'] - ref['t_conv']) <= 1 / 240 + 1e-9
