@@ -53,4 +53,22 @@ def seed_argument(text):
     return value
 
 
-__all__ = ['PbcError', 'OneLineParser', 'finite_argument', 'seed_argument', '__version__']
+def add_scenario_arguments(parser) -> None:
+    """--config, --scheme, --uncertainty, --seed, --duration (simulate, run)."""
+    from pbc_formation.core.controllers import SCHEMES
+    parser.add_argument('--config', required=True, metavar='FILE',
+                        help='ROS 2 parameter YAML file (e.g. config/thesis_sim.yaml)')
+    parser.add_argument('--scheme', choices=list(SCHEMES), help='override the scheme')
+    parser.add_argument('--uncertainty',
+                        type=finite_argument('--uncertainty', -9.0, 1.0, hi_open=True),
+                        metavar='U',
+                        help='estimates = true * (1 - U), U < 1')
+    parser.add_argument('--seed', type=seed_argument, metavar='K',
+                        help='seed of the initial poses (3 m x 3 m box) and noise')
+    parser.add_argument('--duration',
+                        type=finite_argument('--duration', 0.0, 86400.0, lo_open=True),
+                        metavar='S', help='simulated time [s]')
+
+
+__all__ = ['PbcError', 'OneLineParser', 'finite_argument', 'seed_argument',
+           'add_scenario_arguments', '__version__']

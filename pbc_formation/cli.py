@@ -15,7 +15,8 @@ import os
 import select
 import sys
 
-from pbc_formation import OneLineParser, finite_argument, seed_argument
+from pbc_formation import OneLineParser, add_scenario_arguments, finite_argument, seed_argument
+from pbc_formation.core.textfmt import run_summary_text
 
 __all__ = ['main', 'build_parser']
 
@@ -32,21 +33,7 @@ DDS_COMMANDS = ('run', 'record', 'replay', 'bridge', 'status')
 _Parser = OneLineParser
 _finite = finite_argument
 _seed = seed_argument
-
-
-def add_scenario_arguments(parser) -> None:
-    """--config, --scheme, --uncertainty, --seed, --duration (simulate, run)."""
-    from pbc_formation.core.controllers import SCHEMES
-    parser.add_argument('--config', required=True, metavar='FILE',
-                        help='ROS 2 parameter YAML file (e.g. config/thesis_sim.yaml)')
-    parser.add_argument('--scheme', choices=list(SCHEMES), help='override the scheme')
-    parser.add_argument('--uncertainty',
-                        type=_finite('--uncertainty', -9.0, 1.0, hi_open=True), metavar='U',
-                        help='estimates = true * (1 - U), U < 1')
-    parser.add_argument('--seed', type=_seed, metavar='K',
-                        help='seed of the initial poses (3 m x 3 m box) and noise')
-    parser.add_argument('--duration', type=_finite('--duration', 0.0, 86400.0, lo_open=True),
-                        metavar='S', help='simulated time [s]')
+_summary_text = run_summary_text
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -70,31 +57,6 @@ def build_parser() -> argparse.ArgumentParser:
             continue
         module.register(sub)
     return parser
-
-
-def _summary_text(s: dict) -> str:
-    from pbc_formation.core.textfmt import number, seconds, signed
-    e = s['energy']
-    reach = f"yes, t_conv = {seconds(s['t_conv'])}" if s['reached'] else 'no'
-    conv = 'yes' if s['converged'] else 'no'
-    lines = [
-        f"scheme {s['scheme']}  uncertainty {signed(s['uncertainty'])}  seed "
-        f"{number(s['seed'], 'd')}  duration {number(s['duration'], 'g', 's')}  "
-        f"(wall {number(s['wall_s'], '.2f', 's')})",
-        f"reached (phi <= {number(s['phi_stop'], 'g', 'J')}): {reach}  converged (reached, "
-        f"stopped): {conv}",
-        f"phi_final {s['phi_final']:.3e} J  formation error {s['formation_error_m'] * 1000:.3f}"
-        f" mm  mean over the last part {number(s['mean_error_m'], '.3f', 'mm', scale=1000)}"
-        f"  switches {s['switches']}",
-        'Theta_hat / Theta: ' + '  '.join(f'{h:.4f}/{t:.4f}' for h, t in
-                                          zip(s['theta_hat_final'], s['theta_true'])),
-        f"energy: V0 {e['V0']:.4g} J  V_final {e['V_final']:.4g} J  dissipated "
-        f"{e['dissipated']:.4g} J  residual {e['residual']:+.3g} J  max leak "
-        f"{e['max_leak']:.3g} J ({100 * e['max_leak'] / e['V0']:.3f} % of V0)",
-    ]
-    if s.get('diverged'):
-        lines.append(f"DIVERGED at t = {seconds(s['t_diverged'], 'unknown')}")
-    return '\n'.join(lines)
 
 
 def _trace_from_result(result, cfg, index=0) -> dict:

@@ -361,7 +361,8 @@ def test_readme_is_short_and_narrow():
 @pytest.mark.parametrize('doc', DOCS, ids=lambda p: p.name)
 def test_nothing_points_outside_the_repository(doc):
     text = doc.read_text()
-    for needle in ('../shared', 'SPEC.md', 'STYLE.md', '/work/'):
+    # the forbidden names are built here so that this file does not itself contain them
+    for needle in ('..' + '/shared', 'SPEC' + '.md', 'STYLE' + '.md', '/' + 'work/'):
         assert needle not in text, f'{doc.name} mentions {needle}'
 
 

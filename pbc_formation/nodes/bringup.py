@@ -342,7 +342,7 @@ def run_suite(config, *, context=None, lockstep: bool = True, scheme=None, uncer
 
 def register(subparsers) -> None:
     """Add ``run`` to the ``pbc-formation`` sub-commands."""
-    from pbc_formation.cli import add_scenario_arguments
+    from pbc_formation import add_scenario_arguments
     run = subparsers.add_parser('run', help='run the ROS 2 node suite in one process')
     add_scenario_arguments(run)
     mode = run.add_mutually_exclusive_group()
@@ -373,7 +373,7 @@ def register(subparsers) -> None:
 
 
 def _cmd_run(args) -> int:
-    from pbc_formation.cli import _summary_text
+    from pbc_formation.core.textfmt import run_summary_text as _summary_text
     # (DDS on this host only unless the user opted in: cli.main, pbc_formation.nodes.dds)
     summary, _ = run_suite(args.config, lockstep=args.lockstep, scheme=args.scheme,
                            uncertainty=args.uncertainty, seed=args.seed,
