@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+import time
 
 import numpy as np
 
@@ -153,12 +154,144 @@ def fleet_config(n: int, directory) -> Path:
     return path
 
 
-def _helper(*args):
-    import subprocess
-    import sys
-    return subprocess.Popen([sys.executable, '-m', 'benchmarks.mocap_feeder', *args],
-                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
-                            text=True)
+class _Helper:
+    """A :mod:`benchmarks.mocap_feeder` process whose stdout lines a thread collects (the
+    benchmark reads them while it spins the controller: ``ready``, ``end``, the result)."""
+
+    def __init__(self, *args):
+        import queue
+        import subprocess
+        import sys
+        import threading
+        self.proc = subprocess.Popen([sys.executable, '-m', 'benchmarks.mocap_feeder', *args],
+                                     cwd=ROOT, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                     stderr=subprocess.DEVNULL, text=True)
+        self.lines = queue.Queue()
+        self.seen = []
+        threading.Thread(target=self._read, daemon=True).start()
+
+    def _read(self):
+        for line in self.proc.stdout:
+            self.lines.put(line.strip())
+        self.lines.put(None)
+
+    def said(self, word: str) -> bool:
+        """True once the helper printed the line ``word`` (non-blocking)."""
+        import queue
+        while True:
+            try:
+                line = self.lines.get_nowait()
+            except queue.Empty:
+                break
+            self.seen.append(line)
+        return word in self.seen
+
+    def tell(self, word: str) -> None:
+        self.proc.stdin.write(word + '\n')
+        self.proc.stdin.flush()
+
+    def result(self, timeout: float) -> dict:
+        """The helper's last line (JSON) once it exited; {} if there is none."""
+        import json
+        try:
+            self.proc.wait(timeout=timeout)
+        except Exception:  # noqa: BLE001 - a helper that hangs: killed below
+            self.stop()
+        deadline = time.monotonic() + 5.0
+        while None not in self.seen and time.monotonic() < deadline:
+            self.said('')
+            time.sleep(0.01)
+        for line in reversed([x for x in self.seen if x]):
+            try:
+                return json.loads(line)
+            except ValueError:
+                continue
+        return {}
+
+    def stop(self):
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait(timeout=10)
+
+
+def attribute_stalls(feed, stamps, queue, latency, period_ns: int, gc_pauses=(),
+                     skip: int = 0) -> dict:
+    """Where the late and lost frames of a controller row went.
+
+    ``feed``: (stamp, publish returned) of every frame the feeder sent [ns, system clock];
+    ``stamps`` / ``queue`` / ``latency``: per frame the controller processed, its stamp,
+    stamp -> processing started and stamp -> torques published [ns]; ``gc_pauses``: (start,
+    end) [ns, system clock] of the controller process's garbage collections; the first
+    ``skip`` frames sent are not counted (warm-up).
+
+    Lost frames (sent, never processed) are counted at the start (before the first frame
+    processed), the end (after the last) and in between (``lost_mid``: the controller fell
+    more than the subscription's depth behind and the oldest were dropped). A late frame
+    (latency over one period) is blamed on the first part of its way that alone took over
+    a period: ``feeder`` (its own ``publish``), ``queue`` (delivery and waiting for the
+    executor: the process was not running, or busy with earlier frames), ``compute`` (the
+    controller's frame path), else ``sum`` (several parts together); ``gc``: late frames
+    during which a collection ran. ``stalls``: runs of late or lost frames (gaps of at most
+    one frame joined), as (start [s from the first frame], frames, worst latency [ms]).
+    """
+    import numpy as np
+    feed = np.asarray(feed, np.int64).reshape(-1, 2)[skip:]
+    stamps = np.asarray(stamps, np.int64)
+    queue = np.asarray(queue, np.int64)
+    latency = np.asarray(latency, np.int64)
+    out = {'lost_start': 0, 'lost_mid': 0, 'lost_end': 0, 'late': 0, 'feeder': 0,
+           'queue': 0, 'compute': 0, 'sum': 0, 'gc': 0, 'stalls': []}
+    if not len(feed):
+        return out
+    t0 = feed[0, 0]
+    where = {int(s): i for i, s in enumerate(stamps)}
+    done = np.array([int(s) in where for s in feed[:, 0]])
+    if done.any():
+        first, last = np.argmax(done), len(done) - 1 - np.argmax(done[::-1])
+        out['lost_start'] = int(first)
+        out['lost_end'] = int(len(done) - 1 - last)
+        out['lost_mid'] = int(np.sum(~done[first:last + 1]))
+    else:
+        out['lost_start'] = len(done)
+    bad = ~done
+    pauses = np.asarray(list(gc_pauses), np.int64).reshape(-1, 2)
+    for k in np.flatnonzero(done):
+        i = where[int(feed[k, 0])]
+        if latency[i] <= period_ns:
+            continue
+        bad[k] = True
+        out['late'] += 1
+        own = feed[k, 1] - feed[k, 0]
+        parts = (('feeder', own), ('queue', queue[i] - own), ('compute', latency[i] - queue[i]))
+        out[next((name for name, t in parts if t > period_ns), 'sum')] += 1
+        end = feed[k, 0] + latency[i]
+        if len(pauses) and np.any((pauses[:, 0] < end) & (pauses[:, 1] > feed[k, 0])):
+            out['gc'] += 1
+    worst = np.zeros(len(done))
+    worst[done] = [latency[where[int(s)]] * 1e-6 for s in feed[done, 0]]
+    k, n = 0, len(bad)
+    while k < n:
+        if not bad[k]:
+            k += 1
+            continue
+        j = k
+        while j + 1 < n and (bad[j + 1] or (j + 2 < n and bad[j + 2])):
+            j += 1
+        out['stalls'].append((round((feed[k, 0] - t0) * 1e-9, 3), int(j - k + 1),
+                              round(float(worst[k:j + 1].max()), 1)))
+        k = j + 1
+    return out
+
+
+def _cpu_pressure_us() -> int | None:
+    """The kernel's total time [us] in which some runnable task waited for a CPU (PSI), or
+    None where /proc/pressure is not there."""
+    try:
+        with open('/proc/pressure/cpu') as f:
+            first = f.readline().split()
+    except OSError:
+        return None
+    return int(first[-1].split('=')[1])
 
 
 def _controller_fleet(n: int, output: str, frames: int, directory, priority: int = 0) -> dict:
@@ -166,18 +299,24 @@ def _controller_fleet(n: int, output: str, frames: int, directory, priority: int
     mocap frames at 240 Hz wall clock by a feeder process, its torques read by a sink
     process (the drivers' stand-in), velocities differentiated from the poses.
 
+    The feed starts once both ends of every link have matched (the controller's
+    subscription has the feeder's publisher, the sink's subscriptions the controller's
+    publishers); after the feeder's last frame the controller's stale-input watchdog is
+    stopped (the stream ends by design).
     Per frame: latency = system time when the torques are published - the frame's stamp
     (the feeder stamps at publication); late = latency > one period, or never answered;
-    the first ``WARMUP_FRAMES`` (0.1 s) are not counted.
+    the first ``WARMUP_FRAMES`` (0.1 s) are not counted. Where the late and lost frames
+    went: :func:`attribute_stalls` (``lost_*``, ``late_*`` and the ``stalls`` list).
     CPU per cycle = this process's CPU time (all threads: executor, DDS) over the run /
     frames answered. Compute = frame complete -> torques published (controller node code).
+    ``cpu_wait_pct``: share of the row's wall time in which some task on the machine waited
+    for a CPU (/proc/pressure/cpu; other load on a shared machine shows here).
     ``priority`` > 0: the controller's ``realtime.priority`` and the helpers' SCHED_FIFO
     priority (the mocap and the robots' drivers have machines of their own in the lab).
     ``feeder_slow``: frames whose stamp -> publish in the feeder alone took over a period.
     """
-    import json
+    import gc
     import signal
-    import time
 
     import rclpy
     from rclpy.context import Context
@@ -187,16 +326,24 @@ def _controller_fleet(n: int, output: str, frames: int, directory, priority: int
     from pbc_formation.nodes.bringup import make_executor
     from pbc_formation.nodes.controller import ControllerNode
     path = fleet_config(n, directory)
+    trace = Path(directory) / f'feed_{n}_{output}.npy'
     per_robot, _ = tp.torque_mode(output, n)
     ctx = Context()
     rclpy.init(context=ctx, args=[])
-    # both helpers start at once (their imports overlap); the feeder waits for the
-    # controller's subscription and the sink's match is awaited below before frame 0 matters
     prio = ['--priority', str(priority)]
-    sink = _helper('sink', '--config', str(path), '--topics',
+    # both helpers start at once (their imports overlap); the feed starts when told below
+    sink = _Helper('sink', '--config', str(path), '--topics',
                    'per_robot' if per_robot else 'fleet', *prio)
-    feeder = _helper('feed', '--config', str(path), '--frames', str(frames), *prio)
+    feeder = _Helper('feed', '--config', str(path), '--frames', str(frames), '--trace',
+                     str(trace), *prio)
     ctrl = None
+    pauses, gc_t0 = [], [0]
+
+    def on_gc(phase, _info):
+        if phase == 'start':
+            gc_t0[0] = time.time_ns()
+        else:
+            pauses.append((gc_t0[0], time.time_ns()))
     try:
         ctrl = ControllerNode(context=ctx, parameter_overrides=[
             Parameter('config_file', value=str(path)),
@@ -208,40 +355,45 @@ def _controller_fleet(n: int, output: str, frames: int, directory, priority: int
         executor.add_node(ctrl)
         deadline = time.monotonic() + 60.0
         pubs = ctrl.torque_publishers()
-        while not all(p.get_subscription_count() > 0 for p in pubs):
+        while not (all(p.get_subscription_count() > 0 for p in pubs) and sink.said('ready')
+                   and ctrl.sub_pose[0].get_publisher_count() > 0 and feeder.said('ready')):
             if time.monotonic() > deadline:
-                raise RuntimeError('controller bench: the sink did not subscribe')
-            executor.spin_once(timeout_sec=0.05)
+                raise RuntimeError('controller bench: the helpers did not match')
+            executor.spin_once(timeout_sec=0.02)
+        gc.callbacks.append(on_gc)
+        psi0, wall0 = _cpu_pressure_us(), time.monotonic()
+        feeder.tell('go')
         cpu = {}
 
         def watch():
             steps = ctrl.backend.steps
             if steps and 'cpu0' not in cpu:
                 cpu['cpu0'], cpu['steps0'] = time.process_time(), steps
-            if feeder.poll() is not None and not done.done():
+            if (feeder.said('end') or feeder.proc.poll() is not None) and not done.done():
+                ctrl.check_timer.cancel()     # the stream ended by design: not a fault
                 done.set_result(True)
         from rclpy.task import Future
         done = Future()
-        timer = ctrl.create_timer(0.05, watch)
+        timer = ctrl.create_timer(0.01, watch)
         executor.spin_until_future_complete(done, timeout_sec=frames / 240.0 + 90.0)
         cpu['cpu1'], cpu['steps1'] = time.process_time(), ctrl.backend.steps
+        psi1, wall1 = _cpu_pressure_us(), time.monotonic()
+        gc.callbacks.remove(on_gc)
         ctrl.destroy_timer(timer)
         # the last answers in flight
         end = time.monotonic() + 0.3
         while time.monotonic() < end:
             executor.spin_once(timeout_sec=0.05)
         executor.shutdown()
-        fed = json.loads(feeder.communicate(timeout=30)[0].strip().splitlines()[-1])
+        fed = feeder.result(timeout=30)
     finally:
-        sink.send_signal(signal.SIGINT)
-        try:
-            got = json.loads(sink.communicate(timeout=30)[0].strip().splitlines()[-1])
-        except (ValueError, IndexError):
-            got = {'received': -1}
-        for proc in (feeder, sink):
-            if proc is not None and proc.poll() is None:
-                proc.kill()
-                proc.wait(timeout=10)
+        if on_gc in gc.callbacks:
+            gc.callbacks.remove(on_gc)
+        if sink.proc.poll() is None:
+            sink.proc.send_signal(signal.SIGINT)
+        got = sink.result(timeout=30) or {'received': -1, 'cpu_s': float('nan')}
+        for helper in (feeder, sink):
+            helper.stop()
         if ctrl is not None:
             ctrl.destroy_node()
         rclpy.try_shutdown(context=ctx)
@@ -257,6 +409,10 @@ def _controller_fleet(n: int, output: str, frames: int, directory, priority: int
     late = int(np.sum(lat > period_ns)) + max(fed['frames'] - answered, 0)
     steps = max(cpu['steps1'] - cpu.get('steps0', 0), 1)
     lat_ms = lat * 1e-6
+    why = attribute_stalls(np.load(trace), ctrl.stamps_ns, ctrl.queue_ns, ctrl.latency_ns,
+                           period_ns, pauses, skip=WARMUP_FRAMES)
+    psi = None if psi0 is None or psi1 is None else \
+        100.0 * (psi1 - psi0) * 1e-6 / max(wall1 - wall0, 1e-9)
     return {'mode': f'controller N={n}' + (f', FIFO {priority}' if priority else ''),
             'executor': 'events',
             'torques': 'per_robot' if per_robot else 'fleet', 'frames': fed['frames'],
@@ -268,8 +424,15 @@ def _controller_fleet(n: int, output: str, frames: int, directory, priority: int
             'latency_max_ms': float(lat_ms.max()),
             'compute_p50_ms': float(np.percentile(comp, 50)),
             'sink_received': got['received'],
+            'sink_cpu_s': got.get('cpu_s', float('nan')),
             'feeder_late_p99_ms': fed['feeder_late_p99_ms'],
-            'feeder_own_p99_ms': fed['feeder_own_p99_ms'], 'feeder_slow': fed['feeder_slow']}
+            'feeder_own_p99_ms': fed['feeder_own_p99_ms'], 'feeder_slow': fed['feeder_slow'],
+            'stale_events': ctrl.stale_events, 'gc_max_ms': max(
+                [(b - a) * 1e-6 for a, b in pauses] or [0.0]),
+            'cpu_wait_pct': float('nan') if psi is None else psi,
+            **{k: v for k, v in why.items() if k != 'stalls'},
+            'stalls': ' '.join(f'{t:g}s:{k}fr/{m:g}ms' for t, k, m in why['stalls'][:6]) +
+            (f' (+{len(why["stalls"]) - 6})' if len(why['stalls']) > 6 else '')}
 
 
 def main(smoke: bool | None = None, parts=('lockstep', 'realtime', 'controller')):

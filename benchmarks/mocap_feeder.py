@@ -1,22 +1,34 @@
 """Helper processes of the controller-node benchmark (``bench_nodes``): a mocap feeder and a
 torque sink, each its own rclpy process as a mocap driver and the robots' drivers would be.
 
-``python -m benchmarks.mocap_feeder feed --config FILE --frames K [--rate HZ]``
+``python -m benchmarks.mocap_feeder feed --config FILE --frames K [--rate HZ] [--trace F]``
     publishes ``mocap/poses`` (PoseArray, CDR bytes of :class:`PoseArrayCodec`) on a
     wall-clock schedule at ``rate`` (default: the config's ``control_rate``; after a late
-    frame the next one waits at least half a period, no bursts) for exactly K frames once
-    the controller has subscribed, each stamped with the system clock at
-    publication (as a mocap driver does). The poses: the config's formation, 20 % too large,
-    turning about its centre at 0.2 rad/s, robots heading along their path (smooth, so the
-    differentiated velocities are sane). Prints one JSON line: frames, wall time, the feeder's
-    own lateness (publication time - schedule) p50 / p99 / max [ms], and its own part of
-    the latency (stamp -> ``publish`` returned) p99 / max [ms] and the frames where that
-    alone exceeded one period (``feeder_slow``: late through no fault of the controller).
+    frame the next one waits at least half a period, no bursts) for exactly K frames, each
+    stamped with the system clock at publication (as a mocap driver does). It starts when
+    told: once its publisher has a subscription it prints ``ready`` and waits for a line
+    ``go`` on stdin, which the benchmark sends when both sides of every match are up (the
+    controller's subscription has seen this publisher, the sink's subscriptions the
+    controller's publishers): a reliable reader that has not matched the writer yet drops
+    the first frames, or holds later ones until the writer's next heartbeat. The poses: the
+    config's formation, 20 % too large, turning about its centre at 0.2 rad/s, robots
+    heading along their path (smooth, so the differentiated velocities are sane). After the
+    last frame it prints ``end`` at once (the benchmark stops the controller's stale-input
+    watchdog then: the end of the stream is not a fault), waits 0.5 s for the reliable
+    delivery of the last frames and prints one JSON line: frames, wall time, the feeder's
+    own lateness (publication time - schedule) p50 / p99 / max [ms], its own part of the
+    latency (stamp -> ``publish`` returned) p99 / max [ms], the frames where that alone
+    exceeded one period (``feeder_slow``: late through no fault of the controller) and its
+    CPU time [s]. ``--trace F``: (stamp, publish returned) of every frame [ns] to ``F``
+    (``.npy``), for the benchmark's stall attribution.
 
 ``python -m benchmarks.mocap_feeder sink --config FILE --topics fleet|per_robot``
     subscribes to the controller's wheel torques (``formation/wheel_torques`` or every
-    ``<robot>/wheel_torques``; raw, not deserialized) and counts them until SIGINT / SIGTERM;
-    prints one JSON line: messages received.
+    ``<robot>/wheel_torques``; raw, not deserialized; rclpy's events executor, as cheap per
+    message as rclpy gets: the sink shares the machine with the controller it measures),
+    prints ``ready`` once every subscription has matched a publisher and counts the
+    messages until SIGINT / SIGTERM; prints one JSON line: messages received and its CPU
+    time [s].
 
 Both loops are bounded in count and time (at most ``--timeout`` seconds, default 120).
 Both freeze their start-up heap (``gc.freeze()``, no collection traverses it) once set up;
@@ -73,10 +85,12 @@ def feed(args) -> dict:
     give_up = time.monotonic() + args.timeout
     while pub.get_subscription_count() == 0 and time.monotonic() < give_up:
         time.sleep(0.05)
-    time.sleep(0.5)      # let the reader side of the match settle
+    print('ready', flush=True)
+    _wait_for_go(give_up)
     _settle(args.priority)
     late = []
     own = []            # stamp -> publish returned [ns]
+    trace = np.zeros((args.frames, 2), np.int64)
     t0 = time.time_ns()
     nxt = t0
     for k in range(args.frames):
@@ -91,7 +105,9 @@ def feed(args) -> dict:
         th = a + math.pi / 2
         stamp = time.time_ns()
         pub.publish(codec.encode(x, y, th, stamp))
-        own.append(time.time_ns() - stamp)
+        done = time.time_ns()
+        trace[k] = stamp, done
+        own.append(done - stamp)
         late.append(stamp - nxt)
         # a feeder descheduled by other load must not burst: frames closer than the
         # controller's sync tolerance would count as one; keep at least half a period
@@ -99,6 +115,9 @@ def feed(args) -> dict:
         if time.monotonic() > give_up:
             break
     wall = (time.time_ns() - t0) * 1e-9
+    print('end', flush=True)
+    if args.trace:
+        np.save(args.trace, trace[:len(late)])
     time.sleep(0.5)      # reliable delivery of the last frames before the writer goes
     node.destroy_node()
     rclpy.try_shutdown()
@@ -110,27 +129,42 @@ def feed(args) -> dict:
             'feeder_late_max_ms': float(lat.max()),
             'feeder_own_p99_ms': float(np.percentile(own, 99)) * 1e-6,
             'feeder_own_max_ms': float(own.max()) * 1e-6,
-            'feeder_slow': int(np.sum(own > period_ns))}
+            'feeder_slow': int(np.sum(own > period_ns)), 'cpu_s': time.process_time()}
+
+
+def _wait_for_go(give_up: float) -> None:
+    """Block until a line ``go`` on stdin (or EOF, or ``give_up`` on the monotonic clock)."""
+    import select
+    while time.monotonic() < give_up:
+        ready, _, _ = select.select([sys.stdin], [], [], 0.1)
+        if ready:
+            line = sys.stdin.readline()
+            if not line or line.strip() == 'go':
+                return
 
 
 def sink(args) -> dict:
     import rclpy
+    from rclpy.context import Context
     from rclpy.executors import ExternalShutdownException
+    from rclpy.experimental import EventsExecutor
     from rclpy.node import Node
 
     from sensor_msgs.msg import JointState
 
     from pbc_formation.nodes import topics as tp
     cfg = _config(args.config)
-    rclpy.init(args=[])
-    node = Node('torque_sink')
+    ctx = Context()
+    rclpy.init(context=ctx, args=[])
+    node = Node('torque_sink', context=ctx)
     count = [0]
 
     def on_msg(_raw):
         count[0] += 1
     names = [tp.FLEET_TORQUES] if args.topics == 'fleet' else [
         tp.robot_topic(r, tp.WHEEL_TORQUES) for r in cfg.fleet.names]
-    subs = [node.create_subscription(JointState, n, on_msg, tp.RELIABLE, raw=True)
+    subs = [node.create_subscription(JointState, n, on_msg, tp.RELIABLE, raw=True,
+                                     **tp.QUIET_SUB)
             for n in names]
     stop = [False]
 
@@ -139,16 +173,23 @@ def sink(args) -> dict:
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
     give_up = time.monotonic() + args.timeout
+    executor = EventsExecutor(context=ctx)
+    executor.add_node(node)
     _settle(args.priority)
+    said = False
     try:
         while not stop[0] and time.monotonic() < give_up:
-            rclpy.spin_once(node, timeout_sec=0.1)
+            executor.spin_once(timeout_sec=0.1)
+            if not said and all(s.get_publisher_count() > 0 for s in subs):
+                print('ready', flush=True)
+                said = True
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    executor.shutdown()
     del subs
     node.destroy_node()
-    rclpy.try_shutdown()
-    return {'received': count[0]}
+    rclpy.try_shutdown(context=ctx)
+    return {'received': count[0], 'cpu_s': time.process_time()}
 
 
 def main(argv=None) -> int:
@@ -161,6 +202,7 @@ def main(argv=None) -> int:
     f.add_argument('--rate', type=float, default=None)
     f.add_argument('--timeout', type=float, default=120.0)
     f.add_argument('--priority', type=int, default=0)
+    f.add_argument('--trace', default=None)
     s = sub.add_parser('sink')
     s.add_argument('--config', required=True)
     s.add_argument('--topics', choices=('fleet', 'per_robot'), required=True)

@@ -112,7 +112,11 @@ class ControllerNode(CheckedParameters, InputRejections, Node):
         self.per_robot = v['pose_input'] == 'per_robot'
         self._make_assembler()
         self._init_rejections(('non_finite_output',))   # reported in diagnostics()
-        self.latency_ns = collections.deque(maxlen=100_000)  # system clock - frame stamp
+        # per processed frame (ints and floats: nothing for the garbage collector to track):
+        # its stamp, system clock at the start of processing and at publication - the stamp
+        self.stamps_ns = collections.deque(maxlen=100_000)
+        self.queue_ns = collections.deque(maxlen=100_000)    # stamp -> processing starts
+        self.latency_ns = collections.deque(maxlen=100_000)  # stamp -> torques published
         self.compute_s = collections.deque(maxlen=100_000)   # frame complete -> published
         self._last_diag_ns = None
         # per-frame messages as CDR bytes (convert's fast path; foreign layouts fall back)
@@ -477,6 +481,8 @@ class ControllerNode(CheckedParameters, InputRejections, Node):
             return
         t_in = time.perf_counter()
         stamp, x, y, th, v, w = frame
+        self.stamps_ns.append(stamp)
+        self.queue_ns.append(time.time_ns() - stamp)
         self.last_frame_ns = self._now_ns()
         self._last_xy = (x, y)
         if self.stale_input:
