@@ -21,8 +21,12 @@ Rows:
   odometry); the controller and the drivers in the benchmark process.
 * ``controller N=n``: the controller node alone in the benchmark process, fed whole mocap
   frames (PoseArray) at 240 Hz wall clock by a feeder process, its torques read by a sink
-  process (:mod:`benchmarks.mocap_feeder`); late-cycle fraction, CPU per cycle, latency.
-  Target (issue 5): N = 100 with under 0.1 % late cycles.
+  process (:mod:`benchmarks.mocap_feeder`); late-cycle fraction, CPU per cycle, latency,
+  and where the late and lost frames went (:func:`attribute_stalls`: lost at the start, in
+  the middle or at the end; late through the feeder, the queue or the compute; garbage
+  collections; the machine's CPU pressure during the row).
+  Target (issue 5): N = 100 with under 0.1 % late cycles; issue 18: 0 frames never
+  answered at N = 4 (per-robot and fleet topics) and N = 100 (fleet).
 
 Smoke mode (``main(smoke=True)`` or ``PBC_BENCH_SMOKE=1``) runs 1 s lock-step, 1 s real
 time and 1 s of the controller with 16 robots on the fleet topic, for ``make test``.
@@ -277,7 +281,7 @@ def attribute_stalls(feed, stamps, queue, latency, period_ns: int, gc_pauses=(),
         j = k
         while j + 1 < n and (bad[j + 1] or (j + 2 < n and bad[j + 2])):
             j += 1
-        out['stalls'].append((round((feed[k, 0] - t0) * 1e-9, 3), int(j - k + 1),
+        out['stalls'].append((round(float(feed[k, 0] - t0) * 1e-9, 3), int(j - k + 1),
                               round(float(worst[k:j + 1].max()), 1)))
         k = j + 1
     return out

@@ -23,4 +23,63 @@ def test_bench_nodes_smoke():
     assert ctrl['torques'] == 'fleet' and ctrl['frames'] == 240
     assert ctrl['answered'] > 0 and ctrl['sink_received'] > 0     # the chain moved
     assert 0 <= ctrl['late_pct'] <= 100 and ctrl['cpu_per_cycle_ms'] > 0
+    # the stall attribution matched the feeder's frames to the controller's (stamps)
+    lost = ctrl['lost_start'] + ctrl['lost_mid'] + ctrl['lost_end']
+    assert 0 <= lost <= ctrl['frames'] - ctrl['answered'] and lost < ctrl['frames'] // 2
+    assert ctrl['late'] == ctrl['feeder'] + ctrl['queue'] + ctrl['compute'] + ctrl['sum']
+    assert ctrl['sink_cpu_s'] > 0
     assert 'latency_p99_ms' in format_table(rows)
+
+
+def _bench():
+    if str(ROOT) not in sys.path:
+        sys.path.insert(0, str(ROOT))
+    from benchmarks import bench_nodes
+    return bench_nodes
+
+
+P = 4_166_667       # one period at 240 Hz [ns]
+
+
+def _feed(n, t0=10**18):
+    """n frames a period apart, each published 0.1 ms after its stamp."""
+    return [(t0 + k * P, t0 + k * P + 100_000) for k in range(n)]
+
+
+def test_attribution_counts_lost_frames_by_where_they_were_lost():
+    feed = _feed(20)
+    kept = [k for k in range(20) if k not in (0, 1, 7, 8, 19)]
+    stamps = [feed[k][0] for k in kept]
+    out = _bench().attribute_stalls(feed, stamps, [200_000] * len(kept),
+                                    [500_000] * len(kept), P)
+    assert (out['lost_start'], out['lost_mid'], out['lost_end']) == (2, 2, 1)
+    assert out['late'] == 0
+    # runs of lost frames are stalls: at the start, frames 7-8, the last one
+    assert [s[1] for s in out['stalls']] == [2, 2, 1]
+    assert out['stalls'][1][0] == round(7 * P * 1e-9, 3)
+    skipped = _bench().attribute_stalls(feed, stamps, [200_000] * len(kept),
+                                        [500_000] * len(kept), P, skip=2)
+    assert skipped['lost_start'] == 0 and skipped['lost_mid'] == 2
+
+
+def test_attribution_blames_the_part_of_the_way_that_took_a_period():
+    feed = _feed(6)
+    feed[1] = (feed[1][0], feed[1][0] + 2 * P)       # the feeder's own publish was slow
+    stamps = [s for s, _ in feed]
+    queue = [200_000, 2 * P + 300_000, 2 * P, 300_000, 3 * P // 4, 300_000]
+    latency = [500_000, 2 * P + 500_000, 2 * P + 200_000, 2 * P, 3 * P // 2, 400_000]
+    # frame 2 waited two periods to be processed, frame 3 was computed for ~2 periods,
+    # frame 4 was late by the sum of its parts, frame 5 in time
+    pauses = [(feed[4][0] + P + 100_000, feed[4][0] + P + 200_000)]   # during frame 4 only
+    out = _bench().attribute_stalls(feed, stamps, queue, latency, P, pauses)
+    assert out['late'] == 4
+    assert (out['feeder'], out['queue'], out['compute'], out['sum']) == (1, 1, 1, 1)
+    assert out['gc'] == 1
+    assert out['lost_start'] == out['lost_mid'] == out['lost_end'] == 0
+    assert out['stalls'] == [(round(P * 1e-9, 3), 4, round((2 * P + 500_000) * 1e-6, 1))]
+
+
+def test_attribution_of_a_feed_nothing_answered():
+    out = _bench().attribute_stalls(_feed(5), [], [], [], P)
+    assert out['lost_start'] == 5 and out['late'] == 0 and out['stalls'][0][1] == 5
+    assert _bench().attribute_stalls([], [], [], [], P)['stalls'] == []

@@ -189,6 +189,12 @@ class ControllerNode(CheckedParameters, InputRejections, Node):
         """``torque_output``: per-robot ``<robot>/wheel_torques`` and/or the fleet message
         ``formation/wheel_torques`` (one JointState per frame for all robots)."""
         per_robot, fleet = tp.torque_mode(self.values['torque_output'], len(self.robots))
+        if per_robot and len(self.robots) > tp.PER_ROBOT_TORQUES_MAX:
+            self.get_logger().warning(
+                f'torque_output {self.values["torque_output"]}: {len(self.robots)} per-robot '
+                f'torque topics; above {tp.PER_ROBOT_TORQUES_MAX} robots they cost more than '
+                'the fleet message and cannot keep 240 Hz at 64 (docs/performance.md); '
+                'torque_output auto uses the fleet topic there')
         self.pub_torque = [self.create_publisher(JointState, tp.robot_topic(r, tp.WHEEL_TORQUES),
                                                  tp.RELIABLE, **tp.QUIET_PUB)
                            for r in self.robots] if per_robot else []
