@@ -236,7 +236,8 @@ def attribute_stalls(feed, stamps, queue, latency, period_ns: int, gc_pauses=(),
     executor: the process was not running, or busy with earlier frames), ``compute`` (the
     controller's frame path), else ``sum`` (several parts together); ``gc``: late frames
     during which a collection ran. ``stalls``: runs of late or lost frames (gaps of at most
-    one frame joined), as (start [s from the first frame], frames, worst latency [ms]).
+    one frame joined), as (start [s from the first frame], frames, worst latency [ms], what
+    made the worst frame late: one of the parts above, or ``lost`` if none was answered).
     """
     import numpy as np
     feed = np.asarray(feed, np.int64).reshape(-1, 2)[skip:]
@@ -258,6 +259,7 @@ def attribute_stalls(feed, stamps, queue, latency, period_ns: int, gc_pauses=(),
     else:
         out['lost_start'] = len(done)
     bad = ~done
+    cause = np.where(done, '', 'lost').astype(object)
     pauses = np.asarray(list(gc_pauses), np.int64).reshape(-1, 2)
     for k in np.flatnonzero(done):
         i = where[int(feed[k, 0])]
@@ -267,7 +269,8 @@ def attribute_stalls(feed, stamps, queue, latency, period_ns: int, gc_pauses=(),
         out['late'] += 1
         own = feed[k, 1] - feed[k, 0]
         parts = (('feeder', own), ('queue', queue[i] - own), ('compute', latency[i] - queue[i]))
-        out[next((name for name, t in parts if t > period_ns), 'sum')] += 1
+        cause[k] = next((name for name, t in parts if t > period_ns), 'sum')
+        out[cause[k]] += 1
         end = feed[k, 0] + latency[i]
         if len(pauses) and np.any((pauses[:, 0] < end) & (pauses[:, 1] > feed[k, 0])):
             out['gc'] += 1
@@ -281,8 +284,9 @@ def attribute_stalls(feed, stamps, queue, latency, period_ns: int, gc_pauses=(),
         j = k
         while j + 1 < n and (bad[j + 1] or (j + 2 < n and bad[j + 2])):
             j += 1
+        w = k + int(np.argmax(worst[k:j + 1]))
         out['stalls'].append((round(float(feed[k, 0] - t0) * 1e-9, 3), int(j - k + 1),
-                              round(float(worst[k:j + 1].max()), 1)))
+                              round(float(worst[w]), 1), cause[w] or 'lost'))
         k = j + 1
     return out
 
@@ -435,8 +439,15 @@ def _controller_fleet(n: int, output: str, frames: int, directory, priority: int
                 [(b - a) * 1e-6 for a, b in pauses] or [0.0]),
             'cpu_wait_pct': float('nan') if psi is None else psi,
             **{k: v for k, v in why.items() if k != 'stalls'},
-            'stalls': ' '.join(f'{t:g}s:{k}fr/{m:g}ms' for t, k, m in why['stalls'][:6]) +
-            (f' (+{len(why["stalls"]) - 6})' if len(why['stalls']) > 6 else '')}
+            'stalls': _worst_stalls(why['stalls'])}
+
+
+def _worst_stalls(stalls, keep: int = 4) -> str:
+    """The ``keep`` longest stalls of :func:`attribute_stalls` as text, in time order:
+    ``start s: frames fr / worst ms cause``, and how many more there were."""
+    worst = sorted(sorted(stalls, key=lambda s: (-s[1], -s[2]))[:keep])
+    text = ' '.join(f'{t:g}s:{k}fr/{m:g}ms {c}' for t, k, m, c in worst)
+    return text + (f' (+{len(stalls) - keep})' if len(stalls) > keep else '')
 
 
 def main(smoke: bool | None = None, parts=('lockstep', 'realtime', 'controller')):

@@ -76,10 +76,14 @@ def test_attribution_blames_the_part_of_the_way_that_took_a_period():
     assert (out['feeder'], out['queue'], out['compute'], out['sum']) == (1, 1, 1, 1)
     assert out['gc'] == 1
     assert out['lost_start'] == out['lost_mid'] == out['lost_end'] == 0
-    assert out['stalls'] == [(round(P * 1e-9, 3), 4, round((2 * P + 500_000) * 1e-6, 1))]
+    assert out['stalls'] == [(round(P * 1e-9, 3), 4, round((2 * P + 500_000) * 1e-6, 1),
+                              'feeder')]
 
 
 def test_attribution_of_a_feed_nothing_answered():
     out = _bench().attribute_stalls(_feed(5), [], [], [], P)
-    assert out['lost_start'] == 5 and out['late'] == 0 and out['stalls'][0][1] == 5
+    assert out['lost_start'] == 5 and out['late'] == 0 and out['stalls'][0][1:] == (5, 0, 'lost')
+    text = _bench()._worst_stalls([(0.1, 3, 9.0, 'queue'), (0.5, 1, 50.0, 'feeder'),
+                                   (0.9, 7, 20.0, 'lost')], keep=2)
+    assert text == '0.1s:3fr/9ms queue 0.9s:7fr/20ms lost (+1)'
     assert _bench().attribute_stalls([], [], [], [], P)['stalls'] == []
