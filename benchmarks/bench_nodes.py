@@ -28,6 +28,10 @@ Rows:
   Target (issue 5): N = 100 with under 0.1 % late cycles; issue 18: 0 frames never
   answered at N = 4 (per-robot and fleet topics) and N = 100 (fleet).
 
+* ``stalls`` (only when asked: ``python -m benchmarks.bench_nodes stalls``, ~15 min): issue
+  18's target, 10 consecutive 20 s controller runs each of N = 4 per-robot, N = 4 fleet and
+  N = 100 fleet (:func:`stall_runs`).
+
 Smoke mode (``main(smoke=True)`` or ``PBC_BENCH_SMOKE=1``) runs 1 s lock-step, 1 s real
 time and 1 s of the controller with 16 robots on the fleet topic, for ``make test``.
 """
@@ -488,6 +492,25 @@ def main(smoke: bool | None = None, parts=('lockstep', 'realtime', 'controller')
             specs = [(16, 'fleet', 1)] if smoke else FLEET_ROWS
             for n, output, seconds, *prio in specs:
                 rows.append(_controller_fleet(n, output, int(240 * seconds), tmp, *prio))
+        if 'stalls' in parts:
+            rows.extend(stall_runs(tmp, runs=1 if smoke else STALL_RUNS))
+    return rows
+
+
+def stall_runs(directory, runs: int = 10, seconds: float = 20.0) -> list[dict]:
+    """Issue 18's target: ``runs`` consecutive runs of ``seconds`` each of N = 4 per-robot
+    torques, N = 4 fleet and N = 100 fleet, default scheduling; one row per run, then per
+    configuration the runs with no frame never answered."""
+    rows, clean = [], {}
+    for n, output in STALL_CONFIGS:
+        for k in range(runs):
+            row = _controller_fleet(n, output, int(240 * seconds), directory)
+            row['run'] = k + 1
+            rows.append(row)
+            key = f'{row["mode"]} {row["torques"]}'
+            clean[key] = clean.get(key, 0) + (row['frames'] == row['answered'])
+    rows += [{'mode': f'{key}: runs with 0 never answered', 'run': f'{c} of {runs}'}
+             for key, c in clean.items()]
     return rows
 
 
@@ -495,6 +518,9 @@ def main(smoke: bool | None = None, parts=('lockstep', 'realtime', 'controller')
 FLEET_ROWS = [(4, 'per_robot', 10), (4, 'fleet', 10), (16, 'per_robot', 10), (16, 'fleet', 10),
               (64, 'per_robot', 10), (64, 'fleet', 10), (100, 'fleet', 20),
               (100, 'fleet', 20, 50)]   # the last: realtime.priority 50 (helpers too)
+#: issue 18: (robots, torque_output) of the repeated runs (``stalls`` part, not in the default)
+STALL_CONFIGS = [(4, 'per_robot'), (4, 'fleet'), (100, 'fleet')]
+STALL_RUNS = 10
 LOCKSTEP_16_S = 10.0      # simulated seconds of the 16-robot lock-step rows
 WARMUP_FRAMES = 24        # the controller rows skip the first 0.1 s (imports, first calls)
 
