@@ -175,6 +175,9 @@ def estop_topic(node_namespace: str) -> str:
 # robots the per-robot topics (what a robot's own driver and `ros2 topic echo` expect) cost
 # at most ~0.15 ms, 4 % of the period; a node watching every robot's torques (recorder)
 # gets 240 N msg/s of the ~7,000 msg/s one rclpy subscriber takes (measured on loopback).
+# On a saturated 2-core machine (issue 18) 64 per-robot topics took 4.3-4.8 ms per 4.17 ms
+# cycle (98 % late) against 1.2-1.4 ms for the fleet message; the controller warns when
+# per-robot topics are asked for more than this many robots.
 PER_ROBOT_TORQUES_MAX = 8
 
 
