@@ -87,3 +87,21 @@ def test_attribution_of_a_feed_nothing_answered():
                                    (0.9, 7, 20.0, 'lost')], keep=2)
     assert text == '0.1s:3fr/9ms queue 0.9s:7fr/20ms lost (+1)'
     assert _bench().attribute_stalls([], [], [], [], P)['stalls'] == []
+
+
+def test_controller_warns_of_per_robot_torques_for_a_large_fleet(ctx, tmp_path, capfd):
+    from rclpy.parameter import Parameter
+
+    from pbc_formation.nodes.controller import ControllerNode
+    bench = _bench()
+    for n, output, warned, topics in ((16, 'per_robot', True, 16), (16, 'auto', False, 1),
+                                      (8, 'per_robot', False, 8)):
+        node = ControllerNode(context=ctx, parameter_overrides=[
+            Parameter('config_file', value=str(bench.fleet_config(n, tmp_path))),
+            Parameter('torque_output', value=output)])
+        try:
+            assert len(node.torque_publishers()) == topics    # auto: the fleet topic
+        finally:
+            node.destroy_node()
+        err = capfd.readouterr().err
+        assert ('per-robot torque topics' in err) == warned, (n, output, err)
