@@ -68,8 +68,8 @@ setup(
             'simulator = pbc_formation.nodes.simulator:main',
             'controller = pbc_formation.nodes.controller:main',
             'driver = pbc_formation.nodes.driver:main',
-            'recorder = pbc_formation.nodes.recorder:main',
-            'replay = pbc_formation.nodes.replay:main',
+            'recorder = pbc_formation.cli:recorder_main',
+            'replay = pbc_formation.cli:replay_main',
         ],
     },
 )

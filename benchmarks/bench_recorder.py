@@ -1,6 +1,6 @@
 """Recorder throughput: the highest message rate it records without loss on this machine.
 
-The recorder runs as its own process (``python -m pbc_formation.nodes.recorder``, as
+The recorder runs as its own process (``pbc_formation.cli.recorder_main``, as
 ``ros2 run pbc_formation recorder`` would); this process publishes pre-serialized
 geometry_msgs/PoseStamped messages (raw bytes, reliable, keep-last 1000) on ``TOPICS`` topics,
 round-robin, at a target total rate for ``SECONDS`` s, waits, stops the recorder with SIGINT and
@@ -43,8 +43,8 @@ def _measure(rate: float, seconds: float, workdir: Path, index: int) -> dict:
         node = rclpy.create_node(f'bench_pub_{os.getpid()}', context=ctx)
         pubs = [node.create_publisher(PoseStamped, n, QoSProfile(depth=1000)) for n in names]
         proc = subprocess.Popen(
-            [sys.executable, '-m', 'pbc_formation.nodes.recorder', '-o', str(out),
-             '--topics'] + ['/' + n for n in names],
+            [sys.executable, '-c', 'import sys; from pbc_formation.cli import recorder_main; '
+             'sys.exit(recorder_main())', '-o', str(out), '--topics'] + ['/' + n for n in names],
             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=dict(os.environ))
         if not wait_matched(pubs, timeout=30.0):
             raise RuntimeError('the recorder did not subscribe within 30 s')

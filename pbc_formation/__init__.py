@@ -5,9 +5,15 @@ The numerical core lives in :mod:`pbc_formation.core` (pure numpy); ROS 2 nodes 
 """
 
 import argparse
+import ipaddress
 import math
 
 __version__ = '0.1.0'
+
+LOCALHOST = '127.0.0.1'
+"""Where every server binds unless the user gives another address."""
+FOXGLOVE_PORT = 8765
+"""The Foxglove WebSocket port (the app's default)."""
 
 
 class PbcError(Exception):
@@ -53,6 +59,51 @@ def seed_argument(text):
     return value
 
 
+def positive_seconds(text: str) -> float:
+    """argparse type of a wall-time limit: seconds in (0, 1 year]."""
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not (math.isfinite(value) and 0 < value <= 86400 * 365):
+        raise argparse.ArgumentTypeError(f'--duration: invalid value {text!r}; allowed: a '
+                                         'number of seconds in (0, 31536000]')
+    return value
+
+
+def parse_address(text: str) -> tuple[str, int]:
+    """``[HOST:]PORT`` -> (host, port); argparse type of ``--foxglove``.
+
+    HOST: an IPv4 or IPv6 address (``[::1]:8765``) or ``localhost``; default
+    :data:`LOCALHOST`. PORT: 0..65535 (0: any free port, the one chosen is printed).
+    """
+    host, sep, port = text.rpartition(':')
+    bracketed = host.startswith('[') and host.endswith(']')
+    if not sep:
+        host = LOCALHOST
+    elif bracketed:
+        host = host[1:-1]
+    if host == 'localhost':
+        host = LOCALHOST
+    try:
+        if ':' in host and not bracketed:
+            raise ValueError('an IPv6 address needs brackets')
+        ipaddress.ip_address(host)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f'--foxglove: invalid host {host!r} in {text!r}; allowed: an IP address '
+            '(IPv6 in brackets) or localhost ([HOST:]PORT)') from None
+    try:
+        number = int(port)
+    except ValueError:
+        number = -1
+    if not 0 <= number <= 65535:
+        raise argparse.ArgumentTypeError(
+            f'--foxglove: invalid port {port!r} in {text!r}; allowed: an integer in '
+            '[0, 65535] ([HOST:]PORT)')
+    return host, number
+
+
 def add_scenario_arguments(parser) -> None:
     """--config, --scheme, --uncertainty, --seed, --duration (simulate, run)."""
     from pbc_formation.core.controllers import SCHEMES
@@ -71,4 +122,5 @@ def add_scenario_arguments(parser) -> None:
 
 
 __all__ = ['PbcError', 'OneLineParser', 'finite_argument', 'seed_argument',
-           'add_scenario_arguments', '__version__']
+           'positive_seconds', 'parse_address', 'add_scenario_arguments', 'LOCALHOST',
+           'FOXGLOVE_PORT', '__version__']

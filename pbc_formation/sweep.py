@@ -39,11 +39,15 @@ from pathlib import Path
 
 import numpy as np
 
+from pbc_formation.core.config import Config, load_config
+from pbc_formation.core.controllers import SCHEMES
 from pbc_formation.core.errors import ConfigError
+from pbc_formation.core.scenario import simulate_batch
 from pbc_formation.core.textfmt import number, Progress
+from pbc_formation.core.velocity_base import simulate_velocity_batch
 
 __all__ = ['ROW_FIELDS', 'parse_seeds', 'parse_floats', 'auto_batch', 'run_sweep', 'summarise',
-           'plan_batches', 'connect', 'RowSink', 'read_csv_rows', 'register']
+           'plan_batches', 'connect', 'RowSink', 'read_csv_rows', 'command']
 
 ROW_FIELDS = ('scheme', 'uncertainty', 'seed', 'reached', 'converged', 't_conv',
               'terminal_error_m', 'mean_error_m', 'switches', 'energy_residual_rel',
@@ -108,9 +112,6 @@ def _run_chunk(values: dict, overrides: dict, scheme: str, pairs: list, duration
     ``values``: a loaded :class:`~pbc_formation.core.config.Config`'s values (the file is
     read once, by the caller: a cluster's workers need not see it); ``overrides`` are
     validated like the file's values."""
-    from pbc_formation.core.config import Config
-    from pbc_formation.core.scenario import simulate_batch
-    from pbc_formation.core.velocity_base import simulate_velocity_batch
     cfg = Config(dict(values))
     if overrides:
         cfg = cfg.with_overrides(**overrides)
@@ -210,7 +211,6 @@ def _execute(tasks, values, overrides, duration, jobs, client):
 
 
 def _values_of(config):
-    from pbc_formation.core.config import Config, load_config
     return (config if isinstance(config, Config) else load_config(config)).values
 
 
@@ -434,9 +434,8 @@ def _resume_state(out, definition, batch_given):
     return old['batch'], read_csv_rows(out)
 
 
-def _cmd(args) -> int:
-    from pbc_formation.core.config import load_config
-    from pbc_formation.core.controllers import SCHEMES
+def command(args) -> int:
+    """``pbc-formation sweep`` (parser in :mod:`pbc_formation.cli`); the exit status."""
     cfg = load_config(args.config)      # validates the file before any worker starts
     schemes = [s.strip() for s in args.schemes.split(',') if s.strip()]
     for s in schemes:
@@ -524,42 +523,3 @@ def _sweep_and_report(args, cfg, schemes, us, seeds, batch, client, sink, done) 
         for p in plots:
             print(f'plot written to {p}')
     return 0
-
-
-def register(sub) -> None:
-    """Add the ``sweep`` sub-command."""
-    from pbc_formation import finite_argument as _finite
-    p = sub.add_parser('sweep', help='Monte-Carlo sweep over schemes, uncertainties, seeds')
-    p.add_argument('--config', required=True, metavar='FILE',
-                   help='ROS 2 parameter YAML file (e.g. config/thesis_sim.yaml)')
-    p.add_argument('--schemes', default='apbvc,rpbsc', help='comma-separated schemes')
-    p.add_argument('--uncertainties', metavar='U,U,...', help='default: the file\'s U')
-    p.add_argument('--seeds', default='0-9', help="e.g. '0-99' or '1,5,7'")
-    p.add_argument('--duration', type=_finite('--duration', 0.0, 86400.0, lo_open=True),
-                   metavar='S', help='simulated time of every run [s] (default: the file\'s '
-                   'duration)')
-    p.add_argument('--jobs', type=int, default=os.cpu_count() or 1, metavar='J',
-                   help='worker processes (default: CPU count)')
-    p.add_argument('--batch', type=int, default=None, metavar='B',
-                   help='scenarios advanced together per core call (default: as many as '
-                   'give every worker one task, at most %d)' % MAX_AUTO_BATCH)
-    p.add_argument('--out', metavar='results.csv', help='write one CSV row per run')
-    p.add_argument('--plots', metavar='DIR',
-                   help='write t_conv distributions and convergence rates (sweep.png) to DIR')
-    p.add_argument('--json', action='store_true',
-                   help='print one JSON object (summary, runs, wall time)')
-    add_cluster_arguments(p)
-    p.add_argument('--resume', action='store_true',
-                   help='continue the sweep whose rows are in --out (same arguments)')
-    p.set_defaults(func=_cmd)
-
-
-def add_cluster_arguments(p) -> None:
-    """--scheduler, --connect-timeout (sweep, tune)."""
-    from pbc_formation import finite_argument as _finite
-    p.add_argument('--scheduler', metavar='tcp://HOST:PORT',
-                   help='run the batches on this Dask distributed scheduler\'s workers '
-                   '(default: local processes)')
-    p.add_argument('--connect-timeout', type=_finite('--connect-timeout', 0.0, 600.0,
-                                                     lo_open=True),
-                   default=10.0, metavar='S', help='give up on --scheduler after S seconds')

@@ -23,18 +23,18 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import os
-import re
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
+from pbc_formation.core.config import PARAMETERS, load_config
 from pbc_formation.core.errors import ConfigError
+from pbc_formation.sweep import connect, parse_seeds, run_sweep
 
 __all__ = ['SEARCH_SPACE', 'PENALTY_FACTOR', 'parse_range', 'uncertainty_grid', 'bounds',
-           'robust_objective', 'run_scores', 'tune', 'write_tuned_yaml', 'register']
+           'robust_objective', 'run_scores', 'tune', 'write_tuned_yaml', 'command']
 
 # The gains searched per scheme: (parameter, how its range is given, lo, hi, log scale,
 # reason). 'factor': lo and hi multiply the file's value (the gains scale with the robots'
@@ -117,7 +117,6 @@ def uncertainty_grid(lo: float, hi: float, points: int) -> list:
 def bounds(cfg, scheme: str) -> list:
     """[(parameter, lo, hi, log, reason), ...] of :data:`SEARCH_SPACE` for this file, each
     range clipped to the parameter's allowed values."""
-    from pbc_formation.core.config import PARAMETERS
     out = []
     for name, how, a, b, log, why in SEARCH_SPACE[scheme]:
         base = cfg.values[name]
@@ -209,7 +208,6 @@ def tune(cfg, scheme, us, seeds, trials, storage, study_name, seed=None, duratio
     if limit is _FILE_LIMIT:
         limit = cfg.values.get('wheel_torque_limit')
     space = bounds(cfg, scheme)
-    from pbc_formation.sweep import run_sweep
     attrs = {'config_sha256': hashlib.sha256(json.dumps(cfg.values, sort_keys=True,
                                                         default=str).encode()).hexdigest(),
              'scheme': scheme, 'uncertainties': list(us), 'seeds': list(seeds),
@@ -333,9 +331,8 @@ def _plot(stats, us, labels, path) -> None:
     plt.close(fig)
 
 
-def _cmd(args) -> int:
-    from pbc_formation.core.config import load_config
-    from pbc_formation.sweep import connect, parse_seeds, run_sweep
+def command(args) -> int:
+    """``pbc-formation tune`` (parser in :mod:`pbc_formation.cli`); the exit status."""
     cfg = load_config(args.config)
     lo, hi = parse_range('--uncertainties', args.uncertainties)
     seeds = parse_seeds(args.seeds)
@@ -429,44 +426,3 @@ def _cmd(args) -> int:
         print(f'tuned parameters written to {out}; report {md}, plot {png}; study '
               f'{study_name!r} in {storage}')
     return 0
-
-
-def register(sub) -> None:
-    """Add the ``tune`` sub-command."""
-    from pbc_formation import finite_argument as _finite, seed_argument as _seed
-    from pbc_formation.sweep import add_cluster_arguments
-    p = sub.add_parser('tune', help='robust gain tuning over an uncertainty range (Optuna)')
-    # '--uncertainties -0.8:0.8': argparse takes only plain negative numbers for values
-    # (its matcher is an instance attribute; without it, write --uncertainties=-0.8:0.8)
-    if hasattr(p, '_negative_number_matcher'):
-        p._negative_number_matcher = re.compile(r'^-\d+$|^-\d*\.\d+$|^-[0-9.]+:-?[0-9.]+$')
-    p.add_argument('--config', required=True, metavar='FILE',
-                   help='ROS 2 parameter YAML file whose gains are the starting point')
-    p.add_argument('--scheme', required=True, choices=sorted(SEARCH_SPACE),
-                   help='the scheme whose gains are searched')
-    p.add_argument('--uncertainties', default='-0.8:0.8', metavar='LO:HI',
-                   help='range of U searched over (a grid of --u-points, ends included)')
-    p.add_argument('--u-points', type=int, default=HOLDOUT_U, metavar='N',
-                   help='points of the U grid, both ends included (default: %(default)s)')
-    p.add_argument('--seeds', default='0-49', help="search seeds, e.g. '0-49'")
-    p.add_argument('--holdout-seeds', metavar='SEEDS',
-                   help='seeds of the report (default: as many seeds above --seeds)')
-    p.add_argument('--trials', type=int, required=True, metavar='N',
-                   help='complete trials of the study (a rerun continues up to N)')
-    p.add_argument('--duration', type=_finite('--duration', 0.0, 86400.0, lo_open=True),
-                   metavar='S', help='simulated time of each run [s] (default: the file\'s)')
-    p.add_argument('--storage', metavar='URL',
-                   help='Optuna RDB storage (default: sqlite:///<out>.optuna.db)')
-    p.add_argument('--study', metavar='NAME', help='study name (default: <config>-<scheme>)')
-    p.add_argument('--seed', type=_seed, metavar='K', help='sampler seed (reproducible)')
-    p.add_argument('--jobs', type=int, default=os.cpu_count() or 1, metavar='J',
-                   help='local worker processes (default: the number of cores)')
-    p.add_argument('--out', required=True, metavar='tuned.yaml',
-                   help='the tuned parameter file (the report is written beside it)')
-    p.add_argument('--allow-saturation', action='store_true',
-                   help='a run that asks for more than wheel_torque_limit is not a failure '
-                   '(the drivers clip it, as the simulation does)')
-    p.add_argument('--json', action='store_true',
-                   help='print one JSON object (best gains, objective, output paths, study)')
-    add_cluster_arguments(p)
-    p.set_defaults(func=_cmd)

@@ -45,8 +45,11 @@ def run_bounded(argv, env=None):
 
 
 def _exe(name):
-    return [sys.executable, '-c', f'import sys; from pbc_formation.nodes.{name} import main; '
-            'sys.exit(main())']
+    # recorder and replay: their flags' parser is the face's (pbc_formation.cli)
+    where, main = (('cli', f'{name}_main') if name in ('recorder', 'replay') else
+                   (f'nodes.{name}', 'main'))
+    return [sys.executable, '-c', f'import sys; from pbc_formation.{where} import {main}; '
+            f'sys.exit({main}())']
 
 
 def _assert_one_line(name, rc, out, err, wall, rss):

@@ -20,8 +20,9 @@ from pbc_formation.cli import main as cli_main
 
 
 def _start_recorder(out):
-    return subprocess.Popen([sys.executable, '-m', 'pbc_formation.nodes.recorder',
-                             '-o', str(out)], env=dict(os.environ),
+    return subprocess.Popen([sys.executable, '-c', 'import sys; from pbc_formation.cli import '
+                             'recorder_main; sys.exit(recorder_main())', '-o', str(out)],
+                            env=dict(os.environ),
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
 
 

@@ -153,7 +153,8 @@ def test_every_doc_link_is_checked():
 def _console_scripts():
     text = (ROOT / 'setup.py').read_text()
     block = re.search(r"'console_scripts':\s*\[(.*?)\]", text, re.S).group(1)
-    return dict(re.findall(r"'([\w-]+)\s*=\s*([\w.]+):\w+'", block))
+    return {name: (module, func) for name, module, func in
+            re.findall(r"'([\w-]+)\s*=\s*([\w.]+):(\w+)'", block)}
 
 
 def _make_targets():
@@ -256,9 +257,11 @@ def check_make(tokens, where):
 
 def check_executable(name, args, where):
     assert name in SCRIPTS, f'{where}: {name} is not a console script of setup.py'
-    module = importlib.import_module(SCRIPTS[name])
-    if hasattr(module, 'build_parser') and name != 'pbc-formation':
-        _check_flags(module.build_parser(), args, where)
+    module = importlib.import_module(SCRIPTS[name][0])
+    # recorder, replay: their parsers are the face's (cli.build_recorder_parser, ...)
+    build = getattr(module, f'build_{name}_parser', None)
+    if build is not None:
+        _check_flags(build(), args, where)
 
 
 def check_python_module(tokens, where):
@@ -418,8 +421,8 @@ def test_every_flag_of_every_verb_has_help():
 @pytest.mark.parametrize('name', ['simulator', 'controller', 'driver', 'recorder', 'replay'])
 def test_node_help_is_plain_text(name):
     out = subprocess.run([sys.executable, '-c',
-                          f'import sys; from {SCRIPTS[name]} import main; '
-                          f'sys.exit(main(["{name}", "--help"]))'],
+                          'import sys; from {0} import {1}; '
+                          'sys.exit({1}(["{2}", "--help"]))'.format(*SCRIPTS[name], name)],
                          capture_output=True, text=True, timeout=60, cwd=ROOT)
     assert out.returncode == 0, out.stderr
     assert out.stdout.startswith('usage:'), out.stdout[:200]

@@ -30,10 +30,12 @@ ROOT = Path(__file__).resolve().parents[1]
 PAGE = ROOT / 'docs' / 'real-robots.md'
 DURATION = 8.0
 PHI_DROP = 0.02
-MODULES = {'simulator': 'pbc_formation.nodes.simulator',
-           'controller': 'pbc_formation.nodes.controller',
-           'driver': 'pbc_formation.nodes.driver',
-           'recorder': 'pbc_formation.nodes.recorder'}
+# what `ros2 run pbc_formation NAME` runs (the console scripts of setup.py)
+EXECUTABLES = {'simulator': [sys.executable, '-m', 'pbc_formation.nodes.simulator'],
+               'controller': [sys.executable, '-m', 'pbc_formation.nodes.controller'],
+               'driver': [sys.executable, '-m', 'pbc_formation.nodes.driver'],
+               'recorder': [sys.executable, '-c', 'import sys; from pbc_formation.cli import '
+                            'recorder_main; sys.exit(recorder_main())']}
 
 
 def _block(marker: str) -> list:
@@ -48,7 +50,7 @@ def _block(marker: str) -> list:
 def _argv(line: str, bag: Path) -> list:
     words = [bag.as_posix() if w == 'bags/session1' else w for w in shlex.split(line)]
     if words[:3] == ['ros2', 'run', 'pbc_formation']:
-        return [sys.executable, '-m', MODULES[words[3]]] + words[4:]
+        return EXECUTABLES[words[3]] + words[4:]
     assert words[0] == 'pbc-formation', line
     return [sys.executable, '-m', 'pbc_formation.cli'] + words[1:]
 

@@ -1,4 +1,5 @@
-"""``pbc-formation`` sub-commands for bags: ``record``, ``replay``, ``analyze``, ``bag recover``.
+"""``pbc-formation`` sub-commands on bag files: ``analyze`` and ``bag recover`` (their parsers
+are in :mod:`pbc_formation.cli`; ``record`` and ``replay`` are nodes).
 
 Each handler returns the exit status; bad input raises :class:`BagError` (one line, exit 2).
 """
@@ -10,24 +11,15 @@ from pathlib import Path
 import sys
 import time
 
-from pbc_formation.bag.walker import add_max_decompressed
+from pbc_formation.bag.analysis import analyze_bag, load_run, summary_table, summary_text
+from pbc_formation.bag.recover import recover_bag
 from pbc_formation.core.textfmt import Progress
 
-__all__ = ['register']
+__all__ = ['analyze', 'recover']
 
 
-def _cmd_record(args) -> int:
-    from pbc_formation.nodes import recorder
-    return recorder.run(args)
-
-
-def _cmd_replay(args) -> int:
-    from pbc_formation.nodes import replay
-    return replay.run(args)
-
-
-def _cmd_analyze(args) -> int:
-    from pbc_formation.bag.analysis import analyze_bag, load_run, summary_table, summary_text
+def analyze(args) -> int:
+    """``pbc-formation analyze``: the summaries (and plots) of the bags."""
     runs, summaries = [], []
     t0 = time.monotonic()
 
@@ -82,8 +74,8 @@ def _unique_names(runs) -> list[str]:
     return names
 
 
-def _cmd_recover(args) -> int:
-    from pbc_formation.bag.recover import recover_bag
+def recover(args) -> int:
+    """``pbc-formation bag recover``: a readable bag from a truncated or damaged one."""
     report = recover_bag(args.bag, args.output, args.max_decompressed)
     total = sum(report.counts.values())
     span = ((report.end_ns - report.start_ns) / 1e9) if total else 0.0
@@ -111,37 +103,3 @@ def _cmd_recover(args) -> int:
         print(f'recovered {total}{of} messages on {len(report.counts)} topics ({span:.3f} s) '
               f'into {report.output}{skipped}; {tail}')
     return 0
-
-
-def register(subparsers) -> None:
-    """Add ``record``, ``replay``, ``analyze`` and ``bag`` to ``pbc-formation``."""
-    from pbc_formation.nodes import recorder, replay
-    rec = subparsers.add_parser('record', help='record the suite topics to a bag (stand-alone)')
-    recorder.build_parser(parser=rec)
-    rec.set_defaults(func=_cmd_record)
-
-    rep = subparsers.add_parser('replay', help='republish a bag with its timing')
-    replay.build_parser(parser=rep)
-    rep.set_defaults(func=_cmd_replay)
-
-    ana = subparsers.add_parser('analyze', help='summaries (and plots) of recorded runs')
-    ana.add_argument('bags', nargs='+', metavar='BAG', help='bag directories')
-    ana.add_argument('--json', action='store_true',
-                     help='print JSON (an object, or a list for several bags)')
-    ana.add_argument('--plots', metavar='DIR', help='write thesis-style PNG plots to DIR')
-    add_max_decompressed(ana)
-    ana.set_defaults(func=_cmd_analyze)
-
-    bag = subparsers.add_parser('bag', help='bag maintenance')
-    bag_sub = bag.add_subparsers(dest='bag_command', metavar='COMMAND',
-                                 parser_class=getattr(subparsers, '_parser_class',
-                                                      type(bag)))
-    bag_sub.required = True
-    recover = bag_sub.add_parser('recover', help='rebuild a readable bag from a truncated MCAP')
-    recover.add_argument('bag', metavar='DIR', help='bag directory (or .mcap file)')
-    recover.add_argument('-o', '--output', metavar='DIR',
-                         help='write the recovered bag here (default: in place, the damaged '
-                              'file kept as <file>.damaged)')
-    recover.add_argument('--json', action='store_true', help='print one JSON object')
-    add_max_decompressed(recover)
-    recover.set_defaults(func=_cmd_recover)

@@ -28,7 +28,6 @@ Messages go to ``on_message(channel_id, sequence, log_time, publish_time, data)`
 
 from __future__ import annotations
 
-import argparse
 from dataclasses import dataclass, field
 from io import BytesIO
 import re
@@ -43,7 +42,7 @@ from mcap.records import Attachment, Channel, Metadata, Schema
 from pbc_formation.bag.errors import BagError
 
 __all__ = ['walk', 'Walk', 'Damage', 'DamagedData', 'decompress', 'decompress_file', 'MAGIC',
-           'DEFAULT_MAX_DECOMPRESSED', 'limit_text', 'add_max_decompressed']
+           'DEFAULT_MAX_DECOMPRESSED', 'limit_text']
 
 MAGIC = b'\x89MCAP0\r\n'
 #: Default bound [bytes] of any one decompressed unit (chunk, message or file).
@@ -454,22 +453,3 @@ def walk(buf, on_message: Callable = lambda *a: None, on_damage: Callable = lamb
     walker.out.good_bytes = pos
     walker.records(buf, pos, len(buf), _TOP)
     return walker.out
-
-
-def _mib(text):
-    try:
-        value = int(text)
-    except ValueError:
-        value = 0
-    if value <= 0:
-        raise argparse.ArgumentTypeError(f'--max-decompressed: invalid value {text!r}; '
-                                         'allowed: a whole number of MiB > 0')
-    return value * 2**20
-
-
-def add_max_decompressed(parser) -> None:
-    """The ``--max-decompressed MIB`` flag (bytes in ``args.max_decompressed``)."""
-    parser.add_argument('--max-decompressed', type=_mib, metavar='MIB',
-                        default=DEFAULT_MAX_DECOMPRESSED,
-                        help='refuse a chunk, message or file that decompresses to more than '
-                             f'MIB MiB (default {DEFAULT_MAX_DECOMPRESSED >> 20})')

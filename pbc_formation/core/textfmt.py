@@ -146,28 +146,3 @@ class _Ticker:
         if self._thread is not None:
             self._thread.join()
         self.progress.close()
-
-
-def run_summary_text(s: dict) -> str:
-    """The text summary of one run (a summary dict of ``simulate`` or ``run``)."""
-    e = s['energy']
-    reach = f"yes, t_conv = {seconds(s['t_conv'])}" if s['reached'] else 'no'
-    conv = 'yes' if s['converged'] else 'no'
-    lines = [
-        f"scheme {s['scheme']}  uncertainty {signed(s['uncertainty'])}  seed "
-        f"{number(s['seed'], 'd')}  duration {number(s['duration'], 'g', 's')}  "
-        f"(wall {number(s['wall_s'], '.2f', 's')})",
-        f"reached (phi <= {number(s['phi_stop'], 'g', 'J')}): {reach}  converged (reached, "
-        f"stopped): {conv}",
-        f"phi_final {s['phi_final']:.3e} J  formation error {s['formation_error_m'] * 1000:.3f}"
-        f" mm  mean over the last part {number(s['mean_error_m'], '.3f', 'mm', scale=1000)}"
-        f"  switches {s['switches']}",
-        'Theta_hat / Theta: ' + '  '.join(f'{h:.4f}/{t:.4f}' for h, t in
-                                          zip(s['theta_hat_final'], s['theta_true'])),
-        f"energy: V0 {e['V0']:.4g} J  V_final {e['V_final']:.4g} J  dissipated "
-        f"{e['dissipated']:.4g} J  residual {e['residual']:+.3g} J  max leak "
-        f"{e['max_leak']:.3g} J ({100 * e['max_leak'] / e['V0']:.3f} % of V0)",
-    ]
-    if s.get('diverged'):
-        lines.append(f"DIVERGED at t = {seconds(s['t_diverged'], 'unknown')}")
-    return '\n'.join(lines)

@@ -25,15 +25,12 @@ overrides are passed as parameter overrides. :func:`run_suite` is the library en
 
 from __future__ import annotations
 
-import json
 import time
 
+from pbc_formation import PbcError
 from pbc_formation.core.textfmt import number, Progress
 
-__all__ = ['register', 'run_suite', 'Suite']
-
-EXECUTORS = ('events', 'single', 'multi')
-TORQUE_TOPICS = ('auto', 'per_robot', 'fleet')
+__all__ = ['run_suite', 'Suite', 'make_executor', 'default_executor']
 
 
 def default_executor() -> str:
@@ -123,7 +120,6 @@ class Suite:
 
     def start(self, discovery_timeout_s: float = 20.0) -> None:
         """Wait for discovery of the whole chain, then start the simulator."""
-        from pbc_formation import PbcError
         if not self.spin_until(self.ready, discovery_timeout_s):
             raise PbcError(f'bring-up: the nodes did not discover each other within '
                            f'{discovery_timeout_s:g} s (ROS_DOMAIN_ID / discovery range?)')
@@ -135,7 +131,6 @@ class Suite:
 
     def run(self, timeout_s: float | None = None) -> dict:
         """Start, spin until the simulator is done, and return the summary."""
-        from pbc_formation import PbcError
         sim = self.simulator
         duration = sim.backend.duration
         if timeout_s is None:
@@ -159,7 +154,6 @@ class Suite:
 
     def _wait_for_recorder(self, timeout_s: float = 15.0) -> None:
         """Spin until the recorder subscribed to the suite's main topics (no lost frames)."""
-        from pbc_formation import PbcError
         from pbc_formation.nodes import topics as tp
         ctrl = self.controller
         wanted = {ctrl.resolve_topic_name(t) for t in (tp.POSE_ARRAY, tp.THETA_HAT, tp.ENERGY)}
@@ -230,21 +224,7 @@ def make_executor(kind: str, context):
         from rclpy.experimental import EventsExecutor
         return EventsExecutor(context=context)
     from pbc_formation.core.errors import ConfigError
-    raise ConfigError('--executor', kind, ', '.join(EXECUTORS))
-
-
-def _recorder_class():
-    """The bag recorder node class, or None when the bag package is not there."""
-    import importlib
-    for modname in ('pbc_formation.nodes.recorder', 'pbc_formation.bag.recorder'):
-        try:
-            module = importlib.import_module(modname)
-        except ImportError:
-            continue
-        cls = getattr(module, 'Recorder', None)
-        if cls is not None:
-            return cls
-    return None
+    raise ConfigError('--executor', kind, 'events, single, multi')
 
 
 def _progress_text(backend, wall0: float) -> str:
@@ -279,7 +259,6 @@ def run_suite(config, *, context=None, lockstep: bool = True, scheme=None, uncer
     import rclpy
     from rclpy.context import Context
 
-    from pbc_formation import PbcError
     from pbc_formation.core.config import load_config
     cfg = load_config(config, scheme=scheme, uncertainty=uncertainty, seed=seed,
                       duration=duration, **{'driver.output': driver_output})
@@ -314,16 +293,13 @@ def run_suite(config, *, context=None, lockstep: bool = True, scheme=None, uncer
         if progress:
             suite.progress = Progress()
         if record:
-            cls = _recorder_class()
-            if cls is None:
-                raise PbcError('--record: bag recording is not available (no '
-                               'pbc_formation.nodes.recorder in this installation)')
-            suite.recorder = cls(context=context, output=str(record),
-                                 run_info={'config': str(config), 'scheme': cfg.scheme,
-                                           'uncertainty': cfg.values['uncertainty'],
-                                           'seed': cfg.values['seed'],
-                                           'mode': 'lockstep' if lockstep else 'realtime',
-                                 'driver_output': cfg.values['driver.output']})
+            from pbc_formation.nodes.recorder import Recorder
+            suite.recorder = Recorder(
+                context=context, output=str(record),
+                run_info={'config': str(config), 'scheme': cfg.scheme,
+                          'uncertainty': cfg.values['uncertainty'], 'seed': cfg.values['seed'],
+                          'mode': 'lockstep' if lockstep else 'realtime',
+                          'driver_output': cfg.values['driver.output']})
             suite.executor.add_node(suite.recorder)
             suite.nodes.append(suite.recorder)
         summary = suite.run()
@@ -338,59 +314,3 @@ def run_suite(config, *, context=None, lockstep: bool = True, scheme=None, uncer
             suite.close()
         if own and not keep_suite:
             rclpy.try_shutdown(context=context)
-
-
-def register(subparsers) -> None:
-    """Add ``run`` to the ``pbc-formation`` sub-commands."""
-    from pbc_formation import add_scenario_arguments
-    run = subparsers.add_parser('run', help='run the ROS 2 node suite in one process')
-    add_scenario_arguments(run)
-    mode = run.add_mutually_exclusive_group()
-    mode.add_argument('--lockstep', dest='lockstep', action='store_true', default=True,
-                      help='sim time, advance on commands (default): deterministic')
-    mode.add_argument('--realtime', dest='lockstep', action='store_false',
-                      help='pace at wall-clock rate')
-    run.add_argument('--record', metavar='DIR', help='record the topics to a bag in DIR')
-    run.add_argument('--executor', choices=EXECUTORS, default=None,
-                     help='rclpy executor (default: events when available, else single)')
-    run.add_argument('--torques', choices=TORQUE_TOPICS, default=None,
-                     help='wheel-torque topics from controller to drivers: per_robot '
-                          '(<robot>/wheel_torques), fleet (formation/wheel_torques, one '
-                          'message per frame), auto (per_robot up to 8 robots; default: the '
-                          'config file\'s torque_output / torque_input)')
-    run.add_argument('--velocities', choices=TORQUE_TOPICS, default=None,
-                     help='odometry topics from simulator to controller: per_robot '
-                          '(<robot>/odom), fleet (formation/wheel_states, the fleet\'s wheel '
-                          'speeds in one message per frame), auto (per_robot up to 8 robots; '
-                          'default: the config file\'s velocity.topic)')
-    run.add_argument('--json', action='store_true', help='print one JSON object')
-    run.add_argument('--driver-output', choices=('effort', 'velocity'), default=None,
-                     help='drivers command torques (effort) or cmd_vel twists to a '
-                          'velocity-controlled base (default: driver.output of the file)')
-    from pbc_formation.nodes.foxglove import add_foxglove_argument
-    add_foxglove_argument(run)
-    run.set_defaults(func=_cmd_run)
-
-
-def _cmd_run(args) -> int:
-    from pbc_formation.core.textfmt import run_summary_text as _summary_text
-    # (DDS on this host only unless the user opted in: cli.main, pbc_formation.nodes.dds)
-    summary, _ = run_suite(args.config, lockstep=args.lockstep, scheme=args.scheme,
-                           uncertainty=args.uncertainty, seed=args.seed,
-                           duration=args.duration, executor=args.executor, record=args.record,
-                           driver_output=args.driver_output, torques=args.torques,
-                           velocities=args.velocities, foxglove=args.foxglove,
-                           progress=not args.json)
-    if args.record:
-        summary['record'] = args.record
-    if args.json:
-        print(json.dumps(summary))
-    else:
-        print(_summary_text(summary))
-        print(f"node suite: {summary['mode']}, real-time factor "
-              f"{summary['real_time_factor']:.2f}, lock-step timeouts "
-              f"{summary['lockstep_timeouts']}, rejected inputs {summary['rejected_inputs']}"
-              f", stale inputs {summary['stale_inputs']}")
-        if args.record:
-            print(f'bag written to {args.record}')
-    return 0

@@ -29,8 +29,6 @@ the port reads every topic and sets gains, the protocol has no authentication).
 
 from __future__ import annotations
 
-import argparse
-import ipaddress
 import os
 import sys
 import threading
@@ -40,19 +38,18 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter, parameter_value_to_python
 from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
 
-from pbc_formation import PbcError
+from pbc_formation import FOXGLOVE_PORT, LOCALHOST, PbcError, parse_address
+from pbc_formation.nodes.param import remote_parameters, SERVICE_TIMEOUT_S, wait_future
 
-__all__ = ['FoxgloveBridge', 'BridgeProcess', 'parse_address', 'register', 'remote_parameters',
-           'wait_future', 'DEFAULT_HOST',
+__all__ = ['FoxgloveBridge', 'BridgeProcess', 'parse_address', 'serve', 'DEFAULT_HOST',
            'DEFAULT_PORT', 'PARAMETER_NODES', 'SUBPROTOCOL']
 
-DEFAULT_HOST = '127.0.0.1'
-DEFAULT_PORT = 8765
+DEFAULT_HOST = LOCALHOST
+DEFAULT_PORT = FOXGLOVE_PORT
 PARAMETER_NODES = ('controller', 'driver')
 SUBPROTOCOL = 'foxglove.sdk.v1'
 MESSAGE_ENCODING = 'cdr'
 SCHEMA_ENCODING = 'ros2msg'
-SERVICE_TIMEOUT_S = 5.0      # one parameter service call
 QUEUE_DEPTH = 10             # of each forwarding subscription: a live view keeps the newest
 BRIDGE_NICE = 10             # run --foxglove: the bridge process's nice value
 # run --foxglove: the run's pid; the bridge ends when its parent is gone (even SIGKILL-ed)
@@ -69,39 +66,6 @@ def served_topics():
 
 class FoxgloveError(PbcError):
     """The server cannot start (address, port) or the SDK is missing."""
-
-
-def parse_address(text: str) -> tuple[str, int]:
-    """``[HOST:]PORT`` -> (host, port); argparse type of ``--foxglove``.
-
-    HOST: an IPv4 or IPv6 address (``[::1]:8765``) or ``localhost``; default 127.0.0.1.
-    PORT: 0..65535 (0: any free port, the one chosen is printed).
-    """
-    host, sep, port = text.rpartition(':')
-    bracketed = host.startswith('[') and host.endswith(']')
-    if not sep:
-        host = DEFAULT_HOST
-    elif bracketed:
-        host = host[1:-1]
-    if host == 'localhost':
-        host = DEFAULT_HOST
-    try:
-        if ':' in host and not bracketed:
-            raise ValueError('an IPv6 address needs brackets')
-        ipaddress.ip_address(host)
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f'--foxglove: invalid host {host!r} in {text!r}; allowed: an IP address '
-            '(IPv6 in brackets) or localhost ([HOST:]PORT)') from None
-    try:
-        number = int(port)
-    except ValueError:
-        number = -1
-    if not 0 <= number <= 65535:
-        raise argparse.ArgumentTypeError(
-            f'--foxglove: invalid port {port!r} in {text!r}; allowed: an integer in '
-            '[0, 65535] ([HOST:]PORT)')
-    return host, number
 
 
 def url(host: str, port: int) -> str:
@@ -140,35 +104,6 @@ def _to_ros(name: str, value) -> Parameter:
             any(isinstance(v, float) for v in value):
         value = [float(v) for v in value]      # [1, 2.5] from JSON: a float array
     return Parameter(name, value=value)
-
-
-def wait_future(future, timeout_s: float = SERVICE_TIMEOUT_S):
-    """The result of a service future answered on another thread's executor, or None."""
-    deadline = time.monotonic() + timeout_s
-    while not future.done():
-        if time.monotonic() > deadline:
-            future.cancel()
-            return None
-        time.sleep(0.002)
-    return future.result()
-
-
-def remote_parameters(client, names) -> dict | None:
-    """{name: rcl_interfaces ParameterValue} of ``names`` on the node of ``client`` (an
-    rclpy AsyncParameterClient; its node spun by another thread); an unset parameter's value
-    has type NOT_SET. None: no answer, or an undeclared name. (The GetParameters service
-    answers nothing at all when one name is declared but unset, optional parameters: the
-    types first, then the values of the set ones.)"""
-    from rcl_interfaces.msg import ParameterValue
-    types = wait_future(client.get_parameter_types(list(names)))
-    if types is None or len(types.types) != len(names):
-        return None         # an undeclared name: the service answers every type
-    have = [p for p, t in zip(names, types.types) if t != 0]
-    res = wait_future(client.get_parameters(have)) if have else None
-    if have and res is None:
-        return None
-    values = dict(zip(have, res.values)) if res is not None else {}
-    return {p: values.get(p, ParameterValue()) for p in names}
 
 
 class _Listener:
@@ -516,46 +451,17 @@ def announce(bridge_url: str) -> None:
     print(f'{ANNOUNCE}{bridge_url}', file=sys.stderr, flush=True)
 
 
-def add_foxglove_argument(parser, default=None) -> None:
-    """``--foxglove [HOST:]PORT`` (run, bridge)."""
-    parser.add_argument('--foxglove', type=parse_address, default=default,
-                        metavar='[HOST:]PORT',
-                        help='serve the topics and parameters to the Foxglove app over '
-                             f'WebSocket (host default {DEFAULT_HOST}; port 0: any free one)')
-
-
-def register(subparsers) -> None:
-    """Add ``bridge`` to the ``pbc-formation`` sub-commands."""
-    bridge = subparsers.add_parser(
-        'bridge', help='serve a suite running in other processes to the Foxglove app')
-    add_foxglove_argument(bridge, default=(DEFAULT_HOST, DEFAULT_PORT))
-    bridge.add_argument('--topics', nargs='+', metavar='TOPIC',
-                        help='topics to serve (default: every topic of the suite)')
-    bridge.add_argument('--duration', type=positive_seconds, metavar='S',
-                        help='stop after S seconds of wall time (default: Ctrl-C / SIGTERM)')
-    bridge.set_defaults(func=_cmd_bridge)
-
-
-def positive_seconds(text: str) -> float:
-    import math
-    try:
-        value = float(text)
-    except ValueError:
-        value = math.nan
-    if not (math.isfinite(value) and 0 < value <= 86400 * 365):
-        raise argparse.ArgumentTypeError(f'--duration: invalid value {text!r}; allowed: a '
-                                         'number of seconds in (0, 31536000]')
-    return value
-
-
-def _cmd_bridge(args) -> int:
+def serve(address, topics=None, duration_s=None) -> int:
+    """``pbc-formation bridge``: serve the suite at ``address`` (host, port) until SIGINT,
+    SIGTERM, ``duration_s`` seconds of wall time, or the end of the parent run
+    (:data:`PARENT_ENV`); the exit status."""
     import signal
 
     import rclpy
     from rclpy.context import Context
 
     from pbc_formation.nodes.bringup import default_executor, make_executor
-    host, port = args.foxglove
+    host, port = address
     context = Context()
     rclpy.init(context=context, args=[])
     stop = threading.Event()
@@ -563,11 +469,11 @@ def _cmd_bridge(args) -> int:
                 for sig in (signal.SIGINT, signal.SIGTERM)}
     node = executor = None
     try:
-        node = FoxgloveBridge(context=context, host=host, port=port, topics=args.topics)
+        node = FoxgloveBridge(context=context, host=host, port=port, topics=topics)
         executor = make_executor(default_executor(), context)
         executor.add_node(node)
         announce(node.url)
-        deadline = None if args.duration is None else time.monotonic() + args.duration
+        deadline = None if duration_s is None else time.monotonic() + duration_s
         parent = os.environ.get(PARENT_ENV)
         while context.ok() and not stop.is_set() and (
                 deadline is None or time.monotonic() < deadline):

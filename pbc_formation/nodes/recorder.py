@@ -24,7 +24,6 @@ In-process use (bring-up)::
 
 from __future__ import annotations
 
-import argparse
 import datetime
 import sys
 import threading
@@ -42,7 +41,7 @@ from pbc_formation.bag.schema import message_class
 from pbc_formation.bag.writer import BagWriter, qos_dict
 from pbc_formation.nodes.parameters import check_overrides
 
-__all__ = ['Recorder', 'SUITE_TOPICS', 'is_suite_topic', 'subscription_qos', 'main']
+__all__ = ['Recorder', 'SUITE_TOPICS', 'is_suite_topic', 'subscription_qos', 'run']
 
 #: (name suffix, type) of every topic the suite publishes; '/clock' must match exactly.
 SUITE_TOPICS = (
@@ -247,24 +246,6 @@ def make_executor(context):
         return rclpy.executors.SingleThreadedExecutor(context=context)
 
 
-def build_parser(prog: str = 'recorder', parser=None) -> argparse.ArgumentParser:
-    """Arguments of the stand-alone recorder (``ros2 run pbc_formation recorder``, also
-    ``pbc-formation record``)."""
-    if parser is None:
-        parser = argparse.ArgumentParser(prog=prog)
-    parser.description = ('Record the pbc_formation topics to a rosbag2 MCAP bag (Ctrl-C or '
-                          'SIGTERM to stop).')
-    parser.add_argument('-o', '--output', metavar='DIR',
-                        help='bag directory to create (default rosbag2_<date>-<time>)')
-    parser.add_argument('--topics', nargs='+', metavar='TOPIC',
-                        help='topics to record (default: every topic of the suite)')
-    parser.add_argument('--run-info', nargs='+', metavar='KEY=VALUE', default=[],
-                        help="run information stored in the bag's 'pbc_formation' metadata")
-    parser.add_argument('--duration', type=float, metavar='S',
-                        help='stop after S seconds of wall time')
-    return parser
-
-
 def _parse_run_info(items) -> dict:
     from pbc_formation.bag.errors import BagError
     info = {}
@@ -307,13 +288,3 @@ def run(args, ros_args=None) -> int:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
     return 0
-
-
-def main(args=None) -> int:
-    """Entry point of the ``recorder`` executable."""
-    from pbc_formation.nodes.parameters import run_argparse_executable
-    return run_argparse_executable('recorder', build_parser, run, args)
-
-
-if __name__ == '__main__':
-    sys.exit(main())

@@ -25,7 +25,6 @@ that is not ROS 2 CDR with a schema (e.g. a JSON channel) is refused.
 
 from __future__ import annotations
 
-import argparse
 from dataclasses import dataclass, field
 import math
 import sys
@@ -37,15 +36,14 @@ import rclpy
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 
-from pbc_formation import OneLineParser, finite_argument
 from pbc_formation.bag.errors import BagError
 from pbc_formation.bag.reader import BagReader
 from pbc_formation.bag.schema import message_class
-from pbc_formation.bag.walker import DEFAULT_MAX_DECOMPRESSED, add_max_decompressed
+from pbc_formation.bag.walker import DEFAULT_MAX_DECOMPRESSED
 from pbc_formation.core.textfmt import Progress
 from pbc_formation.nodes.topics import is_command_topic
 
-__all__ = ['Replayer', 'ReplayStats', 'LAG_WARNING', 'build_parser', 'run', 'main']
+__all__ = ['Replayer', 'ReplayStats', 'LAG_WARNING', 'run']
 
 #: publishing this late after a message's due time [s] prints a warning
 LAG_WARNING = 0.05
@@ -262,38 +260,6 @@ class Replayer(Node):
         return super().destroy_node()
 
 
-def build_parser(prog: str = 'replay', parser=None) -> argparse.ArgumentParser:
-    """Arguments of ``replay`` (also used by ``pbc-formation replay``)."""
-    if parser is None:
-        parser = OneLineParser(prog=prog)
-    parser.description = ('Republish a bag with its recorded timing: observations only '
-                          '(command topics need --include-commands).')
-    parser.add_argument('bag', metavar='BAG', help='bag directory (or .mcap file)')
-    parser.add_argument('--rate', type=finite_argument('--rate', lo=0.0, lo_open=True),
-                        default=1.0, metavar='R',
-                        help='speed factor (2 = twice as fast); default 1')
-    parser.add_argument('--topics', nargs='+', metavar='TOPIC', help='replay only these')
-    parser.add_argument('--start', type=finite_argument('--start', lo=0.0), default=0.0,
-                        metavar='S', help='skip the first S seconds of the bag')
-    parser.add_argument('--duration', type=finite_argument('--duration', lo=0.0,
-                                                           lo_open=True),
-                        metavar='S', help='replay S seconds of bag time')
-    parser.add_argument('--loop', action='store_true', help='start over at the end')
-    parser.add_argument('--clock', action='store_true',
-                        help='publish /clock (bag time) for nodes with use_sim_time')
-    parser.add_argument('--sim-time', action='store_true',
-                        help='follow the recorded /clock (sim time) instead of the log time, '
-                             'e.g. for a lock-step run recorded faster than real time')
-    parser.add_argument('--wait-for-subscribers', type=finite_argument(
-                        '--wait-for-subscribers', lo=0.0), default=0.0, metavar='S',
-                        help='wait up to S seconds for a subscriber on every topic first')
-    parser.add_argument('--include-commands', action='store_true',
-                        help='also publish the command topics (torques, wheel commands and '
-                             'states, e-stop, driver heartbeats): this can move robots')
-    add_max_decompressed(parser)
-    return parser
-
-
 def run(args, ros_args=None) -> int:
     """Replay as ``args`` say; the exit status."""
     import signal
@@ -329,13 +295,3 @@ def run(args, ros_args=None) -> int:
             node.destroy_node()
         rclpy.try_shutdown(context=context)
     return 0
-
-
-def main(args=None) -> int:
-    """Entry point of the ``replay`` executable."""
-    from pbc_formation.nodes.parameters import run_argparse_executable
-    return run_argparse_executable('replay', build_parser, run, args)
-
-
-if __name__ == '__main__':
-    sys.exit(main())

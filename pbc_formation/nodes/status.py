@@ -30,7 +30,7 @@ import time
 
 from rclpy.node import Node
 
-__all__ = ['StatusMonitor', 'register', 'format_table']
+__all__ = ['StatusMonitor', 'watch', 'format_table']
 
 HEARTBEAT_STALE_S = 0.5         # a driver heartbeat older than this: the driver is not armed
 SPEED_WINDOW_NS = 100_000_000
@@ -99,7 +99,7 @@ class StatusMonitor(Node):
         from rclpy.parameter import parameter_value_to_python
 
         from pbc_formation.core.config import PARAMETERS, Config
-        from pbc_formation.nodes.foxglove import remote_parameters, wait_future
+        from pbc_formation.nodes.param import remote_parameters, wait_future
         if not self._param_client.wait_for_services(timeout_sec=5.0):
             self._config_thread = None
             return
@@ -291,20 +291,11 @@ def format_table(snap: dict) -> str:
     return '\n'.join(lines)
 
 
-def register(subparsers) -> None:
-    """Add ``status`` to the ``pbc-formation`` sub-commands."""
-    from pbc_formation.nodes.foxglove import positive_seconds
-    status = subparsers.add_parser('status', help='live table of a running suite')
-    status.add_argument('--once', action='store_true', help='print one snapshot and exit')
-    status.add_argument('--json', action='store_true', help='with --once: one JSON object')
-    status.add_argument('--timeout', type=positive_seconds, default=15.0, metavar='S',
-                        help='with --once: wait at most S seconds for the suite (default 15)')
-    status.add_argument('--period', type=positive_seconds, default=0.5, metavar='S',
-                        help='refresh period of the live table (default 0.5 s)')
-    status.set_defaults(func=_cmd_status)
-
-
-def _cmd_status(args) -> int:
+def watch(once: bool = False, as_json: bool = False, timeout_s: float = 15.0,
+          period_s: float = 0.5) -> int:
+    """``pbc-formation status``: the live table every ``period_s``, or with ``once`` one
+    snapshot (JSON with ``as_json``) after waiting up to ``timeout_s`` for the suite; the
+    exit status."""
     import os
 
     import rclpy
@@ -312,8 +303,6 @@ def _cmd_status(args) -> int:
 
     from pbc_formation import PbcError
     from pbc_formation.nodes.bringup import default_executor, make_executor
-    if args.json and not args.once:
-        raise PbcError('status: --json needs --once (the live table is for a terminal)')
     context = Context()
     rclpy.init(context=context, args=[])
     node = executor = None
@@ -321,13 +310,13 @@ def _cmd_status(args) -> int:
         node = StatusMonitor(context=context)
         executor = make_executor(default_executor(), context)
         executor.add_node(node)
-        if args.once:
-            deadline = time.monotonic() + args.timeout
+        if once:
+            deadline = time.monotonic() + timeout_s
             # the poses and energy, then up to 2 s more for heartbeats, diagnostics, config
             while not node.ready() and time.monotonic() < deadline:
                 executor.spin_once(timeout_sec=0.05)
             if not node.ready():
-                raise PbcError(f'status: no suite seen within {args.timeout:g} s (no '
+                raise PbcError(f'status: no suite seen within {timeout_s:g} s (no '
                                f'mocap/poses and formation/energy in ROS_DOMAIN_ID '
                                f'{os.environ.get("ROS_DOMAIN_ID", "0")})')
             more = min(deadline, time.monotonic() + 2.0)
@@ -335,13 +324,13 @@ def _cmd_status(args) -> int:
                                                len(node.drivers) < len(node.robots())):
                 executor.spin_once(timeout_sec=0.05)
             snap = node.snapshot()
-            print(json.dumps(snap) if args.json else format_table(snap))
+            print(json.dumps(snap) if as_json else format_table(snap))
             return 0
         next_draw = 0.0
         while context.ok():
             executor.spin_once(timeout_sec=0.05)
             if time.monotonic() >= next_draw:
-                next_draw = time.monotonic() + args.period
+                next_draw = time.monotonic() + period_s
                 sys.stdout.write('\x1b[H\x1b[2J' + format_table(node.snapshot()) + '\n')
                 sys.stdout.flush()
     except KeyboardInterrupt:
