@@ -448,21 +448,25 @@ def _cmd_status(args) -> int:
 def _cmd_param(args) -> int:
     from pbc_formation.nodes import param
     verb = args.param_command
-    with param.ParameterClient(args.node, timeout_s=args.timeout) as client:
+    node = param.node_name(args.node)
+    # the value and the file first: bad input costs no wait for the node
+    if verb == 'set':
+        value = param.parse_value(args.value)
+    elif verb == 'load':
+        values, wildcard = param.load_file(args.file, node)
+    with param.ParameterClient(node, timeout_s=args.timeout) as client:
         if verb == 'list':
             print('\n'.join(client.names()))
         elif verb == 'get':
             print(param.value_text(client.get(args.name)))
         elif verb == 'set':
-            value = param.parse_value(args.value)
             client.set({args.name: value})
             print(f'set {args.name} = {param.value_text(client.get(args.name))}')
         elif verb == 'dump':
-            sys.stdout.write(param.dump_yaml(client.node_name, client.get_all()))
+            sys.stdout.write(param.dump_yaml(node, client.get_all()))
         else:
-            values, wildcard = param.load_file(args.file, client.node_name)
             sent = client.set(values, wildcard)
-            print(f'loaded {len(sent)} parameters from {args.file} into {client.node_name} '
+            print(f'loaded {len(sent)} parameters from {args.file} into {node} '
                   f'({len(values) - len(sent)} left out: read-only and unchanged, or for '
                   'other nodes)')
     return 0

@@ -39,6 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
+from pbc_formation import PbcError
 from pbc_formation.core.config import Config, load_config
 from pbc_formation.core.controllers import SCHEMES
 from pbc_formation.core.errors import ConfigError
@@ -47,7 +48,12 @@ from pbc_formation.core.textfmt import number, Progress
 from pbc_formation.core.velocity_base import simulate_velocity_batch
 
 __all__ = ['ROW_FIELDS', 'parse_seeds', 'parse_floats', 'auto_batch', 'run_sweep', 'summarise',
-           'plan_batches', 'connect', 'RowSink', 'read_csv_rows', 'command']
+           'plan_batches', 'connect', 'RowSink', 'read_csv_rows', 'command', 'ClusterError']
+
+
+class ClusterError(PbcError):
+    """The Dask cluster failed a batch (a worker killed too often, the scheduler gone)."""
+
 
 ROW_FIELDS = ('scheme', 'uncertainty', 'seed', 'reached', 'converged', 't_conv',
               'terminal_error_m', 'mean_error_m', 'switches', 'energy_residual_rel',
@@ -183,7 +189,16 @@ def _execute(tasks, values, overrides, duration, jobs, client):
     """Yield (task index, rows) as each batch completes: inline (jobs 1), on a process
     pool, or on the Dask cluster of ``client``."""
     if client is not None:
+        import asyncio
+        import concurrent.futures
+
         from distributed import as_completed as dask_completed
+        from distributed.comm import CommClosedError
+        from distributed.scheduler import KilledWorker
+        # what the cluster raises when it cannot run a batch (its workers died too often,
+        # the scheduler or the connection to it went away), not errors of the batch itself
+        lost = (KilledWorker, CommClosedError, asyncio.CancelledError,
+                concurrent.futures.CancelledError, TimeoutError, OSError)
         futs = {}
         for i, (scheme, pairs) in enumerate(tasks):
             fut = client.submit(_run_chunk, values, overrides, scheme, pairs, duration,
@@ -191,9 +206,19 @@ def _execute(tasks, values, overrides, duration, jobs, client):
             futs[fut] = i
         try:
             for fut in dask_completed(list(futs), loop=client.loop):
-                yield futs[fut], fut.result()[0]
+                try:
+                    rows = fut.result()[0]
+                except lost as exc:
+                    text = ' '.join(str(exc).split())[:200]
+                    raise ClusterError(f'--scheduler {client.scheduler.address}: the cluster '
+                                       f'failed a batch ({type(exc).__name__}: {text})') \
+                        from None
+                yield futs[fut], rows
         finally:
-            client.cancel(list(futs))
+            try:
+                client.cancel(list(futs))
+            except Exception:       # noqa: B902 - the scheduler may be gone already
+                pass
         return
     if jobs <= 1:
         for i, (scheme, pairs) in enumerate(tasks):
@@ -468,6 +493,10 @@ def command(args) -> int:
             print(f'pbc-formation: interrupted; rows so far in {args.out} (rerun with '
                   '--resume to finish)', file=sys.stderr)
         return 130
+    except ClusterError as exc:
+        kept = (f'rows so far in {args.out} (rerun with --resume to finish)' if args.out
+                else 'no rows kept (--out keeps them for --resume)')
+        raise ClusterError(f'{exc}; {kept}') from None
     finally:
         if sink is not None:
             sink.close()

@@ -15,6 +15,8 @@ import yaml
 
 from pbc_formation.cli import main
 from pbc_formation.nodes.controller import ControllerNode
+from pbc_formation.nodes.param import (dump_yaml, ParameterClient, ParamError, parse_value,
+                                       value_text)
 
 CONFIG = 'config/thesis_sim.yaml'
 
@@ -75,7 +77,7 @@ def test_set_gamma_the_controller_uses_it(nodes, capsys):
     assert status == 0, err
     assert out == 'set time_varying.gamma = 75.0\n'
     assert ctrl.backend.ctrl.gains.gamma == 75.0       # what the next step computes with
-    assert param(capsys, 'get', 'controller', 'time_varying.gamma')[1] == '75.0\n'
+    assert ctrl.get_parameter('time_varying.gamma').value == 75.0
 
 
 def test_invalid_value_is_refused_with_the_node_reason(nodes, capsys):
@@ -85,7 +87,7 @@ def test_invalid_value_is_refused_with_the_node_reason(nodes, capsys):
             match='pbc-formation: error: /controller refused: time_varying.gamma: invalid '
                   'value -1.5')
     assert ctrl.backend.ctrl.gains.gamma == before
-    assert param(capsys, 'get', '/controller', 'time_varying.gamma')[1] == f'{before!r}\n'
+    assert ctrl.get_parameter('time_varying.gamma').value == before
 
 
 def test_load_is_all_or_nothing(nodes, capsys, tmp_path):
@@ -132,20 +134,24 @@ def test_dump_loads_back_and_as_params_file(nodes, capsys, tmp_path):
 
 def test_a_node_that_is_not_ours(nodes, capsys):
     _, plain = nodes
-    status, out, err = param(capsys, 'list', '/plain_thing')
+    status, out, err = param(capsys, 'set', 'plain_thing', 'speed', '2')   # int -> double
     assert status == 0, err
-    assert {'speed', 'label', 'ids', 'use_sim_time'} <= set(out.split())
-    assert param(capsys, 'set', '/plain_thing', 'speed', '2')[0] == 0    # int -> double
-    assert plain.get_parameter('speed').value == 2.0
-    assert param(capsys, 'set', '/plain_thing', 'ids', '[3, 4, 5]')[0] == 0
-    assert list(plain.get_parameter('ids').value) == [3, 4, 5]
-    assert param(capsys, 'get', '/plain_thing', 'ids')[1] == '[3, 4, 5]\n'
-    refused(capsys, 'set', '/plain_thing', 'label', '3.5', match='/plain_thing refused:')
-    assert plain.get_parameter('label').value == 'left'
+    assert out == 'set speed = 2.0\n' and plain.get_parameter('speed').value == 2.0
     refused(capsys, 'get', '/plain_thing', 'sped',
             match="/plain_thing has no parameter 'sped' (did you mean 'speed'?)")
-    doc = yaml.safe_load(param(capsys, 'dump', '/plain_thing')[1])
-    assert doc['/plain_thing']['ros__parameters']['speed'] == 2.0
+    # the library behind the command: one connection for the rest
+    with ParameterClient('/plain_thing', timeout_s=10.0) as client:
+        assert {'speed', 'label', 'ids', 'use_sim_time'} <= set(client.names())
+        assert client.set({'ids': parse_value('[3, 4, 5]')}) == ['ids']
+        assert list(plain.get_parameter('ids').value) == [3, 4, 5]
+        assert value_text(client.get('ids')) == '[3, 4, 5]'
+        with pytest.raises(ParamError, match='/plain_thing refused:'):
+            client.set({'label': parse_value('3.5')})
+        assert plain.get_parameter('label').value == 'left'
+        doc = yaml.safe_load(dump_yaml(client.node_name, client.get_all()))
+    dumped = doc['/plain_thing']['ros__parameters']
+    assert {k: dumped[k] for k in ('ids', 'label', 'speed', 'use_sim_time')} == {
+        'ids': [3, 4, 5], 'label': 'left', 'speed': 2.0, 'use_sim_time': False}
 
 
 def test_bad_input_is_one_line_exit_2(nodes, capsys, tmp_path):

@@ -194,3 +194,38 @@ def test_bad_scheduler_one_line_exit_2(address, why, capsys):
     err = capsys.readouterr().err
     assert rc == 2 and len(err.strip().splitlines()) == 1 and why in err, err
     assert time.monotonic() - t0 < 15
+
+
+def test_cluster_failure_is_one_line_exit_2_rows_kept(tmp_path, capsys, monkeypatch):
+    """A batch the cluster gives up on (KilledWorker: its workers died too often) ends the
+    sweep with one line and exit 2; the rows of the batches done stay in --out, and
+    --resume (here on local processes) finishes the sweep."""
+    from types import SimpleNamespace
+
+    import distributed
+    from distributed.scheduler import KilledWorker
+
+    import pbc_formation.sweep as sweep
+    run_chunk = sweep._run_chunk
+
+    def dying(values, overrides, scheme, pairs, duration):
+        if pairs[0][1] == 4:        # the last batch (seed 4)
+            raise KilledWorker(('batch', 4), SimpleNamespace(address='tcp://127.0.0.1:1'), 3)
+        return run_chunk(values, overrides, scheme, pairs, duration)
+    monkeypatch.setattr(sweep, '_run_chunk', dying)
+    out = tmp_path / 'rows.csv'
+    args = ['sweep', '--config', str(EXP), '--schemes', 'apbvc', '--uncertainties', '0.8',
+            '--seeds', '0-4', '--duration', '1', '--batch', '1', '--out', str(out)]
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=False,
+                                  protocol='tcp', host='127.0.0.1',
+                                  dashboard_address=None) as lc:
+        status = main(args + ['--scheduler', lc.scheduler_address])
+    err = capsys.readouterr().err
+    assert status == 2, err
+    assert err.count('\n') == 1 and 'Traceback' not in err, err
+    assert 'the cluster failed a batch (KilledWorker' in err and 'rerun with --resume' in err
+    kept = read_csv_rows(out)
+    assert 0 < len(kept) <= 4 and 4 not in [r['seed'] for r in kept]
+    monkeypatch.setattr(sweep, '_run_chunk', run_chunk)
+    assert main(args + ['--jobs', '1', '--resume']) == 0
+    assert sorted(r['seed'] for r in read_csv_rows(out)) == [0, 1, 2, 3, 4]

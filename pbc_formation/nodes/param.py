@@ -40,7 +40,7 @@ import yaml
 
 from pbc_formation import PbcError
 
-__all__ = ['ParamError', 'ParameterClient', 'parse_value', 'value_text', 'dump_yaml',
+__all__ = ['ParamError', 'ParameterClient', 'node_name', 'parse_value', 'value_text', 'dump_yaml',
            'load_file', 'wait_future', 'remote_parameters', 'SERVICE_TIMEOUT_S']
 
 SERVICE_TIMEOUT_S = 5.0      # one parameter service call
