@@ -16,7 +16,10 @@ Face (``cli.py``) -> {nodes, bag, sweep, tune} -> core, arrows one way. Every ``
 from __future__ import annotations
 
 import ast
+import json
 from pathlib import Path
+import subprocess
+import sys
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGE = ROOT / 'pbc_formation'
@@ -174,3 +177,19 @@ def test_every_planted_violation_is_found(tmp_path):
         'pbc_formation/__init__.py:1: root imports pbc_formation.bag.reader (bag)',
     ]
     assert sorted(found) == sorted(expected), found
+
+
+def test_simulate_runs_without_rclpy():
+    """The face imports the nodes only inside their commands: with no rclpy (nor
+    rcl_interfaces) importable, every parser builds and ``simulate`` runs."""
+    code = ('import sys\n'
+            "for m in ('rclpy', 'rcl_interfaces', 'foxglove'):\n"
+            '    sys.modules[m] = None\n'
+            'from pbc_formation.cli import build_parser, main\n'
+            'build_parser()\n'
+            "sys.exit(main(['simulate', '--config', 'config/thesis_sim.yaml', '--duration', "
+            "'0.5', '--json']))\n")
+    out = subprocess.run([sys.executable, '-c', code], cwd=ROOT, capture_output=True,
+                         text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert json.loads(out.stdout)['duration'] == 0.5
