@@ -59,16 +59,23 @@ def seed_argument(text):
     return value
 
 
-def positive_seconds(text: str) -> float:
-    """argparse type of a wall-time limit: seconds in (0, 1 year]."""
-    try:
-        value = float(text)
-    except ValueError:
-        value = math.nan
-    if not (math.isfinite(value) and 0 < value <= 86400 * 365):
-        raise argparse.ArgumentTypeError(f'--duration: invalid value {text!r}; allowed: a '
-                                         'number of seconds in (0, 31536000]')
-    return value
+def seconds_argument(name: str):
+    """An argparse ``type`` of a wall-time limit ``name``: seconds in (0, 1 year]."""
+    def conv(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            value = math.nan
+        if not (math.isfinite(value) and 0 < value <= 86400 * 365):
+            raise argparse.ArgumentTypeError(f'{name}: invalid value {text!r}; allowed: a '
+                                             'number of seconds in (0, 31536000]')
+        return value
+    return conv
+
+
+positive_seconds = seconds_argument('--duration')
+"""argparse type of ``bridge --duration`` (and, with that name in its message,
+``status --timeout`` and ``--period``)."""
 
 
 def parse_address(text: str) -> tuple[str, int]:
@@ -122,5 +129,5 @@ def add_scenario_arguments(parser) -> None:
 
 
 __all__ = ['PbcError', 'OneLineParser', 'finite_argument', 'seed_argument',
-           'positive_seconds', 'parse_address', 'add_scenario_arguments', 'LOCALHOST',
-           'FOXGLOVE_PORT', '__version__']
+           'positive_seconds', 'seconds_argument', 'parse_address', 'add_scenario_arguments',
+           'LOCALHOST', 'FOXGLOVE_PORT', '__version__']

@@ -23,7 +23,7 @@ import sys
 
 from pbc_formation import (FOXGLOVE_PORT, LOCALHOST, OneLineParser, PbcError,
                            add_scenario_arguments, finite_argument, parse_address,
-                           positive_seconds, seed_argument)
+                           positive_seconds, seconds_argument, seed_argument)
 from pbc_formation import sweep, tune
 from pbc_formation.bag import commands as bag_commands
 from pbc_formation.bag.walker import DEFAULT_MAX_DECOMPRESSED
@@ -334,7 +334,7 @@ def _add_param(sub) -> None:
         if verb == 'load':
             p.add_argument('file', metavar='FILE.yaml',
                            help='ROS 2 parameter YAML (the node\'s section and /**)')
-        p.add_argument('--timeout', type=positive_seconds, default=5.0, metavar='S',
+        p.add_argument('--timeout', type=seconds_argument('--timeout'), default=5.0, metavar='S',
                        help='wait at most S seconds for the node and each answer '
                             '(default 5)')
         p.set_defaults(func=_cmd_param)

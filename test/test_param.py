@@ -160,7 +160,8 @@ def test_bad_input_is_one_line_exit_2(nodes, capsys, tmp_path):
             match='/no_such_node: no such node answering within 1 s')
     assert time.monotonic() - t0 < 10
     refused(capsys, 'set', '/plain_thing', 'speed', '[1, 2', match='VALUE: invalid value')
-    refused(capsys, 'get', '/plain_thing', 'x', '--timeout', 'nan', match='--timeout')
+    refused(capsys, 'get', '/plain_thing', 'x', '--timeout', 'nan',
+            match="argument --timeout: --timeout: invalid value 'nan'")
     refused(capsys, 'list', 'bad name!', match='NODE: invalid value')
     broken = tmp_path / 'broken.yaml'
     broken.write_text('/plain_thing: [unclosed\n')
