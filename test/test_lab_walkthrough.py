@@ -86,7 +86,7 @@ def test_documented_lab_session_in_rehearsal(tmp_path):
     try:
         for ln in nodes:
             argv = _argv(ln, bag)
-            name = argv[2].rsplit('.', 1)[1]
+            name = shlex.split(ln)[3]
             if name == 'driver':
                 name = 'driver_' + re.search(r'__ns:=/(\w+)', ln).group(1)
                 argv += ['-p', 'use_sim_time:=true']
