@@ -2,20 +2,28 @@
 
 from pathlib import Path
 import struct
+import time
 
-from geometry_msgs.msg import PoseArray, PoseStamped
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PoseArray, PoseStamped, TwistStamped
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
+from nav_msgs.msg import Odometry
 import pytest
+import rclpy
+from rcl_interfaces.msg import Log
 from rclpy.serialization import deserialize_message, serialize_message
 from rosbags.highlevel import AnyReader
-from std_msgs.msg import Float64MultiArray
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Bool, Char, Float64MultiArray
+from visualization_msgs.msg import MarkerArray
 import yaml
 
 from pbc_formation.bag.errors import BagError
 from pbc_formation.bag.reader import BagReader
 from pbc_formation.bag.recover import recover_bag, scan_mcap
-from pbc_formation.bag.schema import SEPARATOR, message_definition
+from pbc_formation.bag.schema import message_definition, SEPARATOR, type_hash
 from pbc_formation.bag.writer import BagWriter, qos_dict
 
 T0 = 1_700_000_000_000_000_000
@@ -47,14 +55,43 @@ def _write(path, n=300, run_info=None, **kw):
 
 def test_definition_is_flattened_like_rosbag2():
     text = message_definition('geometry_msgs/msg/PoseStamped')
-    assert text.startswith('# A Pose with reference coordinate frame and timestamp')
+    assert text.startswith('std_msgs/Header header\ngeometry_msgs/Pose pose\n' + SEPARATOR)
     names = [line for line in text.splitlines() if line.startswith('MSG: ')]
     assert names == ['MSG: std_msgs/Header', 'MSG: builtin_interfaces/Time',
                      'MSG: geometry_msgs/Pose', 'MSG: geometry_msgs/Point',
                      'MSG: geometry_msgs/Quaternion']
     assert text.count(SEPARATOR + '\n') == 5
-    with pytest.raises(BagError):
-        message_definition('no_such_pkg/msg/Nothing')
+    assert 'MSG: geometry_msgs/Point\nfloat64 x\nfloat64 y\nfloat64 z\n' in text
+    assert message_definition('geometry_msgs/PoseStamped') == text
+    for bad in ('no_such_pkg/msg/Nothing', 'geometry_msgs/srv/PoseStamped', 'PoseStamped'):
+        with pytest.raises(BagError):
+            message_definition(bad)
+
+
+RECORDED_TYPES = [PoseStamped, PoseArray, Float64MultiArray, Clock, JointState, Odometry,
+                  DiagnosticArray, MarkerArray, TwistStamped, Bool, Log, Char]
+
+
+def test_type_hash_is_the_one_rclpy_announces(ctx):
+    """The topic_type_hash written for every type the suite records is the RIHS01 hash rclpy
+    announces for its publishers; a type rosbags hashes differently (a char field) gets ''."""
+    node = rclpy.create_node('type_hash_probe', context=ctx)
+    try:
+        want = {}
+        for i, cls in enumerate(RECORDED_TYPES):
+            node.create_publisher(cls, f'probe{i}', 1)
+            want[f'/probe{i}'] = f'{cls.__module__.split(".")[0]}/msg/{cls.__name__}'
+        deadline = time.monotonic() + 10.0
+        while time.monotonic() < deadline and not all(
+                node.get_publishers_info_by_topic(t) for t in want):
+            time.sleep(0.01)
+        for topic, msgtype in want.items():
+            (info,) = node.get_publishers_info_by_topic(topic)
+            announced = str(info.topic_type_hash)
+            assert announced.startswith('RIHS01_')
+            assert type_hash(msgtype) == ('' if msgtype == 'std_msgs/msg/Char' else announced)
+    finally:
+        node.destroy_node()
 
 
 def test_round_trip_mcap_and_rosbags_agree(tmp_path):
