@@ -32,7 +32,6 @@ def _measure(rate: float, seconds: float, workdir: Path, index: int) -> dict:
     from rclpy.serialization import serialize_message
 
     from pbc_formation.bag.reader import BagReader
-    from pbc_formation.bag.synthetic import wait_matched
 
     out = workdir / f'rate_{index}'
     names = [f'bench{k}/pose' for k in range(TOPICS)]
@@ -46,8 +45,11 @@ def _measure(rate: float, seconds: float, workdir: Path, index: int) -> dict:
             [sys.executable, '-m', 'pbc_formation.nodes.recorder', '-o', str(out),
              '--topics'] + ['/' + n for n in names],
             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=dict(os.environ))
-        if not wait_matched(pubs, timeout=30.0):
-            raise RuntimeError('the recorder did not subscribe within 30 s')
+        deadline = time.monotonic() + 30.0
+        while not all(p.get_subscription_count() > 0 for p in pubs):
+            if time.monotonic() > deadline:
+                raise RuntimeError('the recorder did not subscribe within 30 s')
+            time.sleep(0.01)
         time.sleep(0.3)
         msg = PoseStamped()
         msg.header.frame_id = 'world'

@@ -15,8 +15,9 @@ import yaml
 
 from pbc_formation.bag.errors import BagError
 from pbc_formation.bag.reader import BagReader
-from pbc_formation.bag.synthetic import SyntheticSuite, wait_matched
 from pbc_formation.cli import main as cli_main
+
+from bag_fixtures import SyntheticSuite, wait_matched
 
 
 def _start_recorder(out):

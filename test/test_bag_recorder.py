@@ -17,9 +17,10 @@ import yaml
 
 from pbc_formation.bag.analysis import analyze_bag
 from pbc_formation.bag.reader import BagReader
-from pbc_formation.bag.synthetic import BackgroundSpinner, SyntheticSuite, spin_until, \
-    wait_matched
 from pbc_formation.nodes.recorder import Recorder, is_suite_topic
+
+from bag_fixtures import BackgroundSpinner, SyntheticSuite, spin_until, \
+    wait_matched
 
 
 def test_suite_topic_filter():

@@ -11,9 +11,10 @@ from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Float64MultiArray
 
 from pbc_formation.bag.errors import BagError
-from pbc_formation.bag.synthetic import BackgroundSpinner, spin_until, wait_matched
 from pbc_formation.bag.writer import BagWriter, qos_dict
 from pbc_formation.nodes.replay import Replayer
+
+from bag_fixtures import BackgroundSpinner, spin_until, wait_matched
 
 T0 = 1_000_000_000_000
 
