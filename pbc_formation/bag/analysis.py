@@ -34,7 +34,9 @@ import numpy as np
 
 from pbc_formation.bag.errors import BagError
 from pbc_formation.bag.reader import BagReader
+from pbc_formation.bag.schema import message_class
 from pbc_formation.bag.walker import DEFAULT_MAX_DECOMPRESSED
+from pbc_formation.core.formation import formation_error, laplacian, potential
 from pbc_formation.core.scenario import mean_error_start
 from pbc_formation.core.textfmt import number, seconds
 
@@ -99,8 +101,6 @@ def _yaw(q) -> float:
 def _decode(scanned, wanted, topics, bag):
     """(topic, log time, rclpy message) of the ``wanted`` topics, per topic in order."""
     from rclpy.serialization import deserialize_message
-
-    from pbc_formation.bag.schema import message_class
     for topic in wanted:
         cls = message_class(topics[topic].type)
         logs, datas = scanned[topic]
@@ -267,7 +267,6 @@ class BagRun:
         """phi(s) of every mocap frame (5.3) [J], or None without k_s, offsets or edges."""
         if not (self.has_geometry and self.edges is not None and self.k_s is not None):
             return None
-        from pbc_formation.core.formation import laplacian, potential
         lap = laplacian(self.x.shape[1], self.edges)
         return potential(self.x, self.y, self.ox, self.oy, lap, self.k_s)
 
@@ -275,7 +274,6 @@ class BagRun:
         """Formation error of every mocap frame [m] (translation removed)."""
         if not self.has_geometry:
             return None
-        from pbc_formation.core.formation import formation_error
         return formation_error(self.x, self.y, self.ox, self.oy)
 
     def trace(self) -> dict:

@@ -37,7 +37,7 @@ import yaml
 from pbc_formation.bag.errors import BagError
 from pbc_formation.bag.reader import BagReader, compression_of, find_mcap
 from pbc_formation.bag.walker import (DEFAULT_MAX_DECOMPRESSED, Damage, DamagedData,
-                                      decompress, decompress_file, walk)
+                                      decompress, decompress_file, walk, Walk)
 from pbc_formation.bag.writer import METADATA_NAME, _metadata, write_metadata_yaml
 
 __all__ = ['recover_bag', 'RecoveryReport', 'scan_mcap']
@@ -62,73 +62,60 @@ class RecoveryReport:
 
 
 @dataclass
-class _Scan:
-    schemas: dict = field(default_factory=dict)
-    channels: dict = field(default_factory=dict)
+class _Scan(Walk):
+    """The walk of a damaged file with its messages, the message count of its summary
+    (None without one) and the bytes walked (decompressed, for rosbag2 file compression)."""
+
     messages: list = field(default_factory=list)
-    metadata: list = field(default_factory=list)
-    damage: list = field(default_factory=list)
-    good_bytes: int = 0
-    complete: bool = False
     expected: int | None = None
-    size: int = 0               # bytes walked (the decompressed size of a compressed file)
-
-
-def _summary(fh):
-    try:
-        return make_reader(fh).get_summary()
-    except Exception:  # noqa: BLE001 - a damaged file's summary is optional
-        return None
+    size: int = 0
 
 
 def scan_mcap(path, max_decompressed: int = DEFAULT_MAX_DECOMPRESSED,
               message_compression: str = '', fh=None) -> _Scan:
     """Every valid record of a possibly truncated or damaged MCAP file (``fh``: an open
     file object to read instead of ``path``)."""
-    scan = _Scan()
     own = fh is None
     try:
         fh = open(path, 'rb') if own else fh
     except OSError as exc:
         raise BagError(f'{path}: cannot open: {exc.strerror}') from None
+    messages, damage = [], []
+
+    def on_message(cid, seq, log, pub, data):
+        if message_compression:
+            try:
+                data = decompress(data, message_compression, max_decompressed)
+            except DamagedData as exc:
+                damage.append(Damage(-1, f'a message on channel {cid} at log time {log}: '
+                                     f'{exc}'))
+                return
+        messages.append(Message(channel_id=cid, sequence=seq, log_time=log,
+                                publish_time=pub, data=bytes(data)))
     try:
         fh.seek(0, 2)
         if fh.tell() == 0:
             raise BagError(f'{path}: not an MCAP file (empty); nothing to recover')
         fh.seek(0)
-        summary = _summary(fh)
-        stats = None if summary is None else summary.statistics
-        scan.expected = None if stats is None else stats.message_count
+        try:
+            summary = make_reader(fh).get_summary()
+        except Exception:  # noqa: BLE001 - a damaged file's summary is optional
+            summary = None
         known = {} if summary is None else {'schemas': summary.schemas,
                                             'channels': summary.channels}
-        buf = mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ)
-        scan.size = len(buf)
-        try:
-            def on_message(cid, seq, log, pub, data):
-                if message_compression:
-                    try:
-                        data = decompress(data, message_compression, max_decompressed)
-                    except DamagedData as exc:
-                        scan.damage.append(Damage(-1, f'a message on channel {cid} at log '
-                                                  f'time {log}: {exc}'))
-                        return
-                scan.messages.append(Message(channel_id=cid, sequence=seq, log_time=log,
-                                             publish_time=pub, data=bytes(data)))
+        with mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ) as buf, \
+                memoryview(buf) as view:
             try:
-                with memoryview(buf) as view:
-                    found = walk(view, on_message, max_decompressed=max_decompressed,
-                                 **known)
+                found = walk(view, on_message, max_decompressed=max_decompressed, **known)
             except BagError as exc:
                 raise BagError(f'{path}: {exc}; nothing to recover') from None
-        finally:
-            buf.close()
+            size = len(buf)
     finally:
         if own:
             fh.close()
-    scan.schemas, scan.channels, scan.metadata = found.schemas, found.channels, found.metadata
-    scan.damage = found.damage + scan.damage
-    scan.good_bytes, scan.complete = found.good_bytes, found.complete
-    return scan
+    stats = None if summary is None else summary.statistics
+    return _Scan(**{**vars(found), 'damage': found.damage + damage}, messages=messages,
+                 expected=None if stats is None else stats.message_count, size=size)
 
 
 def _old_custom(directory: Path) -> dict:
@@ -272,15 +259,10 @@ def _find_source(path):
     """(directory, file, metadata or None): a damaged bag's metadata.yaml may be gone or
     garbage, then its one .mcap file."""
     path = Path(path)
-    if path.is_dir() and not (path / 'metadata.yaml').is_file():
-        mcaps = sorted(path.glob('*.mcap'))
-        if len(mcaps) == 1:
-            return path, mcaps[0], None
     try:
         return find_mcap(path)
-    except BagError as exc:
-        if path.is_dir():
-            mcaps = sorted(path.glob('*.mcap'))
-            if len(mcaps) == 1:
-                return path, mcaps[0], None
-        raise exc from None
+    except BagError:
+        mcaps = sorted(path.glob('*.mcap')) if path.is_dir() else []
+        if len(mcaps) != 1:
+            raise
+        return path, mcaps[0], None

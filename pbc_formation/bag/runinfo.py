@@ -13,6 +13,8 @@ from __future__ import annotations
 
 from typing import Mapping
 
+from pbc_formation.core.config import load_config
+
 __all__ = ['complete_run_info', 'run_info_from_config']
 
 _GEOMETRY = ('robots', 'k_s', 'phi_stop', 'offsets_x', 'offsets_y', 'edges', 'theta_true')
@@ -46,7 +48,6 @@ def complete_run_info(info: Mapping | None) -> dict:
         return out
     out.setdefault('config_file', path)
     try:
-        from pbc_formation.core.config import load_config
         overrides = {}
         if out.get('scheme'):
             overrides['scheme'] = out['scheme']

@@ -36,9 +36,11 @@ import struct
 from typing import Callable
 import zlib
 
+import lz4.frame
 from mcap.data_stream import ReadDataStream
 from mcap.opcode import Opcode
 from mcap.records import Attachment, Channel, Metadata, Schema
+import zstandard
 
 from pbc_formation.bag.errors import BagError
 
@@ -118,12 +120,10 @@ def decompress(data, fmt: str, limit: int, size: int | None = None) -> bytes:
     cap = limit if size is None else size
     try:
         if fmt == 'zstd':
-            import zstandard
             with zstandard.ZstdDecompressor().stream_reader(
                     bytes(data), read_across_frames=True) as src:
                 out = _bounded(src.read, cap)
         elif fmt == 'lz4':
-            import lz4.frame
             dec = lz4.frame.LZ4FrameDecompressor()
             out = dec.decompress(bytes(data), max_length=cap + 1)
         else:
@@ -147,10 +147,8 @@ def decompress_file(src, dst, fmt: str, limit: int) -> None:
     ``limit`` bytes; BagError on corrupt data, an unknown format or over the limit."""
     try:
         if fmt == 'zstd':
-            import zstandard
             reader = zstandard.ZstdDecompressor().stream_reader(src, read_across_frames=True)
         elif fmt == 'lz4':
-            import lz4.frame
             reader = lz4.frame.LZ4FrameFile(src, 'rb')
         else:
             raise BagError(f'compression_mode file with compression_format {fmt!r} is not '
