@@ -189,3 +189,15 @@ def test_run_info_bad_values(tmp_path, capsys):
     assert main(['analyze', str(tmp_path / 'b')]) == 2
     assert 'offsets_x' in _one_error_line(capsys)
     assert np.isfinite(1.0)
+
+
+def test_a_message_that_does_not_deserialize_is_one_line(tmp_path, capsys):
+    from geometry_msgs.msg import Pose, PoseArray
+    good = serialize_message(PoseArray(poses=[Pose()]))
+    with BagWriter(tmp_path / 'b', run_info={'robots': 'r1'}) as w:
+        w.add_topic('/mocap/poses', 'geometry_msgs/msg/PoseArray')
+        w.write('/mocap/poses', good, 1)
+        w.write('/mocap/poses', good[:12], 2)     # cut inside the pose sequence
+    assert main(['analyze', str(tmp_path / 'b')]) == 2
+    line = _one_error_line(capsys)
+    assert 'a geometry_msgs/msg/PoseArray message on /mocap/poses does not deserialize' in line

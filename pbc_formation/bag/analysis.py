@@ -34,7 +34,6 @@ import numpy as np
 
 from pbc_formation.bag.errors import BagError
 from pbc_formation.bag.reader import BagReader
-from pbc_formation.bag.schema import message_class
 from pbc_formation.bag.walker import DEFAULT_MAX_DECOMPRESSED
 from pbc_formation.core.formation import formation_error, laplacian, potential
 from pbc_formation.core.scenario import mean_error_start
@@ -98,21 +97,6 @@ def _yaw(q) -> float:
     return math.atan2(2.0 * (q.w * q.z + q.x * q.y), 1.0 - 2.0 * (q.y * q.y + q.z * q.z))
 
 
-def _decode(scanned, wanted, topics, bag):
-    """(topic, log time, rclpy message) of the ``wanted`` topics, per topic in order."""
-    from rclpy.serialization import deserialize_message
-    for topic in wanted:
-        cls = message_class(topics[topic].type)
-        logs, datas = scanned[topic]
-        for log, data in zip(logs, datas):
-            try:
-                msg = deserialize_message(data, cls)
-            except Exception as exc:  # noqa: BLE001
-                raise BagError(f'{bag}: a {topics[topic].type} message on {topic} does not '
-                               f'deserialize ({exc})') from None
-            yield topic, int(log), msg
-
-
 class BagRun:
     """The decoded series of one bag (arrays shaped (K,) or (K, N)); see the module doc."""
 
@@ -155,7 +139,9 @@ class BagRun:
         last_diag = None
         scanned = reader.scan(with_data=wanted)
         log_times = {n: v[0] for n, v in scanned.items()}
-        for topic, log, msg in _decode(scanned, wanted, topics, bag):
+        decoded = ((topic, int(log), reader.deserialize(data, topic)) for topic in wanted
+                   for log, data in zip(*scanned[topic]))
+        for topic, log, msg in decoded:
             if topic == mocap:
                 stamps.append(_stamp(msg.header))
                 frames.append([(p.position.x, p.position.y, _yaw(p.orientation))

@@ -383,12 +383,16 @@ class BagReader:
 
     def decoded(self, topics: Iterable[str] | None = None) -> Iterator[tuple[str, int, object]]:
         """(topic, log_time_ns, rclpy message) in log-time order."""
-        from rclpy.serialization import deserialize_message
         for raw in self.messages(topics):
-            cls = message_class(raw.type)
-            try:
-                msg = deserialize_message(raw.data, cls)
-            except Exception as exc:  # noqa: BLE001
-                raise BagError(f'{self.mcap_path}: a {raw.type} message on {raw.topic} does '
-                               f'not deserialize ({exc})') from None
-            yield raw.topic, raw.log_time, msg
+            yield raw.topic, raw.log_time, self.deserialize(raw.data, raw.topic)
+
+    def deserialize(self, data, topic: str):
+        """The rclpy message of the serialized ``data`` of ``topic``; BagError if it does not
+        deserialize."""
+        from rclpy.serialization import deserialize_message
+        msgtype = self.topics[topic].type
+        try:
+            return deserialize_message(data, message_class(msgtype))
+        except Exception as exc:  # noqa: BLE001
+            raise BagError(f'{self.mcap_path}: a {msgtype} message on {topic} does not '
+                           f'deserialize ({exc})') from None
