@@ -333,9 +333,7 @@ class _Walker:
 
     def records(self, buf, pos, end, allowed, base=None, partial=False):
         """Walk buf[pos:end]; ``base`` the chunk's file offset (None: top level)."""
-        self._records(buf, pos, end, allowed, base, partial, base is None)
-
-    def _records(self, buf, pos, end, allowed, base, partial, top):
+        top = base is None
         out = self.out
         channels, counts, on_message = out.channels, out.counts, self.on_message
         wanted = self.wanted
