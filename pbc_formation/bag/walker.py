@@ -35,9 +35,11 @@ import struct
 from typing import Callable
 import zlib
 
+import lz4.frame
 from mcap.data_stream import ReadDataStream
 from mcap.opcode import Opcode
 from mcap.records import Attachment, Channel, Metadata, Schema
+import zstandard
 
 from pbc_formation.bag.errors import BagError
 
@@ -117,12 +119,10 @@ def decompress(data, fmt: str, limit: int, size: int | None = None) -> bytes:
     cap = limit if size is None else size
     try:
         if fmt == 'zstd':
-            import zstandard
             with zstandard.ZstdDecompressor().stream_reader(
                     bytes(data), read_across_frames=True) as src:
                 out = _bounded(src.read, cap)
         elif fmt == 'lz4':
-            import lz4.frame
             dec = lz4.frame.LZ4FrameDecompressor()
             out = dec.decompress(bytes(data), max_length=cap + 1)
         else:
@@ -146,10 +146,8 @@ def decompress_file(src, dst, fmt: str, limit: int) -> None:
     ``limit`` bytes; BagError on corrupt data, an unknown format or over the limit."""
     try:
         if fmt == 'zstd':
-            import zstandard
             reader = zstandard.ZstdDecompressor().stream_reader(src, read_across_frames=True)
         elif fmt == 'lz4':
-            import lz4.frame
             reader = lz4.frame.LZ4FrameFile(src, 'rb')
         else:
             raise BagError(f'compression_mode file with compression_format {fmt!r} is not '
@@ -334,9 +332,7 @@ class _Walker:
 
     def records(self, buf, pos, end, allowed, base=None, partial=False):
         """Walk buf[pos:end]; ``base`` the chunk's file offset (None: top level)."""
-        self._records(buf, pos, end, allowed, base, partial, base is None)
-
-    def _records(self, buf, pos, end, allowed, base, partial, top):
+        top = base is None
         out = self.out
         channels, counts, on_message = out.channels, out.counts, self.on_message
         wanted = self.wanted
