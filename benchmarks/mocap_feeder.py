@@ -57,7 +57,7 @@ def feed(args) -> dict:
 
     from geometry_msgs.msg import PoseArray
 
-    from pbc_formation.nodes import convert as cv
+    from pbc_formation.nodes.msgs.poses import PoseArrayCodec
     from pbc_formation.nodes import topics as tp
     cfg = _config(args.config)
     rate = args.rate or cfg.values['control_rate']
@@ -66,7 +66,7 @@ def feed(args) -> dict:
     radius = np.hypot(ox, oy)
     angle0 = np.arctan2(oy, ox)
     omega = 0.2
-    codec = cv.PoseArrayCodec(cfg.fleet.n)
+    codec = PoseArrayCodec(cfg.fleet.n)
     rclpy.init(args=[])
     node = Node('mocap_feeder')
     pub = node.create_publisher(PoseArray, tp.POSE_ARRAY, tp.RELIABLE)

@@ -20,7 +20,8 @@ from std_msgs.msg import Bool
 from pbc_formation.core import dynamics as dyn
 from pbc_formation.core.config import load_config
 from pbc_formation.core.errors import ConfigError
-from pbc_formation.nodes import convert as cv
+from pbc_formation.nodes.msgs.poses import pose_array_msg
+from pbc_formation.nodes.msgs.wheels import wheel_efforts
 from pbc_formation.nodes import topics as tp
 from pbc_formation.nodes.backend import PlantBackend, period_ns
 from pbc_formation.nodes.bringup import Suite
@@ -95,7 +96,7 @@ class Probe:
         for r in suite.simulator.robots:
             self.node.create_subscription(
                 JointState, f'/{r}/wheel_torques',
-                lambda m, r=r: self.torques[r].append(cv.wheel_efforts(m)), tp.RELIABLE)
+                lambda m, r=r: self.torques[r].append(wheel_efforts(m)), tp.RELIABLE)
             self.node.create_subscription(JointState, f'/{r}/wheel_cmd',
                                           lambda m, r=r: self._on_cmd(r, m), tp.RELIABLE)
         self.estop = self.node.create_publisher(Bool, '/formation/estop', tp.LATCHED)
@@ -103,7 +104,7 @@ class Probe:
         suite.nodes.append(self.node)
 
     def _on_cmd(self, r, msg):
-        self.cmds[r].append(cv.wheel_efforts(msg))
+        self.cmds[r].append(wheel_efforts(msg))
         self.cmd_wall[r].append(time.perf_counter())
 
 
@@ -312,7 +313,7 @@ def test_stale_pose_input_zero_torque_reported_then_resumed(ctx):
     diag = []
     for r in ctrl.robots:
         node.create_subscription(JointState, f'/{r}/wheel_torques',
-                                 lambda m, r=r: torques[r].append(cv.wheel_efforts(m)),
+                                 lambda m, r=r: torques[r].append(wheel_efforts(m)),
                                  tp.RELIABLE)
     node.create_subscription(DiagnosticArray, '/formation/diagnostics', lambda m: diag.append(
         (m.header.stamp.sec * 10**9 + m.header.stamp.nanosec, m.status[0].level[0],
@@ -328,7 +329,7 @@ def test_stale_pose_input_zero_torque_reported_then_resumed(ctx):
         while time.monotonic() < end:
             if publish:
                 last = time.time_ns()
-                pub.publish(cv.pose_array_msg(x, y, th, last))
+                pub.publish(pose_array_msg(x, y, th, last))
             ex.spin_once(timeout_sec=0.01)
         return last
     try:

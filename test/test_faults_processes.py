@@ -24,7 +24,7 @@ from diagnostic_msgs.msg import DiagnosticArray
 from sensor_msgs.msg import JointState
 
 from pbc_formation.core import dynamics as dyn
-from pbc_formation.nodes import convert as cv
+from pbc_formation.nodes.msgs.wheels import wheel_efforts
 from pbc_formation.nodes import topics as tp
 from pbc_formation.nodes.bringup import make_executor
 from pbc_formation.nodes.controller import ControllerNode
@@ -79,7 +79,7 @@ class Rig:
         return time.monotonic()
 
     def _on_cmd(self, r, msg):
-        stamp, tl, tr = cv.wheel_efforts(msg)
+        stamp, tl, tr = wheel_efforts(msg)
         self.cmds[r].append((stamp, tl, tr, time.monotonic()))
 
     def _on_diag(self, msg):

@@ -4,7 +4,7 @@ Real node objects in a test Context; serialized messages (rclpy.serialization, a
 raw=True subscriptions receive them) go straight into the callbacks, 1000 examples per entry
 point, derandomized (CI is reproducible). The publishers are replaced by recorders, whose
 messages are decoded. For each example an oracle applies the documented semantics
-(docs/nodes.md, "Input validation"; :class:`pbc_formation.nodes.convert.
+(docs/nodes.md, "Input validation"; :class:`pbc_formation.nodes.msgs.limits.
 InputLimits`) and the test asserts: no exception escapes a callback; a message is rejected
 exactly when the oracle says so, and then counted (total and by reason) and nothing is
 published for it; every published torque is finite (and, from the driver, within its motor
@@ -26,7 +26,9 @@ from geometry_msgs.msg import Pose, PoseArray, PoseStamped
 from nav_msgs.msg import Odometry
 from sensor_msgs.msg import JointState
 
-from pbc_formation.nodes import convert as cv
+from pbc_formation.nodes.msgs.limits import REJECT_REASONS
+from pbc_formation.nodes.msgs.poses import PoseArrayCodec
+from pbc_formation.nodes.msgs.wheels import WHEEL_NAMES, wheel_msg
 from pbc_formation.nodes.controller import ControllerNode
 from pbc_formation.nodes.driver import DriverNode
 from pbc_formation.nodes.simulator import SimulatorNode
@@ -172,7 +174,7 @@ def _check_counts(node, expected_rejected):
     assert node.rejected == expected_rejected
     assert sum(node.rejected_by.values()) - node.rejected_by.get('non_finite_output', 0) == \
         node.rejected
-    assert set(node.rejected_by) >= set(cv.REJECT_REASONS)
+    assert set(node.rejected_by) >= set(REJECT_REASONS)
 
 
 def _controller(ctx, **overrides):
@@ -191,7 +193,7 @@ def _controller_diagnostics(node, expected):
     node.publish_diagnostics(0, np.zeros(N), np.zeros(N))
     d = _status(node.pub_diag, 'pbc_formation/controller')
     assert int(d['rejected_inputs']) == expected
-    for reason in cv.REJECT_REASONS:
+    for reason in REJECT_REASONS:
         assert int(d[f'rejected.{reason}']) == node.rejected_by[reason]
 
 
@@ -283,7 +285,7 @@ def test_fuzz_controller_odometry(ctx):
     clock = Clock(node)
     lim = node.limits
     tally = {'rejected': 0, 'frames': 0}
-    codec = cv.PoseArrayCodec(N)
+    codec = PoseArrayCodec(N)
 
     @FUZZ
     @given(twists=st.lists(TWIST, min_size=N, max_size=N),
@@ -360,7 +362,7 @@ def joint_states(draw):
 def _joint_ok(msg):
     names, eff = list(msg.name), list(msg.effort)
     st_ = msg.header.stamp
-    if len(names) != len(eff) or any(names.count(w) != 1 for w in cv.WHEEL_NAMES):
+    if len(names) != len(eff) or any(names.count(w) != 1 for w in WHEEL_NAMES):
         return None
     tl, tr = eff[names.index('left_wheel')], eff[names.index('right_wheel')]
     if not (math.isfinite(tl) and math.isfinite(tr)) or st_.sec < 0 or st_.nanosec >= NS:
@@ -412,7 +414,7 @@ def test_fuzz_driver_wheel_torques(ctx):
     node.tick(10 * NS)
     d = _status(node.pub_diag, 'pbc_formation/driver/wmr2')
     assert int(d['rejected_inputs']) == tally['rejected']
-    for reason in cv.REJECT_REASONS:
+    for reason in REJECT_REASONS:
         assert int(d[f'rejected.{reason}']) == node.rejected_by[reason]
     node.destroy_node()
 
@@ -448,7 +450,7 @@ def test_fuzz_simulator_wheel_cmd(ctx):
     node._report_rejections()
     d = _status(node.pub_diag, 'pbc_formation/simulator')
     assert int(d['rejected_inputs']) == tally['rejected'] > 100
-    for reason in cv.REJECT_REASONS:
+    for reason in REJECT_REASONS:
         assert int(d[f'rejected.{reason}']) == node.rejected_by[reason]
     node.destroy_node()
 
@@ -495,7 +497,7 @@ def test_driver_enforces_its_limits_whatever_publishes_to_it(ctx):
         rng = np.random.default_rng(6)
         valid = 0
         for k in range(300):                                   # bounded: 300 messages
-            msg = cv.wheel_msg(0.0, 0.0, 1_000_000 + k)
+            msg = wheel_msg(0.0, 0.0, 1_000_000 + k)
             kind = k % 5
             if kind == 0:
                 msg.effort = [float(v) for v in rng.choice([1e6, -1e9, 1e300, 3.0], 2)]

@@ -1,13 +1,13 @@
 """The ecosystem's readers read every message the suite writes (issue 19, item 4).
 
-Conformance of the CDR fast path (``nodes/convert.py``): for every codec and a table of fleet
+Conformance of the CDR fast path (``nodes/msgs/``): for every codec and a table of fleet
 sizes (1, 3, 4, 8, 40 robots), names and frame ids of different lengths (every alignment
 case of the strings before the numbers), the codec's bytes are rclpy's ``serialize_message``
 of the same message built field by field, cut to the CDR length: equal at every data byte,
 zero at alignment padding (rclpy leaves padding uninitialised), and not one byte longer. The
 CDR length is rosbags' (its deserializer's end position, not rosbags' 3-byte tolerance), and
 the data bytes are located by a walker over rosbags' message definitions, both independent of
-convert's own layout walk.
+the codecs' own layout walk (nodes/msgs/cdr.py).
 
 Bags: a lock-step ``pbc-formation run --record`` of each topic configuration (per-robot
 torques and odometry; the fleet's ``formation/wheel_torques`` and ``formation/wheel_states``;
@@ -55,7 +55,12 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, Header, MultiArrayDimension
 
 from pbc_formation.bag.writer import BagWriter
-from pbc_formation.nodes import convert as cv
+from pbc_formation.nodes.msgs.arrays import CTRL_ENERGY_FIELDS, SIM_ENERGY_FIELDS, ArrayCodec
+from pbc_formation.nodes.msgs.fields import ClockCodec
+from pbc_formation.nodes.msgs.odometry import OdometryCodec
+from pbc_formation.nodes.msgs.poses import PoseArrayCodec, PoseStampedCodec
+from pbc_formation.nodes.msgs.wheels import (WHEEL_NAMES, FleetWheelCodec, FleetWheelStateCodec,
+                                             WheelCodec)
 
 ROOT = Path(__file__).resolve().parents[1]
 JS_DIR = Path(__file__).resolve().parent / 'interop_js'
@@ -134,7 +139,7 @@ def _assert_conforms(raw: bytes, msg, what: str) -> None:
     assert TYPESTORE.serialize_cdr(TYPESTORE.deserialize_cdr(raw, typename), typename) == raw
 
 
-# -- messages built field by field (the documented conventions, not convert's builders) -----
+# -- messages built field by field (the documented conventions, not the package's builders) -----
 def _header(stamp_ns: int, frame_id: str) -> Header:
     return Header(stamp=Time(sec=stamp_ns // 10**9, nanosec=stamp_ns % 10**9), frame_id=frame_id)
 
@@ -172,54 +177,54 @@ def test_every_codec_is_rclpy_serialization_cut_to_the_cdr_length(n, robots, fra
     for stamp in STAMPS:
         stamp = (stamp + 7 * n) % (MAX_STAMP + 1)    # other stamps per case
         what = f'n={n} stamp={stamp}'
-        _assert_conforms(cv.PoseArrayCodec(n, frame).encode(x, y, th, stamp), PoseArray(
+        _assert_conforms(PoseArrayCodec(n, frame).encode(x, y, th, stamp), PoseArray(
             header=_header(stamp, frame), poses=[_pose(*p) for p in zip(x, y, th)]),
             f'PoseArrayCodec {what}')
         for i in (0, n - 1):
             robot = robots[i]
-            _assert_conforms(cv.PoseStampedCodec(frame).encode(x[i], y[i], th[i], stamp),
+            _assert_conforms(PoseStampedCodec(frame).encode(x[i], y[i], th[i], stamp),
                              PoseStamped(header=_header(stamp, frame),
                                          pose=_pose(x[i], y[i], th[i])),
                              f'PoseStampedCodec {what}')
             odom = Odometry(header=_header(stamp, frame), child_frame_id=f'{robot}/base_link')
             odom.pose.pose = _pose(x[i], y[i], th[i])
             odom.twist.twist.linear.x, odom.twist.twist.angular.z = tl[i], tr[i]
-            _assert_conforms(cv.OdometryCodec(robot, frame).encode(
+            _assert_conforms(OdometryCodec(robot, frame).encode(
                 x[i], y[i], th[i], tl[i], tr[i], stamp), odom, f'OdometryCodec {robot} {what}')
-        _assert_conforms(cv.WheelCodec().encode(tl[0], tr[0], stamp), _joints(
-            stamp, cv.WHEEL_NAMES, effort=[tl[0], tr[0]]), f'WheelCodec {what}')
-        _assert_conforms(cv.ClockCodec().encode(stamp), Clock(clock=_header(stamp, '').stamp),
+        _assert_conforms(WheelCodec().encode(tl[0], tr[0], stamp), _joints(
+            stamp, WHEEL_NAMES, effort=[tl[0], tr[0]]), f'WheelCodec {what}')
+        _assert_conforms(ClockCodec().encode(stamp), Clock(clock=_header(stamp, '').stamp),
                          f'ClockCodec {what}')
         names = [f'{r}/{side}' for r in robots for side in ('left', 'right')]
         pairs = [v for p in zip(tl, tr) for v in p]
-        _assert_conforms(cv.FleetWheelCodec(robots).encode(tl, tr, stamp),
+        _assert_conforms(FleetWheelCodec(robots).encode(tl, tr, stamp),
                          _joints(stamp, names, effort=pairs), f'FleetWheelCodec {what}')
         radius, track = rng.uniform(0.02, 0.1, n).tolist(), rng.uniform(0.05, 0.3, n).tolist()
         omega = []
         for v, w, r, c in zip(tl, tr, radius, track):
             omega += [(v - c * w) / r, (v + c * w) / r]
-        _assert_conforms(cv.FleetWheelStateCodec(robots, radius, track).encode(tl, tr, stamp),
+        _assert_conforms(FleetWheelStateCodec(robots, radius, track).encode(tl, tr, stamp),
                          _joints(stamp, names, velocity=omega), f'FleetWheelStateCodec {what}')
-        for labels, vals in ((','.join(robots), tl), (cv.SIM_ENERGY_FIELDS, x[:1] * 5),
-                             (cv.CTRL_ENERGY_FIELDS, tr[:1] * 4)):
+        for labels, vals in ((','.join(robots), tl), (SIM_ENERGY_FIELDS, x[:1] * 5),
+                             (CTRL_ENERGY_FIELDS, tr[:1] * 4)):
             label = labels if isinstance(labels, str) else ','.join(labels)
-            _assert_conforms(cv.ArrayCodec(labels, len(vals)).encode(vals),
+            _assert_conforms(ArrayCodec(labels, len(vals)).encode(vals),
                              _multiarray(vals, label), f'ArrayCodec {label!r} {what}')
 
 
 def test_layouts_decode_what_they_encode_and_rclpys_longer_buffer():
     """The fast path reads its own (CDR-length) messages, and still reads rclpy's buffer
     (here 8 bytes longer) through the fallback."""
-    codec = cv.WheelCodec()
+    codec = WheelCodec()
     raw = codec.encode(1.5, -0.25, 42)
     assert codec.layout.decode(raw) is not None and codec.decode(raw) == (42, 1.5, -0.25)
-    theirs = serialize_message(_joints(42, cv.WHEEL_NAMES, effort=[1.5, -0.25]))
+    theirs = serialize_message(_joints(42, WHEEL_NAMES, effort=[1.5, -0.25]))
     assert codec.layout.decode(theirs) is None or len(theirs) == len(raw)
     assert codec.decode(theirs) == (42, 1.5, -0.25)
-    fleet = cv.FleetWheelCodec(['a', 'bb'])
+    fleet = FleetWheelCodec(['a', 'bb'])
     raw = fleet.encode([1.0, 2.0], [3.0, 4.0], 7)
     assert fleet.decode_robot(raw, 'bb') == (7, 2.0, 4.0)
-    states = cv.FleetWheelStateCodec(['a', 'bb'], 0.05, 0.2)
+    states = FleetWheelStateCodec(['a', 'bb'], 0.05, 0.2)
     stamp, v, w = states.decode(states.encode([0.5, -0.5], [0.1, 0.2], 9))
     assert stamp == 9 and np.allclose(v, [0.5, -0.5]) and np.allclose(w, [0.1, 0.2])
 
@@ -242,7 +247,7 @@ RUNS = {
 EVERY_RUN = ['/clock', '/mocap/poses', '/sim/energy', '/formation/wheel_states',
              '/formation/energy', '/formation/theta_hat', '/formation/diagnostics',
              '/formation/markers']
-# topics of the CDR fast path (convert's codecs); the rest are rclpy-published messages,
+# topics of the CDR fast path (the nodes/msgs codecs); the rest are rclpy-published messages,
 # whose padding the middleware leaves uninitialised
 FAST_SUFFIXES = ('/pose', '/mocap/poses', '/odom', '/clock', '/sim/energy', '/wheel_cmd',
                  '/wheel_torques', '/formation/wheel_states', '/formation/energy',
@@ -270,7 +275,7 @@ def bags(tmp_path_factory):
     bag = root / CONTROL
     with BagWriter(bag) as writer:
         writer.add_topic('/wmr1/wheel_torques', 'sensor_msgs/msg/JointState', [])
-        writer.write('/wmr1/wheel_torques', cv.WheelCodec().encode(1.0, 2.0, 5) + bytes(8), 5)
+        writer.write('/wmr1/wheel_torques', WheelCodec().encode(1.0, 2.0, 5) + bytes(8), 5)
     out[CONTROL] = bag
     return out
 

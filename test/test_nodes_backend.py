@@ -9,7 +9,15 @@ import pytest
 
 from pbc_formation.core.config import load_config
 from pbc_formation.core.scenario import simulate
-from pbc_formation.nodes import convert as cv
+from pbc_formation.nodes.msgs.arrays import (SIM_ENERGY_FIELDS, ArrayCodec, labelled_array_msg,
+                                             labelled_array_values)
+from pbc_formation.nodes.msgs.display import diagnostics_msg, formation_markers
+from pbc_formation.nodes.msgs.fields import ClockCodec, clock_msg
+from pbc_formation.nodes.msgs.limits import MessageError
+from pbc_formation.nodes.msgs.odometry import OdometryCodec, odometry_msg, odometry_to_twist
+from pbc_formation.nodes.msgs.poses import (PoseArrayCodec, PoseStampedCodec, pose_array_msg,
+                                            pose_array_to_arrays, pose_stamped_msg)
+from pbc_formation.nodes.msgs.wheels import WheelCodec, wheel_efforts, wheel_msg
 from pbc_formation.nodes.backend import (ControllerBackend, FrameAssembler, MotorModel,
                                          PlantBackend)
 
@@ -25,8 +33,8 @@ def _run_backends(cfg, convert_messages=False):
     while not plant.done:
         x, y, th = frame.x, frame.y, frame.th
         if convert_messages:
-            _, x, y, th = cv.pose_array_to_arrays(
-                cv.pose_array_msg(x, y, th, frame.stamp_ns), plant.n)
+            _, x, y, th = pose_array_to_arrays(
+                pose_array_msg(x, y, th, frame.stamp_ns), plant.n)
         res = ctrl.step(frame.stamp_ns, x, y, th, frame.v, frame.w)
         plant.advance(res.tau_l, res.tau_r)
         frame = plant.measure(res.theta_hat)
@@ -103,33 +111,33 @@ def test_frame_assembler_groups_by_stamp_and_counts_stale():
 
 
 def test_convert_round_trips():
-    msg = cv.pose_array_msg([0.5, -1.0], [2.0, 3.0], [3.0, -3.1], 1_234_567_890_123)
-    stamp, x, y, th = cv.pose_array_to_arrays(msg, 2)
+    msg = pose_array_msg([0.5, -1.0], [2.0, 3.0], [3.0, -3.1], 1_234_567_890_123)
+    stamp, x, y, th = pose_array_to_arrays(msg, 2)
     assert stamp == 1_234_567_890_123 and msg.header.frame_id == 'world'
     np.testing.assert_allclose(th, [3.0, -3.1], atol=1e-12)
-    again = cv.pose_array_msg([1.0, 1.0], [1.0, 1.0], [0.0, 0.0], 5, out=msg)
-    assert again is msg and cv.pose_array_to_arrays(msg, 2)[1].tolist() == [1.0, 1.0]
-    with pytest.raises(cv.MessageError):
-        cv.pose_array_to_arrays(msg, 3)
-    odom = cv.odometry_msg('wmr1', 1.0, 2.0, 0.3, 0.4, -0.5, 7)
+    msg = pose_array_msg([1.0, 1.0], [1.0, 1.0], [0.0, 0.0], 5)
+    assert pose_array_to_arrays(msg, 2)[1].tolist() == [1.0, 1.0]
+    with pytest.raises(MessageError):
+        pose_array_to_arrays(msg, 3)
+    odom = odometry_msg('wmr1', 1.0, 2.0, 0.3, 0.4, -0.5, 7)
     assert odom.child_frame_id == 'wmr1/base_link'
-    assert cv.odometry_to_twist(odom) == (7, 0.4, -0.5)
-    js = cv.wheel_msg(1.5, -2.5, 9)
+    assert odometry_to_twist(odom) == (7, 0.4, -0.5)
+    js = wheel_msg(1.5, -2.5, 9)
     assert list(js.name) == ['left_wheel', 'right_wheel']
-    assert cv.wheel_efforts(js) == (9, 1.5, -2.5)
+    assert wheel_efforts(js) == (9, 1.5, -2.5)
     js.name = ['right_wheel', 'left_wheel']                 # looked up by name
-    assert cv.wheel_efforts(js) == (9, -2.5, 1.5)
+    assert wheel_efforts(js) == (9, -2.5, 1.5)
     js.effort = [math.nan, 0.0]
-    with pytest.raises(cv.MessageError):
-        cv.wheel_efforts(js)
-    arr = cv.labelled_array_msg([1, 2, 3, 4, 5], cv.SIM_ENERGY_FIELDS)
+    with pytest.raises(MessageError):
+        wheel_efforts(js)
+    arr = labelled_array_msg([1, 2, 3, 4, 5], SIM_ENERGY_FIELDS)
     assert arr.layout.dim[0].label == 'V,kappa_s,phi,dissipated,residual'
-    assert cv.labelled_array_values(arr)['residual'] == 5.0
-    diag = cv.diagnostics_msg('pbc_formation/controller', {'converged': True, 't_conv': None,
-                                                           'robots': ['a', 'b']}, 3)
+    assert labelled_array_values(arr)['residual'] == 5.0
+    diag = diagnostics_msg('pbc_formation/controller', {'converged': True, 't_conv': None,
+                                                        'robots': ['a', 'b']}, 3)
     kv = {k.key: k.value for k in diag.status[0].values}
     assert kv == {'converged': 'true', 't_conv': '', 'robots': 'a,b'}
-    mk = cv.formation_markers([0, 1], [0, 0], [(0, 1)], [0, 1], [1, 1], 3)
+    mk = formation_markers([0, 1], [0, 0], [(0, 1)], [0, 1], [1, 1], 3)
     assert len(mk.markers) == 2 and len(mk.markers[1].points) == 2
 
 
@@ -177,15 +185,15 @@ def test_cdr_codecs_are_rclpys_serialization():
     x, y, th = np.array([0.5, -1.0, 2.0]), np.array([1.0, 0.0, -2.0]), np.array([0.3, -3.0, 1.0])
     stamp = 1_700_000_000_123_456_789
     cases = [
-        (cv.PoseArrayCodec(3).encode(x, y, th, stamp), cv.pose_array_msg(x, y, th, stamp)),
-        (cv.PoseStampedCodec().encode(0.5, 1.0, 0.3, stamp),
-         cv.pose_stamped_msg(0.5, 1.0, 0.3, stamp)),
-        (cv.OdometryCodec('wmr2').encode(0.5, 1.0, 0.3, 0.2, -0.1, stamp),
-         cv.odometry_msg('wmr2', 0.5, 1.0, 0.3, 0.2, -0.1, stamp)),
-        (cv.WheelCodec().encode(1.5, -0.5, stamp), cv.wheel_msg(1.5, -0.5, stamp)),
-        (cv.ArrayCodec('a,b,c', 3).encode([1.0, 2.0, 3.0]),
-         cv.labelled_array_msg([1.0, 2.0, 3.0], 'a,b,c')),
-        (cv.ClockCodec().encode(stamp), cv.clock_msg(stamp)),
+        (PoseArrayCodec(3).encode(x, y, th, stamp), pose_array_msg(x, y, th, stamp)),
+        (PoseStampedCodec().encode(0.5, 1.0, 0.3, stamp),
+         pose_stamped_msg(0.5, 1.0, 0.3, stamp)),
+        (OdometryCodec('wmr2').encode(0.5, 1.0, 0.3, 0.2, -0.1, stamp),
+         odometry_msg('wmr2', 0.5, 1.0, 0.3, 0.2, -0.1, stamp)),
+        (WheelCodec().encode(1.5, -0.5, stamp), wheel_msg(1.5, -0.5, stamp)),
+        (ArrayCodec('a,b,c', 3).encode([1.0, 2.0, 3.0]),
+         labelled_array_msg([1.0, 2.0, 3.0], 'a,b,c')),
+        (ClockCodec().encode(stamp), clock_msg(stamp)),
     ]
     for raw, msg in cases:
         # same message; byte equality would also compare the (unspecified) padding
@@ -193,24 +201,24 @@ def test_cdr_codecs_are_rclpys_serialization():
         # the CDR length; rclpy's buffer may be longer (exact bytes: test_interop.py)
         assert len(raw) <= len(serialize_message(msg))
     # decoding: own layout (padding bytes are not compared), and foreign layouts
-    codec = cv.PoseArrayCodec(3)
+    codec = PoseArrayCodec(3)
     raw = bytearray(codec.encode(x, y, th, stamp))
     raw[22:24] = b'\xee\xee'                       # padding after 'world\0' + count
     got = codec.decode(bytes(raw))
     assert got[0] == stamp and np.allclose(got[3], th, atol=1e-15)
-    foreign = cv.pose_array_msg(x, y, th, stamp)
+    foreign = pose_array_msg(x, y, th, stamp)
     foreign.poses[1].position.z = 0.5              # another layout: deserialized
     assert codec.decode(serialize_message(foreign))[1].tolist() == x.tolist()
     for frame in ('map', ''):                      # only the configured frame (input.frame_id)
-        with pytest.raises(cv.MessageError):
-            codec.decode(serialize_message(cv.pose_array_msg(x, y, th, stamp, frame_id=frame)))
-    wheel = cv.WheelCodec()
-    js = cv.wheel_msg(1.0, 2.0, 5)
+        with pytest.raises(MessageError):
+            codec.decode(serialize_message(pose_array_msg(x, y, th, stamp, frame_id=frame)))
+    wheel = WheelCodec()
+    js = wheel_msg(1.0, 2.0, 5)
     js.position = [9.0, 9.0]                      # another layout: read by name, not offset
     assert wheel.decode(serialize_message(js)) == (5, 1.0, 2.0)
-    js = cv.wheel_msg(1.0, 2.0, 5)
+    js = wheel_msg(1.0, 2.0, 5)
     js.effort = [math.inf, 0.0]
-    with pytest.raises(cv.MessageError):
+    with pytest.raises(MessageError):
         wheel.decode(serialize_message(js))
     assert deserialize_message(cases[0][0], PoseArray).poses[2].position.y == -2.0
 

@@ -14,7 +14,8 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool
 
-from pbc_formation.nodes import convert as cv
+from pbc_formation.nodes.msgs.fields import clock_msg
+from pbc_formation.nodes.msgs.wheels import WheelCodec, wheel_efforts, wheel_msg
 from pbc_formation.nodes import topics as tp
 from pbc_formation.nodes.driver import DriverNode
 
@@ -39,7 +40,7 @@ class Bench:
         self.node = rclpy.create_node('driver_test', context=ctx)
         self.cmds = []
         self.node.create_subscription(JointState, '/fleet/wmr2/wheel_cmd',
-                                      lambda m: self.cmds.append(cv.wheel_efforts(m)),
+                                      lambda m: self.cmds.append(wheel_efforts(m)),
                                       tp.RELIABLE)
         self.pub = self.node.create_publisher(JointState, '/fleet/wmr2/wheel_torques',
                                               tp.RELIABLE)
@@ -67,12 +68,12 @@ class Bench:
 
     def tick(self, periods):
         self.now += periods * PERIOD_NS
-        self.clock.publish(cv.clock_msg(self.now))
+        self.clock.publish(clock_msg(self.now))
         self.wait(lambda: self.driver.get_clock().now().nanoseconds == self.now)
 
     def send(self, tau_l, tau_r):
         n = len(self.cmds)
-        self.pub.publish(cv.wheel_msg(tau_l, tau_r, self.now))
+        self.pub.publish(wheel_msg(tau_l, tau_r, self.now))
         self.wait(lambda: len(self.cmds) > n)
         return self.cmds[-1]
 
@@ -110,10 +111,10 @@ def test_non_finite_input_never_reaches_wheel_cmd(bench):
     bench.send(0.1, 0.1)
     n = len(bench.cmds)
     for bad in ([math.nan, 0.0], [0.0, math.inf]):
-        msg = cv.wheel_msg(0.0, 0.0, bench.now)
+        msg = wheel_msg(0.0, 0.0, bench.now)
         msg.effort = bad
         bench.pub.publish(msg)
-    wrong = cv.wheel_msg(1.0, 1.0, bench.now)
+    wrong = wheel_msg(1.0, 1.0, bench.now)
     wrong.name = ['left', 'right']
     bench.pub.publish(wrong)
     bench.wait(lambda: bench.driver.rejected == 3)
@@ -165,7 +166,7 @@ def test_external_clock_watchdog_of_the_in_process_bring_up():
         assert drv.timer is None                   # no timer, no /clock subscription
         t0 = 5 * PERIOD_NS
         drv.tick(t0)
-        drv._on_torques(cv.WheelCodec().encode(0.4, 0.2, t0))
+        drv._on_torques(WheelCodec().encode(0.4, 0.2, t0))
         assert sent == [(t0, pytest.approx(0.4), pytest.approx(0.2))]
         drv.tick(t0 + 2 * PERIOD_NS)               # two periods: still within the timeout
         assert len(sent) == 1

@@ -22,7 +22,10 @@ from rclpy.serialization import serialize_message
 
 from sensor_msgs.msg import JointState
 
-from pbc_formation.nodes import convert as cv
+from pbc_formation.nodes.msgs import cdr
+from pbc_formation.nodes.msgs.limits import MessageError
+from pbc_formation.nodes.msgs.wheels import (FleetWheelCodec, fleet_wheel_msg, wheel_efforts,
+                                             wheel_msg)
 from pbc_formation.nodes import topics as tp
 from pbc_formation.nodes.bringup import run_suite
 from pbc_formation.nodes.driver import DriverNode
@@ -35,30 +38,30 @@ def test_fleet_codec_matches_rclpy_and_reads_foreign_layouts():
     rng = np.random.default_rng(1)
     for n in (3, 40):
         robots = [f'r{i}' for i in range(n)]
-        codec = cv.FleetWheelCodec(robots)
+        codec = FleetWheelCodec(robots)
         tl, tr = rng.normal(size=n), rng.normal(size=n)
         stamp = 1_234_567_890_123
         ours = codec.encode(tl, tr, stamp)
-        theirs = serialize_message(cv.fleet_wheel_msg(robots, tl, tr, stamp))
+        theirs = serialize_message(fleet_wheel_msg(robots, tl, tr, stamp))
         assert len(ours) <= len(theirs)     # the CDR length (test_interop.py)
         for raw in (ours, theirs):
             s, got_l, got_r = codec.decode_all(raw)
             assert s == stamp
             assert got_l.tolist() == tl.tolist() and got_r.tolist() == tr.tolist()
         # another controller's robot order: looked up by name
-        other = cv.FleetWheelCodec(robots[::-1])
+        other = FleetWheelCodec(robots[::-1])
         assert other.decode_robot(ours, 'r1') == (stamp, tl[1], tr[1])
-        with pytest.raises(cv.MessageError, match='no zz/left'):
+        with pytest.raises(MessageError, match='no zz/left'):
             codec.decode_robot(ours, 'zz')
     # a robot's joint listed twice is ambiguous: rejected; invalid stamps too
-    msg = cv.fleet_wheel_msg(['a', 'b', 'a'], [0.1] * 3, [0.2] * 3, 5)
-    with pytest.raises(cv.MessageError, match='twice'):
-        cv.FleetWheelCodec(['a', 'b']).decode_robot(serialize_message(msg), 'a')
-    assert cv.FleetWheelCodec(['a', 'b']).decode_robot(serialize_message(msg), 'b')[1] == 0.1
-    msg = cv.fleet_wheel_msg(['a', 'b'], [0.1] * 2, [0.2] * 2, 5)
+    msg = fleet_wheel_msg(['a', 'b', 'a'], [0.1] * 3, [0.2] * 3, 5)
+    with pytest.raises(MessageError, match='twice'):
+        FleetWheelCodec(['a', 'b']).decode_robot(serialize_message(msg), 'a')
+    assert FleetWheelCodec(['a', 'b']).decode_robot(serialize_message(msg), 'b')[1] == 0.1
+    msg = fleet_wheel_msg(['a', 'b'], [0.1] * 2, [0.2] * 2, 5)
     msg.header.stamp.sec = -1
-    with pytest.raises(cv.MessageError, match='stamp'):
-        cv.FleetWheelCodec(['a', 'b']).decode_robot(serialize_message(msg), 'a')
+    with pytest.raises(MessageError, match='stamp'):
+        FleetWheelCodec(['a', 'b']).decode_robot(serialize_message(msg), 'a')
 
 
 def test_layout_ignores_stale_bytes_in_padding_and_tail(monkeypatch):
@@ -66,19 +69,18 @@ def test_layout_ignores_stale_bytes_in_padding_and_tail(monkeypatch):
     they may hold bytes of an earlier message, even a sentinel of an earlier template
     (found in 1 of 3 runs of the 40-robot codec in one process). The layout searches its
     sentinels among data bytes only, zeroes the padding and drops the tail."""
-    import rclpy.serialization as rs
     import struct
-    real = rs.serialize_message
-    stale = struct.pack('<d', cv._sentinel('d', 2)) * 3      # efforts' sentinels
+    real = cdr.serialize_message
+    stale = struct.pack('<d', cdr._sentinel('d', 2)) * 3      # efforts' sentinels
 
     def dirty(msg):
         raw = real(msg)
         return raw + stale      # a tail past the data with stale sentinels
     robots = [f'r{i}' for i in range(40)]
-    clean = cv.FleetWheelCodec(robots)
-    monkeypatch.setattr(rs, 'serialize_message', dirty)
-    codec = cv.FleetWheelCodec(robots)       # raised 'cannot locate slot' before
-    monkeypatch.setattr(rs, 'serialize_message', real)
+    clean = FleetWheelCodec(robots)
+    monkeypatch.setattr(cdr, 'serialize_message', dirty)
+    codec = FleetWheelCodec(robots)       # raised 'cannot locate slot' before
+    monkeypatch.setattr(cdr, 'serialize_message', real)
     assert codec.size == clean.size      # the tail past the CDR data is not kept
     tl, tr = np.arange(40.0), -np.arange(40.0)
     enc = codec.encode(tl, tr, 7)
@@ -110,12 +112,12 @@ class FleetBench:
                 self.cmds[ns, r] = []
                 self.node.create_subscription(
                     JointState, f'/{ns}/{r}/wheel_cmd',
-                    lambda m, k=(ns, r): self.cmds[k].append(cv.wheel_efforts(m)), tp.RELIABLE)
+                    lambda m, k=(ns, r): self.cmds[k].append(wheel_efforts(m)), tp.RELIABLE)
         self.pub_fleet = self.node.create_publisher(JointState, '/a/formation/wheel_torques',
                                                     tp.RELIABLE)
         self.pub_robot = [self.node.create_publisher(JointState, f'/b/{r}/wheel_torques',
                                                      tp.RELIABLE) for r in ROBOTS]
-        self.codec = cv.FleetWheelCodec(ROBOTS)
+        self.codec = FleetWheelCodec(ROBOTS)
         self.executor = SingleThreadedExecutor(context=ctx)
         for nd in self.fleet + self.single + [self.node]:
             self.executor.add_node(nd)
@@ -155,10 +157,10 @@ def test_fleet_input_gives_the_same_wheel_commands_as_per_robot(fleet):
         tl, tr = rng.normal(scale=0.6, size=3), rng.normal(scale=0.6, size=3)   # some saturate
         n_a, n_b = fleet.count('a'), fleet.count('b')
         # our CDR bytes and an rclpy-serialized message object, alternately
-        fleet.pub_fleet.publish(cv.fleet_wheel_msg(ROBOTS, tl, tr, stamp) if k % 2 else
+        fleet.pub_fleet.publish(fleet_wheel_msg(ROBOTS, tl, tr, stamp) if k % 2 else
                                 fleet.codec.encode(tl, tr, stamp))
         for i, pub in enumerate(fleet.pub_robot):
-            pub.publish(cv.wheel_msg(tl[i], tr[i], stamp))
+            pub.publish(wheel_msg(tl[i], tr[i], stamp))
         fleet.wait(lambda: fleet.count('a') == n_a + 3 and fleet.count('b') == n_b + 3)
     for r in ROBOTS:
         assert fleet.cmds['a', r] == fleet.cmds['b', r]     # bit for bit, stamps included
@@ -170,9 +172,9 @@ def test_bad_fleet_messages_are_rejected_and_never_reach_the_wheel(fleet):
     d1, d2, d3 = fleet.fleet
     bad = []
     # without wmr3
-    bad.append(cv.fleet_wheel_msg(ROBOTS[:2], [0.1, 0.1], [0.1, 0.1], 1))
+    bad.append(fleet_wheel_msg(ROBOTS[:2], [0.1, 0.1], [0.1, 0.1], 1))
     # names and efforts of different lengths
-    msg = cv.fleet_wheel_msg(ROBOTS, [0.1] * 3, [0.1] * 3, 2)
+    msg = fleet_wheel_msg(ROBOTS, [0.1] * 3, [0.1] * 3, 2)
     msg.effort = msg.effort[:5]
     bad.append(msg)
     # NaN for wmr2 (our own byte layout: the fast path)

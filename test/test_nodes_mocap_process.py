@@ -29,7 +29,7 @@ from sensor_msgs.msg import JointState
 from pbc_formation.core.config import load_config
 from pbc_formation.core.controllers import make_controller
 from pbc_formation.core.drive import wheel_torques
-from pbc_formation.nodes import convert as cv
+from pbc_formation.nodes.msgs.wheels import wheel_efforts
 from pbc_formation.nodes import topics as tp
 from pbc_formation.nodes.controller import ControllerNode
 
@@ -48,7 +48,7 @@ MOCAP = textwrap.dedent(f'''
     import rclpy
     from rclpy.qos import qos_profile_sensor_data
     from geometry_msgs.msg import PoseStamped
-    from pbc_formation.nodes.convert import pose_stamped_msg
+    from pbc_formation.nodes.msgs.poses import pose_stamped_msg
     rclpy.init()
     node = rclpy.create_node('fake_mocap')
     robots = ['wmr1', 'wmr2', 'wmr3', 'wmr4']
@@ -166,7 +166,7 @@ def test_per_robot_pose_topics_from_another_process(ctx):
     got = {r: [] for r in ctrl.robots}
     for r in ctrl.robots:
         probe.create_subscription(JointState, f'/{r}/wheel_torques',
-                                  lambda m, r=r: got[r].append(cv.wheel_efforts(m)),
+                                  lambda m, r=r: got[r].append(wheel_efforts(m)),
                                   tp.RELIABLE)
     executor = SingleThreadedExecutor(context=ctx)
     executor.add_node(ctrl)
@@ -229,7 +229,7 @@ VRPN = textwrap.dedent(f'''
     import rclpy
     from rclpy.qos import qos_profile_sensor_data
     from geometry_msgs.msg import PoseStamped
-    from pbc_formation.nodes.convert import pose_stamped_msg
+    from pbc_formation.nodes.msgs.poses import pose_stamped_msg
     rclpy.init()
     node = rclpy.create_node('vrpn_mocap_client')
     bodies = {BODIES}
@@ -268,7 +268,7 @@ def test_vrpn_mocap_topics_from_another_process_drive_the_controller(ctx):
     got = {r: [] for r in ctrl.robots}
     for r in ctrl.robots:
         probe.create_subscription(JointState, f'/{r}/wheel_torques',
-                                  lambda m, r=r: got[r].append(cv.wheel_efforts(m)),
+                                  lambda m, r=r: got[r].append(wheel_efforts(m)),
                                   tp.RELIABLE)
     executor = SingleThreadedExecutor(context=ctx)
     executor.add_node(ctrl)

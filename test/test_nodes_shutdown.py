@@ -50,7 +50,8 @@ def mocap(ctx):
     from geometry_msgs.msg import PoseArray
     from nav_msgs.msg import Odometry
 
-    from pbc_formation.nodes import convert as cv
+    from pbc_formation.nodes.msgs.odometry import odometry_msg
+    from pbc_formation.nodes.msgs.poses import pose_array_msg
     from pbc_formation.nodes import topics as tp
     node = rclpy.create_node('mocap_stand_in', context=ctx)
     pub = node.create_publisher(PoseArray, tp.POSE_ARRAY, tp.RELIABLE)
@@ -68,9 +69,9 @@ def mocap(ctx):
         while time.monotonic() < end and (proc is None or proc.poll() is None):
             if pub.get_subscription_count() > 0:
                 stamp = time.time_ns()
-                pub.publish(cv.pose_array_msg(x, y, th, stamp))
+                pub.publish(pose_array_msg(x, y, th, stamp))
                 for i, r in enumerate(robots):   # the plant's velocities, same stamp
-                    odom[i].publish(cv.odometry_msg(r, x[i], y[i], th[i], 0.0, 0.0, stamp))
+                    odom[i].publish(odometry_msg(r, x[i], y[i], th[i], 0.0, 0.0, stamp))
                 sent += 1
             time.sleep(1 / 240)
         return sent

@@ -25,7 +25,10 @@ from nav_msgs.msg import Odometry
 from sensor_msgs.msg import JointState
 
 from pbc_formation.core.drive import wheel_speeds
-from pbc_formation.nodes import convert as cv
+from pbc_formation.nodes.msgs.limits import MessageError
+from pbc_formation.nodes.msgs.odometry import odometry_msg
+from pbc_formation.nodes.msgs.poses import pose_array_msg
+from pbc_formation.nodes.msgs.wheels import FleetWheelStateCodec, fleet_wheel_state_msg
 from pbc_formation.nodes import topics as tp
 from pbc_formation.nodes.bringup import run_suite
 
@@ -37,12 +40,12 @@ def test_codec_matches_rclpy_and_the_drive_geometry():
     for n in (3, 40):
         robots = [f'r{i}' for i in range(n)]
         r_w, c = rng.uniform(0.02, 0.05, n), rng.uniform(0.08, 0.15, n)
-        codec = cv.FleetWheelStateCodec(robots, r_w, c)
+        codec = FleetWheelStateCodec(robots, r_w, c)
         v, w = rng.normal(size=n), rng.normal(size=n)
         stamp = 1_234_567_890_123
         ours = codec.encode(v.tolist(), w.tolist(), stamp)
         om_l, om_r = wheel_speeds(v, w, r_w, c)
-        theirs = serialize_message(cv.fleet_wheel_state_msg(robots, om_l, om_r, stamp))
+        theirs = serialize_message(fleet_wheel_state_msg(robots, om_l, om_r, stamp))
         assert len(ours) <= len(theirs)     # the CDR length (test_interop.py)
         for raw in (ours, theirs):
             s, got_v, got_w = codec.decode(raw)
@@ -50,29 +53,29 @@ def test_codec_matches_rclpy_and_the_drive_geometry():
             np.testing.assert_allclose(got_v, v, rtol=1e-12, atol=1e-15)
             np.testing.assert_allclose(got_w, w, rtol=1e-12, atol=1e-15)
         # another robot order: read by name
-        other = cv.FleetWheelStateCodec(robots[::-1], r_w[::-1], c[::-1])
+        other = FleetWheelStateCodec(robots[::-1], r_w[::-1], c[::-1])
         s, got_v, _ = other.decode(ours)
         np.testing.assert_allclose(got_v, v[::-1], rtol=1e-12, atol=1e-15)
 
 
 def test_codec_rejects_what_it_cannot_read():
-    codec = cv.FleetWheelStateCodec(['a', 'b'], [0.03], [0.1])
+    codec = FleetWheelStateCodec(['a', 'b'], [0.03], [0.1])
 
     def reason(msg):
-        with pytest.raises(cv.MessageError) as err:
+        with pytest.raises(MessageError) as err:
             codec.decode(serialize_message(msg))
         return err.value.reason
-    assert reason(cv.fleet_wheel_state_msg(['a'], [1.0], [1.0], 5)) == 'malformed'
-    assert reason(cv.fleet_wheel_state_msg(['a', 'b', 'a'], [1.0] * 3, [1.0] * 3, 5)) == \
+    assert reason(fleet_wheel_state_msg(['a'], [1.0], [1.0], 5)) == 'malformed'
+    assert reason(fleet_wheel_state_msg(['a', 'b', 'a'], [1.0] * 3, [1.0] * 3, 5)) == \
         'malformed'
-    msg = cv.fleet_wheel_state_msg(['a', 'b'], [1.0] * 2, [1.0] * 2, 5)
+    msg = fleet_wheel_state_msg(['a', 'b'], [1.0] * 2, [1.0] * 2, 5)
     msg.velocity = msg.velocity[:3]
     assert reason(msg) == 'malformed'
-    assert reason(cv.fleet_wheel_state_msg(['a', 'b'], [1.0, float('nan')], [1.0] * 2,
-                                           5)) == 'non_finite'
-    assert reason(cv.fleet_wheel_state_msg(['a', 'b'], [1e6, 0.0], [1e6, 0.0], 5)) == \
+    assert reason(fleet_wheel_state_msg(['a', 'b'], [1.0, float('nan')], [1.0] * 2,
+                                        5)) == 'non_finite'
+    assert reason(fleet_wheel_state_msg(['a', 'b'], [1e6, 0.0], [1e6, 0.0], 5)) == \
         'out_of_range'
-    msg = cv.fleet_wheel_state_msg(['a', 'b'], [1.0] * 2, [1.0] * 2, 5)
+    msg = fleet_wheel_state_msg(['a', 'b'], [1.0] * 2, [1.0] * 2, 5)
     msg.header.stamp.sec = -1
     assert reason(msg) == 'malformed'
 
@@ -122,15 +125,15 @@ def test_controller_on_wheel_states_commands_what_odometry_gives(ctx):
         v, w = [0.2, -0.1, 0.05, 0.3], [0.5, -0.2, 1.0, 0.0]
         stamp = time.time_ns()
         # a bad message first: counted, no step
-        pub_states.publish(cv.fleet_wheel_state_msg(robots[:3], [0.0] * 3, [0.0] * 3, stamp))
+        pub_states.publish(fleet_wheel_state_msg(robots[:3], [0.0] * 3, [0.0] * 3, stamp))
         for k in range(3):
             s = stamp + k * 4_166_667
             for ns in got:
-                pose[ns].publish(cv.pose_array_msg(x, y, th, s))
+                pose[ns].publish(pose_array_msg(x, y, th, s))
             for i, r in enumerate(robots):
-                pub_odom[i].publish(cv.odometry_msg(r, x[i], y[i], th[i], v[i], w[i], s))
+                pub_odom[i].publish(odometry_msg(r, x[i], y[i], th[i], v[i], w[i], s))
             om_l, om_r = wheel_speeds(np.array(v), np.array(w), fl.wheel_radius, fl.half_track)
-            pub_states.publish(cv.fleet_wheel_state_msg(robots, om_l, om_r, s))
+            pub_states.publish(fleet_wheel_state_msg(robots, om_l, om_r, s))
         _spin_until(ex, lambda: len(got['o']) == 3 and len(got['f']) == 3)
         assert fleet.rejected_by['malformed'] == 1
         assert odom.backend.steps == fleet.backend.steps == 3

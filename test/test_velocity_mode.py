@@ -21,7 +21,9 @@ from pbc_formation.core.config import load_config
 from pbc_formation.core.errors import ConfigError
 from pbc_formation.core.velocity_base import (NominalIntegrator, VelocityLimits, base_hold,
                                               simulate_velocity_batch)
-from pbc_formation.nodes import convert as cv
+from pbc_formation.nodes.msgs.odometry import odometry_msg, twist_stamped_to_vw
+from pbc_formation.nodes.msgs.poses import pose_array_msg
+from pbc_formation.nodes.msgs.wheels import wheel_efforts, wheel_msg
 from pbc_formation.nodes import topics as tp
 from pbc_formation.nodes.bringup import run_suite
 from pbc_formation.nodes.driver import DriverNode
@@ -139,7 +141,7 @@ def test_driver_velocity_mode_integrates_torques_into_cmd_vel(ctx):
     probe = rclpy.create_node('probe', context=ctx)
     got = []
     probe.create_subscription(TwistStamped, '/small1/cmd_vel',
-                              lambda m: got.append(cv.twist_stamped_to_vw(m)), tp.RELIABLE)
+                              lambda m: got.append(twist_stamped_to_vw(m)), tp.RELIABLE)
     pub = probe.create_publisher(JointState, '/small1/wheel_torques', tp.RELIABLE)
     estop = probe.create_publisher(Bool, '/formation/estop', tp.LATCHED)
     ex = SingleThreadedExecutor(context=ctx)
@@ -154,7 +156,7 @@ def test_driver_velocity_mode_integrates_torques_into_cmd_vel(ctx):
                                 VelocityLimits(max_accel=8.0, max_yaw_accel=50.0))
         torques = [(0.02, 0.03), (0.01, -0.02), (-0.03, 0.0)]
         for k, (tl, tr) in enumerate(torques):
-            pub.publish(cv.wheel_msg(tl, tr, 1000 + k))
+            pub.publish(wheel_msg(tl, tr, 1000 + k))
             _spin_until(ex, lambda k=k: len(got) > k)
             v, w = ref.step(tl, tr, 1 / 240)
             assert got[k] == (1000 + k, pytest.approx(v, abs=1e-12),
@@ -163,14 +165,14 @@ def test_driver_velocity_mode_integrates_torques_into_cmd_vel(ctx):
         estop.publish(Bool(data=True))
         _spin_until(ex, lambda: drv.estopped and len(got) > len(torques))
         assert got[-1][1:] == (0.0, 0.0)
-        pub.publish(cv.wheel_msg(0.02, 0.03, 2000))
+        pub.publish(wheel_msg(0.02, 0.03, 2000))
         _spin_until(ex, lambda: got[-1][0] == 2000)
         assert got[-1][1:] == (0.0, 0.0)                   # e-stopped: zero twist
         assert drv.rejected == 0
         # the watchdog: no input for 0.42 s -> zero twist stamped with the node's clock
         estop.publish(Bool(data=False))
         _spin_until(ex, lambda: not drv.estopped)
-        pub.publish(cv.wheel_msg(0.02, 0.03, 3000))
+        pub.publish(wheel_msg(0.02, 0.03, 3000))
         _spin_until(ex, lambda: got[-1][0] == 3000)
         assert got[-1][1] != 0.0
         _spin_until(ex, lambda: drv.zeroed, timeout=5.0)
@@ -206,7 +208,7 @@ def test_controller_takes_the_latest_base_odometry(ctx):
     probe = rclpy.create_node('probe', context=ctx)
     got = []
     probe.create_subscription(JointState, '/small2/wheel_torques',
-                              lambda m: got.append(cv.wheel_efforts(m)), tp.RELIABLE)
+                              lambda m: got.append(wheel_efforts(m)), tp.RELIABLE)
     pub_pose = probe.create_publisher(PoseArray, '/mocap/poses', tp.RELIABLE)
     pub_odom = [probe.create_publisher(Odometry, f'/{r}/odom', tp.RELIABLE)
                 for r in ctrl.robots]
@@ -221,10 +223,10 @@ def test_controller_takes_the_latest_base_odometry(ctx):
             p.get_subscription_count() > 0 for p in pub_odom) and
             ctrl.pub_torque[2].get_subscription_count() > 0)
         for i, p in enumerate(pub_odom):        # stamped 3.1 ms before the frame, own clock
-            p.publish(cv.odometry_msg(ctrl.robots[i], 0.0, 0.0, 0.0, v[i], w[i],
-                                      t0 - 3_100_000 + i))
+            p.publish(odometry_msg(ctrl.robots[i], 0.0, 0.0, 0.0, v[i], w[i],
+                                   t0 - 3_100_000 + i))
         _spin_until(ex, lambda: len(ctrl.latest_odom) == 3)
-        pub_pose.publish(cv.pose_array_msg(x, y, th, t0))
+        pub_pose.publish(pose_array_msg(x, y, th, t0))
         _spin_until(ex, lambda: len(got) == 1)
         cfg = load_config(VEL, scheme='pbsc')
         est = cfg.estimates()
@@ -234,7 +236,7 @@ def test_controller_takes_the_latest_base_odometry(ctx):
         tl, tr = wheel_torques(out.u_s, out.u_r, cfg.fleet.wheel_radius, cfg.fleet.half_track)
         assert got[0] == (t0, pytest.approx(tl[2], rel=1e-12), pytest.approx(tr[2], rel=1e-12))
         stale = ctrl.assembler.stale
-        pub_pose.publish(cv.pose_array_msg(x, y, th, t0 + 200_000_000))   # odometry 0.2 s old
+        pub_pose.publish(pose_array_msg(x, y, th, t0 + 200_000_000))   # odometry 0.2 s old
         _spin_until(ex, lambda: ctrl.assembler.stale > stale)
         assert len(got) == 1
     finally:

@@ -1,6 +1,6 @@
 """Pure numpy backends of the nodes (no rclpy): plant, controller, motor model, frame assembly.
 
-The ROS nodes in this package only convert messages (:mod:`pbc_formation.nodes.convert`) and
+The ROS nodes in this package only convert messages (:mod:`pbc_formation.nodes.msgs`) and
 call these blocks, so each block is deterministic given its state and tested without ROS.
 
 * :class:`PlantBackend` -- the simulator's physics and true energy audit. State: plant state

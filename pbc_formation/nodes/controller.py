@@ -17,7 +17,7 @@ or, ``velocity.topic`` fleet (auto: above 8 robots), from the fleet's wheel spee
 is processed when complete; older incomplete frames are dropped and counted as stale;
 malformed, non-finite, out-of-range, wrong-frame, out-of-order or far-future messages are
 rejected and counted by reason (``input.*`` parameters,
-:class:`~pbc_formation.nodes.convert.InputLimits`).
+:class:`~pbc_formation.nodes.msgs.limits.InputLimits`).
 
 Outputs per processed frame: ``<robot>/wheel_torques`` (JointState, effort [tau_L, tau_R]
 [N m] from :func:`pbc_formation.core.drive.wheel_torques`, header stamp = the frame's stamp)
@@ -72,7 +72,12 @@ from std_msgs.msg import Float64MultiArray
 from visualization_msgs.msg import MarkerArray
 
 from pbc_formation.core.config import Config
-from pbc_formation.nodes import convert as cv
+from pbc_formation.nodes.msgs.arrays import CTRL_ENERGY_FIELDS, ArrayCodec
+from pbc_formation.nodes.msgs.display import diagnostics_msg, formation_markers
+from pbc_formation.nodes.msgs.limits import INPUT_PARAMETERS, InputLimits, MessageError
+from pbc_formation.nodes.msgs.odometry import OdometryCodec
+from pbc_formation.nodes.msgs.poses import PoseArrayCodec, PoseStampedCodec
+from pbc_formation.nodes.msgs.wheels import FleetWheelCodec, FleetWheelStateCodec, WheelCodec
 from pbc_formation.nodes import topics as tp
 from pbc_formation.nodes.backend import ControllerBackend, FrameAssembler
 from pbc_formation.nodes.mocap import MocapMonitor, pose_topics
@@ -89,7 +94,7 @@ REALTIME_PARAMETERS = ('realtime.priority', 'realtime.gc')
 CONTROLLER_PARAMETERS = SCENARIO_PARAMETERS + ('pose_input', 'sync_tolerance',
                                                'diagnostics_rate',
                                                'torque_output', 'velocity.topic') + \
-    cv.INPUT_PARAMETERS + \
+    INPUT_PARAMETERS + \
     FAULT_PARAMETERS + REALTIME_PARAMETERS
 STATUS_NAME = 'pbc_formation/controller'
 
@@ -115,10 +120,10 @@ class ControllerNode(CheckedParameters, InputRejections, Node):
         self.latency_ns = collections.deque(maxlen=100_000)  # system clock - frame stamp
         self.compute_s = collections.deque(maxlen=100_000)   # frame complete -> published
         self._last_diag_ns = None
-        # per-frame messages as CDR bytes (convert's fast path; foreign layouts fall back)
-        self._c_wheel = cv.WheelCodec()
-        self._c_theta = cv.ArrayCodec(','.join(self.robots), n)
-        self._c_energy = cv.ArrayCodec(cv.CTRL_ENERGY_FIELDS, len(cv.CTRL_ENERGY_FIELDS))
+        # per-frame messages as CDR bytes (nodes.msgs' fast path; foreign layouts fall back)
+        self._c_wheel = WheelCodec()
+        self._c_theta = ArrayCodec(','.join(self.robots), n)
+        self._c_energy = ArrayCodec(CTRL_ENERGY_FIELDS, len(CTRL_ENERGY_FIELDS))
         self._make_input_codecs()
         self._fast = tp.FastPublishers(self)     # the per-frame publish path
         self._make_torque_publishers()
@@ -190,7 +195,7 @@ class ControllerNode(CheckedParameters, InputRejections, Node):
                            for r in self.robots] if per_robot else []
         self.pub_fleet = self.create_publisher(JointState, tp.FLEET_TORQUES, tp.RELIABLE,
                                                **tp.QUIET_PUB) if fleet else None
-        self._c_fleet = cv.FleetWheelCodec(self.robots) if fleet else None
+        self._c_fleet = FleetWheelCodec(self.robots) if fleet else None
 
     def torque_publishers(self) -> list:
         """Every wheel-torque publisher of this controller (per-robot first, then fleet)."""
@@ -321,14 +326,14 @@ class ControllerNode(CheckedParameters, InputRejections, Node):
             self.sub_wheel_states = None
 
     def _make_input_codecs(self):
-        self.limits = cv.InputLimits.from_values(self.values)
+        self.limits = InputLimits.from_values(self.values)
         self._future_bound_ns = -1      # node clock + input.max_future at the last reading
-        self._c_array = cv.PoseArrayCodec(len(self.robots), limits=self.limits)
-        self._c_pose = cv.PoseStampedCodec(limits=self.limits)
-        self._c_odom = [cv.OdometryCodec(r, limits=self.limits) for r in self.robots]
+        self._c_array = PoseArrayCodec(len(self.robots), limits=self.limits)
+        self._c_pose = PoseStampedCodec(limits=self.limits)
+        self._c_odom = [OdometryCodec(r, limits=self.limits) for r in self.robots]
         fl = self.cfg.fleet
-        self._c_states = cv.FleetWheelStateCodec(self.robots, fl.wheel_radius, fl.half_track,
-                                                 limits=self.limits)
+        self._c_states = FleetWheelStateCodec(self.robots, fl.wheel_radius, fl.half_track,
+                                              limits=self.limits)
 
     def _make_assembler(self):
         v = self.cfg.values
@@ -352,7 +357,7 @@ class ControllerNode(CheckedParameters, InputRejections, Node):
                 return type(result)(successful=False,
                                     reason=f'{key}: applies at start only (restart the node)')
         old_source = self.values['velocity.source']
-        input_changed = any(new.get(k) != self.values.get(k) for k in cv.INPUT_PARAMETERS)
+        input_changed = any(new.get(k) != self.values.get(k) for k in INPUT_PARAMETERS)
         self.values = new
         if input_changed:
             self._make_input_codecs()
@@ -368,7 +373,7 @@ class ControllerNode(CheckedParameters, InputRejections, Node):
         return result
 
     # -- inputs -----------------------------------------------------------------------------
-    # Every input is decoded and validated by its codec (convert.InputLimits) and its stamp
+    # Every input is decoded and validated by its codec (msgs.limits.InputLimits) and its stamp
     # checked here; a rejected message is counted by reason and changes nothing.
     def _check_stamp(self, stamp: int, what: str) -> None:
         """Out of order: not after the last processed frame. Future: later than the node
@@ -378,8 +383,8 @@ class ControllerNode(CheckedParameters, InputRejections, Node):
         stays until a stamp passes it: lenient by at most the step."""
         last = self.assembler.last_ns
         if last is not None and stamp <= last:
-            raise cv.MessageError(f'{what}: stamp {stamp} ns not after the last processed '
-                                  f'frame {last} ns', 'out_of_order')
+            raise MessageError(f'{what}: stamp {stamp} ns not after the last processed '
+                               f'frame {last} ns', 'out_of_order')
         # the clock is read (~6 us) only when the stamp passes the bound of the last reading:
         # about once per max_future in a healthy stream instead of for every message
         if stamp <= self._future_bound_ns:
@@ -389,8 +394,8 @@ class ControllerNode(CheckedParameters, InputRejections, Node):
             return
         self._future_bound_ns = now + self.limits.max_future_ns
         if stamp > self._future_bound_ns:
-            raise cv.MessageError(f'{what}: stamp {stamp} ns more than input.max_future '
-                                  f'ahead of the clock ({now} ns)', 'future')
+            raise MessageError(f'{what}: stamp {stamp} ns more than input.max_future '
+                               f'ahead of the clock ({now} ns)', 'future')
 
     def _on_pose_array(self, msg):
         try:
@@ -449,7 +454,7 @@ class ControllerNode(CheckedParameters, InputRejections, Node):
             return
         try:
             stamp, v, w = self._c_odom[i].decode_twist(msg)
-        except (cv.MessageError, ValueError) as exc:
+        except (MessageError, ValueError) as exc:
             self._reject(f'{self.robots[i]}/odom', exc)
             return
         latest = self.latest_odom
@@ -554,12 +559,12 @@ class ControllerNode(CheckedParameters, InputRejections, Node):
             level, msg = 2, f'driver missing: {",".join(d["missing_drivers"])}; fleet held'
         if d['stale_input']:
             level, msg = 2, 'stale pose input: zero torque'
-        self.pub_diag.publish(cv.diagnostics_msg(STATUS_NAME, d, stamp, level, msg))
+        self.pub_diag.publish(diagnostics_msg(STATUS_NAME, d, stamp, level, msg))
         form = self.cfg.formation
         cx = float(np.mean(x - form.ox))
         cy = float(np.mean(y - form.oy))
-        self.pub_markers.publish(cv.formation_markers(form.ox + cx, form.oy + cy, form.edges,
-                                                      x, y, stamp))
+        self.pub_markers.publish(formation_markers(form.ox + cx, form.oy + cy, form.edges,
+                                                   x, y, stamp))
 
 
 def main(args=None) -> int:

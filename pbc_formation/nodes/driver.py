@@ -64,7 +64,9 @@ from pbc_formation.core.config import PARAMETERS
 from pbc_formation.core.errors import ConfigError
 from pbc_formation.core.params import Fleet, as_robot_array
 from pbc_formation.core.velocity_base import NominalIntegrator, limits_from_config
-from pbc_formation.nodes import convert as cv
+from pbc_formation.nodes.msgs.display import diagnostics_msg
+from pbc_formation.nodes.msgs.odometry import twist_stamped_msg
+from pbc_formation.nodes.msgs.wheels import FleetWheelCodec, WheelCodec
 from pbc_formation.nodes import topics as tp
 from pbc_formation.nodes.backend import MotorModel
 from pbc_formation.nodes.rejections import InputRejections
@@ -126,7 +128,7 @@ class DriverNode(CheckedParameters, InputRejections, Node):
         self.sub_estop = self.create_subscription(Bool, self.estop_name, self._on_estop,
                                                   tp.LATCHED)
         self.period = 1.0 / self.values['control_rate']
-        self._codec = cv.WheelCodec()     # CDR bytes in and out (convert's fast path)
+        self._codec = WheelCodec()     # CDR bytes in and out (nodes.msgs' fast path)
         # checked every control period; the age test below does not rely on timer.reset()
         # (whose semantics differ between executors). With an external clock the owner
         # calls tick() once per period instead.
@@ -144,7 +146,7 @@ class DriverNode(CheckedParameters, InputRejections, Node):
         now = self._now_ns()
         level = 2 if self.estopped else (1 if self.zeroed else 0)
         text = 'e-stop' if self.estopped else ('watchdog: zero torque' if self.zeroed else 'ok')
-        self.pub_status.publish(cv.diagnostics_msg(
+        self.pub_status.publish(diagnostics_msg(
             f'pbc_formation/driver/{self.robot}',
             {'estopped': self.estopped, 'zeroed': self.zeroed, 'rejected': self.rejected,
              'saturated': self.saturated, 'pid': os.getpid()}, now, level, text, self.robot))
@@ -156,7 +158,7 @@ class DriverNode(CheckedParameters, InputRejections, Node):
         per_robot, _ = tp.torque_mode(self.values['torque_input'], len(robots))
         self.fleet_input = not per_robot
         if self.fleet_input:
-            self._c_fleet = cv.FleetWheelCodec(robots)
+            self._c_fleet = FleetWheelCodec(robots)
             self.torque_topic = tp.suite_topic(self.get_namespace(), tp.FLEET_TORQUES)
             callback = self._on_fleet_torques
         else:
@@ -228,8 +230,8 @@ class DriverNode(CheckedParameters, InputRejections, Node):
             v_cmd, w_cmd = 0.0, 0.0
         else:
             v_cmd, w_cmd = self.integrator.step(tau_l, tau_r, self.period)
-        self.pub_vel.publish(cv.twist_stamped_msg(float(v_cmd), float(w_cmd), stamp_ns,
-                                                  f'{self.robot}/base_link'))
+        self.pub_vel.publish(twist_stamped_msg(float(v_cmd), float(w_cmd), stamp_ns,
+                                               f'{self.robot}/base_link'))
         self.published += 1
 
     def _on_set_parameters(self, params):

@@ -1,8 +1,8 @@
 """Counting rejected input messages, one mechanism for every node.
 
-A node's input callbacks decode and validate each message (``nodes.convert`` codecs); a
+A node's input callbacks decode and validate each message (``nodes.msgs`` codecs); a
 message that fails is rejected: counted in ``rejected`` and by reason in ``rejected_by``
-(``convert.REJECT_REASONS``; an exception without a ``reason`` counts as ``malformed``),
+(``msgs.limits.REJECT_REASONS``; an exception without a ``reason`` counts as ``malformed``),
 logged (throttled to 1/s) and it changes nothing. Nodes with a status of their own on
 ``formation/diagnostics`` (simulator, drivers) report the counters there at most once a
 second after a rejection (:meth:`InputRejections._report_rejections`, also called once per
@@ -14,7 +14,8 @@ from __future__ import annotations
 
 import time
 
-from pbc_formation.nodes import convert as cv
+from pbc_formation.nodes.msgs.display import diagnostics_msg
+from pbc_formation.nodes.msgs.limits import REJECT_REASONS
 
 __all__ = ['InputRejections']
 
@@ -29,7 +30,7 @@ class InputRejections:
 
     def _init_rejections(self, extra_reasons=()) -> None:
         self.rejected = 0
-        self.rejected_by = dict.fromkeys(cv.REJECT_REASONS + tuple(extra_reasons), 0)
+        self.rejected_by = dict.fromkeys(REJECT_REASONS + tuple(extra_reasons), 0)
         self._diag_wall = None        # time.monotonic() of the last rejection report
         self._diag_pending = False
 
@@ -53,6 +54,6 @@ class InputRejections:
             return
         self._diag_wall = now
         self._diag_pending = False
-        self.pub_diag.publish(cv.diagnostics_msg(
+        self.pub_diag.publish(diagnostics_msg(
             self.rejection_status, self.diagnostics(), self._rejection_stamp(), 1,
             f'{self.rejected} input messages rejected'))

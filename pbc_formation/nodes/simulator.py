@@ -65,7 +65,12 @@ from std_msgs.msg import Float64MultiArray
 
 from pbc_formation.core.config import PARAMETERS, Config
 from pbc_formation.core.textfmt import number, seconds
-from pbc_formation.nodes import convert as cv
+from pbc_formation.nodes.msgs.arrays import SIM_ENERGY_FIELDS, ArrayCodec
+from pbc_formation.nodes.msgs.fields import ClockCodec
+from pbc_formation.nodes.msgs.limits import MessageError
+from pbc_formation.nodes.msgs.odometry import OdometryCodec, twist_stamped_to_vw
+from pbc_formation.nodes.msgs.poses import PoseArrayCodec, PoseStampedCodec
+from pbc_formation.nodes.msgs.wheels import FleetWheelStateCodec, WheelCodec
 from pbc_formation.nodes import topics as tp
 from pbc_formation.nodes.backend import PlantBackend
 from pbc_formation.nodes.mocap import pose_topics
@@ -131,16 +136,16 @@ class SimulatorNode(CheckedParameters, InputRejections, Node):
         self.done = Future()
         self.time_listeners = []   # in process: callables(now_ns) told each new frame time
         self._last_stamp = 0
-        # per-frame messages go out and come in as CDR bytes (convert's fast path)
-        self._c_clock = cv.ClockCodec()
-        self._c_energy = cv.ArrayCodec(cv.SIM_ENERGY_FIELDS, len(cv.SIM_ENERGY_FIELDS))
-        self._c_array = cv.PoseArrayCodec(n)
-        self._c_pose = cv.PoseStampedCodec()
-        self._c_odom = [cv.OdometryCodec(r) for r in self.robots]
+        # per-frame messages go out and come in as CDR bytes (nodes.msgs' fast path)
+        self._c_clock = ClockCodec()
+        self._c_energy = ArrayCodec(SIM_ENERGY_FIELDS, len(SIM_ENERGY_FIELDS))
+        self._c_array = PoseArrayCodec(n)
+        self._c_pose = PoseStampedCodec()
+        self._c_odom = [OdometryCodec(r) for r in self.robots]
         fl = self.cfg.fleet
-        self._c_states = cv.FleetWheelStateCodec(self.robots, fl.wheel_radius, fl.half_track)
-        self._c_wheel = cv.WheelCodec()
-        self._c_theta = cv.ArrayCodec(','.join(self.robots), n)
+        self._c_states = FleetWheelStateCodec(self.robots, fl.wheel_radius, fl.half_track)
+        self._c_wheel = WheelCodec()
+        self._c_theta = ArrayCodec(','.join(self.robots), n)
         # publishers
         self.pub_clock = self.create_publisher(ClockMsg, tp.CLOCK, tp.RELIABLE, **tp.QUIET_PUB)
         self.pub_array = self.create_publisher(PoseArray, tp.POSE_ARRAY, tp.RELIABLE,
@@ -269,8 +274,8 @@ class SimulatorNode(CheckedParameters, InputRejections, Node):
 
     def _on_cmd_vel(self, i: int, msg):
         try:
-            stamp, v_cmd, w_cmd = cv.twist_stamped_to_vw(msg)
-        except (cv.MessageError, ValueError) as exc:
+            stamp, v_cmd, w_cmd = twist_stamped_to_vw(msg)
+        except (MessageError, ValueError) as exc:
             self._reject(f'{self.robots[i]}/cmd_vel', exc)
             return
         if stamp >= self.cmd_stamp[i]:

@@ -132,7 +132,7 @@ class StatusMonitor(Node):
         return []
 
     def _on_poses(self, msg) -> None:
-        from pbc_formation.nodes.convert import quaternion_to_yaw
+        from pbc_formation.nodes.msgs.fields import quaternion_to_yaw
         stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
         x = [p.position.x for p in msg.poses]
         y = [p.position.y for p in msg.poses]

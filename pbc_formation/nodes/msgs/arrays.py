@@ -1,0 +1,64 @@
+"""Labelled vectors: ``std_msgs/Float64MultiArray`` with one layout dimension labelled with
+the comma-joined field names (``sim/energy``, ``formation/energy``,
+``formation/theta_hat``); builder, reader, codec."""
+
+from __future__ import annotations
+
+import array
+from collections.abc import Sequence
+
+import numpy as np
+from std_msgs.msg import Float64MultiArray, MultiArrayDimension
+
+from pbc_formation.nodes.msgs.cdr import CdrLayout
+from pbc_formation.nodes.msgs.limits import MessageError
+
+__all__ = ['SIM_ENERGY_FIELDS', 'CTRL_ENERGY_FIELDS', 'labelled_array_msg',
+           'labelled_array_values', 'ArrayCodec']
+
+SIM_ENERGY_FIELDS = ('V', 'kappa_s', 'phi', 'dissipated', 'residual')
+CTRL_ENERGY_FIELDS = ('V', 'kappa_s', 'phi', 'dissipated')
+
+
+def labelled_array_msg(values, labels: Sequence[str] | str) -> Float64MultiArray:
+    """``std_msgs/Float64MultiArray`` with one dimension labelled ``','.join(labels)``
+    (a string label is used as it is)."""
+    data = array.array('d', np.ravel(np.asarray(values, dtype=float)).tolist())
+    label = labels if isinstance(labels, str) else ','.join(labels)
+    msg = Float64MultiArray(data=data)
+    msg.layout.dim = [MultiArrayDimension(label=label, size=len(data), stride=len(data))]
+    return msg
+
+
+def labelled_array_values(msg: Float64MultiArray) -> dict:
+    """{label: value} of a message built by :func:`labelled_array_msg`."""
+    if len(msg.layout.dim) != 1:
+        raise MessageError(f'labelled array: {len(msg.layout.dim)} layout dimensions, expected 1')
+    labels = msg.layout.dim[0].label.split(',')
+    data = list(msg.data)
+    if len(labels) != len(data):
+        raise MessageError(f'labelled array: {len(labels)} labels but {len(data)} values')
+    return dict(zip(labels, data))
+
+
+class ArrayCodec:
+    """A labelled Float64MultiArray of ``n`` values (:func:`labelled_array_msg`) as CDR
+    bytes."""
+
+    def __init__(self, labels, n: int):
+        self.n = n
+        self.layout = CdrLayout(labelled_array_msg(np.zeros(n), labels),
+                                [('d', ('data', i)) for i in range(n)])
+
+    def encode(self, values) -> bytes:
+        return self.layout.encode(*np.asarray(values, float).tolist())
+
+    def decode(self, raw: bytes) -> np.ndarray:
+        """The values (n,); MessageError for another length or non-finite values."""
+        vals = self.layout.decode(raw)
+        if vals is None:
+            vals = list(self.layout.deserialize(raw).data)
+        arr = np.asarray(vals, float)
+        if arr.shape != (self.n,) or not np.all(np.isfinite(arr)):
+            raise MessageError(f'array: expected {self.n} finite values, got {arr.tolist()}')
+        return arr

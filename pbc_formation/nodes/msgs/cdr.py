@@ -1,0 +1,210 @@
+"""The fixed CDR layout of a message, the fast path of the codecs.
+
+At 240 Hz the suite moves ~35 messages per frame; converting a Python message to and from
+its C representation costs 20-80 us each (Odometry carries two 36-double covariances).
+The suite's own per-frame messages have a fixed layout once their strings and sequence
+lengths are fixed, so they are published and read as CDR bytes: a template serialized by
+rclpy itself (rclpy.serialization, with sentinel values to find where each number sits),
+cut to its CDR length (the layout walk, :func:`_cdr_walk`), is patched with struct. A
+received message that does not match the template exactly (other strings or lengths, e.g.
+from a foreign mocap driver) falls back to rclpy's deserializer, so every valid message is
+still read.
+"""
+
+from __future__ import annotations
+
+import struct
+
+import numpy as np
+from rclpy.serialization import deserialize_message, serialize_message
+from rosidl_parser.definition import (AbstractGenericString, AbstractNestedType, Array,
+                                      BasicType, NamespacedType)
+
+__all__ = ['CdrLayout', 'STAMP', 'pose_slots']
+
+_SENTINEL_BASE = 0x3FF0A5A5_00000000
+_CONST_LOOP_MAX = 32    # constant spans compared in a Python loop; more: one numpy gather
+
+
+class CdrLayout:
+    """Fixed CDR layout of ``prototype`` with numeric ``slots`` [(struct code, path)].
+
+    ``path`` is a tuple of attribute names and sequence indices from the message root.
+    :meth:`encode` returns the serialized message with the slot values patched in;
+    :meth:`decode` returns the slot values of a serialized message of this layout, or None.
+    """
+
+    def __init__(self, prototype, slots):
+        self.msg_type = type(prototype)
+        codes = [code for code, _ in slots]
+        for i, (code, path) in enumerate(slots):
+            _set_path(prototype, path, _sentinel(code, i))
+        raw = serialize_message(prototype)
+        # the data bytes (strings, sequence lengths, numbers): alignment padding and the
+        # buffer's tail past the data are uninitialised and may hold stale bytes, even a
+        # sentinel of an earlier template, so the slots are searched among data bytes only.
+        # The message is the CDR data, up to ``end`` (the walked length): rclpy's buffer can
+        # be longer (92 bytes for an 84-byte wheel JointState, the size estimate counts
+        # alignment for empty sequences), and a reader that checks the length (rosbags)
+        # rejects those extra bytes; a normal publish sends ``end`` bytes
+        data = set()
+        end = _cdr_walk(prototype, 4, data)
+        if end > len(raw):
+            raise RuntimeError('CdrLayout: layout walk longer than the serialized message')
+        raw = raw[:end]
+        offsets = []
+        for i, code in enumerate(codes):
+            pattern = struct.pack('<' + code, _sentinel(code, i))
+            found = []
+            at = raw.find(pattern, 0, end)
+            while at >= 0:
+                if all(b in data for b in range(at, at + len(pattern))):
+                    found.append(at)
+                at = raw.find(pattern, at + 1, end)
+            if len(found) != 1:
+                raise RuntimeError(f'CdrLayout: cannot locate slot {slots[i][1]}')
+            offsets.append(found[0])
+        order = sorted(range(len(codes)), key=offsets.__getitem__)
+        if order != list(range(len(codes))):
+            raise RuntimeError('CdrLayout: slots must be listed in serialization order')
+        self.size = end                 # the CDR length: encapsulation header + data
+        self.offsets = offsets          # byte offset of each slot in the serialized message
+        fmt, pos = '<', 0
+        slot_bytes = set()
+        for code, at in zip(codes, offsets):
+            if at > pos:
+                fmt += f'{at - pos}x'
+            fmt += code
+            pos = at + struct.calcsize('<' + code)
+            slot_bytes.update(range(at, pos))
+        self._struct = struct.Struct(fmt)
+        # the constant part: every data byte (strings, sequence lengths, fixed numbers)
+        # that is not a slot; alignment padding is excluded, its content is unspecified.
+        # The padding is uninitialised, different in every template: zero it (as rosbags'
+        # serializer does), so that two codecs of one layout encode the same bytes (a
+        # driver's FleetWheelCodec compares the controller's head, middle and tail)
+        clean = bytearray(self.size)
+        clean[:4] = raw[:4]
+        for b in data:
+            clean[b] = raw[b]
+        raw = bytes(clean)
+        self.template = raw
+        const = sorted(data - slot_bytes)
+        runs = []
+        for b in const:
+            if runs and runs[-1][1] == b:
+                runs[-1][1] = b + 1
+            else:
+                runs.append([b, b + 1])
+        runs.insert(0, [0, 4])          # the encapsulation header
+        self._const = [(a, b, raw[a:b]) for a, b in runs]
+        # pack_into writes zeros between the slots: only the constant spans that are not
+        # all zero bytes (strings, lengths, the encapsulation; not 0.0 fields) need restoring
+        self._restore = [(a, b, c) for a, b, c in self._const if any(c)]
+        # many constant spans (arrays of poses): compared as one numpy gather
+        self._const_at = self._const_bytes = None
+        if len(self._const) > _CONST_LOOP_MAX:
+            self._const_at = np.concatenate([np.arange(a, b) for a, b, _ in self._const])
+            self._const_bytes = np.frombuffer(b''.join(c for _, _, c in self._const), np.uint8)
+
+    def encode(self, *values) -> bytes:
+        """Serialized message with ``values`` in the slots (in slot order)."""
+        buf = bytearray(self.template)
+        self._struct.pack_into(buf, 0, *values)
+        for (a, b, const) in self._restore:
+            buf[a:b] = const
+        return bytes(buf)
+
+    def matches(self, raw: bytes) -> bool:
+        """True if ``raw`` has this layout (size and every constant data byte)."""
+        if len(raw) != self.size:
+            return False
+        if self._const_at is not None:
+            return bool(np.array_equal(np.frombuffer(raw, np.uint8)[self._const_at],
+                                       self._const_bytes))
+        for a, b, const in self._const:
+            if raw[a:b] != const:
+                return False
+        return True
+
+    def decode(self, raw: bytes):
+        """Slot values of ``raw``, or None if ``raw`` is not of this exact layout."""
+        if not self.matches(raw):
+            return None
+        return self._struct.unpack_from(raw, 0)
+
+    def deserialize(self, raw: bytes):
+        """``raw`` as a message of the prototype's type (rclpy; any layout): the fallback."""
+        return deserialize_message(raw, self.msg_type)
+
+
+_PRIMITIVE_SIZE = {'boolean': 1, 'octet': 1, 'char': 1, 'uint8': 1, 'int8': 1, 'uint16': 2,
+                   'int16': 2, 'uint32': 4, 'int32': 4, 'float': 4, 'uint64': 8, 'int64': 8,
+                   'double': 8}
+
+
+def _align(pos: int, size: int) -> int:
+    # XCDR1 aligns to the element size, counted from the end of the 4-byte encapsulation
+    rem = (pos - 4) % size
+    return pos if rem == 0 else pos + size - rem
+
+
+def _cdr_walk(msg, pos: int, data: set) -> int:
+    """Mark the data bytes of ``msg`` serialized from ``pos``; return the end position."""
+    def value(t, v, pos):
+        if isinstance(t, BasicType):
+            size = _PRIMITIVE_SIZE[t.typename]
+            pos = _align(pos, size)
+            data.update(range(pos, pos + size))
+            return pos + size
+        if isinstance(t, AbstractGenericString):
+            pos = _align(pos, 4)
+            n = len(v.encode('utf-8')) + 1
+            data.update(range(pos, pos + 4 + n))
+            return pos + 4 + n
+        if isinstance(t, NamespacedType):
+            return _cdr_walk(v, pos, data)
+        if isinstance(t, AbstractNestedType):
+            if not isinstance(t, Array):
+                pos = _align(pos, 4)
+                data.update(range(pos, pos + 4))
+                pos += 4
+            for item in v:
+                pos = value(t.value_type, item, pos)
+            return pos
+        raise TypeError(f'CdrLayout: unsupported field type {t!r}')
+
+    for name, t in zip(msg.get_fields_and_field_types(), msg.SLOT_TYPES):
+        pos = value(t, getattr(msg, name), pos)
+    return pos
+
+
+def _sentinel(code: str, i: int):
+    if code == 'd':
+        return struct.unpack('<d', struct.pack('<Q', _SENTINEL_BASE + 0x10001 * (i + 1)))[0]
+    if code == 'i':
+        return 0x5A5A0000 + 17 * (i + 1)
+    if code == 'I':
+        return 0x3A5A0000 + 17 * (i + 1)
+    raise ValueError(code)
+
+
+def _set_path(msg, path, value):
+    obj = msg
+    for key in path[:-1]:
+        obj = obj[key] if isinstance(key, int) else getattr(obj, key)
+    last = path[-1]
+    if isinstance(last, int):
+        obj[last] = value
+    else:
+        setattr(obj, last, value)
+
+
+#: the slots of ``header.stamp`` (sec, nanosec)
+STAMP = [('i', ('header', 'stamp', 'sec')), ('I', ('header', 'stamp', 'nanosec'))]
+
+
+def pose_slots(prefix: tuple) -> list:
+    """The slots of a planar ``geometry_msgs/Pose`` at ``prefix``: x, y, qz, qw."""
+    return [('d', prefix + ('position', 'x')), ('d', prefix + ('position', 'y')),
+            ('d', prefix + ('orientation', 'z')), ('d', prefix + ('orientation', 'w'))]
