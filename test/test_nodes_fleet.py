@@ -66,20 +66,19 @@ def test_fleet_codec_matches_rclpy_and_reads_foreign_layouts():
 
 def test_layout_ignores_stale_bytes_in_padding_and_tail(monkeypatch):
     """rclpy's serializer leaves CDR padding and the buffer past the data uninitialised:
-    they may hold bytes of an earlier message, even a sentinel of an earlier template
-    (found in 1 of 3 runs of the 40-robot codec in one process). The layout searches its
-    sentinels among data bytes only, zeroes the padding and drops the tail."""
-    import struct
+    they may hold bytes of an earlier message (a template's tail once held a sentinel number
+    of an earlier template, in 1 of 3 runs of the 40-robot codec in one process). The layout
+    locates its numbers by its walk of the data bytes, zeroes the padding and drops the
+    tail (the padding: test_interop.py, where rclpy leaves it uninitialised)."""
     real = cdr.serialize_message
-    stale = struct.pack('<d', cdr._sentinel('d', 2)) * 3      # efforts' sentinels
+    stale = FleetWheelCodec(['a']).encode([1.0], [2.0], 3)     # an earlier message
 
     def dirty(msg):
-        raw = real(msg)
-        return raw + stale      # a tail past the data with stale sentinels
+        return real(msg) + stale      # a tail past the data with stale numbers
     robots = [f'r{i}' for i in range(40)]
     clean = FleetWheelCodec(robots)
     monkeypatch.setattr(cdr, 'serialize_message', dirty)
-    codec = FleetWheelCodec(robots)       # raised 'cannot locate slot' before
+    codec = FleetWheelCodec(robots)
     monkeypatch.setattr(cdr, 'serialize_message', real)
     assert codec.size == clean.size      # the tail past the CDR data is not kept
     tl, tr = np.arange(40.0), -np.arange(40.0)

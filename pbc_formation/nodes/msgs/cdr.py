@@ -4,8 +4,8 @@ At 240 Hz the suite moves ~35 messages per frame; converting a Python message to
 its C representation costs 20-80 us each (Odometry carries two 36-double covariances).
 The suite's own per-frame messages have a fixed layout once their strings and sequence
 lengths are fixed, so they are published and read as CDR bytes: a template serialized by
-rclpy itself (rclpy.serialization, with sentinel values to find where each number sits),
-cut to its CDR length (the layout walk, :func:`_cdr_walk`), is patched with struct. A
+rclpy itself (rclpy.serialization) and cut to its CDR length, its numbers located by a walk
+of the message's layout (:func:`_cdr_walk`), is patched with struct. A
 received message that does not match the template exactly (other strings or lengths, e.g.
 from a foreign mocap driver) falls back to rclpy's deserializer, so every valid message is
 still read.
@@ -22,7 +22,6 @@ from rosidl_parser.definition import (AbstractGenericString, AbstractNestedType,
 
 __all__ = ['CdrLayout', 'STAMP', 'pose_slots']
 
-_SENTINEL_BASE = 0x3FF0A5A5_00000000
 _CONST_LOOP_MAX = 32    # constant spans compared in a Python loop; more: one numpy gather
 
 
@@ -36,36 +35,25 @@ class CdrLayout:
 
     def __init__(self, prototype, slots):
         self.msg_type = type(prototype)
-        codes = [code for code, _ in slots]
-        for i, (code, path) in enumerate(slots):
-            _set_path(prototype, path, _sentinel(code, i))
         raw = serialize_message(prototype)
-        # the data bytes (strings, sequence lengths, numbers): alignment padding and the
-        # buffer's tail past the data are uninitialised and may hold stale bytes, even a
-        # sentinel of an earlier template, so the slots are searched among data bytes only.
-        # The message is the CDR data, up to ``end`` (the walked length): rclpy's buffer can
-        # be longer (92 bytes for an 84-byte wheel JointState, the size estimate counts
-        # alignment for empty sequences), and a reader that checks the length (rosbags)
-        # rejects those extra bytes; a normal publish sends ``end`` bytes
-        data = set()
-        end = _cdr_walk(prototype, 4, data)
+        # the data bytes (strings, sequence lengths, numbers) and where each number is, from
+        # the layout walk: alignment padding and the buffer's tail past the data are
+        # uninitialised and may hold stale bytes. The message is the CDR data, up to ``end``
+        # (the walked length): rclpy's buffer can be longer (92 bytes for an 84-byte wheel
+        # JointState, the size estimate counts alignment for empty sequences), and a reader
+        # that checks the length (rosbags) rejects those extra bytes; a normal publish sends
+        # ``end`` bytes
+        data, where = set(), {}
+        end = _cdr_walk(prototype, 4, (), data, where)
         if end > len(raw):
             raise RuntimeError('CdrLayout: layout walk longer than the serialized message')
         raw = raw[:end]
-        offsets = []
-        for i, code in enumerate(codes):
-            pattern = struct.pack('<' + code, _sentinel(code, i))
-            found = []
-            at = raw.find(pattern, 0, end)
-            while at >= 0:
-                if all(b in data for b in range(at, at + len(pattern))):
-                    found.append(at)
-                at = raw.find(pattern, at + 1, end)
-            if len(found) != 1:
-                raise RuntimeError(f'CdrLayout: cannot locate slot {slots[i][1]}')
-            offsets.append(found[0])
-        order = sorted(range(len(codes)), key=offsets.__getitem__)
-        if order != list(range(len(codes))):
+        codes = [code for code, _ in slots]
+        for code, path in slots:
+            if where.get(path, (0, 0))[1] != struct.calcsize('<' + code):
+                raise RuntimeError(f'CdrLayout: no {code!r} number at {path}')
+        offsets = [where[path][0] for _, path in slots]
+        if offsets != sorted(offsets):
             raise RuntimeError('CdrLayout: slots must be listed in serialization order')
         self.size = end                 # the CDR length: encapsulation header + data
         self.offsets = offsets          # byte offset of each slot in the serialized message
@@ -83,12 +71,7 @@ class CdrLayout:
         # The padding is uninitialised, different in every template: zero it (as rosbags'
         # serializer does), so that two codecs of one layout encode the same bytes (a
         # driver's FleetWheelCodec compares the controller's head, middle and tail)
-        clean = bytearray(self.size)
-        clean[:4] = raw[:4]
-        for b in data:
-            clean[b] = raw[b]
-        raw = bytes(clean)
-        self.template = raw
+        self.template = raw = bytes(raw[b] if b < 4 or b in data else 0 for b in range(end))
         const = sorted(data - slot_bytes)
         runs = []
         for b in const:
@@ -149,13 +132,16 @@ def _align(pos: int, size: int) -> int:
     return pos if rem == 0 else pos + size - rem
 
 
-def _cdr_walk(msg, pos: int, data: set) -> int:
-    """Mark the data bytes of ``msg`` serialized from ``pos``; return the end position."""
-    def value(t, v, pos):
+def _cdr_walk(msg, pos: int, path: tuple, data: set, where: dict) -> int:
+    """Mark the data bytes of ``msg`` (at ``path`` from the root) serialized from ``pos`` in
+    ``data``, and each number's (position, size) at its path in ``where``; return the end
+    position."""
+    def value(t, v, pos, at):
         if isinstance(t, BasicType):
             size = _PRIMITIVE_SIZE[t.typename]
             pos = _align(pos, size)
             data.update(range(pos, pos + size))
+            where[at] = (pos, size)
             return pos + size
         if isinstance(t, AbstractGenericString):
             pos = _align(pos, 4)
@@ -163,41 +149,20 @@ def _cdr_walk(msg, pos: int, data: set) -> int:
             data.update(range(pos, pos + 4 + n))
             return pos + 4 + n
         if isinstance(t, NamespacedType):
-            return _cdr_walk(v, pos, data)
+            return _cdr_walk(v, pos, at, data, where)
         if isinstance(t, AbstractNestedType):
             if not isinstance(t, Array):
                 pos = _align(pos, 4)
                 data.update(range(pos, pos + 4))
                 pos += 4
-            for item in v:
-                pos = value(t.value_type, item, pos)
+            for k, item in enumerate(v):
+                pos = value(t.value_type, item, pos, at + (k,))
             return pos
         raise TypeError(f'CdrLayout: unsupported field type {t!r}')
 
     for name, t in zip(msg.get_fields_and_field_types(), msg.SLOT_TYPES):
-        pos = value(t, getattr(msg, name), pos)
+        pos = value(t, getattr(msg, name), pos, path + (name,))
     return pos
-
-
-def _sentinel(code: str, i: int):
-    if code == 'd':
-        return struct.unpack('<d', struct.pack('<Q', _SENTINEL_BASE + 0x10001 * (i + 1)))[0]
-    if code == 'i':
-        return 0x5A5A0000 + 17 * (i + 1)
-    if code == 'I':
-        return 0x3A5A0000 + 17 * (i + 1)
-    raise ValueError(code)
-
-
-def _set_path(msg, path, value):
-    obj = msg
-    for key in path[:-1]:
-        obj = obj[key] if isinstance(key, int) else getattr(obj, key)
-    last = path[-1]
-    if isinstance(last, int):
-        obj[last] = value
-    else:
-        setattr(obj, last, value)
 
 
 #: the slots of ``header.stamp`` (sec, nanosec)

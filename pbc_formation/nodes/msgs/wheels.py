@@ -24,24 +24,16 @@ __all__ = ['WHEEL_NAMES', 'wheel_msg', 'wheel_efforts', 'joint_values', 'WheelCo
 WHEEL_NAMES = ('left_wheel', 'right_wheel')
 
 
-def joint_values(msg: JointState, field: str, wanted: Sequence[str], what: str,
-                 cache: dict | None = None):
+def joint_values(msg: JointState, field: str, wanted: Sequence[str], what: str):
     """(stamp_ns, [``field`` value of each joint in ``wanted``]) looked up by name (other
     joints may be listed too); MessageError if names and values differ in length, a wanted
-    joint is missing or listed twice, or the stamp is invalid. ``cache``: a dict kept by the
-    caller, holding the index of the last name list."""
-    names = tuple(msg.name)
-    values = getattr(msg, field)
+    joint is missing or listed twice, or the stamp is invalid."""
+    names, values = msg.name, getattr(msg, field)
     if len(values) != len(names):
         raise MessageError(f'{what}: {len(names)} names but {len(values)} {field} values')
-    index = cache.get(names) if cache is not None else None
-    if index is None:
-        index = {}
-        for k, name in enumerate(names):
-            index[name] = -1 if name in index else k        # -1: listed twice
-        if cache is not None:
-            cache.clear()
-            cache[names] = index
+    index = {}
+    for k, name in enumerate(names):
+        index[name] = -1 if name in index else k        # -1: listed twice
     out = []
     for name in wanted:
         k = index.get(name)
@@ -128,7 +120,7 @@ class FleetWheelCodec:
     this encoder's padding (one comparison, our own messages), else byte run by byte run
     without the padding (rclpy and rclcpp leave CDR padding uninitialised). Any other layout
     (another robot list or order, other names, lengths) is deserialized and looked up by
-    name (:func:`joint_values`, the index cached per name list).
+    name (:func:`joint_values`).
     """
 
     def __init__(self, robots: Sequence[str]):
@@ -148,7 +140,6 @@ class FleetWheelCodec:
         self._stamp = struct.Struct('<iI')
         self._pair = struct.Struct('<2d')
         self._own = {r: i for i, r in enumerate(self.robots)}
-        self._names = {}        # the index of the last foreign name list
 
     def encode(self, tau_l, tau_r, stamp_ns: int) -> bytes:
         """Serialized message of wheel torques (N,) [N m] for the frame at ``stamp_ns``."""
@@ -171,8 +162,8 @@ class FleetWheelCodec:
             stamp = checked_stamp(sec, nsec, what)
             tau_l, tau_r = self._pair.unpack_from(raw, self._eff_at + 16 * index)
         else:
-            stamp, (tau_l, tau_r) = joint_values(self._layout.deserialize(raw), 'effort', (
-                f'{robot}/left', f'{robot}/right'), what, self._names)
+            stamp, (tau_l, tau_r) = joint_values(self._layout.deserialize(raw), 'effort',
+                                                 (f'{robot}/left', f'{robot}/right'), what)
         checked_pair(tau_l, tau_r, what, robot)
         return stamp, tau_l, tau_r
 
@@ -203,13 +194,12 @@ class FleetWheelStateCodec:
                  limits: InputLimits | None = None):
         self.robots = list(robots)
         n = self.n = len(self.robots)
-        self.wheel_radius = [float(r) for r in np.broadcast_to(wheel_radius, (n,))]
-        self.half_track = [float(c) for c in np.broadcast_to(half_track, (n,))]
         self.limits = limits
         self.layout = CdrLayout(fleet_wheel_state_msg(self.robots, np.zeros(n), np.zeros(n), 0),
                                 STAMP + [('d', ('velocity', k)) for k in range(2 * n)])
-        self._geometry = list(zip(self.wheel_radius, self.half_track))
-        self._names = fleet_wheel_names(self.robots)
+        self._geometry = list(zip(*(np.broadcast_to(np.asarray(v, float), (n,)).tolist()
+                                    for v in (wheel_radius, half_track))))
+        self._names = fleet_wheel_names(self.robots)     # read by name: in config order
 
     def encode(self, v, w, stamp_ns: int) -> bytes:
         """Serialized wheel speeds of body velocities v [m/s], w [rad/s] (N,)."""
