@@ -32,6 +32,7 @@ the test fails if node, npm or the registry is unavailable.
 """
 
 import array
+import copy
 import hashlib
 import json
 import math
@@ -57,10 +58,11 @@ from std_msgs.msg import Float64MultiArray, Header, MultiArrayDimension
 from pbc_formation.bag.writer import BagWriter
 from pbc_formation.nodes.msgs.arrays import CTRL_ENERGY_FIELDS, SIM_ENERGY_FIELDS, ArrayCodec
 from pbc_formation.nodes.msgs.fields import ClockCodec
+from pbc_formation.nodes.msgs.limits import InputLimits, MessageError
 from pbc_formation.nodes.msgs.odometry import OdometryCodec
 from pbc_formation.nodes.msgs.poses import PoseArrayCodec, PoseStampedCodec
 from pbc_formation.nodes.msgs.wheels import (WHEEL_NAMES, FleetWheelCodec, FleetWheelStateCodec,
-                                             WheelCodec)
+                                             WheelCodec, fleet_wheel_names, joint_values)
 
 ROOT = Path(__file__).resolve().parents[1]
 JS_DIR = Path(__file__).resolve().parent / 'interop_js'
@@ -210,6 +212,68 @@ def test_every_codec_is_rclpy_serialization_cut_to_the_cdr_length(n, robots, fra
             label = labels if isinstance(labels, str) else ','.join(labels)
             _assert_conforms(ArrayCodec(labels, len(vals)).encode(vals),
                              _multiarray(vals, label), f'ArrayCodec {label!r} {what}')
+
+
+def _reference(codec):
+    """``codec`` with its fast path off: every message deserialized by rclpy and read by the
+    reference reader (the codec's fallback for a foreign layout)."""
+    slow = copy.copy(codec)
+    slow.layout = copy.copy(codec.layout)
+    slow.layout.matches = lambda raw: False
+    return slow
+
+
+def _same(a, b) -> bool:
+    """Equal results, bit for bit (floats, numpy arrays and lists alike)."""
+    return repr([np.asarray(v).tolist() for v in a]) == repr([np.asarray(v).tolist() for v in b])
+
+
+@pytest.mark.parametrize('n, robots, frame', CASES, ids=[f'n{c[0]}' for c in CASES])
+def test_every_decoder_equals_its_reference(n, robots, frame):
+    """The fast path reads what the reference reads from the same bytes, bit for bit, and
+    rejects what it rejects, for the same reason."""
+    rng = np.random.default_rng(100 + n)
+    x, y, th = (rng.uniform(-s, s, n).tolist() for s in (4.0, 4.0, 4.0))
+    tl, tr = rng.uniform(-1, 1, n).tolist(), rng.uniform(-1, 1, n).tolist()
+    limits = InputLimits(frame_id=frame, max_position=5.0, max_speed=2.0)   # all within
+    stamp = 1_700_000_000_123_456_789 + n
+    bad_x = list(x)
+    bad_x[n // 2] = 6.0                                   # beyond input.max_position
+    nan_x = list(x)
+    nan_x[-1] = math.nan
+    pa = PoseArrayCodec(n, limits=limits)
+    ps = PoseStampedCodec(limits=limits)
+    od = OdometryCodec(robots[0], frame, limits=limits)
+    wh = WheelCodec()
+    fs = FleetWheelStateCodec(robots, rng.uniform(0.02, 0.1, n), rng.uniform(0.05, 0.3, n),
+                              limits=limits)
+    cases = [(pa, 'decode', pa.encode(v, y, th, stamp)) for v in (x, bad_x, nan_x)]
+    cases += [(ps, 'decode', ps.encode(v[0], y[0], th[0], stamp)) for v in (x, nan_x[::-1])]
+    cases += [(od, 'decode_twist', od.encode(x[0], y[0], th[0], v, tr[0], stamp))
+              for v in (0.5, 3.0, math.inf)]                        # v: 3 beyond
+    cases += [(wh, 'decode', wh.encode(tl[0], v, stamp)) for v in (tr[0], math.nan)]
+    cases += [(fs, 'decode', fs.encode(v, tr, stamp)) for v in (tl, [3.0] * n)]   # 3: beyond
+    ar = ArrayCodec(','.join(robots), n)
+    cases += [(ar, 'decode', ar.encode(v)) for v in (tl, nan_x)]
+    read = 0
+    for codec, method, raw in cases:
+        what = f'{type(codec).__name__} n={n}'
+        assert codec.layout.matches(raw), what
+        results = []
+        for reader in (codec, _reference(codec)):
+            try:
+                results.append(getattr(reader, method)(raw))
+            except MessageError as exc:
+                results.append(('rejected', exc.reason))
+        assert _same(*results), (what, results)
+        read += results[0][0] != 'rejected'
+    assert read == 6, read             # each codec read its first message (not rejected)
+    fleet = FleetWheelCodec(robots)
+    raw = fleet.encode(tl, tr, stamp)
+    names = fleet_wheel_names(robots)
+    ref = joint_values(deserialize_message(raw, JointState), 'effort', names, 'fleet')
+    got = fleet.decode_all(raw)
+    assert ref[0] == got[0] and ref[1] == [v for pair in zip(got[1], got[2]) for v in pair]
 
 
 def test_layouts_decode_what_they_encode_and_rclpys_longer_buffer():
