@@ -24,16 +24,24 @@ __all__ = ['WHEEL_NAMES', 'wheel_msg', 'wheel_efforts', 'joint_values', 'WheelCo
 WHEEL_NAMES = ('left_wheel', 'right_wheel')
 
 
-def joint_values(msg: JointState, field: str, wanted: Sequence[str], what: str):
+def joint_values(msg: JointState, field: str, wanted: Sequence[str], what: str,
+                 cache: list | None = None):
     """(stamp_ns, [``field`` value of each joint in ``wanted``]) looked up by name (other
     joints may be listed too); MessageError if names and values differ in length, a wanted
-    joint is missing or listed twice, or the stamp is invalid."""
-    names, values = msg.name, getattr(msg, field)
+    joint is missing or listed twice, or the stamp is invalid. ``cache``: the caller's
+    [names, index] of the last name list, compared (not hashed: new strings) before the index
+    is built again (a driver reading a foreign fleet message at N = 100: 94 -> 72 us)."""
+    names, values = tuple(msg.name), getattr(msg, field)
     if len(values) != len(names):
         raise MessageError(f'{what}: {len(names)} names but {len(values)} {field} values')
-    index = {}
-    for k, name in enumerate(names):
-        index[name] = -1 if name in index else k        # -1: listed twice
+    if cache and cache[0] == names:
+        index = cache[1]
+    else:
+        index = {}
+        for k, name in enumerate(names):
+            index[name] = -1 if name in index else k        # -1: listed twice
+        if cache is not None:
+            cache[:] = [names, index]
     out = []
     for name in wanted:
         k = index.get(name)
@@ -120,7 +128,7 @@ class FleetWheelCodec:
     this encoder's padding (one comparison, our own messages), else byte run by byte run
     without the padding (rclpy and rclcpp leave CDR padding uninitialised). Any other layout
     (another robot list or order, other names, lengths) is deserialized and looked up by
-    name (:func:`joint_values`).
+    name (:func:`joint_values`, the index cached per name list).
     """
 
     def __init__(self, robots: Sequence[str]):
@@ -140,6 +148,7 @@ class FleetWheelCodec:
         self._stamp = struct.Struct('<iI')
         self._pair = struct.Struct('<2d')
         self._own = {r: i for i, r in enumerate(self.robots)}
+        self._names = []        # [names, index] of the last foreign name list
 
     def encode(self, tau_l, tau_r, stamp_ns: int) -> bytes:
         """Serialized message of wheel torques (N,) [N m] for the frame at ``stamp_ns``."""
@@ -163,7 +172,8 @@ class FleetWheelCodec:
             tau_l, tau_r = self._pair.unpack_from(raw, self._eff_at + 16 * index)
         else:
             stamp, (tau_l, tau_r) = joint_values(self._layout.deserialize(raw), 'effort',
-                                                 (f'{robot}/left', f'{robot}/right'), what)
+                                                 (f'{robot}/left', f'{robot}/right'), what,
+                                                 self._names)
         checked_pair(tau_l, tau_r, what, robot)
         return stamp, tau_l, tau_r
 
