@@ -73,8 +73,9 @@ def _trace_from_result(result, cfg, index=0) -> dict:
 def _cmd_simulate(args) -> int:
     from pbc_formation.core.config import load_config
     from pbc_formation.core.scenario import simulate
-    cfg = load_config(args.config, scheme=args.scheme, uncertainty=args.uncertainty,
-                      seed=args.seed, duration=args.duration)
+    from pbc_formation.nodes.schema import FILE_PARAMETERS
+    cfg = load_config(args.config, schema=FILE_PARAMETERS, scheme=args.scheme,
+                      uncertainty=args.uncertainty, seed=args.seed, duration=args.duration)
     if cfg.values['driver.output'] == 'velocity':   # velocity-controlled bases (issue 7)
         from pbc_formation.core.velocity_base import simulate_velocity_batch
         result = simulate_velocity_batch(cfg)

@@ -10,8 +10,10 @@ import pytest
 import yaml
 
 from pbc_formation.cli import main
-from pbc_formation.core.config import PARAMETERS, load_config
+from pbc_formation.core import config as cfgmod
+from pbc_formation.core.config import NODE_NAMES, PARAMETERS, load_config
 from pbc_formation.core.errors import ConfigError
+from pbc_formation.nodes.schema import FILE_PARAMETERS, NODE_PARAMETERS, NodeSettings
 
 from bad_input_cases import BAD_FILES, apply_change, case_id
 
@@ -54,7 +56,7 @@ def test_explicit_estimates_override_uncertainty(tmp_path):
 
 
 def test_every_parameter_documented():
-    for p in PARAMETERS.values():
+    for p in FILE_PARAMETERS.values():
         assert p.description, p.name
         assert p.allowed()
 
@@ -63,7 +65,7 @@ def test_every_parameter_documented():
 def test_malformed_file_rejected(tmp_path, change, name, capsys):
     path = _write(tmp_path, apply_change(_base(), change))
     with pytest.raises(ConfigError) as info:
-        load_config(path)
+        load_config(path, schema=FILE_PARAMETERS)      # what simulate, run and the nodes read
     assert info.value.name == name
     assert 'allowed' in str(info.value)
     # the CLI, headless and node suite: exit status 2, one line naming the parameter, its
@@ -124,3 +126,89 @@ def test_simulate_json_fields(capsys):
         assert key in out
     assert set(out['energy']) >= {'V0', 'V_final', 'dissipated', 'residual', 'max_leak'}
     assert out['scheme'] == 'apbvc' and out['duration'] == 0.5 and out['t_conv'] is None
+
+
+def test_node_parameters_are_the_names_core_passes_through(tmp_path):
+    """The nodes declare their own parameters; the core table knows only their names, and a
+    core reader (sweep, tune) keeps them as given, while the whole schema checks them."""
+    assert set(NODE_PARAMETERS) == NODE_NAMES and not NODE_NAMES & set(PARAMETERS)
+    assert FILE_PARAMETERS == {**PARAMETERS, **NODE_PARAMETERS}
+    p = _base()
+    p['lockstep'] = 1
+    path = _write(tmp_path, p)
+    assert load_config(path).values['lockstep'] == 1       # not the core's to judge
+    with pytest.raises(ConfigError, match='^lockstep: invalid value 1'):
+        load_config(path, schema=FILE_PARAMETERS)
+    # an unknown name: the same message with either schema (closest of every known name)
+    p = _base()
+    p['lockstp'] = True
+    path = _write(tmp_path, p, 'typo.yaml')
+    texts = set()
+    for schema in (None, FILE_PARAMETERS):
+        with pytest.raises(ConfigError) as info:
+            load_config(path, schema=schema)
+        texts.add(str(info.value))
+    assert texts == {"lockstp: invalid value True; allowed: a known parameter (did you mean "
+                     "'lockstep'?)"}
+
+
+def test_typed_views_built_once():
+    cfg = load_config(EXP, schema=FILE_PARAMETERS)
+    v = cfg.values
+    assert cfg.timing == cfgmod.Timing(240.0, 1000.0, 40.0, 0, 1 / 240.0, 5)
+    assert (cfg.control_period, cfg.substeps) == (1 / 240.0, 5)
+    assert cfg.sensor.position_noise == v['mocap.position_noise'] == 0.0005
+    assert cfg.sensor.velocity_source == 'differentiate' and cfg.sensor.velocity_window == 8
+    assert cfg.actuator.wheel_torque_limit == 1.5 and cfg.actuator.output == 'effort'
+    assert cfg['driver.torque_constant'] == cfg.actuator.torque_constant == 0.1
+    with pytest.raises(AttributeError):        # frozen
+        cfg.timing.control_rate = 100.0
+    assert cfg.gains() is cfg.gains('apbvc') and cfg.gains('rpbsc') is cfg.gains('rpbsc')
+    assert cfg.gains('rpbsc').k_s == 75.0
+    # a new Config (an override) builds its own
+    other = cfg.with_overrides(**{'time_varying.k_s': 70.0})
+    assert other.gains().k_s == 70.0 and cfg.gains().k_s == 65.0
+    assert other.schema is FILE_PARAMETERS
+    st = NodeSettings.from_values(v)
+    assert st.sync_tolerance == 0.002 and st.mocap_bodies == ('large', 'small1', 'small2')
+    assert st.watchdog_periods == 2.0 and st.pose_input == 'array'
+
+
+def _count_checks(monkeypatch):
+    """{parameter: times Param.check ran for it}."""
+    seen = {}
+    check = cfgmod.Param.check
+
+    def counted(self, value):
+        seen[self.name] = seen.get(self.name, 0) + 1
+        return check(self, value)
+    monkeypatch.setattr(cfgmod.Param, 'check', counted)
+    return seen
+
+
+def test_node_checks_each_value_once(ctx, monkeypatch):
+    """A node checks each given value once at start (the file's and the overrides') and once
+    per live change (in-process set_parameters and the services take the same path)."""
+    from rclpy.parameter import Parameter
+
+    from pbc_formation.nodes.controller import ControllerNode
+    seen = _count_checks(monkeypatch)
+    node = ControllerNode(context=ctx, parameter_overrides=[
+        Parameter('config_file', value=str(SIM)),
+        Parameter('time_varying.k_s', value=400.0)])
+    try:
+        assert seen['time_varying.k_s'] == 2     # the file's value and the override
+        assert seen['switching.k_s'] == 1        # the file's value
+        assert seen.get('time_varying.gamma', 0) == 1
+        assert node.cfg.gains('apbvc').k_s == 400.0
+        seen.clear()
+        res = node.set_parameters([Parameter('time_varying.k_s', value=300.0)])[0]
+        assert res.successful and seen == {'time_varying.k_s': 1}
+        assert node.cfg.gains().k_s == 300.0
+        seen.clear()
+        res = node.set_parameters([Parameter('time_varying.k_s', value=-1.0)])[0]
+        assert not res.successful and seen == {'time_varying.k_s': 1}
+        assert res.reason.startswith('time_varying.k_s: invalid value -1.0; allowed: a number')
+        assert node.cfg.gains().k_s == 300.0
+    finally:
+        node.destroy_node()

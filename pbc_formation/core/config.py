@@ -31,7 +31,8 @@ from pbc_formation.core.formation import (GRAPH_PRESETS, SHAPE_PRESETS, Formatio
 from pbc_formation.core.noise import widen_for_noise
 from pbc_formation.core.params import Estimates, Fleet, as_robot_array
 
-__all__ = ['Param', 'PARAMETERS', 'Config', 'load_config', 'parse_parameters',
+__all__ = ['Param', 'PARAMETERS', 'NODE_NAMES', 'Config', 'Timing', 'Sensor', 'Actuator',
+           'load_config', 'parse_parameters',
            'load_yaml_parameters', 'read_yaml', 'check_fleet_size', 'fleet_bytes',
            'max_robots', 'MAX_ROBOTS', 'TIME_VARYING', 'SWITCHING']
 
@@ -256,37 +257,19 @@ for _q in [
 ]:
     PARAMETERS[_q.name] = _q
 
-# Node-only parameters (pbc_formation.nodes); the headless simulate() ignores them.
+# The simulated world beyond the plant: the mocap sensor's faults, the motor drivers' model
+# and brake, the velocity-commanded base (issue 7). The simulator node and the drivers read
+# them; simulate and sweep model the velocity base.
 for _q in [
-    _p('pose_input', 'str', 'array', 'controller input: array (mocap/poses) or per_robot '
-       '(<robot>/pose, frames assembled by stamp)', choices=('array', 'per_robot')),
-    _p('sync_tolerance', 'float', 1e-3, 'stamps within this tolerance form one frame', 's',
-       0.0, 1.0),
-    _p('diagnostics_rate', 'float', 10.0, 'rate of formation/diagnostics and '
-       'formation/markers (frame-stamp time)', 'Hz', 0.0, 1000.0, lo_open=True),
     _p('mocap.latency', 'float', 0.0, 'delay of the published mocap frames (rounded to '
        'whole frames)', 's', 0.0, 1.0),
     _p('mocap.drop_rate', 'float', 0.0, 'probability that a mocap frame is dropped '
        '(seeded)', '', 0.0, 0.5),
-    _p('lockstep', 'bool', False, 'simulator advances only when the commands of the last '
-       'frame arrived (sim time, deterministic)'),
-    _p('lockstep_timeout', 'float', 1.0, 'lock-step: advance anyway after this wall time',
-       's', 0.0, 60.0, lo_open=True),
-    _p('cmd_timeout', 'float', 0.05, 'simulator applies zero torque to a robot whose last '
-       'command is older than this (sim time)', 's', 0.0, 10.0, lo_open=True),
     _p('driver.torque_constant', 'float', 0.1, 'motor torque constant k_t', 'N m/A', 0,
        lo_open=True),
     _p('driver.current_limit', 'float', 0.0, 'motor current limit (0: none)', 'A', 0.0),
     _p('driver.torque_limit', 'float', 0.0, 'motor torque limit, before the gearbox '
        '(0: none)', 'N m', 0.0),
-    _p('driver.watchdog_periods', 'float', 2.0, 'zero torque once the last valid input is '
-       'older than this many control periods (checked every period)', '', 0.5, 100.0),
-]:
-    PARAMETERS[_q.name] = _q
-
-# Real-robot path (issue 7): velocity-commanded bases (driver velocity mode, the simulator's
-# matching base, pbc_formation.core.velocity_base) and mocap topic names.
-for _q in [
     _p('driver.output', 'str', 'effort', 'effort: wheel_cmd torques; velocity: cmd_vel '
        '(TwistStamped) integrated from the torques with the nominal dynamics. The simulator '
        'and simulate model the matching base', choices=('effort', 'velocity'), read_only=True),
@@ -302,84 +285,28 @@ for _q in [
        'wheel-speed loop', 'Hz', 0.0, 1e4, lo_open=True),
     _p('base.torque_limit', 'float', 0.0, 'simulated velocity base: wheel torque limit of '
        'its loop, ratio kept (0: none)', 'N m', 0.0),
-    _p('mocap.topic_pattern', 'str', '{robot}/pose', 'per-robot pose topic (controller '
-       'pose_input per_robot; simulator output); {robot} and {body} are replaced, e.g. '
-       '/vrpn_mocap/{body}/pose'),
-    _p('mocap.bodies', 'str_list', None, 'mocap rigid-body name of each robot, for {body} '
-       '(absent: the robot names)'),
-    _p('velocity.odom_sync', 'str', 'stamp', 'velocity.source plant: stamp (odometry '
-       'stamped like the pose frame, as the simulator sends it) or latest (each robot\'s '
-       'newest odometry, e.g. a base\'s wheel odometry; older than 0.1 s: frame skipped)',
-       choices=('stamp', 'latest')),
-]:
-    PARAMETERS[_q.name] = _q
-
-# Input validation of the nodes' message callbacks (docs/nodes.md, Input validation).
-for _q in [
-    _p('input.frame_id', 'str', 'world', 'frame_id every pose input must carry (others are '
-       'rejected)'),
-    _p('input.max_position', 'float', 1000.0, 'poses with |x| or |y| above this are '
-       'rejected', 'm', 0, lo_open=True),
-    _p('input.max_speed', 'float', 50.0, 'odometry with |v| above this is rejected', 'm/s',
-       0, lo_open=True),
-    _p('input.max_yaw_rate', 'float', 100.0, 'odometry with |w| above this is rejected',
-       'rad/s', 0, lo_open=True),
-    _p('input.quaternion_tolerance', 'float', 0.01, 'orientations with | |q| - 1 | up to '
-       'this are normalised, others rejected', '', 0.0, 0.5),
-    _p('input.max_future', 'float', 1.0, 'pose/odometry stamps later than the node clock '
-       'plus this are rejected', 's', 0, 3600.0, lo_open=True),
-]:
-    PARAMETERS[_q.name] = _q
-
-# Fleet-level torque topic (nodes: controller output, driver input; scale for large fleets).
-for _q in [
-    _p('torque_output', 'str', 'auto', 'controller: wheel torques on <robot>/wheel_torques '
-       '(per_robot), formation/wheel_torques (fleet), both, or auto (per_robot up to 8 '
-       'robots, fleet above)', choices=('auto', 'per_robot', 'fleet', 'both'),
-       read_only=True),
-    _p('torque_input', 'str', 'auto', 'driver: read wheel_torques (per_robot) or its entry of '
-       'formation/wheel_torques (fleet); auto: as the controller\'s auto',
-       choices=('auto', 'per_robot', 'fleet'), read_only=True),
-    _p('velocity.topic', 'str', 'auto', 'controller, with velocity.source plant: the '
-       'velocities from <robot>/odom (per_robot) or from the fleet\'s wheel speeds on '
-       'formation/wheel_states (fleet, JointState, converted with wheel_radius and '
-       'half_track); auto: per_robot up to 8 robots, fleet above (as torque_output)',
-       choices=('auto', 'per_robot', 'fleet'), read_only=True),
-]:
-    PARAMETERS[_q.name] = _q
-
-# Fault handling (pbc_formation.nodes): mocap jitter, the motor drivers' brake in the
-# simulator, the controller's stale-input timeout. docs/nodes.md: Faults and safe stop.
-for _q in [
     _p('mocap.jitter', 'float', 0.0, 'simulator: age of each mocap measurement, uniform in '
        '[0, jitter) (seeded, at most one control period); the frame keeps its nominal stamp',
        's', 0.0, 1.0),
     _p('brake.damping', 'float', 0.05, 'simulator: motor drivers\' brake on a stop (zero) '
        'command or a command timeout, tau = -damping * wheel speed, limited by '
        'wheel_torque_limit (0: coast)', 'N m s/rad', 0.0, 10.0),
-    _p('pose_timeout', 'float', 0.05, 'controller: zero torque and stale_input in '
-       'formation/diagnostics once no new pose frame came for this long (node clock)', 's',
-       0.0, 10.0, lo_open=True),
-    _p('driver_timeout', 'float', 0.5, 'controller: a driver whose driver_status heartbeat '
-       '(10 Hz) is older than this is missing; the fleet is held at rest', 's', 0.0, 60.0,
-       lo_open=True),
 ]:
     PARAMETERS[_q.name] = _q
 
-# Scheduling of the controller process (pbc_formation.nodes.realtime): the stalls of a 240 Hz
-# Python loop on a busy machine are scheduling and garbage collection, not compute.
-for _q in [
-    _p('realtime.priority', 'int', 0, 'controller: SCHED_FIFO priority of the controller '
-       'process\'s threads at start-up (0: normal scheduling; needs CAP_SYS_NICE or an '
-       'rtprio limit, else a warning and normal scheduling; children do not inherit it)',
-       '', 0, 99, read_only=True),
-    _p('realtime.gc', 'str', 'freeze', 'controller: Python garbage collection; freeze: '
-       'gc.freeze() after start-up (the start-up heap is never traversed again); frame: '
-       'also automatic collection off, the young generation collected right after a '
-       "frame's torques are published (and by the fault check while no frame comes); "
-       'auto: Python\'s default', choices=('freeze', 'frame', 'auto'), read_only=True),
-]:
-    PARAMETERS[_q.name] = _q
+NODE_NAMES = frozenset((
+    'pose_input', 'sync_tolerance', 'diagnostics_rate', 'lockstep', 'lockstep_timeout',
+    'cmd_timeout', 'driver.watchdog_periods', 'mocap.topic_pattern', 'mocap.bodies',
+    'velocity.odom_sync', 'input.frame_id', 'input.max_position', 'input.max_speed',
+    'input.max_yaw_rate', 'input.quaternion_tolerance', 'input.max_future', 'torque_output',
+    'torque_input', 'velocity.topic', 'pose_timeout', 'driver_timeout', 'realtime.priority',
+    'realtime.gc'))
+"""Names a parameter file may also hold: the nodes' own parameters, declared (type, range,
+meaning) by :data:`pbc_formation.nodes.schema.NODE_PARAMETERS` (test_core_config checks that
+the two agree). A reader of the core table alone (``load_config`` without ``schema``:
+``sweep``, ``tune``, a bag's run information) keeps them as given, unchecked, so that one
+file configures every program; the face, ``run`` and the node executables check them with
+the whole schema (``schema=FILE_PARAMETERS`` of pbc_formation.nodes.schema)."""
 
 
 def _flatten(tree, prefix=''):
@@ -393,16 +320,28 @@ def _flatten(tree, prefix=''):
     return out
 
 
-def parse_parameters(raw: dict, schema: dict = PARAMETERS) -> dict:
-    """Validate a flat {name: value} dict; return typed values (missing keys absent)."""
+def parse_parameters(raw: dict, schema: dict | None = None) -> dict:
+    """Validate a flat {name: value} dict; return typed values (missing keys absent).
+
+    THE check of every parameter value, wherever it comes from: a file, a command-line
+    override, a node's ROS parameters at start or a live change. ``schema``: {name:
+    :class:`Param`} (default: the core table :data:`PARAMETERS`, the nodes' names
+    :data:`NODE_NAMES` kept as given). An unknown name is refused with the closest known
+    one, the same whatever the schema."""
+    table = PARAMETERS if schema is None else schema
     out = {}
     for name, value in raw.items():
-        if name not in schema:
-            close = difflib.get_close_matches(name, list(schema), n=1, cutoff=0.5)
+        p = table.get(name)
+        if p is not None:
+            out[name] = p.check(value)
+        elif schema is None and name in NODE_NAMES:
+            out[name] = value
+        else:
+            known = sorted(set(table) | set(PARAMETERS) | NODE_NAMES)
+            close = difflib.get_close_matches(name, known, n=1, cutoff=0.5)
             hint = f'a known parameter (did you mean {close[0]!r}?)' if close else \
                 'a known parameter (see docs/configuration.md)'
             raise ConfigError(name, value, hint)
-        out[name] = schema[name].check(value)
     return out
 
 
@@ -716,17 +655,93 @@ def load_yaml_parameters(path, node: str | None = None, option: str = '--config'
     return flat
 
 
+@dataclass(frozen=True)
+class Timing:
+    """Rates and durations of a run, built once from the validated values."""
+
+    control_rate: float     # [Hz], the mocap rate
+    plant_rate: float       # [Hz], the minimal RK4 rate
+    duration: float         # [s]
+    seed: int
+    control_period: float   # [s], 1 / control_rate
+    substeps: int           # RK4 sub-steps per control period: ceil(plant / control rate)
+
+    @classmethod
+    def from_values(cls, v: dict) -> 'Timing':
+        rate, plant = v['control_rate'], v['plant_rate']
+        return cls(rate, plant, v['duration'], v['seed'], 1.0 / rate,
+                   int(math.ceil(plant / rate - 1e-9)))
+
+
+@dataclass(frozen=True)
+class Sensor:
+    """The mocap as simulated (noise std, faults) and where the velocities come from."""
+
+    position_noise: float   # [m]
+    yaw_noise: float        # [rad]
+    latency: float          # [s]
+    drop_rate: float
+    jitter: float           # [s]
+    velocity_source: str    # plant | differentiate
+    velocity_window: int
+    velocity_filter_hz: float
+
+    @classmethod
+    def from_values(cls, v: dict) -> 'Sensor':
+        return cls(v['mocap.position_noise'], v['mocap.yaw_noise'], v['mocap.latency'],
+                   v['mocap.drop_rate'], v['mocap.jitter'], v['velocity.source'],
+                   v['velocity.window'], v['velocity.filter_hz'])
+
+
+@dataclass(frozen=True)
+class Actuator:
+    """Between the controller's torques and the wheels: the limit at the wheel shaft, the
+    motor drivers (model, brake) or the velocity-commanded base (issue 7)."""
+
+    wheel_torque_limit: float | None    # [N m] per wheel (None: none)
+    output: str                         # effort | velocity
+    torque_constant: float              # [N m/A]
+    current_limit: float                # [A] (0: none)
+    torque_limit: float                 # [N m] before the gearbox (0: none)
+    brake_damping: float                # [N m s/rad]
+    max_speed: float                    # velocity mode limits (0: none)
+    max_yaw_rate: float
+    max_accel: float
+    max_yaw_accel: float
+    base_bandwidth: float               # [Hz], the simulated base's wheel-speed loop
+    base_torque_limit: float            # [N m] (0: none)
+
+    @classmethod
+    def from_values(cls, v: dict) -> 'Actuator':
+        return cls(v.get('wheel_torque_limit'), v['driver.output'],
+                   v['driver.torque_constant'], v['driver.current_limit'],
+                   v['driver.torque_limit'], v['brake.damping'], v['driver.max_speed'],
+                   v['driver.max_yaw_rate'], v['driver.max_accel'], v['driver.max_yaw_accel'],
+                   v['base.bandwidth'], v['base.torque_limit'])
+
+
 @dataclass
 class Config:
-    """The validated configuration of one scenario (see :data:`PARAMETERS`)."""
+    """The validated configuration of one scenario (see :data:`PARAMETERS`).
+
+    ``values``: the typed values (:func:`parse_parameters`), defaults filled in from
+    ``schema`` (default: the core table; the nodes pass the whole one, whose defaults they
+    read too). Built once from them, for code that runs often (no string look-ups): the
+    ``fleet`` (true parameters), the ``formation``, :class:`Timing`, :class:`Sensor`,
+    :class:`Actuator`, and the :class:`Gains` of each scheme (:meth:`gains`, on first use).
+    ``cfg['name']`` is ``cfg.values['name']``."""
 
     values: dict
+    schema: dict | None = None
     fleet: Fleet = field(init=False)
     formation: Formation = field(init=False)
+    timing: Timing = field(init=False)
+    sensor: Sensor = field(init=False)
+    actuator: Actuator = field(init=False)
 
     def __post_init__(self):
         v = self.values
-        for name, p in PARAMETERS.items():
+        for name, p in (PARAMETERS if self.schema is None else self.schema).items():
             if name not in v and p.default is not None:
                 v[name] = p.default
         for name in ('robots', 'mass', 'inertia', 'com_offset'):
@@ -762,8 +777,15 @@ class Config:
         if len(set(v['switching.headings'])) < 2:
             raise ConfigError('switching.headings', v['switching.headings'],
                               'at least two distinct headings')
+        self.timing = Timing.from_values(v)
+        self.sensor = Sensor.from_values(v)
+        self.actuator = Actuator.from_values(v)
+        self._gains = {}
         self.estimates()  # validates estimated_* lengths
         self.gains()
+
+    def __getitem__(self, name: str):
+        return self.values[name]
 
     # -- derived views ----------------------------------------------------------------------
     @property
@@ -774,15 +796,16 @@ class Config:
     @property
     def control_period(self) -> float:
         """Control period [s]."""
-        return 1.0 / self.values['control_rate']
+        return self.timing.control_period
 
     @property
     def substeps(self) -> int:
         """RK4 sub-steps per control period: ceil(plant_rate / control_rate)."""
-        return int(math.ceil(self.values['plant_rate'] / self.values['control_rate'] - 1e-9))
+        return self.timing.substeps
 
     def estimates(self, uncertainty: float | None = None) -> Estimates:
-        """Nominal parameters for ``uncertainty`` (default: the configured U)."""
+        """Nominal parameters for ``uncertainty`` (default: the configured U); new arrays
+        on every call (a controller adapts its own)."""
         v = self.values
         u = v['uncertainty'] if uncertainty is None else uncertainty
         return self.fleet.estimates(u, mass=v.get('estimated_mass'),
@@ -791,8 +814,14 @@ class Config:
                                     scope=v['uncertainty_scope'])
 
     def gains(self, scheme: str | None = None) -> Gains:
-        """The :class:`Gains` of ``scheme`` (default: the configured scheme)."""
+        """The :class:`Gains` of ``scheme`` (default: the configured scheme), built once."""
         scheme = scheme or self.scheme
+        gains = self._gains.get(scheme)
+        if gains is None:
+            gains = self._gains[scheme] = self._build_gains(scheme)
+        return gains
+
+    def _build_gains(self, scheme: str) -> Gains:
         if scheme not in SCHEMES:
             raise ConfigError('scheme', scheme, ', '.join(SCHEMES))
         v = self.values
@@ -815,8 +844,8 @@ class Config:
         if not v['noise_allowance']:
             return Gains(**kw)
         # the stop and switching tests see measured poses: allow for the declared noise
-        return widen_for_noise(Gains(**kw), self.formation.lap, v['mocap.position_noise'],
-                               v['mocap.yaw_noise'], self.control_period)
+        return widen_for_noise(Gains(**kw), self.formation.lap, self.sensor.position_noise,
+                               self.sensor.yaw_noise, self.control_period)
 
     def initial_poses(self, seed: int | None = None):
         """Initial (x, y, yaw), each (N,): from the file, else drawn from ``seed``.
@@ -840,12 +869,15 @@ class Config:
         """A new Config with some values replaced (validated like the file)."""
         vals = dict(self.values)
         vals.update(parse_parameters({k: val for k, val in overrides.items()
-                                      if val is not None}))
-        return Config(vals)
+                                      if val is not None}, self.schema))
+        return Config(vals, self.schema)
 
 
-def load_config(path, node: str | None = None, **overrides) -> Config:
-    """Load and validate a parameter file; ``overrides`` (non-None) replace file values."""
-    raw = parse_parameters(load_yaml_parameters(path, node))
-    raw.update(parse_parameters({k: val for k, val in overrides.items() if val is not None}))
-    return Config(raw)
+def load_config(path, node: str | None = None, schema: dict | None = None,
+                **overrides) -> Config:
+    """Load and validate a parameter file; ``overrides`` (non-None) replace file values.
+    ``schema``: see :func:`parse_parameters` (default: the core table)."""
+    raw = parse_parameters(load_yaml_parameters(path, node), schema)
+    raw.update(parse_parameters({k: val for k, val in overrides.items() if val is not None},
+                                schema))
+    return Config(raw, schema)

@@ -281,8 +281,9 @@ def run_suite(config, *, context=None, lockstep: bool = True, scheme=None, uncer
 
     from pbc_formation import PbcError
     from pbc_formation.core.config import load_config
-    cfg = load_config(config, scheme=scheme, uncertainty=uncertainty, seed=seed,
-                      duration=duration, **{'driver.output': driver_output})
+    from pbc_formation.nodes.schema import FILE_PARAMETERS
+    cfg = load_config(config, schema=FILE_PARAMETERS, scheme=scheme, uncertainty=uncertainty,
+                      seed=seed, duration=duration, **{'driver.output': driver_output})
     # (validates the file and the overrides up front)
     # the one-process lock-step run: nothing outside this process reads the per-robot torque
     # and odometry topics, so `auto` means the fleet messages (2 x (N - 1) fewer messages

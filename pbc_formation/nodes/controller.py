@@ -77,20 +77,14 @@ from pbc_formation.nodes import topics as tp
 from pbc_formation.nodes.backend import ControllerBackend, FrameAssembler
 from pbc_formation.nodes.mocap import MocapMonitor, pose_topics
 from pbc_formation.nodes.parameters import (CheckedParameters, check_changes,
-                                            declare_from_table, read_values, run_executable)
+                                            declare_from_table, run_executable)
 from pbc_formation.nodes.realtime import GcPolicy, set_fifo_priority
 from pbc_formation.nodes.rejections import InputRejections
-from pbc_formation.nodes.simulator import SCENARIO_PARAMETERS
+from pbc_formation.nodes.schema import (CONTROLLER_PARAMETERS, FILE_PARAMETERS,
+                                        INPUT_PARAMETERS, NodeSettings)
 
 __all__ = ['ControllerNode', 'CONTROLLER_PARAMETERS', 'main']
 
-FAULT_PARAMETERS = ('pose_timeout', 'driver_timeout')
-REALTIME_PARAMETERS = ('realtime.priority', 'realtime.gc')
-CONTROLLER_PARAMETERS = SCENARIO_PARAMETERS + ('pose_input', 'sync_tolerance',
-                                               'diagnostics_rate',
-                                               'torque_output', 'velocity.topic') + \
-    cv.INPUT_PARAMETERS + \
-    FAULT_PARAMETERS + REALTIME_PARAMETERS
 STATUS_NAME = 'pbc_formation/controller'
 
 
@@ -102,14 +96,13 @@ class ControllerNode(CheckedParameters, InputRejections, Node):
         super().__init__(node_name, **kwargs)
         self.external_clock = external_clock   # in-process lock-step: time from tick()
         self._ext_ns = 0
-        declare_from_table(self, CONTROLLER_PARAMETERS)
-        self.values = read_values(self, CONTROLLER_PARAMETERS)
-        self.cfg = Config(dict(self.values))
-        v = self.cfg.values
+        self.values = declare_from_table(self, CONTROLLER_PARAMETERS)
+        self.cfg = Config(dict(self.values), FILE_PARAMETERS)
+        self.settings = NodeSettings.from_values(self.values)
         self.backend = ControllerBackend(self.cfg)
         self.robots = list(self.cfg.fleet.names)
         n = len(self.robots)
-        self.per_robot = v['pose_input'] == 'per_robot'
+        self.per_robot = self.settings.pose_input == 'per_robot'
         self._make_assembler()
         self._init_rejections(('non_finite_output',))   # reported in diagnostics()
         self.latency_ns = collections.deque(maxlen=100_000)  # system clock - frame stamp
@@ -147,14 +140,13 @@ class ControllerNode(CheckedParameters, InputRejections, Node):
         self.get_logger().info(
             f'{n} robots, scheme {self.backend.scheme}, input '
             f'{", ".join(self.pose_topics) if self.per_robot else tp.POSE_ARRAY}, velocity '
-            f'{v["velocity.source"]}')
+            f'{self.cfg.sensor.velocity_source}')
 
     def _subscribe_mocap(self):
         """Per-robot pose topics named by ``mocap.topic_pattern`` / ``mocap.bodies``
         (sensor-data QoS, source stamps kept), with the missing/late monitor."""
-        v = self.cfg.values
-        bodies = v.get('mocap.bodies') or self.robots
-        self.pose_topics = pose_topics(v['mocap.topic_pattern'], self.robots, bodies)
+        bodies = list(self.settings.mocap_bodies or self.robots)
+        self.pose_topics = pose_topics(self.settings.mocap_topic_pattern, self.robots, bodies)
         self.mocap = MocapMonitor(bodies)
         self.sub_pose = [self.create_subscription(
             PoseStamped, name, lambda msg, i=i: self._on_pose(i, msg), tp.SENSOR, raw=True)
@@ -165,13 +157,13 @@ class ControllerNode(CheckedParameters, InputRejections, Node):
         """``realtime.priority``: SCHED_FIFO for this process's threads (a warning if not
         permitted); ``realtime.gc``: the collector policy, applied last (after the set-up
         of the node, whose objects it freezes)."""
-        v = self.cfg.values
-        problem = set_fifo_priority(v['realtime.priority'])
+        priority = self.settings.realtime_priority
+        problem = set_fifo_priority(priority)
         if problem:
-            self.get_logger().warning(f'realtime.priority {v["realtime.priority"]}: '
-                                      f'{problem}; normal scheduling')
-        self.realtime_priority = 0 if problem else v['realtime.priority']
-        self.gc_policy = GcPolicy(v['realtime.gc'])
+            self.get_logger().warning(f'realtime.priority {priority}: {problem}; normal '
+                                      'scheduling')
+        self.realtime_priority = 0 if problem else priority
+        self.gc_policy = GcPolicy(self.settings.realtime_gc)
         self.gc_policy.apply()
 
     def destroy_node(self):
@@ -184,7 +176,7 @@ class ControllerNode(CheckedParameters, InputRejections, Node):
     def _make_torque_publishers(self):
         """``torque_output``: per-robot ``<robot>/wheel_torques`` and/or the fleet message
         ``formation/wheel_torques`` (one JointState per frame for all robots)."""
-        per_robot, fleet = tp.torque_mode(self.values['torque_output'], len(self.robots))
+        per_robot, fleet = tp.torque_mode(self.settings.torque_output, len(self.robots))
         self.pub_torque = [self.create_publisher(JointState, tp.robot_topic(r, tp.WHEEL_TORQUES),
                                                  tp.RELIABLE, **tp.QUIET_PUB)
                            for r in self.robots] if per_robot else []
@@ -226,7 +218,7 @@ class ControllerNode(CheckedParameters, InputRejections, Node):
             DiagnosticArray, tp.robot_topic(r, tp.DRIVER_STATUS),
             lambda msg, i=i: self._on_driver_status(i, msg), tp.HEARTBEAT, **tp.QUIET_SUB)
             for i, r in enumerate(self.robots)]
-        period = max(self.cfg.control_period, self.values['pose_timeout'] / 4)
+        period = max(self.cfg.control_period, self.settings.pose_timeout / 4)
         self.check_timer = None if self.external_clock else self.create_timer(period,
                                                                               self._check)
 
@@ -258,7 +250,7 @@ class ControllerNode(CheckedParameters, InputRejections, Node):
         if not self._remote_driver and not self.missing:
             return      # no driver outside this process ever seen: none can be missing
         late = time.monotonic_ns() - self.driver_last_ns > \
-            int(self.values['driver_timeout'] * 1e9)
+            int(self.settings.driver_timeout * 1e9)
         watched = self.driver_seen & ~self.driver_local & late
         missing = [r for r, w in zip(self.robots, watched) if w]
         if missing != self.missing:
@@ -282,15 +274,15 @@ class ControllerNode(CheckedParameters, InputRejections, Node):
         if self.last_frame_ns is None:
             return
         age = (now - self.last_frame_ns) * 1e-9
-        if age <= self.values['pose_timeout']:
+        if age <= self.settings.pose_timeout:
             return
         if not self.stale_input:
             self.stale_input = True
             self.stale_events += 1
             self.get_logger().error(f'no pose frame for {age * 1e3:.1f} ms (pose_timeout '
-                                    f'{self.values["pose_timeout"]:g} s): zero torque')
+                                    f'{self.settings.pose_timeout:g} s): zero torque')
         self._publish_zero(now)
-        period = 1e9 / self.values['diagnostics_rate']
+        period = 1e9 / self.settings.diagnostics_rate
         if self._last_stale_diag_ns is None or now - self._last_stale_diag_ns >= period - 1:
             self._last_stale_diag_ns = now
             self.publish_diagnostics(now, *self._last_xy)
@@ -303,8 +295,8 @@ class ControllerNode(CheckedParameters, InputRejections, Node):
     def _subscribe_odometry(self):
         """With ``velocity.source: plant``: every ``<robot>/odom`` or, ``velocity.topic``
         fleet, the one ``formation/wheel_states``; none otherwise."""
-        want = self.cfg.values['velocity.source'] == 'plant'
-        per_robot, _ = tp.torque_mode(self.values['velocity.topic'], len(self.robots))
+        want = self.cfg.sensor.velocity_source == 'plant'
+        per_robot, _ = tp.torque_mode(self.settings.velocity_topic, len(self.robots))
         if want and per_robot and not self.sub_odom:
             self.sub_odom = [self.create_subscription(
                 Odometry, tp.robot_topic(r, tp.ODOM), lambda msg, i=i: self._on_odom(i, msg),
@@ -331,36 +323,33 @@ class ControllerNode(CheckedParameters, InputRejections, Node):
                                                  limits=self.limits)
 
     def _make_assembler(self):
-        v = self.cfg.values
-        self.assembler_odom_sync = v['velocity.odom_sync']
+        st = self.settings
         self.latest_odom = {}     # velocity.odom_sync latest: robot index -> (stamp, v, w)
         self.assembler = FrameAssembler(
-            len(self.cfg.fleet.names), need_twist=v['velocity.source'] == 'plant' and
-            v['velocity.odom_sync'] == 'stamp',
-            tolerance_ns=int(round(v['sync_tolerance'] * 1e9)))
+            len(self.cfg.fleet.names), need_twist=self.cfg.sensor.velocity_source == 'plant'
+            and st.velocity_odom_sync == 'stamp',
+            tolerance_ns=int(round(st.sync_tolerance * 1e9)))
 
     # -- parameters -------------------------------------------------------------------------
     def _on_set_parameters(self, params):
         result, new, cfg = check_changes(self.values, params)
         if not result.successful:
             return result
-        if cfg.values['pose_input'] != self.values['pose_input']:
-            return type(result)(successful=False,
-                                reason='pose_input: applies at start only (restart the node)')
-        for key in ('mocap.topic_pattern', 'mocap.bodies'):
-            if cfg.values.get(key) != self.values.get(key):
+        for key in ('pose_input', 'mocap.topic_pattern', 'mocap.bodies'):
+            if new.get(key) != self.values.get(key):
                 return type(result)(successful=False,
                                     reason=f'{key}: applies at start only (restart the node)')
-        old_source = self.values['velocity.source']
-        input_changed = any(new.get(k) != self.values.get(k) for k in cv.INPUT_PARAMETERS)
-        self.values = new
+        old, settings = self.cfg.sensor, NodeSettings.from_values(new)
+        input_changed = any(new.get(k) != self.values.get(k) for k in INPUT_PARAMETERS)
+        resync = cfg.sensor.velocity_source != old.velocity_source or \
+            settings.velocity_odom_sync != self.settings.velocity_odom_sync or \
+            settings.sync_tolerance != self.settings.sync_tolerance
+        self.values, self.settings = new, settings
         if input_changed:
             self._make_input_codecs()
         self.cfg = cfg
         self.backend.reconfigure(cfg)
-        if cfg.values['velocity.source'] != old_source or \
-                cfg.values['velocity.odom_sync'] != self.assembler_odom_sync or \
-                cfg.values['sync_tolerance'] * 1e9 != self.assembler.tolerance_ns:
+        if resync:
             stale = self.assembler.stale
             self._make_assembler()
             self.assembler.stale = stale
@@ -434,7 +423,7 @@ class ControllerNode(CheckedParameters, InputRejections, Node):
             self._reject(tp.WHEEL_STATES, exc)
             return
         if not self.assembler.need_twist:      # velocity.odom_sync latest
-            if self.cfg.values['velocity.source'] == 'plant':
+            if self.cfg.sensor.velocity_source == 'plant':
                 latest = self.latest_odom
                 for i in range(len(self.robots)):
                     if i not in latest or stamp >= latest[i][0]:
@@ -445,7 +434,7 @@ class ControllerNode(CheckedParameters, InputRejections, Node):
     # -- control step -----------------------------------------------------------------------
     def _keep_latest_odom(self, i, msg):
         """``velocity.odom_sync: latest``: keep each robot's newest (stamp, v, w)."""
-        if self.cfg.values['velocity.source'] != 'plant':
+        if self.cfg.sensor.velocity_source != 'plant':
             return
         try:
             stamp, v, w = self._c_odom[i].decode_twist(msg)
@@ -471,7 +460,7 @@ class ControllerNode(CheckedParameters, InputRejections, Node):
 
     def _process(self, frame):
         if frame is not None and frame[4] is None and \
-                self.cfg.values['velocity.source'] == 'plant':
+                self.cfg.sensor.velocity_source == 'plant':
             frame = self._with_latest_odom(frame)
         if frame is None:
             return
@@ -506,7 +495,7 @@ class ControllerNode(CheckedParameters, InputRejections, Node):
         if energy.subscription_count() > 0:
             energy.publish(self._c_energy.encode(
                 (res.V, res.kappa_s, res.phi, res.dissipated)))
-        period = 1e9 / self.values['diagnostics_rate']
+        period = 1e9 / self.settings.diagnostics_rate
         if self._last_diag_ns is None or stamp - self._last_diag_ns >= period - 1:
             self._last_diag_ns = stamp
             # built from Python message objects (~0.5-1 ms with markers): only for listeners

@@ -60,7 +60,6 @@ from geometry_msgs.msg import TwistStamped
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool
 
-from pbc_formation.core.config import PARAMETERS
 from pbc_formation.core.errors import ConfigError
 from pbc_formation.core.params import Fleet, as_robot_array
 from pbc_formation.core.velocity_base import NominalIntegrator, limits_from_config
@@ -69,18 +68,11 @@ from pbc_formation.nodes import topics as tp
 from pbc_formation.nodes.backend import MotorModel
 from pbc_formation.nodes.rejections import InputRejections
 from pbc_formation.nodes.parameters import (CheckedParameters, check_changes,
-                                            declare_from_table, read_values, run_executable)
+                                            declare_from_table, run_executable)
+from pbc_formation.nodes.schema import DRIVER_PARAMETERS, FILE_PARAMETERS
 
 __all__ = ['DriverNode', 'DRIVER_PARAMETERS', 'main']
 
-# velocity mode (issue 7): the limits and the nominal model of this robot
-VELOCITY_PARAMETERS = ('driver.output', 'driver.max_speed', 'driver.max_yaw_rate',
-                       'driver.max_accel', 'driver.max_yaw_accel', 'mass', 'inertia',
-                       'com_offset', 'wheel_radius', 'half_track', 'uncertainty',
-                       'estimated_mass', 'estimated_inertia', 'estimated_theta')
-DRIVER_PARAMETERS = ('robots', 'gear_ratio', 'control_rate', 'wheel_torque_limit',
-                     'driver.torque_constant', 'driver.current_limit', 'driver.torque_limit',
-                     'driver.watchdog_periods', 'torque_input') + VELOCITY_PARAMETERS
 CMD_VEL = 'cmd_vel'
 
 
@@ -91,10 +83,10 @@ class DriverNode(CheckedParameters, InputRejections, Node):
         super().__init__(node_name, **kwargs)
         self.external_clock = external_clock   # in-process lock-step: time from tick()
         self._ext_ns = 0
-        declare_from_table(self, DRIVER_PARAMETERS, own=('robot',))
-        self.values = read_values(self, DRIVER_PARAMETERS)
+        self.values = declare_from_table(self, DRIVER_PARAMETERS, own=('robot',))
         if 'robots' not in self.values:
-            raise ConfigError('robots', None, f'required: {PARAMETERS["robots"].allowed()}')
+            raise ConfigError('robots', None,
+                              f'required: {FILE_PARAMETERS["robots"].allowed()}')
         default_robot = self.get_namespace().rstrip('/').rsplit('/', 1)[-1]
         self.robot = self.declare_parameter(
             'robot', default_robot, ParameterDescriptor(
@@ -125,7 +117,7 @@ class DriverNode(CheckedParameters, InputRejections, Node):
                                               **tp.QUIET_PUB)
         self.sub_estop = self.create_subscription(Bool, self.estop_name, self._on_estop,
                                                   tp.LATCHED)
-        self.period = 1.0 / self.values['control_rate']
+        self.period = 1.0 / self.values['control_rate']     # read-only: fixed at start
         self._codec = cv.WheelCodec()     # CDR bytes in and out (convert's fast path)
         # checked every control period; the age test below does not rely on timer.reset()
         # (whose semantics differ between executors). With an external clock the owner
@@ -176,11 +168,11 @@ class DriverNode(CheckedParameters, InputRejections, Node):
             return
         self._apply(stamp, tau_l, tau_r)
 
-    def _timeout(self) -> float:
-        return self.values['driver.watchdog_periods'] / self.values['control_rate']
-
     def _make_model(self):
+        """The motor model, the watchdog's timeout and (velocity mode) the integrator, from
+        the typed values: built at start and on a change, read by every callback."""
         v = self.values
+        self.timeout_s = v['driver.watchdog_periods'] / v['control_rate']
         gear = as_robot_array('gear_ratio', v['gear_ratio'] if len(v['gear_ratio']) > 1
                               else v['gear_ratio'][0], len(v['robots']), positive=True)
         self.model = MotorModel(gear[self.index], v['driver.torque_constant'],
@@ -204,7 +196,8 @@ class DriverNode(CheckedParameters, InputRejections, Node):
         for name in ('mass', 'inertia', 'com_offset'):
             if name not in v:
                 raise ConfigError(name, None, 'required with driver.output: velocity (the '
-                                  'nominal model of the robot): ' + PARAMETERS[name].allowed())
+                                  'nominal model of the robot): ' +
+                                  FILE_PARAMETERS[name].allowed())
         per = {k: (v[k][0] if len(v[k]) == 1 else v[k]) for k in
                ('wheel_radius', 'half_track', 'gear_ratio')}
         fleet = Fleet(names=tuple(v['robots']), mass=v['mass'], inertia=v['inertia'],
@@ -304,7 +297,7 @@ class DriverNode(CheckedParameters, InputRejections, Node):
         if self.last_valid is None:
             return
         age = (self._now_ns() - self.last_valid) * 1e-9
-        if age <= self._timeout() + 1e-9:
+        if age <= self.timeout_s + 1e-9:
             return
         if not self.zeroed:
             self.get_logger().warning(

@@ -1,4 +1,6 @@
-"""ROS parameters of the nodes, generated from :data:`pbc_formation.core.config.PARAMETERS`.
+"""ROS parameters of the nodes, declared from the whole table
+:data:`pbc_formation.nodes.schema.FILE_PARAMETERS` (the core's scenario parameters and the
+nodes' own), each value checked once by :func:`pbc_formation.core.config.parse_parameters`.
 
 Where the values come from, lowest priority first:
 
@@ -17,14 +19,18 @@ parameter is converted to float before the parameter is declared, as
 :class:`ParameterDescriptor` (description with unit and allowed values, a
 ``FloatingPointRange``/``IntegerRange`` when both bounds are finite, ``read_only`` for
 structure). Optional parameters without a default are declared typed but unset.
+:func:`declare_from_table` returns the typed values it declared: the node reads them, not
+the parameters back.
 
-At run time (``ros2 param set``, the ``SetParameters`` services) :class:`CheckedParameters`
-validates each table parameter before rclpy's own descriptor checks, so that every refusal
-names the parameter, the value and what is allowed (rclpy's type and read-only refusals name
-neither the value nor the allowed range): an undeclared name (with the closest declared
-one), a read-only one (with its current value), a value of the wrong type or out of range.
-An integer for a float parameter is converted, as in files. :func:`check_changes` then
-rebuilds the whole :class:`Config` (cross-parameter rules) in the node's on-set callback.
+At run time (``ros2 param set``, the ``SetParameters`` services, an in-process
+``set_parameters``) :class:`CheckedParameters` checks each table parameter
+(:func:`precheck`) before rclpy's own descriptor checks, so that every refusal names the
+parameter, the value and what is allowed (rclpy's type and read-only refusals name neither
+the value nor the allowed range): an undeclared name (with the closest declared one), a
+read-only one (with its current value), a value of the wrong type or out of range. An
+integer for a float parameter is converted, as in files. :func:`check_changes` then only
+rebuilds the whole :class:`Config` (cross-parameter rules) in the node's on-set callback;
+the values were checked once, by :func:`precheck`.
 """
 
 from __future__ import annotations
@@ -38,10 +44,11 @@ from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescr
 from rclpy.exceptions import ParameterUninitializedException
 from rclpy.parameter import Parameter
 
-from pbc_formation.core.config import PARAMETERS, Config, load_yaml_parameters, parse_parameters
+from pbc_formation.core.config import Config, load_yaml_parameters, parse_parameters
 from pbc_formation.core.errors import ConfigError
+from pbc_formation.nodes.schema import FILE_PARAMETERS
 
-__all__ = ['TYPES', 'descriptor', 'declare_from_table', 'read_values', 'check_changes',
+__all__ = ['TYPES', 'descriptor', 'declare_from_table', 'check_changes',
            'CONFIG_FILE', 'usage_requested', 'CheckedParameters', 'precheck', 'check_overrides',
            'check_ros_arguments']
 
@@ -84,96 +91,70 @@ def _to_ros(p, value):
     return value
 
 
-def check_overrides(node, own=()) -> None:
-    """Validate, as the CLI validates a ``--config`` file (:func:`parse_parameters`), every
-    parameter given to ``node`` (params files, ``-p``, ``parameter_overrides``): an unknown
-    name (with the closest known one) or a bad value raises :class:`ConfigError`, also for
-    table parameters this node does not use. ``own``: the node's parameters outside the
-    table (rclpy checks them when they are declared)."""
+def _given(node, own=()) -> dict:
+    """Every parameter given to ``node`` (params files, ``-p``, ``parameter_overrides``),
+    checked: an unknown name (with the closest known one) or a bad value raises
+    :class:`ConfigError`, also for table parameters this node does not use. ``own``: the
+    node's parameters outside the table (rclpy checks them when they are declared)."""
     overrides = getattr(node, '_parameter_overrides', {})
     skip = {CONFIG_FILE, *ROS_PARAMETERS, *own}
-    parse_parameters({name: _plain(prm.value) for name, prm in overrides.items()
-                      if name not in skip and not name.startswith('qos_overrides.')})
+    return parse_parameters({name: _plain(prm.value) for name, prm in overrides.items()
+                             if name not in skip and not name.startswith('qos_overrides.')},
+                            FILE_PARAMETERS)
 
 
-def declare_from_table(node, names, extra_defaults: dict | None = None, own=()) -> None:
-    """Declare ``names`` (keys of PARAMETERS) on ``node`` with descriptors (see module doc).
+def check_overrides(node, own=()) -> None:
+    """Validate, as the CLI validates a ``--config`` file (:func:`parse_parameters`), every
+    parameter given to ``node`` (see :func:`_given`)."""
+    _given(node, own)
 
-    Also declares ``config_file`` (read-only string). ``extra_defaults`` replace table
-    defaults (e.g. values a node needs that the table leaves unset). First, like the CLI,
-    every parameter given to the node and every parameter of its ``config_file`` must be a
-    known one with a valid value (:func:`check_overrides`; ``own``: the node's parameters
-    outside the table), else :class:`ConfigError`.
+
+def declare_from_table(node, names, own=()) -> dict:
+    """Declare ``names`` (keys of FILE_PARAMETERS) on ``node`` with descriptors (see module
+    doc) and return their typed values (those set). Also declares ``config_file``
+    (read-only string). First, like the CLI, every parameter given to the node and every
+    parameter of its ``config_file`` must be a known one with a valid value, checked once
+    (:func:`parse_parameters`; ``own``: the node's parameters outside the table), else
+    :class:`ConfigError`.
     """
-    overrides = getattr(node, '_parameter_overrides', {})
-    check_overrides(node, own)
+    given = _given(node, own)
     path = node.declare_parameter(
         CONFIG_FILE, '', ParameterDescriptor(
             description='optional ROS parameter YAML file; its values are the defaults of '
                         'the other parameters (overrides win)', read_only=True)).value
     from_file = {}
-    if path:
-        from_file = load_yaml_parameters(path, node.get_fully_qualified_name())
-        parse_parameters(from_file)      # as load_config: unknown names, bad values
-    defaults = dict(extra_defaults or {})
+    if path:        # as load_config: unknown names, bad values
+        from_file = parse_parameters(load_yaml_parameters(path, node.get_fully_qualified_name()),
+                                     FILE_PARAMETERS)
+    values = {}
     for name in names:
-        p = PARAMETERS[name]
-        value = p.default if name not in defaults else defaults[name]
-        if name in from_file:
-            value = p.check(from_file[name])
-        if name in overrides:
-            raw = overrides[name].value
-            if isinstance(raw, (list, tuple)) or hasattr(raw, 'tolist'):
-                raw = list(raw)
-            value = p.check(raw)   # ConfigError names the parameter, value and range
+        p = FILE_PARAMETERS[name]
+        value = given.get(name, from_file.get(name, p.default))
         desc = descriptor(p)
         if value is None:
             node.declare_parameter(name, TYPES[p.kind], desc, ignore_override=True)
-        else:
-            node.declare_parameter(name, _to_ros(p, value), desc, ignore_override=True)
-
-
-def read_values(node, names) -> dict:
-    """{name: typed value} of the declared ``names`` that are set."""
-    out = {}
-    for name in names:
-        try:
-            value = node.get_parameter(name).value
-        except ParameterUninitializedException:
             continue
-        if value is None:
-            continue
-        if isinstance(value, (list, tuple)) or hasattr(value, 'tolist'):
-            value = list(value)
-        out[name] = PARAMETERS[name].check(value)
-    return out
+        node.declare_parameter(name, _to_ros(p, value), desc, ignore_override=True)
+        values[name] = value
+    return values
 
 
 def check_changes(current: dict, params, build_config: bool = True):
-    """Validate a parameter change: (result, new_values, new_config or None).
+    """A parameter change: (result, new_values, new_config or None).
 
-    ``current``: the node's typed values; ``params``: the rclpy Parameters being set.
-    Each value is checked with ``Param.check``; with ``build_config`` the whole set is
-    rebuilt as a :class:`Config` (cross-parameter rules). Nothing is applied here.
+    ``current``: the node's typed values; ``params``: the rclpy Parameters being set, each
+    already checked and typed by :func:`precheck` (the one path of every set: the services
+    and ``set_parameters`` of :class:`CheckedParameters`). With ``build_config`` the whole
+    set is rebuilt as a :class:`Config` (cross-parameter rules). Nothing is applied here.
     """
     new = dict(current)
+    changed = [p for p in params if p.name in FILE_PARAMETERS]
+    for prm in changed:
+        new[prm.name] = _plain(prm.value)
     try:
-        for prm in params:
-            if prm.name not in PARAMETERS:
-                continue  # config_file, use_sim_time and node-specific parameters
-            if prm.type_ == Parameter.Type.NOT_SET:
-                raise ConfigError(prm.name, None, 'a value (parameters cannot be unset)')
-            value = prm.value
-            if isinstance(value, (list, tuple)) or hasattr(value, 'tolist'):
-                value = list(value)
-            new[prm.name] = PARAMETERS[prm.name].check(value)
-    except ConfigError as exc:
-        return SetParametersResult(successful=False, reason=str(exc)), None, None
-    try:
-        cfg = Config(dict(new)) if build_config else None
+        cfg = Config(dict(new), FILE_PARAMETERS) if build_config else None
     except ConfigError as exc:
         # a cross-parameter rule: name what was set, then the rule that failed
-        changed = [p for p in params if p.name in PARAMETERS]
         if len(changed) == 1 and changed[0].name != exc.name:
             prm = changed[0]
             reason = str(ConfigError(prm.name, new[prm.name],
@@ -200,7 +181,7 @@ def precheck(node, prm):
         hint = f' (did you mean {close[0]!r}?)' if close else ''
         return None, str(ConfigError(name, value, f'a parameter of node '
                                      f'{node.get_fully_qualified_name()}{hint}'))
-    p = PARAMETERS.get(name)
+    p = FILE_PARAMETERS.get(name)
     if node.describe_parameter(name).read_only:      # table structure, config_file, robot
         try:
             current = _plain(node.get_parameter(name).value)
@@ -214,7 +195,7 @@ def precheck(node, prm):
     if prm.type_ == Parameter.Type.NOT_SET:
         return None, str(ConfigError(name, None, 'a value (parameters cannot be unset)'))
     try:
-        checked = p.check(value)
+        checked = parse_parameters({name: value}, FILE_PARAMETERS)[name]
     except ConfigError as exc:
         return None, str(exc)
     return Parameter(name, TYPES[p.kind], _to_ros(p, checked)), None
@@ -222,7 +203,11 @@ def precheck(node, prm):
 
 class CheckedParameters:
     """Mixin for :class:`rclpy.node.Node` subclasses: :func:`precheck` every parameter of a
-    ``set_parameters_atomically`` call (the path of both parameter services) first."""
+    ``set_parameters_atomically`` call (the path of both parameter services) first, and of
+    ``set_parameters`` (in process), which then sets each parameter this way."""
+
+    def set_parameters(self, parameter_list):
+        return [self.set_parameters_atomically([prm]) for prm in parameter_list]
 
     def set_parameters_atomically(self, parameter_list):
         checked = []

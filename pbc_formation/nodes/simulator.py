@@ -63,7 +63,7 @@ from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
-from pbc_formation.core.config import PARAMETERS, Config
+from pbc_formation.core.config import Config
 from pbc_formation.core.textfmt import number, seconds
 from pbc_formation.nodes import convert as cv
 from pbc_formation.nodes import topics as tp
@@ -71,24 +71,12 @@ from pbc_formation.nodes.backend import PlantBackend
 from pbc_formation.nodes.mocap import pose_topics
 from pbc_formation.nodes.rejections import InputRejections
 from pbc_formation.nodes.parameters import (CheckedParameters, check_changes,
-                                            declare_from_table, read_values, run_executable)
+                                            declare_from_table, run_executable)
+from pbc_formation.nodes.schema import (FILE_PARAMETERS, SIMULATOR_LIVE, SIMULATOR_PARAMETERS,
+                                        NodeSettings)
 
 __all__ = ['SimulatorNode', 'SIMULATOR_PARAMETERS', 'main']
 
-FAULT_PARAMETERS = ('mocap.jitter', 'brake.damping')   # the simulator's fault models
-NODE_ONLY = {'pose_input', 'sync_tolerance', 'diagnostics_rate', 'mocap.latency',
-             'mocap.drop_rate', 'lockstep', 'lockstep_timeout', 'cmd_timeout',
-             'torque_output', 'torque_input', 'velocity.topic'} | \
-    {n for n in PARAMETERS if n.startswith(('driver.', 'input.', 'base.', 'realtime.'))} | \
-    set(FAULT_PARAMETERS) | {'pose_timeout', 'driver_timeout'}
-# the base the simulated robots have: torque (effort) or a velocity loop on cmd_vel (issue 7)
-VELOCITY_BASE_PARAMETERS = ('driver.output', 'base.bandwidth', 'base.torque_limit')
-SCENARIO_PARAMETERS = tuple(n for n in PARAMETERS if n not in NODE_ONLY)
-SIMULATOR_PARAMETERS = SCENARIO_PARAMETERS + ('mocap.latency', 'mocap.drop_rate', 'lockstep',
-                                              'lockstep_timeout', 'cmd_timeout') + \
-    VELOCITY_BASE_PARAMETERS + FAULT_PARAMETERS
-LIVE = frozenset({'mocap.position_noise', 'mocap.yaw_noise', 'cmd_timeout',
-                  'lockstep_timeout', 'brake.damping'})   # applied at once by a running node
 CMD_VEL = 'cmd_vel'   # velocity base input, geometry_msgs/TwistStamped (issue 7)
 START_SETTLE_S = 0.5   # wall time between "all endpoints matched" and frame 0 (auto start)
 
@@ -100,16 +88,16 @@ class SimulatorNode(CheckedParameters, InputRejections, Node):
         super().__init__(node_name, **kwargs)
         if self.get_parameter('use_sim_time').value:
             raise ValueError('simulator: use_sim_time must be false (it publishes /clock)')
-        declare_from_table(self, SIMULATOR_PARAMETERS)
-        self.values = read_values(self, SIMULATOR_PARAMETERS)
-        self.cfg = Config(dict(self.values))
-        v = self.cfg.values
-        latency = int(round(v['mocap.latency'] * v['control_rate']))
-        self.backend = PlantBackend(self.cfg, latency, v['mocap.drop_rate'], v['mocap.jitter'],
-                                    v['brake.damping'])
+        self.values = declare_from_table(self, SIMULATOR_PARAMETERS)
+        self.cfg = Config(dict(self.values), FILE_PARAMETERS)
+        self.settings = NodeSettings.from_values(self.values)
+        sensor, timing = self.cfg.sensor, self.cfg.timing
+        latency = int(round(sensor.latency * timing.control_rate))
+        self.backend = PlantBackend(self.cfg, latency, sensor.drop_rate, sensor.jitter,
+                                    self.cfg.actuator.brake_damping)
         self.robots = list(self.cfg.fleet.names)
         n = self.backend.n
-        self.lockstep = bool(v['lockstep'])
+        self.lockstep = self.settings.lockstep
         self.cmd_l = np.zeros(n)
         self.cmd_r = np.zeros(n)
         self.cmd_stamp = np.full(n, -1, dtype=np.int64)   # ns, -1: none yet
@@ -147,8 +135,9 @@ class SimulatorNode(CheckedParameters, InputRejections, Node):
                                                **tp.QUIET_PUB)
         self.pub_energy = self.create_publisher(Float64MultiArray, tp.SIM_ENERGY, tp.RELIABLE,
                                                 **tp.QUIET_PUB)
-        self.pose_topics = pose_topics(v['mocap.topic_pattern'], self.robots,
-                                       v.get('mocap.bodies'))   # as a mocap driver names them
+        bodies = self.settings.mocap_bodies
+        self.pose_topics = pose_topics(self.settings.mocap_topic_pattern, self.robots,
+                                       bodies and list(bodies))  # as a mocap driver names them
         self.pub_pose = [self.create_publisher(PoseStamped, name, tp.SENSOR, **tp.QUIET_PUB)
                          for name in self.pose_topics]
         self.pub_diag = self.create_publisher(DiagnosticArray, tp.DIAGNOSTICS, tp.RELIABLE,
@@ -163,7 +152,7 @@ class SimulatorNode(CheckedParameters, InputRejections, Node):
         self.sub_theta = self.create_subscription(Float64MultiArray, tp.THETA_HAT,
                                                   self._on_theta_hat, tp.RELIABLE,
                                                   raw=True, **tp.QUIET_SUB)
-        self.velocity_base = v['driver.output'] == 'velocity'
+        self.velocity_base = self.cfg.actuator.output == 'velocity'
         if self.velocity_base:
             self._subscribe_cmd_vel()
         else:
@@ -180,23 +169,23 @@ class SimulatorNode(CheckedParameters, InputRejections, Node):
                                            clock=self._steady)
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.get_logger().info(
-            f'{n} robots, scheme {self.backend.scheme}, {v["control_rate"]:g} Hz, '
-            f'{"lock-step" if self.lockstep else "real-time"}, duration {v["duration"]:g} s')
+            f'{n} robots, scheme {self.backend.scheme}, {timing.control_rate:g} Hz, '
+            f'{"lock-step" if self.lockstep else "real-time"}, duration {timing.duration:g} s')
 
     # -- parameters -------------------------------------------------------------------------
     def _on_set_parameters(self, params):
         result, new, cfg = check_changes(self.values, params)
         if result.successful:
-            fixed = sorted(k for k in new if k not in LIVE and new[k] != self.values.get(k))
+            fixed = sorted(k for k in new if k not in SIMULATOR_LIVE and
+                           new[k] != self.values.get(k))
             if fixed:
                 result.successful = False
                 result.reason = (f'{fixed[0]}: set at start only (--ros-args -p / a params '
-                                 f'file); live: {", ".join(sorted(LIVE))}')
+                                 f'file); live: {", ".join(sorted(SIMULATOR_LIVE))}')
                 return result
-            self.values = new
-            v = cfg.values
-            self.backend.set_noise(v['mocap.position_noise'], v['mocap.yaw_noise'])
-            self.backend.brake_damping = v['brake.damping']
+            self.values, self.settings = new, NodeSettings.from_values(new)
+            self.backend.set_noise(cfg.sensor.position_noise, cfg.sensor.yaw_noise)
+            self.backend.brake_damping = cfg.actuator.brake_damping
             self.cfg = cfg
         return result
 
@@ -312,12 +301,12 @@ class SimulatorNode(CheckedParameters, InputRejections, Node):
             return
         if self.finished or self.waiting_ns is None:
             return
-        if time.monotonic() - self.wait_since > self.values['lockstep_timeout']:
+        if time.monotonic() - self.wait_since > self.settings.lockstep_timeout:
             self.lockstep_timeouts += 1
             missing = [r for r, g in zip(self.robots, self.got) if not g]
             self.get_logger().warning(
                 f'lock-step: no command from {missing} for frame t = {self.backend.t:.4f} s '
-                f'within {self.values["lockstep_timeout"]:g} s; advancing with held commands',
+                f'within {self.settings.lockstep_timeout:g} s; advancing with held commands',
                 throttle_duration_sec=1.0)
             self._advance()
 
@@ -345,7 +334,7 @@ class SimulatorNode(CheckedParameters, InputRejections, Node):
             tau_l, tau_r = self.frame_l.copy(), self.frame_r.copy()
             return tau_l, tau_r, (tau_l == 0.0) & (tau_r == 0.0)
         age = (self._last_stamp - self.cmd_stamp) * 1e-9
-        fresh = (self.cmd_stamp >= 0) & (age <= self.values['cmd_timeout'])
+        fresh = (self.cmd_stamp >= 0) & (age <= self.settings.cmd_timeout)
         tau_l = np.where(fresh, self.cmd_l, 0.0)
         tau_r = np.where(fresh, self.cmd_r, 0.0)
         if self.lockstep:

@@ -1,8 +1,9 @@
 """Generated documentation: ``python -m pbc_formation.tools.docgen config`` prints
-docs/configuration.md, the reference of every parameter of
-:data:`pbc_formation.core.config.PARAMETERS` (meaning, unit, default, range) and of the
-shipped parameter files (their first comment line). ``test/test_docs.py`` fails when the
-committed file differs from this output. No rclpy: the core's table only.
+docs/configuration.md, the reference of every parameter a file may hold,
+:data:`pbc_formation.nodes.schema.FILE_PARAMETERS` (the core's table and the nodes' own:
+meaning, unit, default, range), and of the shipped parameter files (their first comment
+line). ``test/test_docs.py`` fails when the committed file differs from this output. No
+rclpy: the tables only.
 """
 
 from __future__ import annotations
@@ -11,6 +12,8 @@ import argparse
 import math
 from pathlib import Path
 import sys
+
+from pbc_formation.nodes.schema import FILE_PARAMETERS
 
 __all__ = ['configuration_markdown', 'main']
 
@@ -137,15 +140,14 @@ def _config_files(root: Path) -> list[str]:
 
 def configuration_markdown(root: Path = ROOT) -> str:
     """The text of docs/configuration.md."""
-    from pbc_formation.core.config import PARAMETERS
     lines = [_INTRO.format(command=COMMAND).rstrip('\n')]
     lines += _config_files(root)
     groups: dict[str, list] = {}
-    for p in PARAMETERS.values():
+    for p in FILE_PARAMETERS.values():
         prefix = p.name.split('.', 1)[0] if '.' in p.name else ''
         groups.setdefault(prefix if prefix in _SECTIONS else '', []).append(p)
     lines += ['', '## Parameters', '',
-              f'{len(PARAMETERS)} parameters, grouped by the first part of their name.']
+              f'{len(FILE_PARAMETERS)} parameters, grouped by the first part of their name.']
     for prefix, params in groups.items():
         lines += ['', f'### {_SECTIONS[prefix]}', '',
                   '| parameter | type | default | range | unit | meaning |',
