@@ -32,7 +32,7 @@ from pbc_formation.core.noise import widen_for_noise
 from pbc_formation.core.params import Estimates, Fleet, as_robot_array
 
 __all__ = ['Param', 'PARAMETERS', 'NODE_NAMES', 'Config', 'Timing', 'Sensor', 'Actuator',
-           'load_config', 'parse_parameters',
+           'load_config', 'parse_parameters', 'fleet_from_values', 'estimates_from_values',
            'load_yaml_parameters', 'read_yaml', 'check_fleet_size', 'fleet_bytes',
            'max_robots', 'MAX_ROBOTS', 'TIME_VARYING', 'SWITCHING']
 
@@ -655,6 +655,26 @@ def load_yaml_parameters(path, node: str | None = None, option: str = '--config'
     return flat
 
 
+_BROADCAST = ('wheel_radius', 'half_track', 'gear_ratio')   # one value: every robot's
+
+
+def fleet_from_values(v: dict) -> Fleet:
+    """The :class:`Fleet` (true parameters) of validated values; a one-item list of
+    ``wheel_radius``, ``half_track`` or ``gear_ratio`` is every robot's value."""
+    per = {name: v[name][0] if name in _BROADCAST and len(v[name]) == 1 else v[name]
+           for name in ('mass', 'inertia', 'com_offset') + _BROADCAST}
+    return Fleet(names=tuple(v['robots']), **per)
+
+
+def estimates_from_values(fleet: Fleet, v: dict, uncertainty: float | None = None) -> Estimates:
+    """The controller's nominal parameters: ``estimated_*`` where given, else the true ones
+    scaled by U (``uncertainty``, default: the configured one) as ``uncertainty_scope``
+    says; new arrays on every call (a controller adapts its own)."""
+    return fleet.estimates(v['uncertainty'] if uncertainty is None else uncertainty,
+                           mass=v.get('estimated_mass'), inertia=v.get('estimated_inertia'),
+                           theta=v.get('estimated_theta'), scope=v['uncertainty_scope'])
+
+
 @dataclass(frozen=True)
 class Timing:
     """Rates and durations of a run, built once from the validated values."""
@@ -749,13 +769,7 @@ class Config:
                 raise ConfigError(name, None, f'required: {PARAMETERS[name].allowed()}')
         n = len(v['robots'])
         check_fleet_size(n, v['graph'], v.get('edges'), len(v['switching.headings']))
-        per = {}
-        for name in ('mass', 'inertia', 'com_offset', 'wheel_radius', 'half_track',
-                     'gear_ratio'):
-            val = v[name]
-            per[name] = val[0] if len(val) == 1 and name in (
-                'wheel_radius', 'half_track', 'gear_ratio') else val
-        self.fleet = Fleet(names=tuple(v['robots']), **per)
+        self.fleet = fleet_from_values(v)
         edges = edges_for(v['graph'], n, v.get('edges'))
         if v['graph'] != 'explicit' and 'edges' in v:
             raise ConfigError('edges', v['edges'], "only with graph: 'explicit'")
@@ -804,14 +818,9 @@ class Config:
         return self.timing.substeps
 
     def estimates(self, uncertainty: float | None = None) -> Estimates:
-        """Nominal parameters for ``uncertainty`` (default: the configured U); new arrays
-        on every call (a controller adapts its own)."""
-        v = self.values
-        u = v['uncertainty'] if uncertainty is None else uncertainty
-        return self.fleet.estimates(u, mass=v.get('estimated_mass'),
-                                    inertia=v.get('estimated_inertia'),
-                                    theta=v.get('estimated_theta'),
-                                    scope=v['uncertainty_scope'])
+        """Nominal parameters for ``uncertainty`` (default: the configured U):
+        :func:`estimates_from_values`."""
+        return estimates_from_values(self.fleet, self.values, uncertainty)
 
     def gains(self, scheme: str | None = None) -> Gains:
         """The :class:`Gains` of ``scheme`` (default: the configured scheme), built once."""

@@ -43,7 +43,8 @@ applies too), ``driver.torque_constant``, ``driver.current_limit``, ``driver.tor
 ``driver.watchdog_periods`` (live), ``torque_input`` (start-up only), ``robot`` (default: the
 last namespace token); velocity mode: ``driver.output`` (start-up only), ``driver.max_*``
 (live), the nominal model from ``mass``, ``inertia``, ``com_offset``, ``wheel_radius``,
-``half_track``, ``uncertainty``, ``estimated_*``.
+``half_track``, ``uncertainty``, ``uncertainty_scope``, ``estimated_*`` (the controller's
+nominal model, :func:`~pbc_formation.core.config.estimates_from_values`).
 """
 
 from __future__ import annotations
@@ -60,8 +61,9 @@ from geometry_msgs.msg import TwistStamped
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool
 
+from pbc_formation.core.config import estimates_from_values, fleet_from_values
 from pbc_formation.core.errors import ConfigError
-from pbc_formation.core.params import Fleet, as_robot_array
+from pbc_formation.core.params import as_robot_array
 from pbc_formation.core.velocity_base import NominalIntegrator, limits_from_config
 from pbc_formation.nodes import convert as cv
 from pbc_formation.nodes import topics as tp
@@ -198,13 +200,8 @@ class DriverNode(CheckedParameters, InputRejections, Node):
                 raise ConfigError(name, None, 'required with driver.output: velocity (the '
                                   'nominal model of the robot): ' +
                                   FILE_PARAMETERS[name].allowed())
-        per = {k: (v[k][0] if len(v[k]) == 1 else v[k]) for k in
-               ('wheel_radius', 'half_track', 'gear_ratio')}
-        fleet = Fleet(names=tuple(v['robots']), mass=v['mass'], inertia=v['inertia'],
-                      com_offset=v['com_offset'], **per)
-        est = fleet.estimates(v['uncertainty'], mass=v.get('estimated_mass'),
-                              inertia=v.get('estimated_inertia'),
-                              theta=v.get('estimated_theta'))
+        fleet = fleet_from_values(v)
+        est = estimates_from_values(fleet, v)
         i = self.index
         old = getattr(self, 'integrator', None)
         self.integrator = NominalIntegrator(est.mass[i], est.inertia[i], est.theta[i],

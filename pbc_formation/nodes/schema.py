@@ -150,4 +150,5 @@ DRIVER_PARAMETERS = (
     'driver.current_limit', 'driver.torque_limit', 'driver.watchdog_periods', 'torque_input',
     'driver.output', 'driver.max_speed', 'driver.max_yaw_rate', 'driver.max_accel',
     'driver.max_yaw_accel', 'mass', 'inertia', 'com_offset', 'wheel_radius', 'half_track',
-    'uncertainty', 'estimated_mass', 'estimated_inertia', 'estimated_theta')
+    'uncertainty', 'uncertainty_scope', 'estimated_mass', 'estimated_inertia',
+    'estimated_theta')

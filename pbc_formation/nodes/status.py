@@ -98,7 +98,7 @@ class StatusMonitor(Node):
     def _read_config(self) -> None:
         from rclpy.parameter import parameter_value_to_python
 
-        from pbc_formation.core.config import PARAMETERS, Config
+        from pbc_formation.core.config import PARAMETERS, Config, parse_parameters
         from pbc_formation.nodes.foxglove import remote_parameters, wait_future
         if not self._param_client.wait_for_services(timeout_sec=5.0):
             self._config_thread = None
@@ -114,8 +114,8 @@ class StatusMonitor(Node):
                     continue
                 if isinstance(value, (list, tuple)) or hasattr(value, 'tolist'):
                     value = list(value)
-                plain[name] = PARAMETERS[name].check(value)
-            cfg = Config(plain)
+                plain[name] = value
+            cfg = Config(parse_parameters(plain))
         except Exception:  # noqa: BLE001 -- not our controller, or not answering: unknown
             cfg = None
         with self._lock:
