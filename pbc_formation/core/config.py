@@ -669,8 +669,10 @@ def fleet_from_values(v: dict) -> Fleet:
 def estimates_from_values(fleet: Fleet, v: dict, uncertainty: float | None = None) -> Estimates:
     """The controller's nominal parameters: ``estimated_*`` where given, else the true ones
     scaled by U (``uncertainty``, default: the configured one) as ``uncertainty_scope``
-    says; new arrays on every call (a controller adapts its own)."""
-    return fleet.estimates(v['uncertainty'] if uncertainty is None else uncertainty,
+    says; new arrays on every call (a controller adapts its own). An explicit U is checked
+    as the parameter is (the configured one was, when it was read)."""
+    u = v['uncertainty'] if uncertainty is None else PARAMETERS['uncertainty'].check(uncertainty)
+    return fleet.estimates(u,
                            mass=v.get('estimated_mass'), inertia=v.get('estimated_inertia'),
                            theta=v.get('estimated_theta'), scope=v['uncertainty_scope'])
 

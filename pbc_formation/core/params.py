@@ -18,11 +18,11 @@ from pbc_formation.core.errors import ConfigError
 __all__ = ['Fleet', 'Estimates', 'as_robot_array']
 
 
-def as_robot_array(name: str, value, n: int, *, positive: bool = False,
-                   nonnegative: bool = False) -> np.ndarray:
-    """Return ``value`` as a float array of shape (n,), validated.
+def as_robot_array(name: str, value, n: int) -> np.ndarray:
+    """Return ``value`` as a float array of shape (n,): one finite number per robot.
 
-    A scalar is broadcast to every robot. Raises :class:`ConfigError` naming ``name``.
+    A scalar is broadcast to every robot. Raises :class:`ConfigError` naming ``name``. The
+    range of each value is the parameter's (``Param.check``, when the value was read).
     """
     try:
         arr = np.asarray(value, dtype=float)
@@ -34,10 +34,6 @@ def as_robot_array(name: str, value, n: int, *, positive: bool = False,
         raise ConfigError(name, value, f'a number or a list of {n} numbers (one per robot)')
     if not np.all(np.isfinite(arr)):
         raise ConfigError(name, value, 'finite numbers')
-    if positive and not np.all(arr > 0):
-        raise ConfigError(name, value, 'numbers > 0')
-    if nonnegative and not np.all(arr >= 0):
-        raise ConfigError(name, value, 'numbers >= 0')
     return arr
 
 
@@ -67,17 +63,9 @@ class Fleet:
             raise ConfigError('robots', dup, 'unique robot names')
         n = len(names)
         object.__setattr__(self, 'names', names)
-        object.__setattr__(self, 'mass', as_robot_array('mass', self.mass, n, positive=True))
-        object.__setattr__(self, 'inertia',
-                           as_robot_array('inertia', self.inertia, n, positive=True))
-        object.__setattr__(self, 'com_offset',
-                           as_robot_array('com_offset', self.com_offset, n, nonnegative=True))
-        object.__setattr__(self, 'wheel_radius',
-                           as_robot_array('wheel_radius', self.wheel_radius, n, positive=True))
-        object.__setattr__(self, 'half_track',
-                           as_robot_array('half_track', self.half_track, n, positive=True))
-        object.__setattr__(self, 'gear_ratio',
-                           as_robot_array('gear_ratio', self.gear_ratio, n, positive=True))
+        for field in ('mass', 'inertia', 'com_offset', 'wheel_radius', 'half_track',
+                      'gear_ratio'):
+            object.__setattr__(self, field, as_robot_array(field, getattr(self, field), n))
 
     @property
     def n(self) -> int:
@@ -98,17 +86,14 @@ class Fleet:
         exact); 'parameters': m, I and the offset d each by (1 - U), so that
         Theta_hat = m_hat d_hat = (1 - U)^2 Theta.
         """
-        u = float(uncertainty)
-        if not np.isfinite(u) or u >= 1.0 or u < -9.0:
-            raise ConfigError('uncertainty', uncertainty, 'a number in [-9, 1)')
-        f = 1.0 - u
-        m_hat = self.mass * f if mass is None else as_robot_array(
-            'estimated_mass', mass, self.n, positive=True)
-        i_hat = self.inertia * f if inertia is None else as_robot_array(
-            'estimated_inertia', inertia, self.n, positive=True)
+        f = 1.0 - float(uncertainty)    # U checked by the caller (the ``uncertainty`` Param)
+        n = self.n
+        m_hat = self.mass * f if mass is None else as_robot_array('estimated_mass', mass, n)
+        i_hat = self.inertia * f if inertia is None else as_robot_array('estimated_inertia',
+                                                                        inertia, n)
         f_theta = f * f if scope == 'parameters' else f
         th_hat = self.theta * f_theta if theta is None else as_robot_array(
-            'estimated_theta', theta, self.n)
+            'estimated_theta', theta, n)
         return Estimates(mass=m_hat, inertia=i_hat, theta=th_hat)
 
 

@@ -176,7 +176,7 @@ class DriverNode(CheckedParameters, InputRejections, Node):
         v = self.values
         self.timeout_s = v['driver.watchdog_periods'] / v['control_rate']
         gear = as_robot_array('gear_ratio', v['gear_ratio'] if len(v['gear_ratio']) > 1
-                              else v['gear_ratio'][0], len(v['robots']), positive=True)
+                              else v['gear_ratio'][0], len(v['robots']))
         self.model = MotorModel(gear[self.index], v['driver.torque_constant'],
                                 v['driver.current_limit'], v['driver.torque_limit'],
                                 v.get('wheel_torque_limit'))
@@ -191,7 +191,7 @@ class DriverNode(CheckedParameters, InputRejections, Node):
         n = len(v['robots'])
         for name in ('estimated_mass', 'estimated_inertia', 'estimated_theta'):
             if name in v:     # validated in both modes (one value per robot)
-                as_robot_array(name, v[name], n, positive=name != 'estimated_theta')
+                as_robot_array(name, v[name], n)
         if v['driver.output'] != 'velocity':
             self.integrator = None
             return
