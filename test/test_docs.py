@@ -383,9 +383,9 @@ def test_configuration_reference_is_current():
 
 
 def test_configuration_reference_lists_every_parameter():
-    from pbc_formation.core.config import PARAMETERS
+    from pbc_formation.nodes.schema import FILE_PARAMETERS    # the core's and the nodes'
     text = (ROOT / 'docs' / 'configuration.md').read_text()
-    for name, p in PARAMETERS.items():
+    for name, p in FILE_PARAMETERS.items():
         row = next((r for r in text.splitlines() if r.startswith(f'| `{name}` |')), None)
         assert row is not None, name
         assert p.description.replace('|', '\\|') in row, name
