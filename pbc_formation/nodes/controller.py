@@ -47,8 +47,9 @@ Parameters: the scenario table of :mod:`pbc_formation.core.config` plus ``pose_i
 ``sync_tolerance``, ``diagnostics_rate``, ``torque_output``, ``velocity.topic`` (start-up
 only), ``pose_timeout``, ``driver_timeout``, ``realtime.priority`` and ``realtime.gc``
 (start-up only; SCHED_FIFO for the process's threads and the garbage-collector policy,
-:mod:`pbc_formation.nodes.realtime`). A change goes through ``Param.check`` and a full
-:class:`~pbc_formation.core.config.Config` rebuild; an invalid one is rejected with the reason
+:mod:`pbc_formation.nodes.realtime`). A change is checked once
+(:mod:`pbc_formation.nodes.parameters`) and rebuilds the
+:class:`~pbc_formation.core.config.Config`; an invalid one is rejected with the reason
 and changes nothing; a valid one takes effect on the next control step (gains via
 ``Controller.set_gains``; a new ``scheme`` starts a new controller that keeps theta_hat).
 Structure (robots, masses, graph, shape, rates) is read-only.
