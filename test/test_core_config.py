@@ -212,3 +212,25 @@ def test_node_checks_each_value_once(ctx, monkeypatch):
         assert node.cfg.gains().k_s == 300.0
     finally:
         node.destroy_node()
+
+
+@pytest.mark.parametrize('scope', ['theta', 'parameters'])
+def test_driver_nominal_model_is_the_controllers(ctx, scope):
+    """The velocity-mode driver integrates with the controller's estimates (one builder,
+    estimates_from_values): uncertainty_scope included."""
+    from rclpy.parameter import Parameter
+
+    from pbc_formation.nodes.driver import DriverNode
+    vel = ROOT / 'config' / 'thesis_experiment_velocity.yaml'
+    cfg = load_config(vel, uncertainty_scope=scope)
+    drv = DriverNode(context=ctx, namespace='/small1', parameter_overrides=[
+        Parameter('config_file', value=str(vel)), Parameter('uncertainty_scope', value=scope)])
+    try:
+        i = cfg.fleet.names.index('small1')
+        est = cfg.estimates()
+        assert drv.integrator.theta == est.theta[i] and drv.integrator.mass == est.mass[i]
+        u = cfg.values['uncertainty']
+        f = (1 - u) ** 2 if scope == 'parameters' else 1 - u
+        assert drv.integrator.theta == pytest.approx(f * cfg.fleet.theta[i])
+    finally:
+        drv.destroy_node()
