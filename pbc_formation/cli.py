@@ -31,6 +31,7 @@ from pbc_formation.core.config import load_config
 from pbc_formation.core.scenario import simulate
 from pbc_formation.core.textfmt import number, seconds, signed
 from pbc_formation.core.velocity_base import simulate_velocity_batch
+from pbc_formation.nodes.schema import FILE_PARAMETERS
 
 __all__ = ['main', 'build_parser', 'recorder_main', 'replay_main', 'DDS_COMMANDS']
 
@@ -379,8 +380,8 @@ def _trace_from_result(result, cfg, index=0) -> dict:
 
 
 def _cmd_simulate(args) -> int:
-    cfg = load_config(args.config, scheme=args.scheme, uncertainty=args.uncertainty,
-                      seed=args.seed, duration=args.duration)
+    cfg = load_config(args.config, schema=FILE_PARAMETERS, scheme=args.scheme,
+                      uncertainty=args.uncertainty, seed=args.seed, duration=args.duration)
     if cfg.values['driver.output'] == 'velocity':   # velocity-controlled bases (issue 7)
         result = simulate_velocity_batch(cfg)
     else:

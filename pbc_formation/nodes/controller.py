@@ -47,8 +47,9 @@ Parameters: the scenario table of :mod:`pbc_formation.core.config` plus ``pose_i
 ``sync_tolerance``, ``diagnostics_rate``, ``torque_output``, ``velocity.topic`` (start-up
 only), ``pose_timeout``, ``driver_timeout``, ``realtime.priority`` and ``realtime.gc``
 (start-up only; SCHED_FIFO for the process's threads and the garbage-collector policy,
-:mod:`pbc_formation.nodes.realtime`). A change goes through ``Param.check`` and a full
-:class:`~pbc_formation.core.config.Config` rebuild; an invalid one is rejected with the reason
+:mod:`pbc_formation.nodes.realtime`). A change is checked once
+(:mod:`pbc_formation.nodes.parameters`) and rebuilds the
+:class:`~pbc_formation.core.config.Config`; an invalid one is rejected with the reason
 and changes nothing; a valid one takes effect on the next control step (gains via
 ``Controller.set_gains``; a new ``scheme`` starts a new controller that keeps theta_hat).
 Structure (robots, masses, graph, shape, rates) is read-only.
@@ -74,7 +75,7 @@ from visualization_msgs.msg import MarkerArray
 from pbc_formation.core.config import Config
 from pbc_formation.nodes.msgs.arrays import CTRL_ENERGY_FIELDS, ArrayCodec
 from pbc_formation.nodes.msgs.display import diagnostics_msg, formation_markers
-from pbc_formation.nodes.msgs.limits import INPUT_PARAMETERS, InputLimits, MessageError
+from pbc_formation.nodes.msgs.limits import InputLimits, MessageError
 from pbc_formation.nodes.msgs.odometry import OdometryCodec
 from pbc_formation.nodes.msgs.poses import PoseArrayCodec, PoseStampedCodec
 from pbc_formation.nodes.msgs.wheels import FleetWheelCodec, FleetWheelStateCodec, WheelCodec
@@ -82,20 +83,14 @@ from pbc_formation.nodes import topics as tp
 from pbc_formation.nodes.backend import ControllerBackend, FrameAssembler
 from pbc_formation.nodes.mocap import MocapMonitor, pose_topics
 from pbc_formation.nodes.parameters import (CheckedParameters, check_changes,
-                                            declare_from_table, read_values, run_executable)
+                                            declare_from_table, run_executable)
 from pbc_formation.nodes.realtime import GcPolicy, set_fifo_priority
 from pbc_formation.nodes.rejections import InputRejections
-from pbc_formation.nodes.simulator import SCENARIO_PARAMETERS
+from pbc_formation.nodes.schema import (CONTROLLER_PARAMETERS, FILE_PARAMETERS,
+                                        INPUT_PARAMETERS, NodeSettings)
 
 __all__ = ['ControllerNode', 'CONTROLLER_PARAMETERS', 'main']
 
-FAULT_PARAMETERS = ('pose_timeout', 'driver_timeout')
-REALTIME_PARAMETERS = ('realtime.priority', 'realtime.gc')
-CONTROLLER_PARAMETERS = SCENARIO_PARAMETERS + ('pose_input', 'sync_tolerance',
-                                               'diagnostics_rate',
-                                               'torque_output', 'velocity.topic') + \
-    INPUT_PARAMETERS + \
-    FAULT_PARAMETERS + REALTIME_PARAMETERS
 STATUS_NAME = 'pbc_formation/controller'
 
 
@@ -107,14 +102,13 @@ class ControllerNode(CheckedParameters, InputRejections, Node):
         super().__init__(node_name, **kwargs)
         self.external_clock = external_clock   # in-process lock-step: time from tick()
         self._ext_ns = 0
-        declare_from_table(self, CONTROLLER_PARAMETERS)
-        self.values = read_values(self, CONTROLLER_PARAMETERS)
-        self.cfg = Config(dict(self.values))
-        v = self.cfg.values
+        self.values = declare_from_table(self, CONTROLLER_PARAMETERS)
+        self.cfg = Config(dict(self.values), FILE_PARAMETERS)
+        self.settings = NodeSettings.from_values(self.values)
         self.backend = ControllerBackend(self.cfg)
         self.robots = list(self.cfg.fleet.names)
         n = len(self.robots)
-        self.per_robot = v['pose_input'] == 'per_robot'
+        self.per_robot = self.settings.pose_input == 'per_robot'
         self._make_assembler()
         self._init_rejections(('non_finite_output',))   # reported in diagnostics()
         # per processed frame (ints and floats: nothing for the garbage collector to track):
@@ -156,14 +150,13 @@ class ControllerNode(CheckedParameters, InputRejections, Node):
         self.get_logger().info(
             f'{n} robots, scheme {self.backend.scheme}, input '
             f'{", ".join(self.pose_topics) if self.per_robot else tp.POSE_ARRAY}, velocity '
-            f'{v["velocity.source"]}')
+            f'{self.cfg.sensor.velocity_source}')
 
     def _subscribe_mocap(self):
         """Per-robot pose topics named by ``mocap.topic_pattern`` / ``mocap.bodies``
         (sensor-data QoS, source stamps kept), with the missing/late monitor."""
-        v = self.cfg.values
-        bodies = v.get('mocap.bodies') or self.robots
-        self.pose_topics = pose_topics(v['mocap.topic_pattern'], self.robots, bodies)
+        bodies = list(self.settings.mocap_bodies or self.robots)
+        self.pose_topics = pose_topics(self.settings.mocap_topic_pattern, self.robots, bodies)
         self.mocap = MocapMonitor(bodies)
         self.sub_pose = [self.create_subscription(
             PoseStamped, name, lambda msg, i=i: self._on_pose(i, msg), tp.SENSOR, raw=True)
@@ -174,13 +167,13 @@ class ControllerNode(CheckedParameters, InputRejections, Node):
         """``realtime.priority``: SCHED_FIFO for this process's threads (a warning if not
         permitted); ``realtime.gc``: the collector policy, applied last (after the set-up
         of the node, whose objects it freezes)."""
-        v = self.cfg.values
-        problem = set_fifo_priority(v['realtime.priority'])
+        priority = self.settings.realtime_priority
+        problem = set_fifo_priority(priority)
         if problem:
-            self.get_logger().warning(f'realtime.priority {v["realtime.priority"]}: '
-                                      f'{problem}; normal scheduling')
-        self.realtime_priority = 0 if problem else v['realtime.priority']
-        self.gc_policy = GcPolicy(v['realtime.gc'])
+            self.get_logger().warning(f'realtime.priority {priority}: {problem}; normal '
+                                      'scheduling')
+        self.realtime_priority = 0 if problem else priority
+        self.gc_policy = GcPolicy(self.settings.realtime_gc)
         self.gc_policy.apply()
 
     def destroy_node(self):
@@ -193,10 +186,10 @@ class ControllerNode(CheckedParameters, InputRejections, Node):
     def _make_torque_publishers(self):
         """``torque_output``: per-robot ``<robot>/wheel_torques`` and/or the fleet message
         ``formation/wheel_torques`` (one JointState per frame for all robots)."""
-        per_robot, fleet = tp.torque_mode(self.values['torque_output'], len(self.robots))
+        per_robot, fleet = tp.torque_mode(self.settings.torque_output, len(self.robots))
         if per_robot and len(self.robots) > tp.PER_ROBOT_TORQUES_MAX:
             self.get_logger().warning(
-                f'torque_output {self.values["torque_output"]}: {len(self.robots)} per-robot '
+                f'torque_output {self.settings.torque_output}: {len(self.robots)} per-robot '
                 f'torque topics; above {tp.PER_ROBOT_TORQUES_MAX} robots they cost more than '
                 'the fleet message and cannot keep 240 Hz at 64 (docs/performance.md); '
                 'torque_output auto uses the fleet topic there')
@@ -241,7 +234,7 @@ class ControllerNode(CheckedParameters, InputRejections, Node):
             DiagnosticArray, tp.robot_topic(r, tp.DRIVER_STATUS),
             lambda msg, i=i: self._on_driver_status(i, msg), tp.HEARTBEAT, **tp.QUIET_SUB)
             for i, r in enumerate(self.robots)]
-        period = max(self.cfg.control_period, self.values['pose_timeout'] / 4)
+        period = max(self.cfg.control_period, self.settings.pose_timeout / 4)
         self.check_timer = None if self.external_clock else self.create_timer(period,
                                                                               self._check)
 
@@ -273,7 +266,7 @@ class ControllerNode(CheckedParameters, InputRejections, Node):
         if not self._remote_driver and not self.missing:
             return      # no driver outside this process ever seen: none can be missing
         late = time.monotonic_ns() - self.driver_last_ns > \
-            int(self.values['driver_timeout'] * 1e9)
+            int(self.settings.driver_timeout * 1e9)
         watched = self.driver_seen & ~self.driver_local & late
         missing = [r for r, w in zip(self.robots, watched) if w]
         if missing != self.missing:
@@ -297,15 +290,15 @@ class ControllerNode(CheckedParameters, InputRejections, Node):
         if self.last_frame_ns is None:
             return
         age = (now - self.last_frame_ns) * 1e-9
-        if age <= self.values['pose_timeout']:
+        if age <= self.settings.pose_timeout:
             return
         if not self.stale_input:
             self.stale_input = True
             self.stale_events += 1
             self.get_logger().error(f'no pose frame for {age * 1e3:.1f} ms (pose_timeout '
-                                    f'{self.values["pose_timeout"]:g} s): zero torque')
+                                    f'{self.settings.pose_timeout:g} s): zero torque')
         self._publish_zero(now)
-        period = 1e9 / self.values['diagnostics_rate']
+        period = 1e9 / self.settings.diagnostics_rate
         if self._last_stale_diag_ns is None or now - self._last_stale_diag_ns >= period - 1:
             self._last_stale_diag_ns = now
             self.publish_diagnostics(now, *self._last_xy)
@@ -318,8 +311,8 @@ class ControllerNode(CheckedParameters, InputRejections, Node):
     def _subscribe_odometry(self):
         """With ``velocity.source: plant``: every ``<robot>/odom`` or, ``velocity.topic``
         fleet, the one ``formation/wheel_states``; none otherwise."""
-        want = self.cfg.values['velocity.source'] == 'plant'
-        per_robot, _ = tp.torque_mode(self.values['velocity.topic'], len(self.robots))
+        want = self.cfg.sensor.velocity_source == 'plant'
+        per_robot, _ = tp.torque_mode(self.settings.velocity_topic, len(self.robots))
         if want and per_robot and not self.sub_odom:
             self.sub_odom = [self.create_subscription(
                 Odometry, tp.robot_topic(r, tp.ODOM), lambda msg, i=i: self._on_odom(i, msg),
@@ -346,36 +339,33 @@ class ControllerNode(CheckedParameters, InputRejections, Node):
                                               limits=self.limits)
 
     def _make_assembler(self):
-        v = self.cfg.values
-        self.assembler_odom_sync = v['velocity.odom_sync']
+        st = self.settings
         self.latest_odom = {}     # velocity.odom_sync latest: robot index -> (stamp, v, w)
         self.assembler = FrameAssembler(
-            len(self.cfg.fleet.names), need_twist=v['velocity.source'] == 'plant' and
-            v['velocity.odom_sync'] == 'stamp',
-            tolerance_ns=int(round(v['sync_tolerance'] * 1e9)))
+            len(self.cfg.fleet.names), need_twist=self.cfg.sensor.velocity_source == 'plant'
+            and st.velocity_odom_sync == 'stamp',
+            tolerance_ns=int(round(st.sync_tolerance * 1e9)))
 
     # -- parameters -------------------------------------------------------------------------
     def _on_set_parameters(self, params):
         result, new, cfg = check_changes(self.values, params)
         if not result.successful:
             return result
-        if cfg.values['pose_input'] != self.values['pose_input']:
-            return type(result)(successful=False,
-                                reason='pose_input: applies at start only (restart the node)')
-        for key in ('mocap.topic_pattern', 'mocap.bodies'):
-            if cfg.values.get(key) != self.values.get(key):
+        for key in ('pose_input', 'mocap.topic_pattern', 'mocap.bodies'):
+            if new.get(key) != self.values.get(key):
                 return type(result)(successful=False,
                                     reason=f'{key}: applies at start only (restart the node)')
-        old_source = self.values['velocity.source']
+        old, settings = self.cfg.sensor, NodeSettings.from_values(new)
         input_changed = any(new.get(k) != self.values.get(k) for k in INPUT_PARAMETERS)
-        self.values = new
+        resync = cfg.sensor.velocity_source != old.velocity_source or \
+            settings.velocity_odom_sync != self.settings.velocity_odom_sync or \
+            settings.sync_tolerance != self.settings.sync_tolerance
+        self.values, self.settings = new, settings
         if input_changed:
             self._make_input_codecs()
         self.cfg = cfg
         self.backend.reconfigure(cfg)
-        if cfg.values['velocity.source'] != old_source or \
-                cfg.values['velocity.odom_sync'] != self.assembler_odom_sync or \
-                cfg.values['sync_tolerance'] * 1e9 != self.assembler.tolerance_ns:
+        if resync:
             stale = self.assembler.stale
             self._make_assembler()
             self.assembler.stale = stale
@@ -449,7 +439,7 @@ class ControllerNode(CheckedParameters, InputRejections, Node):
             self._reject(tp.WHEEL_STATES, exc)
             return
         if not self.assembler.need_twist:      # velocity.odom_sync latest
-            if self.cfg.values['velocity.source'] == 'plant':
+            if self.cfg.sensor.velocity_source == 'plant':
                 latest = self.latest_odom
                 for i in range(len(self.robots)):
                     if i not in latest or stamp >= latest[i][0]:
@@ -460,7 +450,7 @@ class ControllerNode(CheckedParameters, InputRejections, Node):
     # -- control step -----------------------------------------------------------------------
     def _keep_latest_odom(self, i, msg):
         """``velocity.odom_sync: latest``: keep each robot's newest (stamp, v, w)."""
-        if self.cfg.values['velocity.source'] != 'plant':
+        if self.cfg.sensor.velocity_source != 'plant':
             return
         try:
             stamp, v, w = self._c_odom[i].decode_twist(msg)
@@ -486,7 +476,7 @@ class ControllerNode(CheckedParameters, InputRejections, Node):
 
     def _process(self, frame):
         if frame is not None and frame[4] is None and \
-                self.cfg.values['velocity.source'] == 'plant':
+                self.cfg.sensor.velocity_source == 'plant':
             frame = self._with_latest_odom(frame)
         if frame is None:
             return
@@ -523,7 +513,7 @@ class ControllerNode(CheckedParameters, InputRejections, Node):
         if energy.subscription_count() > 0:
             energy.publish(self._c_energy.encode(
                 (res.V, res.kappa_s, res.phi, res.dissipated)))
-        period = 1e9 / self.values['diagnostics_rate']
+        period = 1e9 / self.settings.diagnostics_rate
         if self._last_diag_ns is None or stamp - self._last_diag_ns >= period - 1:
             self._last_diag_ns = stamp
             # built from Python message objects (~0.5-1 ms with markers): only for listeners

@@ -43,7 +43,8 @@ applies too), ``driver.torque_constant``, ``driver.current_limit``, ``driver.tor
 ``driver.watchdog_periods`` (live), ``torque_input`` (start-up only), ``robot`` (default: the
 last namespace token); velocity mode: ``driver.output`` (start-up only), ``driver.max_*``
 (live), the nominal model from ``mass``, ``inertia``, ``com_offset``, ``wheel_radius``,
-``half_track``, ``uncertainty``, ``estimated_*``.
+``half_track``, ``uncertainty``, ``uncertainty_scope``, ``estimated_*`` (the controller's
+nominal model, :func:`~pbc_formation.core.config.estimates_from_values`).
 """
 
 from __future__ import annotations
@@ -60,9 +61,9 @@ from geometry_msgs.msg import TwistStamped
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool
 
-from pbc_formation.core.config import PARAMETERS
+from pbc_formation.core.config import estimates_from_values, fleet_from_values
 from pbc_formation.core.errors import ConfigError
-from pbc_formation.core.params import Fleet, as_robot_array
+from pbc_formation.core.params import as_robot_array
 from pbc_formation.core.velocity_base import NominalIntegrator, limits_from_config
 from pbc_formation.nodes.msgs.display import diagnostics_msg
 from pbc_formation.nodes.msgs.odometry import twist_stamped_msg
@@ -71,18 +72,11 @@ from pbc_formation.nodes import topics as tp
 from pbc_formation.nodes.backend import MotorModel
 from pbc_formation.nodes.rejections import InputRejections
 from pbc_formation.nodes.parameters import (CheckedParameters, check_changes,
-                                            declare_from_table, read_values, run_executable)
+                                            declare_from_table, run_executable)
+from pbc_formation.nodes.schema import DRIVER_PARAMETERS, FILE_PARAMETERS
 
 __all__ = ['DriverNode', 'DRIVER_PARAMETERS', 'main']
 
-# velocity mode (issue 7): the limits and the nominal model of this robot
-VELOCITY_PARAMETERS = ('driver.output', 'driver.max_speed', 'driver.max_yaw_rate',
-                       'driver.max_accel', 'driver.max_yaw_accel', 'mass', 'inertia',
-                       'com_offset', 'wheel_radius', 'half_track', 'uncertainty',
-                       'estimated_mass', 'estimated_inertia', 'estimated_theta')
-DRIVER_PARAMETERS = ('robots', 'gear_ratio', 'control_rate', 'wheel_torque_limit',
-                     'driver.torque_constant', 'driver.current_limit', 'driver.torque_limit',
-                     'driver.watchdog_periods', 'torque_input') + VELOCITY_PARAMETERS
 CMD_VEL = 'cmd_vel'
 
 
@@ -93,10 +87,10 @@ class DriverNode(CheckedParameters, InputRejections, Node):
         super().__init__(node_name, **kwargs)
         self.external_clock = external_clock   # in-process lock-step: time from tick()
         self._ext_ns = 0
-        declare_from_table(self, DRIVER_PARAMETERS, own=('robot',))
-        self.values = read_values(self, DRIVER_PARAMETERS)
+        self.values = declare_from_table(self, DRIVER_PARAMETERS, own=('robot',))
         if 'robots' not in self.values:
-            raise ConfigError('robots', None, f'required: {PARAMETERS["robots"].allowed()}')
+            raise ConfigError('robots', None,
+                              f'required: {FILE_PARAMETERS["robots"].allowed()}')
         default_robot = self.get_namespace().rstrip('/').rsplit('/', 1)[-1]
         self.robot = self.declare_parameter(
             'robot', default_robot, ParameterDescriptor(
@@ -127,7 +121,7 @@ class DriverNode(CheckedParameters, InputRejections, Node):
                                               **tp.QUIET_PUB)
         self.sub_estop = self.create_subscription(Bool, self.estop_name, self._on_estop,
                                                   tp.LATCHED)
-        self.period = 1.0 / self.values['control_rate']
+        self.period = 1.0 / self.values['control_rate']     # read-only: fixed at start
         self._codec = WheelCodec()     # CDR bytes in and out (nodes.msgs' fast path)
         # checked every control period; the age test below does not rely on timer.reset()
         # (whose semantics differ between executors). With an external clock the owner
@@ -178,13 +172,13 @@ class DriverNode(CheckedParameters, InputRejections, Node):
             return
         self._apply(stamp, tau_l, tau_r)
 
-    def _timeout(self) -> float:
-        return self.values['driver.watchdog_periods'] / self.values['control_rate']
-
     def _make_model(self):
+        """The motor model, the watchdog's timeout and (velocity mode) the integrator, from
+        the typed values: built at start and on a change, read by every callback."""
         v = self.values
+        self.timeout_s = v['driver.watchdog_periods'] / v['control_rate']
         gear = as_robot_array('gear_ratio', v['gear_ratio'] if len(v['gear_ratio']) > 1
-                              else v['gear_ratio'][0], len(v['robots']), positive=True)
+                              else v['gear_ratio'][0], len(v['robots']))
         self.model = MotorModel(gear[self.index], v['driver.torque_constant'],
                                 v['driver.current_limit'], v['driver.torque_limit'],
                                 v.get('wheel_torque_limit'))
@@ -199,21 +193,17 @@ class DriverNode(CheckedParameters, InputRejections, Node):
         n = len(v['robots'])
         for name in ('estimated_mass', 'estimated_inertia', 'estimated_theta'):
             if name in v:     # validated in both modes (one value per robot)
-                as_robot_array(name, v[name], n, positive=name != 'estimated_theta')
+                as_robot_array(name, v[name], n)
         if v['driver.output'] != 'velocity':
             self.integrator = None
             return
         for name in ('mass', 'inertia', 'com_offset'):
             if name not in v:
                 raise ConfigError(name, None, 'required with driver.output: velocity (the '
-                                  'nominal model of the robot): ' + PARAMETERS[name].allowed())
-        per = {k: (v[k][0] if len(v[k]) == 1 else v[k]) for k in
-               ('wheel_radius', 'half_track', 'gear_ratio')}
-        fleet = Fleet(names=tuple(v['robots']), mass=v['mass'], inertia=v['inertia'],
-                      com_offset=v['com_offset'], **per)
-        est = fleet.estimates(v['uncertainty'], mass=v.get('estimated_mass'),
-                              inertia=v.get('estimated_inertia'),
-                              theta=v.get('estimated_theta'))
+                                  'nominal model of the robot): ' +
+                                  FILE_PARAMETERS[name].allowed())
+        fleet = fleet_from_values(v)
+        est = estimates_from_values(fleet, v)
         i = self.index
         old = getattr(self, 'integrator', None)
         self.integrator = NominalIntegrator(est.mass[i], est.inertia[i], est.theta[i],
@@ -306,7 +296,7 @@ class DriverNode(CheckedParameters, InputRejections, Node):
         if self.last_valid is None:
             return
         age = (self._now_ns() - self.last_valid) * 1e-9
-        if age <= self._timeout() + 1e-9:
+        if age <= self.timeout_s + 1e-9:
             return
         if not self.zeroed:
             self.get_logger().warning(

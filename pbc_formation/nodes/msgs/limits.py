@@ -7,6 +7,7 @@ import math
 from math import isfinite
 
 from pbc_formation import PbcError
+from pbc_formation.nodes.schema import INPUT_PARAMETERS
 
 __all__ = ['MessageError', 'REJECT_REASONS', 'INPUT_PARAMETERS', 'InputLimits', 'WORLD_FRAME',
            'checked_stamp', 'checked_pose', 'check_frame', 'checked_twist', 'checked_finite',
@@ -16,8 +17,6 @@ WORLD_FRAME = 'world'
 # Why an input message was rejected (the per-reason counters of the nodes' diagnostics).
 REJECT_REASONS = ('malformed', 'non_finite', 'out_of_range', 'quaternion', 'frame_id',
                   'out_of_order', 'future')
-INPUT_PARAMETERS = ('input.frame_id', 'input.max_position', 'input.max_speed',
-                    'input.max_yaw_rate', 'input.quaternion_tolerance', 'input.max_future')
 UNIT_NORM = 1e-12       # |q| this close to 1 is used as it is (bit for bit as before)
 
 
