@@ -18,6 +18,7 @@ VPY := $(VENV)/bin/python
 STAMP := $(VENV)/.stamp
 PIP_FLAGS := -q --disable-pip-version-check
 PYTEST_ARGS ?=
+TEST_WORKERS ?= 2
 LOCK_VENV := build/lock-venv
 
 # The domain is the user's ROS_DOMAIN_ID, else 1..100 from the PID. DDS stays on this host:
@@ -51,9 +52,10 @@ demo: venv
 	@echo "bag: out/demo_bag  plots: out/plots/"
 
 # ROS_DOMAIN_ID: the user's if set, else 1..100 from this shell's PID, so that concurrent
-# runs on one machine do not discover each other's nodes.
+# runs on one machine do not discover each other's nodes. Two pytest-xdist workers (one per
+# core; TEST_WORKERS=1 for one), a test file per worker, each on its own domain (conftest).
 test: venv
-	$(ROS_ENV) $(VPY) -m pytest -q test $(PYTEST_ARGS)
+	$(ROS_ENV) $(VPY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile --durations=15 test $(PYTEST_ARGS)
 
 bench: venv
 	@if [ -d benchmarks ]; then $(VPY) -m benchmarks; else echo 'no benchmarks'; fi

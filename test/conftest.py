@@ -4,7 +4,8 @@ This runs when pytest loads the conftest, before any test module (and so before 
 imported: the middleware reads these variables when a context is initialised.
 
 - ``ROS_DOMAIN_ID``: kept if set (``make test`` sets one per run), else 1..100 from this
-  process id, so that concurrent test runs on one machine do not discover each other.
+  process id, so that concurrent test runs on one machine do not discover each other; each
+  pytest-xdist worker after the first moves it by 100.
 - DDS on this host only, whatever the user set: the policy of every entry point
   (:func:`pbc_formation.nodes.dds.apply_policy`, forced: ``ROS_AUTOMATIC_DISCOVERY_RANGE=
   LOCALHOST``, the host-only Fast DDS profile, no ``ROS_STATIC_PEERS``); tests that need
@@ -25,6 +26,12 @@ _DEFAULTS = {
 for _name, _value in _DEFAULTS.items():
     if not os.environ.get(_name):  # unset or empty
         os.environ[_name] = _value
+# pytest-xdist workers (`make test` runs two): worker k > 0 moves k * 100 domains up
+# (modulo the 0..232 Fast DDS allows), so that parallel tests never discover each other.
+_WORKER = os.environ.get('PYTEST_XDIST_WORKER', 'gw0')
+if _WORKER.startswith('gw') and _WORKER[2:].isdigit() and int(_WORKER[2:]):
+    os.environ['ROS_DOMAIN_ID'] = str(
+        (int(os.environ['ROS_DOMAIN_ID']) + 100 * int(_WORKER[2:])) % 230 + 1)
 apply_policy(force=True)
 
 
