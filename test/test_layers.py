@@ -31,7 +31,8 @@ ALLOWED = {
     'bag': {'root', 'core', 'bag'},
     'nodes': {'root', 'core', 'bag', 'nodes'},
     'batch': {'root', 'core', 'batch'},
-    'tools': {'root', 'core', 'tools'},
+    # the docs generator lists every parameter of a file: core's and the nodes' (schema)
+    'tools': {'root', 'core', 'nodes', 'tools'},
     'face': {'root', 'core', 'bag', 'nodes', 'batch', 'face'},
 }
 # top-level modules the core may not import (ROS, bag formats, optional heavy libraries)
