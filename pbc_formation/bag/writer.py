@@ -3,14 +3,21 @@
 The MCAP file follows rosbag2's MCAP storage plugin: profile ``ros2``, schemas in ``ros2msg``
 encoding (flattened definitions, :mod:`pbc_formation.bag.schema`), messages in ``cdr``, channel
 metadata ``offered_qos_profiles`` and ``topic_type_hash``, a ``rosbag2`` metadata record with the
-serialized bag metadata at close, and uncompressed chunks with message indexes.
+serialized bag metadata at close, and uncompressed chunks with message indexes; schema and
+channel records precede the first chunk that uses them (outside chunks), and the summary
+repeats them with the statistics and the chunk and metadata indexes.
+
+Messages are encoded in batches (:meth:`BagWriter.write_many`: one ``struct.pack`` per message
+into the open chunk, ~1 us, the mcap library's ``add_message`` takes ~10 us), and
+:class:`WriterThread` runs a writer beside an executor: the executor's callbacks only append
+``(channel, log time, bytes)`` to a queue, the thread encodes, writes and fsyncs.
 
 Crash safety: the open chunk is finished, written, flushed and fsync-ed at least every
-``flush_period`` seconds (default 1 s) by :meth:`BagWriter.flush_if_due` (the recorder calls it
-from a timer; :meth:`BagWriter.write` calls it too), and whenever it exceeds ``chunk_size``. A
-killed writer therefore loses at most the last ``flush_period`` of data, and
-:func:`pbc_formation.bag.recover.recover_bag` rebuilds the index. Chunks are not compressed, so
-even a chunk cut in the middle gives back its complete messages.
+``flush_period`` seconds (default 1 s) by :meth:`BagWriter.flush_if_due` (the writer thread
+calls it every ``flush_period / 10``; :meth:`BagWriter.write` calls it too), and whenever it
+exceeds ``chunk_size``. A killed writer therefore loses at most the last ``flush_period`` of
+data, and :func:`pbc_formation.bag.recover.recover_bag` rebuilds the index. Chunks are not
+compressed, so even a chunk cut in the middle gives back its complete messages.
 
 ``metadata.yaml`` is written at open (provisional: no messages, ``custom_data`` key
 ``pbc_formation.state: recording``) and rewritten at close (``complete``).
@@ -18,23 +25,34 @@ even a chunk cut in the middle gives back its complete messages.
 
 from __future__ import annotations
 
+from collections import deque
 import os
 from pathlib import Path
+import struct
+import threading
 import time
 from typing import Iterable, Mapping
+import zlib
 
-from mcap.writer import CompressionType, Writer
+from mcap.data_stream import RecordBuilder
+from mcap.records import (Channel, Chunk, ChunkIndex, DataEnd, Footer, Header, Metadata,
+                          MetadataIndex, Schema, Statistics, SummaryOffset)
+from mcap.opcode import Opcode
 import yaml
 
 from pbc_formation.bag.errors import BagError
 from pbc_formation.bag.schema import message_definition, type_hash
 
-__all__ = ['BagWriter', 'qos_dict', 'METADATA_NAME', 'write_metadata_yaml']
+__all__ = ['BagWriter', 'WriterThread', 'qos_dict', 'METADATA_NAME', 'write_metadata_yaml']
 
 #: Name of the MCAP metadata record holding the run information.
 METADATA_NAME = 'pbc_formation'
 _INFINITE = {'sec': 9223372036, 'nsec': 854775807}
 _ZERO = {'sec': 0, 'nsec': 0}
+_MAGIC = b'\x89MCAP0\r\n'
+#: a message record's opcode, length, channel id, sequence, log and publish time (31 bytes)
+_MESSAGE = struct.Struct('<BQHIQQ')
+_MESSAGE_FIXED = _MESSAGE.size - 9
 
 
 def qos_dict(reliability: str = 'reliable', durability: str = 'volatile',
@@ -88,8 +106,16 @@ def write_metadata_yaml(directory: Path, metadata: dict) -> None:
     os.replace(tmp, path)
 
 
+def _record(record) -> bytes:
+    """One MCAP record (an :mod:`mcap.records` object) as bytes."""
+    builder = RecordBuilder()
+    record.write(builder)
+    return builder.end()
+
+
 class BagWriter:
-    """Writes a rosbag2 (MCAP storage) bag directory.
+    """Writes a rosbag2 (MCAP storage) bag directory; not thread-safe (see
+    :class:`WriterThread`).
 
     :param path: the bag directory; created, must not exist or be empty.
     :param run_info: string map stored as MCAP metadata ``pbc_formation`` and as
@@ -110,20 +136,31 @@ class BagWriter:
         self.flush_period = float(flush_period)
         self._clock = clock
         self._fh = None
-        self._mcap: Writer | None = None
-        self._schemas: dict[str, int] = {}
+        self._schemas: dict[str, Schema] = {}
         self._topics: dict[str, dict] = {}
+        self._channels: list[Channel] = []
+        self._seq = [0]                 # messages per channel id (ids from 1)
+        self._out: list[bytes] = []     # records not yet written to the file
+        self._pos = 0                   # file offset after self._out
+        self._crc = 0                   # CRC of the data section so far
+        self._chunk: list[bytes] = []   # records of the open chunk
+        self._chunk_len = 0
+        self._chunk_index: dict[int, list] = {}     # channel id -> [log, offset, ...]
+        self._chunk_times = [0, 0]
+        self._chunk_indexes: list[ChunkIndex] = []
+        self._metadata_indexes: list[MetadataIndex] = []
         self._start: int | None = None
         self._end: int | None = None
         self._last_flush = 0.0
         self._dirty = False
+        self._open = False
         self._closed = False
 
     # -- lifecycle ---------------------------------------------------------------------------
 
     def open(self) -> 'BagWriter':
         """Create the directory, start the MCAP file and write a provisional metadata.yaml."""
-        if self._mcap is not None or self._closed:
+        if self._open or self._closed:
             return self
         if self.path.exists() and (not self.path.is_dir() or any(self.path.iterdir())):
             raise BagError(f'{self.path}: exists and is not an empty directory; choose a new '
@@ -133,15 +170,12 @@ class BagWriter:
             self._fh = open(self.path / self.file_name, 'wb')
         except OSError as exc:
             raise BagError(f'{self.path}: cannot create the bag: {exc.strerror}') from None
-        self._mcap = Writer(self._fh, chunk_size=self.chunk_size,
-                            compression=CompressionType.NONE)
-        self._mcap.start(profile='ros2', library='pbc_formation')
+        self._open = True
+        self._emit(_MAGIC + _record(Header(profile='ros2', library='pbc_formation')))
         if self.run_info:
-            self._mcap.add_metadata(METADATA_NAME, self.run_info)
-        self._fh.flush()
-        os.fsync(self._fh.fileno())
+            self._add_metadata(METADATA_NAME, self.run_info)
+        self.flush()
         write_metadata_yaml(self.path, self._yaml_metadata('recording'))
-        self._last_flush = self._clock()
         return self
 
     def __enter__(self) -> 'BagWriter':
@@ -152,18 +186,20 @@ class BagWriter:
 
     def close(self) -> None:
         """Finish the MCAP file (summary, index, footer) and write the final metadata.yaml."""
-        if self._closed or self._mcap is None:
+        if self._closed or not self._open:
             self._closed = True
             return
         self._closed = True
+        self._finish_chunk()
         info = self._yaml_metadata('complete')
-        self._mcap.add_metadata('rosbag2', {'serialized_metadata': yaml.safe_dump(
+        self._add_metadata('rosbag2', {'serialized_metadata': yaml.safe_dump(
             info['rosbag2_bagfile_information'], sort_keys=False)})
-        self._mcap.finish()
-        self._fh.flush()
+        self._emit(_record(DataEnd(data_section_crc=self._crc)))
+        self._emit(self._summary())
+        self._write_out()
         os.fsync(self._fh.fileno())
         self._fh.close()
-        self._mcap = None
+        self._open = False
         write_metadata_yaml(self.path, info)
 
     @property
@@ -172,8 +208,9 @@ class BagWriter:
 
     # -- writing -----------------------------------------------------------------------------
 
-    def add_topic(self, topic: str, msgtype: str, qos: Iterable[dict] = ()) -> None:
-        """Register ``topic`` of ``msgtype`` ('pkg/msg/Type') with its offered QoS profiles."""
+    def add_topic(self, topic: str, msgtype: str, qos: Iterable[dict] = ()) -> int:
+        """Register ``topic`` of ``msgtype`` ('pkg/msg/Type') with its offered QoS profiles;
+        returns its channel id (for :meth:`write_many`)."""
         self._check_open()
         if topic in self._topics:
             entry = self._topics[topic]
@@ -181,52 +218,84 @@ class BagWriter:
                 raise BagError(f'topic {topic}: type {msgtype} differs from the recorded '
                                f"{entry['type']}")
             entry['qos'].extend(q for q in qos if q not in entry['qos'])
-            return
-        if msgtype not in self._schemas:
-            self._schemas[msgtype] = self._mcap.register_schema(
-                name=msgtype, encoding='ros2msg',
+            return entry['channel']
+        schema = self._schemas.get(msgtype)
+        if schema is None:
+            schema = self._schemas[msgtype] = Schema(
+                id=len(self._schemas) + 1, name=msgtype, encoding='ros2msg',
                 data=message_definition(msgtype).encode())
+            self._emit(_record(schema))
         qos = list(qos)
         digest = type_hash(msgtype)
-        channel = self._mcap.register_channel(
-            topic=topic, message_encoding='cdr', schema_id=self._schemas[msgtype],
-            metadata={'offered_qos_profiles': yaml.safe_dump(qos, sort_keys=False),
-                      'topic_type_hash': digest})
+        channel = Channel(id=len(self._channels) + 1, topic=topic, message_encoding='cdr',
+                          schema_id=schema.id,
+                          metadata={'offered_qos_profiles': yaml.safe_dump(qos, sort_keys=False),
+                                    'topic_type_hash': digest})
+        self._channels.append(channel)
+        self._seq.append(0)
+        self._emit(_record(channel))
         self._topics[topic] = {'name': topic, 'type': msgtype, 'qos': qos, 'hash': digest,
-                               'count': 0, 'channel': channel}
+                               'channel': channel.id}
+        return channel.id
 
     def topic_type(self, topic: str) -> str:
         """The message type of a registered topic."""
         return self._topics[topic]['type']
 
-    def write(self, topic: str, data: bytes, log_time_ns: int,
-              publish_time_ns: int | None = None) -> None:
-        """Append one serialized (CDR) message of a registered topic."""
+    def write(self, topic: str, data: bytes, log_time_ns: int) -> None:
+        """Append one serialized (CDR) message of a registered topic (publish time = log
+        time), then :meth:`flush_if_due`."""
         self._check_open()
         entry = self._topics.get(topic)
         if entry is None:
             raise BagError(f'topic {topic} is not registered in {self.path}')
-        log_time_ns = int(log_time_ns)
-        self._mcap.add_message(channel_id=entry['channel'], log_time=log_time_ns,
-                               data=bytes(data), sequence=entry['count'],
-                               publish_time=log_time_ns if publish_time_ns is None
-                               else int(publish_time_ns))
-        entry['count'] += 1
-        if self._start is None or log_time_ns < self._start:
-            self._start = log_time_ns
-        if self._end is None or log_time_ns > self._end:
-            self._end = log_time_ns
-        self._dirty = True
+        self.write_many(((entry['channel'], int(log_time_ns), data),))
         self.flush_if_due()
+
+    def write_many(self, items: Iterable[tuple]) -> None:
+        """Append ``(channel id, log time [ns], CDR bytes)`` messages to the open chunk,
+        finishing a chunk whenever it exceeds ``chunk_size`` (no flush: see
+        :meth:`flush_if_due`)."""
+        self._check_open()
+        chunk, index, seq = self._chunk, self._chunk_index, self._seq
+        pos = self._chunk_len
+        lo, hi = self._chunk_times
+        pack, fixed, limit = _MESSAGE.pack, _MESSAGE_FIXED, self.chunk_size
+        empty = pos == 0
+        for cid, log, data in items:
+            n = seq[cid]
+            seq[cid] = n + 1
+            size = len(data)
+            chunk.append(pack(5, fixed + size, cid, n, log, log))
+            chunk.append(data)
+            entry = index.get(cid)
+            if entry is None:
+                entry = index[cid] = []
+            entry += (log, pos)
+            pos += 9 + fixed + size
+            if empty:
+                lo = hi = log
+                empty = False
+            elif log < lo:
+                lo = log
+            elif log > hi:
+                hi = log
+            if pos >= limit:
+                self._chunk_len, self._chunk_times = pos, [lo, hi]
+                self._finish_chunk()
+                chunk, index, pos, empty = self._chunk, self._chunk_index, 0, True
+        self._chunk_len, self._chunk_times = pos, [lo, hi]
+        if not empty:
+            self._dirty = True
 
     def flush_if_due(self, slack: float = 0.0) -> bool:
         """Flush if the last flush is ``flush_period - slack`` [s] old; True if it flushed.
 
         A caller polling every ``p`` seconds passes ``slack >= p`` so that the gap between
-        two flushes stays below ``flush_period`` (the recorder polls every period / 10 with
-        slack = period / 5: a flush at least every 0.9 period).
+        two flushes stays below ``flush_period`` (the writer thread polls every period / 10
+        with slack = period / 5: a flush at least every 0.9 period).
         """
-        if self._mcap is None or not self._dirty:
+        if not self._open or not (self._dirty or self._out):
             return False
         if self._clock() - self._last_flush < self.flush_period - slack:
             return False
@@ -234,26 +303,186 @@ class BagWriter:
         return True
 
     def flush(self) -> None:
-        """Finish the open chunk and push everything to the disk (flush and fsync)."""
-        if self._mcap is None:
+        """Finish the open chunk and push everything to the disk (write and fsync)."""
+        if not self._open:
             return
-        self._mcap.flush()
+        self._finish_chunk()
+        self._write_out()
         os.fsync(self._fh.fileno())
         self._last_flush = self._clock()
         self._dirty = False
+
+    # -- records -----------------------------------------------------------------------------
+
+    def _emit(self, data: bytes) -> None:
+        """Queue top-level record bytes for the file (after the records queued before)."""
+        self._out.append(data)
+        self._pos += len(data)
+        self._crc = zlib.crc32(data, self._crc)
+
+    def _write_out(self) -> None:
+        data = b''.join(self._out)
+        self._out = []
+        self._fh.write(data)
+        self._fh.flush()
+
+    def _finish_chunk(self) -> None:
+        """Close the open chunk: the chunk record, its message indexes, its chunk index."""
+        if not self._chunk_len:
+            return
+        records = b''.join(self._chunk)
+        lo, hi = self._chunk_times
+        start = self._pos
+        self._emit(_record(Chunk(compression='', data=records, message_start_time=lo,
+                                 message_end_time=hi, uncompressed_crc=zlib.crc32(records),
+                                 uncompressed_size=len(records))))
+        length = self._pos - start
+        offsets = {}
+        index_start = self._pos
+        for cid, flat in self._chunk_index.items():
+            offsets[cid] = self._pos
+            self._emit(struct.pack(f'<BQHI{len(flat)}Q', Opcode.MESSAGE_INDEX,
+                                   6 + 8 * len(flat), cid, 8 * len(flat), *flat))
+        self._chunk_indexes.append(ChunkIndex(
+            message_start_time=lo, message_end_time=hi, chunk_start_offset=start,
+            chunk_length=length, message_index_offsets=offsets,
+            message_index_length=self._pos - index_start, compression='',
+            compressed_size=len(records), uncompressed_size=len(records)))
+        self._start = lo if self._start is None else min(self._start, lo)
+        self._end = hi if self._end is None else max(self._end, hi)
+        self._chunk, self._chunk_len, self._chunk_index = [], 0, {}
+        self._chunk_times = [0, 0]
+
+    def _add_metadata(self, name: str, data: Mapping[str, str]) -> None:
+        record = _record(Metadata(name=name, metadata=dict(data)))
+        self._metadata_indexes.append(MetadataIndex(offset=self._pos, length=len(record),
+                                                    name=name))
+        self._emit(record)
+
+    def _summary(self) -> bytes:
+        """Summary section, summary offsets and footer (+ magic) for the file's end."""
+        start = self._pos
+        groups = [(Opcode.SCHEMA, list(self._schemas.values())),
+                  (Opcode.CHANNEL, self._channels),
+                  (Opcode.STATISTICS, [self._statistics()]),
+                  (Opcode.CHUNK_INDEX, self._chunk_indexes),
+                  (Opcode.METADATA_INDEX, self._metadata_indexes)]
+        parts, offsets, pos = [], [], start
+        for opcode, records in groups:
+            data = b''.join(_record(r) for r in records)
+            if data:
+                offsets.append(SummaryOffset(group_opcode=opcode, group_start=pos,
+                                             group_length=len(data)))
+                parts.append(data)
+                pos += len(data)
+        offset_start = pos
+        parts.extend(_record(o) for o in offsets)
+        summary = b''.join(parts)
+        crc = zlib.crc32(struct.pack('<BQQQ', Opcode.FOOTER, 20, start, offset_start),
+                         zlib.crc32(summary))
+        return summary + _record(Footer(summary_start=start, summary_offset_start=offset_start,
+                                        summary_crc=crc)) + _MAGIC
+
+    def _statistics(self) -> Statistics:
+        counts = {c.id: self._seq[c.id] for c in self._channels}
+        return Statistics(
+            message_count=sum(counts.values()), schema_count=len(self._schemas),
+            channel_count=len(self._channels), attachment_count=0,
+            metadata_count=len(self._metadata_indexes), chunk_count=len(self._chunk_indexes),
+            message_start_time=self._start or 0, message_end_time=self._end or 0,
+            channel_message_counts=counts)
 
     # -- introspection -----------------------------------------------------------------------
 
     @property
     def counts(self) -> dict[str, int]:
         """Messages written per topic."""
-        return {name: t['count'] for name, t in self._topics.items()}
+        return {name: self._seq[t['channel']] for name, t in self._topics.items()}
 
     def _check_open(self):
-        if self._mcap is None:
+        if not self._open:
             raise BagError(f'{self.path}: the bag is not open for writing')
 
     def _yaml_metadata(self, state: str) -> dict:
         custom = dict(self.run_info)
         custom['pbc_formation.state'] = state
-        return _metadata(self.file_name, self._topics.values(), self._start, self._end, custom)
+        topics = [dict(t, count=self._seq[t['channel']]) for t in self._topics.values()]
+        return _metadata(self.file_name, topics, self._start, self._end, custom)
+
+
+class WriterThread:
+    """A :class:`BagWriter` written from a thread of its own, beside an executor.
+
+    :meth:`put` (``deque.append`` of ``(channel id, log time [ns], CDR bytes)``; any thread,
+    no lock) is all a subscription callback does; the thread wakes every ``poll`` seconds
+    (default ``flush_period / 10``), encodes what is queued (:meth:`BagWriter.write_many`) and
+    flushes with slack ``2 * poll``, so data reaches the disk at least every ``flush_period``.
+    :meth:`add_topic` and :attr:`counts` take the lock the thread writes under. An error of
+    the thread (disk full) stops it and is kept in :attr:`error`; :meth:`close` raises it as a
+    :class:`BagError` after finishing what it can.
+    """
+
+    def __init__(self, writer: BagWriter, poll: float | None = None):
+        self.writer = writer
+        self.poll = float(poll if poll is not None else writer.flush_period / 10)
+        self._queue: deque = deque()
+        self.put = self._queue.append
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self.error: BaseException | None = None
+        self._thread = threading.Thread(target=self._run, name='bag-writer', daemon=True)
+        self._thread.start()
+
+    @property
+    def path(self) -> Path:
+        return self.writer.path
+
+    @property
+    def closed(self) -> bool:
+        return self.writer.closed
+
+    @property
+    def counts(self) -> dict[str, int]:
+        """Messages written per topic (queued ones once the thread has taken them)."""
+        with self._lock:
+            return self.writer.counts
+
+    def add_topic(self, topic: str, msgtype: str, qos: Iterable[dict] = ()) -> int:
+        with self._lock:
+            return self.writer.add_topic(topic, msgtype, qos)
+
+    def topic_type(self, topic: str) -> str:
+        with self._lock:
+            return self.writer.topic_type(topic)
+
+    def _drain(self) -> None:
+        """Encode what is queued and flush when due (under the lock)."""
+        queue = self._queue
+        with self._lock:
+            if not self.writer.closed:
+                self.writer.write_many([queue.popleft() for _ in range(len(queue))])
+                self.writer.flush_if_due(slack=2 * self.poll)
+
+    def _run(self) -> None:
+        try:
+            while not self._stop.wait(self.poll):
+                self._drain()
+        except Exception as exc:  # noqa: BLE001 - kept for close() and the recorder's log
+            self.error = exc
+
+    def close(self) -> None:
+        """Stop the thread, write what is queued, finish the bag (idempotent); a
+        :class:`BagError` if writing failed."""
+        self._stop.set()
+        self._thread.join()
+        error = self.error
+        try:
+            if error is None:
+                self._drain()
+            with self._lock:
+                self.writer.close()
+        except OSError as exc:
+            error = error or exc
+        if error is not None:
+            self.error = None
+            raise BagError(f'{self.writer.path}: writing the bag failed: {error}') from None

@@ -323,7 +323,8 @@ def run_suite(config, *, context=None, lockstep: bool = True, scheme=None, uncer
                                            'uncertainty': cfg.values['uncertainty'],
                                            'seed': cfg.values['seed'],
                                            'mode': 'lockstep' if lockstep else 'realtime',
-                                 'driver_output': cfg.values['driver.output']})
+                                 'driver_output': cfg.values['driver.output']},
+                                 tap=suite.nodes)    # at the publishers: no DDS hop in process
             suite.executor.add_node(suite.recorder)
             suite.nodes.append(suite.recorder)
         summary = suite.run()

@@ -7,17 +7,27 @@ recorded topic. Inputs: every topic of the suite (default; the graph is searched
 
 Messages are stored as they arrive, serialized (``raw=True`` subscriptions: no
 deserialize-reserialize), with log time = the node's clock (system time, or sim time with
-``use_sim_time``). QoS is matched to the publishers: best effort if any publisher is best
-effort, transient local if every publisher offers it; keep-last with a deep queue
-(``queue_depth``). The writer flushes and fsyncs at least every ``flush_period`` seconds, so a
-SIGKILL loses at most that much; SIGINT/SIGTERM finish the bag (:meth:`Recorder.close`).
+``use_sim_time``). A callback only appends ``(channel, log time, bytes)`` to the queue of a
+:class:`~pbc_formation.bag.writer.WriterThread`, which encodes, writes and fsyncs beside the
+executor. QoS is matched to the publishers: best effort if any publisher is best effort,
+transient local if every publisher offers it; keep-last with a deep queue (``queue_depth``).
+The writer flushes and fsyncs at least every ``flush_period`` seconds, so a SIGKILL loses at
+most that much; SIGINT/SIGTERM finish the bag (:meth:`Recorder.close`).
+
+In the same process as the nodes it records (``pbc-formation run --record``), ``tap=nodes``
+(:meth:`Recorder.tap`) takes their publishers' messages at the source instead: each publish
+(CDR bytes, or a message serialized once) is queued for the bag and published raw, and the
+topic is not subscribed (a DDS delivery to a subscription in the same process costs the
+executor ~15 us per message; the tap under 2 us). A tapped topic records the tapped
+publishers only (another process's publisher on it is not recorded).
 
 Parameters: ``output`` (string, bag directory, read-only), ``topics`` (string array; empty =
 the suite's topics), ``discovery_period`` [s], ``flush_period`` [s], ``queue_depth``.
 
 In-process use (bring-up)::
 
-    rec = Recorder(context=ctx, output='bags/run1', run_info={...}, topics=None)
+    rec = Recorder(context=ctx, output='bags/run1', run_info={...}, topics=None,
+                   tap=nodes)   # optional: nodes of this process, recorded at their publishers
     ...spin it with the other nodes...
     rec.close()
 """
@@ -36,10 +46,11 @@ from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescri
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy)
+from rclpy.serialization import serialize_message
 
 from pbc_formation.bag.runinfo import complete_run_info
 from pbc_formation.bag.schema import message_class
-from pbc_formation.bag.writer import BagWriter, qos_dict
+from pbc_formation.bag.writer import BagWriter, WriterThread, qos_dict
 from pbc_formation.nodes.parameters import check_overrides
 
 __all__ = ['Recorder', 'SUITE_TOPICS', 'is_suite_topic', 'subscription_qos', 'main']
@@ -96,6 +107,9 @@ def _policy_name(value) -> str:
     return getattr(value, 'name', str(value)).lower()
 
 
+#: a tapped publisher asks DDS for its subscription count at most this often [s]
+TAP_COUNT_PERIOD = 0.05
+
 RECORDER_PARAMETERS = ('output', 'topics', 'discovery_period', 'flush_period', 'queue_depth')
 
 
@@ -107,7 +121,8 @@ class Recorder(Node):
     """Records topics to a bag; see the module docstring."""
 
     def __init__(self, *, output: str | None = None, run_info: Mapping | None = None,
-                 topics: Iterable[str] | None = None, node_name: str = 'recorder', **kwargs):
+                 topics: Iterable[str] | None = None, tap: Iterable[Node] = (),
+                 node_name: str = 'recorder', **kwargs):
         super().__init__(node_name, **kwargs)
         check_overrides(self, own=RECORDER_PARAMETERS)   # unknown names, bad values: as the CLI
         self.declare_parameter('output', '', _descriptor(
@@ -131,48 +146,66 @@ class Recorder(Node):
             topics = [t for t in self.get_parameter('topics').value if t]
         self._wanted = ({self.resolve_topic_name(t) for t in topics} if topics else None)
         self._depth = int(self.get_parameter('queue_depth').value)
-        self._lock = threading.Lock()
         self._subs: dict[str, object] = {}
         self._sub_best_effort: dict[str, bool] = {}
+        self._tapped: set[str] = set()
         self.run_info = complete_run_info(run_info)
-        self.writer = BagWriter(output, run_info=self.run_info,
-                                flush_period=float(self.get_parameter('flush_period').value))
-        self.writer.open()
-        self.output = self.writer.path
+        bag = BagWriter(output, run_info=self.run_info,
+                        flush_period=float(self.get_parameter('flush_period').value))
+        bag.open()
+        #: the bag, written by its thread (:class:`~pbc_formation.bag.writer.WriterThread`)
+        self.writer = WriterThread(bag)
+        self.output = bag.path
+        if self.get_parameter('use_sim_time').value:
+            clock = self.get_clock()
+
+            def now() -> int:
+                return clock.now().nanoseconds
+        else:
+            now = time.time_ns   # = the node's ROS clock without sim time, 50x cheaper
+        self._now = now
+        self._live = [True]      # False once closed: the callbacks and taps queue nothing
+        self._error_logged = False
+        self.tap(tap)
         self._discover()
         self._discovery_timer = self.create_timer(
             float(self.get_parameter('discovery_period').value), self._discover)
-        self._flush_poll = self.writer.flush_period / 10
-        self._flush_timer = self.create_timer(self._flush_poll, self._flush)
         self.get_logger().info(f'recording to {self.output}')
 
     # -- graph -------------------------------------------------------------------------------
 
     @property
     def recorded_topics(self) -> list[str]:
-        """Topics subscribed so far (fully qualified)."""
-        return sorted(self._subs)
+        """Topics subscribed or tapped so far (fully qualified)."""
+        return sorted(self._tapped.union(self._subs))
 
     @property
     def counts(self) -> dict[str, int]:
-        """Messages recorded per topic."""
-        with self._lock:
-            return self.writer.counts
+        """Messages recorded per topic (written by the writer thread, every 0.1 s)."""
+        return self.writer.counts
+
+    def _wanted_topic(self, name: str, msgtype: str) -> bool:
+        if self._wanted is not None:
+            return name in self._wanted
+        return is_suite_topic(name, msgtype)
 
     def _discover(self) -> None:
         if self.writer.closed:
             return
+        if self.writer.error is not None and not self._error_logged:
+            self._error_logged = True
+            self.get_logger().error(f'{self.output}: writing the bag failed: '
+                                    f'{self.writer.error}')
         for name, types in self.get_topic_names_and_types():
+            if name in self._tapped:
+                continue
             if name in self._subs:
                 self._rematch(name)
                 continue
             if len(types) != 1:
                 continue
             msgtype = types[0]
-            if self._wanted is not None:
-                if name not in self._wanted:
-                    continue
-            elif not is_suite_topic(name, msgtype):
+            if not self._wanted_topic(name, msgtype):
                 continue
             pubs = self.get_publishers_info_by_topic(name)
             if not pubs:
@@ -195,45 +228,96 @@ class Recorder(Node):
     def _subscribe(self, name: str, msgtype: str, offered) -> None:
         qos = subscription_qos(offered, self._depth)
         self._sub_best_effort[name] = qos.reliability == ReliabilityPolicy.BEST_EFFORT
-        with self._lock:
-            self.writer.add_topic(name, msgtype, [
-                qos_dict(_policy_name(q.reliability), _policy_name(q.durability),
-                         _policy_name(q.history), q.depth) for q in offered])
-        writer = self.writer
-        lock = self._lock
-        if self.get_parameter('use_sim_time').value:
-            clock = self.get_clock()
+        cid = self._add_topic(name, msgtype, offered)
+        put, now, live = self.writer.put, self._now, self._live
 
-            def now() -> int:
-                return clock.now().nanoseconds
-        else:
-            now = time.time_ns   # = the node's ROS clock without sim time, 50x cheaper
-
-        def callback(data: bytes, topic=name):
-            stamp = now()
-            with lock:
-                if not writer.closed:
-                    writer.write(topic, data, stamp)
+        def callback(data: bytes):
+            if live[0]:
+                put((cid, now(), data))
 
         self._subs[name] = self.create_subscription(
             message_class(msgtype), name, callback, qos, raw=True)
         self.get_logger().debug(f'recording {name} [{msgtype}]')
 
-    def _flush(self) -> None:
-        with self._lock:
-            self.writer.flush_if_due(slack=2 * self._flush_poll)
+    def _add_topic(self, name: str, msgtype: str, offered) -> int:
+        return self.writer.add_topic(name, msgtype, [
+            qos_dict(_policy_name(q.reliability), _policy_name(q.durability),
+                     _policy_name(q.history), q.depth) for q in offered])
+
+    # -- in-process tap ----------------------------------------------------------------------
+
+    def tap(self, nodes: Iterable[Node]) -> list[str]:
+        """Record the recorded topics (``topics``, or the suite's) of these nodes (same
+        process) at their publishers; returns the topics tapped. Call before they publish
+        (a subscription discovery made to one of these topics is replaced).
+
+        A tapped rclpy ``Publisher`` gets an instance ``publish`` that queues the CDR bytes
+        (a message is serialized once) and publishes them raw while DDS counts a subscriber
+        (asked at most every :data:`TAP_COUNT_PERIOD`), and an attribute ``tap`` =
+        (that publish, a subscription count one more than DDS counts), which
+        :class:`~pbc_formation.nodes.topics.RawPublisher` (the nodes' per-frame path) uses:
+        nodes that publish only while someone subscribes publish to the bag too.
+        ``get_subscription_count`` stays the DDS count (the bring-up's discovery checks).
+        """
+        tapped = []
+        for node in nodes:
+            for pub in list(node.publishers):
+                name = pub.topic_name
+                msgtype = _type_name(pub.msg_type)
+                if 'tap' in vars(pub) or not self._wanted_topic(name, msgtype):
+                    continue
+                sub = self._subs.pop(name, None)     # found by discovery: tapped instead
+                if sub is not None:
+                    self.destroy_subscription(sub)
+                cid = self._add_topic(name, msgtype, [pub.qos_profile])
+                self._install_tap(pub, cid)
+                self._tapped.add(name)
+                tapped.append(name)
+        return tapped
+
+    def _install_tap(self, pub, cid: int) -> None:
+        put, now, live = self.writer.put, self._now, self._live
+        handle = pub.handle
+        raw, count = handle.publish_raw, handle.get_subscription_count
+        mono = time.monotonic
+        state = [0, 0.0]    # the DDS subscription count, when [s] to ask again
+
+        def dds_count() -> int:
+            t = mono()
+            if t >= state[1]:
+                state[0], state[1] = count(), t + TAP_COUNT_PERIOD
+            return state[0]
+
+        def publish(msg) -> None:
+            data = msg if isinstance(msg, bytes) else serialize_message(msg)
+            if live[0]:
+                put((cid, now(), data))
+            if dds_count():        # a DDS write to no reader costs as much as encoding
+                raw(data)
+
+        def subscription_count() -> int:
+            return dds_count() + 1
+
+        pub.publish = publish
+        pub.tap = (publish, subscription_count)
 
     # -- shutdown ----------------------------------------------------------------------------
 
     def close(self) -> dict[str, int]:
-        """Finish the bag (idempotent); returns the counts per topic."""
-        with self._lock:
-            self.writer.close()
-            return self.writer.counts
+        """Finish the bag (idempotent); returns the counts per topic. A
+        :class:`~pbc_formation.bag.errors.BagError` if writing failed."""
+        self._live[0] = False
+        self.writer.close()
+        return self.writer.counts
 
     def destroy_node(self):
         self.close()
         return super().destroy_node()
+
+
+def _type_name(cls) -> str:
+    """'pkg/msg/Type' of a generated rclpy message class."""
+    return f'{cls.__module__.split(".")[0]}/msg/{cls.__name__}'
 
 
 def make_executor(context):

@@ -116,9 +116,12 @@ class RawPublisher:
     def __init__(self, publisher):
         self.publisher = publisher
         handle = getattr(publisher, 'handle', None)
+        tap = None if handle is None else vars(publisher).get('tap')
         if handle is None:      # not an rclpy Publisher (a test's stand-in): its own methods
             self.publish = publisher.publish
             self.subscription_count = publisher.get_subscription_count
+        elif tap is not None:   # (publish, count) of an in-process recorder (nodes/recorder.py)
+            self.publish, self.subscription_count = tap
         else:
             self.publish = handle.publish_raw
             self.subscription_count = handle.get_subscription_count
