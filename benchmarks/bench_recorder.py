@@ -1,13 +1,28 @@
-"""Recorder throughput: the highest message rate it records without loss on this machine.
+"""Recorder and replay: throughput, the cost of ``run --record``, replay timekeeping.
 
-The recorder runs as its own process (``python -m pbc_formation.nodes.recorder``, as
+Rows (issue 18; the figures before it in ``previous``):
+
+* ``record/no-record`` (``part=lockstep``): ``run_suite`` lock-step, config/thesis_sim.yaml,
+  ``LOCKSTEP_S`` s, with and without ``record``, alternating in this one run, ``REPEATS``
+  pairs; real-time factors and process CPU time of each, and their ratio (target >= 0.85).
+* ``throughput`` (``part=throughput``): the highest loss-free rate of the recorder in its own
+  process (below).
+* ``replay`` (``part=replay``): a bag recorded as ``make demo`` does (lock-step, the config's
+  30 s) replayed whole at ``REPLAY_RATES`` in log time and at rate 1 with ``sim_time``
+  (no subscriber: the replayer's own timekeeping); wall time against the bag's duration /
+  rate (target within 2 %), lag (actual minus scheduled publish time) p50 / p99 / max
+  (target p99 < 2 ms at rate 1).
+
+Throughput: the recorder runs as its own process (``python -m pbc_formation.nodes.recorder``, as
 ``ros2 run pbc_formation recorder`` would); this process publishes pre-serialized
-geometry_msgs/PoseStamped messages (raw bytes, reliable, keep-last 1000) on ``TOPICS`` topics,
+geometry_msgs/PoseStamped messages (raw bytes through the publisher handle, as the suite's nodes
+do; reliable, keep-last 1000) on ``TOPICS`` topics,
 round-robin, at a target total rate for ``SECONDS`` s, waits, stops the recorder with SIGINT and
 counts the bag. A rate is loss-free when the bag holds every published message.
 
 Environment: ``PBC_BENCH_SMOKE=1`` runs one short low rate (for the test suite);
-``PBC_BENCH_RATES`` (comma-separated msg/s) and ``PBC_BENCH_SECONDS`` override the sweep.
+``PBC_BENCH_RATES`` (comma-separated msg/s) and ``PBC_BENCH_SECONDS`` override the sweep;
+``PBC_BENCH_PARTS`` (comma-separated: lockstep, throughput, replay) selects row groups.
 """
 
 from __future__ import annotations
@@ -21,8 +36,18 @@ import tempfile
 import time
 
 TOPICS = 4
-RATES = (1000, 2000, 5000, 7500, 10000, 15000, 20000)
+RATES = (5000, 10000, 20000, 30000, 40000, 50000, 60000)
 SECONDS = 5.0
+ROOT = Path(__file__).resolve().parents[1]
+CONFIG = ROOT / 'config' / 'thesis_sim.yaml'
+LOCKSTEP_S = 20.0
+REPEATS = 3
+REPLAY_RATES = (1.0, 2.0, 4.0, 8.0)
+#: before issue 18 (idle 2-core machine, main at the time)
+PREVIOUS = {'record/no-record': 'record 2.82x / no record 4.66x real time = 0.61',
+            'throughput': '20,000 msg/s (the highest rate tried)',
+            'replay': '--sim-time 5 s of bag time in 6.8 s (+36 %); log time --rate 4: '
+                      '7.09 s in 2.62 s instead of 1.77 s (+48 %); no warning'}
 
 
 def _measure(rate: float, seconds: float, workdir: Path, index: int) -> dict:
@@ -53,9 +78,10 @@ def _measure(rate: float, seconds: float, workdir: Path, index: int) -> dict:
         msg.header.frame_id = 'world'
         payload = serialize_message(msg)
         total = int(rate * seconds)
+        raw = [p.handle.publish_raw for p in pubs]     # as the suite's nodes publish
         t0 = time.perf_counter()
         for k in range(total):
-            pubs[k % TOPICS].publish(payload)
+            raw[k % TOPICS](payload)
             if k % 50 == 0:
                 delay = t0 + k / rate - time.perf_counter()
                 if delay > 0:
@@ -77,8 +103,64 @@ def _measure(rate: float, seconds: float, workdir: Path, index: int) -> dict:
             'loss-free': recorded == total}
 
 
+def _lockstep_pair(tmp: Path, i: int) -> list[dict]:
+    """One lock-step run without, then one with ``record``: their rows and the ratio."""
+    from pbc_formation.nodes.bringup import run_suite
+    rows = []
+    for record in (None, tmp / f'lockstep_{i}'):
+        s, _ = run_suite(CONFIG, lockstep=True, duration=LOCKSTEP_S,
+                         record=None if record is None else str(record))
+        rows.append({'row': 'lockstep', 'record': record is not None, 'sim_s': s['duration'],
+                     'wall_s': s['wall_s'], 'real_time_factor': s['real_time_factor'],
+                     'cpu_s': s['cpu_s']})
+    plain, rec = rows
+    return rows + [{'row': 'record/no-record', 'pair': i,
+                    'speed_ratio': rec['real_time_factor'] / plain['real_time_factor'],
+                    'cpu_ratio': plain['cpu_s'] / rec['cpu_s'],
+                    'previous': PREVIOUS['record/no-record']}]
+
+
+def _replay_rows(tmp: Path) -> list[dict]:
+    """A ``make demo`` bag (lock-step, the config's duration, recorded) replayed whole."""
+    import rclpy
+
+    from pbc_formation.nodes.bringup import run_suite
+    from pbc_formation.nodes.replay import Replayer
+    bag = tmp / 'demo_bag'
+    run_suite(CONFIG, lockstep=True, record=str(bag))
+    rows = []
+    for rate, sim_time in [(r, False) for r in REPLAY_RATES] + [(1.0, True)]:
+        ctx = rclpy.context.Context()
+        rclpy.init(context=ctx, args=[])
+        try:
+            rep = Replayer(bag, rate=rate, sim_time=sim_time, context=ctx)
+            try:
+                stats = rep.play()
+            finally:
+                rep.destroy_node()
+        finally:
+            rclpy.try_shutdown(context=ctx)
+        n = sum(stats.counts.values())
+        ideal = stats.bag_seconds / rate
+        lags = stats.lags
+        rows.append({'row': 'replay', 'time': 'sim' if sim_time else 'log', 'rate': rate,
+                     'messages': n, 'msg/s': round(n / stats.wall_seconds),
+                     'bag_s': stats.bag_seconds, 'wall_s': stats.wall_seconds,
+                     'error_%': 100 * (stats.wall_seconds - ideal) / ideal,
+                     'lag_p50_ms': 1e3 * lags.quantile(0.5),
+                     'lag_p99_ms': 1e3 * lags.quantile(0.99), 'lag_max_ms': 1e3 * lags.max,
+                     'keeps_time': abs(stats.wall_seconds - ideal) <= 0.02 * ideal,
+                     'previous': PREVIOUS['replay'] if rate in (1.0, 4.0) else ''})
+    best = max((r['rate'] for r in rows if r['time'] == 'log' and r['keeps_time']),
+               default=0)
+    print(f'highest replay rate keeping time (log time, within 2 %): {best:g}')
+    return rows
+
+
 def main() -> list[dict]:
     smoke = os.environ.get('PBC_BENCH_SMOKE') == '1'
+    parts = [p for p in os.environ.get('PBC_BENCH_PARTS', '').split(',') if p] or (
+        ['throughput'] if smoke else ['lockstep', 'throughput', 'replay'])
     rates = [float(r) for r in os.environ.get('PBC_BENCH_RATES', '').split(',') if r] or (
         [500.0] if smoke else list(RATES))
     seconds = float(os.environ.get('PBC_BENCH_SECONDS', 1.0 if smoke else SECONDS))
@@ -87,14 +169,25 @@ def main() -> list[dict]:
     os.environ.setdefault('RMW_IMPLEMENTATION', 'rmw_fastrtps_cpp')
     rows = []
     with tempfile.TemporaryDirectory(prefix='bench_recorder_') as tmp:
-        for i, rate in enumerate(rates):
-            rows.append(_measure(rate, seconds, Path(tmp), i))
-            if not smoke and not rows[-1]['loss-free'] and len(rows) > 1 and \
-                    not rows[-2]['loss-free']:
-                break   # two lossy rates in a row: the limit is found
-    best = max((r['target msg/s'] for r in rows if r['loss-free']), default=0)
-    print(f'highest loss-free rate: {best} msg/s ({TOPICS} topics, {seconds:g} s per rate; '
-          'target 10,000 msg/s)')
+        if 'lockstep' in parts:
+            for i in range(REPEATS):
+                rows.extend(_lockstep_pair(Path(tmp), i))
+            ratios = sorted(r['speed_ratio'] for r in rows if r['row'] == 'record/no-record')
+            print(f'record / no record speed: median {ratios[len(ratios) // 2]:.2f} of '
+                  f'{len(ratios)} pairs (target 0.85)')
+        if 'throughput' in parts:
+            found = []
+            for i, rate in enumerate(rates):
+                found.append(_measure(rate, seconds, Path(tmp), i))
+                if not smoke and not found[-1]['loss-free'] and len(found) > 1 and \
+                        not found[-2]['loss-free']:
+                    break   # two lossy rates in a row: the limit is found
+            best = max((r['target msg/s'] for r in found if r['loss-free']), default=0)
+            print(f'highest loss-free rate: {best} msg/s ({TOPICS} topics, {seconds:g} s per '
+                  f'rate; target 50,000 msg/s; before: {PREVIOUS["throughput"]})')
+            rows.extend(found)
+        if 'replay' in parts:
+            rows.extend(_replay_rows(Path(tmp)))
     return rows
 
 

@@ -7,9 +7,10 @@ the tests of this module:
 - ``pbc-formation analyze`` on the bag reproduces the run's summary: t_conv within one control
   period, terminal formation error within 1e-6 m, same switches, Theta_hat and V0;
 - recorded == published on every topic: the simulator's per-frame topics hold one message per
-  published frame (frame stamps k / 240 s, k = 0 .. 14399, none missing), the controller's
-  topics one per control step, the drivers' commands one per step (the answer to the very last
-  frame may still be in flight when the run ends).
+  published frame (frame stamps k / 240 s, k = 0 .. 14400, none missing: the recorder takes
+  them at the publishers, the final frame included), the controller's topics one per control
+  step, the drivers' commands one per step (the answer to the very last frame may still be in
+  flight when the run ends).
 """
 
 import json
@@ -66,10 +67,10 @@ def test_recorded_equals_published_on_every_topic(run60):
         counts = {n: i.count for n, i in reader.topics.items()}
         stamps = [m.header.stamp.sec * 10**9 + m.header.stamp.nanosec
                   for _, _, m in reader.decoded(['/mocap/poses'])]
-    assert [round(v * 240 / 1e9) for v in stamps] == list(range(frames))
+    assert [round(v * 240 / 1e9) for v in stamps] == list(range(frames + 1))
     for name in ['/mocap/poses', '/sim/energy', '/clock', '/formation/wheel_states'] + [
             f'/{r}/{k}' for r in robots for k in ('pose', 'odom')]:
-        assert counts[name] == frames, (name, counts[name], frames)
+        assert counts[name] == frames + 1, (name, counts[name], frames + 1)
     for name in ['/formation/energy', '/formation/theta_hat'] + [
             f'/{r}/wheel_torques' for r in robots]:
         assert counts[name] == steps, (name, counts[name], steps)

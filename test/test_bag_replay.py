@@ -233,3 +233,64 @@ def test_every_topic_a_driver_subscribes_to_is_a_command_topic(ctx, torque_input
         '/fleet/mocap/poses', '/fleet/wmr1/pose', '/fleet/wmr1/odom', '/clock',
         '/fleet/sim/energy', '/fleet/formation/energy', '/fleet/formation/diagnostics',
         '/fleet/formation/markers', '/fleet/formation/theta_hat'))
+
+
+class _FakeClock:
+    """A clock that moves only when slept on (or pushed by a slow publish)."""
+
+    def __init__(self):
+        self.now = 100.0
+
+    def __call__(self):
+        return self.now
+
+    def sleep(self, seconds):
+        assert seconds > 0
+        self.now += seconds
+
+
+def test_schedule_is_absolute_a_slow_publish_shifts_no_later_deadline():
+    from pbc_formation.nodes.replay import LAG_WARNING, play_schedule
+    clock = _FakeClock()
+    offsets = [0.0, 0.01, 0.02, 0.03, 0.04, 0.2, 0.21]
+    published, late = [], []
+
+    def publish(k):
+        published.append((k, clock.now))
+        if k == 2:                  # this publish takes 0.1 s: 3 and 4 are found late
+            clock.now += 0.1
+
+    lags = play_schedule(offsets, publish, clock=clock, sleep=clock.sleep,
+                         late=lambda k, lag: late.append((k, lag)))
+    w0 = 100.0
+    got = dict(published)
+    assert [k for k, _ in published] == list(range(7))
+    for k in (0, 1, 2, 5, 6):       # on time, at their own deadlines (5, 6: not shifted)
+        assert got[k] == pytest.approx(w0 + offsets[k], abs=1e-9), k
+    assert got[3] == got[4] == pytest.approx(w0 + 0.12)     # at once, not 0.1 s later each
+    assert [k for k, _ in late] == [3, 4]
+    assert late[0][1] == pytest.approx(0.09) and late[1][1] == pytest.approx(0.08)
+    assert late[0][1] > LAG_WARNING
+    assert lags.count == 7 and lags.max == pytest.approx(0.09)
+    assert lags.quantile(0.5) <= 1e-4 and lags.quantile(1.0) == pytest.approx(0.09)
+    # a schedule of sleeps between messages would have published 5 at 100.3, not 100.2
+
+
+def test_schedule_stops_and_keeps_clock_ticking_while_it_waits():
+    import threading
+
+    from pbc_formation.nodes.replay import play_schedule
+    clock = _FakeClock()
+    ticks, stop = [], threading.Event()
+
+    def idle(elapsed):
+        ticks.append(elapsed)
+        return 0.01
+
+    def publish(k):
+        if k == 1:
+            stop.set()
+    play_schedule([0.0, 0.1, 0.2], publish, clock=clock, sleep=clock.sleep, idle=idle,
+                  stop=stop)
+    assert len(ticks) == 10 and ticks == sorted(ticks)      # every 10 ms up to 0.1 s
+    assert clock.now == pytest.approx(100.1)                # stopped: 0.2 never waited for

@@ -116,15 +116,14 @@ def test_replay_warns_once_when_it_falls_behind_its_clock(bag, ctx):
     piped = io.StringIO()
     rep = Replayer(bag, duration=0.5, context=ctx, progress=Progress(stream=piped))
     try:
-        pub = rep.publishers_by_topic['/mocap/poses']
-        publish, n = pub.publish, [0]
+        publish, n = rep.senders['/mocap/poses'], [0]
 
         def slow(data):       # the 3rd pose message takes 2 x LAG_WARNING to publish
             n[0] += 1
             if n[0] == 3:
                 time.sleep(2 * LAG_WARNING)
             publish(data)
-        pub.publish = slow
+        rep.senders['/mocap/poses'] = slow
         rep.play()
     finally:
         rep.destroy_node()

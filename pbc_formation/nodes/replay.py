@@ -8,14 +8,21 @@ Timing: message m is published at wall time w0 + (t_m - t_start) / rate, with t 
 time, or with ``sim_time`` the sim time of the last recorded ``/clock`` before it (a lock-step
 run is recorded faster than real time; this replays it at the pace of its sim time);
 ``start`` [s] skips the first seconds of the bag, ``duration`` [s] stops after that much bag
-time, ``loop`` starts over at the end. Messages are published raw (``Publisher.publish``
-with bytes): no deserialization.
+time, ``loop`` starts over at the end. The deadlines are absolute (:func:`play_schedule`): a
+late message is published at once and does not shift the ones after it; the lag (actual minus
+scheduled publish time) is kept (:class:`LagStats`, p50 / p99 / max in the closing line) and a
+lag over :data:`LAG_WARNING` prints a one-line warning (at most every 10 s). Messages are
+published raw (the CDR bytes of the bag, ``publish_raw`` of the publisher's handle: no
+deserialization, no per-message Python checks); the selected topics are read into memory
+at the start with one walk of the bag (:meth:`~pbc_formation.bag.reader.BagReader.scan`,
+which also validates it), so reading does not compete with the schedule.
 
 Safe by default: the command topics (:data:`~pbc_formation.nodes.topics.COMMAND_TOPICS`:
 torques, wheel commands, wheel states, e-stop, driver heartbeats) are left out unless
 ``include_commands`` (``--include-commands``, which prints a one-line warning); naming one in
 ``topics`` without it is refused. Before anything is published the bag is validated whole
-(:meth:`~pbc_formation.bag.reader.BagReader.validate`, the check analysis makes), and a topic
+(the strict walk of :meth:`~pbc_formation.bag.reader.BagReader.scan`, the check analysis makes),
+and a topic
 that is not ROS 2 CDR with a schema (e.g. a JSON channel) is refused.
 
 ``pbc-formation replay BAG [--rate R] [--topics ...] [--start S] [--duration S] [--loop]
@@ -33,6 +40,7 @@ import threading
 import time
 from typing import Iterable
 
+import numpy as np
 import rclpy
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
@@ -43,17 +51,88 @@ from pbc_formation.bag.reader import BagReader
 from pbc_formation.bag.schema import message_class
 from pbc_formation.bag.walker import DEFAULT_MAX_DECOMPRESSED, add_max_decompressed
 from pbc_formation.core.textfmt import Progress
-from pbc_formation.nodes.topics import is_command_topic
+from pbc_formation.nodes.topics import RawPublisher, is_command_topic
 
-__all__ = ['Replayer', 'ReplayStats', 'LAG_WARNING', 'build_parser', 'run', 'main']
+__all__ = ['Replayer', 'ReplayStats', 'LagStats', 'play_schedule', 'LAG_WARNING',
+           'build_parser', 'run', 'main']
 
 #: publishing this late after a message's due time [s] prints a warning
 LAG_WARNING = 0.05
+_LAG_BIN = 1e-4          # LagStats histogram bin [s]
+_LAG_BINS = 10_000       # up to 1 s; later lags go to the last bin (max is kept exactly)
+
+
+class LagStats:
+    """Lags [s] (actual minus scheduled publish time) in a histogram of 0.1 ms bins up to
+    1 s (constant memory however long the replay): count, max, quantiles."""
+
+    def __init__(self):
+        self.hist = [0] * (_LAG_BINS + 1)
+        self.count = 0
+        self.max = 0.0
+
+    def add(self, lag: float) -> None:
+        self.hist[min(int(lag / _LAG_BIN), _LAG_BINS) if lag > 0 else 0] += 1
+        self.count += 1
+        if lag > self.max:
+            self.max = lag
+
+    def quantile(self, q: float) -> float:
+        """The upper edge of the bin holding quantile ``q`` (0..1) [s]; 0 without lags."""
+        if not self.count:
+            return 0.0
+        rank, seen = q * self.count, 0
+        for i, n in enumerate(self.hist):
+            seen += n
+            if seen >= rank and n:
+                return min((i + 1) * _LAG_BIN, self.max) if i < _LAG_BINS else self.max
+        return self.max
+
+    def merge(self, other: 'LagStats') -> None:
+        self.hist = [a + b for a, b in zip(self.hist, other.hist)]
+        self.count += other.count
+        self.max = max(self.max, other.max)
+
+
+def play_schedule(offsets, publish, *, clock=time.monotonic, sleep=time.sleep, stop=None,
+                  idle=None, late=None, max_sleep: float = 0.05) -> LagStats:
+    """Call ``publish(k)`` for every k at its absolute deadline ``w0 + offsets[k]`` [s], w0
+    = ``clock()`` at the call (``offsets`` ascending); returns the lags.
+
+    A message found late is published at once and the ones after it keep their deadlines
+    (nothing accumulates, as it would with sleeps between messages). While waiting,
+    ``idle(elapsed)`` (optional) runs before each sleep and returns the longest sleep it allows
+    [s] (e.g. to publish /clock); sleeps are at most ``max_sleep`` so that ``stop``
+    (a ``threading.Event``) is seen. ``late(k, lag)`` is called for a lag over
+    :data:`LAG_WARNING`.
+    """
+    lags = LagStats()
+    add = lags.add
+    w0 = clock()
+    for k, offset in enumerate(offsets):
+        due = w0 + offset
+        now = clock()
+        while now < due:
+            if stop is not None and stop.is_set():
+                return lags
+            wait = min(due - now, max_sleep)
+            if idle is not None:
+                wait = min(wait, idle(now - w0))
+            sleep(wait)
+            now = clock()
+        if stop is not None and stop.is_set():
+            return lags
+        publish(k)
+        lag = now - due
+        add(lag)
+        if lag > LAG_WARNING and late is not None:
+            late(k, lag)
+    return lags
 
 
 @dataclass
 class ReplayStats:
-    """What one :meth:`Replayer.play` did: messages per topic, bag and wall time [s]."""
+    """What one :meth:`Replayer.play` did: messages per topic, bag and wall time [s], lags."""
 
     counts: dict = field(default_factory=dict)
     bag_seconds: float = 0.0
@@ -61,6 +140,7 @@ class ReplayStats:
     loops: int = 0
     #: (topic, log time [ns]) of every message in publish order, when ``log_order`` is set
     order: list = field(default_factory=list)
+    lags: LagStats = field(default_factory=LagStats)
 
 
 def _qos(profiles) -> QoSProfile:
@@ -92,7 +172,14 @@ class Replayer(Node):
         try:
             wanted = self._select(bag, topics, include_commands)
             self.reader.require_cdr(wanted)
-            self.reader.validate()
+            self.sim_time = bool(sim_time)
+            self.clock = bool(clock)
+            if self.clock:
+                wanted = [t for t in wanted if t != '/clock']
+            # one strict walk: validates the whole bag and reads the selected messages
+            extra = ['/clock'] if self.sim_time and '/clock' in self.reader.topics else []
+            scanned = self.reader.scan(set(wanted + extra), with_data=wanted + extra)
+            clock_map = self._clock_map(bag, scanned) if self.sim_time else None
         except BaseException:
             self.reader.close()
             raise
@@ -101,33 +188,28 @@ class Replayer(Node):
         super().__init__(node_name, **kwargs)
         self.rate = float(rate)
         self.loop = bool(loop)
-        self.clock = bool(clock)
         self.clock_period = float(clock_period)
         self.log_order = bool(log_order)
-        if self.clock:
-            wanted = [t for t in wanted if t != '/clock']
         self.topics = wanted
         self._pubs = {}
         for name in wanted:
             info = self.reader.topics[name]
             self._pubs[name] = self.create_publisher(message_class(info.type), name,
                                                      _qos(info.qos))
+        #: the publish function per topic: the handle's ``publish_raw`` (CDR bytes)
+        self.senders = {name: RawPublisher(pub).publish for name, pub in self._pubs.items()}
         if self.clock:
             from rosgraph_msgs.msg import Clock
             self._clock_pub = self.create_publisher(Clock, '/clock', QoSProfile(depth=100))
             self._clock_msg = Clock()
-        self.sim_time = bool(sim_time)
-        self._clock_map = self._load_clock_map(bag) if self.sim_time else None
-        start_ns = self._clock_map[1][0] if self.sim_time else (self.reader.start_ns or 0)
+        start_ns = clock_map[1][0] if self.sim_time else (self.reader.start_ns or 0)
         self.begin_ns = start_ns + int(start * 1e9)
         self.end_ns = (None if duration is None else self.begin_ns + int(duration * 1e9))
+        self._schedule(scanned, clock_map)
         self._stop = threading.Event()
         #: progress line and lag warnings (None: neither)
         self.progress = progress
-        last = self.reader.end_ns if not self.sim_time else int(self._clock_map[1][-1])
-        if self.end_ns is not None and last is not None:
-            last = min(last, self.end_ns)
-        self._span_s = max(((last or self.begin_ns) - self.begin_ns) / 1e9, 0.0)
+        self._span_s = (float(self._t[-1] - self.begin_ns) / 1e9) if len(self._t) else 0.0
         self._next_lag_warning = 0.0
 
     def _select(self, bag, topics, include_commands) -> list:
@@ -145,26 +227,42 @@ class Replayer(Node):
                            'publishes them only with --include-commands')
         return wanted
 
-    def _load_clock_map(self, bag):
+    def _clock_map(self, bag, scanned):
         """(log times, clock values) [ns] of the recorded /clock, for ``sim_time``."""
-        import numpy as np
-        if '/clock' not in self.reader.topics or not self.reader.topics['/clock'].count:
+        from rclpy.serialization import deserialize_message
+        from rosgraph_msgs.msg import Clock
+        logs, datas = scanned.get('/clock', ((), ()))
+        if not len(logs):
             raise BagError(f'{bag}: --sim-time needs a recorded /clock; the bag has none')
-        logs, values = [], []
-        for _, log, msg in self.reader.decoded(['/clock']):
-            logs.append(log)
+        values = []
+        for data in datas:
+            msg = deserialize_message(data, Clock)
             values.append(msg.clock.sec * 1_000_000_000 + msg.clock.nanosec)
-        return np.asarray(logs, dtype=np.int64), np.maximum.accumulate(
-            np.asarray(values, dtype=np.int64))
+        return logs, np.maximum.accumulate(np.asarray(values, dtype=np.int64))
 
-    def _bag_time(self, log_ns: int) -> int:
-        """The replay time line: log time, or with ``sim_time`` the last /clock value."""
-        if self._clock_map is None:
-            return log_ns
-        import numpy as np
-        logs, values = self._clock_map
-        idx = int(np.searchsorted(logs, log_ns, side='right')) - 1
-        return int(values[max(idx, 0)])
+    def _schedule(self, scanned, clock_map) -> None:
+        """The messages to publish in order: bag times ``_t`` [ns], topic index ``_topic``
+        (into :attr:`topics`) and data ``_data``, within the start / duration window."""
+        times, tids, datas = [], [], []
+        for i, name in enumerate(self.topics):
+            t, data = scanned[name]
+            times.append(t)
+            tids.append(np.full(len(t), i, dtype=np.int32))
+            datas.extend(data)
+        t = np.concatenate(times) if times else np.zeros(0, np.int64)
+        tid = np.concatenate(tids) if tids else np.zeros(0, np.int32)
+        order = np.argsort(t, kind='stable')
+        t, tid = t[order], tid[order]
+        if clock_map is not None:      # the sim time of the last /clock at or before it
+            logs, values = clock_map
+            idx = np.searchsorted(logs, t, side='right') - 1
+            t = values[np.maximum(idx, 0)]
+        keep = t >= self.begin_ns
+        if self.end_ns is not None:
+            keep &= t < self.end_ns
+        order = order[keep]
+        self._t, self._topic = t[keep], tid[keep]
+        self._data = [datas[i] for i in order.tolist()]
 
     @property
     def publishers_by_topic(self) -> dict:
@@ -194,68 +292,63 @@ class Replayer(Node):
         while not self._stop.is_set():
             stats.loops += 1
             self._play_once(stats)
-            if not self.loop:
+            if not self.loop or not len(self._t):
                 break
         stats.wall_seconds = time.monotonic() - wall_start
         return stats
 
     def _play_once(self, stats: ReplayStats) -> None:
-        # the schedule starts when the first message is read (decompressing its chunk is
-        # not lag)
-        w0 = None
-        last_clock = None
-        first = last = None
-        window = {} if self.sim_time else {'start_ns': self.begin_ns, 'end_ns': self.end_ns}
-        for raw in self.reader.messages(self._pubs.keys(), **window):
-            if self._stop.is_set():
-                return
-            t_bag = self._bag_time(raw.log_time)
-            if self.sim_time and (t_bag < self.begin_ns or (
-                    self.end_ns is not None and t_bag >= self.end_ns)):
-                continue
-            if first is None:
-                first = t_bag
-                w0 = time.monotonic()
-            due = w0 + (t_bag - self.begin_ns) / 1e9 / self.rate
-            while True:
-                wait = due - time.monotonic()
-                if wait <= 0 or self._stop.is_set():
-                    break
-                if self.clock and last_clock is not None:
-                    # keep /clock going while waiting
-                    now_bag = self.begin_ns + int((time.monotonic() - w0) * self.rate * 1e9)
-                    if (now_bag - last_clock) >= self.clock_period * 1e9:
-                        self._publish_clock(now_bag)
-                        last_clock = now_bag
-                    wait = min(wait, self.clock_period / self.rate)
-                time.sleep(min(wait, 0.05))
-            if self.progress is not None:
-                self._report(stats, due, t_bag)
-            if self.clock and (last_clock is None or t_bag > last_clock):
-                self._publish_clock(t_bag)
-                last_clock = t_bag
-            self._pubs[raw.topic].publish(raw.data)
-            stats.counts[raw.topic] += 1
-            if self.log_order:
-                stats.order.append((raw.topic, t_bag))
-            last = t_bag
-        if first is not None:
-            stats.bag_seconds += (last - first) / 1e9
+        if not len(self._t):
+            return
+        t_list = self._t.tolist()
+        tids = self._topic.tolist()
+        data = self._data
+        senders = [self.senders[name] for name in self.topics]
+        scale = 1e-9 / self.rate
+        offsets = ((self._t - self.begin_ns) * scale).tolist()
+        done, base = [0], sum(stats.counts.values())     # base: the loops before this one
+        progress, clock = self.progress, self.clock
+        last_clock = [None]
 
-    def _report(self, stats: ReplayStats, due: float, t_bag: int) -> None:
-        """The progress line, and a warning (at most every 10 s) when publishing lags the
-        schedule by more than :data:`LAG_WARNING` s."""
+        def publish(k: int) -> None:
+            if progress is not None and progress.due():
+                progress.show(f'replay: {(t_list[k] - self.begin_ns) / 1e9:.1f} / '
+                              f'{self._span_s:.1f} s of bag time, {base + k} messages')
+            if clock and (last_clock[0] is None or t_list[k] > last_clock[0]):
+                self._publish_clock(t_list[k])
+                last_clock[0] = t_list[k]
+            senders[tids[k]](data[k])
+            done[0] = k + 1
+
+        def idle(elapsed: float) -> float:     # /clock going while waiting
+            if not clock or last_clock[0] is None:
+                return math.inf
+            now_bag = self.begin_ns + int(elapsed * self.rate * 1e9)
+            if now_bag - last_clock[0] >= self.clock_period * 1e9:
+                self._publish_clock(now_bag)
+                last_clock[0] = now_bag
+            return self.clock_period / self.rate
+
+        lags = play_schedule(offsets, publish, stop=self._stop, idle=idle if clock else None,
+                             late=self._late if progress is not None else None)
+        stats.lags.merge(lags)
+        n = done[0]
+        for i, count in enumerate(np.bincount(self._topic[:n], minlength=len(self.topics))):
+            stats.counts[self.topics[i]] += int(count)
+        if self.log_order:
+            stats.order.extend((self.topics[tids[k]], t_list[k]) for k in range(n))
+        if n:
+            stats.bag_seconds += (t_list[n - 1] - t_list[0]) / 1e9
+
+    def _late(self, k: int, lag: float) -> None:
+        """A one-line warning (at most every 10 s) when publishing lags the schedule by more
+        than :data:`LAG_WARNING` s."""
         now = time.monotonic()
-        lag = now - due
-        if lag > LAG_WARNING and now >= self._next_lag_warning:
+        if now >= self._next_lag_warning:
             self._next_lag_warning = now + 10.0
             self.progress.warn(f'replay: warning: {lag * 1e3:.0f} ms behind the bag\'s '
-                               f'timing (at {(t_bag - self.begin_ns) / 1e9:.3f} s of bag '
-                               f'time, --rate {self.rate:g})')
-        if self.progress.due():
-            self.progress.show(f'replay: {(t_bag - self.begin_ns) / 1e9:.1f} / '
-                               f'{self._span_s:.1f} s of bag time, '
-                               f'{sum(stats.counts.values())} messages')
+                               f'timing (at {(int(self._t[k]) - self.begin_ns) / 1e9:.3f} s '
+                               f'of bag time, --rate {self.rate:g})')
 
     def destroy_node(self):
         self.reader.close()
@@ -319,9 +412,11 @@ def run(args, ros_args=None) -> int:
             stats = node.play()
         finally:
             node.progress.close()
+        lags = stats.lags
         print(f'replayed {sum(stats.counts.values())} messages of {len(stats.counts)} topics, '
-              f'{stats.bag_seconds:.3f} s of bag time in {stats.wall_seconds:.3f} s',
-              file=sys.stderr)
+              f'{stats.bag_seconds:.3f} s of bag time in {stats.wall_seconds:.3f} s (lag '
+              f'p50 {lags.quantile(0.5) * 1e3:.1f} ms, p99 {lags.quantile(0.99) * 1e3:.1f} ms, '
+              f'max {lags.max * 1e3:.1f} ms)', file=sys.stderr)
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
