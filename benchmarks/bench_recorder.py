@@ -22,7 +22,8 @@ counts the bag. A rate is loss-free when the bag holds every published message.
 
 Environment: ``PBC_BENCH_SMOKE=1`` runs one short low rate (for the test suite);
 ``PBC_BENCH_RATES`` (comma-separated msg/s) and ``PBC_BENCH_SECONDS`` override the sweep;
-``PBC_BENCH_PARTS`` (comma-separated: lockstep, throughput, replay) selects row groups.
+``PBC_BENCH_PARTS`` (comma-separated: lockstep, throughput, replay) selects row groups;
+``PBC_BENCH_BASELINE=DIR`` records with the recorder of the checkout DIR (throughput rows).
 """
 
 from __future__ import annotations
@@ -50,6 +51,17 @@ PREVIOUS = {'record/no-record': 'record 2.82x / no record 4.66x real time = 0.61
                       '7.09 s in 2.62 s instead of 1.77 s (+48 %); no warning'}
 
 
+def _recorder_env() -> tuple[dict, str | None]:
+    """The recorder process's environment and directory; ``PBC_BENCH_BASELINE=DIR`` runs the
+    recorder of another checkout (from DIR, its package first), for a side-by-side
+    comparison."""
+    env = dict(os.environ)
+    base = env.pop('PBC_BENCH_BASELINE', '') or None
+    if base:
+        env['PYTHONPATH'] = os.pathsep.join([base] + [p for p in [env.get('PYTHONPATH')] if p])
+    return env, base
+
+
 def _measure(rate: float, seconds: float, workdir: Path, index: int) -> dict:
     import rclpy
     from geometry_msgs.msg import PoseStamped
@@ -67,10 +79,11 @@ def _measure(rate: float, seconds: float, workdir: Path, index: int) -> dict:
     try:
         node = rclpy.create_node(f'bench_pub_{os.getpid()}', context=ctx)
         pubs = [node.create_publisher(PoseStamped, n, QoSProfile(depth=1000)) for n in names]
+        env, cwd = _recorder_env()
         proc = subprocess.Popen(
             [sys.executable, '-m', 'pbc_formation.nodes.recorder', '-o', str(out),
              '--topics'] + ['/' + n for n in names],
-            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=dict(os.environ))
+            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env, cwd=cwd)
         if not wait_matched(pubs, timeout=30.0):
             raise RuntimeError('the recorder did not subscribe within 30 s')
         time.sleep(0.3)

@@ -2,6 +2,7 @@
 
 from pathlib import Path
 import struct
+import time
 
 from geometry_msgs.msg import PoseArray, PoseStamped
 from mcap.reader import make_reader
@@ -216,3 +217,48 @@ def test_deserialize_written_bytes_roundtrip(tmp_path):
         raw = next(reader.messages(['/mocap/poses']))
     msg = deserialize_message(raw.data, PoseArray)
     assert len(msg.poses) == 3
+
+
+def test_writer_thread_writes_the_queue_in_order_and_flushes(tmp_path):
+    from pbc_formation.bag.writer import WriterThread
+    now = [0.0]
+    w = BagWriter(tmp_path / 'b', flush_period=1.0, clock=lambda: now[0]).open()
+    thread = WriterThread(w, poll=0.01)
+    cid = thread.add_topic('/p', 'geometry_msgs/msg/PoseStamped')
+    for i in range(100):
+        thread.put((cid, T0 + i, serialize_message(_pose(i))))
+    deadline = time.monotonic() + 10
+    while thread.counts['/p'] < 100 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert thread.counts == {'/p': 100}             # taken by the thread, not yet on disk
+    assert len(scan_mcap(tmp_path / 'b' / 'b_0.mcap').messages) == 0
+    now[0] = 1.0                                    # flush due: the thread writes and fsyncs
+    while len(scan_mcap(tmp_path / 'b' / 'b_0.mcap').messages) < 100 and \
+            time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert len(scan_mcap(tmp_path / 'b' / 'b_0.mcap').messages) == 100
+    thread.put((cid, T0 + 100, serialize_message(_pose(100))))
+    thread.close()                                  # the rest of the queue, then the footer
+    thread.close()
+    with BagReader(tmp_path / 'b') as reader:
+        got = [deserialize_message(m.data, PoseStamped).header.stamp.sec
+               for m in reader.messages(['/p'])]
+    assert got == list(range(101))
+
+
+def test_writer_thread_failure_is_kept_and_raised_at_close(tmp_path, monkeypatch):
+    from pbc_formation.bag.writer import WriterThread
+    w = BagWriter(tmp_path / 'b').open()
+    thread = WriterThread(w, poll=0.01)
+    cid = thread.add_topic('/p', 'geometry_msgs/msg/PoseStamped')
+
+    def full(items):
+        raise OSError(28, 'No space left on device')
+    monkeypatch.setattr(w, 'write_many', full)
+    thread.put((cid, T0, serialize_message(_pose(0))))
+    deadline = time.monotonic() + 10
+    while thread.error is None and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert isinstance(thread.error, OSError)
+    with pytest.raises(BagError, match='writing the bag failed: .*No space left'):
+        thread.close()

@@ -410,6 +410,10 @@ class BagWriter:
         return _metadata(self.file_name, topics, self._start, self._end, custom)
 
 
+#: messages the writer thread encodes between two releases of the GIL
+SLICE = 200
+
+
 class WriterThread:
     """A :class:`BagWriter` written from a thread of its own, beside an executor.
 
@@ -447,6 +451,11 @@ class WriterThread:
         with self._lock:
             return self.writer.counts
 
+    @property
+    def pending(self) -> int:
+        """Messages queued, not yet taken by the thread."""
+        return len(self._queue)
+
     def add_topic(self, topic: str, msgtype: str, qos: Iterable[dict] = ()) -> int:
         with self._lock:
             return self.writer.add_topic(topic, msgtype, qos)
@@ -456,12 +465,19 @@ class WriterThread:
             return self.writer.topic_type(topic)
 
     def _drain(self) -> None:
-        """Encode what is queued and flush when due (under the lock)."""
+        """Encode what is queued and flush when due (under the lock), in slices of
+        :data:`SLICE` messages with the GIL released between them: an executor thread
+        waiting for the GIL to run a callback gets it after each slice, not after the
+        interpreter's switch interval (5 ms) per callback."""
         queue = self._queue
         with self._lock:
-            if not self.writer.closed:
-                self.writer.write_many([queue.popleft() for _ in range(len(queue))])
-                self.writer.flush_if_due(slack=2 * self.poll)
+            if self.writer.closed:
+                return
+            while queue:
+                n = min(len(queue), SLICE)
+                self.writer.write_many([queue.popleft() for _ in range(n)])
+                time.sleep(0)
+            self.writer.flush_if_due(slack=2 * self.poll)
 
     def _run(self) -> None:
         try:

@@ -184,6 +184,10 @@ class Recorder(Node):
         """Messages recorded per topic (written by the writer thread, every 0.1 s)."""
         return self.writer.counts
 
+    def received(self) -> int:
+        """Messages taken so far (written or queued for the writer thread)."""
+        return sum(self.writer.counts.values()) + self.writer.pending
+
     def _wanted_topic(self, name: str, msgtype: str) -> bool:
         if self._wanted is not None:
             return name in self._wanted
@@ -360,8 +364,21 @@ def _parse_run_info(items) -> dict:
     return info
 
 
+def _drain(executor, node: Recorder, context, quiet: float = 0.1, cap: float = 1.0) -> None:
+    """At the stop, take the messages still in flight: spin until ``quiet`` seconds pass
+    without a new one, ``cap`` seconds at most."""
+    last, end = node.received(), time.monotonic() + cap
+    calm = time.monotonic() + quiet
+    while context.ok() and time.monotonic() < min(end, calm):
+        executor.spin_once(timeout_sec=quiet / 4)
+        n = node.received()
+        if n != last:
+            last, calm = n, time.monotonic() + quiet
+
+
 def run(args, ros_args=None) -> int:
-    """Record until SIGINT/SIGTERM (or ``args.duration``); the bag is finished either way."""
+    """Record until SIGINT/SIGTERM (or ``args.duration``), then take what is still in flight
+    (:func:`_drain`, 1 s at most); the bag is finished either way."""
     import signal
     run_info = _parse_run_info(args.run_info)
     context = rclpy.context.Context()
@@ -379,6 +396,7 @@ def run(args, ros_args=None) -> int:
         while context.ok() and not stop.is_set() and (
                 deadline is None or time.monotonic() < deadline):
             executor.spin_once(timeout_sec=0.1)
+        _drain(executor, node, context)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
