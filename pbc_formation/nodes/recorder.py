@@ -137,7 +137,7 @@ class Recorder(Node):
             'longest time recorded data stays in memory before it is written and fsync-ed [s]',
             read_only=True,
             floating_point_range=[FloatingPointRange(from_value=0.01, to_value=1.0)]))
-        self.declare_parameter('queue_depth', 1000, _descriptor(
+        self.declare_parameter('queue_depth', 10000, _descriptor(
             'keep-last depth of every subscription [messages]', read_only=True,
             integer_range=[IntegerRange(from_value=1, to_value=100000)]))
         output = output or self.get_parameter('output').value or datetime.datetime.now(
