@@ -300,7 +300,8 @@ def run_suite(config, *, context=None, lockstep: bool = True, scheme=None, uncer
                 run_info={'config': str(config), 'scheme': cfg.scheme,
                           'uncertainty': cfg.values['uncertainty'], 'seed': cfg.values['seed'],
                           'mode': 'lockstep' if lockstep else 'realtime',
-                          'driver_output': cfg.values['driver.output']})
+                          'driver_output': cfg.values['driver.output']},
+                tap=suite.nodes)    # at the publishers: no DDS hop in the process
             suite.executor.add_node(suite.recorder)
             suite.nodes.append(suite.recorder)
         summary = suite.run()
