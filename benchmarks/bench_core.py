@@ -6,18 +6,17 @@
    (RK45, rtol 1e-6, atol 1e-9) implementation of the same closed loop written here: the
    same control law (the core's controller object) held over each period, the plant
    integrated by solve_ivp from sample to sample. Reports both wall times, their ratio and
-   the final phi of each. A single run takes the core's float loop (scalar controller and
-   plant); the same run through the array loop (``impl='vector'``, the path batches take) is
-   timed too, for the old-vs-new ratio in one process.
+   the final phi of each. A single run takes the scalar controller and the loop's float
+   audit; the same run with the vector controller and the array audit (``impl='vector'``,
+   the path batches take) is timed too, for the ratio in one process.
 2. A sweep of 1000 runs (4 robots, 30 s each: 10 seeds x 2 schemes x 50 uncertainties from
    -0.8 to 0.8) over the machine's cores: wall time, runs per second, aggregate real-time
    factor, the workers' CPU time (user + system; less sensitive to other load than the
    wall time) and peak memory (max RSS of the workers and of this process).
 
-Each row names the plant integrator that ran (``plant``): ``floats`` for the single run's
-float loop, else ``pbc_formation.core.dynamics.PLANT_KERNEL`` (``c`` the C kernel,
-``c-libm`` the C kernel with libm trig, ``numpy`` the fallback; ``PBC_FORMATION_PLANT``
-chooses).
+Each row names the plant integrator that ran (``plant``):
+``pbc_formation.core.dynamics.PLANT_KERNEL`` (``c`` the C kernel, ``numpy`` the reference;
+``PBC_FORMATION_PLANT`` chooses).
 
 ``PBC_BENCH_SMOKE=1``: 2 s runs and a 16-run sweep (for the test suite; numbers, no targets).
 """
@@ -76,13 +75,13 @@ def bench_single(smoke: bool) -> dict:
     t0 = time.perf_counter()
     phi_ref = solve_ivp_closed_loop(cfg, 'apbvc', 0.8, 0, duration)
     ref = time.perf_counter() - t0
-    # the same run through the array loop (vector controller and plant, batch of one)
+    # the same run with the vector controller and the array audit (batch of one)
     t0 = time.perf_counter()
     arr = simulate_batch(cfg, 'apbvc', [0.8], [0], duration, impl='vector')
     array_loop = time.perf_counter() - t0
     phi = res.summaries[0]['phi_final']
     return {'benchmark': f'single thesis run ({duration:g} s, APBVC, U=0.8)',
-            'plant': f"{res.meta['plant']} (array loop: {arr.meta['plant']})",
+            'plant': res.meta['plant'],
             'core_wall_s': ours, 'solve_ivp_wall_s': ref, 'speed-up': ref / ours,
             'phi_final_core': phi, 'phi_final_solve_ivp': phi_ref,
             'array_loop_wall_s': array_loop,

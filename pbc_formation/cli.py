@@ -76,7 +76,7 @@ def _cmd_simulate(args) -> int:
     cfg = load_config(args.config, scheme=args.scheme, uncertainty=args.uncertainty,
                       seed=args.seed, duration=args.duration)
     if cfg.values['driver.output'] == 'velocity':   # velocity-controlled bases (issue 7)
-        from pbc_formation.core.velocity_base import simulate_velocity_batch
+        from pbc_formation.core.scenario import simulate_velocity_batch
         result = simulate_velocity_batch(cfg)
     else:
         result = simulate(cfg)

@@ -109,8 +109,7 @@ def _run_chunk(values: dict, overrides: dict, scheme: str, pairs: list, duration
     read once, by the caller: a cluster's workers need not see it); ``overrides`` are
     validated like the file's values."""
     from pbc_formation.core.config import Config
-    from pbc_formation.core.scenario import simulate_batch
-    from pbc_formation.core.velocity_base import simulate_velocity_batch
+    from pbc_formation.core.scenario import simulate_batch, simulate_velocity_batch
     cfg = Config(dict(values))
     if overrides:
         cfg = cfg.with_overrides(**overrides)

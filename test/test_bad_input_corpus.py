@@ -119,7 +119,7 @@ def _state(node):
         return (dict(node.values), be.ctrl.gains, be.scheme, be.differentiate, node.cfg,
                 node.limits.__dict__.copy(), node.assembler.tolerance_ns)
     if kind == 'SimulatorNode':
-        return dict(node.values), node.backend._noise, node.cfg
+        return dict(node.values), node.backend.sensor.noise_std, node.cfg
     m = node.model
     return (dict(node.values), m.gear_ratio, m.torque_constant, m.current_limit,
             m.torque_limit, m.wheel_limit)

@@ -1,16 +1,10 @@
 """The C plant kernel (core/_plant.c) against the numpy integrator, and the fallback.
 
-Both kernels do the RK4 operations of ``integrate_hold_numpy`` in the same order with no
-fused multiply-add. Tolerances, over one hold period:
-
-* ``trig='libm'``: libm's cos/sin, so where numpy's cos/sin are libm's (checked here on a
-  sample; true on the development machines) the result is equal bit for bit, asserted.
-  Elsewhere (a numpy with its own SIMD cos/sin) 1e-12 relative, absolute floor 1e-12.
-* ``trig='fast'`` (the default kernel): its own sin/cos, within 1 ulp of libm's for
-  |x| <= 1e5 (asserted on random arguments and next to the multiples of pi/2), libm's
-  beyond; the state then
-  agrees with the numpy form to 1e-12 relative with an absolute floor of 1e-12 (state
-  units; the differences seen are ~1e-16 relative).
+The kernel does the RK4 operations of ``integrate_hold_numpy`` (repeated ``rk4_step``, the
+reference) in the same order with no fused multiply-add, with its own sin/cos: within 1 ulp
+of libm's for |x| <= 1e5 (asserted on random arguments and next to the multiples of pi/2),
+libm's beyond. Over one hold period the state agrees with the reference to 1e-12 relative
+with an absolute floor of 1e-12 (state units; the differences seen are ~1e-16 relative).
 """
 
 import math
@@ -42,11 +36,8 @@ def _numpy_trig_is_libm() -> bool:
 BIT_EXACT = _numpy_trig_is_libm()
 
 
-def _check(c_out, np_out, trig='libm'):
-    if BIT_EXACT and trig == 'libm':
-        np.testing.assert_array_equal(c_out, np_out)
-    else:
-        np.testing.assert_allclose(c_out, np_out, rtol=REL, atol=ABS)
+def _check(c_out, np_out):
+    np.testing.assert_allclose(c_out, np_out, rtol=REL, atol=ABS)
 
 
 finite = dict(allow_nan=False, allow_infinity=False)
@@ -56,9 +47,8 @@ finite = dict(allow_nan=False, allow_infinity=False)
 @settings(max_examples=200, deadline=None)
 @given(b=st.integers(1, 6), n=st.integers(1, 7), substeps=st.integers(1, 12),
        period=st.floats(1e-4, 0.05), seed=st.integers(0, 2**32 - 1),
-       scale_th=st.sampled_from([1.0, 10.0, 1e3]), per_scenario=st.booleans(),
-       trig=st.sampled_from(['fast', 'libm']))
-def test_c_kernel_equals_numpy(b, n, substeps, period, seed, scale_th, per_scenario, trig):
+       scale_th=st.sampled_from([1.0, 10.0, 1e3]), per_scenario=st.booleans())
+def test_c_kernel_equals_numpy(b, n, substeps, period, seed, scale_th, per_scenario):
     rng = np.random.default_rng(seed)
     shape = (b, n)
     state = dyn.make_state(rng.normal(size=shape) * 3, rng.normal(size=shape) * 3,
@@ -73,14 +63,12 @@ def test_c_kernel_equals_numpy(b, n, substeps, period, seed, scale_th, per_scena
     with np.errstate(all='ignore'):     # a fast spin may overflow; NaN equals NaN here
         ref = dyn.integrate_hold_numpy(state, u_s, u_r, period, substeps, mass, inertia,
                                        theta)
-    out = dyn.integrate_hold_c(state, u_s, u_r, period, substeps, mass, inertia, theta,
-                               trig=trig)
+    out = dyn.integrate_hold_c(state, u_s, u_r, period, substeps, mass, inertia, theta)
     assert out.shape == ref.shape
-    _check(out, ref, trig)
+    _check(out, ref)
     # in place gives the same
     work = state.copy()
-    dyn.integrate_hold_c(work, u_s, u_r, period, substeps, mass, inertia, theta, out=work,
-                         trig=trig)
+    dyn.integrate_hold_c(work, u_s, u_r, period, substeps, mass, inertia, theta, out=work)
     np.testing.assert_array_equal(work, out)
 
 
@@ -96,8 +84,7 @@ def test_c_kernel_equals_numpy_one_robot(th, v, w, u_s, u_r, m, inertia, d):
     args = (np.array([u_s]), np.array([u_r]), 1 / 240, 5, m, inertia, m * d)
     with np.errstate(all='ignore'):
         ref = dyn.integrate_hold_numpy(state, *args)
-    for trig in ('fast', 'libm'):
-        _check(dyn.integrate_hold_c(state, *args, trig=trig), ref, trig)
+    _check(dyn.integrate_hold_c(state, *args), ref)
 
 
 def _ulps(a, ref):
@@ -105,10 +92,16 @@ def _ulps(a, ref):
     return np.abs(a - ref) / np.spacing(np.abs(ref))
 
 
-def _sincos(x, fast):
+def _sincos(x):
     s, c = np.empty_like(x), np.empty_like(x)
-    dyn._plant.sincos(x, s, c, fast)
+    dyn._plant.sincos(x, s, c)
     return s, c
+
+
+def _libm(x):
+    """libm's (sin, cos) of each value (math.sin, math.cos; NaN for inf and NaN)."""
+    vals = [q if math.isfinite(q) else math.nan for q in x.tolist()]
+    return np.array([math.sin(q) for q in vals]), np.array([math.cos(q) for q in vals])
 
 
 @needs_c
@@ -135,24 +128,20 @@ def test_fast_trig_within_one_ulp_of_libm(limit, where):
     else:
         x = _near_multiples_of_half_pi(limit)
     ulp = 1.0
-    s, c = _sincos(x, True)
-    ls, lc = _sincos(x, False)
+    s, c = _sincos(x)
+    ls, lc = _libm(x)
     for fast, ref in ((s, ls), (c, lc)):
         err = np.abs(fast - ref) / np.spacing(np.abs(ref))
         assert err.max() <= ulp
         if where == 'random':
             assert np.mean(err > 0) < 0.1      # mostly the same bits
-    # and the libm path is numpy's wherever numpy uses libm
-    if BIT_EXACT:
-        np.testing.assert_array_equal(ls, np.sin(x))
-        np.testing.assert_array_equal(lc, np.cos(x))
 
 
 @needs_c
 def test_fast_trig_outside_its_range_uses_libm():
     x = np.array([2e5, -3e7, 1e300, np.inf, -np.inf, np.nan, -1e5 - 1.0, 0.25, 7.0, -0.0])
-    s, c = _sincos(x, True)
-    ls, lc = _sincos(x, False)
+    s, c = _sincos(x)
+    ls, lc = _libm(x)
     big = ~(np.abs(x) <= 1e5)
     np.testing.assert_array_equal(s[big], ls[big])
     np.testing.assert_array_equal(c[big], lc[big])
@@ -162,9 +151,12 @@ def test_fast_trig_outside_its_range_uses_libm():
     n = x.size
     state = dyn.make_state(np.zeros(n), np.zeros(n), x, np.ones(n), np.zeros(n))
     zero, one = np.zeros(n), np.ones(n)
-    fast = dyn.integrate_hold_c(state, zero, zero, 0.01, 1, one, one, zero, trig='fast')
-    libm = dyn.integrate_hold_c(state, zero, zero, 0.01, 1, one, one, zero, trig='libm')
-    np.testing.assert_array_equal(fast[:, big], libm[:, big])
+    fast = dyn.integrate_hold_c(state, zero, zero, 0.01, 1, one, one, zero)
+    with np.errstate(all='ignore'):
+        ref = dyn.integrate_hold_numpy(state, zero, zero, 0.01, 1, one, one, zero)
+    if BIT_EXACT:       # numpy's cos/sin are libm's here: the same bits
+        np.testing.assert_array_equal(fast[:, big], ref[:, big])
+    np.testing.assert_allclose(fast[:, ~big], ref[:, ~big], rtol=REL, atol=ABS)
 
 
 @needs_c
@@ -180,8 +172,6 @@ def test_c_kernel_rejects_bad_buffers():
                                   0.1 / 6, 1)
     with pytest.raises(ValueError):
         dyn.integrate_hold_c(np.zeros((2, 5, 4)), u, u, 0.1, 1, p, p, p)
-    with pytest.raises(ValueError):
-        dyn.integrate_hold_c(state, u, u, 0.1, 1, p, p, p, trig='exact')
 
 
 def test_dispatch_follows_kernel(monkeypatch):
@@ -192,11 +182,10 @@ def test_dispatch_follows_kernel(monkeypatch):
             np.array([6.7, 3.4, 3.4, 4.2]), np.array([.1, .4, .075, .2]),
             np.array([.67, .85, .408, .315]))
     ref = dyn.integrate_hold_numpy(state, *args)
-    trig = 'libm' if dyn.PLANT_KERNEL == 'c-libm' else 'fast'
-    _check(dyn.integrate_hold(state, *args), ref, trig)
+    _check(dyn.integrate_hold(state, *args), ref)
     if dyn._plant is not None:
         np.testing.assert_array_equal(dyn.integrate_hold(state, *args),
-                                      dyn.integrate_hold_c(state, *args, trig=trig))
+                                      dyn.integrate_hold_c(state, *args))
     monkeypatch.setattr(dyn, '_plant', None)
     np.testing.assert_array_equal(dyn.integrate_hold(state, *args), ref)
     with pytest.raises(RuntimeError):
@@ -237,7 +226,7 @@ def test_fallback_without_extension(how, tmp_path):
     here = simulate_batch(load_config(REPO / 'config' / 'thesis_sim.yaml'), 'apbvc',
                           [0.8, 0.2], [0, 1], 0.5, record=False)
     assert here.meta['plant'] == dyn.PLANT_KERNEL
-    if BIT_EXACT and dyn.PLANT_KERNEL in ('c-libm', 'numpy'):
+    if dyn.PLANT_KERNEL == 'numpy':
         assert float(phi) == here.summaries[0]['phi_final']
     else:
         assert float(phi) == pytest.approx(here.summaries[0]['phi_final'], rel=1e-9)

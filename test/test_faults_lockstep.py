@@ -22,7 +22,8 @@ from pbc_formation.core.config import load_config
 from pbc_formation.core.errors import ConfigError
 from pbc_formation.nodes import convert as cv
 from pbc_formation.nodes import topics as tp
-from pbc_formation.nodes.backend import PlantBackend, period_ns
+from pbc_formation.core.loop import FrameLoop as PlantBackend
+from pbc_formation.nodes.backend import period_ns
 from pbc_formation.nodes.bringup import Suite
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -34,7 +35,7 @@ FAULTS = {'mocap.drop_rate': 0.2, 'mocap.latency': 1 / 240, 'mocap.jitter': 1 / 
 REST_V, REST_W = 1e-3, 1e-2     # m/s, rad/s: "at rest"
 
 
-# -- the brake and the jitter model (PlantBackend, no ROS) ------------------------------------
+# -- the brake and the jitter model (the simulator's FrameLoop, no ROS) ------------------------------------
 def _moving_plant(**kw):
     cfg = load_config(SIM)
     plant = PlantBackend(cfg, **kw)

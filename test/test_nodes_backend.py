@@ -1,5 +1,5 @@
-"""Pure parts of the node suite (no rclpy context): backends, motor model, frame assembly,
-message conversion."""
+"""Pure parts of the node suite (no rclpy context): the simulator's frame-by-frame loop, the
+controller backend, motor model, frame assembly, message conversion."""
 
 import math
 from pathlib import Path
@@ -8,10 +8,11 @@ import numpy as np
 import pytest
 
 from pbc_formation.core.config import load_config
+from pbc_formation.core.drive import MotorModel
+from pbc_formation.core.loop import FrameLoop
 from pbc_formation.core.scenario import simulate
 from pbc_formation.nodes import convert as cv
-from pbc_formation.nodes.backend import (ControllerBackend, FrameAssembler, MotorModel,
-                                         PlantBackend)
+from pbc_formation.nodes.backend import ControllerBackend, FrameAssembler
 
 ROOT = Path(__file__).resolve().parents[1]
 SIM = ROOT / 'config' / 'thesis_sim.yaml'
@@ -19,7 +20,7 @@ SIM = ROOT / 'config' / 'thesis_sim.yaml'
 
 def _run_backends(cfg, convert_messages=False):
     """The node loop without ROS: plant frame -> controller -> wheel torques -> plant."""
-    plant = PlantBackend(cfg)
+    plant = FrameLoop(cfg)
     ctrl = ControllerBackend(cfg)
     frame = plant.measure(ctrl.ctrl.state.theta_hat)
     while not plant.done:
@@ -60,8 +61,8 @@ def test_backend_loop_through_messages_agrees():
 
 def test_plant_drops_and_latency_are_seeded():
     cfg = load_config(SIM, duration=0.2)
-    a = PlantBackend(cfg, latency_frames=2, drop_rate=0.3)
-    b = PlantBackend(cfg, latency_frames=2, drop_rate=0.3)
+    a = FrameLoop(cfg, latency_frames=2, drop_rate=0.3)
+    b = FrameLoop(cfg, latency_frames=2, drop_rate=0.3)
     out_a = [a.measure(a.theta_hat0) for _ in range(20)]
     out_b = [b.measure(b.theta_hat0) for _ in range(20)]
     assert out_a[0] is None and out_a[1] is None            # two frames of latency
@@ -133,42 +134,33 @@ def test_convert_round_trips():
     assert len(mk.markers) == 2 and len(mk.markers[1].points) == 2
 
 
-def test_scalar_plant_integration_is_the_core_rk4():
-    from pbc_formation.core import dynamics as dyn
-    from pbc_formation.core.dynamics import integrate_hold_scalar
-    rng = np.random.default_rng(5)
-    n = 5
-    state = dyn.make_state(*(rng.normal(size=n) for _ in range(5)))
-    state[dyn.Z] = rng.normal(size=n)
-    mass, inertia = rng.uniform(1, 7, n), rng.uniform(0.05, 0.5, n)
-    theta = mass * rng.uniform(0, 0.3, n)
-    u_s, u_r = rng.normal(size=n) * 20, rng.normal(size=n)
-    ref = dyn.integrate_hold(state, u_s, u_r, 1 / 240, 5, mass, inertia, theta)
-    out = integrate_hold_scalar(state, u_s, u_r, 1 / 240, 5, mass, inertia, theta)
-    # same operations in the same order: equal up to libm vs numpy cos/sin (bitwise here)
-    np.testing.assert_allclose(out, ref, rtol=1e-14, atol=1e-14)
-
-
 @pytest.mark.parametrize('scheme', ['apbvc', 'rpbsc'])
-def test_plant_audit_on_floats_equals_the_array_audit(scheme, monkeypatch):
+def test_plant_audit_on_floats_equals_the_array_audit(scheme):
     """The small-fleet energy audit (Python floats) against the array audit: V, kappa_s, phi
-    and D to 1e-12 relative, the residual (a difference of those) to 1e-12 of V(0)."""
-    import pbc_formation.nodes.backend as be
+    and D to 1e-12 relative, the residual (a difference of those) to 1e-12 of V(0), the
+    metrics alike."""
     cfg = load_config(SIM, scheme=scheme)
-    fast, ref = PlantBackend(cfg), PlantBackend(cfg)
+    fast, ref = FrameLoop(cfg), FrameLoop(cfg)
+    assert fast.loop.floats
+    ref.loop.floats = False
     rng = np.random.default_rng(11)
     theta = cfg.estimates().theta
     for k in range(120):
         tau_l, tau_r = rng.normal(size=4), rng.normal(size=4)
         th_hat = theta * (1.0 + 0.02 * k)
-        a = fast.audit(th_hat)
-        monkeypatch.setattr(be, 'SCALAR_MAX_ROBOTS', 0)
-        b = ref.audit(th_hat)
-        monkeypatch.setattr(be, 'SCALAR_MAX_ROBOTS', 24)
+        fast.measure(th_hat)
+        ref.measure(th_hat)
+        a, b = fast.energy, ref.energy
         np.testing.assert_allclose(a[:4], b[:4], rtol=1e-12, atol=0.0)
-        assert abs(a[4] - b[4]) <= 1e-12 * ref.ledger.v0
+        assert abs(a[4] - b[4]) <= 1e-12 * ref.loop.ledger.v0[0]
         fast.advance(tau_l, tau_r)
         ref.advance(tau_l, tau_r)
+    la, lb = fast.loop, ref.loop
+    assert la.err_count == lb.err_count and la.err_sum[0] == pytest.approx(lb.err_sum[0],
+                                                                          rel=1e-12)
+    assert la.ledger.max_leak[0] == pytest.approx(lb.ledger.max_leak[0], rel=1e-9)
+    np.testing.assert_array_equal(la.t_conv, lb.t_conv)
+    np.testing.assert_allclose(la.series['error'][:120], lb.series['error'][:120], rtol=1e-12)
 
 
 def test_cdr_codecs_are_rclpys_serialization():
@@ -231,7 +223,7 @@ def test_controller_backend_float_path_equals_array_path(scheme):
     cfg = load_config(SIM, scheme=scheme, duration=3.0)
     runs = []
     for floats in (True, False):
-        plant, ctrl = PlantBackend(cfg), ControllerBackend(cfg)
+        plant, ctrl = FrameLoop(cfg), ControllerBackend(cfg)
         assert ctrl._floats            # the scalar controller is picked for 4 robots
         ctrl._floats = floats
         frame = plant.measure(ctrl.ctrl.state.theta_hat)

@@ -48,7 +48,7 @@ def test_noisy_sweep_rows_equal_single_runs(name, schemes, seeds, duration):
     batch of 2 gives each seed the run it has alone (the torque loop and the velocity-base
     chain; t_conv and switches exactly, terminal error to 1e-9 relative). Before, the batch
     shared one generator seeded by all its seeds."""
-    from pbc_formation.core.velocity_base import simulate_velocity_batch
+    from pbc_formation.core.scenario import simulate_velocity_batch
     path = SIM.parent / name
     cfg = load_config(path)
     assert cfg.values['mocap.position_noise'] > 0 and cfg.values['mocap.yaw_noise'] > 0
@@ -93,8 +93,8 @@ def test_diverging_scenario_is_reported_and_the_others_are_unchanged(monkeypatch
     the other rows of the same batch (converging with 7 switches by t = 14 s) equal their
     runs alone (t_conv and switches exactly,
     terminal error and energy residual to 1e-9 relative)."""
-    from pbc_formation.core import scenario
-    real = scenario.make_controller
+    from pbc_formation.core import loop, scenario
+    real = loop.make_controller
     poisoned_seed = 1
 
     def make_controller(*args, **kwargs):
@@ -117,7 +117,7 @@ def test_diverging_scenario_is_reported_and_the_others_are_unchanged(monkeypatch
         seeds_in_batch[:] = list(seeds)
         return real_batch(cfg, scheme, us, seeds, *a, **k)
 
-    monkeypatch.setattr(scenario, 'make_controller', make_controller)
+    monkeypatch.setattr(loop, 'make_controller', make_controller)
     monkeypatch.setattr(scenario, 'simulate_batch', simulate_batch)
     rows, _ = run_sweep(SIM, ['rpbsc'], [0.8], [0, 1, 2], duration=14.0, jobs=1, batch=3)
     bad = [r for r in rows if r['seed'] == poisoned_seed]

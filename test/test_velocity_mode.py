@@ -19,8 +19,8 @@ from std_msgs.msg import Bool
 from pbc_formation.core import dynamics as dyn
 from pbc_formation.core.config import load_config
 from pbc_formation.core.errors import ConfigError
-from pbc_formation.core.velocity_base import (NominalIntegrator, VelocityLimits, base_hold,
-                                              simulate_velocity_batch)
+from pbc_formation.core.scenario import simulate_velocity_batch
+from pbc_formation.core.velocity_base import NominalIntegrator, VelocityLimits, base_hold
 from pbc_formation.nodes import convert as cv
 from pbc_formation.nodes import topics as tp
 from pbc_formation.nodes.bringup import run_suite

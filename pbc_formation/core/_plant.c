@@ -1,22 +1,19 @@
 /* Batched WMR plant kernel: all RK4 sub-steps of one zero-order-hold period in one call.
  *
- * The C form of pbc_formation.core.dynamics.integrate_hold_numpy, operation for operation
- * (same products, sums and divisions in the same order). Built with -ffp-contract=off so
- * that no multiply-add is fused (that would change the rounding). Two variants:
- *   kernel()      robot by robot with libm cos/sin: on a machine where numpy's cos/sin are
- *                 libm's, bit for bit the numpy integrator's;
- *   kernel_fast() four robots at a time (GCC vector extensions; an AVX2 clone where the
- *                 CPU has it, same bits: no FMA either way) with vsincos below, within
- *                 1 ulp of libm for |x| <= 1e5, libm's beyond.
+ * The C form of pbc_formation.core.dynamics.integrate_hold_numpy (repeated rk4_step),
+ * operation for operation (same products, sums and divisions in the same order). Built with
+ * -ffp-contract=off so that no multiply-add is fused (that would change the rounding).
+ * kernel_fast() runs four robots at a time (GCC vector extensions; an AVX2 clone where the
+ * CPU has it, same bits: no FMA either way) with vsincos below, within 1 ulp of libm for
+ * |x| <= 1e5, libm's beyond.
  *
- * integrate_hold(state, out, u_s, u_r, mass, inertia, theta, n, h, hh, h6, substeps,
- *                fast=False)
+ * integrate_hold(state, out, u_s, u_r, mass, inertia, theta, n, h, hh, h6, substeps)
  *   state, out: C-contiguous float64 buffers of shape (B, 6, N) (rows x, y, th, v, w, z);
  *               out may be state (in place).
  *   u_s, u_r:   float64 (B, N), held inputs [N], [N m].
  *   mass, inertia, theta: float64, N values (shared by the batch) or B * N values.
  *   n:          robots per scenario N; h, hh, h6: sub-step, h / 2, h / 6 [s].
- * sincos(x, s, c, fast=False): sin and cos of a float64 buffer, either trig.
+ * sincos(x, s, c): sin and cos of a float64 buffer with vsincos.
  * Plain buffers (no numpy C API), so the module builds without numpy headers.
  */
 #define PY_SSIZE_T_CLEAN
@@ -35,63 +32,6 @@ static int get_buf(PyObject *obj, Py_buffer *view, int writable, const char *nam
         return -1;
     }
     return 0;
-}
-
-static void kernel(const double *st, double *out, const double *us_,
-                   const double *ur_, const double *mass, const double *inertia,
-                   const double *theta, Py_ssize_t nb, Py_ssize_t n, int per_scenario,
-                   double h, double hh, double h6, long substeps)
-{
-    for (Py_ssize_t b = 0; b < nb; b++) {
-        const double *s = st + 6 * n * b;
-        double *o = out + 6 * n * b;
-        Py_ssize_t pb = per_scenario ? n * b : 0;
-        for (Py_ssize_t j = 0; j < n; j++) {
-            double x = s[j], y = s[n + j], th = s[2 * n + j];
-            double v = s[3 * n + j], w = s[4 * n + j], z = s[5 * n + j];
-            const double us = us_[n * b + j], ur = ur_[n * b + j];
-            const double m = mass[pb + j], in = inertia[pb + j], tq = theta[pb + j];
-            for (long k = 0; k < substeps; k++) {
-                double a1 = v * cos(th);
-                double b1 = v * sin(th);
-                double d1 = (us + tq * w * w) / m;
-                double e1 = (ur - tq * w * v) / in;
-                double th2 = th + hh * w;
-                double v2 = v + hh * d1;
-                double w2 = w + hh * e1;
-                double a2 = v2 * cos(th2);
-                double b2 = v2 * sin(th2);
-                double d2 = (us + tq * w2 * w2) / m;
-                double e2 = (ur - tq * w2 * v2) / in;
-                double th3 = th + hh * w2;
-                double v3 = v + hh * d2;
-                double w3 = w + hh * e2;
-                double a3 = v3 * cos(th3);
-                double b3 = v3 * sin(th3);
-                double d3 = (us + tq * w3 * w3) / m;
-                double e3 = (ur - tq * w3 * v3) / in;
-                double th4 = th + h * w3;
-                double v4 = v + h * d3;
-                double w4 = w + h * e3;
-                double a4 = v4 * cos(th4);
-                double b4 = v4 * sin(th4);
-                double d4 = (us + tq * w4 * w4) / m;
-                double e4 = (ur - tq * w4 * v4) / in;
-                x = x + h6 * (a1 + 2.0 * a2 + 2.0 * a3 + a4);
-                y = y + h6 * (b1 + 2.0 * b2 + 2.0 * b3 + b4);
-                z = z + h6 * (v * v + 2.0 * (v2 * v2) + 2.0 * (v3 * v3) + v4 * v4);
-                th = th + h6 * (w + 2.0 * w2 + 2.0 * w3 + w4);
-                v = v + h6 * (d1 + 2.0 * d2 + 2.0 * d3 + d4);
-                w = w + h6 * (e1 + 2.0 * e2 + 2.0 * e3 + e4);
-            }
-            o[j] = x;
-            o[n + j] = y;
-            o[2 * n + j] = th;
-            o[3 * n + j] = v;
-            o[4 * n + j] = w;
-            o[5 * n + j] = z;
-        }
-    }
 }
 
 /* 4-wide sin/cos (fdlibm kernels, Cody-Waite reduction) with GCC vector extensions. */
@@ -173,7 +113,7 @@ static inline __attribute__((always_inline)) void vsincos_safe(v4d x, v4d *s, v4
     }
 }
 
-/* kernel() four robots at a time with vsincos; the same operations otherwise. */
+/* The RK4 of rk4_step four robots at a time, with vsincos. */
 FAST_TARGETS
 static void kernel_fast(const double *st, double *out, const double *us_, const double *ur_,
                         const double *mass, const double *inertia, const double *theta,
@@ -259,12 +199,11 @@ static PyObject *integrate_hold(PyObject *self, PyObject *args)
     Py_ssize_t n;
     double h, hh, h6;
     long substeps;
-    int fast = 0;
     int got = 0;
     PyObject *result = NULL;
     (void)self;
-    if (!PyArg_ParseTuple(args, "OOOOOOOndddl|p", &objs[0], &objs[1], &objs[2], &objs[3],
-                          &objs[4], &objs[5], &objs[6], &n, &h, &hh, &h6, &substeps, &fast)) {
+    if (!PyArg_ParseTuple(args, "OOOOOOOndddl", &objs[0], &objs[1], &objs[2], &objs[3],
+                          &objs[4], &objs[5], &objs[6], &n, &h, &hh, &h6, &substeps)) {
         return NULL;
     }
     for (; got < 7; got++) {
@@ -285,7 +224,7 @@ static PyObject *integrate_hold(PyObject *self, PyObject *args)
         goto done;
     }
     Py_BEGIN_ALLOW_THREADS
-    (fast ? kernel_fast : kernel)((const double *)bufs[0].buf, (double *)bufs[1].buf, (const double *)bufs[2].buf,
+    kernel_fast((const double *)bufs[0].buf, (double *)bufs[1].buf, (const double *)bufs[2].buf,
            (const double *)bufs[3].buf, (const double *)bufs[4].buf,
            (const double *)bufs[5].buf, (const double *)bufs[6].buf, m / n, n, pn != n,
            h, hh, h6, substeps);
@@ -323,25 +262,15 @@ static void sincos_fast(const double *x, double *s, double *c, Py_ssize_t total)
     }
 }
 
-static void sincos_libm(const double *x, double *s, double *c, Py_ssize_t total)
-{
-    for (Py_ssize_t e = 0; e < total; e++) {
-        double a = x[e];
-        s[e] = sin(a);
-        c[e] = cos(a);
-    }
-}
-
 static PyObject *py_sincos(PyObject *self, PyObject *args)
 {
     PyObject *objs[3];
     Py_buffer bufs[3];
     static const char *names[3] = {"x", "s", "c"};
-    int fast = 0;
     int got = 0;
     PyObject *result = NULL;
     (void)self;
-    if (!PyArg_ParseTuple(args, "OOO|p", &objs[0], &objs[1], &objs[2], &fast)) {
+    if (!PyArg_ParseTuple(args, "OOO", &objs[0], &objs[1], &objs[2])) {
         return NULL;
     }
     for (; got < 3; got++) {
@@ -355,8 +284,8 @@ static PyObject *py_sincos(PyObject *self, PyObject *args)
     }
     if (bufs[0].len > 0) {
         Py_BEGIN_ALLOW_THREADS
-        (fast ? sincos_fast : sincos_libm)((const double *)bufs[0].buf, (double *)bufs[1].buf,
-                                           (double *)bufs[2].buf, bufs[0].len / 8);
+        sincos_fast((const double *)bufs[0].buf, (double *)bufs[1].buf, (double *)bufs[2].buf,
+                    bufs[0].len / 8);
         Py_END_ALLOW_THREADS
     }
     result = Py_None;
@@ -370,13 +299,11 @@ done:
 
 static PyMethodDef methods[] = {
     {"sincos", py_sincos, METH_VARARGS,
-     "sincos(x, s, c, fast=False)\nWrites sin(x) to s and cos(x) to c (float64 buffers of"
-     " one size); fast: the kernel's 4-wide sin/cos, else libm's."},
+     "sincos(x, s, c)\nWrites sin(x) to s and cos(x) to c (float64 buffers of one size),"
+     " the kernel's 4-wide sin/cos."},
     {"integrate_hold", integrate_hold, METH_VARARGS,
-     "integrate_hold(state, out, u_s, u_r, mass, inertia, theta, n, h, hh, h6, substeps,"
-     " fast=False)\n"
-     "RK4 sub-steps of one hold period for a (B, 6, N) batch; writes out. fast: the 4-wide"
-     " sin/cos instead of libm's."},
+     "integrate_hold(state, out, u_s, u_r, mass, inertia, theta, n, h, hh, h6, substeps)\n"
+     "RK4 sub-steps of one hold period for a (B, 6, N) batch; writes out (4-wide sin/cos)."},
     {NULL, NULL, 0, NULL},
 };
 

@@ -11,10 +11,12 @@ Arrays shaped (..., N).
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
-__all__ = ['wheel_torques', 'body_wrench', 'motor_torques', 'saturate_pair',
-           'wheel_speeds', 'body_velocity', 'brake_torques']
+__all__ = ['wheel_torques', 'wheel_torques_floats', 'body_wrench', 'motor_torques',
+           'saturate_pair', 'wheel_speeds', 'body_velocity', 'brake_torques', 'MotorModel']
 
 
 def wheel_torques(u_s, u_r, wheel_radius, half_track):
@@ -94,3 +96,44 @@ def brake_torques(v, w, wheel_radius, half_track, damping, limit=None):
     if limit:
         tau_l, tau_r, _ = saturate_pair(tau_l, tau_r, limit)
     return tau_l, tau_r
+
+
+class MotorModel:
+    """Wheel torque request -> commanded wheel torque through gearbox and limits.
+
+    Parameters: gear ratio ``G`` (motor turns per wheel turn), torque constant ``k_t``
+    [N m/A], ``current_limit`` [A], motor ``torque_limit`` [N m] and ``wheel_limit``
+    [N m] at the wheel shaft (the scenario's ``wheel_torque_limit``); 0 or None: no limit.
+    Map: tau_motor = tau_wheel / G, i = tau_motor / k_t. When a limit is exceeded both
+    wheels are scaled by the same factor (the smallest over the limits), so their ratio is
+    kept (as :func:`saturate_pair`); otherwise the request passes
+    unchanged, bit for bit. Stateless.
+    """
+
+    def __init__(self, gear_ratio: float, torque_constant: float, current_limit: float = 0.0,
+                 torque_limit: float = 0.0, wheel_limit: float | None = None):
+        if not gear_ratio > 0 or not torque_constant > 0:
+            raise ValueError('gear_ratio and torque_constant must be > 0')
+        self.gear_ratio = float(gear_ratio)
+        self.torque_constant = float(torque_constant)
+        self.current_limit = float(current_limit)
+        self.torque_limit = float(torque_limit)
+        self.wheel_limit = float(wheel_limit or 0.0)
+
+    def __call__(self, tau_l: float, tau_r: float):
+        """(tau_L, tau_R) wheel torques [N m], (i_L, i_R) motor currents [A], saturated."""
+        g, kt = self.gear_ratio, self.torque_constant
+        peak = max(abs(tau_l), abs(tau_r))           # at the wheel [N m]
+        limits = []
+        if self.current_limit > 0:
+            limits.append(self.current_limit * kt * g)   # current limit seen at the wheel
+        if self.torque_limit > 0:
+            limits.append(self.torque_limit * g)
+        if self.wheel_limit > 0:
+            limits.append(self.wheel_limit)
+        binding = min(limits) if limits else math.inf
+        sat = peak > binding
+        if sat:
+            scale = binding / peak
+            tau_l, tau_r = tau_l * scale, tau_r * scale
+        return (float(tau_l), float(tau_r)), (tau_l / g / kt, tau_r / g / kt), sat

@@ -17,7 +17,7 @@ import numpy as np
 
 from pbc_formation.core.formation import wrap_angle
 
-__all__ = ['VelocityEstimator', 'add_pose_noise', 'PoseNoise', 'noise_rng']
+__all__ = ['VelocityEstimator', 'PoseNoise', 'noise_rng']
 
 
 class VelocityEstimator:
@@ -77,21 +77,28 @@ def noise_rng(file_seed: int, seed: int):
 class PoseNoise:
     """Mocap noise for a batch of scenarios, each from its own generator
     (:func:`noise_rng`), so that a scenario's noise does not depend on the batch it runs in:
-    a sweep's row is the run alone, noise included. The draws are those of
-    :func:`add_pose_noise` on that scenario alone (x, y, then yaw, N values each, per
-    frame), taken in blocks of :data:`BLOCK` frames per scenario (the same numbers: a
-    Generator's normal draws do not depend on how they are grouped)."""
+    a sweep's row is the run alone, noise included. Per frame and scenario the draws are
+    x, y, then yaw (N standard normals each, the kinds with a non-zero std only), taken in
+    blocks of :data:`BLOCK` frames per scenario (the same numbers: a Generator's normal
+    draws do not depend on how they are grouped)."""
 
     BLOCK = 256
 
     def __init__(self, file_seed: int, seeds, n: int, position_std: float, yaw_std: float):
         self.rngs = [noise_rng(file_seed, s) for s in seeds]
         self.n = int(n)
+        self.set_std(position_std, yaw_std)
+
+    def set_std(self, position_std: float, yaw_std: float) -> None:
+        """New standard deviations [m], [rad] from the next frame on (a change of which
+        kinds are drawn starts a new block)."""
         self.position_std = float(position_std)
         self.yaw_std = float(yaw_std)
-        self.kinds = (2 if self.position_std > 0 else 0) + (1 if self.yaw_std > 0 else 0)
-        self._buf = None
-        self._k = self.BLOCK
+        kinds = (2 if self.position_std > 0 else 0) + (1 if self.yaw_std > 0 else 0)
+        if kinds != getattr(self, 'kinds', None):
+            self.kinds = kinds
+            self._buf = None
+            self._k = self.BLOCK
 
     def apply(self, x, y, th):
         """Noisy (x, y, th) of the true poses, each (B, N), for the next frame."""
@@ -109,13 +116,3 @@ class PoseNoise:
         if self.yaw_std > 0:
             th = wrap_angle(th + self.yaw_std * z[:, self.kinds - 1])
         return x, y, th
-
-
-def add_pose_noise(rng, x, y, th, position_std: float, yaw_std: float):
-    """Gaussian mocap noise: position_std [m] on x and y, yaw_std [rad] on th."""
-    if position_std > 0:
-        x = x + rng.normal(0.0, position_std, np.shape(x))
-        y = y + rng.normal(0.0, position_std, np.shape(y))
-    if yaw_std > 0:
-        th = wrap_angle(th + rng.normal(0.0, yaw_std, np.shape(th)))
-    return x, y, th

@@ -28,9 +28,10 @@ torques. The chain is then::
   omega_b), saturates them per wheel at ``torque_limit`` [N m] (ratio kept) and advances
   the true plant one RK4 sub-step. In wheel terms this is tau = K (omega_ref - omega) with
   a 2x2 gain K = r_w^2 omega_b/2 [[m/2 + I/(2 c^2), m/2 - I/(2 c^2)], ...].
-* :func:`simulate_velocity_batch`: :func:`pbc_formation.core.scenario.simulate_batch` with
-  the velocity chain between the controller and the plant (same audit, same summaries,
-  plus the base's tracking error and saturation), batched over scenarios.
+* :class:`VelocityActuator`: the actuator block of the closed loop
+  (:class:`pbc_formation.core.loop.Loop`) made of the two, batched over scenarios
+  (:func:`pbc_formation.core.scenario.simulate_velocity_batch`, the simulator node's
+  velocity base).
 
 Arrays (..., N) per robot, SI units.
 """
@@ -38,7 +39,6 @@ Arrays (..., N) per robot, SI units.
 from __future__ import annotations
 
 import math
-import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -48,7 +48,7 @@ from pbc_formation.core import dynamics as dyn
 from pbc_formation.core.errors import ConfigError
 
 __all__ = ['VelocityLimits', 'NominalIntegrator', 'base_wrench', 'base_hold',
-           'simulate_velocity_batch', 'limits_from_config', 'base_from_config']
+           'VelocityActuator', 'limits_from_config', 'base_from_config']
 
 
 @dataclass(frozen=True)
@@ -208,13 +208,11 @@ def base_hold(state, v_cmd, w_cmd, period, substeps, mass, inertia, theta, wheel
     """
     h = period / substeps
     sat_count = np.zeros(np.shape(state[..., dyn.V, :]), dtype=np.int64)
-    integrate = dyn.integrate_hold_scalar if np.ndim(state) == 2 and \
-        np.shape(state)[-1] <= 24 else dyn.integrate_hold
     for _ in range(substeps):
         u_s, u_r, sat = base_wrench(state[..., dyn.V, :], state[..., dyn.W, :], v_cmd, w_cmd,
                                     mass, inertia, wheel_radius, half_track, omega_b,
                                     torque_limit)
-        state = integrate(state, np.asarray(u_s), np.asarray(u_r), h, 1, mass, inertia, theta)
+        state = dyn.integrate_hold(state, u_s, u_r, h, 1, mass, inertia, theta)
         sat_count = sat_count + sat
     return state, sat_count
 
@@ -230,167 +228,61 @@ def base_from_config(values: dict) -> tuple:
     return 2.0 * math.pi * values['base.bandwidth'], values['base.torque_limit']
 
 
-def simulate_velocity_batch(cfg, scheme: str | None = None, uncertainties=None, seeds=None,
-                            duration: float | None = None, record: bool = True):
-    """The closed loop of :func:`~pbc_formation.core.scenario.simulate_batch` with a
-    velocity-controlled base: controller -> (wheel torque limit) -> nominal integrator ->
-    held twist -> base wheel-speed loop -> true plant.
+class VelocityActuator:
+    """The actuator block of a velocity-commanded base: controller torques (saturated at
+    ``limit`` [N m], ratio kept) -> the driver's :class:`NominalIntegrator` -> held twist
+    ``cmd`` (B, N) -> :func:`base_hold` (``omega_b`` [rad/s], ``base_limit`` [N m]).
+    State: the twist, the maximal tracking errors ``track`` (2, B), the saturated plant
+    sub-steps ``sat_steps`` (B,)."""
 
-    Same :class:`~pbc_formation.core.scenario.SimResult` (series and summary keys, the
-    energy audit with the true parameters), plus per run ``base`` = {``tracking_error_max``
-    (max |v_c - v| [m/s]), ``yaw_tracking_error_max`` [rad/s], ``saturated_fraction`` (share
-    of plant sub-steps with a saturated wheel), ``limited_fraction`` (share of periods with
-    a driver limit active)} and series ``v_cmd``, ``w_cmd`` (K, B, N).
-    """
-    from pbc_formation.core.controllers import make_controller
-    from pbc_formation.core.energy import EnergyLedger, lyapunov
-    from pbc_formation.core.estimation import PoseNoise, VelocityEstimator
-    from pbc_formation.core.scenario import (SimResult, first_crossing, mean_error_first,
-                                             record_step, run_metrics)
+    extra = ('v_cmd', 'w_cmd')   # series the loop records
 
-    scheme = scheme or cfg.scheme
-    v = cfg.values
-    seeds = [v['seed']] if seeds is None else list(seeds)
-    b = len(seeds)
-    if uncertainties is None:
-        uncertainties = [v['uncertainty']] * b
-    uncertainties = np.broadcast_to(np.asarray(uncertainties, float), (b,))
-    duration = v['duration'] if duration is None else float(duration)
-    fleet = cfg.fleet
-    n = fleet.n
-    gains = cfg.gains(scheme)
-    est = [cfg.estimates(u) for u in uncertainties]
-    theta_hat0 = np.stack([e.theta for e in est])
-    mass_hat = np.stack([e.mass for e in est])
-    inertia_hat = np.stack([e.inertia for e in est])
-    ctrl = make_controller(scheme, gains, cfg.formation, theta_hat0, (b,), mass_hat=mass_hat,
-                           inertia_hat=inertia_hat)
-    integ = NominalIntegrator(mass_hat, inertia_hat, theta_hat0.copy(),
-                              fleet.wheel_radius, fleet.half_track, limits_from_config(v))
-    omega_b, base_limit = base_from_config(v)
-    poses = [cfg.initial_poses(s) for s in seeds]
-    state = dyn.make_state(np.stack([p[0] for p in poses]), np.stack([p[1] for p in poses]),
-                           np.stack([p[2] for p in poses]))
-    dt = cfg.control_period
-    sub = cfg.substeps
-    steps = int(round(duration / dt))
-    mass, inertia, theta = fleet.mass, fleet.inertia, fleet.theta
-    gamma = gains.gamma if scheme == 'apbvc' else None
-    pos_std, yaw_std = v['mocap.position_noise'], v['mocap.yaw_noise']
-    noise = PoseNoise(v['seed'], seeds, fleet.n, pos_std, yaw_std)   # per scenario
-    differentiate = v['velocity.source'] == 'differentiate'
-    estimator = VelocityEstimator(v['velocity.filter_hz'], v['velocity.window']) \
-        if differentiate else None
-    form = cfg.formation
-    limit = v.get('wheel_torque_limit')
+    def __init__(self, fleet, b, period, integrator, omega_b, base_limit, limit=None):
+        self.fleet, self.period, self.integ = fleet, period, integrator
+        self.omega_b, self.base_limit, self.limit = omega_b, base_limit, limit
+        self.cmd = (np.zeros((b, fleet.n)), np.zeros((b, fleet.n)))
+        self.track = np.zeros((2, b))
+        self.sat_steps = np.zeros(b)
 
-    def true_energy(st, th_hat):
-        kappa, _ = dyn.kinetic_energy(st, mass, inertia)
-        phi = form.potential(st[:, dyn.X], st[:, dyn.Y], gains.k_s)
-        return phi, lyapunov(kappa, phi, theta, th_hat, gamma)
+    def command(self, ctrl, u_s, u_r, diverged):
+        """(the twist to hold, (u_s, u_r) as applied) for the controller's output."""
+        fl = self.fleet
+        tl, tr = drive.wheel_torques(u_s, u_r, fl.wheel_radius, fl.half_track)
+        if self.limit is not None:   # the driver's motor model, ratio kept
+            tl, tr, _ = drive.saturate_pair(tl, tr, self.limit)
+        tl = np.where(diverged[:, None] | ~np.isfinite(tl), 0.0, tl)
+        tr = np.where(diverged[:, None] | ~np.isfinite(tr), 0.0, tr)
+        u_s, u_r = drive.body_wrench(tl, tr, fl.wheel_radius, fl.half_track)
+        if self.limit is not None:
+            ctrl.applied(u_s)
+        self.cmd = self.integ.step(tl, tr, self.period)
+        return self.cmd, (u_s, u_r)
 
-    _, v0 = true_energy(state, ctrl.state.theta_hat)
-    ledger = EnergyLedger(v0)
-    k_rec = steps + 1
-    names = ('x', 'y', 'th', 'v', 'w', 'theta_hat', 'u_s', 'u_r', 'v_cmd', 'w_cmd')
-    series = {nm: np.full((k_rec, b, n), np.nan) for nm in names} if record else {}
-    series.update({nm: np.full((k_rec, b), np.nan) for nm in
-                   ('phi', 'V', 'D', 'residual', 'error', 'sigma', 'stopped')})
-    diverged = np.zeros(b, dtype=bool)
-    t_div = np.full(b, np.nan)
-    u_s = np.zeros((b, n))
-    u_r = np.zeros((b, n))
-    v_cmd = np.zeros((b, n))
-    w_cmd = np.zeros((b, n))
-    track_v = np.zeros(b)
-    track_w = np.zeros(b)
-    sat_steps = np.zeros(b)
-    z_prev = state[:, dyn.Z].copy()
-    wall0 = time.perf_counter()
-    with np.errstate(all='ignore'):
-        for k in range(k_rec):
-            t = k * dt
-            x, y, th = state[:, dyn.X], state[:, dyn.Y], state[:, dyn.TH]
-            phi, val = true_energy(state, ctrl.state.theta_hat)
-            res = ledger.update(val, np.sum(state[:, dyn.Z] - z_prev, axis=-1), gains.b_s)
-            z_prev = state[:, dyn.Z].copy()
-            bad = ~np.all(np.isfinite(state), axis=(-2, -1)) | (np.abs(phi) > 1e12)
-            newly = bad & ~diverged
-            if np.any(newly):
-                t_div = np.where(newly, t, t_div)
-                diverged |= newly
-            track_v = np.fmax(track_v, np.max(np.abs(v_cmd - state[:, dyn.V]), axis=-1))
-            track_w = np.fmax(track_w, np.max(np.abs(w_cmd - state[:, dyn.W]), axis=-1))
-            mx, my, mth = noise.apply(x, y, th)
-            if differentiate:
-                mv, mw = estimator.update(mx, my, mth, dt if k > 0 else 0.0)
-            else:
-                mv, mw = state[:, dyn.V], state[:, dyn.W]
-            if k < steps:
-                out = ctrl.step(t, mx, my, mth, mv, mw, dt)
-                tl, tr = drive.wheel_torques(out.u_s, out.u_r, fleet.wheel_radius,
-                                             fleet.half_track)
-                if limit is not None:   # the driver's motor model, ratio kept
-                    tl, tr, _ = drive.saturate_pair(tl, tr, limit)
-                tl = np.where(diverged[:, None] | ~np.isfinite(tl), 0.0, tl)
-                tr = np.where(diverged[:, None] | ~np.isfinite(tr), 0.0, tr)
-                u_s, u_r = drive.body_wrench(tl, tr, fleet.wheel_radius, fleet.half_track)
-                if limit is not None:
-                    ctrl.applied(u_s)
-                v_cmd, w_cmd = integ.step(tl, tr, dt)
-            fields = () if not record else (
-                ('x', x), ('y', y), ('th', th), ('v', state[:, dyn.V]),
-                ('w', state[:, dyn.W]), ('theta_hat', ctrl.state.theta_hat), ('u_s', u_s),
-                ('u_r', u_r), ('v_cmd', v_cmd), ('w_cmd', w_cmd))
-            record_step(series, k, fields, phi, val, ledger, res, form.error(x, y),
-                        ctrl.state)
-            if k == steps:
-                break
-            if b == 1:   # one scenario: the plant's scalar RK4 (same operations, faster)
-                new, sat = base_hold(state[0], v_cmd[0], w_cmd[0], dt, sub, mass, inertia,
-                                     theta, fleet.wheel_radius, fleet.half_track, omega_b,
-                                     base_limit)
-                new, sat = new[None], sat[None]
-            else:
-                new, sat = base_hold(state, v_cmd, w_cmd, dt, sub, mass, inertia, theta,
-                                     fleet.wheel_radius, fleet.half_track, omega_b,
-                                     base_limit)
-            sat_steps = sat_steps + np.any(sat > 0, axis=-1) * np.max(sat, axis=-1)
-            state = np.where(diverged[:, None, None], state, new)
-    wall = time.perf_counter() - wall0
-    tgrid = np.arange(k_rec) * dt
-    t_conv = first_crossing(tgrid, series['phi'], gains.phi_stop)
-    k_mean = mean_error_first(duration, dt)
-    limited = np.max(integ.limited, axis=-1) / max(steps, 1)
-    summaries = []
-    for i in range(b):
-        summaries.append({
-            'scheme': scheme, 'uncertainty': float(uncertainties[i]), 'seed': int(seeds[i]),
-            'duration': duration,
-            **run_metrics(t_conv[i], diverged[i], ctrl.state.stopped[i],
-                          np.sum(series['error'][k_mean:, i]), k_rec - k_mean),
-            't_conv': None if not np.isfinite(t_conv[i]) else float(t_conv[i]),
-            'phi_final': float(series['phi'][-1, i]), 'phi_stop': gains.phi_stop,
-            'formation_error_m': float(series['error'][-1, i]),
-            'switches': int(ctrl.state.switches[i]), 'stopped': bool(ctrl.state.stopped[i]),
-            't_stop': None if not np.isfinite(ctrl.state.t_stop[i])
-            else float(ctrl.state.t_stop[i]),
-            'theta_hat_final': [float(q) for q in ctrl.state.theta_hat[i]],
-            'theta_true': [float(q) for q in theta],
-            'energy': {'V0': float(ledger.v0[i]), 'V_final': float(series['V'][-1, i]),
-                       'dissipated': float(ledger.dissipated[i]),
-                       'residual': float(ledger.residual[i]),
-                       'max_leak': float(max(ledger.max_leak[i], 0.0))},
-            'diverged': bool(diverged[i]),
-            't_diverged': None if not np.isfinite(t_div[i]) else float(t_div[i]),
-            'wall_s': wall / b,
-            'base': {'tracking_error_max': float(track_v[i]),
-                     'yaw_tracking_error_max': float(track_w[i]),
-                     'saturated_fraction': float(sat_steps[i] / max(steps * sub, 1)),
-                     'limited_fraction': float(limited[i])},
-        })
-    return SimResult(scheme=scheme, t=tgrid, series=series, summaries=summaries, wall_s=wall,
-                     meta={'robots': list(fleet.names), 'control_rate': v['control_rate'],
-                           'substeps': sub, 'k_s': gains.k_s, 'phi_stop': gains.phi_stop,
-                           'driver_output': 'velocity', 'base_bandwidth_hz':
-                           v['base.bandwidth']})
+    def twist(self, v_cmd, w_cmd):
+        """The command of a twist (N,) as sent (a stale one is zero: the base brakes)."""
+        self.cmd = (np.asarray(v_cmd, float)[None], np.asarray(w_cmd, float)[None])
+        return self.cmd
+
+    def hold(self, plant, state, cmd):
+        """``state`` after one period with the twist ``cmd`` held, tracked by the base."""
+        fl = self.fleet
+        new, sat = base_hold(state, cmd[0], cmd[1], plant.period, plant.substeps,
+                             *plant.params, fl.wheel_radius, fl.half_track, self.omega_b,
+                             self.base_limit)
+        self.sat_steps = self.sat_steps + np.any(sat > 0, axis=-1) * np.max(sat, axis=-1)
+        return new
+
+    def observe(self, state):
+        """The base's tracking error |v_c - v|, |w_c - w| (max over the run)."""
+        for j, row in enumerate((dyn.V, dyn.W)):
+            self.track[j] = np.fmax(self.track[j],
+                                    np.max(np.abs(self.cmd[j] - state[:, row]), axis=-1))
+
+    def summary(self, i, steps, substeps) -> dict:
+        """The ``base`` entry of scenario ``i``'s summary."""
+        limited = np.max(self.integ.limited, axis=-1) / max(steps, 1)
+        return {'base': {'tracking_error_max': float(self.track[0, i]),
+                         'yaw_tracking_error_max': float(self.track[1, i]),
+                         'saturated_fraction': float(self.sat_steps[i] /
+                                                     max(steps * substeps, 1)),
+                         'limited_fraction': float(limited[i])}}

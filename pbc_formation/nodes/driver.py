@@ -12,7 +12,7 @@ e-stop ``<suite ns>/formation/estop`` (std_msgs/Bool, transient local:
 ``True`` latches the stop until a ``False`` arrives).
 
 Output: ``wheel_cmd`` (JointState, effort [tau_L, tau_R] commanded wheel torques [N m]) through
-the :class:`~pbc_formation.nodes.backend.MotorModel`: gear ratio G of this robot, torque
+the :class:`~pbc_formation.core.drive.MotorModel`: gear ratio G of this robot, torque
 constant, current and motor-torque limits (0: none); saturation scales both wheels together,
 so the ratio (the turning direction) is kept. One command per valid input, with the input's
 stamp (so the simulator can match it to the mocap frame); zero while e-stopped. A message
@@ -61,12 +61,12 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool
 
 from pbc_formation.core.config import PARAMETERS
+from pbc_formation.core.drive import MotorModel
 from pbc_formation.core.errors import ConfigError
 from pbc_formation.core.params import Fleet, as_robot_array
 from pbc_formation.core.velocity_base import NominalIntegrator, limits_from_config
 from pbc_formation.nodes import convert as cv
 from pbc_formation.nodes import topics as tp
-from pbc_formation.nodes.backend import MotorModel
 from pbc_formation.nodes.rejections import InputRejections
 from pbc_formation.nodes.parameters import (CheckedParameters, check_changes,
                                             declare_from_table, read_values, run_executable)

@@ -1,8 +1,8 @@
 """Simulator node: the plant with the true parameters, standing in for VICON.
 
-State: a :class:`~pbc_formation.nodes.backend.PlantBackend` (plant state, frame index, true
-energy ledger, seeded noise/drop generators), the held wheel command of every robot and its
-stamp, the latest ``formation/theta_hat``.
+State: a :class:`~pbc_formation.core.loop.FrameLoop` (the core's closed loop stepped frame
+by frame: plant state, frame index, true energy ledger, seeded noise/drop generators), the
+held wheel command of every robot and its stamp, the latest ``formation/theta_hat``.
 
 Inputs: ``<robot>/wheel_cmd`` (sensor_msgs/JointState, effort [tau_L, tau_R] wheel torques
 [N m]; the command is held; a robot whose command is older than ``cmd_timeout`` (sim time,
@@ -64,10 +64,10 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
 from pbc_formation.core.config import PARAMETERS, Config
+from pbc_formation.core.loop import FrameLoop
 from pbc_formation.core.textfmt import number, seconds
 from pbc_formation.nodes import convert as cv
 from pbc_formation.nodes import topics as tp
-from pbc_formation.nodes.backend import PlantBackend
 from pbc_formation.nodes.mocap import pose_topics
 from pbc_formation.nodes.rejections import InputRejections
 from pbc_formation.nodes.parameters import (CheckedParameters, check_changes,
@@ -105,8 +105,8 @@ class SimulatorNode(CheckedParameters, InputRejections, Node):
         self.cfg = Config(dict(self.values))
         v = self.cfg.values
         latency = int(round(v['mocap.latency'] * v['control_rate']))
-        self.backend = PlantBackend(self.cfg, latency, v['mocap.drop_rate'], v['mocap.jitter'],
-                                    v['brake.damping'])
+        self.backend = FrameLoop(self.cfg, latency, v['mocap.drop_rate'], v['mocap.jitter'],
+                                 v['brake.damping'])
         self.robots = list(self.cfg.fleet.names)
         n = self.backend.n
         self.lockstep = bool(v['lockstep'])
@@ -196,7 +196,7 @@ class SimulatorNode(CheckedParameters, InputRejections, Node):
             self.values = new
             v = cfg.values
             self.backend.set_noise(v['mocap.position_noise'], v['mocap.yaw_noise'])
-            self.backend.brake_damping = v['brake.damping']
+            self.backend.set_brake(v['brake.damping'])
             self.cfg = cfg
         return result
 
@@ -338,7 +338,7 @@ class SimulatorNode(CheckedParameters, InputRejections, Node):
         """Commands to hold and the brake mask: in lock-step the ones stamped with the frame
         (deterministic), else (and for robots that missed the frame) the latest.
 
-        The motor drivers brake (:meth:`PlantBackend.advance`) a robot whose command is
+        The motor drivers brake (:meth:`FrameLoop.advance`) a robot whose command is
         older than ``cmd_timeout`` (or none came yet) or is a stop command: exactly zero
         on both wheels, which is what a driver sends on its watchdog and on e-stop."""
         if self.lockstep and self.got.all():     # the usual lock-step case, no masks needed
