@@ -35,7 +35,7 @@ FAULTS = {'mocap.drop_rate': 0.2, 'mocap.latency': 1 / 240, 'mocap.jitter': 1 / 
 REST_V, REST_W = 1e-3, 1e-2     # m/s, rad/s: "at rest"
 
 
-# -- the brake and the jitter model (the simulator's FrameLoop, no ROS) ------------------------------------
+# -- the brake and the jitter model (the simulator's FrameLoop, no ROS) ---------------------------
 def _moving_plant(**kw):
     cfg = load_config(SIM)
     plant = PlantBackend(cfg, **kw)

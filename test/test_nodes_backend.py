@@ -156,8 +156,8 @@ def test_plant_audit_on_floats_equals_the_array_audit(scheme):
         fast.advance(tau_l, tau_r)
         ref.advance(tau_l, tau_r)
     la, lb = fast.loop, ref.loop
-    assert la.err_count == lb.err_count and la.err_sum[0] == pytest.approx(lb.err_sum[0],
-                                                                          rel=1e-12)
+    assert la.err_count == lb.err_count
+    assert la.err_sum[0] == pytest.approx(lb.err_sum[0], rel=1e-12)
     assert la.ledger.max_leak[0] == pytest.approx(lb.ledger.max_leak[0], rel=1e-9)
     np.testing.assert_array_equal(la.t_conv, lb.t_conv)
     np.testing.assert_allclose(la.series['error'][:120], lb.series['error'][:120], rtol=1e-12)

@@ -13,8 +13,10 @@ names the first failing test. The unmutated copy must pass first
 (``--no-baseline`` skips that run).
 
 Both implementations of a law are mutated where there are two (the vector controllers and the
-scalar fast path of ``controllers/scalar.py``; the plant's numpy right-hand side): a
-mutation of one copy must be caught too.
+scalar fast path of ``controllers/scalar.py``; the loop's array audit and its float fast
+path): a mutation of one copy must be caught too. The plant's numpy reference
+(``reduced_rhs``, which ``rk4_step`` and so ``integrate_hold_numpy`` use) is mutated; the C
+kernel is tested equal to it.
 """
 
 from __future__ import annotations
@@ -55,8 +57,6 @@ MUTATIONS = [
     _m('COM-offset term, plant', 'dynamics.py',
        'out[..., V, :] = (u_s + theta * w * w) / mass',
        'out[..., V, :] = (u_s - theta * w * w) / mass'),
-    _m('COM-offset term, plant (numpy kernel)', 'dynamics.py',
-       'd1 = (u_s + theta * w * w) / mass', 'd1 = (u_s - theta * w * w) / mass'),
     _m('COM-offset feedforward (vector)', 'controllers/time_varying.py',
        'u_s = -st.theta_hat * w * w - gn.b_s * v - g\n',
        'u_s = st.theta_hat * w * w - gn.b_s * v - g\n'),
@@ -71,6 +71,9 @@ MUTATIONS = [
        'out[..., Z, :] = v * v', 'out[..., Z, :] = np.abs(v)'),
     _m('dissipation integral halved (ledger)', 'energy.py',
        'self.dissipated + b_s * dz_sum', 'self.dissipated + 0.5 * b_s * dz_sum'),
+    _m('dissipation integral halved (float audit)', 'loop.py',
+       'dis = led.dissipated[0] + self.b_s * dz',
+       'dis = led.dissipated[0] + 0.5 * self.b_s * dz'),
     _m('sliding gain eta / 10 (vector)', 'controllers/switching.py',
        'force = gn.eta * wn', 'force = 0.1 * gn.eta * wn'),
     _m('sliding gain eta / 10 (scalar)', 'controllers/scalar.py',
