@@ -26,7 +26,7 @@ def test_window():
 @pytest.mark.parametrize('seeds', [[2], [2, 3]], ids=['floats', 'batch'])
 def test_summary_metrics_match_the_series(seeds):
     """mean_error_m is the mean of the recorded error over the window, reached is t_conv
-    set, converged is reached and stopped; the loop on floats (one run) and the batched one
+    set, converged is reached and stopped; the float audit (one run) and the batched one
     give the same."""
     cfg = load_config(SIM, duration=6.0)
     for scheme in ('pbvc', 'rpbsc'):

@@ -196,8 +196,8 @@ SIM = Path(__file__).resolve().parents[1] / 'config'
 @pytest.mark.parametrize('scheme, duration', [('apbvc', 12.5), ('rpbsc', 14.5), ('pbvc', 3.0),
                                               ('pbsc', 6.0)])
 def test_whole_runs_float_loop_equals_array_loop(scheme, duration):
-    """simulate() of one scenario runs the float loop (scalar controller and plant); the
-    array loop (impl='vector') gives the same run: t_conv, t_stop, switches identical, the
+    """simulate() of one scenario takes the scalar controller and the loop's float audit;
+    the vector controller and the array audit (impl='vector') give the same run: t_conv, t_stop, switches identical, the
     phi, V, residual, theta_hat, u_s, x and error series to 1e-9 relative (atol 1e-12),
     sigma and stopped series identical. APBVC and RPBSC converge and stop within the run,
     PBSC and RPBSC switch."""

@@ -144,10 +144,9 @@ class Plant:
         self.substeps = substeps
         self.params = (fleet.mass, fleet.inertia, fleet.theta)
 
-    def hold(self, state, u_s, u_r, period=None, substeps=None):
-        """``state`` after ``period`` (default: the control period) with (u_s, u_r) held."""
-        return dyn.integrate_hold(state, u_s, u_r, period or self.period,
-                                  substeps or self.substeps, *self.params)
+    def hold(self, state, u_s, u_r):
+        """``state`` after one control period with (u_s, u_r) held."""
+        return dyn.integrate_hold(state, u_s, u_r, self.period, self.substeps, *self.params)
 
 
 class Sensor:
@@ -235,12 +234,14 @@ class TorqueActuator:
         return np.asarray(u_s)[None], np.asarray(u_r)[None]
 
     def hold(self, plant, state, cmd):
+        """``state`` after one period with the command (u_s, u_r) held by the plant."""
         return plant.hold(state, *cmd)
 
     def observe(self, state):
-        pass
+        """Nothing to observe (the velocity base tracks its error here)."""
 
     def summary(self, i, steps, substeps) -> dict:
+        """The torque asked for before the saturation (``wheel_torque_limit`` set)."""
         return {'peak_wheel_torque': None if self.limit is None
                 else float(self.peak_torque[i])}
 
