@@ -317,7 +317,8 @@ class Loop:
         self._z_list = state[0, dyn.Z].tolist()
         self._lists = (np.broadcast_to(fleet.mass, (n,)).tolist(),
                        np.broadcast_to(fleet.theta, (n,)).tolist(), self.form.ox.tolist(),
-                       self.form.oy.tolist(), laplacian_columns(self.form.lap))
+                       self.form.oy.tolist(), laplacian_columns(self.form.lap)) \
+            if self.floats else None
         self.t_conv = np.full(b, np.nan)
         self.diverged = np.zeros(b, dtype=bool)
         self.t_div = np.full(b, np.nan)

@@ -87,6 +87,7 @@ class ControllerBackend:
         self._radius = np.broadcast_to(np.asarray(fl.wheel_radius, float), (n,)).tolist()
         self._half_track = np.broadcast_to(np.asarray(fl.half_track, float), (n,)).tolist()
         self._mass_hat = np.broadcast_to(np.asarray(self.mass_hat, float), (n,)).tolist()
+        self._limit = self.cfg.values.get('wheel_torque_limit')   # read once, not per step
 
     def _make_estimator(self):
         v = self.cfg.values
@@ -150,7 +151,7 @@ class ControllerBackend:
             out = self.ctrl.step(t, x, y, th, v, w, dt)
             u_s, u_r, phi = out.u_s, out.u_r, out.phi
             tau_l, tau_r = wheel_torques(u_s, u_r, fl.wheel_radius, fl.half_track)
-        limit = cfg.values.get('wheel_torque_limit')
+        limit = self._limit
         if limit is not None:
             # the drivers saturate (ratio kept): RPBSC's leak estimate uses the force the
             # plant receives, as the headless loop does (core.controllers.Controller.applied)
