@@ -197,10 +197,10 @@ SIM = Path(__file__).resolve().parents[1] / 'config'
                                               ('pbsc', 6.0)])
 def test_whole_runs_float_loop_equals_array_loop(scheme, duration):
     """simulate() of one scenario takes the scalar controller and the loop's float audit;
-    the vector controller and the array audit (impl='vector') give the same run: t_conv, t_stop, switches identical, the
-    phi, V, residual, theta_hat, u_s, x and error series to 1e-9 relative (atol 1e-12),
-    sigma and stopped series identical. APBVC and RPBSC converge and stop within the run,
-    PBSC and RPBSC switch."""
+    the vector controller and the array audit (impl='vector') give the same run: t_conv,
+    t_stop, switches identical, the phi, V, residual, theta_hat, u_s, x and error series to
+    1e-9 relative (atol 1e-12), sigma and stopped series identical. APBVC and RPBSC
+    converge and stop within the run, PBSC and RPBSC switch."""
     cfg = load_config(SIM / 'thesis_sim.yaml', initial_box=0.3)
     a = simulate_batch(cfg, scheme, [0.8], [3], duration)
     b = simulate_batch(cfg, scheme, [0.8], [3], duration, impl='vector')
