@@ -1,5 +1,5 @@
 """Velocity-commanded bases: the driver's nominal integrator, the base's wheel-speed loop and
-the closed loop of the whole velocity chain (issue 7).
+the two as the closed loop's actuator block (issue 7).
 
 Most lab robots take a twist (ros2_control's diff_drive_controller: ``cmd_vel``), not wheel
 torques. The chain is then::
