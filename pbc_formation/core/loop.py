@@ -580,6 +580,8 @@ class FrameLoop:
         self.theta_hat0 = lp.theta_hat0[0].copy()
         self.latency_frames = lp.sensor.latency_frames
         self.braked = np.zeros(self.n, dtype=bool)   # robots braked in the last period
+        #: (t, phi, V, D, residual) of every frame measured, lists of floats
+        self.records = {name: [] for name in ('t', 'phi', 'V', 'D', 'residual')}
         self.wall0 = time.perf_counter()
 
     @property
@@ -616,14 +618,6 @@ class FrameLoop:
         return tuple(float(q[0]) for q in (lp.val, lp.kappa, lp.phi, lp.ledger.dissipated,
                                            lp.ledger.residual))
 
-    @property
-    def records(self) -> dict:
-        """(t, phi, V, D, residual) of the frames measured so far."""
-        m = self.loop.measured
-        out = {'t': np.arange(m) * self.dt}
-        out.update({nm: self.loop.series[nm][:m, 0] for nm in ('phi', 'V', 'D', 'residual')})
-        return out
-
     def stamp_ns(self, k: int | None = None) -> int:
         """Stamp of frame ``k`` (default: the current one) [ns]."""
         return frame_stamp_ns(self.loop.k if k is None else k, self.rate)
@@ -640,6 +634,9 @@ class FrameLoop:
         """Audit and measure frame k (``theta_hat`` enters V for APBVC only); the frame to
         publish now, stamped ``stamp_ns`` (default: sim time of frame k), or None."""
         mx, my, mth, meas = self.loop.measure(np.asarray(theta_hat, float))
+        val, _, phi, dis, res = self.energy
+        for name, q in zip(self.records, (self.t, phi, val, dis, res)):
+            self.records[name].append(q)
         st = self.state
         stamp = self.stamp_ns() if stamp_ns is None else int(stamp_ns)
         return self.sensor.deliver(Frame(self.loop.k, stamp, mx[0].copy(), my[0].copy(),
