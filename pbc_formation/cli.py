@@ -28,9 +28,8 @@ from pbc_formation import sweep, tune
 from pbc_formation.bag import commands as bag_commands
 from pbc_formation.bag.walker import DEFAULT_MAX_DECOMPRESSED
 from pbc_formation.core.config import load_config
-from pbc_formation.core.scenario import simulate
+from pbc_formation.core.scenario import simulate, simulate_velocity_batch
 from pbc_formation.core.textfmt import number, seconds, signed
-from pbc_formation.core.velocity_base import simulate_velocity_batch
 from pbc_formation.nodes.schema import FILE_PARAMETERS
 
 __all__ = ['main', 'build_parser', 'recorder_main', 'replay_main', 'DDS_COMMANDS']

@@ -43,9 +43,8 @@ from pbc_formation import PbcError
 from pbc_formation.core.config import Config, load_config
 from pbc_formation.core.controllers import SCHEMES
 from pbc_formation.core.errors import ConfigError
-from pbc_formation.core.scenario import simulate_batch
+from pbc_formation.core.scenario import simulate_batch, simulate_velocity_batch
 from pbc_formation.core.textfmt import number, Progress
-from pbc_formation.core.velocity_base import simulate_velocity_batch
 
 __all__ = ['ROW_FIELDS', 'parse_seeds', 'parse_floats', 'auto_batch', 'run_sweep', 'summarise',
            'plan_batches', 'connect', 'RowSink', 'read_csv_rows', 'command', 'ClusterError']

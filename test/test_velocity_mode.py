@@ -19,8 +19,8 @@ from std_msgs.msg import Bool
 from pbc_formation.core import dynamics as dyn
 from pbc_formation.core.config import load_config
 from pbc_formation.core.errors import ConfigError
-from pbc_formation.core.velocity_base import (NominalIntegrator, VelocityLimits, base_hold,
-                                              simulate_velocity_batch)
+from pbc_formation.core.scenario import simulate_velocity_batch
+from pbc_formation.core.velocity_base import NominalIntegrator, VelocityLimits, base_hold
 from pbc_formation.nodes.msgs.odometry import odometry_msg, twist_stamped_to_vw
 from pbc_formation.nodes.msgs.poses import pose_array_msg
 from pbc_formation.nodes.msgs.wheels import wheel_efforts, wheel_msg

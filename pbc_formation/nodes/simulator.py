@@ -1,8 +1,8 @@
 """Simulator node: the plant with the true parameters, standing in for VICON.
 
-State: a :class:`~pbc_formation.nodes.backend.PlantBackend` (plant state, frame index, true
-energy ledger, seeded noise/drop generators), the held wheel command of every robot and its
-stamp, the latest ``formation/theta_hat``.
+State: a :class:`~pbc_formation.core.loop.FrameLoop` (the core's closed loop stepped frame
+by frame: plant state, frame index, true energy ledger, seeded noise/drop generators), the
+held wheel command of every robot and its stamp, the latest ``formation/theta_hat``.
 
 Inputs: ``<robot>/wheel_cmd`` (sensor_msgs/JointState, effort [tau_L, tau_R] wheel torques
 [N m]; the command is held; a robot whose command is older than ``cmd_timeout`` (sim time,
@@ -64,6 +64,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
 from pbc_formation.core.config import Config
+from pbc_formation.core.loop import FrameLoop
 from pbc_formation.core.textfmt import number, seconds
 from pbc_formation.nodes.msgs.arrays import SIM_ENERGY_FIELDS, ArrayCodec
 from pbc_formation.nodes.msgs.fields import ClockCodec
@@ -72,7 +73,6 @@ from pbc_formation.nodes.msgs.odometry import OdometryCodec, twist_stamped_to_vw
 from pbc_formation.nodes.msgs.poses import PoseArrayCodec, PoseStampedCodec
 from pbc_formation.nodes.msgs.wheels import FleetWheelStateCodec, WheelCodec
 from pbc_formation.nodes import topics as tp
-from pbc_formation.nodes.backend import PlantBackend
 from pbc_formation.nodes.mocap import pose_topics
 from pbc_formation.nodes.rejections import InputRejections
 from pbc_formation.nodes.parameters import (CheckedParameters, check_changes,
@@ -98,8 +98,8 @@ class SimulatorNode(CheckedParameters, InputRejections, Node):
         self.settings = NodeSettings.from_values(self.values)
         sensor, timing = self.cfg.sensor, self.cfg.timing
         latency = int(round(sensor.latency * timing.control_rate))
-        self.backend = PlantBackend(self.cfg, latency, sensor.drop_rate, sensor.jitter,
-                                    self.cfg.actuator.brake_damping)
+        self.backend = FrameLoop(self.cfg, latency, sensor.drop_rate, sensor.jitter,
+                                 self.cfg.actuator.brake_damping)
         self.robots = list(self.cfg.fleet.names)
         n = self.backend.n
         self.lockstep = self.settings.lockstep
@@ -190,7 +190,7 @@ class SimulatorNode(CheckedParameters, InputRejections, Node):
                 return result
             self.values, self.settings = new, NodeSettings.from_values(new)
             self.backend.set_noise(cfg.sensor.position_noise, cfg.sensor.yaw_noise)
-            self.backend.brake_damping = cfg.actuator.brake_damping
+            self.backend.set_brake(cfg.actuator.brake_damping)
             self.cfg = cfg
         return result
 
@@ -332,7 +332,7 @@ class SimulatorNode(CheckedParameters, InputRejections, Node):
         """Commands to hold and the brake mask: in lock-step the ones stamped with the frame
         (deterministic), else (and for robots that missed the frame) the latest.
 
-        The motor drivers brake (:meth:`PlantBackend.advance`) a robot whose command is
+        The motor drivers brake (:meth:`FrameLoop.advance`) a robot whose command is
         older than ``cmd_timeout`` (or none came yet) or is a stop command: exactly zero
         on both wheels, which is what a driver sends on its watchdog and on e-stop."""
         if self.lockstep and self.got.all():     # the usual lock-step case, no masks needed
