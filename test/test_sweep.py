@@ -93,6 +93,7 @@ def test_diverging_scenario_is_reported_and_the_others_are_unchanged(monkeypatch
     the other rows of the same batch (converging with 7 switches by t = 14 s) equal their
     runs alone (t_conv and switches exactly,
     terminal error and energy residual to 1e-9 relative)."""
+    from pbc_formation import sweep as sweep_module
     from pbc_formation.core import loop, scenario
     real = loop.make_controller
     poisoned_seed = 1
@@ -118,7 +119,7 @@ def test_diverging_scenario_is_reported_and_the_others_are_unchanged(monkeypatch
         return real_batch(cfg, scheme, us, seeds, *a, **k)
 
     monkeypatch.setattr(loop, 'make_controller', make_controller)
-    monkeypatch.setattr(scenario, 'simulate_batch', simulate_batch)
+    monkeypatch.setattr(sweep_module, 'simulate_batch', simulate_batch)   # sweep's own name
     rows, _ = run_sweep(SIM, ['rpbsc'], [0.8], [0, 1, 2], duration=14.0, jobs=1, batch=3)
     bad = [r for r in rows if r['seed'] == poisoned_seed]
     assert len(bad) == 1 and bad[0]['diverged'] and not bad[0]['converged']

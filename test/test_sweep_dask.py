@@ -124,9 +124,14 @@ def test_killed_worker_loses_no_rows(cluster):
         client.close()
 
 
+# 2 x 20 runs of 1 s in batches of 2: about 2 s, so that the SIGINT after the first rows
+# lands mid-sweep (with 10 runs a fast machine finished before the signal arrived)
+SIGINT_SEEDS = 20
+
+
 def _sweep_cmd(out, *extra):
     return [sys.executable, '-m', 'pbc_formation.cli', 'sweep', '--config', str(EXP),
-            '--schemes', 'apbvc', '--uncertainties', '0.8,-0.8', '--seeds', '0-4',
+            '--schemes', 'apbvc', '--uncertainties', '0.8,-0.8', '--seeds', f'0-{SIGINT_SEEDS - 1}',
             '--duration', '1', '--jobs', '1', '--batch', '2', '--out', str(out), *extra]
 
 
@@ -145,13 +150,13 @@ def test_sigint_then_resume_equals_uninterrupted(tmp_path):
     assert proc.returncode == 130, err
     assert '--resume' in err and 'Traceback' not in err
     partial = read_csv_rows(out)
-    assert 2 <= len(partial) < 10
+    assert 2 <= len(partial) < 2 * SIGINT_SEEDS
     done = subprocess.run(_sweep_cmd(out, '--resume'), cwd=ROOT, capture_output=True,
                           text=True, timeout=120)
     assert done.returncode == 0, done.stderr
     assert f'{len(partial) // 2 * 2} from the file' in done.stdout
     ref = tmp_path / 'ref.csv'
-    rows, _ = run_sweep(EXP, ['apbvc'], [0.8, -0.8], list(range(5)), 1.0, batch=2)
+    rows, _ = run_sweep(EXP, ['apbvc'], [0.8, -0.8], list(range(SIGINT_SEEDS)), 1.0, batch=2)
     write_csv(rows, ref)
     assert out.read_bytes() == ref.read_bytes()
 

@@ -384,7 +384,8 @@ class BagWriter:
                                         summary_crc=crc)) + _MAGIC
 
     def _statistics(self) -> Statistics:
-        counts = {c.id: self._seq[c.id] for c in self._channels}
+        # channels with messages only, as mcap's own writer counts them (readers compare)
+        counts = {c.id: self._seq[c.id] for c in self._channels if self._seq[c.id]}
         return Statistics(
             message_count=sum(counts.values()), schema_count=len(self._schemas),
             channel_count=len(self._channels), attachment_count=0,

@@ -34,7 +34,7 @@ from pbc_formation.core.params import Estimates, Fleet, as_robot_array
 __all__ = ['Param', 'PARAMETERS', 'NODE_NAMES', 'Config', 'Timing', 'Sensor', 'Actuator',
            'load_config', 'parse_parameters', 'fleet_from_values', 'estimates_from_values',
            'load_yaml_parameters', 'read_yaml', 'check_fleet_size', 'fleet_bytes',
-           'max_robots', 'MAX_ROBOTS', 'TIME_VARYING', 'SWITCHING']
+           'max_robots', 'MAX_ROBOTS', 'flatten_parameters', 'TIME_VARYING', 'SWITCHING']
 
 TIME_VARYING = ('pbvc', 'apbvc')
 SWITCHING = ('pbsc', 'rpbsc')
@@ -309,12 +309,13 @@ file configures every program; the face, ``run`` and the node executables check 
 the whole schema (``schema=FILE_PARAMETERS`` of pbc_formation.nodes.schema)."""
 
 
-def _flatten(tree, prefix=''):
+def flatten_parameters(tree, prefix=''):
+    """A parameter file's nested ``ros__parameters`` as dotted names -> values."""
     out = {}
     for key, val in tree.items():
         name = f'{prefix}{key}'
         if isinstance(val, dict):
-            out.update(_flatten(val, name + '.'))
+            out.update(flatten_parameters(val, name + '.'))
         else:
             out[name] = val
     return out
@@ -649,7 +650,7 @@ def load_yaml_parameters(path, node: str | None = None, option: str = '--config'
         if not isinstance(body, dict) or set(body) != {'ros__parameters'} or \
                 not isinstance(body['ros__parameters'], dict):
             raise ConfigError(section, body, "a map with the single key 'ros__parameters'")
-        flat.update(_flatten(body['ros__parameters']))
+        flat.update(flatten_parameters(body['ros__parameters']))
     if '/**' not in doc:
         raise ConfigError(option, str(path), "a '/**:' section with ros__parameters")
     return flat

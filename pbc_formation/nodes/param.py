@@ -39,6 +39,7 @@ from rclpy.parameter_client import AsyncParameterClient
 import yaml
 
 from pbc_formation import PbcError
+from pbc_formation.core.config import flatten_parameters
 
 __all__ = ['ParamError', 'ParameterClient', 'node_name', 'parse_value', 'value_text', 'dump_yaml',
            'load_file', 'wait_future', 'remote_parameters', 'SERVICE_TIMEOUT_S']
@@ -166,17 +167,6 @@ def dump_yaml(node: str, values: dict) -> str:
                           default_flow_style=None, width=99)
 
 
-def _flatten(tree: dict, prefix: str = '') -> dict:
-    out = {}
-    for key, value in tree.items():
-        name = f'{prefix}{key}'
-        if isinstance(value, dict):
-            out.update(_flatten(value, name + '.'))
-        else:
-            out[name] = value
-    return out
-
-
 def _matches(pattern: str, node: str) -> bool:
     """A node-name key of a parameter file (``/**``, ``/*/driver``, ``controller``)."""
     pattern = pattern if pattern.startswith('/') else '/' + pattern
@@ -208,7 +198,7 @@ def load_file(path: str, node: str) -> tuple[dict, set]:
         body = doc[key]
         if not isinstance(body, dict) or not isinstance(body.get('ros__parameters'), dict):
             raise ParamError(f'{path}: section {key!r} has no ros__parameters map')
-        flat = _flatten(body['ros__parameters'])
+        flat = flatten_parameters(body['ros__parameters'])
         if key in keys:
             wild.update(flat)
         else:
