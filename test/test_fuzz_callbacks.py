@@ -519,8 +519,9 @@ def test_driver_enforces_its_limits_whatever_publishes_to_it(ctx):
             drv.tick(drv._ext_ns + PERIOD)                     # one control period
             return status and {kv.key: kv.value for kv in status[-1].values}[
                 'rejected_inputs'] == str(300 - valid)
-        # the last count reaches formation/diagnostics within the 1 s report period
-        spin_until(reported)
+        # the last count reaches formation/diagnostics within the 1 s report period, and the
+        # watchdog's zeros (no valid input for its periods) reach the subscriber
+        spin_until(lambda: reported() and len(cmds) > valid)
     finally:
         executor.shutdown()
         drv.destroy_node()

@@ -148,7 +148,7 @@ def test_plant_audit_on_floats_equals_the_array_audit(scheme):
     and D to 1e-12 relative, the residual (a difference of those) to 1e-12 of V(0), the
     metrics alike."""
     cfg = load_config(SIM, scheme=scheme)
-    fast, ref = FrameLoop(cfg), FrameLoop(cfg)
+    fast, ref = FrameLoop(cfg, record=True), FrameLoop(cfg, record=True)
     assert fast.loop.floats
     ref.loop.floats = False
     rng = np.random.default_rng(11)

@@ -125,13 +125,14 @@ def test_killed_worker_loses_no_rows(cluster):
 
 
 # 2 x 20 runs of 1 s in batches of 2: about 2 s, so that the SIGINT after the first rows
-# lands mid-sweep (with 10 runs a fast machine finished before the signal arrived)
+# lands mid-sweep (with 10 runs a fast machine had finished before the signal came)
 SIGINT_SEEDS = 20
 
 
 def _sweep_cmd(out, *extra):
     return [sys.executable, '-m', 'pbc_formation.cli', 'sweep', '--config', str(EXP),
-            '--schemes', 'apbvc', '--uncertainties', '0.8,-0.8', '--seeds', f'0-{SIGINT_SEEDS - 1}',
+            '--schemes', 'apbvc', '--uncertainties', '0.8,-0.8',
+            '--seeds', f'0-{SIGINT_SEEDS - 1}',
             '--duration', '1', '--jobs', '1', '--batch', '2', '--out', str(out), *extra]
 
 

@@ -571,15 +571,19 @@ class FrameLoop:
     """
 
     def __init__(self, cfg, latency_frames: int = 0, drop_rate: float = 0.0,
-                 jitter: float = 0.0, brake_damping: float = 0.0):
-        self.loop = lp = Loop(cfg, latency_frames=latency_frames, drop_rate=drop_rate,
-                              jitter=jitter, brake_damping=brake_damping)
+                 jitter: float = 0.0, brake_damping: float = 0.0, record: bool = False):
+        # record: the Loop's series too (tests); the node keeps its own per-frame records
+        # (below), and a frame costs ~16 us less without (its budget: one 240 Hz period)
+        self.loop = lp = Loop(cfg, record=record, latency_frames=latency_frames,
+                              drop_rate=drop_rate, jitter=jitter, brake_damping=brake_damping)
         self.scheme, self.fleet, self.gains, self.n = lp.scheme, lp.fleet, lp.gains, lp.n
         self.duration, self.steps, self.dt, self.rate = lp.duration, lp.steps, lp.dt, lp.rate
         self.sensor, self.actuator = lp.sensor, lp.actuator
         self.theta_hat0 = lp.theta_hat0[0].copy()
         self.latency_frames = lp.sensor.latency_frames
-        self.braked = np.zeros(self.n, dtype=bool)   # robots braked in the last period
+        self._no_brake = np.zeros(self.n, dtype=bool)
+        self._no_brake.flags.writeable = False
+        self.braked = self._no_brake   # robots braked in the last period
         #: (t, phi, V, D, residual) of every frame measured, lists of floats
         self.records = {name: [] for name in ('t', 'phi', 'V', 'D', 'residual')}
         self.wall0 = time.perf_counter()
@@ -646,14 +650,19 @@ class FrameLoop:
 
     def _advance(self, cmd) -> None:
         self.loop.advance(cmd)
-        if not np.all(np.isfinite(self.loop.plant.state)):
+        st = self.loop.plant.state     # a finite sum: every entry finite (else look at each)
+        if not math.isfinite(float(np.add.reduce(st.ravel()))) and not np.isfinite(st).all():
             raise FloatingPointError(f'plant state not finite at t = {self.t:.4f} s')
 
     def advance(self, tau_l, tau_r, brake=None) -> None:
         """Hold wheel torques (N,) [N m] over one period; ``brake`` (N,) bool: these robots'
         drivers brake instead (:meth:`TorqueActuator.wheels`); k -> k + 1."""
-        self.braked = np.zeros(self.n, bool) if brake is None else np.asarray(brake, bool)
-        self._advance(self.actuator.wheels(self.state, tau_l, tau_r, self.braked))
+        if brake is None:
+            self.braked = self._no_brake
+            self._advance(self.actuator.wheels(self.state, tau_l, tau_r))
+        else:
+            self.braked = np.asarray(brake, bool)
+            self._advance(self.actuator.wheels(self.state, tau_l, tau_r, self.braked))
 
     def advance_velocity(self, v_cmd, w_cmd) -> None:
         """Velocity base: hold the twist (N,) [m/s], [rad/s] over one period; k -> k + 1."""

@@ -40,6 +40,7 @@ from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
 
 from pbc_formation import FOXGLOVE_PORT, LOCALHOST, PbcError, parse_address
 from pbc_formation.nodes.param import remote_parameters, SERVICE_TIMEOUT_S, wait_future
+from pbc_formation.nodes.parameters import close_ros
 
 __all__ = ['FoxgloveBridge', 'BridgeProcess', 'parse_address', 'serve', 'DEFAULT_HOST',
            'DEFAULT_PORT', 'PARAMETER_NODES', 'SUBPROTOCOL']
@@ -481,11 +482,7 @@ def serve(address, topics=None, duration_s=None) -> int:
             if parent is not None and str(os.getppid()) != parent:
                 break           # the run that started this bridge is gone
     finally:
-        if node is not None:
-            node.destroy_node()
-        if executor is not None:
-            executor.shutdown()
-        rclpy.try_shutdown(context=context)
+        close_ros(node, executor, context)
         for sig, handler in previous.items():
             signal.signal(sig, handler)
     return 0

@@ -50,7 +50,7 @@ from pbc_formation.nodes.schema import FILE_PARAMETERS
 
 __all__ = ['TYPES', 'descriptor', 'declare_from_table', 'check_changes',
            'CONFIG_FILE', 'usage_requested', 'CheckedParameters', 'precheck', 'check_overrides',
-           'check_ros_arguments']
+           'check_ros_arguments', 'close_ros']
 
 CONFIG_FILE = 'config_file'
 # parameters rclpy declares on every node (not in the table; rclpy checks them)
@@ -341,14 +341,22 @@ def run_executable(name: str, usage: str, doc: str, make_node, args=None, done=N
         print(f'{name}: error: {exc}', file=sys.stderr)
         return 2
     finally:
-        if executor is not None:
-            executor.shutdown()
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+        close_ros(node, executor)
         for sig, handler in previous.items():
             signal.signal(sig, handler)
     return 0
+
+
+def close_ros(node, executor, context=None) -> None:
+    """The one teardown of a node spun by its own executor (node executables, ``bridge``,
+    ``status``): the executor shut down (no callback runs after it), then the node destroyed
+    (its timers and publishers), then the context; ``None`` for what was never made."""
+    import rclpy
+    if executor is not None:
+        executor.shutdown()
+    if node is not None:
+        node.destroy_node()
+    rclpy.try_shutdown(context=context)
 
 
 def run_argparse_executable(name: str, build_parser, run, args=None) -> int:

@@ -30,6 +30,8 @@ import time
 
 from rclpy.node import Node
 
+from pbc_formation.nodes.parameters import close_ros
+
 __all__ = ['StatusMonitor', 'watch', 'format_table']
 
 HEARTBEAT_STALE_S = 0.5         # a driver heartbeat older than this: the driver is not armed
@@ -336,9 +338,5 @@ def watch(once: bool = False, as_json: bool = False, timeout_s: float = 15.0,
     except KeyboardInterrupt:
         return 0
     finally:
-        if node is not None:
-            node.destroy_node()
-        if executor is not None:
-            executor.shutdown()
-        rclpy.try_shutdown(context=context)
+        close_ros(node, executor, context)
     return 0
