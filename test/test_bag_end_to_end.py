@@ -5,7 +5,8 @@ One lock-step APBVC run of the thesis scenario through the node suite (``run_sui
 the tests of this module:
 
 - ``pbc-formation analyze`` on the bag reproduces the run's summary: t_conv within one control
-  period, terminal formation error within 1e-6 m, same switches, Theta_hat and V0;
+  period, terminal formation error within 1e-6 m, same switches, Theta_hat and V0 (the bag
+  holds the fleet's ``formation/wheel_torques``: a lock-step run's ``auto`` topics);
 - recorded == published on every topic: the simulator's per-frame topics hold one message per
   published frame (frame stamps k / 240 s, k = 0 .. 14400, none missing: the recorder takes
   them at the publishers, the final frame included), the controller's topics one per control
@@ -71,10 +72,13 @@ def test_recorded_equals_published_on_every_topic(run60):
     for name in ['/mocap/poses', '/sim/energy', '/clock', '/formation/wheel_states'] + [
             f'/{r}/{k}' for r in robots for k in ('pose', 'odom')]:
         assert counts[name] == frames + 1, (name, counts[name], frames + 1)
-    for name in ['/formation/energy', '/formation/theta_hat'] + [
-            f'/{r}/wheel_torques' for r in robots]:
+    # the lock-step run's `auto` topics, recorded or not: the fleet's wheel torques, no
+    # per-robot torque topic (odometry is still recorded: the bag listens to it)
+    for name in ['/formation/energy', '/formation/theta_hat', '/formation/wheel_torques']:
         assert counts[name] == steps, (name, counts[name], steps)
+    assert not [n for n in counts if n.endswith('/wheel_torques') and
+                n != '/formation/wheel_torques'], sorted(counts)
     for r in robots:
         assert steps - 1 <= counts[f'/{r}/wheel_cmd'] <= steps
     assert counts['/formation/diagnostics'] >= 10 * DURATION - 1
-    assert len(counts) == 24
+    assert len(counts) == 21

@@ -11,7 +11,8 @@ the codecs' own layout walk (nodes/msgs/cdr.py).
 
 Bags: a lock-step ``pbc-formation run --record`` of each topic configuration (per-robot
 torques and odometry; the fleet's ``formation/wheel_torques`` and ``formation/wheel_states``;
-drivers in velocity mode, ``cmd_vel``) is read whole, every message deserialized, by
+drivers in velocity mode, ``cmd_vel``, with the file's ``auto`` topics: the fleet torques in a
+lock-step run) is read whole, every message deserialized, by
 
 1. rosbags' ``AnyReader`` (its strict size check), every message also exactly its CDR length;
    on the fast-path topics, byte for byte what rosbags serializes from the decoded message
@@ -303,9 +304,11 @@ RUNS = {
     'fleet': ([f'--config={SIM}', '--torques=fleet', '--velocities=fleet'],
               ['/formation/wheel_torques', '/formation/wheel_states'] +
               [f'/wmr{i}/wheel_cmd' for i in range(1, 5)]),
+    # the file's `auto` topics: a lock-step run, recorded, uses the fleet torques
     'velocity': ([f'--config={VEL}', '--driver-output=velocity'],
+                 ['/formation/wheel_torques'] +
                  [f'/{r}/{t}' for r in ('large', 'small1', 'small2')
-                  for t in ('cmd_vel', 'wheel_torques', 'odom')] +
+                  for t in ('cmd_vel', 'odom')] +
                  [f'/vrpn_mocap/{r}/pose' for r in ('large', 'small1', 'small2')]),
 }
 EVERY_RUN = ['/clock', '/mocap/poses', '/sim/energy', '/formation/wheel_states',

@@ -250,7 +250,7 @@ def run_suite(config, *, context=None, lockstep: bool = True, scheme=None, uncer
     ``torques`` (auto, per_robot, fleet) sets the controller's ``torque_output`` and the
     drivers' ``torque_input`` together, ``velocities`` (auto, per_robot, fleet) the
     controller's ``velocity.topic``; None: the config file's values, where ``auto`` (the
-    default) means the fleet messages in a lock-step run without ``record`` (nothing outside
+    default) means the fleet messages in a lock-step run, recorded or not (nothing outside
     the process reads the per-robot topics) and the per-robot topics up to 8 robots else.
     ``foxglove=(host, port)`` serves the run to the Foxglove app while it runs (a bridge
     process, :class:`~pbc_formation.nodes.foxglove.BridgeProcess`, kept as ``suite.foxglove``).
@@ -266,13 +266,13 @@ def run_suite(config, *, context=None, lockstep: bool = True, scheme=None, uncer
     # (validates the file and the overrides up front)
     # the one-process lock-step run: nothing outside this process reads the per-robot torque
     # and odometry topics, so `auto` means the fleet messages (2 x (N - 1) fewer messages
-    # per frame: CPU per cycle 1.02 -> 0.90 ms at 4 robots); recording or real time keep
-    # the file's rule (per-robot topics up to 8 robots, as the robots and a bag show them)
-    fast = lockstep and not record
-    if torques is None and fast and cfg.values['torque_output'] == 'auto' and \
+    # per frame: CPU per cycle 1.02 -> 0.90 ms at 4 robots), recorded or not (the bag then
+    # holds formation/wheel_torques and formation/wheel_states); real time keeps the file's
+    # rule (per-robot topics up to 8 robots, as the robots show them)
+    if torques is None and lockstep and cfg.values['torque_output'] == 'auto' and \
             cfg.values['torque_input'] == 'auto':
         torques = 'fleet'
-    if velocities is None and fast and cfg.values['velocity.topic'] == 'auto':
+    if velocities is None and lockstep and cfg.values['velocity.topic'] == 'auto':
         velocities = 'fleet'
     bridge = None
     if foxglove is not None:    # first: a bad address fails before any node starts
