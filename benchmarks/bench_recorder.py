@@ -49,9 +49,10 @@ REPLAY_RATES = (1.0, 2.0, 4.0, 8.0)
 RECORDER_MAIN = ('import sys\ntry:\n    from pbc_formation.cli import recorder_main as main\n'
                  'except ImportError:\n    from pbc_formation.nodes.recorder import main\n'
                  'sys.exit(main())')
-#: before issue 18 (idle 2-core machine, main at the time)
-PREVIOUS = {'record/no-record': 'record 2.82x / no record 4.66x real time = 0.61',
-            'throughput': '20,000 msg/s (the highest rate tried)',
+#: before issue 18 (idle 2-core machine, main at the time); after its first round (load
+#: 1.6-2.6) for the recorder rows
+PREVIOUS = {'record/no-record': 'median 0.69 (before issue 18: 2.82x / 4.66x = 0.61)',
+            'throughput': '30,000 msg/s (before issue 18: 20,000)',
             'replay': '--sim-time 5 s of bag time in 6.8 s (+36 %); log time --rate 4: '
                       '7.09 s in 2.62 s instead of 1.77 s (+48 %); no warning'}
 
