@@ -14,9 +14,11 @@ parameter the file loader's ConfigError must name. The same change goes through
 RSS from ``wait4``), for the corpora that bound a failing child's time and memory.
 """
 
+import json
 import os
 import subprocess
-import threading
+import sys
+import tempfile
 import time
 from dataclasses import dataclass
 
@@ -203,33 +205,39 @@ class Measured:
     peak_rss_mb: float
 
 
+# Runs the command as its own child and writes (exit status, CPU s, peak RSS kB) of that
+# child alone to the file argv[1]. Linux counts the memory of the process a child was
+# forked (or vforked) from into the child's ru_maxrss at exec, so a child started straight
+# from a pytest process of 400 MB "peaked" at 400 MB; started from this small launcher it
+# inherits only the launcher's ~10 MB. argv[2]: the time limit [s] (then killed: -9).
+_LAUNCHER = r"""
+import json, resource, subprocess, sys
+out, limit, argv = sys.argv[1], float(sys.argv[2]), sys.argv[3:]
+proc = subprocess.Popen(argv)
+try:
+    code = proc.wait(limit)
+except subprocess.TimeoutExpired:
+    proc.kill()
+    code = proc.wait()
+usage = resource.getrusage(resource.RUSAGE_CHILDREN)    # its one child
+with open(out, 'w') as fh:
+    json.dump([code, usage.ru_utime + usage.ru_stime, usage.ru_maxrss], fh)
+"""
+
+
 def run_measured(argv, timeout: float = 120.0, **popen) -> Measured:
     """Run ``argv`` to its end and measure that child alone: its resource usage comes from
     ``os.wait4`` on its pid (``RUSAGE_CHILDREN`` would be the maximum over every child this
-    process ever waited for). A child still running after ``timeout`` is killed (the result
-    then says so: returncode -9 and the time it ran)."""
-    start = time.monotonic()
-    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, **popen)
-    out = {}
-
-    def drain(name, stream):
-        out[name] = stream.read()
-        stream.close()
-
-    readers = [threading.Thread(target=drain, args=(n, s), daemon=True)
-               for n, s in (('stdout', proc.stdout), ('stderr', proc.stderr))]
-    for r in readers:
-        r.start()
-    timer = threading.Timer(timeout, proc.kill)
-    timer.start()
-    try:
-        _, status, usage = os.wait4(proc.pid, 0)
-    finally:
-        timer.cancel()
-    wall = time.monotonic() - start
-    proc.returncode = os.waitstatus_to_exitcode(status)
-    for r in readers:
-        r.join()
-    return Measured(proc.returncode, out['stdout'].decode(errors='replace'),
-                    out['stderr'].decode(errors='replace'), wall,
-                    usage.ru_utime + usage.ru_stime, usage.ru_maxrss / 1024.0)
+    process ever waited for) in a small launcher process (see ``_LAUNCHER``). A child still
+    running after ``timeout`` is killed (the result then says so: returncode -9 and the time
+    it ran)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        report = os.path.join(tmp, 'usage.json')
+        start = time.monotonic()
+        proc = subprocess.run([sys.executable, '-c', _LAUNCHER, report, str(timeout), *argv],
+                              capture_output=True, timeout=timeout + 60.0, **popen)
+        wall = time.monotonic() - start
+        with open(report) as fh:
+            code, cpu, rss_kb = json.load(fh)
+    return Measured(code, proc.stdout.decode(errors='replace'),
+                    proc.stderr.decode(errors='replace'), wall, cpu, rss_kb / 1024.0)
