@@ -77,24 +77,18 @@ def test_sixty_seconds_recorded_equals_published(ctx, tmp_path):
     assert summary['topics']['/mocap/poses']['rate_hz'] == pytest.approx(30.0, rel=1e-3)
 
 
-# take_thread: the stand-alone recorder's path (no executor callback per message)
-@pytest.mark.parametrize('take_thread', [False, True])
-def test_topics_selection_and_transient_local(ctx, tmp_path, take_thread):
+def test_topics_selection_and_transient_local(ctx, tmp_path):
     node = rclpy.create_node('latched_pub', context=ctx)
     latched = node.create_publisher(Bool, 'formation/estop', QoSProfile(
         depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL))
     other = node.create_publisher(Bool, 'other/flag', 10)
     latched.publish(Bool(data=True))        # before the recorder exists
-    rec = Recorder(context=ctx, output=str(tmp_path / 'bag'), topics=['formation/estop'],
-                   take_thread=take_thread)
+    rec = Recorder(context=ctx, output=str(tmp_path / 'bag'), topics=['formation/estop'])
     ex = SingleThreadedExecutor(context=ctx)
     ex.add_node(rec)
     ex.add_node(node)
     try:
         assert spin_until(ex, lambda: rec.counts.get('/formation/estop') == 1, 10.0)
-        # with the take thread the executor has no subscription of the recorder to dispatch
-        assert [s.topic_name for s in rec.subscriptions] == (
-            [] if take_thread else ['/formation/estop'])
         other.publish(Bool(data=True))
         spin_until(ex, lambda: False, 0.3)
         counts = rec.close()
@@ -107,13 +101,12 @@ def test_topics_selection_and_transient_local(ctx, tmp_path, take_thread):
         assert reader.topics['/formation/estop'].qos[0]['durability'] == 'transient_local'
 
 
-@pytest.mark.parametrize('take_thread', [False, True])
-def test_best_effort_publisher_appearing_later_is_recorded(ctx, tmp_path, take_thread):
+def test_best_effort_publisher_appearing_later_is_recorded(ctx, tmp_path):
     from geometry_msgs.msg import PoseStamped
     from rclpy.qos import qos_profile_sensor_data
     node = rclpy.create_node('late_pubs', context=ctx)
     reliable = node.create_publisher(PoseStamped, 'r1/pose', 10)
-    rec = Recorder(context=ctx, output=str(tmp_path / 'bag'), take_thread=take_thread,
+    rec = Recorder(context=ctx, output=str(tmp_path / 'bag'),
                    parameter_overrides=[rclpy.parameter.Parameter('discovery_period',
                                                                   value=0.1)])
     ex = SingleThreadedExecutor(context=ctx)
