@@ -9,10 +9,7 @@ Messages are stored as they arrive, serialized (``raw=True`` subscriptions: no
 deserialize-reserialize), with log time = the node's clock (system time, or sim time with
 ``use_sim_time``). A callback only appends ``(channel, log time, bytes)`` to the queue of a
 :class:`~pbc_formation.bag.writer.WriterThread`, which encodes, writes and fsyncs beside the
-executor. The stand-alone recorder (:func:`run`, ``take_thread=True``) takes its
-subscriptions on a thread of its own instead of executor callbacks: one rcl wait set, every
-ready subscription taken until empty (``take_message`` in a loop). QoS is matched to the
-publishers: best effort if any publisher is best effort,
+executor. QoS is matched to the publishers: best effort if any publisher is best effort,
 transient local if every publisher offers it; keep-last with a deep queue (``queue_depth``).
 The writer flushes and fsyncs at least every ``flush_period`` seconds, so a SIGKILL loses at
 most that much; SIGINT/SIGTERM finish the bag (:meth:`Recorder.close`).
@@ -124,7 +121,7 @@ class Recorder(Node):
 
     def __init__(self, *, output: str | None = None, run_info: Mapping | None = None,
                  topics: Iterable[str] | None = None, tap: Iterable[Node] = (),
-                 take_thread: bool = False, node_name: str = 'recorder', **kwargs):
+                 node_name: str = 'recorder', **kwargs):
         super().__init__(node_name, **kwargs)
         check_overrides(self, own=RECORDER_PARAMETERS)   # unknown names, bad values: as the CLI
         self.declare_parameter('output', '', _descriptor(
@@ -168,7 +165,6 @@ class Recorder(Node):
         self._now = now
         self._live = [True]      # False once closed: the callbacks and taps queue nothing
         self._error_logged = False
-        self._taker = _Taker(self, now) if take_thread else None
         self.tap(tap)
         self._discover()
         self._discovery_timer = self.create_timer(
@@ -230,22 +226,12 @@ class Recorder(Node):
                                    'subscribing best effort')
             old = self._subs.pop(name)
             self._subscribe(name, self.writer.topic_type(name), offered)
-            self._destroy_subscription(old)
-
-    def _destroy_subscription(self, sub) -> None:
-        if self._taker is not None:
-            self._taker.remove(sub)
-        else:
-            self.destroy_subscription(sub)
+            self.destroy_subscription(old)
 
     def _subscribe(self, name: str, msgtype: str, offered) -> None:
         qos = subscription_qos(offered, self._depth)
         self._sub_best_effort[name] = qos.reliability == ReliabilityPolicy.BEST_EFFORT
         cid = self._add_topic(name, msgtype, offered)
-        if self._taker is not None:
-            self._subs[name] = self._taker.add(message_class(msgtype), name, qos, cid)
-            self.get_logger().debug(f'recording {name} [{msgtype}] (take thread)')
-            return
         put, now, live = self.writer.put, self._now, self._live
 
         def callback(data: bytes):
@@ -285,7 +271,7 @@ class Recorder(Node):
                     continue
                 sub = self._subs.pop(name, None)     # found by discovery: tapped instead
                 if sub is not None:
-                    self._destroy_subscription(sub)
+                    self.destroy_subscription(sub)
                 cid = self._add_topic(name, msgtype, [pub.qos_profile])
                 self._install_tap(pub, cid)
                 self._tapped.add(name)
@@ -324,91 +310,12 @@ class Recorder(Node):
         """Finish the bag (idempotent); returns the counts per topic. A
         :class:`~pbc_formation.bag.errors.BagError` if writing failed."""
         self._live[0] = False
-        if self._taker is not None:
-            self._taker.close()
         self.writer.close()
         return self.writer.counts
 
     def destroy_node(self):
         self.close()
         return super().destroy_node()
-
-
-class _Taker:
-    """The stand-alone recorder's subscriptions, taken on a thread of their own: one rcl wait
-    set over them, and every ready subscription taken until empty (``take_message`` in a
-    loop, no executor dispatch or callback per message: ~2 us instead of ~15 us). The
-    subscriptions belong to a helper node that no executor spins."""
-
-    def __init__(self, recorder: Recorder, now):
-        from rclpy.impl.implementation_singleton import rclpy_implementation
-        self._rclpy = rclpy_implementation
-        self._node = Node(f'{recorder.get_name()}_take', context=recorder.context,
-                          namespace=recorder.get_namespace(), start_parameter_services=False,
-                          enable_rosout=False)
-        self._put, self._now, self._live = recorder.writer.put, now, recorder._live
-        self._lock = threading.Lock()
-        self._subs: dict[object, int] = {}      # subscription -> channel id
-        self._changed = True
-        self._wake = self._node.create_guard_condition(lambda: None)
-        self._stop = False
-        self._thread = threading.Thread(target=self._loop, name='recorder-take', daemon=True)
-        self._thread.start()
-
-    def add(self, msg_class, name: str, qos, cid: int):
-        sub = self._node.create_subscription(msg_class, name, lambda _: None, qos, raw=True)
-        with self._lock:
-            self._subs[sub] = cid
-            self._changed = True
-        self._wake.trigger()
-        return sub
-
-    def remove(self, sub) -> None:
-        with self._lock:
-            self._subs.pop(sub, None)
-            self._changed = True
-        self._wake.trigger()
-        self._node.destroy_subscription(sub)   # deferred while the thread holds its handle
-
-    def _loop(self) -> None:
-        import contextlib
-        ctx = self._node.context.handle
-        put, now, live = self._put, self._now, self._live
-        subs, wait_set = [], None
-        while not self._stop:
-            with contextlib.ExitStack() as stack:
-                with self._lock:
-                    if self._changed or wait_set is None:
-                        subs = [(s.handle, s.msg_type, cid) for s, cid in self._subs.items()]
-                        wait_set = self._rclpy.WaitSet(len(subs), 1, 0, 0, 0, 0, ctx)
-                        self._changed = False
-                    for handle, _, _ in subs:
-                        stack.enter_context(handle)
-                    stack.enter_context(self._wake.handle)
-                wait_set.clear_entities()
-                for handle, _, _ in subs:
-                    wait_set.add_subscription(handle)
-                wait_set.add_guard_condition(self._wake.handle)
-                wait_set.wait(100_000_000)
-                ready = set(wait_set.get_ready_entities('subscription'))
-                for handle, msg_type, cid in subs:
-                    if handle.pointer not in ready:
-                        continue
-                    take = handle.take_message
-                    for _ in range(10000):     # then the others get their turn
-                        got = take(msg_type, True)
-                        if got is None:
-                            break
-                        if live[0]:
-                            put((cid, now(), got[0]))
-
-    def close(self) -> None:
-        if self._stop:
-            return
-        self._stop = True
-        self._wake.trigger()
-        self._thread.join(timeout=5.0)
-        self._node.destroy_node()
 
 
 def _type_name(cls) -> str:
@@ -463,7 +370,7 @@ def run(args, ros_args=None) -> int:
     node = None
     try:
         node = Recorder(output=args.output, topics=args.topics, run_info=run_info,
-                        context=context, take_thread=True)
+                        context=context)
         executor = make_executor(context)
         executor.add_node(node)
         deadline = None if args.duration is None else time.monotonic() + args.duration
