@@ -51,8 +51,7 @@ def seed_argument(text):
     try:
         value = int(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f'--seed: invalid value {text!r}; allowed: an '
-                                         'integer in [0, 2147483647]') from None
+        value = -1                      # refused below with the same line
     if not 0 <= value <= 2**31 - 1:
         raise argparse.ArgumentTypeError(f'--seed: invalid value {text!r}; allowed: an '
                                          'integer in [0, 2147483647]')

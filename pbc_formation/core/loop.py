@@ -650,8 +650,7 @@ class FrameLoop:
 
     def _advance(self, cmd) -> None:
         self.loop.advance(cmd)
-        st = self.loop.plant.state     # a finite sum: every entry finite (else look at each)
-        if not math.isfinite(float(np.add.reduce(st.ravel()))) and not np.isfinite(st).all():
+        if self.loop._not_finite(self.loop.plant.state).any():
             raise FloatingPointError(f'plant state not finite at t = {self.t:.4f} s')
 
     def advance(self, tau_l, tau_r, brake=None) -> None:
