@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from rosbags.highlevel import AnyReader
 
 from pbc_formation.core.config import load_config
 from pbc_formation.core.scenario import simulate
@@ -30,6 +31,7 @@ ROOT = Path(__file__).resolve().parents[1]
 PAGE = ROOT / 'docs' / 'real-robots.md'
 DURATION = 8.0
 PHI_DROP = 0.02
+DISCOVERY = 1.0      # [s] the recorder receives from this frame on at the latest
 # what `ros2 run pbc_formation NAME` runs (the console scripts of setup.py)
 EXECUTABLES = {'simulator': [sys.executable, '-m', 'pbc_formation.nodes.simulator'],
                'controller': [sys.executable, '-m', 'pbc_formation.nodes.controller'],
@@ -128,11 +130,25 @@ def test_documented_lab_session_in_rehearsal(tmp_path):
     # were recorded, one message per frame of each body
     assert summary['robots'] == ['large', 'small1', 'small2'], summary
     assert summary['scheme'] == 'apbvc' and summary['uncertainty'] == 0.8
-    # (best effort, as vrpn_mocap publishes: under load a few samples may be lost between
-    # processes; a full suite run lost 14 of 1921 once)
+    # one message per frame of each body from the moment the recorder, a process of its own
+    # that the simulator does not wait for (vrpn_mocap does not either), had discovered the
+    # publisher: under load that was frame 61-63 (0.25 s) and the frames before it were the
+    # only ones missing, so the test reads the frame numbers (header stamps, 240 Hz) with
+    # rosbags and asks for no gap after the first one and a first one within DISCOVERY
     frames = int(DURATION * 240) + 1
-    for body in ('large', 'small1', 'small2'):
-        assert summary['topics'][f'/vrpn_mocap/{body}/pose']['count'] >= 0.97 * frames
+    first_frames = []
+    with AnyReader([bag]) as reader:
+        for body in ('large', 'small1', 'small2'):
+            topic = f'/vrpn_mocap/{body}/pose'
+            conns = [c for c in reader.connections if c.topic == topic]
+            stamps = [reader.deserialize(raw, c.msgtype).header.stamp
+                      for c, _, raw in reader.messages(connections=conns)]
+            k = np.round([(s.sec + 1e-9 * s.nanosec) * 240 for s in stamps]).astype(int)
+            assert summary['topics'][topic]['count'] == len(k)
+            assert len(k) and k[-1] == frames - 1, (topic, k[-3:])
+            assert np.all(np.diff(k) == 1), (topic, np.flatnonzero(np.diff(k) != 1)[:10])
+            first_frames.append(int(k[0]))
+    assert max(first_frames) <= DISCOVERY * 240, first_frames
     # the formation closes as the headless loop says (lock-step: the same run; phi from
     # the noisy mocap frames): from rest phi(0) = V(0) of the true audit, and in 8 s of
     # the ~23 s run phi falls ~125x
@@ -142,8 +158,8 @@ def test_documented_lab_session_in_rehearsal(tmp_path):
     # V0 of the bag is the first sim/energy message recorded: exactly the true V of the
     # frame at which the recorder, a process of its own that the simulator does not wait
     # for, started to receive; that was frame 0 in most runs, a later one in 1 of 5 on the
-    # idle machine (V0 1001.21 J against frame 0's 1003.57 J): any frame of the first 0.5 s
-    v_ref = np.asarray(ref.series['V'])[:121, 0]
+    # idle machine (V0 1001.21 J against frame 0's 1003.57 J): any frame before DISCOVERY
+    v_ref = np.asarray(ref.series['V'])[:int(DISCOVERY * 240) + 1, 0]
     rel = np.abs(v_ref - summary['energy']['V0']) / v_ref
     assert np.min(rel) <= 1e-9, (summary['energy'], v_ref)
     assert summary['phi_final'] < PHI_DROP * summary['energy']['V0'], summary
