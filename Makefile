@@ -54,8 +54,9 @@ demo: venv
 # ROS_DOMAIN_ID: the user's if set, else 1..100 from this shell's PID, so that concurrent
 # runs on one machine do not discover each other's nodes. Two pytest-xdist workers (one per
 # core; TEST_WORKERS=1 for one), a test file per worker, each on its own domain (conftest).
+# PYTEST_ARGS: e.g. "test/test_sweep.py -x" runs that file only (pytest.ini: testpaths = test).
 test: venv
-	$(ROS_ENV) $(VPY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile --durations=15 test $(PYTEST_ARGS)
+	$(ROS_ENV) $(VPY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile --durations=15 $(PYTEST_ARGS)
 
 bench: venv
 	@if [ -d benchmarks ]; then $(VPY) -m benchmarks; else echo 'no benchmarks'; fi
