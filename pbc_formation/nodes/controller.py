@@ -1,58 +1,16 @@
 """Controller node: the configured passivity-based scheme for the whole fleet.
 
-State: a :class:`~pbc_formation.nodes.backend.ControllerBackend` (core controller state:
-theta_hat, sigma, switches, stop flag; velocity estimator; energy estimate) and a
-:class:`~pbc_formation.nodes.backend.FrameAssembler` that groups inputs by stamp.
-
-Inputs: ``mocap/poses`` (PoseArray, robots in config order; ``pose_input: array``, the
-default) or one PoseStamped topic per robot (sensor-data QoS, ``pose_input: per_robot``, for
-real mocap drivers: poses whose source stamps lie within ``sync_tolerance`` form one frame),
-named by ``mocap.topic_pattern`` (default ``<robot>/pose``; e.g. ``/vrpn_mocap/{body}/pose``)
-with ``mocap.bodies`` (see :mod:`pbc_formation.nodes.mocap`); bodies missing from dropped
-frames, or late, are counted per body in ``formation/diagnostics``.
-Velocities: ``velocity.source: plant`` takes (v, w) from ``<robot>/odom`` of the same stamp
-or, ``velocity.topic`` fleet (auto: above 8 robots), from the fleet's wheel speeds on
-``formation/wheel_states`` (one JointState, converted with ``wheel_radius`` and
-``half_track``); ``differentiate`` differentiates and low-pass filters the poses. A frame
-is processed when complete; older incomplete frames are dropped and counted as stale;
-malformed, non-finite, out-of-range, wrong-frame, out-of-order or far-future messages are
-rejected and counted by reason (``input.*`` parameters,
-:class:`~pbc_formation.nodes.msgs.limits.InputLimits`).
-
-Outputs per processed frame: ``<robot>/wheel_torques`` (JointState, effort [tau_L, tau_R]
-[N m] from :func:`pbc_formation.core.drive.wheel_torques`, header stamp = the frame's stamp)
-and/or the fleet message ``formation/wheel_torques`` (one JointState, name
-``['<robot>/left', '<robot>/right', ...]`` in config order, effort [tau_L, tau_R, ...],
-same stamp), as ``torque_output`` says (auto: per-robot up to
-:data:`~pbc_formation.nodes.topics.PER_ROBOT_TORQUES_MAX` robots, fleet above),
-``formation/theta_hat`` (N values, label = robot names; while subscribed),
-``formation/energy`` (V, kappa_s, phi, dissipated [J], the controller's own estimate with
-m_hat; while subscribed); at ``diagnostics_rate`` (in frame-stamp time, while either has a
-subscriber): ``formation/diagnostics`` (one status ``pbc_formation/controller``) and
-``formation/markers`` (targets and graph edges).
-
-Faults (docs/nodes.md: Faults and safe stop), checked on the node clock (system time; sim time
-with ``use_sim_time``; the simulator's frame time handed to :meth:`ControllerNode.tick` in
-the in-process lock-step bring-up) every max(control period, ``pose_timeout`` / 4):
-no new complete pose frame for ``pose_timeout`` -> zero torque to every robot at each check
-and ``stale_input: true`` (level ERROR) in ``formation/diagnostics``, published at
-``diagnostics_rate`` on the node clock meanwhile; the next frame resumes control. A driver
-whose heartbeat (``<robot>/driver_status``, 10 Hz, aged on the steady clock; a driver in
-this process is never missing: it dies with the controller) was seen and is older than
-``driver_timeout`` is listed in ``missing_drivers`` (level ERROR), and the whole fleet is
-held at rest (zero torque to every robot) until it is back: the formation is a joint task,
-and a robot without a driver cannot keep its place.
-
-Parameters: the scenario table of :mod:`pbc_formation.core.config` plus ``pose_input``,
-``sync_tolerance``, ``diagnostics_rate``, ``torque_output``, ``velocity.topic`` (start-up
-only), ``pose_timeout``, ``driver_timeout``, ``realtime.priority`` and ``realtime.gc``
-(start-up only; SCHED_FIFO for the process's threads and the garbage-collector policy,
-:mod:`pbc_formation.nodes.realtime`). A change is checked once
-(:mod:`pbc_formation.nodes.parameters`) and rebuilds the
-:class:`~pbc_formation.core.config.Config`; an invalid one is rejected with the reason
-and changes nothing; a valid one takes effect on the next control step (gains via
-``Controller.set_gains``; a new ``scheme`` starts a new controller that keeps theta_hat).
-Structure (robots, masses, graph, shape, rates) is read-only.
+A thin rclpy shell around :class:`~pbc_formation.nodes.backend.ControllerBackend` (core
+controller state, velocity estimator, energy estimate) and
+:class:`~pbc_formation.nodes.backend.FrameAssembler` (inputs grouped by stamp); messages are
+converted and validated in :mod:`pbc_formation.nodes.msgs`. Its topics, parameters, input
+validation and faults are documented in docs/nodes.md (Topics, Input validation, Parameters,
+Faults and safe stop). The fault checks (stale input: zero torque; a missing driver: the
+whole fleet held at rest) run on the node clock (sim time with ``use_sim_time``; the
+simulator's frame time handed to :meth:`ControllerNode.tick` in the in-process lock-step
+bring-up) every max(control period, ``pose_timeout`` / 4). A parameter change is checked
+once (:mod:`pbc_formation.nodes.parameters`), rebuilds the
+:class:`~pbc_formation.core.config.Config` and takes effect on the next control step.
 """
 
 from __future__ import annotations

@@ -2,49 +2,14 @@
 
 State: the last valid input time (node clock; sim time with ``use_sim_time``), whether the
 output is zeroed by the watchdog, the e-stop latch, counters of rejected and saturated inputs.
-
-Input: ``wheel_torques`` (sensor_msgs/JointState, effort [tau_L, tau_R] requested wheel
-torques [N m]), or with ``torque_input: fleet`` (auto: fleets of more than
-:data:`~pbc_formation.nodes.topics.PER_ROBOT_TORQUES_MAX` robots) this robot's entries
-``<robot>/left``, ``<robot>/right`` of the fleet message ``<suite ns>/formation/wheel_torques``
-(one JointState per frame for all robots; looked up by name, the index cached), and the
-e-stop ``<suite ns>/formation/estop`` (std_msgs/Bool, transient local:
-``True`` latches the stop until a ``False`` arrives).
-
-Output: ``wheel_cmd`` (JointState, effort [tau_L, tau_R] commanded wheel torques [N m]) through
-the :class:`~pbc_formation.core.drive.MotorModel`: gear ratio G of this robot, torque
-constant, current and motor-torque limits (0: none); saturation scales both wheels together,
-so the ratio (the turning direction) is kept. One command per valid input, with the input's
-stamp (so the simulator can match it to the mocap frame); zero while e-stopped. A message
-with NaN/Inf, a wrong length or unknown wheel names is rejected and never reaches
-``wheel_cmd``; rejections are counted by reason and reported on the suite's
-``formation/diagnostics`` (status ``pbc_formation/driver/<robot>``, at most once a second,
-after a rejection). Watchdog: checked every control period; once the last valid input is older
-than ``driver.watchdog_periods`` periods a zero command is sent (so within three periods of
-the last valid input with the default 2), and again on every later check.
-
-Velocity mode (``driver.output: velocity``): instead of ``wheel_cmd`` the driver
-publishes ``cmd_vel`` (geometry_msgs/TwistStamped, linear.x = v, angular.z = w, the input's
-stamp) for a velocity-controlled base (ros2_control's diff_drive_controller): the commanded
-torques, after the motor model, are integrated over one control period through the reduced
-dynamics with the nominal parameters of this robot
-(:class:`~pbc_formation.core.velocity_base.NominalIntegrator`, limits ``driver.max_*``);
-e-stop and watchdog send a zero twist and reset the integrator to rest.
-
-Heartbeat: ``driver_status`` (diagnostic_msgs/DiagnosticArray: estopped, zeroed, rejected,
-saturated, pid), every 0.1 s of the steady clock (also in lock-step:
-:data:`~pbc_formation.nodes.topics.HEARTBEAT_PERIOD_S`) and on every change of the e-stop or
-watchdog state; the controller declares this robot's
-driver missing when it stops (``driver_timeout``).
-
-Parameters: ``robots``, ``gear_ratio``, ``control_rate`` (read-only structure, from the
-scenario), ``wheel_torque_limit`` (the scenario's wheel-shaft limit, which ``simulate``
-applies too), ``driver.torque_constant``, ``driver.current_limit``, ``driver.torque_limit``,
-``driver.watchdog_periods`` (live), ``torque_input`` (start-up only), ``robot`` (default: the
-last namespace token); velocity mode: ``driver.output`` (start-up only), ``driver.max_*``
-(live), the nominal model from ``mass``, ``inertia``, ``com_offset``, ``wheel_radius``,
-``half_track``, ``uncertainty``, ``uncertainty_scope``, ``estimated_*`` (the controller's
-nominal model, :func:`~pbc_formation.core.config.estimates_from_values`).
+Each valid wheel-torque input (``wheel_torques``, or this robot's entries of the fleet message
+with ``torque_input: fleet``) goes through the :class:`~pbc_formation.core.drive.MotorModel`
+to one ``wheel_cmd`` with the input's stamp, or with ``driver.output: velocity`` to one
+``cmd_vel`` integrated with the nominal model
+(:class:`~pbc_formation.core.velocity_base.NominalIntegrator`); e-stop and watchdog send
+zero (and reset the integrator to rest); ``driver_status`` is the heartbeat the controller
+watches. Topics, parameters and the motor model: docs/nodes.md (Topics, Parameters, Faults
+and safe stop).
 """
 
 from __future__ import annotations

@@ -2,35 +2,21 @@
 :data:`pbc_formation.nodes.schema.FILE_PARAMETERS` (the core's scenario parameters and the
 nodes' own), each value checked once by :func:`pbc_formation.core.config.parse_parameters`.
 
-Where the values come from, lowest priority first:
-
-1. the defaults of the table;
-2. the YAML file named by the ``config_file`` parameter, if any (read with
-   :func:`pbc_formation.core.config.load_yaml_parameters`: the ``/**`` section and the
-   section of the node's fully qualified name);
-3. ROS parameter overrides: ``--ros-args --params-file FILE`` / ``-p name:=value`` and, in
-   process, ``Node(parameter_overrides=...)``.
-
-So ``--ros-args --params-file config/thesis_sim.yaml`` works directly, and so does
-``-p config_file:=config/thesis_sim.yaml``. ROS parameter types are strict, and a YAML file
-easily says ``duration: 30`` for a float: an integer override of a float (or float-list)
-parameter is converted to float before the parameter is declared, as
-:mod:`pbc_formation.core.config` does for files. Every parameter is declared with a
-:class:`ParameterDescriptor` (description with unit and allowed values, a
-``FloatingPointRange``/``IntegerRange`` when both bounds are finite, ``read_only`` for
-structure). Optional parameters without a default are declared typed but unset.
+Where the values come from, lowest priority first: the defaults of the table; the YAML file
+named by the ``config_file`` parameter (:func:`pbc_formation.core.config.load_yaml_parameters`:
+the ``/**`` section and the node's own); ROS parameter overrides (``--ros-args --params-file``,
+``-p name:=value``, in process ``Node(parameter_overrides=...)``). ROS parameter types are
+strict: an integer override of a float (or float-list) parameter is converted before it is
+declared, as files are. Every parameter is declared with a :class:`ParameterDescriptor`
+(docs/nodes.md, Parameters); optional ones without a default are declared typed but unset.
 :func:`declare_from_table` returns the typed values it declared: the node reads them, not
 the parameters back.
 
-At run time (``ros2 param set``, the ``SetParameters`` services, an in-process
-``set_parameters``) :class:`CheckedParameters` checks each table parameter
-(:func:`precheck`) before rclpy's own descriptor checks, so that every refusal names the
-parameter, the value and what is allowed (rclpy's type and read-only refusals name neither
-the value nor the allowed range): an undeclared name (with the closest declared one), a
-read-only one (with its current value), a value of the wrong type or out of range. An
-integer for a float parameter is converted, as in files. :func:`check_changes` then only
-rebuilds the whole :class:`Config` (cross-parameter rules) in the node's on-set callback;
-the values were checked once, by :func:`precheck`.
+At run time :class:`CheckedParameters` checks each table parameter (:func:`precheck`) before
+rclpy's own descriptor checks, so that every refusal names the parameter, the value and what
+is allowed (rclpy's refusals name neither the value nor the allowed range);
+:func:`check_changes` then only rebuilds the whole :class:`Config` (cross-parameter rules)
+in the node's on-set callback.
 """
 
 from __future__ import annotations

@@ -1,33 +1,17 @@
 """Replay node: republishes a bag's serialized messages with their recorded timing.
 
 State: the open bag and one publisher per replayed topic (type and QoS from the bag: best
-effort or transient local where the recording's publishers offered it). Output: the recorded
-topics (same names), and ``/clock`` (rosgraph_msgs/Clock, bag time) with ``clock``.
+effort or transient local where the recording's publishers offered it). What it publishes,
+its flags and why command topics are left out by default: docs/bags.md, Replay.
 
-Timing: message m is published at wall time w0 + (t_m - t_start) / rate, with t the recorded log
-time, or with ``sim_time`` the sim time of the last recorded ``/clock`` before it (a lock-step
-run is recorded faster than real time; this replays it at the pace of its sim time);
-``start`` [s] skips the first seconds of the bag, ``duration`` [s] stops after that much bag
-time, ``loop`` starts over at the end. The deadlines are absolute (:func:`play_schedule`): a
-late message is published at once and does not shift the ones after it; the lag (actual minus
-scheduled publish time) is kept (:class:`LagStats`, p50 / p99 / max in the closing line) and a
-lag over :data:`LAG_WARNING` prints a one-line warning (at most every 10 s). Messages are
-published raw (the CDR bytes of the bag, ``publish_raw`` of the publisher's handle: no
-deserialization, no per-message Python checks); the selected topics are read into memory
-at the start with one walk of the bag (:meth:`~pbc_formation.bag.reader.BagReader.scan`,
-which also validates it), so reading does not compete with the schedule.
-
-Safe by default: the command topics (:data:`~pbc_formation.nodes.topics.COMMAND_TOPICS`:
-torques, wheel commands, wheel states, e-stop, driver heartbeats) are left out unless
-``include_commands`` (``--include-commands``, which prints a one-line warning); naming one in
-``topics`` without it is refused. Before anything is published the bag is validated whole
-(the strict walk of :meth:`~pbc_formation.bag.reader.BagReader.scan`, the check analysis makes),
-and a topic
-that is not ROS 2 CDR with a schema (e.g. a JSON channel) is refused.
-
-``pbc-formation replay BAG [--rate R] [--topics ...] [--start S] [--duration S] [--loop]
-[--clock] [--include-commands] [--max-decompressed MIB]`` and the ``replay`` executable run
-:func:`main`.
+Timing: message m is published at wall time w0 + (t_m - t_start) / rate, with t the recorded
+log time, or with ``sim_time`` the sim time of the last recorded ``/clock`` before it. The
+deadlines are absolute (:func:`play_schedule`): a late message is published at once and does
+not shift the ones after it; the lag is kept (:class:`LagStats`). Messages are published raw
+(the bag's CDR bytes through ``publish_raw``: no deserialization); the selected topics are
+read into memory at the start with one strict walk of the bag
+(:meth:`~pbc_formation.bag.reader.BagReader.scan`, which validates it whole before anything
+is published), so reading does not compete with the schedule.
 """
 
 from __future__ import annotations

@@ -2,47 +2,18 @@
 
 State: a :class:`~pbc_formation.core.loop.FrameLoop` (the core's closed loop stepped frame
 by frame: plant state, frame index, true energy ledger, seeded noise/drop generators), the
-held wheel command of every robot and its stamp, the latest ``formation/theta_hat``.
-
-Inputs: ``<robot>/wheel_cmd`` (sensor_msgs/JointState, effort [tau_L, tau_R] wheel torques
-[N m]; the command is held; a robot whose command is older than ``cmd_timeout`` (sim time,
-from the command's stamp), or whose command is a stop (exactly zero on both wheels, as a
-driver sends on watchdog and e-stop), is braked by its motor drivers: a wheel-speed loop
-to rest, ``brake.damping``, limited by ``wheel_torque_limit``), ``formation/theta_hat``
-(only for the APBVC term of the audited V).
-
-Velocity base (``driver.output: velocity``): ``<robot>/cmd_vel`` (TwistStamped)
-replaces ``wheel_cmd``; the held twist (zero once older than ``cmd_timeout``) is tracked by
-the base's wheel-speed loop (``base.bandwidth``, ``base.torque_limit``;
-:func:`~pbc_formation.core.velocity_base.base_hold`) at the plant rate.
-Per-robot poses go out under ``mocap.topic_pattern`` / ``mocap.bodies`` (e.g.
-``/vrpn_mocap/{body}/pose``), so the simulator can stand in for a lab's mocap driver.
-
-Outputs, once per frame (``control_rate``, default 240 Hz): ``/clock`` (sim time; while
-subscribed),
-``mocap/poses`` (PoseArray, robots in config order), ``<robot>/pose`` (PoseStamped),
-``<robot>/odom`` (true pose and twist), ``formation/wheel_states`` (JointState of every
-robot's true wheel speeds, velocity [omega_L, omega_R, ...] rad/s; these three only while
-someone subscribes),
-``sim/energy`` (the
-true audit: V, kappa_s, phi, dissipated, residual [J]); after a rejected input, at most once
-a second, ``formation/diagnostics`` (status ``pbc_formation/simulator``, rejection counts).
-Stamps: sim time in lock-step (frame k at k / control_rate from 0), the system clock in
-real-time mode (like a mocap driver), so latency is measurable against the stamp.
+held wheel command (or, in velocity mode, twist) of every robot and its stamp, the latest
+``formation/theta_hat`` (only for the APBVC term of the audited V). Topics, parameters,
+braking and the mocap faults: docs/nodes.md (Topics, Parameters, Faults and safe stop).
 
 Modes: ``lockstep: true`` advances one control period only when the commands stamped with the
 last published frame arrived from every robot (and, for APBVC, that frame's theta_hat), or
-after ``lockstep_timeout`` of wall time; runs are deterministic and faster than real time.
-``lockstep: false`` paces at wall-clock rate with a steady timer. The run ends after
-``duration`` (the last frame is published, :attr:`SimulatorNode.done` resolves with the
-summary; ``main`` then exits).
-
-Parameters: the scenario table of :mod:`pbc_formation.core.config` plus ``mocap.latency``,
-``mocap.drop_rate``, ``mocap.jitter``, ``lockstep``, ``lockstep_timeout``, ``cmd_timeout``,
-``brake.damping``; see :mod:`pbc_formation.nodes.parameters` for how ``config_file`` /
-``--params-file`` are read. Live: ``mocap.position_noise``, ``mocap.yaw_noise``,
-``cmd_timeout``, ``lockstep_timeout``, ``brake.damping``;
-a change of any other parameter is refused with a reason (it is read at start only).
+after ``lockstep_timeout`` of wall time; frame k is stamped k / control_rate from 0.
+``lockstep: false`` paces at wall-clock rate with a steady timer and stamps frames with the
+system clock, like a mocap driver. The run ends after ``duration`` (the last frame is
+published, :attr:`SimulatorNode.done` resolves with the summary; ``main`` then exits).
+Live parameters: ``mocap.position_noise``, ``mocap.yaw_noise``, ``cmd_timeout``,
+``lockstep_timeout``, ``brake.damping``; a change of any other one is refused with a reason.
 """
 
 from __future__ import annotations

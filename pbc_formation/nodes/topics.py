@@ -1,46 +1,13 @@
 """The topic contract of the node suite: relative names, message types and QoS.
 
-All names are relative, so the whole suite runs under a namespace (``-r __ns:=/fleet``);
-per-robot names are ``<robot>/<topic>`` for the simulator and controller (which live in the
-suite namespace) and plain ``<topic>`` for a driver (which lives in ``<suite ns>/<robot>``).
-
-==========================  ==================================  =================  =========
-topic                       type                                QoS                rate
-==========================  ==================================  =================  =========
-``<robot>/pose``            geometry_msgs/PoseStamped           sensor data        mocap
-``mocap/poses``             geometry_msgs/PoseArray             reliable, 10       mocap
-``<robot>/odom``            nav_msgs/Odometry                   reliable, 10       mocap
-``/clock``                  rosgraph_msgs/Clock                 reliable, 10       mocap
-``sim/energy``              std_msgs/Float64MultiArray          reliable, 10       mocap
-``<robot>/wheel_cmd``       sensor_msgs/JointState              reliable, 10       control
-``<robot>/wheel_torques``   sensor_msgs/JointState              reliable, 10       control
-``formation/wheel_torques`` sensor_msgs/JointState (fleet)      reliable, 10       control
-``formation/wheel_states``  sensor_msgs/JointState (fleet)      reliable, 10       mocap
-``formation/energy``        std_msgs/Float64MultiArray          reliable, 10       control
-``formation/theta_hat``     std_msgs/Float64MultiArray          reliable, 10       control
-``formation/diagnostics``   diagnostic_msgs/DiagnosticArray     reliable, 10       10 Hz
-``formation/markers``       visualization_msgs/MarkerArray      reliable, 10       10 Hz
-``formation/estop``         std_msgs/Bool                       reliable, 1, TL    on event
-``<robot>/driver_status``   diagnostic_msgs/DiagnosticArray     reliable, 1        10 Hz
-==========================  ==================================  =================  =========
-
-(TL: transient local, so a driver that starts after the e-stop was pressed still sees it.)
-``formation/wheel_torques`` carries the whole fleet in one message (name
-``['<robot>/left', '<robot>/right', ...]`` in config order, effort [tau_L, tau_R, ...] N m);
-which of the two torque topics the controller publishes and a driver reads is
-``torque_output`` / ``torque_input`` (:func:`torque_mode`). ``formation/wheel_states`` is
-the fleet's wheel speeds (velocity [omega_L, omega_R, ...] rad/s, the same names), the
-simulator's ground truth like a robot's ``joint_states``; the controller reads it instead of
-every ``<robot>/odom`` with ``velocity.topic`` fleet (auto: the same rule as the torques).
-
-``driver_status`` is the drivers' heartbeat: the controller learns within ``driver_timeout``
-that a driver process died, where the graph (the DDS participant lease) takes 20 s. DDS
-liveliness QoS would do it without messages across processes, but Fast DDS does not assert
-it for a reader in the same participant (in-process bring-up): alive_count drops to 0 after
-one lease and stays there.
-
+The table of topics (types, QoS, rates, who publishes and who reads) is in docs/nodes.md,
+Topics. All names are relative, so the whole suite runs under a namespace
+(``-r __ns:=/fleet``); per-robot names are ``<robot>/<topic>`` for the simulator and
+controller and plain ``<topic>`` for a driver (which lives in ``<suite ns>/<robot>``). Which
+torque and velocity topics are used, per robot or the fleet's one message: :func:`torque_mode`.
 The reliable mocap/command topics keep lock-step runs lossless; the per-robot pose topics use
-the sensor-data profile that ROS 2 mocap drivers use (best effort, depth 5).
+the sensor-data profile that ROS 2 mocap drivers use (best effort, depth 5). ``driver_status``
+is the drivers' heartbeat (why not DDS liveliness: docs/nodes.md, Faults and safe stop).
 """
 
 from __future__ import annotations
