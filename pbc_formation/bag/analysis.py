@@ -1,27 +1,18 @@
 """Run summaries and thesis-style traces from a recorded bag (``pbc-formation analyze``).
 
-Inputs (topic names matched by suffix, so a namespaced run works): ``mocap/poses``
-(positions and headings per frame, header stamp = sim time; without it, frames are assembled
-by stamp from the ``<robot>/pose`` topics of the run info's robots, as a real mocap driver
-publishes them), ``sim/energy`` (true energy audit;
-fallback ``formation/energy``), ``formation/theta_hat``, ``formation/diagnostics``, ``/clock``,
-and the run information the recorder stored (``pbc_formation`` metadata: scheme, uncertainty,
-seed, robots, k_s, phi_stop, offsets_x, offsets_y, edges, theta_true).
+What the summary holds and where each field comes from: docs/bags.md, Analysis. Topics are
+matched by suffix (a namespaced run works); poses from ``mocap/poses`` or, without it, frames
+assembled by stamp from the run info's robots' ``<robot>/pose`` topics.
 
 Time base: t = sim time - t0 [s], t0 = run info ``t0`` [s] if given, else 0 for a lock-step
 run (run info ``mode: lockstep``), else the first mocap frame's stamp. Messages without a
-header (the Float64MultiArray topics) get the sim time of the last ``/clock`` recorded before
-them (their log time when the bag has no ``/clock``).
-
-Summary: t_conv = first frame time with phi <= phi_stop, phi computed from the mocap frames
-(5.3) when the run info has k_s, offsets and edges (``t_conv_source = 'mocap'``), else from the
-energy topic (``reached``); ``converged``: reached and the controller's last diagnostics say
-stopped (the practical stop holds; without diagnostics, reached); terminal formation error
-from the last mocap frame (translation removed), its mean over the last 5 s and
-``mean_error_m``, its mean over the last 10 s or the last quarter of a shorter run (the
-window of the simulator's summaries, core.scenario.mean_error_start) [m]; switches from the
-last diagnostics; Theta_hat final vs true; the energy balance from ``sim/energy``; message
-counts and rates (per second of sim time).
+header get the sim time of the last ``/clock`` recorded before them (their log time when the
+bag has no ``/clock``). t_conv: first frame with phi <= phi_stop, phi from the mocap frames
+(5.3) when the run info has k_s, offsets and edges, else from the energy topic;
+``converged``: reached and the controller's last diagnostics say stopped (without
+diagnostics, reached); ``mean_error_m``: the formation error over the last 10 s or the last
+quarter of a shorter run (the window of the simulator's summaries,
+core.scenario.mean_error_start).
 """
 
 from __future__ import annotations

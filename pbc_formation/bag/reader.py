@@ -1,20 +1,13 @@
 """Reading rosbag2 MCAP bags (a bag directory or a bare ``.mcap`` file) with the mcap reader.
 
-Every problem with the input (missing path, not a bag, truncated or corrupt MCAP, unknown
-message type) raises :class:`~pbc_formation.bag.errors.BagError` with a one-line message; a
-truncated or damaged file's message suggests ``pbc-formation bag recover``.
-
-Bags from other tools: an MCAP without a summary or without a Statistics record is read
-(counts and time range from a walk of the data); rosbag2 ``compression_mode`` ``file`` (the
-storage file decompressed to an anonymous temporary file) and ``message`` (each message's
-data decompressed as it is read), format zstd or lz4, and zstd or lz4 chunks. Every
-decompression is bounded by ``max_decompressed`` bytes
-(:data:`~pbc_formation.bag.walker.DEFAULT_MAX_DECOMPRESSED` unless raised).
-
-Damage: :meth:`BagReader.scan` and :meth:`BagReader.validate` walk the whole data section
-with :func:`pbc_formation.bag.walker.walk` (chunk and data CRCs, sizes, record framing) and
-compare what they find with the summary's counts; any difference is a BagError. Analysis
-scans; replay validates before it publishes anything.
+Every problem with the input raises :class:`~pbc_formation.bag.errors.BagError` with a
+one-line message (a damaged file's suggests ``pbc-formation bag recover``). Bags from other
+tools are read too (docs/bags.md): no summary or Statistics record (counts from a walk of the
+data), rosbag2 ``compression_mode`` ``file`` (decompressed to an anonymous temporary file)
+and ``message``, zstd or lz4; every decompression bounded by ``max_decompressed`` bytes.
+:meth:`BagReader.scan` and :meth:`BagReader.validate` walk the whole data section with
+:func:`pbc_formation.bag.walker.walk` and compare what they find with the summary's counts;
+any difference is a BagError. Analysis scans; replay validates before it publishes anything.
 """
 
 from __future__ import annotations

@@ -1,22 +1,16 @@
-"""Rebuild a readable bag from a truncated or damaged MCAP file (``pbc-formation bag recover``).
+"""Rebuild a readable bag from a truncated or damaged MCAP file (``pbc-formation bag recover``,
+docs/bags.md).
 
-The damaged file is walked with :func:`pbc_formation.bag.walker.walk`, the walker the reader
-uses, leniently: a chunk or record that fails a check (framing, decompression, size, CRC) is
-skipped, noted with its offset (:attr:`RecoveryReport.damage`), and the walk resynchronises on
-the next valid record; the cut of a truncated file ends it (an uncompressed chunk cut in the
-middle gives its complete records, a cut compressed one cannot be decoded). Decompression is
-bounded as in the reader (``max_decompressed``; over it is an error, not damage). A rosbag2 bag
-with ``compression_mode`` file is decompressed first; with ``message``, each message is
-decompressed (one that does not decompress is damage) and written plain.
-
-Schemas, channels, messages and metadata records found this way are written, in log-time
-order, to a new uncompressed MCAP file with summary, index and footer, with a fresh
-``metadata.yaml`` (counts, time range, QoS from the channel metadata, run info), first into a
-temporary directory beside the output. The new bag is then read back with
-:class:`~pbc_formation.bag.reader.BagReader` (validated, every message compared with what was
-written); only a bag that reads back is moved into place, else nothing is changed.
-
-In place (default), the damaged file is kept beside the new one as ``<file>.damaged``.
+The damaged file is walked leniently with :func:`pbc_formation.bag.walker.walk`, the walker
+the reader uses: damage is skipped, noted with its offset (:attr:`RecoveryReport.damage`),
+and the walk resynchronises on the next valid record. A rosbag2 bag with
+``compression_mode`` file is decompressed first; with ``message``, each message is
+decompressed (one that does not decompress is damage) and written plain. What was found is
+written in log-time order to a new uncompressed MCAP file with a fresh ``metadata.yaml`` in
+a temporary directory beside the output, read back with
+:class:`~pbc_formation.bag.reader.BagReader` (validated, every message compared with what
+was written), and only then moved into place; in place, the damaged file is kept as
+``<file>.damaged``.
 """
 
 from __future__ import annotations

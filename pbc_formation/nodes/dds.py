@@ -1,23 +1,13 @@
 """DDS on this host only unless the user opts in: the policy of every entry point.
 
-:func:`apply_policy` runs before any rclpy context is initialised, in ``pbc-formation run``,
-``record`` and ``replay`` (:func:`pbc_formation.cli.main`) and in every node executable
+:func:`apply_policy` runs before any rclpy context is initialised, in the DDS commands of
+:func:`pbc_formation.cli.main` and in every node executable
 (:func:`pbc_formation.nodes.parameters.run_executable` and ``run_argparse_executable``).
-
-The user opts in to other DDS settings by setting (non-empty) any of :data:`OPT_IN`:
-``ROS_AUTOMATIC_DISCOVERY_RANGE`` (e.g. ``SUBNET``), ``ROS_STATIC_PEERS`` or their own
-``FASTRTPS_DEFAULT_PROFILES_FILE``; then nothing is changed and ROS 2 / Fast DDS do what
-those say. Otherwise the process gets ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``
-(discovery: no multicast, peers on 127.0.0.1 only) and ``FASTRTPS_DEFAULT_PROFILES_FILE``
-= :data:`PROFILE`, whose default participant profile has no built-in transports: UDPv4 on
-127.0.0.1 only and shared memory. ``LOCALHOST`` alone is not enough: Fast DDS still opens
-its unicast sockets on 0.0.0.0 and answers a peer that names this host's address in its
-``ROS_STATIC_PEERS`` (test/test_netns.py). The Fast DDS 2.14 of the Jazzy wheels reads
-``FASTRTPS_DEFAULT_PROFILES_FILE`` (``FASTDDS_DEFAULT_PROFILES_FILE`` has no effect there).
-
-``ROS_SECURITY_ENABLE=true`` with a Fast DDS built without the DDS security plugins (the
-PyPI wheels) is refused with one line (:class:`~pbc_formation.PbcError`): the user asked
-for authentication and encryption that this installation cannot give.
+Setting any of :data:`OPT_IN` opts out of it; otherwise the process gets
+``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` and the Fast DDS profile :data:`PROFILE` (UDPv4
+on 127.0.0.1 only and shared memory); ``ROS_SECURITY_ENABLE=true`` without the DDS security
+plugins is refused with one line (:class:`~pbc_formation.PbcError`). The table of what each
+setting does, and why a profile and not ``LOCALHOST`` alone: docs/security.md.
 """
 
 from __future__ import annotations

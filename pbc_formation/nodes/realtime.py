@@ -1,25 +1,21 @@
 """Scheduling of a control process: real-time priority and garbage-collection policy.
 
-The controller node's frame path needs ~0.75 ms of CPU per 4.17 ms period at 100 robots, so
-its late cycles on a shared machine are scheduling delays (another runnable process holds
-the core for a time slice, ~4 ms at 2 cores) and, in a long run, pauses of Python's cyclic
-garbage collector, not compute (docs/performance.md). Two start-up settings address them
-(parameters ``realtime.priority`` and ``realtime.gc``):
+The controller's late cycles on a shared machine are scheduling delays and, in a long run,
+pauses of Python's cyclic garbage collector, not compute (docs/performance.md). Two start-up
+settings address them (parameters ``realtime.priority`` and ``realtime.gc``, docs/nodes.md):
 
 * :func:`set_fifo_priority`: SCHED_FIFO for every thread of the process (the executor, the
   DDS receive and event threads; threads created later inherit it from their creator),
   with ``SCHED_RESET_ON_FORK`` so that child processes get normal scheduling. The kernel's
   real-time throttling (``sched_rt_runtime_us``, 95 % by default) still bounds a runaway.
-* :class:`GcPolicy`: ``freeze`` moves the start-up heap (rclpy, numpy, message classes,
-  ~40,000 objects) into the permanent generation, so a full collection no longer traverses
-  it (measured: 9.5 ms -> 0.01 ms for the controller at 100 robots); ``frame`` also turns the
-  automatic collector off and collects at a safe moment instead: right after a frame's
+* :class:`GcPolicy`: ``freeze`` moves the start-up heap into the permanent generation;
+  ``frame`` also turns the automatic collector off and collects right after a frame's
   torques are published, once the young generation holds more than its usual threshold
   (with the older generations every 10th time, as Python's own scheme), and from the fault
-  check while no frame comes. ``auto`` leaves Python's defaults.
+  check while no frame comes; ``auto`` leaves Python's defaults.
 
-Both are process-wide: in the one-process bring-up they apply to the simulator and the
-drivers as well. Pure functions of the standard library; no rclpy.
+Both are process-wide (in the one-process bring-up, the simulator and the drivers too).
+Pure functions of the standard library; no rclpy.
 """
 
 from __future__ import annotations
