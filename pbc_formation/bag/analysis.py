@@ -205,7 +205,6 @@ class BagRun:
                 sim = logs
             return (sim - self.t0_ns) / 1e9
 
-        self._to_t = to_t
         self.rates = {}
         for name, logs in log_times.items():
             tt = to_t(logs) if len(logs) else np.zeros(0)
@@ -216,7 +215,6 @@ class BagRun:
         self.energy = np.asarray(en_val, dtype=float) if en_val else np.zeros((0, 0))
         self.theta_t = to_t(th_log) if th_log else np.zeros(0)
         self.theta_hat = np.asarray(th_val, dtype=float) if th_val else None
-        self.theta_labels = th_labels
         self.diagnostics = last_diag or {}
         self.k_s = _float(info.get('k_s'))
         self.phi_stop = _float(info.get('phi_stop'))

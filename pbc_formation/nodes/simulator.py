@@ -18,7 +18,6 @@ Live parameters: ``mocap.position_noise``, ``mocap.yaw_noise``, ``cmd_timeout``,
 
 from __future__ import annotations
 
-import math
 import sys
 import time
 
@@ -396,12 +395,6 @@ class SimulatorNode(CheckedParameters, InputRejections, Node):
             f', wall {number(summary["wall_s"], ".2f", "s")}')
         if not self.done.done():
             self.done.set_result(summary)
-
-    @property
-    def real_time_factor(self) -> float:
-        """Simulated seconds per wall second so far."""
-        wall = time.perf_counter() - self.backend.wall0
-        return self.backend.t / wall if wall > 0 else math.nan
 
 
 def main(args=None) -> int:
