@@ -1,15 +1,10 @@
 """The ``pbc-formation`` command: the face of the suite.
 
-Every argparse parser of the suite is here: the sub-commands (``simulate``, ``run``,
-``record``, ``replay``, ``analyze``, ``bag recover``, ``sweep``, ``tune``, ``bridge``,
-``status``, ``param``) and the stand-alone ``recorder`` and ``replay`` executables, with the
-text summary of a run. Each command calls the layer that does the work: the core, the nodes
-(imported inside the command, so that ``simulate`` needs no rclpy), the bags, the sweep.
-
-``pbc-formation simulate --config FILE [--scheme S] [--uncertainty U] [--seed K]
-[--duration S] [--json] [--plot FILE.png]`` runs the headless closed loop of the core.
-A bad file or flag exits with status 2 and one line naming the parameter, the value and
-what is allowed; never a traceback.
+Every argparse parser of the suite is here (the sub-commands and the stand-alone
+``recorder`` and ``replay`` executables), with the text summary of a run. Each command calls
+the layer that does the work: the core, the nodes (imported inside the command, so that
+``simulate`` needs no rclpy), the bags, the sweep. A bad file or flag exits with status 2
+and one line naming the parameter, the value and what is allowed; never a traceback.
 """
 
 from __future__ import annotations

@@ -1,27 +1,14 @@
-"""Monte-Carlo sweeps over schemes, uncertainties and seeds with the batched core.
-
-``pbc-formation sweep --config FILE --schemes apbvc,rpbsc --uncertainties 0.2,0.8,-0.8
---seeds 0-99 [--duration S] [--jobs J] [--batch B] [--out results.csv] [--plots DIR]
-[--json]``
+"""Monte-Carlo sweeps over schemes, uncertainties and seeds with the batched core
+(``pbc-formation sweep``; flags, rows and summaries: docs/sweeps.md).
 
 All (uncertainty, seed) pairs of one scheme are cut into batches of at most ``B`` scenarios
-(default :func:`auto_batch`: the largest batches that still give every worker a task);
-each batch is one call of :func:`pbc_formation.core.scenario.simulate_batch` (the scenarios
-advance together as arrays, each with its own supervisor, stop flag and energy ledger), and
-batches are spread over ``J`` worker processes. A diverging scenario is reported in its row
-(``diverged``) and never stops the others. Output: one CSV row per run and a summary per
-(scheme, uncertainty): convergence rate (``converged``: phi reached phi_stop and the
-practical stop holds; ``reached``: phi crossed phi_stop once), t_conv median and 90th
-percentile, terminal error median and max, and the median of ``mean_error_m`` (the
-formation error averaged over the last 10 s, the thesis' metric for runs that float).
-
-``--scheduler tcp://HOST:PORT`` sends the same batches to a Dask distributed cluster instead
-of local processes (:func:`connect`); a worker lost mid-sweep has its batches rerun by the
-scheduler on another worker. With ``--out``, rows are appended to the CSV as their batch
-completes, and the sweep's definition is kept beside it (``<out>.sweep.json``): ``--resume``
-reruns only the batches whose rows are not all in the file (same batches, so the same
-numbers), and the finished CSV is rewritten sorted by scheme, U, seed, like an
-uninterrupted sweep's.
+(default :func:`auto_batch`); each batch is one call of
+:func:`pbc_formation.core.scenario.simulate_batch`, and batches are spread over ``J`` worker
+processes or, with ``--scheduler``, a Dask distributed cluster (:func:`connect`). A diverging
+scenario is reported in its row and never stops the others. With ``--out``, rows are
+appended as their batch completes and the sweep's definition is kept beside the CSV
+(``<out>.sweep.json``): ``--resume`` reruns only the batches whose rows are not all in the
+file, and the finished CSV is rewritten sorted by scheme, U, seed.
 """
 
 from __future__ import annotations
@@ -417,13 +404,10 @@ def write_plots(rows, summary, directory) -> list:
             for s in summary]
     ax[0].boxplot(data, showfliers=True)
     ax[0].set_xticks(range(1, len(labels) + 1), labels, fontsize=8)
-    ax[0].set_ylabel('t_conv [s]')
-    ax[0].set_title('convergence time (converged runs)')
+    ax[0].set(ylabel='t_conv [s]', title='convergence time (converged runs)')
     ax[1].bar(range(len(labels)), [100 * s['convergence_rate'] for s in summary])
     ax[1].set_xticks(range(len(labels)), labels, fontsize=8)
-    ax[1].set_ylabel('runs with phi <= phi_stop [%]')
-    ax[1].set_ylim(0, 105)
-    ax[1].set_title('convergence rate')
+    ax[1].set(ylabel='runs with phi <= phi_stop [%]', ylim=(0, 105), title='convergence rate')
     fig.tight_layout()
     path = d / 'sweep.png'
     fig.savefig(path, dpi=90)

@@ -64,6 +64,14 @@ def _no_data(ax, what):
             color='r')
 
 
+def _per_robot(ax, t, series, names, ylabel, title):
+    """One line per robot of ``series`` (T, N) against ``t``."""
+    for i in range(series.shape[1]):
+        ax.plot(t, series[:, i], lw=1.0, label=names[i])
+    ax.set(xlabel='t [s]', ylabel=ylabel, title=title)
+    ax.legend(fontsize=7, loc='best')
+
+
 def plot_run(trace: dict, path) -> Path:
     """Write a 3x2 figure: trajectories with formation at start and end, x(t), th(t),
     phi(t) on a log scale with phi_stop, Theta_hat(t) against Theta (the y-axis clipped to
@@ -86,33 +94,17 @@ def plot_run(trace: dict, path) -> Path:
     _polygon(ax, x[0], y[0], edges, 'k:', 'start')
     _polygon(ax, x[-1], y[-1], edges, 'k-', 'end')
     ax.set_aspect('equal', adjustable='datalim')
-    ax.set_xlabel('x [m]')
-    ax.set_ylabel('y [m]')
-    ax.set_title('trajectories')
+    ax.set(xlabel='x [m]', ylabel='y [m]', title='trajectories')
     ax.legend(fontsize=7)
-    ax = axes[0, 1]
-    for i in range(n):
-        ax.plot(t, x[:, i], lw=1.0, label=names[i])
-    ax.set_xlabel('t [s]')
-    ax.set_ylabel('x [m]')
-    ax.set_title('x-positions')
-    ax.legend(fontsize=7, loc='best')
-    ax = axes[1, 0]
-    for i in range(n):
-        ax.plot(t, np.unwrap(th[:, i]), lw=1.0, label=names[i])
-    ax.set_xlabel('t [s]')
-    ax.set_ylabel('heading [rad]')
-    ax.set_title('headings')
-    ax.legend(fontsize=7, loc='best')
+    _per_robot(axes[0, 1], t, x, names, 'x [m]', 'x-positions')
+    _per_robot(axes[1, 0], t, np.unwrap(th, axis=0), names, 'heading [rad]', 'headings')
     ax = axes[1, 1]
     phi = np.asarray(trace['phi'])
     ax.semilogy(np.asarray(trace.get('phi_t', t)), np.maximum(phi, 1e-300), 'b-', lw=1.0,
                 label='phi')
     if trace.get('phi_stop'):
         ax.axhline(trace['phi_stop'], color='r', ls='--', lw=1.0, label='phi_stop')
-    ax.set_xlabel('t [s]')
-    ax.set_ylabel('phi [J]')
-    ax.set_title('formation potential')
+    ax.set(xlabel='t [s]', ylabel='phi [J]', title='formation potential')
     ax.legend(fontsize=7)
     ax = axes[2, 0]
     title = 'Theta_hat (solid) and true Theta (dashed)'
@@ -131,9 +123,7 @@ def plot_run(trace: dict, path) -> Path:
         ax.legend(fontsize=7, loc='best')
     else:
         _no_data(ax, 'Theta_hat')
-    ax.set_xlabel('t [s]')
-    ax.set_ylabel('Theta = m d [kg m]')
-    ax.set_title(title)
+    ax.set(xlabel='t [s]', ylabel='Theta = m d [kg m]', title=title)
     ax = axes[2, 1]
     if trace.get('V') is not None and trace.get('D') is not None:
         t_e = np.asarray(trace.get('energy_t', t))
@@ -148,9 +138,7 @@ def plot_run(trace: dict, path) -> Path:
         ax.legend(fontsize=7, loc='upper center', bbox_to_anchor=(0.5, -0.14), ncol=3)
     else:
         _no_data(ax, 'V and dissipation')
-    ax.set_xlabel('t [s]')
-    ax.set_ylabel('energy [J]')
-    ax.set_title('energy audit')
+    ax.set(xlabel='t [s]', ylabel='energy [J]', title='energy audit')
     missing = missing_panels(trace)
     title = trace.get('title', '')
     if missing:
@@ -187,12 +175,10 @@ def plot_compare(traces: list[dict], path) -> Path:
         if trace.get('error') is not None:
             axes[1].semilogy(trace['t'], np.maximum(np.asarray(trace['error']) * 1000, 1e-6),
                              lw=1.0, color=line.get_color(), label=label)
-    axes[0].set_xlabel('t [s]')
-    axes[0].set_ylabel('phi [J]')
-    axes[0].set_title('formation potential (phi_stop dashed, colour of its run)')
-    axes[1].set_xlabel('t [s]')
-    axes[1].set_ylabel('formation error [mm]')
-    axes[1].set_title('formation error (translation removed, log scale)')
+    axes[0].set(xlabel='t [s]', ylabel='phi [J]',
+                title='formation potential (phi_stop dashed, colour of its run)')
+    axes[1].set(xlabel='t [s]', ylabel='formation error [mm]',
+                title='formation error (translation removed, log scale)')
     for ax in axes:
         ax.legend(fontsize=7)
     return _save(fig, path)

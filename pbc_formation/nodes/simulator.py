@@ -212,13 +212,18 @@ class SimulatorNode(CheckedParameters, InputRejections, Node):
         except Exception as exc:  # noqa: BLE001
             self._reject(f'{self.robots[i]}/wheel_cmd', exc)
             return
+        self._hold(i, stamp, tau_l, tau_r)
+
+    def _hold(self, i: int, stamp: int, a: float, b: float):
+        """Robot i's valid command (wheel torques, or a velocity base's twist) stamped
+        ``stamp``: held if it is the newest, and the lock-step frame's if it answers it."""
         if stamp >= self.cmd_stamp[i]:
-            self.cmd_l[i] = tau_l
-            self.cmd_r[i] = tau_r
+            self.cmd_l[i] = a
+            self.cmd_r[i] = b
             self.cmd_stamp[i] = stamp
         if self.lockstep and stamp == self.waiting_ns:
-            self.frame_l[i] = tau_l
-            self.frame_r[i] = tau_r
+            self.frame_l[i] = a
+            self.frame_r[i] = b
             self.got[i] = True
             self._maybe_advance()
 
@@ -237,15 +242,7 @@ class SimulatorNode(CheckedParameters, InputRejections, Node):
         except (MessageError, ValueError) as exc:
             self._reject(f'{self.robots[i]}/cmd_vel', exc)
             return
-        if stamp >= self.cmd_stamp[i]:
-            self.cmd_l[i] = v_cmd
-            self.cmd_r[i] = w_cmd
-            self.cmd_stamp[i] = stamp
-        if self.lockstep and stamp == self.waiting_ns:
-            self.frame_l[i] = v_cmd
-            self.frame_r[i] = w_cmd
-            self.got[i] = True
-            self._maybe_advance()
+        self._hold(i, stamp, v_cmd, w_cmd)
 
     def _plant_step(self, a, b, brake=None):
         """Hold the commands over one period: wheel torques (tau_L, tau_R) with the motor
