@@ -1,16 +1,31 @@
 """Controller node: the configured passivity-based scheme for the whole fleet.
 
-A thin rclpy shell around :class:`~pbc_formation.nodes.backend.ControllerBackend` (core
-controller state, velocity estimator, energy estimate) and
-:class:`~pbc_formation.nodes.backend.FrameAssembler` (inputs grouped by stamp); messages are
-converted and validated in :mod:`pbc_formation.nodes.msgs`. Its topics, parameters, input
-validation and faults are documented in docs/nodes.md (Topics, Input validation, Parameters,
-Faults and safe stop). The fault checks (stale input: zero torque; a missing driver: the
-whole fleet held at rest) run on the node clock (sim time with ``use_sim_time``; the
-simulator's frame time handed to :meth:`ControllerNode.tick` in the in-process lock-step
-bring-up) every max(control period, ``pose_timeout`` / 4). A parameter change is checked
-once (:mod:`pbc_formation.nodes.parameters`), rebuilds the
-:class:`~pbc_formation.core.config.Config` and takes effect on the next control step.
+State: a :class:`~pbc_formation.nodes.backend.ControllerBackend` (core controller state:
+theta_hat, sigma, switches, stop flag; velocity estimator; energy estimate) and a
+:class:`~pbc_formation.nodes.backend.FrameAssembler` that groups inputs by stamp.
+
+Inputs: ``mocap/poses`` (PoseArray, ``pose_input: array``, the default) or one PoseStamped
+topic per robot (``pose_input: per_robot``, named by ``mocap.topic_pattern`` and
+``mocap.bodies``); with ``velocity.source: plant`` ``<robot>/odom`` or the fleet's
+``formation/wheel_states`` (``velocity.topic``), else the poses differentiated; the drivers'
+heartbeats ``<robot>/driver_status``. A frame is processed when complete; malformed or
+out-of-range messages are rejected and counted by reason (``input.*`` parameters).
+
+Outputs per processed frame: ``<robot>/wheel_torques`` and/or ``formation/wheel_torques``
+(JointState, ``torque_output``), ``formation/theta_hat`` and ``formation/energy`` (while
+subscribed); at ``diagnostics_rate``: ``formation/diagnostics`` and ``formation/markers``.
+
+Faults, checked on the node clock (sim time with ``use_sim_time``; the simulator's frame
+time handed to :meth:`ControllerNode.tick` in the in-process lock-step bring-up) every
+max(control period, ``pose_timeout`` / 4): no new pose frame for ``pose_timeout`` -> zero
+torque to every robot and ``stale_input: true``; a driver whose heartbeat is older than
+``driver_timeout`` -> the whole fleet held at rest until it is back.
+
+Parameters: the scenario table plus ``pose_input``, ``sync_tolerance``,
+``diagnostics_rate``, ``torque_output``, ``velocity.topic``, ``velocity.odom_sync``,
+``pose_timeout``, ``driver_timeout``, ``realtime.priority``, ``realtime.gc``. A change is
+checked once and takes effect on the next control step; structure (robots, masses, graph,
+shape, rates) is read-only. Topics, parameters and faults in full: docs/nodes.md.
 """
 
 from __future__ import annotations

@@ -2,14 +2,26 @@
 
 State: the last valid input time (node clock; sim time with ``use_sim_time``), whether the
 output is zeroed by the watchdog, the e-stop latch, counters of rejected and saturated inputs.
-Each valid wheel-torque input (``wheel_torques``, or this robot's entries of the fleet message
-with ``torque_input: fleet``) goes through the :class:`~pbc_formation.core.drive.MotorModel`
-to one ``wheel_cmd`` with the input's stamp, or with ``driver.output: velocity`` to one
-``cmd_vel`` integrated with the nominal model
-(:class:`~pbc_formation.core.velocity_base.NominalIntegrator`); e-stop and watchdog send
-zero (and reset the integrator to rest); ``driver_status`` is the heartbeat the controller
-watches. Topics, parameters and the motor model: docs/nodes.md (Topics, Parameters, Faults
-and safe stop).
+
+Input: ``wheel_torques`` (JointState, effort [tau_L, tau_R] [N m]), or with ``torque_input:
+fleet`` this robot's entries of ``<suite ns>/formation/wheel_torques``, and the e-stop
+``<suite ns>/formation/estop`` (Bool, transient local: ``True`` latches the stop until
+``False``).
+
+Output: ``wheel_cmd`` (JointState, effort [tau_L, tau_R] [N m]) through the
+:class:`~pbc_formation.core.drive.MotorModel` (gear, torque constant, current and torque
+limits; both wheels scaled together), one per valid input with its stamp; zero while
+e-stopped, or once the last valid input is older than ``driver.watchdog_periods`` periods.
+With ``driver.output: velocity``, ``cmd_vel`` (TwistStamped) instead, integrated over one
+period with the nominal model
+(:class:`~pbc_formation.core.velocity_base.NominalIntegrator`, limits ``driver.max_*``).
+Heartbeat: ``driver_status`` every 0.1 s of the steady clock and on every change.
+
+Parameters: ``robots``, ``gear_ratio``, ``control_rate``, ``wheel_torque_limit``,
+``driver.*``, ``torque_input``, ``robot`` (default: the last namespace token); velocity
+mode also the nominal model's (``mass``, ``inertia``, ``com_offset``, ``wheel_radius``,
+``half_track``, ``uncertainty``, ``uncertainty_scope``, ``estimated_*``). Topics,
+parameters and the motor model in full: docs/nodes.md.
 """
 
 from __future__ import annotations

@@ -2,9 +2,18 @@
 
 State: a :class:`~pbc_formation.core.loop.FrameLoop` (the core's closed loop stepped frame
 by frame: plant state, frame index, true energy ledger, seeded noise/drop generators), the
-held wheel command (or, in velocity mode, twist) of every robot and its stamp, the latest
-``formation/theta_hat`` (only for the APBVC term of the audited V). Topics, parameters,
-braking and the mocap faults: docs/nodes.md (Topics, Parameters, Faults and safe stop).
+held wheel command of every robot and its stamp, the latest ``formation/theta_hat``.
+
+Inputs: ``<robot>/wheel_cmd`` (JointState, effort [tau_L, tau_R] [N m], held; a command
+older than ``cmd_timeout`` or a stop (zero on both wheels) is braked by the motor drivers,
+``brake.damping``), ``formation/theta_hat`` (the APBVC term of the audited V); with
+``driver.output: velocity`` ``<robot>/cmd_vel`` (TwistStamped) instead of ``wheel_cmd``,
+tracked by the base's wheel-speed loop (``base.bandwidth``, ``base.torque_limit``).
+
+Outputs, once per frame (``control_rate``): ``mocap/poses`` (PoseArray), ``sim/energy``
+(the true audit), and while subscribed ``/clock``, ``<robot>/pose`` (under
+``mocap.topic_pattern`` / ``mocap.bodies``), ``<robot>/odom``, ``formation/wheel_states``;
+after a rejected input, at most once a second, ``formation/diagnostics``.
 
 Modes: ``lockstep: true`` advances one control period only when the commands stamped with the
 last published frame arrived from every robot (and, for APBVC, that frame's theta_hat), or
@@ -12,8 +21,12 @@ after ``lockstep_timeout`` of wall time; frame k is stamped k / control_rate fro
 ``lockstep: false`` paces at wall-clock rate with a steady timer and stamps frames with the
 system clock, like a mocap driver. The run ends after ``duration`` (the last frame is
 published, :attr:`SimulatorNode.done` resolves with the summary; ``main`` then exits).
-Live parameters: ``mocap.position_noise``, ``mocap.yaw_noise``, ``cmd_timeout``,
-``lockstep_timeout``, ``brake.damping``; a change of any other one is refused with a reason.
+
+Parameters: the scenario table plus ``mocap.latency``, ``mocap.drop_rate``,
+``mocap.jitter``, ``lockstep``, ``lockstep_timeout``, ``cmd_timeout``, ``brake.damping``.
+Live: ``mocap.position_noise``, ``mocap.yaw_noise``, ``cmd_timeout``, ``lockstep_timeout``,
+``brake.damping``; a change of any other one is refused with a reason. Topics, parameters
+and the mocap faults in full: docs/nodes.md.
 """
 
 from __future__ import annotations
