@@ -96,6 +96,16 @@ def find_mcap(path) -> tuple[Path, Path, dict | None]:
     return path, mcaps[0], None
 
 
+def offered_qos(channel) -> list:
+    """The QoS profiles a channel's publishers offered (rosbag2's ``offered_qos_profiles``
+    channel metadata), [] when absent or not a YAML list."""
+    try:
+        qos = yaml.safe_load(channel.metadata.get('offered_qos_profiles', ''))
+    except yaml.YAMLError:
+        return []
+    return qos if isinstance(qos, list) else []
+
+
 def compression_of(metadata: dict | None, path) -> tuple[str, str]:
     """(compression_mode, compression_format) of a rosbag2 metadata dict: ('', '') for none;
     BagError for a mode or format this reader does not handle."""
@@ -188,13 +198,7 @@ class BagReader:
         for cid, channel in channels.items():
             schema = schemas.get(channel.schema_id)
             msgtype = schema.name if schema is not None else ''
-            qos = ()
-            text = channel.metadata.get('offered_qos_profiles', '')
-            if text:
-                try:
-                    qos = tuple(yaml.safe_load(text) or ())
-                except yaml.YAMLError:
-                    qos = ()
+            qos = tuple(offered_qos(channel))
             count = counts.get(cid, 0)
             if channel.topic in topics:   # the same topic on several channels
                 old = topics[channel.topic]

@@ -29,7 +29,7 @@ from mcap.writer import CompressionType, Writer
 import yaml
 
 from pbc_formation.bag.errors import BagError
-from pbc_formation.bag.reader import BagReader, compression_of, find_mcap
+from pbc_formation.bag.reader import BagReader, compression_of, find_mcap, offered_qos
 from pbc_formation.bag.walker import (DEFAULT_MAX_DECOMPRESSED, Damage, DamagedData,
                                       decompress, decompress_file, walk, Walk)
 from pbc_formation.bag.writer import METADATA_NAME, _metadata, write_metadata_yaml
@@ -210,12 +210,9 @@ def _write(scan: _Scan, target: Path, src_dir: Path):
             if cid not in channel_ids:
                 continue
             schema = scan.schemas.get(channel.schema_id)
-            try:
-                qos = yaml.safe_load(channel.metadata.get('offered_qos_profiles', '')) or []
-            except yaml.YAMLError:
-                qos = []
             topics.append({'name': channel.topic, 'type': schema.name if schema else '',
-                           'qos': qos, 'hash': channel.metadata.get('topic_type_hash', ''),
+                           'qos': offered_qos(channel),
+                           'hash': channel.metadata.get('topic_type_hash', ''),
                            'count': counts.get(cid, 0)})
         custom.update(run_info)
         custom['pbc_formation.state'] = 'recovered'

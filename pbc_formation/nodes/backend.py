@@ -94,9 +94,7 @@ class ControllerBackend:
         self.differentiate = v['velocity.source'] == 'differentiate'
         self.estimator = None
         if self.differentiate:
-            # velocity.window exists from the core's least-squares estimator on
-            extra = (v['velocity.window'],) if 'velocity.window' in v else ()
-            self.estimator = VelocityEstimator(v['velocity.filter_hz'], *extra)
+            self.estimator = VelocityEstimator(v['velocity.filter_hz'], v['velocity.window'])
 
     @property
     def scheme(self) -> str:

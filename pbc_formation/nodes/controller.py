@@ -413,10 +413,8 @@ class ControllerNode(CheckedParameters, InputRejections, Node):
             return
         if not self.assembler.need_twist:      # velocity.odom_sync latest
             if self.cfg.sensor.velocity_source == 'plant':
-                latest = self.latest_odom
                 for i in range(len(self.robots)):
-                    if i not in latest or stamp >= latest[i][0]:
-                        latest[i] = (stamp, v[i], w[i])
+                    self._keep_latest(i, stamp, v[i], w[i])
             return
         self._process(self.assembler.add_twists(stamp, v, w))
 
@@ -430,6 +428,9 @@ class ControllerNode(CheckedParameters, InputRejections, Node):
         except (MessageError, ValueError) as exc:
             self._reject(f'{self.robots[i]}/odom', exc)
             return
+        self._keep_latest(i, stamp, v, w)
+
+    def _keep_latest(self, i, stamp, v, w):
         latest = self.latest_odom
         if i not in latest or stamp >= latest[i][0]:
             latest[i] = (stamp, v, w)
