@@ -46,6 +46,14 @@ def finite_argument(name, lo=-math.inf, hi=math.inf, lo_open=False, hi_open=Fals
     return conv
 
 
+def parameter_argument(name):
+    """The argparse ``type`` of ``--NAME``: a finite number in the range of the core's
+    parameter ``name`` (:data:`pbc_formation.core.config.PARAMETERS`)."""
+    from pbc_formation.core.config import PARAMETERS
+    p = PARAMETERS[name]
+    return finite_argument(f'--{name}', p.lo, p.hi, p.lo_open, p.hi_open)
+
+
 def seed_argument(text):
     """argparse type of ``--seed``: an integer in [0, 2**31 - 1]."""
     try:
@@ -116,17 +124,14 @@ def add_scenario_arguments(parser) -> None:
     parser.add_argument('--config', required=True, metavar='FILE',
                         help='ROS 2 parameter YAML file (e.g. config/thesis_sim.yaml)')
     parser.add_argument('--scheme', choices=list(SCHEMES), help='override the scheme')
-    parser.add_argument('--uncertainty',
-                        type=finite_argument('--uncertainty', -9.0, 1.0, hi_open=True),
-                        metavar='U',
+    parser.add_argument('--uncertainty', type=parameter_argument('uncertainty'), metavar='U',
                         help='estimates = true * (1 - U), U < 1')
     parser.add_argument('--seed', type=seed_argument, metavar='K',
                         help='seed of the initial poses (3 m x 3 m box) and noise')
-    parser.add_argument('--duration',
-                        type=finite_argument('--duration', 0.0, 86400.0, lo_open=True),
-                        metavar='S', help='simulated time [s]')
+    parser.add_argument('--duration', type=parameter_argument('duration'), metavar='S',
+                        help='simulated time [s]')
 
 
-__all__ = ['PbcError', 'OneLineParser', 'finite_argument', 'seed_argument',
+__all__ = ['PbcError', 'OneLineParser', 'finite_argument', 'parameter_argument', 'seed_argument',
            'positive_seconds', 'seconds_argument', 'parse_address', 'add_scenario_arguments',
            'LOCALHOST', 'FOXGLOVE_PORT', '__version__']

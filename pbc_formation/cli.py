@@ -17,8 +17,8 @@ import select
 import sys
 
 from pbc_formation import (FOXGLOVE_PORT, LOCALHOST, OneLineParser, PbcError,
-                           add_scenario_arguments, finite_argument, parse_address,
-                           positive_seconds, seconds_argument, seed_argument)
+                           add_scenario_arguments, finite_argument, parameter_argument,
+                           parse_address, positive_seconds, seconds_argument, seed_argument)
 from pbc_formation import sweep, tune
 from pbc_formation.bag import commands as bag_commands
 from pbc_formation.bag.walker import DEFAULT_MAX_DECOMPRESSED
@@ -76,7 +76,7 @@ def _add_cluster(p) -> None:
 
 
 def _duration():
-    return finite_argument('--duration', 0.0, 86400.0, lo_open=True)
+    return parameter_argument('duration')
 
 
 # -- the parsers -----------------------------------------------------------------------------

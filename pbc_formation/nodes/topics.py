@@ -138,16 +138,10 @@ def estop_topic(node_namespace: str) -> str:
     return suite_topic(node_namespace, ESTOP)
 
 
-# ``auto``: per-robot torque topics up to this many robots, the fleet topic above. Measured
-# (bench_nodes, controller node at 240 Hz): per-robot topics cost the controller ~0.035 ms
-# of CPU per robot per cycle (0.67 ms at 4 robots, 1.1 ms at 16, 2.6 ms at 64, with late
-# cycles growing to 36 %), the fleet message a flat ~0.6 ms for 4 to 100 robots. Up to 8
-# robots the per-robot topics (what a robot's own driver and `ros2 topic echo` expect) cost
-# at most ~0.15 ms, 4 % of the period; a node watching every robot's torques (recorder)
-# gets 240 N msg/s of the ~7,000 msg/s one rclpy subscriber takes (measured on loopback).
-# On a saturated 2-core machine (issue 18) 64 per-robot topics took 4.3-4.8 ms per 4.17 ms
-# cycle (98 % late) against 1.2-1.4 ms for the fleet message; the controller warns when
-# per-robot topics are asked for more than this many robots.
+# ``auto``: per-robot torque topics up to this many robots, the fleet topic above: per-robot
+# topics cost the controller ~0.035 ms of CPU per robot per cycle, the fleet message a flat
+# ~0.6 ms (bench_nodes; docs/nodes.md, Large fleets, and docs/performance.md); the controller
+# warns when per-robot topics are asked for more than this many robots.
 PER_ROBOT_TORQUES_MAX = 8
 
 
