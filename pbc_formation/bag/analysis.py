@@ -18,7 +18,6 @@ core.scenario.mean_error_start).
 from __future__ import annotations
 
 import json
-import math
 from pathlib import Path
 
 import numpy as np
@@ -26,6 +25,7 @@ import numpy as np
 from pbc_formation.bag.errors import BagError
 from pbc_formation.bag.reader import BagReader
 from pbc_formation.bag.walker import DEFAULT_MAX_DECOMPRESSED
+from pbc_formation.core.dynamics import quaternion_yaw
 from pbc_formation.core.formation import formation_error, laplacian, potential
 from pbc_formation.core.scenario import mean_error_start
 from pbc_formation.core.textfmt import number, seconds
@@ -84,8 +84,10 @@ def _stamp(header) -> int:
     return header.stamp.sec * 1_000_000_000 + header.stamp.nanosec
 
 
-def _yaw(q) -> float:
-    return math.atan2(2.0 * (q.w * q.z + q.x * q.y), 1.0 - 2.0 * (q.y * q.y + q.z * q.z))
+def _planar(pose) -> tuple:
+    """(x, y, yaw) of a geometry_msgs/Pose."""
+    q = pose.orientation
+    return pose.position.x, pose.position.y, quaternion_yaw(q.x, q.y, q.z, q.w)
 
 
 class BagRun:
@@ -135,12 +137,10 @@ class BagRun:
         for topic, log, msg in decoded:
             if topic == mocap:
                 stamps.append(_stamp(msg.header))
-                frames.append([(p.position.x, p.position.y, _yaw(p.orientation))
-                               for p in msg.poses])
+                frames.append([_planar(p) for p in msg.poses])
             elif topic in pose_topics:
-                p = msg.pose
-                per_robot.setdefault(_stamp(msg.header), {})[pose_topics[topic]] = (
-                    p.position.x, p.position.y, _yaw(p.orientation))
+                per_robot.setdefault(_stamp(msg.header), {})[pose_topics[topic]] = \
+                    _planar(msg.pose)
             elif topic == clock:
                 clock_log.append(log)
                 clock_val.append(msg.clock.sec * 1_000_000_000 + msg.clock.nanosec)

@@ -24,6 +24,7 @@ to the reference to 1e-12 relative per hold period (tested), 3-8x faster at B = 
 
 from __future__ import annotations
 
+import math
 import os
 
 import numpy as np
@@ -40,12 +41,19 @@ if _wanted not in PLANT_KERNELS:
 
 __all__ = ['X', 'Y', 'TH', 'V', 'W', 'Z', 'NSTATE', 'PLANT_KERNEL', 'PLANT_KERNELS',
            'make_state', 'cos_sin', 'reduced_rhs', 'rk4_step', 'integrate_hold',
-           'integrate_hold_numpy', 'integrate_hold_c', 'full_matrices', 'kinetic_energy']
+           'integrate_hold_numpy', 'integrate_hold_c', 'full_matrices', 'kinetic_energy',
+           'quaternion_yaw']
 
 X, Y, TH, V, W, Z = range(6)
 NSTATE = 6
 #: the plant kernel :func:`integrate_hold` uses: 'c' (extension) or 'numpy'
 PLANT_KERNEL = 'numpy' if _plant is None else _wanted
+
+
+def quaternion_yaw(qx: float, qy: float, qz: float, qw: float) -> float:
+    """The heading th [rad] in [-pi, pi] of an orientation quaternion (x, y, z, w): its yaw
+    (ZYX convention, REP 103), for the measured and the recorded poses alike."""
+    return math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
 
 
 def cos_sin(a):

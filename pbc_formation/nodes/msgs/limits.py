@@ -7,6 +7,7 @@ import math
 from math import isfinite
 
 from pbc_formation import PbcError
+from pbc_formation.core.dynamics import quaternion_yaw as yaw
 from pbc_formation.nodes.schema import INPUT_PARAMETERS
 
 __all__ = ['MessageError', 'REJECT_REASONS', 'INPUT_PARAMETERS', 'InputLimits', 'WORLD_FRAME',
@@ -62,11 +63,6 @@ class InputLimits:
 
 
 DEFAULT_LIMITS = InputLimits()
-
-
-def yaw(qx: float, qy: float, qz: float, qw: float) -> float:
-    """Yaw [rad] in [-pi, pi] of the quaternion (x, y, z, w) (ZYX convention)."""
-    return math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
 
 
 def checked_stamp(sec: int, nanosec: int, what: str) -> int:
