@@ -1,33 +1,23 @@
 """Run summaries and thesis-style traces from a recorded bag (``pbc-formation analyze``).
 
-Inputs (topic names matched by suffix, so a namespaced run works): ``mocap/poses``
-(positions and headings per frame, header stamp = sim time; without it, frames are assembled
-by stamp from the ``<robot>/pose`` topics of the run info's robots, as a real mocap driver
-publishes them), ``sim/energy`` (true energy audit;
-fallback ``formation/energy``), ``formation/theta_hat``, ``formation/diagnostics``, ``/clock``,
-and the run information the recorder stored (``pbc_formation`` metadata: scheme, uncertainty,
-seed, robots, k_s, phi_stop, offsets_x, offsets_y, edges, theta_true).
+What the summary holds and where each field comes from: docs/bags.md, Analysis. Topics are
+matched by suffix (a namespaced run works); poses from ``mocap/poses`` or, without it, frames
+assembled by stamp from the run info's robots' ``<robot>/pose`` topics.
 
 Time base: t = sim time - t0 [s], t0 = run info ``t0`` [s] if given, else 0 for a lock-step
 run (run info ``mode: lockstep``), else the first mocap frame's stamp. Messages without a
-header (the Float64MultiArray topics) get the sim time of the last ``/clock`` recorded before
-them (their log time when the bag has no ``/clock``).
-
-Summary: t_conv = first frame time with phi <= phi_stop, phi computed from the mocap frames
-(5.3) when the run info has k_s, offsets and edges (``t_conv_source = 'mocap'``), else from the
-energy topic (``reached``); ``converged``: reached and the controller's last diagnostics say
-stopped (the practical stop holds; without diagnostics, reached); terminal formation error
-from the last mocap frame (translation removed), its mean over the last 5 s and
-``mean_error_m``, its mean over the last 10 s or the last quarter of a shorter run (the
-window of the simulator's summaries, core.scenario.mean_error_start) [m]; switches from the
-last diagnostics; Theta_hat final vs true; the energy balance from ``sim/energy``; message
-counts and rates (per second of sim time).
+header get the sim time of the last ``/clock`` recorded before them (their log time when the
+bag has no ``/clock``). t_conv: first frame with phi <= phi_stop, phi from the mocap frames
+(5.3) when the run info has k_s, offsets and edges, else from the energy topic;
+``converged``: reached and the controller's last diagnostics say stopped (without
+diagnostics, reached); ``mean_error_m``: the formation error over the last 10 s or the last
+quarter of a shorter run (the window of the simulator's summaries,
+core.scenario.mean_error_start).
 """
 
 from __future__ import annotations
 
 import json
-import math
 from pathlib import Path
 
 import numpy as np
@@ -35,6 +25,7 @@ import numpy as np
 from pbc_formation.bag.errors import BagError
 from pbc_formation.bag.reader import BagReader
 from pbc_formation.bag.walker import DEFAULT_MAX_DECOMPRESSED
+from pbc_formation.core.dynamics import quaternion_yaw
 from pbc_formation.core.formation import formation_error, laplacian, potential
 from pbc_formation.core.scenario import mean_error_start
 from pbc_formation.core.textfmt import number, seconds
@@ -93,8 +84,10 @@ def _stamp(header) -> int:
     return header.stamp.sec * 1_000_000_000 + header.stamp.nanosec
 
 
-def _yaw(q) -> float:
-    return math.atan2(2.0 * (q.w * q.z + q.x * q.y), 1.0 - 2.0 * (q.y * q.y + q.z * q.z))
+def _planar(pose) -> tuple:
+    """(x, y, yaw) of a geometry_msgs/Pose."""
+    q = pose.orientation
+    return pose.position.x, pose.position.y, quaternion_yaw(q.x, q.y, q.z, q.w)
 
 
 class BagRun:
@@ -144,12 +137,10 @@ class BagRun:
         for topic, log, msg in decoded:
             if topic == mocap:
                 stamps.append(_stamp(msg.header))
-                frames.append([(p.position.x, p.position.y, _yaw(p.orientation))
-                               for p in msg.poses])
+                frames.append([_planar(p) for p in msg.poses])
             elif topic in pose_topics:
-                p = msg.pose
-                per_robot.setdefault(_stamp(msg.header), {})[pose_topics[topic]] = (
-                    p.position.x, p.position.y, _yaw(p.orientation))
+                per_robot.setdefault(_stamp(msg.header), {})[pose_topics[topic]] = \
+                    _planar(msg.pose)
             elif topic == clock:
                 clock_log.append(log)
                 clock_val.append(msg.clock.sec * 1_000_000_000 + msg.clock.nanosec)
@@ -214,7 +205,6 @@ class BagRun:
                 sim = logs
             return (sim - self.t0_ns) / 1e9
 
-        self._to_t = to_t
         self.rates = {}
         for name, logs in log_times.items():
             tt = to_t(logs) if len(logs) else np.zeros(0)
@@ -225,7 +215,6 @@ class BagRun:
         self.energy = np.asarray(en_val, dtype=float) if en_val else np.zeros((0, 0))
         self.theta_t = to_t(th_log) if th_log else np.zeros(0)
         self.theta_hat = np.asarray(th_val, dtype=float) if th_val else None
-        self.theta_labels = th_labels
         self.diagnostics = last_diag or {}
         self.k_s = _float(info.get('k_s'))
         self.phi_stop = _float(info.get('phi_stop'))

@@ -1,22 +1,16 @@
-"""Rebuild a readable bag from a truncated or damaged MCAP file (``pbc-formation bag recover``).
+"""Rebuild a readable bag from a truncated or damaged MCAP file (``pbc-formation bag recover``,
+docs/bags.md).
 
-The damaged file is walked with :func:`pbc_formation.bag.walker.walk`, the walker the reader
-uses, leniently: a chunk or record that fails a check (framing, decompression, size, CRC) is
-skipped, noted with its offset (:attr:`RecoveryReport.damage`), and the walk resynchronises on
-the next valid record; the cut of a truncated file ends it (an uncompressed chunk cut in the
-middle gives its complete records, a cut compressed one cannot be decoded). Decompression is
-bounded as in the reader (``max_decompressed``; over it is an error, not damage). A rosbag2 bag
-with ``compression_mode`` file is decompressed first; with ``message``, each message is
-decompressed (one that does not decompress is damage) and written plain.
-
-Schemas, channels, messages and metadata records found this way are written, in log-time
-order, to a new uncompressed MCAP file with summary, index and footer, with a fresh
-``metadata.yaml`` (counts, time range, QoS from the channel metadata, run info), first into a
-temporary directory beside the output. The new bag is then read back with
-:class:`~pbc_formation.bag.reader.BagReader` (validated, every message compared with what was
-written); only a bag that reads back is moved into place, else nothing is changed.
-
-In place (default), the damaged file is kept beside the new one as ``<file>.damaged``.
+The damaged file is walked leniently with :func:`pbc_formation.bag.walker.walk`, the walker
+the reader uses: damage is skipped, noted with its offset (:attr:`RecoveryReport.damage`),
+and the walk resynchronises on the next valid record. A rosbag2 bag with
+``compression_mode`` file is decompressed first; with ``message``, each message is
+decompressed (one that does not decompress is damage) and written plain. What was found is
+written in log-time order to a new uncompressed MCAP file with a fresh ``metadata.yaml`` in
+a temporary directory beside the output, read back with
+:class:`~pbc_formation.bag.reader.BagReader` (validated, every message compared with what
+was written), and only then moved into place; in place, the damaged file is kept as
+``<file>.damaged``.
 """
 
 from __future__ import annotations
@@ -35,7 +29,7 @@ from mcap.writer import CompressionType, Writer
 import yaml
 
 from pbc_formation.bag.errors import BagError
-from pbc_formation.bag.reader import BagReader, compression_of, find_mcap
+from pbc_formation.bag.reader import BagReader, compression_of, find_mcap, offered_qos
 from pbc_formation.bag.walker import (DEFAULT_MAX_DECOMPRESSED, Damage, DamagedData,
                                       decompress, decompress_file, walk, Walk)
 from pbc_formation.bag.writer import METADATA_NAME, _metadata, write_metadata_yaml
@@ -216,12 +210,9 @@ def _write(scan: _Scan, target: Path, src_dir: Path):
             if cid not in channel_ids:
                 continue
             schema = scan.schemas.get(channel.schema_id)
-            try:
-                qos = yaml.safe_load(channel.metadata.get('offered_qos_profiles', '')) or []
-            except yaml.YAMLError:
-                qos = []
             topics.append({'name': channel.topic, 'type': schema.name if schema else '',
-                           'qos': qos, 'hash': channel.metadata.get('topic_type_hash', ''),
+                           'qos': offered_qos(channel),
+                           'hash': channel.metadata.get('topic_type_hash', ''),
                            'count': counts.get(cid, 0)})
         custom.update(run_info)
         custom['pbc_formation.state'] = 'recovered'

@@ -4,50 +4,33 @@ State: a :class:`~pbc_formation.core.loop.FrameLoop` (the core's closed loop ste
 by frame: plant state, frame index, true energy ledger, seeded noise/drop generators), the
 held wheel command of every robot and its stamp, the latest ``formation/theta_hat``.
 
-Inputs: ``<robot>/wheel_cmd`` (sensor_msgs/JointState, effort [tau_L, tau_R] wheel torques
-[N m]; the command is held; a robot whose command is older than ``cmd_timeout`` (sim time,
-from the command's stamp), or whose command is a stop (exactly zero on both wheels, as a
-driver sends on watchdog and e-stop), is braked by its motor drivers: a wheel-speed loop
-to rest, ``brake.damping``, limited by ``wheel_torque_limit``), ``formation/theta_hat``
-(only for the APBVC term of the audited V).
+Inputs: ``<robot>/wheel_cmd`` (JointState, effort [tau_L, tau_R] [N m], held; a command
+older than ``cmd_timeout`` or a stop (zero on both wheels) is braked by the motor drivers,
+``brake.damping``), ``formation/theta_hat`` (the APBVC term of the audited V); with
+``driver.output: velocity`` ``<robot>/cmd_vel`` (TwistStamped) instead of ``wheel_cmd``,
+tracked by the base's wheel-speed loop (``base.bandwidth``, ``base.torque_limit``).
 
-Velocity base (``driver.output: velocity``): ``<robot>/cmd_vel`` (TwistStamped)
-replaces ``wheel_cmd``; the held twist (zero once older than ``cmd_timeout``) is tracked by
-the base's wheel-speed loop (``base.bandwidth``, ``base.torque_limit``;
-:func:`~pbc_formation.core.velocity_base.base_hold`) at the plant rate.
-Per-robot poses go out under ``mocap.topic_pattern`` / ``mocap.bodies`` (e.g.
-``/vrpn_mocap/{body}/pose``), so the simulator can stand in for a lab's mocap driver.
-
-Outputs, once per frame (``control_rate``, default 240 Hz): ``/clock`` (sim time; while
-subscribed),
-``mocap/poses`` (PoseArray, robots in config order), ``<robot>/pose`` (PoseStamped),
-``<robot>/odom`` (true pose and twist), ``formation/wheel_states`` (JointState of every
-robot's true wheel speeds, velocity [omega_L, omega_R, ...] rad/s; these three only while
-someone subscribes),
-``sim/energy`` (the
-true audit: V, kappa_s, phi, dissipated, residual [J]); after a rejected input, at most once
-a second, ``formation/diagnostics`` (status ``pbc_formation/simulator``, rejection counts).
-Stamps: sim time in lock-step (frame k at k / control_rate from 0), the system clock in
-real-time mode (like a mocap driver), so latency is measurable against the stamp.
+Outputs, once per frame (``control_rate``): ``mocap/poses`` (PoseArray), ``sim/energy``
+(the true audit), and while subscribed ``/clock``, ``<robot>/pose`` (under
+``mocap.topic_pattern`` / ``mocap.bodies``), ``<robot>/odom``, ``formation/wheel_states``;
+after a rejected input, at most once a second, ``formation/diagnostics``.
 
 Modes: ``lockstep: true`` advances one control period only when the commands stamped with the
 last published frame arrived from every robot (and, for APBVC, that frame's theta_hat), or
-after ``lockstep_timeout`` of wall time; runs are deterministic and faster than real time.
-``lockstep: false`` paces at wall-clock rate with a steady timer. The run ends after
-``duration`` (the last frame is published, :attr:`SimulatorNode.done` resolves with the
-summary; ``main`` then exits).
+after ``lockstep_timeout`` of wall time; frame k is stamped k / control_rate from 0.
+``lockstep: false`` paces at wall-clock rate with a steady timer and stamps frames with the
+system clock, like a mocap driver. The run ends after ``duration`` (the last frame is
+published, :attr:`SimulatorNode.done` resolves with the summary; ``main`` then exits).
 
-Parameters: the scenario table of :mod:`pbc_formation.core.config` plus ``mocap.latency``,
-``mocap.drop_rate``, ``mocap.jitter``, ``lockstep``, ``lockstep_timeout``, ``cmd_timeout``,
-``brake.damping``; see :mod:`pbc_formation.nodes.parameters` for how ``config_file`` /
-``--params-file`` are read. Live: ``mocap.position_noise``, ``mocap.yaw_noise``,
-``cmd_timeout``, ``lockstep_timeout``, ``brake.damping``;
-a change of any other parameter is refused with a reason (it is read at start only).
+Parameters: the scenario table plus ``mocap.latency``, ``mocap.drop_rate``,
+``mocap.jitter``, ``lockstep``, ``lockstep_timeout``, ``cmd_timeout``, ``brake.damping``.
+Live: ``mocap.position_noise``, ``mocap.yaw_noise``, ``cmd_timeout``, ``lockstep_timeout``,
+``brake.damping``; a change of any other one is refused with a reason. Topics, parameters
+and the mocap faults in full: docs/nodes.md.
 """
 
 from __future__ import annotations
 
-import math
 import sys
 import time
 
@@ -242,13 +225,18 @@ class SimulatorNode(CheckedParameters, InputRejections, Node):
         except Exception as exc:  # noqa: BLE001
             self._reject(f'{self.robots[i]}/wheel_cmd', exc)
             return
+        self._hold(i, stamp, tau_l, tau_r)
+
+    def _hold(self, i: int, stamp: int, a: float, b: float):
+        """Robot i's valid command (wheel torques, or a velocity base's twist) stamped
+        ``stamp``: held if it is the newest, and the lock-step frame's if it answers it."""
         if stamp >= self.cmd_stamp[i]:
-            self.cmd_l[i] = tau_l
-            self.cmd_r[i] = tau_r
+            self.cmd_l[i] = a
+            self.cmd_r[i] = b
             self.cmd_stamp[i] = stamp
         if self.lockstep and stamp == self.waiting_ns:
-            self.frame_l[i] = tau_l
-            self.frame_r[i] = tau_r
+            self.frame_l[i] = a
+            self.frame_r[i] = b
             self.got[i] = True
             self._maybe_advance()
 
@@ -267,15 +255,7 @@ class SimulatorNode(CheckedParameters, InputRejections, Node):
         except (MessageError, ValueError) as exc:
             self._reject(f'{self.robots[i]}/cmd_vel', exc)
             return
-        if stamp >= self.cmd_stamp[i]:
-            self.cmd_l[i] = v_cmd
-            self.cmd_r[i] = w_cmd
-            self.cmd_stamp[i] = stamp
-        if self.lockstep and stamp == self.waiting_ns:
-            self.frame_l[i] = v_cmd
-            self.frame_r[i] = w_cmd
-            self.got[i] = True
-            self._maybe_advance()
+        self._hold(i, stamp, v_cmd, w_cmd)
 
     def _plant_step(self, a, b, brake=None):
         """Hold the commands over one period: wheel torques (tau_L, tau_R) with the motor
@@ -425,12 +405,6 @@ class SimulatorNode(CheckedParameters, InputRejections, Node):
             f', wall {number(summary["wall_s"], ".2f", "s")}')
         if not self.done.done():
             self.done.set_result(summary)
-
-    @property
-    def real_time_factor(self) -> float:
-        """Simulated seconds per wall second so far."""
-        wall = time.perf_counter() - self.backend.wall0
-        return self.backend.t / wall if wall > 0 else math.nan
 
 
 def main(args=None) -> int:

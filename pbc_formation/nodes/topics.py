@@ -1,46 +1,13 @@
 """The topic contract of the node suite: relative names, message types and QoS.
 
-All names are relative, so the whole suite runs under a namespace (``-r __ns:=/fleet``);
-per-robot names are ``<robot>/<topic>`` for the simulator and controller (which live in the
-suite namespace) and plain ``<topic>`` for a driver (which lives in ``<suite ns>/<robot>``).
-
-==========================  ==================================  =================  =========
-topic                       type                                QoS                rate
-==========================  ==================================  =================  =========
-``<robot>/pose``            geometry_msgs/PoseStamped           sensor data        mocap
-``mocap/poses``             geometry_msgs/PoseArray             reliable, 10       mocap
-``<robot>/odom``            nav_msgs/Odometry                   reliable, 10       mocap
-``/clock``                  rosgraph_msgs/Clock                 reliable, 10       mocap
-``sim/energy``              std_msgs/Float64MultiArray          reliable, 10       mocap
-``<robot>/wheel_cmd``       sensor_msgs/JointState              reliable, 10       control
-``<robot>/wheel_torques``   sensor_msgs/JointState              reliable, 10       control
-``formation/wheel_torques`` sensor_msgs/JointState (fleet)      reliable, 10       control
-``formation/wheel_states``  sensor_msgs/JointState (fleet)      reliable, 10       mocap
-``formation/energy``        std_msgs/Float64MultiArray          reliable, 10       control
-``formation/theta_hat``     std_msgs/Float64MultiArray          reliable, 10       control
-``formation/diagnostics``   diagnostic_msgs/DiagnosticArray     reliable, 10       10 Hz
-``formation/markers``       visualization_msgs/MarkerArray      reliable, 10       10 Hz
-``formation/estop``         std_msgs/Bool                       reliable, 1, TL    on event
-``<robot>/driver_status``   diagnostic_msgs/DiagnosticArray     reliable, 1        10 Hz
-==========================  ==================================  =================  =========
-
-(TL: transient local, so a driver that starts after the e-stop was pressed still sees it.)
-``formation/wheel_torques`` carries the whole fleet in one message (name
-``['<robot>/left', '<robot>/right', ...]`` in config order, effort [tau_L, tau_R, ...] N m);
-which of the two torque topics the controller publishes and a driver reads is
-``torque_output`` / ``torque_input`` (:func:`torque_mode`). ``formation/wheel_states`` is
-the fleet's wheel speeds (velocity [omega_L, omega_R, ...] rad/s, the same names), the
-simulator's ground truth like a robot's ``joint_states``; the controller reads it instead of
-every ``<robot>/odom`` with ``velocity.topic`` fleet (auto: the same rule as the torques).
-
-``driver_status`` is the drivers' heartbeat: the controller learns within ``driver_timeout``
-that a driver process died, where the graph (the DDS participant lease) takes 20 s. DDS
-liveliness QoS would do it without messages across processes, but Fast DDS does not assert
-it for a reader in the same participant (in-process bring-up): alive_count drops to 0 after
-one lease and stays there.
-
+The table of topics (types, QoS, rates, who publishes and who reads) is in docs/nodes.md,
+Topics. All names are relative, so the whole suite runs under a namespace
+(``-r __ns:=/fleet``); per-robot names are ``<robot>/<topic>`` for the simulator and
+controller and plain ``<topic>`` for a driver (which lives in ``<suite ns>/<robot>``). Which
+torque and velocity topics are used, per robot or the fleet's one message: :func:`torque_mode`.
 The reliable mocap/command topics keep lock-step runs lossless; the per-robot pose topics use
-the sensor-data profile that ROS 2 mocap drivers use (best effort, depth 5).
+the sensor-data profile that ROS 2 mocap drivers use (best effort, depth 5). ``driver_status``
+is the drivers' heartbeat (why not DDS liveliness: docs/nodes.md, Faults and safe stop).
 """
 
 from __future__ import annotations
@@ -171,16 +138,10 @@ def estop_topic(node_namespace: str) -> str:
     return suite_topic(node_namespace, ESTOP)
 
 
-# ``auto``: per-robot torque topics up to this many robots, the fleet topic above. Measured
-# (bench_nodes, controller node at 240 Hz): per-robot topics cost the controller ~0.035 ms
-# of CPU per robot per cycle (0.67 ms at 4 robots, 1.1 ms at 16, 2.6 ms at 64, with late
-# cycles growing to 36 %), the fleet message a flat ~0.6 ms for 4 to 100 robots. Up to 8
-# robots the per-robot topics (what a robot's own driver and `ros2 topic echo` expect) cost
-# at most ~0.15 ms, 4 % of the period; a node watching every robot's torques (recorder)
-# gets 240 N msg/s of the ~7,000 msg/s one rclpy subscriber takes (measured on loopback).
-# On a saturated 2-core machine (issue 18) 64 per-robot topics took 4.3-4.8 ms per 4.17 ms
-# cycle (98 % late) against 1.2-1.4 ms for the fleet message; the controller warns when
-# per-robot topics are asked for more than this many robots.
+# ``auto``: per-robot torque topics up to this many robots, the fleet topic above: per-robot
+# topics cost the controller ~0.035 ms of CPU per robot per cycle, the fleet message a flat
+# ~0.6 ms (bench_nodes; docs/nodes.md, Large fleets, and docs/performance.md); the controller
+# warns when per-robot topics are asked for more than this many robots.
 PER_ROBOT_TORQUES_MAX = 8
 
 
