@@ -173,6 +173,9 @@ PARAMETERS = {p.name: p for p in [
     _p('initial_yaw', 'float_list', None, 'initial yaw (else drawn from the seed)', 'rad'),
     _p('initial_box', 'float', 3.0, 'side of the square initial positions are drawn from',
        'm', 0, lo_open=True),
+    _p('initial_jitter', 'float_list', None, 'placement error of the given initial poses: '
+       'position and yaw standard deviations [m, rad], normal per robot, drawn from the seed '
+       '(absent: the poses as given)', '', 0.0),
     _p('seed', 'int', 0, 'random seed for initial poses and noise', '', 0, 2**31 - 1),
     _p('duration', 'float', 30.0, 'simulated time', 's', 0, 86400.0, lo_open=True),
     _p('control_rate', 'float', 240.0, 'controller rate (the mocap rate)', 'Hz', 1.0,
@@ -791,6 +794,10 @@ class Config:
             missing = [nm for nm, g in zip(('initial_x', 'initial_y', 'initial_yaw'), given)
                        if not g]
             raise ConfigError(missing[0], None, 'initial_x, initial_y and initial_yaw together')
+        jitter = v.get('initial_jitter')
+        if jitter is not None and (len(jitter) != 2 or 'initial_x' not in v):
+            raise ConfigError('initial_jitter', jitter, 'two standard deviations [m, rad], '
+                              'with initial_x, initial_y and initial_yaw')
         if len(set(v['switching.headings'])) < 2:
             raise ConfigError('switching.headings', v['switching.headings'],
                               'at least two distinct headings')
@@ -863,14 +870,20 @@ class Config:
         """Initial (x, y, yaw), each (N,): from the file, else drawn from ``seed``.
 
         Positions uniform in an ``initial_box`` square centred on the origin, yaw uniform in
-        [-pi, pi).
+        [-pi, pi). Given poses with ``initial_jitter`` [s_p, s_th]: each robot's x, y and yaw
+        moved by normal errors of standard deviations s_p, s_p, s_th drawn from ``seed`` (a
+        hand placement on marked start poses).
         """
         v = self.values
-        if 'initial_x' in v:
-            return (np.array(v['initial_x'], float), np.array(v['initial_y'], float),
-                    np.array(v['initial_yaw'], float))
         rng = np.random.default_rng(v['seed'] if seed is None else seed)
         n = self.fleet.n
+        if 'initial_x' in v:
+            x, y, th = (np.array(v[k], float) for k in ('initial_x', 'initial_y', 'initial_yaw'))
+            jitter = v.get('initial_jitter')
+            if jitter is not None:
+                x, y = x + rng.normal(0.0, jitter[0], n), y + rng.normal(0.0, jitter[0], n)
+                th = th + rng.normal(0.0, jitter[1], n)
+            return x, y, th
         half = v['initial_box'] / 2
         x = rng.uniform(-half, half, n)
         y = rng.uniform(-half, half, n)
