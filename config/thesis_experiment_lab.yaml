@@ -23,12 +23,12 @@
     shape_height: 0.8                     # m, apex above the base midpoint
     # The start (the thesis gives none): the robots placed by hand in a row, 0.5 m apart on a
     # line 22.5 deg from the mocap x axis, all facing 45 deg (formation error 1.13 m); each
-    # seed moves every robot by the placement error initial_jitter (2 cm, 2 deg std).
+    # seed moves every robot by the placement error initial_jitter (1 cm, 1 deg std).
     # Fitted: PBSC's average error and RPBSC's t_conv (docs/results.md)
     initial_x: [-0.462, 0.0, 0.462]       # m
     initial_y: [-0.191, 0.0, 0.191]       # m
     initial_yaw: [0.7854, 0.7854, 0.7854]  # rad
-    initial_jitter: [0.02, 0.035]         # m, rad: placement std per robot
+    initial_jitter: [0.01, 0.0175]        # m, rad: placement std per robot (1 cm, 1 deg)
     seed: 0
     duration: 40.0
     control_rate: 240.0                   # Hz, VICON rate

@@ -109,8 +109,9 @@ def test_adaptive_converges(lab):
 
 
 def test_nominal_switching_floats_and_robust_converges(lab):
-    """40 s, the table's duration (PBSC's average error is that of the last 10 s)."""
-    for s in _runs(lab, 'rpbsc', 40.0):
+    """RPBSC over 25 s (it converges at 13-18 s); PBSC over 40 s, the table's duration (its
+    average error is that of the last 10 s, and it still falls: docs/results.md)."""
+    for s in _runs(lab, 'rpbsc', 25.0):
         assert s['converged'] and s['formation_error_m'] < 0.01, s
         t = THESIS_T_CONV['rpbsc']
         assert t / 1.5 <= s['t_conv'] <= t * 1.5, s

@@ -8,7 +8,8 @@ figure, ours (median and range over the seeds) and the ratio ours / thesis.
 
 Experiment (thesis Sec. 5.2, ``config/thesis_experiment_lab.yaml``): the nominal schemes'
 average formation error (``mean_error_m``: the last 10 s) and convergence (none in the
-thesis), the adaptive and robust schemes' terminal error and t_conv. Simulation (Sec. 5.1,
+thesis), the adaptive and robust schemes' terminal error and t_conv, from the lab's marked
+start poses with a placement error per seed (``initial_jitter``). Simulation (Sec. 5.1,
 ``config/thesis_sim.yaml``): convergence and t_conv (APBVC ~17 s, RPBSC ~15 s; the nominal
 schemes keep a steady-state error). Low / high uncertainty: U = 0.3 and 0.7, the inner edges
 of the thesis' bands (15-30 %, 70-85 %); on the lab model U applies to m, I and d
@@ -119,13 +120,16 @@ def simulation_table(rows) -> str:
     return '\n'.join(out)
 
 
-# each lab disturbance of the experiment model switched off alone (overrides of the file)
+# each lab disturbance of the experiment model switched off alone (overrides of the file),
+# and the start: the earlier model's poses drawn in the box instead of the marked ones
 DISTURBANCES = [
     ('all (the lab model)', {}),
     ('no mocap noise', {'mocap.position_noise': 0.0, 'mocap.yaw_noise': 0.0}),
     ('velocities from the plant (no differentiation)', {'velocity.source': 'plant'}),
     ('no wheel torque limit', {'wheel_torque_limit': None}),
     ('RPBSC sliding: the literal sgn (not the equivalent control)', {'robust.sliding': 'sgn'}),
+    ('the 3 m box start (poses drawn per seed, not the marked ones)',
+     {'initial_x': None, 'initial_y': None, 'initial_yaw': None, 'initial_jitter': None}),
 ]
 
 
