@@ -1,22 +1,49 @@
 """Foxglove server benchmark: the controller's pose-to-torque latency with and without a
-connected Foxglove client subscribed to every topic, side by side in one run.
+connected Foxglove client subscribed to every topic, and the noise floor of that comparison.
 
-Each row is ``pbc-formation run --realtime`` on config/thesis_sim.yaml (4 robots, 240 Hz,
-APBVC, U = 0.8) for ``DURATION_S`` seconds, once without a server and once with
-``--foxglove 127.0.0.1:<free port>`` (the bridge process it starts) and Foxglove's own npm
-client (test/foxglove_js/client.js, ``@foxglove/ws-protocol``) connected and subscribed to
-every advertised channel for the whole run; ``PAIRS`` pairs, the order alternating
-(without-with, with-without) so that load on the machine hits both alike. Latency: the
-controller's system-clock time when the wheel torques are published minus the stamp of the
-mocap frame they answer, over the frames after the first ``SKIP_S`` seconds (the client
-connects and subscribes meanwhile); p50 / p99 / max, and the p50 and p99 ratios
-with / without of each pair (target: p99 within 10 %).
+One ``--realtime`` suite (config/thesis_sim.yaml: 4 robots, 240 Hz, APBVC, U = 0.8, without
+the practical stop so that the control law runs the whole time) runs in this process, as
+``pbc-formation run`` would, on the default executor, with no real-time priority (the
+scheduling users get) and, unless ``--pin CPU`` is given, on any CPU. While it runs, a
+scheduler thread measures ``BLOCKS`` blocks of three windows of ``WINDOW_S`` seconds:
+
+* ``none``: no Foxglove server (as ``run`` without ``--foxglove``);
+* ``client``: the bridge process that ``run --foxglove`` starts
+  (:class:`~pbc_formation.nodes.foxglove.BridgeProcess`, the same code) with Foxglove's own
+  npm client (test/foxglove_js/client.js, ``@foxglove/ws-protocol``) connected and
+  subscribed to every channel it serves (the benchmark waits until every suite topic is
+  advertised before the client subscribes);
+* ``none2``: no server again, a second reference.
+
+The order of the three rotates from block to block (none/client/none2,
+client/none2/none, none2/none/client, ...), so that each kind takes each position equally
+often. Each window starts ``SETTLE_S`` after its transition is complete (server listening
+and the client's subscriptions matched at the suite's publishers, or the server's readers
+gone) and covers the frames stamped inside it. Latency: the controller's system-clock time
+when the wheel torques are published minus the stamp of the mocap frame they answer.
+
+Per block: the ratio of p99 (and p50) of ``client`` to ``none`` (the effect), and of
+``none2`` to ``none`` (the noise floor: the same ratio when nothing differs). The summary
+gives the median and the range over the blocks of each, and the ratio of the p99 of all
+frames of a kind pooled. Target (issue 16): p99 with the client within 10 % of without; a
+reader tells a 10 % effect from noise by comparing the effect's ratios with the noise
+floor's. Beside the latency, the CPU time of this process per frame (all its threads; the
+suite's work, nearly independent of other load on the machine), of the bridge process
+and of the client over each window, and the load average at each window's start and end
+(the machine is shared).
+
+``python -m benchmarks foxglove`` (defaults) or ``python -m benchmarks.bench_foxglove
+[--blocks N] [--window S] [--pin CPU]``.
 """
 
 from __future__ import annotations
 
+import argparse
+import collections
+import os
 from pathlib import Path
 import socket
+import tempfile
 import threading
 import time
 
@@ -24,9 +51,13 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / 'config' / 'thesis_sim.yaml'
-DURATION_S = 20.0
-SKIP_S = 5.0
-PAIRS = 2
+BLOCKS = 6
+WINDOW_S = 15.0
+SETTLE_S = 2.0
+LEAD_S = 5.0                 # after the start: discovery, the formation's first transient
+KINDS = ('none', 'client', 'none2')
+TARGET = 1.10
+MATCH_TIMEOUT_S = 30.0
 
 
 def _free_port() -> int:
@@ -35,77 +66,242 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _connect_client(port: int, hold_s: float, out: dict) -> None:
-    """Wait (bounded) for the server, then run the client subscribed to every channel."""
-    from benchmarks.foxglove_client import run_client
-    deadline = time.monotonic() + 30.0
-    while time.monotonic() < deadline:
+def _no_stop_config(directory: Path) -> Path:
+    """config/thesis_sim.yaml without the practical stop (as test_foxglove's run)."""
+    import yaml
+    params = yaml.safe_load(CONFIG.read_text())
+    params['/**']['ros__parameters']['time_varying']['phi_stop'] = 1e-200
+    out = directory / 'no_stop.yaml'
+    out.write_text(yaml.safe_dump(params))
+    return out
+
+
+def _cpu_s(pid: int) -> float:
+    """utime + stime of a process [s] (0 when it is gone)."""
+    try:
+        fields = Path(f'/proc/{pid}/stat').read_text().rsplit(')', 1)[1].split()
+    except OSError:
+        return 0.0
+    return (int(fields[11]) + int(fields[12])) / os.sysconf('SC_CLK_TCK')
+
+
+def _served(suite) -> set:
+    """The suite topics a bridge serves by default (the filter of FoxgloveBridge)."""
+    from pbc_formation.nodes.foxglove import served_topics
+    from pbc_formation.nodes.recorder import is_suite_topic
+    table = served_topics()
+    node = suite.controller
+    return {name for name, types in node.get_topic_names_and_types()
+            if len(types) == 1 and is_suite_topic(name, types[0], table) and
+            node.count_publishers(name) > 0}
+
+
+def _wait(predicate, timeout_s: float, what: str) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not predicate():
+        if time.monotonic() > deadline:
+            raise RuntimeError(f'bench_foxglove: {what} within {timeout_s:g} s')
+        time.sleep(0.05)
+
+
+class _Schedule:
+    """The scheduler thread: the windows of every block, then the end of the run."""
+
+    def __init__(self, suite, blocks: int, window_s: float, affinity):
+        self.suite = suite
+        self.blocks = blocks
+        self.window_s = window_s
+        self.windows = []        # dicts: block, kind, t0_ns, t1_ns, load, cpu, client
+        self.error = None
+        self.affinity = affinity        # the CPUs of the processes it starts
+        self.thread = threading.Thread(target=self._main, name='bench-schedule', daemon=True)
+
+    def _remote_readers(self) -> bool:
+        """The bridge's readers are matched at publishers nothing in this process reads."""
+        sim, ctrl = self.suite.simulator, self.suite.controller
+        return sim.pub_clock.get_subscription_count() > 0 and \
+            ctrl.pub_markers.get_subscription_count() > 0
+
+    def _main(self) -> None:
+        # the processes this thread starts are not pinned (--pin pins the suite's threads)
+        os.sched_setaffinity(0, self.affinity)
         try:
-            with socket.create_connection(('127.0.0.1', port), timeout=1.0):
-                break
-        except OSError:
-            time.sleep(0.05)
-    out['report'] = run_client({
-        'url': f'ws://127.0.0.1:{port}', 'expectTopics': ['/mocap/poses', '/formation/energy'],
-        'decode': [], 'minMessages': 0, 'parameters': False, 'timeoutMs': 30000,
-        'holdMs': int(hold_s * 1000)}, timeout_s=hold_s + 60)
+            _wait(lambda: len(self.suite.controller.latency_ns) > 0, 60.0,
+                  'no frame answered')
+            time.sleep(LEAD_S)
+            for b in range(self.blocks):
+                k = b % 3
+                for kind in KINDS[k:] + KINDS[:k]:
+                    self.windows.append(self._window(b, kind))
+        except Exception as exc:  # noqa: BLE001 -- reported by main()
+            self.error = exc
+        finally:
+            done = self.suite.simulator.done
+            if not done.done():
+                done.set_result(None)     # ends Suite.run
+
+    def _window(self, block: int, kind: str) -> dict:
+        from benchmarks.foxglove_client import start_client
+        from pbc_formation.nodes.foxglove import BridgeProcess
+        bridge = client = None
+        out = {'block': block + 1, 'kind': kind}
+        try:
+            if kind == 'client':
+                expected = sorted(_served(self.suite))
+                bridge = BridgeProcess('127.0.0.1', _free_port())
+                client = start_client({
+                    'url': bridge.url, 'expectTopics': expected, 'decode': [],
+                    'minMessages': 0, 'parameters': False, 'timeoutMs': 30000,
+                    'holdMs': int((self.window_s + SETTLE_S + 60) * 1000)})
+                _wait(self._remote_readers, MATCH_TIMEOUT_S,
+                      'the client\'s subscriptions did not reach the suite')
+                out['channels'] = len(expected)
+            else:
+                _wait(lambda: not self._remote_readers(), MATCH_TIMEOUT_S,
+                      'the bridge\'s readers did not go')
+            time.sleep(SETTLE_S)
+            others = [p.pid for p in (bridge and bridge.proc, client) if p is not None]
+            load0, cpu0, ocpu0 = os.getloadavg()[0], time.process_time(), \
+                [_cpu_s(p) for p in others]
+            out['t0_ns'] = time.time_ns()
+            time.sleep(self.window_s)
+            out['t1_ns'] = time.time_ns()
+            out['cpu_s'] = time.process_time() - cpu0
+            ocpu = [_cpu_s(p) - c for p, c in zip(others, ocpu0)]
+            if kind == 'client':
+                out['bridge_cpu'] = ocpu[0] / self.window_s
+                out['client_cpu'] = ocpu[1] / self.window_s
+            out['load'] = (load0, os.getloadavg()[0])
+        finally:
+            if bridge is not None:
+                bridge.close()        # the client ends with the connection
+            if client is not None:
+                import json
+                try:
+                    stdout, _ = client.communicate(timeout=60)
+                    report = json.loads(stdout.strip().splitlines()[-1])
+                except Exception:  # noqa: BLE001 -- a lost report: the count stays unknown
+                    client.kill()
+                    client.wait()
+                    report = {}
+                out['client_messages'] = sum((report.get('counts') or {}).values())
+                out['client_subscribed'] = len(report.get('counts') or {})
+        return out
 
 
-def _run(with_client: bool) -> dict:
+def _run(blocks: int, window_s: float, pin) -> tuple[list, dict]:
     import rclpy
     from rclpy.context import Context
 
-    from pbc_formation.nodes.bringup import run_suite
+    from pbc_formation.nodes.bringup import Suite
+    affinity = os.sched_getaffinity(0)
+    if pin is not None:         # every thread of the suite (created from here on)
+        os.sched_setaffinity(0, {int(pin)})
+    total = LEAD_S + blocks * 3 * (window_s + SETTLE_S + 15.0) + 60.0
     ctx = Context()
     rclpy.init(context=ctx, args=[])
-    client = {}
-    thread = None
-    foxglove = None
-    if with_client:
-        port = _free_port()
-        foxglove = ('127.0.0.1', port)
-        thread = threading.Thread(target=_connect_client, args=(port, DURATION_S + 5, client),
-                                  daemon=True)
-        thread.start()
+    tmp = tempfile.TemporaryDirectory()
     try:
-        s, _, suite = run_suite(CONFIG, context=ctx, lockstep=False, duration=DURATION_S,
-                                keep_suite=True, foxglove=foxglove)
+        suite = Suite(_no_stop_config(Path(tmp.name)), ctx, lockstep=False,
+                      overrides={'duration': total})
         try:
-            lat = np.asarray(suite.controller.latency_ns, float) * 1e-6
+            ctrl = suite.controller
+            # every frame of the run kept (the node keeps the newest 100,000)
+            ctrl.stamps_ns = collections.deque(maxlen=None)
+            ctrl.latency_ns = collections.deque(maxlen=None)
+            sched = _Schedule(suite, blocks, window_s, affinity)
+            sched.thread.start()
+            suite.run(timeout_s=total + 120.0)
+            sched.thread.join(timeout=120.0)
+            if sched.error is not None:
+                raise sched.error
+            n = min(len(ctrl.stamps_ns), len(ctrl.latency_ns))
+            stamps = np.asarray(list(ctrl.stamps_ns)[:n], np.int64)
+            lat = np.asarray(list(ctrl.latency_ns)[:n], float) * 1e-6
         finally:
-            suite.close()        # stops the server: the client ends
+            suite.close()
     finally:
         rclpy.try_shutdown(context=ctx)
-    if thread is not None:
-        thread.join(timeout=90)
-    lat = lat[int(SKIP_S * 240):]
-    row = {'mode': 'realtime N=4', 'foxglove client': 'subscribed to all' if with_client
-           else 'none', 'frames': int(lat.size),
-           'latency_p50_ms': float(np.percentile(lat, 50)),
-           'latency_p99_ms': float(np.percentile(lat, 99)),
-           'latency_max_ms': float(lat.max()), 'real_time_factor': s['real_time_factor']}
-    if with_client:
-        report = client.get('report') or {}
-        row['client_messages'] = sum((report.get('counts') or {}).values())
-        row['client_channels'] = len(report.get('channels') or [])
-        if report.get('error') not in (None, 'closed'):    # closed: the run ended first
-            row['client_error'] = report['error']
-    return row
-
-
-def main():
-    """Return the benchmark table (list of row dicts)."""
+        tmp.cleanup()
     rows = []
-    for k in range(PAIRS):
-        first = k % 2 == 1          # alternate the order: without-with, with-without, ...
-        pair = [_run(first), _run(not first)]
-        without, with_client = sorted(pair, key=lambda r: r['foxglove client'] != 'none')
-        with_client['p99_ratio'] = with_client['latency_p99_ms'] / without['latency_p99_ms']
-        with_client['p50_ratio'] = with_client['latency_p50_ms'] / without['latency_p50_ms']
-        rows += pair
-    return rows
+    for w in sched.windows:
+        sel = lat[(stamps >= w['t0_ns']) & (stamps < w['t1_ns'])]
+        row = {'block': w['block'], 'client': w['kind'], 'frames': int(sel.size),
+               'p50_ms': float(np.percentile(sel, 50)),
+               'p99_ms': float(np.percentile(sel, 99)), 'max_ms': float(sel.max()),
+               'cpu_per_frame_ms': 1e3 * w['cpu_s'] / max(sel.size, 1),
+               'load': f'{w["load"][0]:.1f}-{w["load"][1]:.1f}'}
+        if w['kind'] == 'client':
+            row.update(bridge_cpu=w['bridge_cpu'], client_cpu=w['client_cpu'],
+                       client_messages=w['client_messages'], channels=w['channels'],
+                       subscribed=w['client_subscribed'])
+        row['_lat'] = sel
+        rows.append(row)
+    return rows, {'pinned': pin}
+
+
+def _spread(values) -> str:
+    v = np.asarray(values, float)
+    return f'{np.median(v):.3f} (range {v.min():.3f}-{v.max():.3f}, n = {v.size})'
+
+
+def summarize(rows: list) -> list[str]:
+    """Per-block ratios against ``none``, their medians and ranges, pooled p99 ratios."""
+    blocks = collections.defaultdict(dict)
+    for r in rows:
+        blocks[r['block']][r['client']] = r
+    eff99, eff50, nul99, nul50 = [], [], [], []
+    for b in blocks.values():
+        if not set(KINDS) <= set(b):
+            continue
+        ref = b['none']
+        eff99.append(b['client']['p99_ms'] / ref['p99_ms'])
+        nul99.append(b['none2']['p99_ms'] / ref['p99_ms'])
+        eff50.append(b['client']['p50_ms'] / ref['p50_ms'])
+        nul50.append(b['none2']['p50_ms'] / ref['p50_ms'])
+    pooled = {k: np.concatenate([r['_lat'] for r in rows if r['client'] == k] or [[np.nan]])
+              for k in KINDS}
+    p99 = {k: float(np.percentile(v, 99)) for k, v in pooled.items()}
+    cpu = {k: np.median([r['cpu_per_frame_ms'] for r in rows if r['client'] == k])
+           for k in KINDS}
+    loads = [float(x) for r in rows for x in r['load'].split('-')]
+    lines = [
+        f'p99 client / none per block: {_spread(eff99)}',
+        f'p99 none2 / none per block (noise floor): {_spread(nul99)}',
+        f'p50 client / none per block: {_spread(eff50)}',
+        f'p50 none2 / none per block (noise floor): {_spread(nul50)}',
+        f'pooled p99 [ms]: none {p99["none"]:.3f}, none2 {p99["none2"]:.3f}, client '
+        f'{p99["client"]:.3f}; client / none {p99["client"] / p99["none"]:.3f}, '
+        f'none2 / none {p99["none2"] / p99["none"]:.3f}',
+        f'CPU of the suite process per frame [ms] (median of windows): none '
+        f'{cpu["none"]:.3f}, none2 {cpu["none2"]:.3f}, client {cpu["client"]:.3f}',
+        f'load average (1 min) over the windows: {min(loads):.1f}-{max(loads):.1f} '
+        f'on {os.cpu_count()} CPUs',
+        f'target p99 client / none <= {TARGET:.2f}: median '
+        f'{"met" if eff99 and np.median(eff99) <= TARGET else "not met"}']
+    return lines
+
+
+def main(blocks: int = BLOCKS, window_s: float = WINDOW_S, pin=None) -> str:
+    """Return the benchmark's windows table and summary (text)."""
+    from benchmarks.__main__ import format_table
+    rows, info = _run(blocks, window_s, pin)
+    table = format_table([{k: v for k, v in r.items() if k != '_lat'} for r in rows])
+    head = (f'realtime N=4, 240 Hz, {blocks} blocks x {len(KINDS)} windows of {window_s:g} s, '
+            f'{"pinned to CPU " + str(info["pinned"]) if info["pinned"] is not None else "not pinned"}'
+            ', no real-time priority')
+    return '\n'.join([head, table, ''] + summarize(rows))
 
 
 if __name__ == '__main__':
-    from benchmarks.__main__ import format_table
-    print(format_table(main()))
+    from pbc_formation.nodes.dds import apply_policy
+    parser = argparse.ArgumentParser(prog='python -m benchmarks.bench_foxglove',
+                                     description=__doc__.split('\n\n')[0])
+    parser.add_argument('--blocks', type=int, default=BLOCKS)
+    parser.add_argument('--window', type=float, default=WINDOW_S, help='seconds')
+    parser.add_argument('--pin', type=int, default=None, metavar='CPU',
+                        help='pin this process (the suite) to one CPU; the bridge and the '
+                        'client are not pinned')
+    args = parser.parse_args()
+    apply_policy()
+    print(main(args.blocks, args.window, args.pin))
