@@ -56,6 +56,8 @@ WINDOW_S = 15.0
 SETTLE_S = 2.0
 LEAD_S = 5.0                 # after the start: discovery, the formation's first transient
 KINDS = ('none', 'client', 'none2')
+LAYOUT_KIND = 'layout'      # --layout: a fourth window, the client on the layout's topics
+LAYOUT = ROOT / 'config' / 'foxglove_layout.json'
 TARGET = 1.10
 MATCH_TIMEOUT_S = 30.0
 
@@ -96,6 +98,14 @@ def _served(suite) -> set:
             node.count_publishers(name) > 0}
 
 
+def _layout_topics(served) -> list[str]:
+    """The served topics that config/foxglove_layout.json's panels show (what the app
+    subscribes to with that layout)."""
+    import re
+    named = set(re.findall(r'"(/[A-Za-z0-9_/]+)[."]', LAYOUT.read_text()))
+    return sorted(t for t in served if t in named)
+
+
 def _wait(predicate, timeout_s: float, what: str) -> None:
     deadline = time.monotonic() + timeout_s
     while not predicate():
@@ -107,8 +117,9 @@ def _wait(predicate, timeout_s: float, what: str) -> None:
 class _Schedule:
     """The scheduler thread: the windows of every block, then the end of the run."""
 
-    def __init__(self, suite, blocks: int, window_s: float, affinity):
+    def __init__(self, suite, blocks: int, window_s: float, affinity, kinds=KINDS):
         self.suite = suite
+        self.kinds = tuple(kinds)
         self.blocks = blocks
         self.window_s = window_s
         self.windows = []        # dicts: block, kind, t0_ns, t1_ns, load, cpu, client
@@ -130,8 +141,8 @@ class _Schedule:
                   'no frame answered')
             time.sleep(LEAD_S)
             for b in range(self.blocks):
-                k = b % 3
-                for kind in KINDS[k:] + KINDS[:k]:
+                k = b % len(self.kinds)
+                for kind in self.kinds[k:] + self.kinds[:k]:
                     self.windows.append(self._window(b, kind))
         except Exception as exc:  # noqa: BLE001 -- reported by main()
             self.error = exc
@@ -146,18 +157,25 @@ class _Schedule:
         bridge = client = None
         out = {'block': block + 1, 'kind': kind}
         try:
-            if kind == 'client':
+            if kind in ('client', LAYOUT_KIND):
                 expected = sorted(_served(self.suite))
+                wanted = expected if kind == 'client' else _layout_topics(expected)
                 bridge = BridgeProcess('127.0.0.1', _free_port())
                 client = start_client({
-                    'url': bridge.url, 'expectTopics': expected, 'decode': [],
-                    'minMessages': 0, 'parameters': False, 'timeoutMs': 30000,
+                    'url': bridge.url, 'expectTopics': expected, 'subscribe': wanted,
+                    'decode': [], 'minMessages': 0, 'parameters': False, 'timeoutMs': 30000,
                     'holdMs': int((self.window_s + SETTLE_S + 60) * 1000)})
-                _wait(self._remote_readers, MATCH_TIMEOUT_S,
-                      'the client\'s subscriptions did not reach the suite')
-                out['channels'] = len(expected)
+                # markers: subscribed in both, read by nothing in this process
+                _wait(lambda: self.suite.controller.pub_markers.get_subscription_count() > 0,
+                      MATCH_TIMEOUT_S, 'the client\'s subscriptions did not reach the suite')
+                if kind == 'client':
+                    _wait(self._remote_readers, MATCH_TIMEOUT_S,
+                          'the client\'s subscriptions did not reach the suite')
+                out['channels'] = len(wanted)
             else:
-                _wait(lambda: not self._remote_readers(), MATCH_TIMEOUT_S,
+                sim, ctrl = self.suite.simulator, self.suite.controller
+                _wait(lambda: sim.pub_clock.get_subscription_count() == 0 and
+                      ctrl.pub_markers.get_subscription_count() == 0, MATCH_TIMEOUT_S,
                       'the bridge\'s readers did not go')
             time.sleep(SETTLE_S)
             others = [p.pid for p in (bridge and bridge.proc, client) if p is not None]
@@ -168,7 +186,7 @@ class _Schedule:
             out['t1_ns'] = time.time_ns()
             out['cpu_s'] = time.process_time() - cpu0
             ocpu = [_cpu_s(p) - c for p, c in zip(others, ocpu0)]
-            if kind == 'client':
+            if bridge is not None:
                 out['bridge_cpu'] = ocpu[0] / self.window_s
                 out['client_cpu'] = ocpu[1] / self.window_s
             out['load'] = (load0, os.getloadavg()[0])
@@ -189,7 +207,7 @@ class _Schedule:
         return out
 
 
-def _run(blocks: int, window_s: float, pin) -> tuple[list, dict]:
+def _run(blocks: int, window_s: float, pin, kinds=KINDS) -> tuple[list, dict]:
     import rclpy
     from rclpy.context import Context
 
@@ -197,7 +215,7 @@ def _run(blocks: int, window_s: float, pin) -> tuple[list, dict]:
     affinity = os.sched_getaffinity(0)
     if pin is not None:         # every thread of the suite (created from here on)
         os.sched_setaffinity(0, {int(pin)})
-    total = LEAD_S + blocks * 3 * (window_s + SETTLE_S + 15.0) + 60.0
+    total = LEAD_S + blocks * len(kinds) * (window_s + SETTLE_S + 15.0) + 60.0
     ctx = Context()
     rclpy.init(context=ctx, args=[])
     tmp = tempfile.TemporaryDirectory()
@@ -209,7 +227,7 @@ def _run(blocks: int, window_s: float, pin) -> tuple[list, dict]:
             # every frame of the run kept (the node keeps the newest 100,000)
             ctrl.stamps_ns = collections.deque(maxlen=None)
             ctrl.latency_ns = collections.deque(maxlen=None)
-            sched = _Schedule(suite, blocks, window_s, affinity)
+            sched = _Schedule(suite, blocks, window_s, affinity, kinds)
             sched.thread.start()
             suite.run(timeout_s=total + 120.0)
             sched.thread.join(timeout=120.0)
@@ -231,7 +249,7 @@ def _run(blocks: int, window_s: float, pin) -> tuple[list, dict]:
                'p99_ms': float(np.percentile(sel, 99)), 'max_ms': float(sel.max()),
                'cpu_per_frame_ms': 1e3 * w['cpu_s'] / max(sel.size, 1),
                'load': f'{w["load"][0]:.1f}-{w["load"][1]:.1f}'}
-        if w['kind'] == 'client':
+        if 'bridge_cpu' in w:
             row.update(bridge_cpu=w['bridge_cpu'], client_cpu=w['client_cpu'],
                        client_messages=w['client_messages'], channels=w['channels'],
                        subscribed=w['client_subscribed'])
@@ -245,52 +263,50 @@ def _spread(values) -> str:
     return f'{np.median(v):.3f} (range {v.min():.3f}-{v.max():.3f}, n = {v.size})'
 
 
-def summarize(rows: list) -> list[str]:
-    """Per-block ratios against ``none``, their medians and ranges, pooled p99 ratios."""
+def summarize(rows: list, kinds=KINDS) -> list[str]:
+    """Per-block p99 and p50 ratios of each kind to ``none`` (``none2``: the noise floor),
+    their medians and ranges; pooled p99; CPU per frame; load; the target."""
     blocks = collections.defaultdict(dict)
     for r in rows:
         blocks[r['block']][r['client']] = r
-    eff99, eff50, nul99, nul50 = [], [], [], []
-    for b in blocks.values():
-        if not set(KINDS) <= set(b):
-            continue
-        ref = b['none']
-        eff99.append(b['client']['p99_ms'] / ref['p99_ms'])
-        nul99.append(b['none2']['p99_ms'] / ref['p99_ms'])
-        eff50.append(b['client']['p50_ms'] / ref['p50_ms'])
-        nul50.append(b['none2']['p50_ms'] / ref['p50_ms'])
+    full = [b for b in blocks.values() if set(kinds) <= set(b)]
+    others = [k for k in kinds if k != 'none']
     pooled = {k: np.concatenate([r['_lat'] for r in rows if r['client'] == k] or [[np.nan]])
-              for k in KINDS}
+              for k in kinds}
     p99 = {k: float(np.percentile(v, 99)) for k, v in pooled.items()}
+    lines = []
+    for q in ('p99', 'p50'):
+        for k in others:
+            label = ' (noise floor)' if k == 'none2' else ''
+            ratios = [b[k][f'{q}_ms'] / b['none'][f'{q}_ms'] for b in full]
+            lines.append(f'{q} {k} / none per block{label}: {_spread(ratios)}')
+    lines.append('pooled p99 [ms]: ' + ', '.join(f'{k} {p99[k]:.3f}' for k in kinds) + '; ' +
+                 ', '.join(f'{k} / none {p99[k] / p99["none"]:.3f}' for k in others))
     cpu = {k: np.median([r['cpu_per_frame_ms'] for r in rows if r['client'] == k])
-           for k in KINDS}
+           for k in kinds}
+    lines.append('CPU of the suite process per frame [ms] (median of windows): ' +
+                 ', '.join(f'{k} {cpu[k]:.3f}' for k in kinds))
     loads = [float(x) for r in rows for x in r['load'].split('-')]
-    lines = [
-        f'p99 client / none per block: {_spread(eff99)}',
-        f'p99 none2 / none per block (noise floor): {_spread(nul99)}',
-        f'p50 client / none per block: {_spread(eff50)}',
-        f'p50 none2 / none per block (noise floor): {_spread(nul50)}',
-        f'pooled p99 [ms]: none {p99["none"]:.3f}, none2 {p99["none2"]:.3f}, client '
-        f'{p99["client"]:.3f}; client / none {p99["client"] / p99["none"]:.3f}, '
-        f'none2 / none {p99["none2"] / p99["none"]:.3f}',
-        f'CPU of the suite process per frame [ms] (median of windows): none '
-        f'{cpu["none"]:.3f}, none2 {cpu["none2"]:.3f}, client {cpu["client"]:.3f}',
-        f'load average (1 min) over the windows: {min(loads):.1f}-{max(loads):.1f} '
-        f'on {os.cpu_count()} CPUs',
-        f'target p99 client / none <= {TARGET:.2f}: median '
-        f'{"met" if eff99 and np.median(eff99) <= TARGET else "not met"}']
+    lines.append(f'load average (1 min) over the windows: {min(loads):.1f}-{max(loads):.1f} '
+                 f'on {os.cpu_count()} CPUs')
+    eff = [b['client']['p99_ms'] / b['none']['p99_ms'] for b in full]
+    lines.append(f'target p99 client / none <= {TARGET:.2f}: median '
+                 f'{"met" if eff and np.median(eff) <= TARGET else "not met"}')
     return lines
 
 
-def main(blocks: int = BLOCKS, window_s: float = WINDOW_S, pin=None) -> str:
-    """Return the benchmark's windows table and summary (text)."""
+def main(blocks: int = BLOCKS, window_s: float = WINDOW_S, pin=None,
+         layout: bool = False) -> str:
+    """Return the benchmark's windows table and summary (text); ``layout``: a fourth window
+    per block, the client subscribed to the shipped layout's topics only."""
     from benchmarks.__main__ import format_table
-    rows, info = _run(blocks, window_s, pin)
+    kinds = KINDS + ((LAYOUT_KIND,) if layout else ())
+    rows, info = _run(blocks, window_s, pin, kinds)
     table = format_table([{k: v for k, v in r.items() if k != '_lat'} for r in rows])
-    head = (f'realtime N=4, 240 Hz, {blocks} blocks x {len(KINDS)} windows of {window_s:g} s, '
-            f'{"pinned to CPU " + str(info["pinned"]) if info["pinned"] is not None else "not pinned"}'
-            ', no real-time priority')
-    return '\n'.join([head, table, ''] + summarize(rows))
+    pinned = 'not pinned' if info['pinned'] is None else f'pinned to CPU {info["pinned"]}'
+    head = (f'realtime N=4, 240 Hz, {blocks} blocks x {len(kinds)} windows of {window_s:g} s '
+            f'({", ".join(kinds)}), {pinned}, no real-time priority')
+    return '\n'.join([head, table, ''] + summarize(rows, kinds))
 
 
 if __name__ == '__main__':
@@ -302,6 +318,9 @@ if __name__ == '__main__':
     parser.add_argument('--pin', type=int, default=None, metavar='CPU',
                         help='pin this process (the suite) to one CPU; the bridge and the '
                         'client are not pinned')
+    parser.add_argument('--layout', action='store_true',
+                        help='a fourth window per block: the client subscribed to the topics '
+                        'of config/foxglove_layout.json only')
     args = parser.parse_args()
     apply_policy()
-    print(main(args.blocks, args.window, args.pin))
+    print(main(args.blocks, args.window, args.pin, args.layout))

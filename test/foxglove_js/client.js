@@ -4,7 +4,7 @@
 //   node client.js '<plan JSON>'     (NODE_PATH = the node_modules of package-lock.json)
 //
 // Plan: {url, expectTopics: [...], decode: [...], minMessages, timeoutMs, holdMs,
-//        set: [{name, value}, ...]}. Connects offering both subprotocols (foxglove-sdk 0.30
+//        set: [{name, value}, ...], subscribe: [...] (optional: only these topics)}. Connects offering both subprotocols (foxglove-sdk 0.30
 // accepts foxglove.sdk.v1 only, this client's library names foxglove.websocket.v1), waits for
 // the expected topics to be advertised, subscribes to every channel, decodes minMessages of
 // each `decode` topic with the advertised ros2msg schema (and keeps the last one), lists the parameters, applies each
@@ -120,6 +120,7 @@ async function main() {
   await waitFor(`advertisement of ${plan.expectTopics}`,
     () => plan.expectTopics.every((t) => topics().has(t)));
   for (const ch of channels.values()) {
+    if (plan.subscribe && !plan.subscribe.includes(ch.topic)) { continue; }
     if (plan.decode.includes(ch.topic)) {
       readers.set(ch.topic, new MessageReader(parse(ch.schema, { ros2: true })));
       report.decoded[ch.topic] = [];
