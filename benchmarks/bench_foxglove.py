@@ -60,6 +60,7 @@ LAYOUT_KIND = 'layout'      # --layout: a fourth window, the client on the layou
 LAYOUT = ROOT / 'config' / 'foxglove_layout.json'
 TARGET = 1.10
 MATCH_TIMEOUT_S = 30.0
+HOLD_MARGIN_S = 2.0
 
 
 def _free_port() -> int:
@@ -117,8 +118,11 @@ def _wait(predicate, timeout_s: float, what: str) -> None:
 class _Schedule:
     """The scheduler thread: the windows of every block, then the end of the run."""
 
-    def __init__(self, suite, blocks: int, window_s: float, affinity, kinds=KINDS):
+    def __init__(self, suite, blocks: int, window_s: float, affinity, kinds=KINDS,
+                 keep_bridge: bool = False):
         self.suite = suite
+        self.keep_bridge = keep_bridge  # one bridge for the run; windows differ by the client
+        self.bridge = None
         self.kinds = tuple(kinds)
         self.blocks = blocks
         self.window_s = window_s
@@ -140,6 +144,10 @@ class _Schedule:
             _wait(lambda: len(self.suite.controller.latency_ns) > 0, 60.0,
                   'no frame answered')
             time.sleep(LEAD_S)
+            if self.keep_bridge:
+                from pbc_formation.nodes.foxglove import BridgeProcess
+                self.bridge = BridgeProcess('127.0.0.1', _free_port())
+                time.sleep(LEAD_S)        # its start-up (imports, discovery) is done
             for b in range(self.blocks):
                 k = b % len(self.kinds)
                 for kind in self.kinds[k:] + self.kinds[:k]:
@@ -147,6 +155,8 @@ class _Schedule:
         except Exception as exc:  # noqa: BLE001 -- reported by main()
             self.error = exc
         finally:
+            if self.bridge is not None:
+                self.bridge.close()
             done = self.suite.simulator.done
             if not done.done():
                 done.set_result(None)     # ends Suite.run
@@ -160,11 +170,14 @@ class _Schedule:
             if kind in ('client', LAYOUT_KIND):
                 expected = sorted(_served(self.suite))
                 wanted = expected if kind == 'client' else _layout_topics(expected)
-                bridge = BridgeProcess('127.0.0.1', _free_port())
+                # kept bridge: the client leaves by itself HOLD_MARGIN_S after the window
+                # (its report tells what it got); else the bridge's end ends it
+                hold = self.window_s + SETTLE_S + (HOLD_MARGIN_S if self.keep_bridge else 60)
+                bridge = self.bridge or BridgeProcess('127.0.0.1', _free_port())
                 client = start_client({
                     'url': bridge.url, 'expectTopics': expected, 'subscribe': wanted,
                     'decode': [], 'minMessages': 0, 'parameters': False, 'timeoutMs': 30000,
-                    'holdMs': int((self.window_s + SETTLE_S + 60) * 1000)})
+                    'holdMs': int(hold * 1000)})
                 # markers: subscribed in both, read by nothing in this process
                 _wait(lambda: self.suite.controller.pub_markers.get_subscription_count() > 0,
                       MATCH_TIMEOUT_S, 'the client\'s subscriptions did not reach the suite')
@@ -191,7 +204,7 @@ class _Schedule:
                 out['client_cpu'] = ocpu[1] / self.window_s
             out['load'] = (load0, os.getloadavg()[0])
         finally:
-            if bridge is not None:
+            if bridge is not None and bridge is not self.bridge:
                 bridge.close()        # the client ends with the connection
             if client is not None:
                 import json
@@ -207,7 +220,8 @@ class _Schedule:
         return out
 
 
-def _run(blocks: int, window_s: float, pin, kinds=KINDS) -> tuple[list, dict]:
+def _run(blocks: int, window_s: float, pin, kinds=KINDS,
+         keep_bridge: bool = False) -> tuple[list, dict]:
     import rclpy
     from rclpy.context import Context
 
@@ -227,7 +241,7 @@ def _run(blocks: int, window_s: float, pin, kinds=KINDS) -> tuple[list, dict]:
             # every frame of the run kept (the node keeps the newest 100,000)
             ctrl.stamps_ns = collections.deque(maxlen=None)
             ctrl.latency_ns = collections.deque(maxlen=None)
-            sched = _Schedule(suite, blocks, window_s, affinity, kinds)
+            sched = _Schedule(suite, blocks, window_s, affinity, kinds, keep_bridge)
             sched.thread.start()
             suite.run(timeout_s=total + 120.0)
             sched.thread.join(timeout=120.0)
@@ -260,7 +274,16 @@ def _run(blocks: int, window_s: float, pin, kinds=KINDS) -> tuple[list, dict]:
 
 def _spread(values) -> str:
     v = np.asarray(values, float)
-    return f'{np.median(v):.3f} (range {v.min():.3f}-{v.max():.3f}, n = {v.size})'
+    q1, q3 = np.percentile(v, [25, 75])
+    return (f'{np.median(v):.3f} (quartiles {q1:.3f}-{q3:.3f}, range {v.min():.3f}-'
+            f'{v.max():.3f}, n = {v.size})')
+
+
+def _resolvable(noise) -> bool:
+    """A 10 % effect stands out of this noise floor: the quartiles of the none2 / none
+    ratios lie within 1 +- (TARGET - 1)."""
+    q1, q3 = np.percentile(np.asarray(noise, float), [25, 75])
+    return 2 - TARGET <= q1 and q3 <= TARGET
 
 
 def summarize(rows: list, kinds=KINDS) -> list[str]:
@@ -290,22 +313,27 @@ def summarize(rows: list, kinds=KINDS) -> list[str]:
     lines.append(f'load average (1 min) over the windows: {min(loads):.1f}-{max(loads):.1f} '
                  f'on {os.cpu_count()} CPUs')
     eff = [b['client']['p99_ms'] / b['none']['p99_ms'] for b in full]
-    lines.append(f'target p99 client / none <= {TARGET:.2f}: median '
-                 f'{"met" if eff and np.median(eff) <= TARGET else "not met"}')
+    noise = [b['none2']['p99_ms'] / b['none']['p99_ms'] for b in full]
+    verdict = 'met' if eff and np.median(eff) <= TARGET else 'not met'
+    if noise and not _resolvable(noise):
+        verdict += (' by the median, but not resolvable at this load (the noise floor\'s '
+                    f'quartiles exceed 1 +- {TARGET - 1:.2f})')
+    lines.append(f'target p99 client / none <= {TARGET:.2f}: {verdict}')
     return lines
 
 
 def main(blocks: int = BLOCKS, window_s: float = WINDOW_S, pin=None,
-         layout: bool = False) -> str:
+         layout: bool = False, keep_bridge: bool = False) -> str:
     """Return the benchmark's windows table and summary (text); ``layout``: a fourth window
     per block, the client subscribed to the shipped layout's topics only."""
     from benchmarks.__main__ import format_table
     kinds = KINDS + ((LAYOUT_KIND,) if layout else ())
-    rows, info = _run(blocks, window_s, pin, kinds)
+    rows, info = _run(blocks, window_s, pin, kinds, keep_bridge)
     table = format_table([{k: v for k, v in r.items() if k != '_lat'} for r in rows])
     pinned = 'not pinned' if info['pinned'] is None else f'pinned to CPU {info["pinned"]}'
     head = (f'realtime N=4, 240 Hz, {blocks} blocks x {len(kinds)} windows of {window_s:g} s '
-            f'({", ".join(kinds)}), {pinned}, no real-time priority')
+            f'({", ".join(kinds)}), {pinned}, no real-time priority, '
+            f'{"one bridge for the run" if keep_bridge else "a bridge per client window"}')
     return '\n'.join([head, table, ''] + summarize(rows, kinds))
 
 
@@ -321,6 +349,9 @@ if __name__ == '__main__':
     parser.add_argument('--layout', action='store_true',
                         help='a fourth window per block: the client subscribed to the topics '
                         'of config/foxglove_layout.json only')
+    parser.add_argument('--keep-bridge', action='store_true',
+                        help='one bridge process for the whole run ("none": the server '
+                        'running with no client); short windows become possible')
     args = parser.parse_args()
     apply_policy()
-    print(main(args.blocks, args.window, args.pin, args.layout))
+    print(main(args.blocks, args.window, args.pin, args.layout, args.keep_bridge))

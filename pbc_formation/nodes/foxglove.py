@@ -381,9 +381,14 @@ class BridgeProcess:
     """``pbc-formation bridge`` in a child process, serving this process's suite over DDS
     (``run --foxglove``). Forwarding ~5,000 messages/s through Python callbacks in the
     control process would share its interpreter lock with the control loop (measured: p50
-    pose-to-torque latency 0.6 -> 1.6 ms with a thread); in a process of its own (nice
-    ``BRIDGE_NICE``), the suite pays only the DDS delivery to one more best-effort reader
-    per topic. The child's stderr is copied to ours;
+    pose-to-torque latency 0.6 -> 1.6 ms with a thread; the SDK's ``Channel.log`` called at
+    the publishers, no DDS hop: CPU per frame +0.63 ms, p50 x2); in a process of its own
+    (nice ``BRIDGE_NICE``), the suite pays only the DDS write to one more best-effort reader
+    in another process for each message of a topic a client subscribed to: ~15-25 us on the
+    publishing (executor) thread against ~4 us to in-process readers only, so +0.25-0.36 ms
+    of that thread's CPU per 240 Hz frame with every topic subscribed, about ten of those
+    writes before the torques go out (benchmarks/bench_foxglove.py, docs/foxglove.md).
+    The child's stderr is copied to ours;
     the constructor returns once the server listens (:attr:`url`), or raises
     :class:`FoxgloveError` with the child's one-line reason."""
 
