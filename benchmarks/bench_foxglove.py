@@ -32,8 +32,15 @@ suite's work, nearly independent of other load on the machine), of the bridge pr
 and of the client over each window, and the load average at each window's start and end
 (the machine is shared).
 
+``--layout``: a fourth kind, ``layout``, the client subscribed only to the topics of
+config/foxglove_layout.json. ``--keep-bridge``: one bridge process for the whole run
+(``none``: the server running with no client), so that windows can be short and many.
+``--mocap-process``: the simulator in its own process (the mocap stand-in of a lab), the
+controller and the drivers here with velocities differentiated from the poses (as
+bench_nodes' ``realtime, mocap process``). ``--pin CPU``: this process's threads on one CPU.
+
 ``python -m benchmarks foxglove`` (defaults) or ``python -m benchmarks.bench_foxglove
-[--blocks N] [--window S] [--pin CPU]``.
+[--blocks N] [--window S] [--layout] [--keep-bridge] [--mocap-process] [--pin CPU]``.
 """
 
 from __future__ import annotations
@@ -88,12 +95,12 @@ def _cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf('SC_CLK_TCK')
 
 
-def _served(suite) -> set:
-    """The suite topics a bridge serves by default (the filter of FoxgloveBridge)."""
+def _served(node) -> set:
+    """The suite topics a bridge serves by default (the filter of FoxgloveBridge), as
+    ``node`` sees the graph."""
     from pbc_formation.nodes.foxglove import served_topics
     from pbc_formation.nodes.recorder import is_suite_topic
     table = served_topics()
-    node = suite.controller
     return {name for name, types in node.get_topic_names_and_types()
             if len(types) == 1 and is_suite_topic(name, types[0], table) and
             node.count_publishers(name) > 0}
@@ -118,9 +125,11 @@ def _wait(predicate, timeout_s: float, what: str) -> None:
 class _Schedule:
     """The scheduler thread: the windows of every block, then the end of the run."""
 
-    def __init__(self, suite, blocks: int, window_s: float, affinity, kinds=KINDS,
-                 keep_bridge: bool = False):
-        self.suite = suite
+    def __init__(self, controller, clock, finish, blocks: int, window_s: float, affinity,
+                 kinds=KINDS, keep_bridge: bool = False):
+        self.controller = controller    # the controller node (in this process)
+        self.clock = clock              # the simulator's /clock publisher, if in this process
+        self.finish = finish            # ends the run
         self.keep_bridge = keep_bridge  # one bridge for the run; windows differ by the client
         self.bridge = None
         self.kinds = tuple(kinds)
@@ -131,17 +140,20 @@ class _Schedule:
         self.affinity = affinity        # the CPUs of the processes it starts
         self.thread = threading.Thread(target=self._main, name='bench-schedule', daemon=True)
 
+    def _readers(self) -> int:
+        """The bridge's readers matched at publishers nothing in this process reads (the
+        markers; /clock when the simulator is here): 0, 1 or 2."""
+        n = int(self.controller.pub_markers.get_subscription_count() > 0)
+        return n + int(self.clock is not None and self.clock.get_subscription_count() > 0)
+
     def _remote_readers(self) -> bool:
-        """The bridge's readers are matched at publishers nothing in this process reads."""
-        sim, ctrl = self.suite.simulator, self.suite.controller
-        return sim.pub_clock.get_subscription_count() > 0 and \
-            ctrl.pub_markers.get_subscription_count() > 0
+        return self._readers() == 1 + (self.clock is not None)
 
     def _main(self) -> None:
         # the processes this thread starts are not pinned (--pin pins the suite's threads)
         os.sched_setaffinity(0, self.affinity)
         try:
-            _wait(lambda: len(self.suite.controller.latency_ns) > 0, 60.0,
+            _wait(lambda: len(self.controller.latency_ns) > 0, 60.0,
                   'no frame answered')
             time.sleep(LEAD_S)
             if self.keep_bridge:
@@ -157,9 +169,7 @@ class _Schedule:
         finally:
             if self.bridge is not None:
                 self.bridge.close()
-            done = self.suite.simulator.done
-            if not done.done():
-                done.set_result(None)     # ends Suite.run
+            self.finish()
 
     def _window(self, block: int, kind: str) -> dict:
         from benchmarks.foxglove_client import start_client
@@ -168,7 +178,7 @@ class _Schedule:
         out = {'block': block + 1, 'kind': kind}
         try:
             if kind in ('client', LAYOUT_KIND):
-                expected = sorted(_served(self.suite))
+                expected = sorted(_served(self.controller))
                 wanted = expected if kind == 'client' else _layout_topics(expected)
                 # kept bridge: the client leaves by itself HOLD_MARGIN_S after the window
                 # (its report tells what it got); else the bridge's end ends it
@@ -179,16 +189,14 @@ class _Schedule:
                     'decode': [], 'minMessages': 0, 'parameters': False, 'timeoutMs': 30000,
                     'holdMs': int(hold * 1000)})
                 # markers: subscribed in both, read by nothing in this process
-                _wait(lambda: self.suite.controller.pub_markers.get_subscription_count() > 0,
+                _wait(lambda: self.controller.pub_markers.get_subscription_count() > 0,
                       MATCH_TIMEOUT_S, 'the client\'s subscriptions did not reach the suite')
                 if kind == 'client':
                     _wait(self._remote_readers, MATCH_TIMEOUT_S,
                           'the client\'s subscriptions did not reach the suite')
                 out['channels'] = len(wanted)
             else:
-                sim, ctrl = self.suite.simulator, self.suite.controller
-                _wait(lambda: sim.pub_clock.get_subscription_count() == 0 and
-                      ctrl.pub_markers.get_subscription_count() == 0, MATCH_TIMEOUT_S,
+                _wait(lambda: self._readers() == 0, MATCH_TIMEOUT_S,
                       'the bridge\'s readers did not go')
             time.sleep(SETTLE_S)
             others = [p.pid for p in (bridge and bridge.proc, client) if p is not None]
@@ -220,39 +228,111 @@ class _Schedule:
         return out
 
 
-def _run(blocks: int, window_s: float, pin, kinds=KINDS,
-         keep_bridge: bool = False) -> tuple[list, dict]:
+def _keep_every_frame(ctrl) -> None:
+    """Every frame of the run kept (the node keeps the newest 100,000)."""
+    ctrl.stamps_ns = collections.deque(maxlen=None)
+    ctrl.latency_ns = collections.deque(maxlen=None)
+
+
+def _frames(ctrl):
+    n = min(len(ctrl.stamps_ns), len(ctrl.latency_ns))
+    return (np.asarray(list(ctrl.stamps_ns)[:n], np.int64),
+            np.asarray(list(ctrl.latency_ns)[:n], float) * 1e-6)
+
+
+def _run_suite(config, ctx, total, schedule):
+    """The one-process suite (``run --realtime``)."""
+    from pbc_formation.nodes.bringup import Suite
+    suite = Suite(config, ctx, lockstep=False, overrides={'duration': total})
+    try:
+        _keep_every_frame(suite.controller)
+        done = suite.simulator.done
+
+        def finish():
+            if not done.done():
+                done.set_result(None)     # ends Suite.run
+        sched = schedule(suite.controller, suite.simulator.pub_clock, finish)
+        suite.run(timeout_s=total + 120.0)
+        return sched, _frames(suite.controller)
+    finally:
+        suite.close()
+
+
+def _run_mocap(config, ctx, total, schedule):
+    """The simulator in its own process (the mocap stand-in, as bench_nodes' ``realtime,
+    mocap process``: velocities differentiated from the poses), the controller and the
+    drivers here."""
+    import subprocess
+    import sys
+
+    from rclpy.parameter import Parameter
+
+    from pbc_formation.nodes.bringup import default_executor, make_executor
+    from pbc_formation.nodes.controller import ControllerNode
+    from pbc_formation.nodes.driver import DriverNode
+    sim = subprocess.Popen([sys.executable, '-m', 'pbc_formation.nodes.simulator', '--ros-args',
+                            '--params-file', str(config), '-p', f'duration:={total}'],
+                           stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                           stderr=subprocess.DEVNULL)
+    nodes, executor = [], None
+    try:
+        common = [Parameter('config_file', value=str(config))]
+        ctrl = ControllerNode(context=ctx, parameter_overrides=common + [
+            Parameter('velocity.source', value='differentiate')])
+        nodes = [ctrl] + [DriverNode(context=ctx, namespace=f'/{r}', parameter_overrides=common)
+                          for r in ctrl.robots]
+        _keep_every_frame(ctrl)
+        executor = make_executor(default_executor(), ctx)
+        for node in nodes:
+            executor.add_node(node)
+        sched = schedule(ctrl, None, sim.terminate)
+        deadline = time.monotonic() + total + 120.0
+        while sim.poll() is None and time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.1)
+        return sched, _frames(ctrl)
+    finally:
+        if sim.poll() is None:
+            sim.kill()
+        sim.wait()
+        for node in nodes:
+            if executor is not None:
+                executor.remove_node(node)
+            node.destroy_node()
+        if executor is not None:
+            executor.shutdown()
+
+
+def _run(blocks: int, window_s: float, pin, kinds=KINDS, keep_bridge: bool = False,
+         mocap: bool = False) -> tuple[list, dict]:
     import rclpy
     from rclpy.context import Context
 
-    from pbc_formation.nodes.bringup import Suite
     affinity = os.sched_getaffinity(0)
+    total = LEAD_S + blocks * len(kinds) * (window_s + SETTLE_S + 15.0) + 60.0
+    tmp = tempfile.TemporaryDirectory()
+    config = _no_stop_config(Path(tmp.name))
+    holder = []
+
+    def schedule(controller, clock, finish):
+        sched = _Schedule(controller, clock, finish, blocks, window_s, affinity, kinds,
+                          keep_bridge)
+        holder.append(sched)
+        sched.thread.start()
+        return sched
     if pin is not None:         # every thread of the suite (created from here on)
         os.sched_setaffinity(0, {int(pin)})
-    total = LEAD_S + blocks * len(kinds) * (window_s + SETTLE_S + 15.0) + 60.0
     ctx = Context()
     rclpy.init(context=ctx, args=[])
-    tmp = tempfile.TemporaryDirectory()
     try:
-        suite = Suite(_no_stop_config(Path(tmp.name)), ctx, lockstep=False,
-                      overrides={'duration': total})
-        try:
-            ctrl = suite.controller
-            # every frame of the run kept (the node keeps the newest 100,000)
-            ctrl.stamps_ns = collections.deque(maxlen=None)
-            ctrl.latency_ns = collections.deque(maxlen=None)
-            sched = _Schedule(suite, blocks, window_s, affinity, kinds, keep_bridge)
-            sched.thread.start()
-            suite.run(timeout_s=total + 120.0)
-            sched.thread.join(timeout=120.0)
-            if sched.error is not None:
-                raise sched.error
-            n = min(len(ctrl.stamps_ns), len(ctrl.latency_ns))
-            stamps = np.asarray(list(ctrl.stamps_ns)[:n], np.int64)
-            lat = np.asarray(list(ctrl.latency_ns)[:n], float) * 1e-6
-        finally:
-            suite.close()
+        run = _run_mocap if mocap else _run_suite
+        sched, (stamps, lat) = run(config, ctx, total, schedule)
+        sched.thread.join(timeout=120.0)
+        if sched.error is not None:
+            raise sched.error
     finally:
+        for sched in holder:
+            sched.finish()
+            sched.thread.join(timeout=120.0)
         rclpy.try_shutdown(context=ctx)
         tmp.cleanup()
     rows = []
@@ -323,16 +403,17 @@ def summarize(rows: list, kinds=KINDS) -> list[str]:
 
 
 def main(blocks: int = BLOCKS, window_s: float = WINDOW_S, pin=None,
-         layout: bool = False, keep_bridge: bool = False) -> str:
+         layout: bool = False, keep_bridge: bool = False, mocap: bool = False) -> str:
     """Return the benchmark's windows table and summary (text); ``layout``: a fourth window
     per block, the client subscribed to the shipped layout's topics only."""
     from benchmarks.__main__ import format_table
     kinds = KINDS + ((LAYOUT_KIND,) if layout else ())
-    rows, info = _run(blocks, window_s, pin, kinds, keep_bridge)
+    rows, info = _run(blocks, window_s, pin, kinds, keep_bridge, mocap)
     table = format_table([{k: v for k, v in r.items() if k != '_lat'} for r in rows])
     pinned = 'not pinned' if info['pinned'] is None else f'pinned to CPU {info["pinned"]}'
-    head = (f'realtime N=4, 240 Hz, {blocks} blocks x {len(kinds)} windows of {window_s:g} s '
-            f'({", ".join(kinds)}), {pinned}, no real-time priority, '
+    where = 'simulator in its own process' if mocap else 'one process'
+    head = (f'realtime N=4, 240 Hz, {where}, {blocks} blocks x {len(kinds)} windows of '
+            f'{window_s:g} s ({", ".join(kinds)}), {pinned}, no real-time priority, '
             f'{"one bridge for the run" if keep_bridge else "a bridge per client window"}')
     return '\n'.join([head, table, ''] + summarize(rows, kinds))
 
@@ -352,6 +433,10 @@ if __name__ == '__main__':
     parser.add_argument('--keep-bridge', action='store_true',
                         help='one bridge process for the whole run ("none": the server '
                         'running with no client); short windows become possible')
+    parser.add_argument('--mocap-process', action='store_true',
+                        help='the simulator in its own process (the mocap stand-in), the '
+                        'controller and drivers here, velocities differentiated')
     args = parser.parse_args()
     apply_policy()
-    print(main(args.blocks, args.window, args.pin, args.layout, args.keep_bridge))
+    print(main(args.blocks, args.window, args.pin, args.layout, args.keep_bridge,
+               args.mocap_process))
