@@ -261,7 +261,11 @@ def _run_suite(config, ctx, total, schedule):
 def _run_mocap(config, ctx, total, schedule):
     """The simulator in its own process (the mocap stand-in, as bench_nodes' ``realtime,
     mocap process``: velocities differentiated from the poses), the controller and the
-    drivers here."""
+    drivers here; config/thesis_sim.yaml as it is (without the practical stop, the
+    differentiated velocities drive the plant state to non-finite values after ~13 s: the
+    simulator stops with FloatingPointError), so the robots stop once converged while the
+    controller keeps answering every frame."""
+    config = CONFIG
     import subprocess
     import sys
 
@@ -270,10 +274,12 @@ def _run_mocap(config, ctx, total, schedule):
     from pbc_formation.nodes.bringup import default_executor, make_executor
     from pbc_formation.nodes.controller import ControllerNode
     from pbc_formation.nodes.driver import DriverNode
-    sim = subprocess.Popen([sys.executable, '-m', 'pbc_formation.nodes.simulator', '--ros-args',
-                            '--params-file', str(config), '-p', f'duration:={total}'],
-                           stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                           stderr=subprocess.DEVNULL)
+    log = config.with_name('simulator.err')
+    with open(log, 'w') as err:
+        sim = subprocess.Popen([sys.executable, '-m', 'pbc_formation.nodes.simulator',
+                                '--ros-args', '--params-file', str(config),
+                                '-p', f'duration:={total}'],
+                               stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=err)
     nodes, executor = [], None
     try:
         common = [Parameter('config_file', value=str(config))]
@@ -289,6 +295,10 @@ def _run_mocap(config, ctx, total, schedule):
         deadline = time.monotonic() + total + 120.0
         while sim.poll() is None and time.monotonic() < deadline:
             executor.spin_once(timeout_sec=0.1)
+        if sched.thread.is_alive() and sched.error is None:
+            tail = log.read_text(errors='replace').strip().splitlines()[-3:]
+            raise RuntimeError(f'bench_foxglove: the simulator ended first (exit '
+                               f'{sim.poll()}): {" | ".join(tail)}')
         return sched, _frames(ctrl)
     finally:
         if sim.poll() is None:
