@@ -35,12 +35,10 @@ and of the client over each window, and the load average at each window's start 
 ``--layout``: a fourth kind, ``layout``, the client subscribed only to the topics of
 config/foxglove_layout.json. ``--keep-bridge``: one bridge process for the whole run
 (``none``: the server running with no client), so that windows can be short and many.
-``--mocap-process``: the simulator in its own process (the mocap stand-in of a lab), the
-controller and the drivers here with velocities differentiated from the poses (as
-bench_nodes' ``realtime, mocap process``). ``--pin CPU``: this process's threads on one CPU.
+``--pin CPU``: this process's threads on one CPU.
 
 ``python -m benchmarks foxglove`` (defaults) or ``python -m benchmarks.bench_foxglove
-[--blocks N] [--window S] [--layout] [--keep-bridge] [--mocap-process] [--pin CPU]``.
+[--blocks N] [--window S] [--layout] [--keep-bridge] [--pin CPU]``.
 """
 
 from __future__ import annotations
@@ -258,62 +256,8 @@ def _run_suite(config, ctx, total, schedule):
         suite.close()
 
 
-def _run_mocap(config, ctx, total, schedule):
-    """The simulator in its own process (the mocap stand-in, as bench_nodes' ``realtime,
-    mocap process``: velocities differentiated from the poses), the controller and the
-    drivers here; config/thesis_sim.yaml as it is (without the practical stop, the
-    differentiated velocities drive the plant state to non-finite values after ~13 s: the
-    simulator stops with FloatingPointError), so the robots stop once converged while the
-    controller keeps answering every frame."""
-    config = CONFIG
-    import subprocess
-    import sys
-
-    from rclpy.parameter import Parameter
-
-    from pbc_formation.nodes.bringup import default_executor, make_executor
-    from pbc_formation.nodes.controller import ControllerNode
-    from pbc_formation.nodes.driver import DriverNode
-    log = config.with_name('simulator.err')
-    with open(log, 'w') as err:
-        sim = subprocess.Popen([sys.executable, '-m', 'pbc_formation.nodes.simulator',
-                                '--ros-args', '--params-file', str(config),
-                                '-p', f'duration:={total}'],
-                               stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=err)
-    nodes, executor = [], None
-    try:
-        common = [Parameter('config_file', value=str(config))]
-        ctrl = ControllerNode(context=ctx, parameter_overrides=common + [
-            Parameter('velocity.source', value='differentiate')])
-        nodes = [ctrl] + [DriverNode(context=ctx, namespace=f'/{r}', parameter_overrides=common)
-                          for r in ctrl.robots]
-        _keep_every_frame(ctrl)
-        executor = make_executor(default_executor(), ctx)
-        for node in nodes:
-            executor.add_node(node)
-        sched = schedule(ctrl, None, sim.terminate)
-        deadline = time.monotonic() + total + 120.0
-        while sim.poll() is None and time.monotonic() < deadline:
-            executor.spin_once(timeout_sec=0.1)
-        if sched.thread.is_alive() and sched.error is None:
-            tail = log.read_text(errors='replace').strip().splitlines()[-3:]
-            raise RuntimeError(f'bench_foxglove: the simulator ended first (exit '
-                               f'{sim.poll()}): {" | ".join(tail)}')
-        return sched, _frames(ctrl)
-    finally:
-        if sim.poll() is None:
-            sim.kill()
-        sim.wait()
-        for node in nodes:
-            if executor is not None:
-                executor.remove_node(node)
-            node.destroy_node()
-        if executor is not None:
-            executor.shutdown()
-
-
-def _run(blocks: int, window_s: float, pin, kinds=KINDS, keep_bridge: bool = False,
-         mocap: bool = False) -> tuple[list, dict]:
+def _run(blocks: int, window_s: float, pin, kinds=KINDS,
+         keep_bridge: bool = False) -> tuple[list, dict]:
     import rclpy
     from rclpy.context import Context
 
@@ -334,8 +278,7 @@ def _run(blocks: int, window_s: float, pin, kinds=KINDS, keep_bridge: bool = Fal
     ctx = Context()
     rclpy.init(context=ctx, args=[])
     try:
-        run = _run_mocap if mocap else _run_suite
-        sched, (stamps, lat) = run(config, ctx, total, schedule)
+        sched, (stamps, lat) = _run_suite(config, ctx, total, schedule)
         sched.thread.join(timeout=120.0)
         if sched.error is not None:
             raise sched.error
@@ -413,16 +356,15 @@ def summarize(rows: list, kinds=KINDS) -> list[str]:
 
 
 def main(blocks: int = BLOCKS, window_s: float = WINDOW_S, pin=None,
-         layout: bool = False, keep_bridge: bool = False, mocap: bool = False) -> str:
+         layout: bool = False, keep_bridge: bool = False) -> str:
     """Return the benchmark's windows table and summary (text); ``layout``: a fourth window
     per block, the client subscribed to the shipped layout's topics only."""
     from benchmarks.__main__ import format_table
     kinds = KINDS + ((LAYOUT_KIND,) if layout else ())
-    rows, info = _run(blocks, window_s, pin, kinds, keep_bridge, mocap)
+    rows, info = _run(blocks, window_s, pin, kinds, keep_bridge)
     table = format_table([{k: v for k, v in r.items() if k != '_lat'} for r in rows])
     pinned = 'not pinned' if info['pinned'] is None else f'pinned to CPU {info["pinned"]}'
-    where = 'simulator in its own process' if mocap else 'one process'
-    head = (f'realtime N=4, 240 Hz, {where}, {blocks} blocks x {len(kinds)} windows of '
+    head = (f'realtime N=4, 240 Hz, {blocks} blocks x {len(kinds)} windows of '
             f'{window_s:g} s ({", ".join(kinds)}), {pinned}, no real-time priority, '
             f'{"one bridge for the run" if keep_bridge else "a bridge per client window"}')
     return '\n'.join([head, table, ''] + summarize(rows, kinds))
@@ -443,10 +385,6 @@ if __name__ == '__main__':
     parser.add_argument('--keep-bridge', action='store_true',
                         help='one bridge process for the whole run ("none": the server '
                         'running with no client); short windows become possible')
-    parser.add_argument('--mocap-process', action='store_true',
-                        help='the simulator in its own process (the mocap stand-in), the '
-                        'controller and drivers here, velocities differentiated')
     args = parser.parse_args()
     apply_policy()
-    print(main(args.blocks, args.window, args.pin, args.layout, args.keep_bridge,
-               args.mocap_process))
+    print(main(args.blocks, args.window, args.pin, args.layout, args.keep_bridge))
