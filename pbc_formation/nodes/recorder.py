@@ -7,10 +7,15 @@ recorded topic. Inputs: every topic of the suite (default; the graph is searched
 
 Messages are stored as they arrive, serialized (``raw=True`` subscriptions: no
 deserialize-reserialize), with log time = the node's clock (system time, or sim time with
-``use_sim_time``). A callback only appends ``(channel, log time, bytes)`` to the queue of a
-:class:`~pbc_formation.bag.writer.WriterThread`, which encodes, writes and fsyncs beside the
-executor. QoS is matched to the publishers: best effort if any publisher is best effort,
-transient local if every publisher offers it; keep-last with a deep queue (``queue_depth``).
+``use_sim_time``). The subscriptions are taken on a thread of their own (:class:`_Taker`:
+one rcl wait set, every ready subscription taken until empty, no executor dispatch or
+callback per message), which only appends ``(channel, log time, bytes)`` to the queue of a
+:class:`~pbc_formation.bag.writer.WriterThread`, which encodes, writes and fsyncs beside it.
+A subscription replaced by another one (:meth:`Recorder._rematch`) is taken from for the last
+time while it is replaced (what it holds is recorded once, nothing after), and a transient
+local one's replacement skips the history it delivers again. QoS is matched to the
+publishers: best effort if any publisher is best effort, transient local if every publisher
+offers it; keep-last with a deep queue (``queue_depth``).
 The writer flushes and fsyncs at least every ``flush_period`` seconds, so a SIGKILL loses at
 most that much; SIGINT/SIGTERM finish the bag (:meth:`Recorder.close`).
 
@@ -34,6 +39,8 @@ In-process use (bring-up)::
 
 from __future__ import annotations
 
+from collections import deque
+import contextlib
 import datetime
 import sys
 import threading
@@ -42,6 +49,7 @@ from typing import Iterable, Mapping
 
 import rclpy
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rclpy.exceptions import InvalidHandle
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy)
@@ -145,7 +153,7 @@ class Recorder(Node):
             topics = [t for t in self.get_parameter('topics').value if t]
         self._wanted = ({self.resolve_topic_name(t) for t in topics} if topics else None)
         self._depth = int(self.get_parameter('queue_depth').value)
-        self._subs: dict[str, object] = {}
+        self._subs: dict[str, object] = {}       # topic -> subscription (of the taker)
         self._sub_best_effort: dict[str, bool] = {}
         self._tapped: set[str] = set()
         self.run_info = complete_run_info(run_info)
@@ -163,8 +171,9 @@ class Recorder(Node):
         else:
             now = time.time_ns   # = the node's ROS clock without sim time, 50x cheaper
         self._now = now
-        self._live = [True]      # False once closed: the callbacks and taps queue nothing
+        self._live = [True]      # False once closed: the taker and the taps queue nothing
         self._error_logged = False
+        self._taker = _Taker(self, now)
         self.tap(tap)
         self._discover()
         self._discovery_timer = self.create_timer(
@@ -225,21 +234,14 @@ class Recorder(Node):
             self.get_logger().info(f'{name}: a best-effort publisher appeared; '
                                    'subscribing best effort')
             old = self._subs.pop(name)
-            self._subscribe(name, self.writer.topic_type(name), offered)
-            self.destroy_subscription(old)
+            self._subscribe(name, self.writer.topic_type(name), offered, replaces=old)
 
-    def _subscribe(self, name: str, msgtype: str, offered) -> None:
+    def _subscribe(self, name: str, msgtype: str, offered, replaces=None) -> None:
         qos = subscription_qos(offered, self._depth)
         self._sub_best_effort[name] = qos.reliability == ReliabilityPolicy.BEST_EFFORT
         cid = self._add_topic(name, msgtype, offered)
-        put, now, live = self.writer.put, self._now, self._live
-
-        def callback(data: bytes):
-            if live[0]:
-                put((cid, now(), data))
-
-        self._subs[name] = self.create_subscription(
-            message_class(msgtype), name, callback, qos, raw=True)
+        self._subs[name] = self._taker.add(message_class(msgtype), name, qos, cid,
+                                           replaces=replaces)
         self.get_logger().debug(f'recording {name} [{msgtype}]')
 
     def _add_topic(self, name: str, msgtype: str, offered) -> int:
@@ -271,7 +273,7 @@ class Recorder(Node):
                     continue
                 sub = self._subs.pop(name, None)     # found by discovery: tapped instead
                 if sub is not None:
-                    self.destroy_subscription(sub)
+                    self._taker.remove(sub)
                 cid = self._add_topic(name, msgtype, [pub.qos_profile])
                 self._install_tap(pub, cid)
                 self._tapped.add(name)
@@ -310,12 +312,163 @@ class Recorder(Node):
         """Finish the bag (idempotent); returns the counts per topic. A
         :class:`~pbc_formation.bag.errors.BagError` if writing failed."""
         self._live[0] = False
+        self._taker.close()
         self.writer.close()
         return self.writer.counts
 
     def destroy_node(self):
         self.close()
         return super().destroy_node()
+
+
+#: messages taken from one subscription before the next ready one gets its turn
+TAKE_BURST = 1000
+#: source timestamps of a transient local subscription kept to recognise its history [msgs]
+LATCHED_SEEN = 1000
+
+
+class _Entry:
+    """One subscription of the taker: its channel id and, for a transient local topic, the
+    source timestamps of what it took (``seen``) and those its replacement must not record
+    again (``skip``: the publishers' history, delivered to every new subscription)."""
+
+    __slots__ = ('sub', 'cid', 'seen', 'skip')
+
+    def __init__(self, sub, cid: int, latched: bool, skip=None):
+        self.sub, self.cid = sub, cid
+        self.seen = deque(maxlen=LATCHED_SEEN) if latched else None
+        self.skip = skip or None
+
+
+class _Taker:
+    """The recorder's subscriptions, taken on a thread of their own: one rcl wait set over
+    them (and a guard condition that wakes it on a change), and every ready subscription
+    taken until empty (``take_message`` in a loop, :data:`TAKE_BURST` at most before the
+    next; no executor dispatch or callback per message). The subscriptions belong to a helper
+    node that no executor spins.
+
+    Every take happens under :attr:`_lock` and only from a subscription still registered, so
+    once :meth:`remove` (or :meth:`add` with ``replaces``) returns, the old subscription is
+    never taken from again: it is drained once, under the lock, and destroyed. A message
+    delivered to both (published in the microseconds between the new subscription's creation
+    and the old one's removal, once DDS has matched the new one) would be recorded twice;
+    discovery takes far longer than that. What a transient local publisher delivers to the
+    new subscription as history (again) is skipped by its source timestamp."""
+
+    def __init__(self, recorder: 'Recorder', now):
+        from rclpy.impl.implementation_singleton import rclpy_implementation
+        self._rclpy = rclpy_implementation
+        self._node = Node(f'{recorder.get_name()}_take', context=recorder.context,
+                          namespace=recorder.get_namespace(), start_parameter_services=False,
+                          enable_rosout=False)
+        self._put, self._now, self._live = recorder.writer.put, now, recorder._live
+        self._lock = threading.Lock()
+        self._entries: dict[object, _Entry] = {}   # subscription -> entry
+        self._changed = True
+        self._wake = self._node.create_guard_condition(lambda: None)
+        self._stop = False
+        self._thread = threading.Thread(target=self._loop, name='recorder-take', daemon=True)
+        self._thread.start()
+
+    def add(self, msg_class, name: str, qos, cid: int, replaces=None):
+        """A raw subscription of ``name`` recorded on channel ``cid``, replacing the
+        subscription ``replaces`` (drained once and destroyed) if given."""
+        latched = qos.durability == DurabilityPolicy.TRANSIENT_LOCAL
+        sub = self._node.create_subscription(msg_class, name, lambda _: None, qos, raw=True)
+        with self._lock:
+            skip = None
+            if replaces is not None:
+                old = self._retire(replaces)
+                if latched and old is not None and old.seen:
+                    skip = set(old.seen)
+            self._entries[sub] = _Entry(sub, cid, latched, skip)
+            self._changed = True
+        self._wake.trigger()
+        if replaces is not None:
+            self._node.destroy_subscription(replaces)  # deferred while the thread holds it
+        return sub
+
+    def remove(self, sub) -> None:
+        """Stop recording ``sub``: drained once, then destroyed."""
+        with self._lock:
+            self._retire(sub)
+            self._changed = True
+        self._wake.trigger()
+        self._node.destroy_subscription(sub)
+
+    def _retire(self, sub) -> '_Entry | None':
+        """Under the lock: take what ``sub`` holds, once, and forget it."""
+        entry = self._entries.pop(sub, None)
+        if entry is not None:
+            try:
+                with sub.handle:
+                    while self._take(entry, sub.handle.take_message, sub.msg_type) \
+                            == TAKE_BURST:
+                        pass
+            except InvalidHandle:
+                pass
+        return entry
+
+    def _take(self, entry: _Entry, take, msg_type) -> int:
+        """Under the lock: take up to :data:`TAKE_BURST` messages of one subscription; the
+        number taken."""
+        put, now, live, cid = self._put, self._now, self._live, entry.cid
+        seen, skip = entry.seen, entry.skip
+        n = 0
+        while n < TAKE_BURST:
+            got = take(msg_type, True)
+            if got is None:
+                break
+            n += 1
+            if seen is not None:        # transient local: its history may come again
+                stamp = got[1]['source_timestamp']
+                if skip is not None and stamp in skip:
+                    skip.discard(stamp)
+                    continue
+                seen.append(stamp)
+            if live[0]:
+                put((cid, now(), got[0]))
+        return n
+
+    def _loop(self) -> None:
+        ctx = self._node.context.handle
+        subs, wait_set = [], None
+        while not self._stop:
+            with contextlib.ExitStack() as stack:
+                with self._lock:
+                    if self._changed or wait_set is None:
+                        subs = list(self._entries)
+                        wait_set = self._rclpy.WaitSet(len(subs), 1, 0, 0, 0, 0, ctx)
+                        self._changed = False
+                    for sub in subs:
+                        stack.enter_context(sub.handle)
+                    stack.enter_context(self._wake.handle)
+                wait_set.clear_entities()
+                for sub in subs:
+                    wait_set.add_subscription(sub.handle)
+                wait_set.add_guard_condition(self._wake.handle)
+                wait_set.wait(100_000_000)     # [ns]; a change or close() wakes it
+                ready = set(wait_set.get_ready_entities('subscription'))
+                if not ready:
+                    continue
+                for sub in subs:
+                    handle = sub.handle
+                    if handle.pointer not in ready:
+                        continue
+                    with self._lock:
+                        entry = self._entries.get(sub)
+                        if entry is None:       # removed meanwhile: never taken from again
+                            continue
+                        self._take(entry, handle.take_message, sub.msg_type)
+
+    def close(self) -> None:
+        """Stop the thread and destroy the helper node (idempotent)."""
+        if self._stop:
+            return
+        self._stop = True
+        self._wake.trigger()
+        self._thread.join(timeout=5.0)
+        self._node.destroy_node()
 
 
 def _type_name(cls) -> str:
