@@ -323,8 +323,15 @@ class Recorder(Node):
 
 #: messages taken from one subscription before the next ready one gets its turn
 TAKE_BURST = 1000
+#: after a pass that took fewer messages than this, the take thread sleeps TAKE_GATHER [s]
+TAKE_GATHER_BELOW = 64
+TAKE_GATHER = 0.001
 #: source timestamps of a transient local subscription kept to recognise its history [msgs]
 LATCHED_SEEN = 1000
+
+
+def _drop(item) -> None:
+    """The queue of a closed recorder."""
 
 
 class _Entry:
@@ -411,55 +418,71 @@ class _Taker:
 
     def _take(self, entry: _Entry, take, msg_type) -> int:
         """Under the lock: take up to :data:`TAKE_BURST` messages of one subscription; the
-        number taken."""
-        put, now, live, cid = self._put, self._now, self._live, entry.cid
-        seen, skip = entry.seen, entry.skip
-        n = 0
-        while n < TAKE_BURST:
+        number taken (after :meth:`close` they are taken and dropped)."""
+        put, now, cid = self._put, self._now, entry.cid
+        if not self._live[0]:
+            put = _drop
+        seen = entry.seen
+        if seen is None:                # the common case: nothing but take and queue
+            for n in range(TAKE_BURST):
+                got = take(msg_type, True)
+                if got is None:
+                    return n
+                put((cid, now(), got[0]))
+            return TAKE_BURST
+        skip = entry.skip               # transient local: its history may come again
+        for n in range(TAKE_BURST):
             got = take(msg_type, True)
             if got is None:
-                break
-            n += 1
-            if seen is not None:        # transient local: its history may come again
-                stamp = got[1]['source_timestamp']
-                if skip is not None and stamp in skip:
-                    skip.discard(stamp)
-                    continue
-                seen.append(stamp)
-            if live[0]:
-                put((cid, now(), got[0]))
-        return n
+                return n
+            stamp = got[1]['source_timestamp']
+            if skip is not None and stamp in skip:
+                skip.discard(stamp)
+                continue
+            seen.append(stamp)
+            put((cid, now(), got[0]))
+        return TAKE_BURST
 
     def _loop(self) -> None:
+        """Wait, take every ready subscription, and after a pass that found little, let
+        messages gather for :data:`TAKE_GATHER` s (the wait set's cost is per pass, not
+        per message). The handles stay entered until the set changes."""
         ctx = self._node.context.handle
+        wake = self._wake.handle
+        stack = contextlib.ExitStack()
         subs, wait_set = [], None
-        while not self._stop:
-            with contextlib.ExitStack() as stack:
+        try:
+            while not self._stop:
                 with self._lock:
                     if self._changed or wait_set is None:
-                        subs = list(self._entries)
+                        stack.close()       # a removed subscription is destroyed here
+                        stack = contextlib.ExitStack()
+                        subs = [(sub, sub.handle) for sub in self._entries]
+                        for _, handle in subs:
+                            stack.enter_context(handle)
+                        stack.enter_context(wake)
                         wait_set = self._rclpy.WaitSet(len(subs), 1, 0, 0, 0, 0, ctx)
                         self._changed = False
-                    for sub in subs:
-                        stack.enter_context(sub.handle)
-                    stack.enter_context(self._wake.handle)
                 wait_set.clear_entities()
-                for sub in subs:
-                    wait_set.add_subscription(sub.handle)
-                wait_set.add_guard_condition(self._wake.handle)
+                for _, handle in subs:
+                    wait_set.add_subscription(handle)
+                wait_set.add_guard_condition(wake)
                 wait_set.wait(100_000_000)     # [ns]; a change or close() wakes it
                 ready = set(wait_set.get_ready_entities('subscription'))
                 if not ready:
                     continue
-                for sub in subs:
-                    handle = sub.handle
-                    if handle.pointer not in ready:
-                        continue
-                    with self._lock:
-                        entry = self._entries.get(sub)
-                        if entry is None:       # removed meanwhile: never taken from again
-                            continue
-                        self._take(entry, handle.take_message, sub.msg_type)
+                taken = 0
+                with self._lock:
+                    for sub, handle in subs:
+                        if handle.pointer in ready:
+                            entry = self._entries.get(sub)
+                            if entry is not None:   # removed meanwhile: never again
+                                taken += self._take(entry, handle.take_message, sub.msg_type)
+                if taken < TAKE_GATHER_BELOW:
+                    time.sleep(TAKE_GATHER)
+        finally:
+            with self._lock:
+                stack.close()
 
     def close(self) -> None:
         """Stop the thread and destroy the helper node (idempotent)."""
