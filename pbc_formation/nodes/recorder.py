@@ -42,6 +42,7 @@ from __future__ import annotations
 from collections import deque
 import contextlib
 import datetime
+import itertools
 import sys
 import threading
 import time
@@ -116,6 +117,9 @@ def _policy_name(value) -> str:
 
 #: a tapped publisher asks DDS for its subscription count at most this often [s]
 TAP_COUNT_PERIOD = 0.05
+#: a tapped publisher's subscription count for the nodes: the tap is always one (a C-level
+#: callable: no Python frame per call; the nodes only test ``> 0``)
+_ONE = itertools.repeat(1).__next__
 
 RECORDER_PARAMETERS = ('output', 'topics', 'discovery_period', 'flush_period', 'queue_depth')
 
@@ -259,9 +263,9 @@ class Recorder(Node):
         A tapped rclpy ``Publisher`` gets an instance ``publish`` that queues the CDR bytes
         (a message is serialized once) and publishes them raw while DDS counts a subscriber
         (asked at most every :data:`TAP_COUNT_PERIOD`), and an attribute ``tap`` =
-        (that publish, a subscription count one more than DDS counts), which
-        :class:`~pbc_formation.nodes.topics.RawPublisher` (the nodes' per-frame path) uses:
-        nodes that publish only while someone subscribes publish to the bag too.
+        (the same publish of CDR bytes, a subscription count that is always 1: the tap),
+        which :class:`~pbc_formation.nodes.topics.RawPublisher` (the nodes' per-frame path)
+        uses: nodes that publish only while someone subscribes publish to the bag too.
         ``get_subscription_count`` stays the DDS count (the bring-up's discovery checks).
         """
         tapped = []
@@ -287,24 +291,20 @@ class Recorder(Node):
         mono = time.monotonic
         state = [0, 0.0]    # the DDS subscription count, when [s] to ask again
 
-        def dds_count() -> int:
+        def publish_raw(data: bytes) -> None:
+            if live[0]:
+                put((cid, now(), data))
             t = mono()
             if t >= state[1]:
                 state[0], state[1] = count(), t + TAP_COUNT_PERIOD
-            return state[0]
-
-        def publish(msg) -> None:
-            data = msg if isinstance(msg, bytes) else serialize_message(msg)
-            if live[0]:
-                put((cid, now(), data))
-            if dds_count():        # a DDS write to no reader costs as much as encoding
+            if state[0]:           # a DDS write to no reader costs as much as encoding
                 raw(data)
 
-        def subscription_count() -> int:
-            return dds_count() + 1
+        def publish(msg) -> None:
+            publish_raw(msg if msg.__class__ is bytes else serialize_message(msg))
 
         pub.publish = publish
-        pub.tap = (publish, subscription_count)
+        pub.tap = (publish_raw, _ONE)
 
     # -- shutdown ----------------------------------------------------------------------------
 
