@@ -4,7 +4,8 @@ Rows (issue 18; the figures before it in ``previous``):
 
 * ``record/no-record`` (``part=lockstep``): ``run_suite`` lock-step, config/thesis_sim.yaml,
   ``LOCKSTEP_S`` s, with and without ``record``, alternating in this one run, ``REPEATS``
-  pairs; real-time factors and process CPU time of each, and their ratio (target >= 0.85).
+  pairs; real-time factors and process CPU time of each, and their ratios (speed, target
+  >= 0.85; CPU time without / with).
 * ``throughput`` (``part=throughput``): the highest loss-free rate of the recorder in its own
   process (below).
 * ``replay`` (``part=replay``): a bag recorded as ``make demo`` does (lock-step, the config's
@@ -42,17 +43,18 @@ SECONDS = 5.0
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / 'config' / 'thesis_sim.yaml'
 LOCKSTEP_S = 20.0
-REPEATS = 3
+REPEATS = 5     # pairs: the median of 5 rides out a loaded machine better than of 3
 REPLAY_RATES = (1.0, 2.0, 4.0, 8.0)
 # the stand-alone recorder's entry point; a PBC_BENCH_BASELINE checkout from before the
 # parsers moved to cli.py has it in nodes/recorder.py
 RECORDER_MAIN = ('import sys\ntry:\n    from pbc_formation.cli import recorder_main as main\n'
                  'except ImportError:\n    from pbc_formation.nodes.recorder import main\n'
                  'sys.exit(main())')
-#: before issue 18 (idle 2-core machine, main at the time); after its first round (load
-#: 1.6-2.6) for the recorder rows
-PREVIOUS = {'record/no-record': 'median 0.69 (before issue 18: 2.82x / 4.66x = 0.61)',
-            'throughput': '30,000 msg/s (before issue 18: 20,000)',
+#: before issue 18 (idle 2-core machine, main at the time); after its second round (load
+#: 1.1-1.3) for the recorder rows
+PREVIOUS = {'record/no-record': 'median 0.74 (second round, load 1.1-1.2; before issue 18: '
+                                '2.82x / 4.66x = 0.61)',
+            'throughput': '30,000 msg/s (executor callbacks; before issue 18: 20,000)',
             'replay': '--sim-time 5 s of bag time in 6.8 s (+36 %); log time --rate 4: '
                       '7.09 s in 2.62 s instead of 1.77 s (+48 %); no warning'}
 
@@ -194,8 +196,10 @@ def main() -> list[dict]:
             for i in range(REPEATS):
                 rows.extend(_lockstep_pair(Path(tmp), i))
             ratios = sorted(r['speed_ratio'] for r in rows if r['row'] == 'record/no-record')
+            cpu = sorted(r['cpu_ratio'] for r in rows if r['row'] == 'record/no-record')
             print(f'record / no record speed: median {ratios[len(ratios) // 2]:.2f} of '
-                  f'{len(ratios)} pairs (target 0.85)')
+                  f'{len(ratios)} pairs (target 0.85); CPU time without / with: median '
+                  f'{cpu[len(cpu) // 2]:.2f}')
         if 'throughput' in parts:
             found = []
             for i, rate in enumerate(rates):
