@@ -277,6 +277,32 @@ def test_take_thread_replacement_skips_the_history_delivered_again(ctx, tmp_path
                 for m in reader.messages(['/latched/ints'])] == [0, 1, 2, 3, 4]
 
 
+def test_context_shut_down_under_the_take_thread_ends_it_quietly(tmp_path, monkeypatch):
+    """Ctrl-C in ``run --record`` shuts the context down before the recorder closes: the
+    take thread ends without a traceback or an error, and the bag is finished."""
+    import threading
+    from std_msgs.msg import Int32
+    failures = []
+    monkeypatch.setattr(threading, 'excepthook', failures.append)
+    context = rclpy.context.Context()
+    rclpy.init(context=context, args=[])
+    node = rclpy.create_node('shutdown_pub', context=context)
+    pub = node.create_publisher(Int32, 'shutdown/ints', 10)
+    rec = Recorder(context=context, output=str(tmp_path / 'bag'), topics=['shutdown/ints'])
+    try:
+        assert poll_until(lambda: pub.get_subscription_count() > 0, 10.0)
+        pub.publish(Int32(data=1))
+        assert poll_until(lambda: rec.counts.get('/shutdown/ints') == 1, 10.0)
+    finally:
+        rclpy.try_shutdown(context=context)
+    rec._taker._thread.join(timeout=5.0)
+    assert not rec._taker._thread.is_alive()
+    assert rec._taker.error is None and failures == []
+    assert rec.close() == {'/shutdown/ints': 1}
+    with BagReader(tmp_path / 'bag') as reader:
+        assert reader.topics['/shutdown/ints'].count == 1
+
+
 def poll_until(predicate, timeout: float) -> bool:
     """Poll ``predicate`` (nothing to spin: the take thread takes) until true or timeout."""
     deadline = time.monotonic() + timeout

@@ -176,7 +176,7 @@ class Recorder(Node):
             now = time.time_ns   # = the node's ROS clock without sim time, 50x cheaper
         self._now = now
         self._live = [True]      # False once closed: the taker and the taps queue nothing
-        self._error_logged = False
+        self._error_logged = self._take_error_logged = False
         self._taker = _Taker(self, now)
         self.tap(tap)
         self._discover()
@@ -212,6 +212,10 @@ class Recorder(Node):
             self._error_logged = True
             self.get_logger().error(f'{self.output}: writing the bag failed: '
                                     f'{self.writer.error}')
+        if self._taker.error is not None and not self._take_error_logged:
+            self._take_error_logged = True
+            self.get_logger().error(f'{self.output}: taking messages failed, recording '
+                                    f'stopped: {self._taker.error}')
         for name, types in self.get_topic_names_and_types():
             if name in self._tapped:
                 continue
@@ -374,6 +378,8 @@ class _Taker:
         self._changed = True
         self._wake = self._node.create_guard_condition(lambda: None)
         self._stop = False
+        #: what stopped the thread (not a shutdown of the context), for the recorder's log
+        self.error: BaseException | None = None
         self._thread = threading.Thread(target=self._loop, name='recorder-take', daemon=True)
         self._thread.start()
 
@@ -447,7 +453,8 @@ class _Taker:
         """Wait, take every ready subscription, and after a pass that found little, let
         messages gather for :data:`TAKE_GATHER` s (the wait set's cost is per pass, not
         per message). The handles stay entered until the set changes."""
-        ctx = self._node.context.handle
+        context = self._node.context
+        ctx = context.handle
         wake = self._wake.handle
         stack = contextlib.ExitStack()
         subs, wait_set = [], None
@@ -470,6 +477,8 @@ class _Taker:
                 wait_set.wait(100_000_000)     # [ns]; a change or close() wakes it
                 ready = set(wait_set.get_ready_entities('subscription'))
                 if not ready:
+                    if not context.ok():        # shut down (Ctrl-C in the bring-up)
+                        return
                     continue
                 taken = 0
                 with self._lock:
@@ -480,6 +489,9 @@ class _Taker:
                                 taken += self._take(entry, handle.take_message, sub.msg_type)
                 if taken < TAKE_GATHER_BELOW:
                     time.sleep(TAKE_GATHER)
+        except Exception as exc:  # noqa: BLE001 - kept for the recorder's log
+            if not self._stop and context.ok():   # else: shut down under it
+                self.error = exc
         finally:
             with self._lock:
                 stack.close()
