@@ -9,7 +9,8 @@ Messages are stored as they arrive, serialized (``raw=True`` subscriptions: no
 deserialize-reserialize), with log time = the node's clock (system time, or sim time with
 ``use_sim_time``). The subscriptions are taken on a thread of their own (:class:`_Taker`:
 one rcl wait set, every ready subscription taken until empty, no executor dispatch or
-callback per message; they belong to a helper node ``<node name>_take``), which only appends ``(channel, log time, bytes)`` to the queue of a
+callback per message; they belong to a helper node ``<node name>_take``), which only
+appends ``(channel, log time, bytes)`` to the queue of a
 :class:`~pbc_formation.bag.writer.WriterThread`, which encodes, writes and fsyncs beside it.
 A subscription replaced by another one (:meth:`Recorder._rematch`) is taken from for the last
 time while it is replaced (what it holds is recorded once, nothing after), and a transient
