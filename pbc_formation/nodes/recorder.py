@@ -7,10 +7,16 @@ recorded topic. Inputs: every topic of the suite (default; the graph is searched
 
 Messages are stored as they arrive, serialized (``raw=True`` subscriptions: no
 deserialize-reserialize), with log time = the node's clock (system time, or sim time with
-``use_sim_time``). A callback only appends ``(channel, log time, bytes)`` to the queue of a
-:class:`~pbc_formation.bag.writer.WriterThread`, which encodes, writes and fsyncs beside the
-executor. QoS is matched to the publishers: best effort if any publisher is best effort,
-transient local if every publisher offers it; keep-last with a deep queue (``queue_depth``).
+``use_sim_time``). The subscriptions are taken on a thread of their own (:class:`_Taker`:
+one rcl wait set, every ready subscription taken until empty, no executor dispatch or
+callback per message; they belong to a helper node ``<node name>_take``), which only
+appends ``(channel, log time, bytes)`` to the queue of a
+:class:`~pbc_formation.bag.writer.WriterThread`, which encodes, writes and fsyncs beside it.
+A subscription replaced by another one (:meth:`Recorder._rematch`) is taken from for the last
+time while it is replaced (what it holds is recorded once, nothing after), and a transient
+local one's replacement skips the history it delivers again. QoS is matched to the
+publishers: best effort if any publisher is best effort, transient local if every publisher
+offers it; keep-last with a deep queue (``queue_depth``).
 The writer flushes and fsyncs at least every ``flush_period`` seconds, so a SIGKILL loses at
 most that much; SIGINT/SIGTERM finish the bag (:meth:`Recorder.close`).
 
@@ -34,7 +40,10 @@ In-process use (bring-up)::
 
 from __future__ import annotations
 
+from collections import deque
+import contextlib
 import datetime
+import itertools
 import sys
 import threading
 import time
@@ -42,6 +51,7 @@ from typing import Iterable, Mapping
 
 import rclpy
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rclpy.exceptions import InvalidHandle
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy)
@@ -108,6 +118,9 @@ def _policy_name(value) -> str:
 
 #: a tapped publisher asks DDS for its subscription count at most this often [s]
 TAP_COUNT_PERIOD = 0.05
+#: a tapped publisher's subscription count for the nodes: the tap is always one (a C-level
+#: callable: no Python frame per call; the nodes only test ``> 0``)
+_ONE = itertools.repeat(1).__next__
 
 RECORDER_PARAMETERS = ('output', 'topics', 'discovery_period', 'flush_period', 'queue_depth')
 
@@ -145,7 +158,7 @@ class Recorder(Node):
             topics = [t for t in self.get_parameter('topics').value if t]
         self._wanted = ({self.resolve_topic_name(t) for t in topics} if topics else None)
         self._depth = int(self.get_parameter('queue_depth').value)
-        self._subs: dict[str, object] = {}
+        self._subs: dict[str, object] = {}       # topic -> subscription (of the taker)
         self._sub_best_effort: dict[str, bool] = {}
         self._tapped: set[str] = set()
         self.run_info = complete_run_info(run_info)
@@ -163,8 +176,9 @@ class Recorder(Node):
         else:
             now = time.time_ns   # = the node's ROS clock without sim time, 50x cheaper
         self._now = now
-        self._live = [True]      # False once closed: the callbacks and taps queue nothing
-        self._error_logged = False
+        self._live = [True]      # False once closed: the taker and the taps queue nothing
+        self._error_logged = self._take_error_logged = False
+        self._taker = _Taker(self, now)
         self.tap(tap)
         self._discover()
         self._discovery_timer = self.create_timer(
@@ -199,6 +213,10 @@ class Recorder(Node):
             self._error_logged = True
             self.get_logger().error(f'{self.output}: writing the bag failed: '
                                     f'{self.writer.error}')
+        if self._taker.error is not None and not self._take_error_logged:
+            self._take_error_logged = True
+            self.get_logger().error(f'{self.output}: taking messages failed, recording '
+                                    f'stopped: {self._taker.error}')
         for name, types in self.get_topic_names_and_types():
             if name in self._tapped:
                 continue
@@ -225,21 +243,14 @@ class Recorder(Node):
             self.get_logger().info(f'{name}: a best-effort publisher appeared; '
                                    'subscribing best effort')
             old = self._subs.pop(name)
-            self._subscribe(name, self.writer.topic_type(name), offered)
-            self.destroy_subscription(old)
+            self._subscribe(name, self.writer.topic_type(name), offered, replaces=old)
 
-    def _subscribe(self, name: str, msgtype: str, offered) -> None:
+    def _subscribe(self, name: str, msgtype: str, offered, replaces=None) -> None:
         qos = subscription_qos(offered, self._depth)
         self._sub_best_effort[name] = qos.reliability == ReliabilityPolicy.BEST_EFFORT
         cid = self._add_topic(name, msgtype, offered)
-        put, now, live = self.writer.put, self._now, self._live
-
-        def callback(data: bytes):
-            if live[0]:
-                put((cid, now(), data))
-
-        self._subs[name] = self.create_subscription(
-            message_class(msgtype), name, callback, qos, raw=True)
+        self._subs[name] = self._taker.add(message_class(msgtype), name, qos, cid,
+                                           replaces=replaces)
         self.get_logger().debug(f'recording {name} [{msgtype}]')
 
     def _add_topic(self, name: str, msgtype: str, offered) -> int:
@@ -257,9 +268,9 @@ class Recorder(Node):
         A tapped rclpy ``Publisher`` gets an instance ``publish`` that queues the CDR bytes
         (a message is serialized once) and publishes them raw while DDS counts a subscriber
         (asked at most every :data:`TAP_COUNT_PERIOD`), and an attribute ``tap`` =
-        (that publish, a subscription count one more than DDS counts), which
-        :class:`~pbc_formation.nodes.topics.RawPublisher` (the nodes' per-frame path) uses:
-        nodes that publish only while someone subscribes publish to the bag too.
+        (the same publish of CDR bytes, a subscription count that is always 1: the tap),
+        which :class:`~pbc_formation.nodes.topics.RawPublisher` (the nodes' per-frame path)
+        uses: nodes that publish only while someone subscribes publish to the bag too.
         ``get_subscription_count`` stays the DDS count (the bring-up's discovery checks).
         """
         tapped = []
@@ -271,7 +282,7 @@ class Recorder(Node):
                     continue
                 sub = self._subs.pop(name, None)     # found by discovery: tapped instead
                 if sub is not None:
-                    self.destroy_subscription(sub)
+                    self._taker.remove(sub)
                 cid = self._add_topic(name, msgtype, [pub.qos_profile])
                 self._install_tap(pub, cid)
                 self._tapped.add(name)
@@ -285,24 +296,20 @@ class Recorder(Node):
         mono = time.monotonic
         state = [0, 0.0]    # the DDS subscription count, when [s] to ask again
 
-        def dds_count() -> int:
+        def publish_raw(data: bytes) -> None:
+            if live[0]:
+                put((cid, now(), data))
             t = mono()
             if t >= state[1]:
                 state[0], state[1] = count(), t + TAP_COUNT_PERIOD
-            return state[0]
-
-        def publish(msg) -> None:
-            data = msg if isinstance(msg, bytes) else serialize_message(msg)
-            if live[0]:
-                put((cid, now(), data))
-            if dds_count():        # a DDS write to no reader costs as much as encoding
+            if state[0]:           # a DDS write to no reader costs as much as encoding
                 raw(data)
 
-        def subscription_count() -> int:
-            return dds_count() + 1
+        def publish(msg) -> None:
+            publish_raw(msg if msg.__class__ is bytes else serialize_message(msg))
 
         pub.publish = publish
-        pub.tap = (publish, subscription_count)
+        pub.tap = (publish_raw, _ONE)
 
     # -- shutdown ----------------------------------------------------------------------------
 
@@ -310,12 +317,194 @@ class Recorder(Node):
         """Finish the bag (idempotent); returns the counts per topic. A
         :class:`~pbc_formation.bag.errors.BagError` if writing failed."""
         self._live[0] = False
+        self._taker.close()
         self.writer.close()
         return self.writer.counts
 
     def destroy_node(self):
         self.close()
         return super().destroy_node()
+
+
+#: messages taken from one subscription before the next ready one gets its turn
+TAKE_BURST = 1000
+#: after a pass that took fewer messages than this, the take thread sleeps TAKE_GATHER [s]
+TAKE_GATHER_BELOW = 64
+TAKE_GATHER = 0.001
+#: source timestamps of a transient local subscription kept to recognise its history [msgs]
+LATCHED_SEEN = 1000
+
+
+def _drop(item) -> None:
+    """The queue of a closed recorder."""
+
+
+class _Entry:
+    """One subscription of the taker: its channel id and, for a transient local topic, the
+    source timestamps of what it took (``seen``) and those its replacement must not record
+    again (``skip``: the publishers' history, delivered to every new subscription)."""
+
+    __slots__ = ('sub', 'cid', 'seen', 'skip')
+
+    def __init__(self, sub, cid: int, latched: bool, skip=None):
+        self.sub, self.cid = sub, cid
+        self.seen = deque(maxlen=LATCHED_SEEN) if latched else None
+        self.skip = skip or None
+
+
+class _Taker:
+    """The recorder's subscriptions, taken on a thread of their own: one rcl wait set over
+    them (and a guard condition that wakes it on a change), and every ready subscription
+    taken until empty (``take_message`` in a loop, :data:`TAKE_BURST` at most before the
+    next; no executor dispatch or callback per message). The subscriptions belong to a helper
+    node that no executor spins.
+
+    Every take happens under :attr:`_lock` and only from a subscription still registered, so
+    once :meth:`remove` (or :meth:`add` with ``replaces``) returns, the old subscription is
+    never taken from again: it is drained once, under the lock, and destroyed. A message
+    delivered to both (published in the microseconds between the new subscription's creation
+    and the old one's removal, once DDS has matched the new one) would be recorded twice;
+    discovery takes far longer than that. What a transient local publisher delivers to the
+    new subscription as history (again) is skipped by its source timestamp."""
+
+    def __init__(self, recorder: 'Recorder', now):
+        from rclpy.impl.implementation_singleton import rclpy_implementation
+        self._rclpy = rclpy_implementation
+        self._node = Node(f'{recorder.get_name()}_take', context=recorder.context,
+                          namespace=recorder.get_namespace(), start_parameter_services=False,
+                          enable_rosout=False)
+        self._put, self._now, self._live = recorder.writer.put, now, recorder._live
+        self._lock = threading.Lock()
+        self._entries: dict[object, _Entry] = {}   # subscription -> entry
+        self._changed = True
+        self._wake = self._node.create_guard_condition(lambda: None)
+        self._stop = False
+        #: what stopped the thread (not a shutdown of the context), for the recorder's log
+        self.error: BaseException | None = None
+        self._thread = threading.Thread(target=self._loop, name='recorder-take', daemon=True)
+        self._thread.start()
+
+    def add(self, msg_class, name: str, qos, cid: int, replaces=None):
+        """A raw subscription of ``name`` recorded on channel ``cid``, replacing the
+        subscription ``replaces`` (drained once and destroyed) if given."""
+        latched = qos.durability == DurabilityPolicy.TRANSIENT_LOCAL
+        sub = self._node.create_subscription(msg_class, name, lambda _: None, qos, raw=True)
+        with self._lock:
+            skip = None
+            if replaces is not None:
+                old = self._retire(replaces)
+                if latched and old is not None and old.seen:
+                    skip = set(old.seen)
+            self._entries[sub] = _Entry(sub, cid, latched, skip)
+            self._changed = True
+        self._wake.trigger()
+        if replaces is not None:
+            self._node.destroy_subscription(replaces)  # deferred while the thread holds it
+        return sub
+
+    def remove(self, sub) -> None:
+        """Stop recording ``sub``: drained once, then destroyed."""
+        with self._lock:
+            self._retire(sub)
+            self._changed = True
+        self._wake.trigger()
+        self._node.destroy_subscription(sub)
+
+    def _retire(self, sub) -> '_Entry | None':
+        """Under the lock: take what ``sub`` holds, once, and forget it."""
+        entry = self._entries.pop(sub, None)
+        if entry is not None:
+            try:
+                with sub.handle:
+                    while self._take(entry, sub.handle.take_message, sub.msg_type) \
+                            == TAKE_BURST:
+                        pass
+            except InvalidHandle:
+                pass
+        return entry
+
+    def _take(self, entry: _Entry, take, msg_type) -> int:
+        """Under the lock: take up to :data:`TAKE_BURST` messages of one subscription; the
+        number taken (after :meth:`close` they are taken and dropped)."""
+        put, now, cid = self._put, self._now, entry.cid
+        if not self._live[0]:
+            put = _drop
+        seen = entry.seen
+        if seen is None:                # the common case: nothing but take and queue
+            for n in range(TAKE_BURST):
+                got = take(msg_type, True)
+                if got is None:
+                    return n
+                put((cid, now(), got[0]))
+            return TAKE_BURST
+        skip = entry.skip               # transient local: its history may come again
+        for n in range(TAKE_BURST):
+            got = take(msg_type, True)
+            if got is None:
+                return n
+            stamp = got[1]['source_timestamp']
+            if skip is not None and stamp in skip:
+                skip.discard(stamp)
+                continue
+            seen.append(stamp)
+            put((cid, now(), got[0]))
+        return TAKE_BURST
+
+    def _loop(self) -> None:
+        """Wait, take every ready subscription, and after a pass that found little, let
+        messages gather for :data:`TAKE_GATHER` s (the wait set's cost is per pass, not
+        per message). The handles stay entered until the set changes."""
+        context = self._node.context
+        ctx = context.handle
+        wake = self._wake.handle
+        stack = contextlib.ExitStack()
+        subs, wait_set = [], None
+        try:
+            while not self._stop:
+                with self._lock:
+                    if self._changed or wait_set is None:
+                        stack.close()       # a removed subscription is destroyed here
+                        stack = contextlib.ExitStack()
+                        subs = [(sub, sub.handle) for sub in self._entries]
+                        for _, handle in subs:
+                            stack.enter_context(handle)
+                        stack.enter_context(wake)
+                        wait_set = self._rclpy.WaitSet(len(subs), 1, 0, 0, 0, 0, ctx)
+                        self._changed = False
+                wait_set.clear_entities()
+                for _, handle in subs:
+                    wait_set.add_subscription(handle)
+                wait_set.add_guard_condition(wake)
+                wait_set.wait(100_000_000)     # [ns]; a change or close() wakes it
+                ready = set(wait_set.get_ready_entities('subscription'))
+                if not ready:
+                    if not context.ok():        # shut down (Ctrl-C in the bring-up)
+                        return
+                    continue
+                taken = 0
+                with self._lock:
+                    for sub, handle in subs:
+                        if handle.pointer in ready:
+                            entry = self._entries.get(sub)
+                            if entry is not None:   # removed meanwhile: never again
+                                taken += self._take(entry, handle.take_message, sub.msg_type)
+                if taken < TAKE_GATHER_BELOW:
+                    time.sleep(TAKE_GATHER)
+        except Exception as exc:  # noqa: BLE001 - kept for the recorder's log
+            if not self._stop and context.ok():   # else: shut down under it
+                self.error = exc
+        finally:
+            with self._lock:
+                stack.close()
+
+    def close(self) -> None:
+        """Stop the thread and destroy the helper node (idempotent)."""
+        if self._stop:
+            return
+        self._stop = True
+        self._wake.trigger()
+        self._thread.join(timeout=5.0)
+        self._node.destroy_node()
 
 
 def _type_name(cls) -> str:
