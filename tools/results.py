@@ -132,6 +132,20 @@ DISTURBANCES = [
      {'initial_x': None, 'initial_y': None, 'initial_yaw': None, 'initial_jitter': None}),
 ]
 
+# the radio link between the mocap and the controller switched on (the lab model otherwise):
+# single runs of the one loop (simulate's path, B = 1), as the simulator node runs it in
+# lock-step (core.loop.Loop.run: a late or dropped frame leaves the last command held)
+PERIOD = 1 / 240
+RADIO = [
+    ('radio: 1 frame latency (4.2 ms)', {'latency_frames': 1}),
+    ('radio: 2 frames latency (8.3 ms)', {'latency_frames': 2}),
+    ('radio: 5 % of the frames dropped', {'drop_rate': 0.05}),
+    ('radio: 20 % of the frames dropped', {'drop_rate': 0.2}),
+    ('radio: jitter up to one period (4.2 ms)', {'jitter': PERIOD}),
+    ('radio: all (2 frames, 20 % dropped, one period of jitter)',
+     {'latency_frames': 2, 'drop_rate': 0.2, 'jitter': PERIOD}),
+]
+
 
 def run(section, seeds, jobs, config=None, overrides=None, levels=(LOW, HIGH)):
     """The sweep rows of one section."""
@@ -157,6 +171,27 @@ def run_disturbance(overrides, seeds, jobs):
         path = Path(tmp) / 'lab.yaml'
         path.write_text(yaml.safe_dump(doc))
         return run('experiment', seeds, jobs, config=path, overrides=keep, levels=(HIGH,))
+
+
+def _link_run(scheme, seed, faults):
+    from pbc_formation.core.config import load_config
+    from pbc_formation.core.scenario import simulate_batch
+    from pbc_formation.sweep import _rows
+    cfg = load_config(CONFIGS['experiment'])
+    with np.errstate(all='ignore'):
+        res = simulate_batch(cfg, scheme, [HIGH], [seed], DURATION['experiment'],
+                             record=False, **faults)
+    return _rows(res, cfg.fleet.theta)[0]
+
+
+def run_link(faults, seeds, jobs):
+    """The experiment section at U = 0.7 with the radio link ``faults`` (keywords of
+    :func:`~pbc_formation.core.scenario.simulate_batch`), one run per (scheme, seed)."""
+    from concurrent.futures import ProcessPoolExecutor
+    tasks = [(scheme, seed) for scheme in SCHEMES for seed in seeds]
+    with ProcessPoolExecutor(max(1, jobs)) as pool:
+        futs = [pool.submit(_link_run, scheme, seed, faults) for scheme, seed in tasks]
+        return [f.result() for f in futs]
 
 
 def disturbance_table(results) -> str:
@@ -186,14 +221,18 @@ def main(argv=None) -> int:
     ap.add_argument('--seeds', default='0-9')
     ap.add_argument('--jobs', type=int, default=2)
     ap.add_argument('--config', help='another configuration for the section')
+    ap.add_argument('--only-radio', action='store_true',
+                    help='disturbances: the radio-link rows only')
     args = ap.parse_args(argv)
     seeds = parse_seeds(args.seeds)
     if args.section == 'disturbances':
         results = []
-        for name, ov in DISTURBANCES:
+        for name, ov in () if args.only_radio else DISTURBANCES:
             # None removes a value: the sweep's overrides only replace, so load it here
             rows, _ = run_disturbance(ov, seeds, args.jobs)
             results.append((name, rows))
+        for name, faults in RADIO:
+            results.append((name, run_link(faults, seeds, args.jobs)))
         print(f'### disturbances (U = {HIGH:g}, seeds {args.seeds})\n')
         print(disturbance_table(results))
         return 0

@@ -7,10 +7,11 @@ Blocks, batched over a leading scenario axis B (robots N last), built once from 
 * :class:`Plant`: the true fleet and the zero-order hold over ``substeps`` RK4 steps
   (:func:`~pbc_formation.core.dynamics.integrate_hold`: the C kernel or the numpy reference).
 * :class:`Sensor`: the mocap. Gaussian pose noise from one generator per scenario
-  (:class:`~pbc_formation.core.estimation.PoseNoise`); for the simulator node also
-  ``jitter`` (frame k shows the plant at t_k - j_k, j_k uniform in [0, jitter), seeded,
-  linear interpolation between the states at the frame boundaries, nominal stamp kept),
-  ``drop_rate`` (seeded) and a latency of ``latency_frames``.
+  (:class:`~pbc_formation.core.estimation.PoseNoise`); for one scenario (the simulator
+  node, ``simulate``) also the radio link: ``jitter`` (frame k shows the plant at
+  t_k - j_k, j_k uniform in [0, jitter), seeded, linear interpolation between the states
+  at the frame boundaries, nominal stamp kept), ``drop_rate`` (seeded) and a latency of
+  ``latency_frames`` (:meth:`Loop.run`: the controller steps on the frames delivered).
 * :class:`TorqueActuator`: the drivers' wheel-torque saturation (``wheel_torque_limit``,
   ratio kept) and their brake (a wheel-speed loop to rest, ``brake_damping``); or
   :class:`~pbc_formation.core.velocity_base.VelocityActuator`: the driver's nominal
@@ -170,6 +171,11 @@ class Sensor:
         self.dropped = 0
 
     @property
+    def delivers(self) -> bool:
+        """True when frames go over the radio link (latency or drops): :meth:`deliver`."""
+        return self.latency_frames > 0 or self.drop_rate > 0
+
+    @property
     def noise_std(self) -> tuple:
         """(position [m], yaw [rad]) standard deviations of the pose noise."""
         return self.noise.position_std, self.noise.yaw_std
@@ -291,6 +297,9 @@ class Loop:
         poses = [cfg.initial_poses(s) for s in seeds]
         state = dyn.make_state(*(np.stack([p[j] for p in poses]) for j in range(3)))
         self.plant = Plant(fleet, state, dt, cfg.substeps)
+        if b != 1 and (latency_frames or drop_rate or jitter):
+            raise ValueError('the radio link (latency_frames, drop_rate, jitter) is '
+                             'modelled for one scenario (B = 1)')
         self.sensor = Sensor(v['seed'], seeds, n, v['mocap.position_noise'],
                              v['mocap.yaw_noise'], dt, latency_frames, drop_rate, jitter)
         self.differentiate = v['velocity.source'] == 'differentiate'
@@ -495,6 +504,8 @@ class Loop:
     def run(self, ctrl=None):
         """The whole run with ``ctrl`` (default: :meth:`controller`); returns it."""
         ctrl = ctrl or self.controller()
+        if self.sensor.delivers:
+            return self._run_link(ctrl)
         estimator = self.estimator()
         dt, steps = self.dt, self.steps
         u = (np.zeros((self.b, self.n)),) * 2
@@ -508,6 +519,40 @@ class Loop:
                     mv, mw = meas[:, dyn.V], meas[:, dyn.W]
                 if k < steps:
                     out = ctrl.step(t, mx, my, mth, mv, mw, dt)
+                    cmd, u = self.actuator.command(ctrl, out.u_s, out.u_r, self.diverged)
+                self._record_control(ctrl, *u)
+                if k == steps:
+                    break
+                self.advance(cmd)
+        return ctrl
+
+    def _run_link(self, ctrl):
+        """:meth:`run` over the radio link (``latency_frames``, ``drop_rate``; one scenario),
+        as the simulator node runs in lock-step with the controller node: frame k is
+        audited and measured on time, then delivered (:meth:`Sensor.deliver`: frame
+        k - latency, or none); the controller steps only on a delivered frame, at that
+        frame's time (t from the first frame it received, as the node's stamps; the velocity
+        estimate over the time between the frames it received), and the plant holds the
+        last command while none arrives (zero before the first). The simulator's
+        ``cmd_timeout`` brake is not modelled: it needs 12 frames in a row without a command
+        at 240 Hz (0.05 s)."""
+        estimator = self.estimator()
+        dt, steps = self.dt, self.steps
+        u = cmd = (np.zeros((self.b, self.n)),) * 2
+        first = last = None
+        with np.errstate(all='ignore'):
+            for k in range(steps + 1):
+                mx, my, mth, meas = self.measure(ctrl.state.theta_hat)
+                got = self.sensor.deliver((k, mx, my, mth, meas[:, dyn.V].copy(),
+                                           meas[:, dyn.W].copy()))
+                if got is not None and k < steps:
+                    j, mx, my, mth, mv, mw = got
+                    first = j if first is None else first
+                    if estimator is not None:
+                        mv, mw = estimator.update(mx, my, mth,
+                                                  0.0 if last is None else (j - last) * dt)
+                    last = j
+                    out = ctrl.step((j - first) * dt, mx, my, mth, mv, mw, dt)
                     cmd, u = self.actuator.command(ctrl, out.u_s, out.u_r, self.diverged)
                 self._record_control(ctrl, *u)
                 if k == steps:

@@ -22,7 +22,8 @@ __all__ = ['SimResult', 'simulate', 'simulate_batch', 'simulate_velocity_batch',
 
 def simulate_batch(cfg: Config, scheme: str | None = None, uncertainties=None, seeds=None,
                    duration: float | None = None, record: bool = True,
-                   impl: str = 'auto', actuator: str = 'torque') -> SimResult:
+                   impl: str = 'auto', actuator: str = 'torque', latency_frames: int = 0,
+                   drop_rate: float = 0.0, jitter: float = 0.0) -> SimResult:
     """Simulate B = len(seeds) scenarios of one scheme (uncertainty per scenario).
 
     ``record=False`` keeps no time series (``series`` is empty; the summaries are complete),
@@ -30,9 +31,12 @@ def simulate_batch(cfg: Config, scheme: str | None = None, uncertainties=None, s
     :func:`~pbc_formation.core.controllers.make_controller` (one scenario of a small fleet:
     the scalar controller). ``actuator``: ``'torque'`` (the drivers' wheel-torque
     saturation) or ``'velocity'`` (:func:`simulate_velocity_batch`). ``meta['plant']`` names
-    the plant kernel (:data:`~pbc_formation.core.dynamics.PLANT_KERNEL`).
+    the plant kernel (:data:`~pbc_formation.core.dynamics.PLANT_KERNEL`). The radio link
+    (one scenario): ``latency_frames``, ``drop_rate``, ``jitter`` [s] of the mocap frames
+    (:class:`~pbc_formation.core.loop.Sensor`, :meth:`~pbc_formation.core.loop.Loop.run`).
     """
-    loop = Loop(cfg, scheme, uncertainties, seeds, duration, record, impl, actuator)
+    loop = Loop(cfg, scheme, uncertainties, seeds, duration, record, impl, actuator,
+                latency_frames, drop_rate, jitter)
     wall0 = time.perf_counter()
     ctrl = loop.run()
     return loop.result(ctrl, time.perf_counter() - wall0)
@@ -55,8 +59,11 @@ def simulate_velocity_batch(cfg, scheme: str | None = None, uncertainties=None, 
 
 
 def simulate(cfg: Config, scheme: str | None = None, uncertainty: float | None = None,
-             seed: int | None = None, duration: float | None = None) -> SimResult:
-    """One scenario (batch of one)."""
+             seed: int | None = None, duration: float | None = None, latency_frames: int = 0,
+             drop_rate: float = 0.0, jitter: float = 0.0) -> SimResult:
+    """One scenario (batch of one); ``latency_frames``, ``drop_rate``, ``jitter`` [s]: the
+    radio link of the mocap frames (:func:`simulate_batch`)."""
     u = cfg.values['uncertainty'] if uncertainty is None else uncertainty
     s = cfg.values['seed'] if seed is None else seed
-    return simulate_batch(cfg, scheme, [u], [s], duration)
+    return simulate_batch(cfg, scheme, [u], [s], duration, latency_frames=latency_frames,
+                          drop_rate=drop_rate, jitter=jitter)
