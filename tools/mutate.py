@@ -107,6 +107,10 @@ MUTATIONS = [
        'u_r = 0.0 * (v * w) * (st.theta_hat + self._sliding_r(v, w)) - gn.k_d * w '),
     _m('decoupling term dropped (scalar PBSC)', 'controllers/scalar.py',
        'cross = [(vi * wi) * q for', 'cross = [0.0 * (vi * wi) * q for'),
+    _m('wheel friction sign', 'dynamics.py',
+       'return -b_w * f_s, -b_w * f_r', 'return b_w * f_s, b_w * f_r'),
+    _m('wheel friction work left out of the audit', 'energy.py',
+       'self.residual = self.residual + self.friction', 'self.residual = self.residual'),
 ]
 
 # the core tests, the benchmark left out (timing, not behaviour)

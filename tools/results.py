@@ -121,7 +121,8 @@ def simulation_table(rows) -> str:
 
 
 # each lab disturbance of the experiment model switched off alone (overrides of the file),
-# and the start: the earlier model's poses drawn in the box instead of the marked ones
+# the start: the earlier model's poses drawn in the box instead of the marked ones, and the
+# plant's wheel friction switched on
 DISTURBANCES = [
     ('all (the lab model)', {}),
     ('no mocap noise', {'mocap.position_noise': 0.0, 'mocap.yaw_noise': 0.0}),
@@ -130,6 +131,9 @@ DISTURBANCES = [
     ('RPBSC sliding: the literal sgn (not the equivalent control)', {'robust.sliding': 'sgn'}),
     ('the 3 m box start (poses drawn per seed, not the marked ones)',
      {'initial_x': None, 'initial_y': None, 'initial_yaw': None, 'initial_jitter': None}),
+    # switched on: viscous wheel friction (chosen, not measured: a 51:1 gearbox behind a
+    # motor of 1e-6 N m s/rad gives G^2 b_m = 2.6e-3 at the wheel)
+    ('viscous wheel friction 2e-3 N m s/rad per wheel', {'wheel_friction': 0.002}),
 ]
 
 # the radio link between the mocap and the controller switched on (the lab model otherwise):
@@ -221,17 +225,17 @@ def main(argv=None) -> int:
     ap.add_argument('--seeds', default='0-9')
     ap.add_argument('--jobs', type=int, default=2)
     ap.add_argument('--config', help='another configuration for the section')
-    ap.add_argument('--only-radio', action='store_true',
-                    help='disturbances: the radio-link rows only')
+    ap.add_argument('--only', default='',
+                    help='disturbances: only the rows whose name contains this text')
     args = ap.parse_args(argv)
     seeds = parse_seeds(args.seeds)
     if args.section == 'disturbances':
         results = []
-        for name, ov in () if args.only_radio else DISTURBANCES:
+        for name, ov in (d for d in DISTURBANCES if args.only in d[0]):
             # None removes a value: the sweep's overrides only replace, so load it here
             rows, _ = run_disturbance(ov, seeds, args.jobs)
             results.append((name, rows))
-        for name, faults in RADIO:
+        for name, faults in (d for d in RADIO if args.only in d[0]):
             results.append((name, run_link(faults, seeds, args.jobs)))
         print(f'### disturbances (U = {HIGH:g}, seeds {args.seeds})\n')
         print(disturbance_table(results))

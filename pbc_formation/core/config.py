@@ -145,6 +145,9 @@ PARAMETERS = {p.name: p for p in [
        'value', '', 0, lo_open=True, read_only=True),
     _p('wheel_torque_limit', 'float', None, 'max |torque| per wheel at the wheel shaft; '
        'both wheels are scaled together (absent: no limit)', 'N m', 0, lo_open=True),
+    _p('wheel_friction', 'float', 0.0, 'viscous friction of every wheel (bearings, gearbox): '
+       'tau = -wheel_friction * wheel speed, in the plant (simulate and the simulator; '
+       'torque drivers only; 0: none)', 'N m s/rad', 0.0, 1.0),
     _p('estimated_mass', 'float_list', None, 'nominal mass m_hat (overrides uncertainty)',
        'kg', 0, lo_open=True),
     _p('estimated_inertia', 'float_list', None, 'nominal inertia I_hat (overrides '
@@ -786,6 +789,9 @@ class Config:
         if v['plant_rate'] < v['control_rate']:
             raise ConfigError('plant_rate', v['plant_rate'],
                               f">= control_rate ({v['control_rate']:g} Hz)")
+        if v['wheel_friction'] > 0 and v['driver.output'] == 'velocity':
+            raise ConfigError('wheel_friction', v['wheel_friction'],
+                              '0 with driver.output velocity (modelled for torque drivers)')
         for name in ('initial_x', 'initial_y', 'initial_yaw'):
             if name in v:
                 as_robot_array(name, v[name], n)

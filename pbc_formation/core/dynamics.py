@@ -5,6 +5,12 @@ State layout (explicit, batched): an array ``X`` of shape (..., 6, N) with rows
 [rad/s] and the dissipation quadrature ``z`` with z' = v^2 [m^2/s] (used by the energy audit).
 Inputs: ``u_s`` [N] and ``u_r`` [N m], shape (..., N), held constant over a step
 (zero-order hold). Parameters: :class:`~pbc_formation.core.params.Fleet` (true values).
+Optional viscous wheel friction ``friction = (b_w, r_w, c)``: each wheel feels
+tau_f = -b_w omega at its speed omega_{L,R} = (v -+ c w) / r_w, mapped to the body by the
+actuator's wheel map (:func:`~pbc_formation.core.drive.body_wrench`) and added to the held
+inputs at every RK4 stage (state dependent: the ODE, not a held torque); on the s-side it is
+u_s,f = -(2 b_w / r_w^2) v, so its work is (2 b_w / r_w^2) z (the audit's friction term).
+The C kernel has no friction: with friction :func:`integrate_hold` runs the reference.
 
 Reduced dynamics per robot (docs/theory.md)::
 
@@ -29,6 +35,8 @@ import os
 
 import numpy as np
 
+from pbc_formation.core import drive
+
 try:
     from pbc_formation.core import _plant
 except ImportError:     # not built (no compiler): the numpy integrator
@@ -40,9 +48,9 @@ if _wanted not in PLANT_KERNELS:
                      f'allowed: {", ".join(PLANT_KERNELS)}')
 
 __all__ = ['X', 'Y', 'TH', 'V', 'W', 'Z', 'NSTATE', 'PLANT_KERNEL', 'PLANT_KERNELS',
-           'make_state', 'cos_sin', 'reduced_rhs', 'rk4_step', 'integrate_hold',
-           'integrate_hold_numpy', 'integrate_hold_c', 'full_matrices', 'kinetic_energy',
-           'quaternion_yaw']
+           'make_state', 'cos_sin', 'friction_wrench', 'reduced_rhs', 'rk4_step',
+           'integrate_hold', 'integrate_hold_numpy', 'integrate_hold_c', 'full_matrices',
+           'kinetic_energy', 'quaternion_yaw']
 
 X, Y, TH, V, W, Z = range(6)
 NSTATE = 6
@@ -80,15 +88,28 @@ def make_state(x, y, th, v=None, w=None) -> np.ndarray:
     return np.stack([x, y, th, v, w, zeros], axis=-2)
 
 
+def friction_wrench(v, w, friction):
+    """(u_s, u_r) of the viscous wheel friction ``friction = (b_w, r_w, c)`` at the body
+    velocity (v, w): tau = -b_w omega per wheel through the wheel map (module docstring)."""
+    b_w, radius, half_track = friction
+    om_l, om_r = drive.wheel_speeds(v, w, radius, half_track)
+    f_s, f_r = drive.body_wrench(om_l, om_r, radius, half_track)
+    return -b_w * f_s, -b_w * f_r
+
+
 def reduced_rhs(state: np.ndarray, u_s: np.ndarray, u_r: np.ndarray, mass: np.ndarray,
-                inertia: np.ndarray, theta: np.ndarray) -> np.ndarray:
+                inertia: np.ndarray, theta: np.ndarray, friction=None) -> np.ndarray:
     """Time derivative of ``state`` (..., 6, N) under inputs ``u_s``, ``u_r`` (..., N).
 
-    ``theta`` is the true Theta = m d [kg m]. Pure function.
+    ``theta`` is the true Theta = m d [kg m]; ``friction``: (b_w, r_w, c) of the viscous
+    wheel friction (None: none). Pure function.
     """
     th = state[..., TH, :]
     v = state[..., V, :]
     w = state[..., W, :]
+    if friction is not None:
+        f_s, f_r = friction_wrench(v, w, friction)
+        u_s, u_r = u_s + f_s, u_r + f_r
     out = np.empty_like(state)
     out[..., X, :] = v * np.cos(th)
     out[..., Y, :] = v * np.sin(th)
@@ -99,22 +120,26 @@ def reduced_rhs(state: np.ndarray, u_s: np.ndarray, u_r: np.ndarray, mass: np.nd
     return out
 
 
-def rk4_step(state, u_s, u_r, dt, mass, inertia, theta):
+def rk4_step(state, u_s, u_r, dt, mass, inertia, theta, friction=None):
     """One classical Runge-Kutta step of length ``dt`` [s] with inputs held."""
-    k1 = reduced_rhs(state, u_s, u_r, mass, inertia, theta)
-    k2 = reduced_rhs(state + 0.5 * dt * k1, u_s, u_r, mass, inertia, theta)
-    k3 = reduced_rhs(state + 0.5 * dt * k2, u_s, u_r, mass, inertia, theta)
-    k4 = reduced_rhs(state + dt * k3, u_s, u_r, mass, inertia, theta)
+    k1 = reduced_rhs(state, u_s, u_r, mass, inertia, theta, friction)
+    k2 = reduced_rhs(state + 0.5 * dt * k1, u_s, u_r, mass, inertia, theta, friction)
+    k3 = reduced_rhs(state + 0.5 * dt * k2, u_s, u_r, mass, inertia, theta, friction)
+    k4 = reduced_rhs(state + dt * k3, u_s, u_r, mass, inertia, theta, friction)
     return state + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
 
 
-def integrate_hold(state, u_s, u_r, period, substeps, mass, inertia, theta):
+def integrate_hold(state, u_s, u_r, period, substeps, mass, inertia, theta, friction=None):
     """Advance ``state`` (..., 6, N) by one control ``period`` [s] in ``substeps`` RK4 steps
     with the inputs ``u_s``, ``u_r`` (..., N) held (ZOH); returns the new state.
 
     The C kernel (:func:`integrate_hold_c`) when it is built, else
-    :func:`integrate_hold_numpy` (see :data:`PLANT_KERNEL`).
+    :func:`integrate_hold_numpy` (see :data:`PLANT_KERNEL`); with wheel ``friction``
+    (:func:`reduced_rhs`) always the numpy reference.
     """
+    if friction is not None:
+        return integrate_hold_numpy(state, u_s, u_r, period, substeps, mass, inertia, theta,
+                                    friction)
     if PLANT_KERNEL == 'numpy' or _plant is None:
         return integrate_hold_numpy(state, u_s, u_r, period, substeps, mass, inertia, theta)
     return integrate_hold_c(state, u_s, u_r, period, substeps, mass, inertia, theta)
@@ -157,12 +182,13 @@ def integrate_hold_c(state, u_s, u_r, period, substeps, mass, inertia, theta, ou
     return out
 
 
-def integrate_hold_numpy(state, u_s, u_r, period, substeps, mass, inertia, theta):
+def integrate_hold_numpy(state, u_s, u_r, period, substeps, mass, inertia, theta,
+                         friction=None):
     """:func:`integrate_hold` on numpy arrays: ``substeps`` :func:`rk4_step` calls (the
     reference the C kernel is tested against, and the fallback)."""
     h = period / substeps
     for _ in range(substeps):
-        state = rk4_step(state, u_s, u_r, h, mass, inertia, theta)
+        state = rk4_step(state, u_s, u_r, h, mass, inertia, theta, friction)
     return np.array(state, dtype=float)
 
 

@@ -136,18 +136,29 @@ def _opt(q):
 
 class Plant:
     """The robots with the true parameters: state (B, 6, N) (rows of
-    :mod:`~pbc_formation.core.dynamics`), held inputs (u_s, u_r) (B, N) over one period."""
+    :mod:`~pbc_formation.core.dynamics`), held inputs (u_s, u_r) (B, N) over one period;
+    ``wheel_friction`` b_w [N m s/rad] (0: none): viscous friction of every wheel inside
+    the RK4 stages (:func:`~pbc_formation.core.dynamics.reduced_rhs`; the numpy reference
+    then, the C kernel has none), its work on the s-dynamics ``work`` * dz per robot."""
 
-    def __init__(self, fleet, state, period: float, substeps: int):
+    def __init__(self, fleet, state, period: float, substeps: int, wheel_friction=0.0):
         self.fleet = fleet
         self.state = state
         self.period = period
         self.substeps = substeps
         self.params = (fleet.mass, fleet.inertia, fleet.theta)
+        self.friction = None
+        self.kernel = dyn.PLANT_KERNEL
+        if wheel_friction:
+            b_w, r_w = float(wheel_friction), np.asarray(fleet.wheel_radius, float)
+            self.friction = (b_w, r_w, np.asarray(fleet.half_track, float))
+            self.work = 2.0 * b_w / (r_w * r_w)     # u_s,f v = -(2 b_w / r_w^2) v^2
+            self.kernel = 'numpy'
 
     def hold(self, state, u_s, u_r):
         """``state`` after one control period with (u_s, u_r) held."""
-        return dyn.integrate_hold(state, u_s, u_r, self.period, self.substeps, *self.params)
+        return dyn.integrate_hold(state, u_s, u_r, self.period, self.substeps, *self.params,
+                                  self.friction)
 
 
 class Sensor:
@@ -296,7 +307,7 @@ class Loop:
         self.k_mean = mean_error_first(self.duration, dt)
         poses = [cfg.initial_poses(s) for s in seeds]
         state = dyn.make_state(*(np.stack([p[j] for p in poses]) for j in range(3)))
-        self.plant = Plant(fleet, state, dt, cfg.substeps)
+        self.plant = Plant(fleet, state, dt, cfg.substeps, v['wheel_friction'])
         if b != 1 and (latency_frames or drop_rate or jitter):
             raise ValueError('the radio link (latency_frames, drop_rate, jitter) is '
                              'modelled for one scenario (B = 1)')
@@ -306,6 +317,9 @@ class Loop:
         self.filter = (v['velocity.filter_hz'], v['velocity.window'])
         limit = v.get('wheel_torque_limit')
         self.velocity_base = (actuator or v['driver.output']) == 'velocity'
+        if self.velocity_base and self.plant.friction is not None:
+            raise ConfigError('wheel_friction', v['wheel_friction'],
+                              '0 with the velocity base (modelled for torque drivers)')
         if self.velocity_base:
             integ = NominalIntegrator(self.mass_hat, self.inertia_hat, self.theta_hat0.copy(),
                                       fleet.wheel_radius, fleet.half_track,
@@ -322,7 +336,8 @@ class Loop:
         self.prev_state = state.copy()
         self.z_prev = state[:, dyn.Z]
         # one scenario of a small fleet: the audit on Python floats (the scalar controllers' rule)
-        self.floats = b == 1 and n <= SCALAR_MAX_ROBOTS and impl != 'vector'
+        self.floats = b == 1 and n <= SCALAR_MAX_ROBOTS and impl != 'vector' and \
+            self.plant.friction is None     # the float audit has no friction term
         self._z_list = state[0, dyn.Z].tolist()
         self._lists = (np.broadcast_to(fleet.mass, (n,)).tolist(),
                        np.broadcast_to(fleet.theta, (n,)).tolist(), self.form.ox.tolist(),
@@ -387,7 +402,9 @@ class Loop:
         x, y = st[:, dyn.X], st[:, dyn.Y]
         self.kappa, self.phi, self.val = kappa, phi, val = self._energy(st, theta_hat)
         z = st[:, dyn.Z]
-        self.ledger.update(val, sum_robots(z - self.z_prev), self.b_s)
+        dz = z - self.z_prev
+        work = None if self.plant.friction is None else sum_robots(self.plant.work * dz)
+        self.ledger.update(val, sum_robots(dz), self.b_s, work)
         self.z_prev = z
         hit = (phi <= self.gains.phi_stop) & np.isnan(self.t_conv)
         if hit.any():
@@ -584,7 +601,8 @@ class Loop:
                            else math.nan,
                            'dissipated': float(led.dissipated[i]),
                            'residual': float(led.residual[i]),
-                           'max_leak': float(max(led.max_leak[i], 0.0))},
+                           'max_leak': float(max(led.max_leak[i], 0.0)),
+                           'friction': float(led.friction[i])},
                 'diverged': bool(self.diverged[i]), 't_diverged': _opt(self.t_div[i]),
                 **self.actuator.summary(i, self.steps, self.plant.substeps),
                 'wall_s': wall / self.b,
@@ -600,7 +618,7 @@ class Loop:
             summaries=self.summaries(facts, wall), wall_s=wall,
             meta={'robots': list(self.fleet.names), 'control_rate': self.rate,
                   'substeps': self.plant.substeps, 'k_s': self.k_s,
-                  'phi_stop': self.gains.phi_stop, 'plant': dyn.PLANT_KERNEL,
+                  'phi_stop': self.gains.phi_stop, 'plant': self.plant.kernel,
                   **self.meta_extra})
 
 
