@@ -122,7 +122,8 @@ DESELECT = ()
 # run first (pytest -x stops at the first failure): the files that pin the laws and run in
 # seconds; the closed-loop tables last
 FIRST = ('test_core_supervisor.py', 'test_core_controllers.py', 'test_core_formation.py',
-         'test_core_dynamics.py', 'test_core_plant_kernel.py', 'test_core_scalar.py')
+         'test_core_dynamics.py', 'test_core_friction.py', 'test_core_plant_kernel.py',
+         'test_core_scalar.py')
 LAST = ('test_core_thesis.py', 'test_core_experiment.py')
 
 
