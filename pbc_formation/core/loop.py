@@ -7,10 +7,11 @@ Blocks, batched over a leading scenario axis B (robots N last), built once from 
 * :class:`Plant`: the true fleet and the zero-order hold over ``substeps`` RK4 steps
   (:func:`~pbc_formation.core.dynamics.integrate_hold`: the C kernel or the numpy reference).
 * :class:`Sensor`: the mocap. Gaussian pose noise from one generator per scenario
-  (:class:`~pbc_formation.core.estimation.PoseNoise`); for the simulator node also
-  ``jitter`` (frame k shows the plant at t_k - j_k, j_k uniform in [0, jitter), seeded,
-  linear interpolation between the states at the frame boundaries, nominal stamp kept),
-  ``drop_rate`` (seeded) and a latency of ``latency_frames``.
+  (:class:`~pbc_formation.core.estimation.PoseNoise`); for one scenario (the simulator
+  node, ``simulate``) also the radio link: ``jitter`` (frame k shows the plant at
+  t_k - j_k, j_k uniform in [0, jitter), seeded, linear interpolation between the states
+  at the frame boundaries, nominal stamp kept), ``drop_rate`` (seeded) and a latency of
+  ``latency_frames`` (:meth:`Loop.run`: the controller steps on the frames delivered).
 * :class:`TorqueActuator`: the drivers' wheel-torque saturation (``wheel_torque_limit``,
   ratio kept) and their brake (a wheel-speed loop to rest, ``brake_damping``); or
   :class:`~pbc_formation.core.velocity_base.VelocityActuator`: the driver's nominal
@@ -135,18 +136,29 @@ def _opt(q):
 
 class Plant:
     """The robots with the true parameters: state (B, 6, N) (rows of
-    :mod:`~pbc_formation.core.dynamics`), held inputs (u_s, u_r) (B, N) over one period."""
+    :mod:`~pbc_formation.core.dynamics`), held inputs (u_s, u_r) (B, N) over one period;
+    ``wheel_friction`` b_w [N m s/rad] (0: none): viscous friction of every wheel inside
+    the RK4 stages (:func:`~pbc_formation.core.dynamics.reduced_rhs`; the numpy reference
+    then, the C kernel has none), its work on the s-dynamics ``work`` * dz per robot."""
 
-    def __init__(self, fleet, state, period: float, substeps: int):
+    def __init__(self, fleet, state, period: float, substeps: int, wheel_friction=0.0):
         self.fleet = fleet
         self.state = state
         self.period = period
         self.substeps = substeps
         self.params = (fleet.mass, fleet.inertia, fleet.theta)
+        self.friction = None
+        self.kernel = dyn.PLANT_KERNEL
+        if wheel_friction:
+            b_w, r_w = float(wheel_friction), np.asarray(fleet.wheel_radius, float)
+            self.friction = (b_w, r_w, np.asarray(fleet.half_track, float))
+            self.work = 2.0 * b_w / (r_w * r_w)     # u_s,f v = -(2 b_w / r_w^2) v^2
+            self.kernel = 'numpy'
 
     def hold(self, state, u_s, u_r):
         """``state`` after one control period with (u_s, u_r) held."""
-        return dyn.integrate_hold(state, u_s, u_r, self.period, self.substeps, *self.params)
+        return dyn.integrate_hold(state, u_s, u_r, self.period, self.substeps, *self.params,
+                                  self.friction)
 
 
 class Sensor:
@@ -168,6 +180,11 @@ class Sensor:
         self._jitter_rng = np.random.default_rng([seed, 15485863])
         self._queue = collections.deque()
         self.dropped = 0
+
+    @property
+    def delivers(self) -> bool:
+        """True when frames go over the radio link (latency or drops): :meth:`deliver`."""
+        return self.latency_frames > 0 or self.drop_rate > 0
 
     @property
     def noise_std(self) -> tuple:
@@ -290,13 +307,19 @@ class Loop:
         self.k_mean = mean_error_first(self.duration, dt)
         poses = [cfg.initial_poses(s) for s in seeds]
         state = dyn.make_state(*(np.stack([p[j] for p in poses]) for j in range(3)))
-        self.plant = Plant(fleet, state, dt, cfg.substeps)
+        self.plant = Plant(fleet, state, dt, cfg.substeps, v['wheel_friction'])
+        if b != 1 and (latency_frames or drop_rate or jitter):
+            raise ValueError('the radio link (latency_frames, drop_rate, jitter) is '
+                             'modelled for one scenario (B = 1)')
         self.sensor = Sensor(v['seed'], seeds, n, v['mocap.position_noise'],
                              v['mocap.yaw_noise'], dt, latency_frames, drop_rate, jitter)
         self.differentiate = v['velocity.source'] == 'differentiate'
         self.filter = (v['velocity.filter_hz'], v['velocity.window'])
         limit = v.get('wheel_torque_limit')
         self.velocity_base = (actuator or v['driver.output']) == 'velocity'
+        if self.velocity_base and self.plant.friction is not None:
+            raise ConfigError('wheel_friction', v['wheel_friction'],
+                              '0 with the velocity base (modelled for torque drivers)')
         if self.velocity_base:
             integ = NominalIntegrator(self.mass_hat, self.inertia_hat, self.theta_hat0.copy(),
                                       fleet.wheel_radius, fleet.half_track,
@@ -313,7 +336,8 @@ class Loop:
         self.prev_state = state.copy()
         self.z_prev = state[:, dyn.Z]
         # one scenario of a small fleet: the audit on Python floats (the scalar controllers' rule)
-        self.floats = b == 1 and n <= SCALAR_MAX_ROBOTS and impl != 'vector'
+        self.floats = b == 1 and n <= SCALAR_MAX_ROBOTS and impl != 'vector' and \
+            self.plant.friction is None     # the float audit has no friction term
         self._z_list = state[0, dyn.Z].tolist()
         self._lists = (np.broadcast_to(fleet.mass, (n,)).tolist(),
                        np.broadcast_to(fleet.theta, (n,)).tolist(), self.form.ox.tolist(),
@@ -378,7 +402,9 @@ class Loop:
         x, y = st[:, dyn.X], st[:, dyn.Y]
         self.kappa, self.phi, self.val = kappa, phi, val = self._energy(st, theta_hat)
         z = st[:, dyn.Z]
-        self.ledger.update(val, sum_robots(z - self.z_prev), self.b_s)
+        dz = z - self.z_prev
+        work = None if self.plant.friction is None else sum_robots(self.plant.work * dz)
+        self.ledger.update(val, sum_robots(dz), self.b_s, work)
         self.z_prev = z
         hit = (phi <= self.gains.phi_stop) & np.isnan(self.t_conv)
         if hit.any():
@@ -495,6 +521,8 @@ class Loop:
     def run(self, ctrl=None):
         """The whole run with ``ctrl`` (default: :meth:`controller`); returns it."""
         ctrl = ctrl or self.controller()
+        if self.sensor.delivers:
+            return self._run_link(ctrl)
         estimator = self.estimator()
         dt, steps = self.dt, self.steps
         u = (np.zeros((self.b, self.n)),) * 2
@@ -508,6 +536,40 @@ class Loop:
                     mv, mw = meas[:, dyn.V], meas[:, dyn.W]
                 if k < steps:
                     out = ctrl.step(t, mx, my, mth, mv, mw, dt)
+                    cmd, u = self.actuator.command(ctrl, out.u_s, out.u_r, self.diverged)
+                self._record_control(ctrl, *u)
+                if k == steps:
+                    break
+                self.advance(cmd)
+        return ctrl
+
+    def _run_link(self, ctrl):
+        """:meth:`run` over the radio link (``latency_frames``, ``drop_rate``; one scenario),
+        as the simulator node runs in lock-step with the controller node: frame k is
+        audited and measured on time, then delivered (:meth:`Sensor.deliver`: frame
+        k - latency, or none); the controller steps only on a delivered frame, at that
+        frame's time (t from the first frame it received, as the node's stamps; the velocity
+        estimate over the time between the frames it received), and the plant holds the
+        last command while none arrives (zero before the first). The simulator's
+        ``cmd_timeout`` brake is not modelled: it needs 12 frames in a row without a command
+        at 240 Hz (0.05 s)."""
+        estimator = self.estimator()
+        dt, steps = self.dt, self.steps
+        u = cmd = (np.zeros((self.b, self.n)),) * 2
+        first = last = None
+        with np.errstate(all='ignore'):
+            for k in range(steps + 1):
+                mx, my, mth, meas = self.measure(ctrl.state.theta_hat)
+                got = self.sensor.deliver((k, mx, my, mth, meas[:, dyn.V].copy(),
+                                           meas[:, dyn.W].copy()))
+                if got is not None and k < steps:
+                    j, mx, my, mth, mv, mw = got
+                    first = j if first is None else first
+                    if estimator is not None:
+                        mv, mw = estimator.update(mx, my, mth,
+                                                  0.0 if last is None else (j - last) * dt)
+                    last = j
+                    out = ctrl.step((j - first) * dt, mx, my, mth, mv, mw, dt)
                     cmd, u = self.actuator.command(ctrl, out.u_s, out.u_r, self.diverged)
                 self._record_control(ctrl, *u)
                 if k == steps:
@@ -539,7 +601,8 @@ class Loop:
                            else math.nan,
                            'dissipated': float(led.dissipated[i]),
                            'residual': float(led.residual[i]),
-                           'max_leak': float(max(led.max_leak[i], 0.0))},
+                           'max_leak': float(max(led.max_leak[i], 0.0)),
+                           'friction': float(led.friction[i])},
                 'diverged': bool(self.diverged[i]), 't_diverged': _opt(self.t_div[i]),
                 **self.actuator.summary(i, self.steps, self.plant.substeps),
                 'wall_s': wall / self.b,
@@ -555,7 +618,7 @@ class Loop:
             summaries=self.summaries(facts, wall), wall_s=wall,
             meta={'robots': list(self.fleet.names), 'control_rate': self.rate,
                   'substeps': self.plant.substeps, 'k_s': self.k_s,
-                  'phi_stop': self.gains.phi_stop, 'plant': dyn.PLANT_KERNEL,
+                  'phi_stop': self.gains.phi_stop, 'plant': self.plant.kernel,
                   **self.meta_extra})
 
 
