@@ -266,8 +266,13 @@ def _add_tune(sub) -> None:
     p.add_argument('--seeds', default='0-49', help="search seeds, e.g. '0-49'")
     p.add_argument('--holdout-seeds', metavar='SEEDS',
                    help='seeds of the report (default: as many seeds above --seeds)')
-    p.add_argument('--trials', type=int, required=True, metavar='N',
-                   help='complete trials of the study (a rerun continues up to N)')
+    p.add_argument('--trials', type=int, metavar='N',
+                   help='complete trials of the study (a rerun continues up to N; '
+                   'default: as many as --budget allows)')
+    p.add_argument('--budget', type=finite_argument('--budget', 0.0, 86400.0),
+                   default=tune.DEFAULT_BUDGET, metavar='S',
+                   help='wall-clock seconds for the whole command, search and held-out '
+                   'runs (default: %(default)g, within 10 minutes; 0: none, needs --trials)')
     p.add_argument('--duration', type=_duration(), metavar='S',
                    help='simulated time of each run [s] (default: the file\'s)')
     p.add_argument('--storage', metavar='URL',
