@@ -35,7 +35,8 @@ from pbc_formation.core.errors import ConfigError
 from pbc_formation.sweep import connect, parse_seeds, run_sweep
 
 __all__ = ['SEARCH_SPACE', 'PENALTY_FACTOR', 'parse_range', 'uncertainty_grid', 'bounds',
-           'robust_objective', 'run_scores', 'tune', 'write_tuned_yaml', 'command']
+           'robust_objective', 'run_scores', 'next_trial_fits', 'tune', 'write_tuned_yaml',
+           'command']
 
 # The gains searched per scheme: (parameter, how its range is given, lo, hi, log scale,
 # reason). 'factor': lo and hi multiply the file's value (the gains scale with the robots'
@@ -236,6 +237,14 @@ _FILE_LIMIT = object()
 BUDGET_MARGIN = 1.15
 
 
+def next_trial_fits(now: float, deadline: float, slowest: float, run_s: float,
+                    reserve_runs: int) -> bool:
+    """Whether one more trial (``slowest`` s, the slowest so far) and then ``reserve_runs``
+    runs (``run_s`` s each, measured) end before ``deadline``, both at
+    :data:`BUDGET_MARGIN` x their estimate."""
+    return now + BUDGET_MARGIN * (slowest + reserve_runs * run_s) <= deadline
+
+
 def tune(cfg, scheme, us, seeds, trials, storage, study_name, seed=None, duration=None,
          jobs=1, client=None, progress=None, limit=_FILE_LIMIT, deadline=None,
          reserve_runs=0) -> dict:
@@ -246,8 +255,8 @@ def tune(cfg, scheme, us, seeds, trials, storage, study_name, seed=None, duratio
     ``wheel_torque_limit``; None: no such failure). ``deadline`` (a :func:`time.monotonic`
     time, None: none): no trial is started that would not end before it with time left for
     ``reserve_runs`` more runs (the held-out evaluation), both estimated from this call's
-    trials (the slowest trial, the mean runs/s) x :data:`BUDGET_MARGIN`; it is also Optuna's
-    ``timeout``. At least one trial is run when the study has none."""
+    trials (the slowest trial; the runs/s of its largest sweeps) x :data:`BUDGET_MARGIN`;
+    it is also Optuna's ``timeout``. At least one trial is run when the study has none."""
     if trials is None and deadline is None:
         raise ValueError('tune: a number of trials or a deadline')
     duration = float(duration or cfg.values['duration'])
@@ -264,7 +273,8 @@ def tune(cfg, scheme, us, seeds, trials, storage, study_name, seed=None, duratio
         # the file's gains are the first trial: the search starts from what works
         base = {n: cfg.values[n] for n, lo, hi, _, _ in space if lo <= cfg.values[n] <= hi}
         study.enqueue_trial(base)
-    runs = {'n': 0, 't': 0.0, 'slowest': 0.0, 'stopped_by': 'trials', 'ran': 0}
+    runs = {'n': 0, 't': 0.0, 'slowest': 0.0, 'stopped_by': 'trials', 'ran': 0, 't0': 0.0,
+            'big_n': 0, 'big': [0, 0.0]}
 
     first = seeds[:max(1, len(seeds) // SCREEN_DIVISOR)]
     rest = seeds[len(first):]
@@ -273,15 +283,23 @@ def tune(cfg, scheme, us, seeds, trials, storage, study_name, seed=None, duratio
         t0 = time.perf_counter()
         rows, _ = run_sweep(cfg, [scheme], us, some, duration, jobs,
                             overrides=_with_dependents(cfg, scheme, params), client=client)
-        runs['t'] += time.perf_counter() - t0
+        wall = time.perf_counter() - t0
+        runs['t'] += wall
         runs['n'] += len(rows)
+        # the rate of the largest sweeps: the held-out sweeps are large, and a small sweep
+        # (a screening) runs slower per run (the batches are smaller, the pool's start costs)
+        if len(rows) > runs['big_n']:
+            runs['big_n'], runs['big'] = len(rows), [0, 0.0]
+        if len(rows) == runs['big_n']:
+            runs['big'][0] += len(rows)
+            runs['big'][1] += wall
         return rows
 
     def objective(trial):
+        runs['t0'] = time.perf_counter()
         params = {}
         for name, lo, hi, log, _ in space:
             params[name] = trial.suggest_float(name, lo, hi, log=log)
-        t0 = time.perf_counter()
         rows = sweep(params, first)
         value = robust_objective(rows, duration, limit)
         failed = bool(np.any(run_scores(rows, duration, limit) >= PENALTY_FACTOR * duration))
@@ -295,7 +313,6 @@ def tune(cfg, scheme, us, seeds, trials, storage, study_name, seed=None, duratio
         if rest and not screened:
             rows = rows + sweep(params, rest)
             value = robust_objective(rows, duration, limit)
-        runs['slowest'] = max(runs['slowest'], time.perf_counter() - t0)
         trial.set_user_attr('failures', _failures(rows, limit))
         trial.set_user_attr('runs', len(rows))
         return value
@@ -303,10 +320,12 @@ def tune(cfg, scheme, us, seeds, trials, storage, study_name, seed=None, duratio
     def out_of_time() -> bool:
         if deadline is None or not runs['n']:
             return False
-        need = BUDGET_MARGIN * (runs['slowest'] + reserve_runs * runs['t'] / runs['n'])
-        return time.monotonic() + need > deadline
+        return not next_trial_fits(time.monotonic(), deadline, runs['slowest'],
+                                   runs['big'][1] / runs['big'][0], reserve_runs)
 
     def report(study_, trial):
+        # the trial's whole time: sampling, its runs, the storage's commit
+        runs['slowest'] = max(runs['slowest'], time.perf_counter() - runs['t0'])
         runs['ran'] += 1
         if progress:
             progress(len(_complete(study_)), trials, study_.best_value,
