@@ -391,11 +391,13 @@ def _put(tree: dict, name: str, val) -> None:
     _put(tree[head], rest, val)
 
 
-def _holdout_table(rows_by, us, duration, limit) -> tuple:
-    """Markdown lines and per-(gains, U) numbers of the held-out comparison."""
+def _holdout_table(rows_by, us, duration, limit, file_limit=None) -> tuple:
+    """Markdown lines and per-(gains, U) numbers of the held-out comparison; ``file_limit``:
+    the file's wheel_torque_limit, whose violations are counted even when ``limit`` is None
+    (--allow-saturation)."""
     lines = ['| gains | U | runs | failed (div / not conv / over limit) | t_conv median [s] | '
-             't_conv p90 [s] | peak wheel torque asked, max [N m] |',
-             '|---|---|---|---|---|---|---|']
+             't_conv p90 [s] | peak wheel torque asked, max [N m] | runs asking more than '
+             'wheel_torque_limit |', '|---|---|---|---|---|---|---|---|']
     stats = {}
     for label, rows in rows_by.items():
         for u in list(us) + ['all']:
@@ -410,14 +412,18 @@ def _holdout_table(rows_by, us, duration, limit) -> tuple:
             peak = float(max(peaks)) if peaks else None
             stats[(label, u)] = {'runs': len(rs), **f, 'p90': p90, 'median': med,
                                  'failed': int(np.sum(sc >= PENALTY_FACTOR * duration)),
-                                 'peak_torque_nm': peak}
+                                 'peak_torque_nm': peak,
+                                 'asked_over_limit': None if file_limit is None else
+                                 _failures(rs, file_limit)['over_torque_limit']}
             p90_txt = f'{p90:.2f}' if stats[(label, u)]['failed'] * 10 < len(rs) else \
                 f'{p90:.2f} (penalty)'
             lines.append(f"| {label} | {u if u == 'all' else format(u, '+.2f')} | {len(rs)} "
                          f"| {stats[(label, u)]['failed']} ({f['diverged']} / "
                          f"{f['not_converged']} / {f['over_torque_limit']}) | "
                          f"{'-' if med is None else format(med, '.2f')} | {p90_txt} | "
-                         f"{'-' if peak is None else format(peak, '.2f')} |")
+                         f"{'-' if peak is None else format(peak, '.2f')} | "
+                         f"{'-' if file_limit is None else stats[(label, u)]['asked_over_limit']}"
+                         ' |')
     return lines, stats
 
 
@@ -524,7 +530,8 @@ def command(args) -> int:
             'fraction). Report: ' + out.with_suffix('.report.md').name)
     write_tuned_yaml(args.config, out, args.scheme, res['params'], note)
     load_config(out)            # what simulate, run and the nodes will read
-    lines, stats = _holdout_table(rows_by, us, duration, limit)
+    lines, stats = _holdout_table(rows_by, us, duration, limit,
+                                  cfg.values.get('wheel_torque_limit'))
     png = out.with_suffix('.report.png')
     _plot(stats, us, labels, png)
     md = out.with_suffix('.report.md')

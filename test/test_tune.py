@@ -2,6 +2,7 @@
 the tuned file read by simulate, the report, bad input."""
 
 import json
+import math
 import subprocess
 import sys
 import time
@@ -120,14 +121,16 @@ def test_budget_stops_the_search_in_time_for_the_held_out_runs(tmp_path):
     trial_s = res['run_s']
     res = tune(trials=None, deadline=time.monotonic() - 1.0, **common)
     assert res['ran_now'] == 0 and res['trials'] == 1 and res['stopped_by'] == 'budget'
-    # room for ~8 trials (the first of this call is measured, then each next is planned);
-    # 40 is the cap a broken budget would run into
-    span = max(2.0, 8 * trial_s)
+    # a deadline with room for ~12 trials and a reserve of 40 % of it for the held-out
+    # runs: the search stops in time for the reserve (Optuna's timeout alone would run up to
+    # the deadline); 40 trials is the cap a broken budget would run into
+    span = max(2.0, 12 * (trial_s + 0.05))
+    reserve = math.ceil(0.4 * span / trial_s)      # a trial is one run
     t0 = time.monotonic()
-    res = tune(trials=40, deadline=t0 + span, reserve_runs=1, **common)
+    res = tune(trials=40, deadline=t0 + span, reserve_runs=reserve, **common)
     took = time.monotonic() - t0
     assert res['stopped_by'] == 'budget' and 2 <= res['ran_now'] < 39, res
-    assert took < span + 2 * trial_s, (took, span)
+    assert took < 0.8 * span, (took, span)
     with pytest.raises(ValueError):
         tune(trials=None, **dict(common, storage=f'sqlite:///{tmp_path / "c.db"}'))
 
@@ -173,6 +176,11 @@ def test_tune_cli_writes_a_file_simulate_runs_and_a_report(tmp_path):
     assert {k: v for k, v in cfg.values.items() if k not in res['params'] and k != 'scheme'} \
         == {k: v for k, v in src.items() if k not in res['params'] and k != 'scheme'}
     assert res['holdout']['file:all']['runs'] == 2     # seed 1, never searched
+    # the torque rule holds (no --allow-saturation): the asked-over-limit count is the
+    # failure count of that kind
+    for key in ('file:all', 'tuned:all'):
+        h = res['holdout'][key]
+        assert h['asked_over_limit'] == h['over_torque_limit'] and h['peak_torque_nm'] > 0
     md = Path(res['report']).read_text()
     assert '| tuned | all |' in md and '| file | +0.80 |' in md
     assert Path(res['plot']).stat().st_size > 10_000
