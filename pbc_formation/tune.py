@@ -1,19 +1,22 @@
 """Robust gain tuning over the inertial uncertainty: ``pbc-formation tune``.
 
 ``pbc-formation tune --config FILE --scheme apbvc|rpbsc --uncertainties -0.8:0.8
---seeds 0-49 --trials N [--u-points 5] [--holdout-seeds 50-99] [--duration S]
-[--scheduler tcp://HOST:PORT] [--storage URL] [--study NAME] [--seed K] [--jobs J]
-[--json] --out tuned.yaml``
+--seeds 0-39 [--trials N] [--budget S] [--u-points 5] [--holdout-seeds 40-79]
+[--duration S] [--allow-saturation] [--scheduler tcp://HOST:PORT] [--storage URL]
+[--study NAME] [--seed K] [--jobs J] [--json] --out tuned.yaml``
 
 Optuna searches the gains of :data:`SEARCH_SPACE` for the scheme. Each trial runs every
 (U, seed) of the search set through the batched sweep (:func:`pbc_formation.sweep.run_sweep`,
-on local processes or on the Dask cluster of ``--scheduler``) and scores the gains with
+on local processes or on the Dask cluster of ``--scheduler``; first the first fifth of the
+seeds, the rest only if the candidate can still be the best) and scores the gains with
 :func:`robust_objective`: the 90th percentile of t_conv over all runs, a failed run (diverged,
 not converged, or asking for more than the file's ``wheel_torque_limit``) counting as
-:data:`PENALTY_FACTOR` x duration, plus duration x the fraction of failed runs. The study lives
-in an RDB storage (default: SQLite beside ``--out``), so rerunning the same command continues
-it up to ``--trials`` complete trials. The best gains are written into a copy of the parameter
-file (``--out``, accepted as is by ``simulate``, ``run`` and the nodes) and compared with the
+:data:`PENALTY_FACTOR` x duration, plus a whole duration per failed run (so failures rank
+first). The whole command keeps to ``--budget`` seconds of wall time (default
+:data:`DEFAULT_BUDGET`): no trial is started that would not leave time for the held-out runs.
+The study lives in an RDB storage (default: SQLite beside ``--out``), so rerunning the same
+command continues it. The best gains are written into a copy of the parameter file
+(``--out``, accepted as is by ``simulate``, ``run`` and the nodes) and compared with the
 file's gains on held-out seeds the search never saw: ``<out>.report.md`` (tables) and
 ``<out>.report.png`` (plot).
 """
@@ -497,7 +500,10 @@ def command(args) -> int:
 
     def progress(done, total, best, rate):
         if tty:
-            print(f'\rtrial {done}/{total}  best {best:.3f}  {rate:.1f} runs/s   ', end='',
+            count = f'{done}' if total is None else f'{done}/{total}'
+            left = '' if not args.budget else \
+                f'  {max(0.0, start + args.budget - time.monotonic()):.0f} s left'
+            print(f'\rtrial {count}  best {best:.3f}  {rate:.1f} runs/s{left}   ', end='',
                   file=sys.stderr, flush=True)
 
     # the budget covers the whole command: the search stops in time for the held-out runs
