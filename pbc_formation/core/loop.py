@@ -519,49 +519,30 @@ class Loop:
 
     # -- headless ----------------------------------------------------------------------------
     def run(self, ctrl=None):
-        """The whole run with ``ctrl`` (default: :meth:`controller`); returns it."""
-        ctrl = ctrl or self.controller()
-        if self.sensor.delivers:
-            return self._run_link(ctrl)
-        estimator = self.estimator()
-        dt, steps = self.dt, self.steps
-        u = (np.zeros((self.b, self.n)),) * 2
-        with np.errstate(all='ignore'):
-            for k in range(steps + 1):
-                t = k * dt
-                mx, my, mth, meas = self.measure(ctrl.state.theta_hat)
-                if estimator is not None:
-                    mv, mw = estimator.update(mx, my, mth, dt if k > 0 else 0.0)
-                else:
-                    mv, mw = meas[:, dyn.V], meas[:, dyn.W]
-                if k < steps:
-                    out = ctrl.step(t, mx, my, mth, mv, mw, dt)
-                    cmd, u = self.actuator.command(ctrl, out.u_s, out.u_r, self.diverged)
-                self._record_control(ctrl, *u)
-                if k == steps:
-                    break
-                self.advance(cmd)
-        return ctrl
+        """The whole run with ``ctrl`` (default: :meth:`controller`); returns it.
 
-    def _run_link(self, ctrl):
-        """:meth:`run` over the radio link (``latency_frames``, ``drop_rate``; one scenario),
-        as the simulator node runs in lock-step with the controller node: frame k is
-        audited and measured on time, then delivered (:meth:`Sensor.deliver`: frame
-        k - latency, or none); the controller steps only on a delivered frame, at that
-        frame's time (t from the first frame it received, as the node's stamps; the velocity
-        estimate over the time between the frames it received), and the plant holds the
-        last command while none arrives (zero before the first). The simulator's
-        ``cmd_timeout`` brake is not modelled: it needs 12 frames in a row without a command
-        at 240 Hz (0.05 s)."""
+        Frame k is audited and measured on time. Over the radio link (``latency_frames``,
+        ``drop_rate``; one scenario) it is then delivered (:meth:`Sensor.deliver`: frame
+        k - latency, or none), as the simulator node runs in lock-step with the controller
+        node: the controller steps only on a delivered frame, at that frame's time (t from
+        the first frame it received, as the node's stamps; the velocity estimate over the
+        time between the frames it received), and the plant holds the last command while
+        none arrives (zero before the first). Without the link every frame is delivered at
+        once, so the same loop is the plain closed loop. The simulator's ``cmd_timeout``
+        brake is not modelled: it needs 12 frames in a row without a command at 240 Hz
+        (0.05 s)."""
+        ctrl = ctrl or self.controller()
         estimator = self.estimator()
         dt, steps = self.dt, self.steps
+        link = self.sensor.delivers
         u = cmd = (np.zeros((self.b, self.n)),) * 2
         first = last = None
         with np.errstate(all='ignore'):
             for k in range(steps + 1):
                 mx, my, mth, meas = self.measure(ctrl.state.theta_hat)
-                got = self.sensor.deliver((k, mx, my, mth, meas[:, dyn.V].copy(),
-                                           meas[:, dyn.W].copy()))
+                got = (k, mx, my, mth, meas[:, dyn.V], meas[:, dyn.W])
+                if link:        # the frame waits in the link: its own copy of the velocities
+                    got = self.sensor.deliver(got[:4] + (got[4].copy(), got[5].copy()))
                 if got is not None and k < steps:
                     j, mx, my, mth, mv, mw = got
                     first = j if first is None else first
