@@ -355,7 +355,7 @@ def tune(cfg, scheme, us, seeds, trials, storage, study_name, seed=None, duratio
             'value': float(best.value), 'trial': best.number,
             'failures': best.user_attrs.get('failures'), 'trials': len(_complete(study)),
             'ran_now': runs['ran'], 'runs': runs['n'], 'run_s': runs['t'],
-            'stopped_by': runs['stopped_by']}
+            'slowest_trial_s': runs['slowest'], 'stopped_by': runs['stopped_by']}
 
 
 def write_tuned_yaml(src, dst, scheme: str, params: dict, note: str) -> None:
