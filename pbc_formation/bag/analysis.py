@@ -1,18 +1,11 @@
 """Run summaries and thesis-style traces from a recorded bag (``pbc-formation analyze``).
 
-What the summary holds and where each field comes from: docs/bags.md, Analysis. Topics are
-matched by suffix (a namespaced run works); poses from ``mocap/poses`` or, without it, frames
-assembled by stamp from the run info's robots' ``<robot>/pose`` topics.
-
-Time base: t = sim time - t0 [s], t0 = run info ``t0`` [s] if given, else 0 for a lock-step
-run (run info ``mode: lockstep``), else the first mocap frame's stamp. Messages without a
-header get the sim time of the last ``/clock`` recorded before them (their log time when the
-bag has no ``/clock``). t_conv: first frame with phi <= phi_stop, phi from the mocap frames
-(5.3) when the run info has k_s, offsets and edges, else from the energy topic;
-``converged``: reached and the controller's last diagnostics say stopped (without
-diagnostics, reached); ``mean_error_m``: the formation error over the last 10 s or the last
-quarter of a shorter run (the window of the simulator's summaries,
-core.scenario.mean_error_start).
+What the summary holds, the pose sources, the time base and t_conv: docs/bags.md, Analysis.
+Topics are matched by suffix (a namespaced run works). t0 = run info ``t0`` [s] if given;
+without a ``/clock``, messages without a header keep their log time. ``converged``: reached
+and the controller's last diagnostics say stopped (without diagnostics, reached);
+``mean_error_m``: over the window of the simulator's summaries
+(core.scenario.mean_error_start).
 """
 
 from __future__ import annotations
@@ -35,16 +28,10 @@ __all__ = ['analyze_bag', 'load_run', 'summary_table', 'summary_text', 'BagRun']
 _LAST_WINDOW = 5.0   # s, window of the mean formation error
 
 
-def _find_topic(topics, suffix: str, required: bool = False, bag=None):
+def _find_topic(topics, suffix: str):
     hits = sorted((t for t in topics if t == suffix or t.endswith('/' + suffix.lstrip('/'))),
                   key=len)
-    if not hits:
-        if required:
-            raise BagError(f'{bag}: the bag has no {suffix} topic, needed for the analysis '
-                           f'(it has {len(topics)} topics: {", ".join(sorted(topics)[:8])}'
-                           f'{", ..." if len(topics) > 8 else ""})')
-        return None
-    return hits[0]
+    return hits[0] if hits else None
 
 
 def _floats(text, name, bag):
@@ -124,40 +111,37 @@ class BagRun:
         self.energy_topic = energy
         wanted = [t for t in (mocap, energy, theta, diag, clock) if t] + list(pose_topics)
         reader.require_cdr(wanted)
-        frames, stamps = [], []
-        per_robot: dict[int, dict] = {}
-        clock_log, clock_val = [], []
-        en_log, en_val, en_labels = [], [], None
-        th_log, th_val, th_labels = [], [], None
-        last_diag = None
         scanned = reader.scan(with_data=wanted)
         log_times = {n: v[0] for n, v in scanned.items()}
-        decoded = ((topic, int(log), reader.deserialize(data, topic)) for topic in wanted
-                   for log, data in zip(*scanned[topic]))
-        for topic, log, msg in decoded:
-            if topic == mocap:
-                stamps.append(_stamp(msg.header))
-                frames.append([_planar(p) for p in msg.poses])
-            elif topic in pose_topics:
-                per_robot.setdefault(_stamp(msg.header), {})[pose_topics[topic]] = \
-                    _planar(msg.pose)
-            elif topic == clock:
-                clock_log.append(log)
-                clock_val.append(msg.clock.sec * 1_000_000_000 + msg.clock.nanosec)
-            elif topic == energy:
-                en_log.append(log)
-                en_val.append(list(msg.data))
-                if en_labels is None and msg.layout.dim:
-                    en_labels = msg.layout.dim[0].label.split(',')
-            elif topic == theta:
-                th_log.append(log)
-                th_val.append(list(msg.data))
-                if th_labels is None and msg.layout.dim:
-                    th_labels = msg.layout.dim[0].label.split(',')
-            elif topic == diag:
-                for status in msg.status:
-                    if status.name == 'pbc_formation/controller':
-                        last_diag = {kv.key: kv.value for kv in status.values}
+
+        def decoded(topic):
+            """The messages of ``topic`` (None: none), decoded one at a time."""
+            return (reader.deserialize(data, topic) for data in scanned[topic][1]) if topic \
+                else ()
+        frames, stamps = [], []
+        for msg in decoded(mocap):
+            stamps.append(_stamp(msg.header))
+            frames.append([_planar(p) for p in msg.poses])
+        arrays = {}      # the Float64MultiArray series: rows, the first layout's labels
+        for topic in (energy, theta):
+            rows, labels = [], None
+            for msg in decoded(topic):
+                rows.append(list(msg.data))
+                if labels is None and msg.layout.dim:
+                    labels = msg.layout.dim[0].label.split(',')
+            arrays[topic] = rows, labels or []
+        last_diag = {}
+        for msg in decoded(diag):
+            for status in msg.status:
+                if status.name == 'pbc_formation/controller':
+                    last_diag = {kv.key: kv.value for kv in status.values}
+        clock_log = log_times.get(clock, np.zeros(0, np.int64))
+        clock_val = np.asarray([m.clock.sec * 1_000_000_000 + m.clock.nanosec
+                                for m in decoded(clock)], dtype=np.int64)
+        per_robot: dict[int, dict] = {}
+        for topic, i in pose_topics.items():
+            for msg in decoded(topic):
+                per_robot.setdefault(_stamp(msg.header), {})[i] = _planar(msg.pose)
         if pose_topics:
             n = len(pose_topics)
             for stamp in sorted(per_robot):
@@ -185,16 +169,16 @@ class BagRun:
         self.t = (stamps - self.t0_ns) / 1e9
         self.x, self.y, self.th = arr[:, :, 0], arr[:, :, 1], arr[:, :, 2]
         n = self.x.shape[1]
+        (en_val, en_labels), (th_val, th_labels) = arrays[energy], arrays[theta]
+        en_log, th_log = log_times.get(energy, ()), log_times.get(theta, ())
         # robot names: the run info, else the controller's diagnostics, else the labels of
         # formation/theta_hat; None (unknown) when none of them names n robots
-        candidates = [info.get('robots', ''), (last_diag or {}).get('robots', ''),
-                      ','.join(th_labels or [])]
+        candidates = [info.get('robots', ''), last_diag.get('robots', ''),
+                      ','.join(th_labels)]
         named = ([r for r in c.split(',') if r] for c in candidates)
         self.robots = next((names for names in named if len(names) == n), None)
         self.n_robots = n
-        self.scheme = info.get('scheme') or (last_diag or {}).get('scheme') or None
-        clock_log = np.asarray(clock_log, dtype=np.int64)
-        clock_val = np.asarray(clock_val, dtype=np.int64)
+        self.scheme = info.get('scheme') or last_diag.get('scheme') or None
 
         def to_t(logs):
             logs = np.asarray(logs, dtype=np.int64)
@@ -207,15 +191,15 @@ class BagRun:
 
         self.rates = {}
         for name, logs in log_times.items():
-            tt = to_t(logs) if len(logs) else np.zeros(0)
+            tt = to_t(logs)
             span = float(tt[-1] - tt[0]) if len(tt) > 1 else 0.0
             self.rates[name] = (len(tt) - 1) / span if span > 0 else 0.0
-        self.energy_labels = en_labels or []
-        self.energy_t = to_t(en_log) if en_log else np.zeros(0)
+        self.energy_labels = en_labels
+        self.energy_t = to_t(en_log)
         self.energy = np.asarray(en_val, dtype=float) if en_val else np.zeros((0, 0))
-        self.theta_t = to_t(th_log) if th_log else np.zeros(0)
+        self.theta_t = to_t(th_log)
         self.theta_hat = np.asarray(th_val, dtype=float) if th_val else None
-        self.diagnostics = last_diag or {}
+        self.diagnostics = last_diag
         self.k_s = _float(info.get('k_s'))
         self.phi_stop = _float(info.get('phi_stop'))
         self.ox = _floats(info.get('offsets_x'), 'offsets_x', bag)
@@ -289,14 +273,11 @@ def analyze_bag(path, run: BagRun | None = None) -> dict:
     phi_m = run.phi_mocap()
     phi_e = run.energy_column('phi')
     t_conv, source = None, None
-    if phi_stop is not None:
-        if phi_m is not None:
-            hit = np.nonzero(phi_m <= phi_stop)[0]
-            t_conv, source = (float(run.t[hit[0]]) if len(hit) else None), 'mocap'
-        elif phi_e is not None:
-            hit = np.nonzero(phi_e <= phi_stop)[0]
-            t_conv, source = (float(run.energy_t[hit[0]]) if len(hit) else None), \
-                run.energy_topic
+    t, phi, where = (run.t, phi_m, 'mocap') if phi_m is not None else (
+        run.energy_t, phi_e, run.energy_topic)
+    if phi_stop is not None and phi is not None:
+        hit = np.nonzero(phi <= phi_stop)[0]
+        t_conv, source = (float(t[hit[0]]) if len(hit) else None), where
     err = run.formation_error()
     duration = float(run.t[-1])
     mean_last = mean_err = None
@@ -391,15 +372,21 @@ def summary_text(s: dict) -> str:
 
 
 _ROWS = [('scheme', 'scheme', None), ('uncertainty', 'uncertainty', None),
-         ('robots', 'robots', None), ('duration [s]', 'duration', '.3f'),
+         ('robots', 'n_robots', None), ('duration [s]', 'duration', '.3f'),
          ('reached', 'reached', None), ('converged', 'converged', None),
          ('t_conv [s]', 't_conv', '.3f'),
          ('phi_final [J]', 'phi_final', '.3e'),
          ('terminal error [mm]', 'formation_error_m', '.3f'),
          ('mean error last 5 s [mm]', 'mean_error_last5_m', '.3f'),
          ('mean error [mm]', 'mean_error_m', '.3f'),
-         ('switches', 'switches', None), ('energy residual [J]', None, '+.3g'),
-         ('messages', None, None)]
+         ('switches', 'switches', None),
+         ('energy residual [J]', lambda s: s['energy']['residual'] if s['energy'] else None,
+          '+.3g'),
+         ('messages', lambda s: sum(t['count'] for t in s['topics'].values()), None)]
+
+
+def _at(values, i):
+    return values[i] if values and i < len(values) else None
 
 
 def summary_table(summaries: list[dict]) -> str:
@@ -410,14 +397,7 @@ def summary_table(summaries: list[dict]) -> str:
         names.append(label)
         row = []
         for s in summaries:
-            if label == 'robots':
-                value = s['n_robots']
-            elif label == 'energy residual [J]':
-                value = s['energy']['residual'] if s['energy'] else None
-            elif label == 'messages':
-                value = sum(t['count'] for t in s['topics'].values())
-            else:
-                value = s[key]
+            value = key(s) if callable(key) else s[key]
             scale = 1000 if '[mm]' in label else 1.0
             row.append(_fmt(value, spec, scale) if spec and isinstance(value, (int, float))
                        and not isinstance(value, bool) else _fmt(value))
@@ -425,14 +405,8 @@ def summary_table(summaries: list[dict]) -> str:
     n_theta = max((len(s['theta_hat_final'] or []) for s in summaries), default=0)
     for i in range(n_theta):
         names.append(f'Theta_hat/Theta {i + 1}')
-        row = []
-        for s in summaries:
-            h = (s['theta_hat_final'] or [None] * n_theta)[i] if i < len(
-                s['theta_hat_final'] or []) else None
-            t = (s['theta_true'] or [None] * n_theta)[i] if i < len(
-                s['theta_true'] or []) else None
-            row.append(f'{_fmt(h, ".4f")}/{_fmt(t, ".4f")}')
-        cols.append(row)
+        cols.append([f'{_fmt(_at(s["theta_hat_final"], i), ".4f")}/'
+                     f'{_fmt(_at(s["theta_true"], i), ".4f")}' for s in summaries])
     width0 = max(len(n) for n in names)
     widths = [max(len(c[j]) for c in cols) for j in range(len(summaries))]
     lines = []

@@ -76,15 +76,11 @@ def plot_run(trace: dict, path) -> Path:
     """Write a 3x2 figure: trajectories with formation at start and end, x(t), th(t),
     phi(t) on a log scale with phi_stop, Theta_hat(t) against Theta (the y-axis clipped to
     where the estimates settle, :func:`settled_limits`), V(t) and D(t)."""
-    import matplotlib
-    matplotlib.use('Agg')
-    import matplotlib.pyplot as plt
-
     t = np.asarray(trace['t'])
     x, y, th = (np.asarray(trace[k]) for k in ('x', 'y', 'th'))
     n = x.shape[1]
     names = trace.get('robots') or [f'robot #{i + 1}' for i in range(n)]
-    fig, axes = plt.subplots(3, 2, figsize=(12, 12))
+    fig, axes = _pyplot().subplots(3, 2, figsize=(12, 12))
     ax = axes[0, 0]
     for i in range(n):
         ax.plot(x[:, i], y[:, i], lw=1.0, label=names[i])
@@ -147,8 +143,16 @@ def plot_run(trace: dict, path) -> Path:
     return _save(fig, path)
 
 
-def _save(fig, path) -> Path:
+def _pyplot():
+    """matplotlib.pyplot on the Agg backend (files only, no display)."""
+    import matplotlib
+    matplotlib.use('Agg')
     import matplotlib.pyplot as plt
+    return plt
+
+
+def _save(fig, path) -> Path:
+    plt = _pyplot()
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -160,11 +164,7 @@ def _save(fig, path) -> Path:
 def plot_compare(traces: list[dict], path) -> Path:
     """Side-by-side comparison of several runs: phi(t) with each run's phi_stop in the
     run's colour, and the formation error(t) [mm], both on log scales."""
-    import matplotlib
-    matplotlib.use('Agg')
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, 2, figsize=(12, 4.5))
+    fig, axes = _pyplot().subplots(1, 2, figsize=(12, 4.5))
     for trace in traces:
         label = trace.get('title', '')
         line, = axes[0].semilogy(np.asarray(trace.get('phi_t', trace['t'])),

@@ -1,18 +1,15 @@
-"""Reading rosbag2 MCAP bags (a bag directory or a bare ``.mcap`` file) with the mcap reader.
-
-Every problem with the input raises :class:`~pbc_formation.bag.errors.BagError` with a
-one-line message (a damaged file's suggests ``pbc-formation bag recover``). Bags from other
-tools are read too (docs/bags.md): no summary or Statistics record (counts from a walk of the
-data), rosbag2 ``compression_mode`` ``file`` (decompressed to an anonymous temporary file)
-and ``message``, zstd or lz4; every decompression bounded by ``max_decompressed`` bytes.
-:meth:`BagReader.scan` and :meth:`BagReader.validate` walk the whole data section with
-:func:`pbc_formation.bag.walker.walk` and compare what they find with the summary's counts;
-any difference is a BagError. Analysis scans; replay validates before it publishes anything.
+"""Reading rosbag2 MCAP bags (a bag directory or a bare ``.mcap`` file) with the mcap reader;
+what is read (compression, bags from other tools), the limits and the damage checks:
+docs/bags.md, Limits, damage and compression. Every problem with the input is a one-line
+:class:`~pbc_formation.bag.errors.BagError`. :meth:`BagReader.scan` and
+:meth:`BagReader.validate` walk the whole data section with
+:func:`pbc_formation.bag.walker.walk` and compare what they find with the summary's counts.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+import math
 import mmap
 from pathlib import Path
 import tempfile
@@ -136,6 +133,8 @@ class BagReader:
         self.max_decompressed = int(max_decompressed)
         self.compression_mode, self.compression_format = compression_of(
             self.metadata, self.directory)
+        #: the format every message is compressed with ('' unless compression_mode message)
+        self._message_fmt = self.compression_format if self.compression_mode == 'message' else ''
         self._map = None
         self._validated = False
         try:
@@ -172,20 +171,17 @@ class BagReader:
         self._summary = summary
         if summary is None or summary.statistics is None:
             # valid per the MCAP spec: counts, time range (and channels) from the data
-            span = [None, None]
+            span = [math.inf, -math.inf]
 
             def times(cid, seq, log, pub, data):
-                if span[0] is None or log < span[0]:
-                    span[0] = log
-                if span[1] is None or log > span[1]:
-                    span[1] = log
+                span[:] = min(span[0], log), max(span[1], log)
             found = self._walk(times)
             schemas, channels = found.schemas, found.channels
             if summary is not None and summary.channels:
                 schemas, channels = summary.schemas, summary.channels
             counts = found.counts
             self.message_count = sum(counts.values())
-            self.start_ns, self.end_ns = span
+            self.start_ns, self.end_ns = span if self.message_count else (None, None)
         else:
             schemas, channels = summary.schemas, summary.channels
             stats = summary.statistics
@@ -197,17 +193,12 @@ class BagReader:
         topics = {}
         for cid, channel in channels.items():
             schema = schemas.get(channel.schema_id)
-            msgtype = schema.name if schema is not None else ''
-            qos = tuple(offered_qos(channel))
             count = counts.get(cid, 0)
-            if channel.topic in topics:   # the same topic on several channels
-                old = topics[channel.topic]
-                topics[channel.topic] = TopicInfo(old.name, old.type, old.count + count,
-                                                  old.qos, old.encoding, old.schema_encoding)
-            else:
-                topics[channel.topic] = TopicInfo(
-                    channel.topic, msgtype, count, qos, channel.message_encoding,
-                    schema.encoding if schema is not None else '')
+            old = topics.get(channel.topic)    # the same topic on several channels
+            topics[channel.topic] = replace(old, count=old.count + count) if old else TopicInfo(
+                channel.topic, schema.name if schema else '', count,
+                tuple(offered_qos(channel)), channel.message_encoding,
+                schema.encoding if schema else '')
         self.topics: dict[str, TopicInfo] = topics
         self._run_info = None
 
@@ -265,21 +256,13 @@ class BagReader:
     def validate(self) -> None:
         """Walk the whole bag once (CRCs, sizes, framing, counts; with message compression,
         every message decompressed): a BagError names the first damage."""
-        if self._validated:
-            return
-        if self.compression_mode != 'message':
-            self._walk()
-        else:
-            fmt, limit = self.compression_format, self.max_decompressed
+        if not self._validated:
+            self.scan(())
 
-            def check(cid, seq, log, pub, data):
-                self._plain(data, fmt, limit, cid, log)
-            self._walk(check)
-        self._validated = True
-
-    def _plain(self, data, fmt, limit, cid, log) -> bytes:
+    def _plain(self, data, cid, log) -> bytes:
+        """The message ``data`` decompressed (rosbag2 message compression)."""
         try:
-            return decompress(data, fmt, limit)
+            return decompress(data, self._message_fmt, self.max_decompressed)
         except DamagedData as exc:
             topic = self._channels[cid].topic if cid in self._channels else cid
             raise self._damaged(f'a message on {topic} at log time {log}: {exc}') from None
@@ -322,15 +305,13 @@ class BagReader:
         first where damage must not go unnoticed (the mcap reader reads only the chunks it
         needs and checks their CRCs)."""
         topics = None if topics is None else list(topics)
-        fmt = self.compression_format if self.compression_mode == 'message' else ''
-        limit = self.max_decompressed
         try:
             for schema, channel, message in self._reader.iter_messages(
                     topics=topics, starting_at=start_ns, ending_before=end_ns,
                     log_time_order=True):
                 data = message.data
-                if fmt:
-                    data = self._plain(data, fmt, limit, channel.id, message.log_time)
+                if self._message_fmt:
+                    data = self._plain(data, channel.id, message.log_time)
                 yield RawMessage(channel.topic, schema.name if schema else '',
                                  message.log_time, message.publish_time, data)
         except BagError:
@@ -352,20 +333,16 @@ class BagReader:
         by_id = {cid: ch.topic for cid, ch in self._channels.items() if ch.topic in wanted}
         times: dict[str, list] = {t: [] for t in wanted}
         datas: dict[str, list] = {t: [] for t in keep}
-        fmt = self.compression_format if self.compression_mode == 'message' else ''
-        limit = self.max_decompressed
+        fmt = self._message_fmt
 
         def on_message(cid, seq, log, pub, data):
+            if fmt:
+                data = self._plain(data, cid, log)
             topic = by_id.get(cid)
             if topic is not None:
                 times[topic].append(log)
                 if topic in datas:
-                    datas[topic].append(self._plain(data, fmt, limit, cid, log) if fmt
-                                        else bytes(data))
-                elif fmt:
-                    self._plain(data, fmt, limit, cid, log)
-            elif fmt:
-                self._plain(data, fmt, limit, cid, log)
+                    datas[topic].append(bytes(data))
         # with message compression every message is decompressed (checked); else only the
         # wanted channels' messages come back
         self._walk(on_message, None if fmt else by_id)

@@ -1,20 +1,14 @@
-"""Rebuild a readable bag from a truncated or damaged MCAP file (``pbc-formation bag recover``,
-docs/bags.md).
+"""Rebuild a readable bag from a truncated or damaged MCAP file (``pbc-formation bag recover``;
+what it keeps and how it checks the result: docs/bags.md, Recovering a bag).
 
-The damaged file is walked leniently with :func:`pbc_formation.bag.walker.walk`, the walker
-the reader uses: damage is skipped, noted with its offset (:attr:`RecoveryReport.damage`),
-and the walk resynchronises on the next valid record. A rosbag2 bag with
-``compression_mode`` file is decompressed first; with ``message``, each message is
-decompressed (one that does not decompress is damage) and written plain. What was found is
-written in log-time order to a new uncompressed MCAP file with a fresh ``metadata.yaml`` in
-a temporary directory beside the output, read back with
-:class:`~pbc_formation.bag.reader.BagReader` (validated, every message compared with what
-was written), and only then moved into place; in place, the damaged file is kept as
-``<file>.damaged``.
+The damaged file is walked leniently by :func:`pbc_formation.bag.walker.walk`, the reader's
+walker. rosbag2 ``compression_mode`` file is decompressed first; with ``message``, each
+message is decompressed (one that does not decompress is damage) and written plain.
 """
 
 from __future__ import annotations
 
+from contextlib import nullcontext
 from dataclasses import dataclass, field
 import mmap
 import os
@@ -69,9 +63,8 @@ def scan_mcap(path, max_decompressed: int = DEFAULT_MAX_DECOMPRESSED,
               message_compression: str = '', fh=None) -> _Scan:
     """Every valid record of a possibly truncated or damaged MCAP file (``fh``: an open
     file object to read instead of ``path``)."""
-    own = fh is None
     try:
-        fh = open(path, 'rb') if own else fh
+        opened = open(path, 'rb') if fh is None else nullcontext(fh)
     except OSError as exc:
         raise BagError(f'{path}: cannot open: {exc.strerror}') from None
     messages, damage = [], []
@@ -86,7 +79,7 @@ def scan_mcap(path, max_decompressed: int = DEFAULT_MAX_DECOMPRESSED,
                 return
         messages.append(Message(channel_id=cid, sequence=seq, log_time=log,
                                 publish_time=pub, data=bytes(data)))
-    try:
+    with opened as fh:
         fh.seek(0, 2)
         if fh.tell() == 0:
             raise BagError(f'{path}: not an MCAP file (empty); nothing to recover')
@@ -104,9 +97,6 @@ def scan_mcap(path, max_decompressed: int = DEFAULT_MAX_DECOMPRESSED,
             except BagError as exc:
                 raise BagError(f'{path}: {exc}; nothing to recover') from None
             size = len(buf)
-    finally:
-        if own:
-            fh.close()
     stats = None if summary is None else summary.statistics
     return _Scan(**{**vars(found), 'damage': found.damage + damage}, messages=messages,
                  expected=None if stats is None else stats.message_count, size=size)
@@ -173,10 +163,8 @@ def recover_bag(path, output=None, max_decompressed: int = DEFAULT_MAX_DECOMPRES
 def _write(scan: _Scan, target: Path, src_dir: Path):
     """Write the scanned records to ``target``: (metadata, topics, start, end, digest)."""
     custom = _old_custom(src_dir)
-    run_info = {}
-    for rec in scan.metadata:
-        if rec.name == METADATA_NAME:
-            run_info = dict(rec.metadata)
+    run_info = next((dict(rec.metadata) for rec in reversed(scan.metadata)
+                     if rec.name == METADATA_NAME), {})
     counts: dict[int, int] = {}
     start = end = None
     digest = 0
@@ -203,8 +191,8 @@ def _write(scan: _Scan, target: Path, src_dir: Path):
             writer.add_message(cid, msg.log_time, msg.data, msg.publish_time, msg.sequence)
             digest = zlib.crc32(msg.data, digest)
             counts[msg.channel_id] = counts.get(msg.channel_id, 0) + 1
-            start = msg.log_time if start is None else min(start, msg.log_time)
-            end = msg.log_time if end is None else max(end, msg.log_time)
+            start = msg.log_time if start is None else start     # in log-time order
+            end = msg.log_time
         topics = []
         for cid, channel in scan.channels.items():
             if cid not in channel_ids:

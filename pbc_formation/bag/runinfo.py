@@ -18,6 +18,8 @@ from pbc_formation.core.config import load_config
 __all__ = ['complete_run_info', 'run_info_from_config']
 
 _GEOMETRY = ('robots', 'k_s', 'phi_stop', 'offsets_x', 'offsets_y', 'edges', 'theta_true')
+#: the keys that choose the configuration file's scenario, and their types
+_OVERRIDES = (('scheme', str), ('uncertainty', float), ('seed', int))
 
 
 def _join(values) -> str:
@@ -48,14 +50,8 @@ def complete_run_info(info: Mapping | None) -> dict:
         return out
     out.setdefault('config_file', path)
     try:
-        overrides = {}
-        if out.get('scheme'):
-            overrides['scheme'] = out['scheme']
-        if out.get('uncertainty'):
-            overrides['uncertainty'] = float(out['uncertainty'])
-        if out.get('seed'):
-            overrides['seed'] = int(out['seed'])
-        cfg = load_config(path, **overrides)
+        cfg = load_config(path, **{key: kind(out[key]) for key, kind in _OVERRIDES
+                                   if out.get(key)})
     except Exception:  # noqa: BLE001 - optional enrichment; the analysis names what is missing
         return out
     for key, value in run_info_from_config(cfg).items():

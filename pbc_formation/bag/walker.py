@@ -98,16 +98,25 @@ def limit_text(limit: int) -> str:
             '--max-decompressed MIB)')
 
 
-def _bounded(read: Callable[[int], bytes], cap: int) -> bytes:
-    """Read from ``read`` until EOF, at most ``cap + 1`` bytes."""
-    parts, total = [], 0
-    while total <= cap:
-        part = read(min(1 << 20, cap + 1 - total))
-        if not part:
-            break
-        parts.append(part)
-        total += len(part)
-    return b''.join(parts)
+def _inflate(src, fmt: str, cap: int, write) -> int:
+    """Decompress the file object ``src`` (``fmt`` zstd or lz4) into ``write`` in parts, at
+    most ``cap + 1`` bytes; the bytes written. The decompressors' own exceptions on corrupt
+    data, BagError on an unknown format."""
+    if fmt == 'zstd':
+        reader = zstandard.ZstdDecompressor().stream_reader(src, read_across_frames=True)
+    elif fmt == 'lz4':
+        reader = lz4.frame.LZ4FrameFile(src, 'rb')
+    else:
+        raise BagError(f'compression {fmt!r} is not supported (zstd, lz4)')
+    total = 0
+    with reader:
+        while total <= cap:
+            part = reader.read(min(1 << 20, cap + 1 - total))
+            if not part:
+                break
+            write(part)
+            total += len(part)
+    return total
 
 
 def decompress(data, fmt: str, limit: int, size: int | None = None) -> bytes:
@@ -116,58 +125,36 @@ def decompress(data, fmt: str, limit: int, size: int | None = None) -> bytes:
     With ``size`` (declared), a result of another size is damage (:class:`DamagedData`). Corrupt
     data is damage too; an unknown format is a BagError.
     """
-    cap = limit if size is None else size
+    parts = []
     try:
-        if fmt == 'zstd':
-            with zstandard.ZstdDecompressor().stream_reader(
-                    bytes(data), read_across_frames=True) as src:
-                out = _bounded(src.read, cap)
-        elif fmt == 'lz4':
-            dec = lz4.frame.LZ4FrameDecompressor()
-            out = dec.decompress(bytes(data), max_length=cap + 1)
-        else:
-            raise BagError(f'compression {fmt!r} is not supported (zstd, lz4)')
+        n = _inflate(BytesIO(data), fmt, limit if size is None else size, parts.append)
     except BagError:
         raise
     except Exception as exc:  # noqa: BLE001 - zstandard and lz4 raise their own types
         raise DamagedData(f'corrupt {fmt} data ({type(exc).__name__})') from None
     if size is None:
-        if len(out) > limit:
+        if n > limit:
             raise BagError(f'a {fmt} message decompresses to more than {limit_text(limit)}')
-    elif len(out) != size:
-        more = 'more than ' if len(out) > size else ''
-        raise DamagedData(f'{fmt} data decompresses to {more}{len(out)} bytes, not the '
+    elif n != size:
+        more = 'more than ' if n > size else ''
+        raise DamagedData(f'{fmt} data decompresses to {more}{n} bytes, not the '
                           f'declared {size}')
-    return out
+    return b''.join(parts)
 
 
 def decompress_file(src, dst, fmt: str, limit: int) -> None:
     """Decompress the file object ``src`` (rosbag2 file compression) into ``dst``, at most
     ``limit`` bytes; BagError on corrupt data, an unknown format or over the limit."""
     try:
-        if fmt == 'zstd':
-            reader = zstandard.ZstdDecompressor().stream_reader(src, read_across_frames=True)
-        elif fmt == 'lz4':
-            reader = lz4.frame.LZ4FrameFile(src, 'rb')
-        else:
-            raise BagError(f'compression_mode file with compression_format {fmt!r} is not '
-                           'supported (zstd, lz4)')
-        total = 0
-        with reader:
-            while True:
-                part = reader.read(1 << 20)
-                if not part:
-                    break
-                total += len(part)
-                if total > limit:
-                    raise BagError(f'the {fmt}-compressed file decompresses to more than '
-                                   f'{limit_text(limit)}')
-                dst.write(part)
+        total = _inflate(src, fmt, limit, dst.write)
     except BagError:
         raise
     except Exception as exc:  # noqa: BLE001
         raise BagError(f'the {fmt}-compressed file does not decompress ({type(exc).__name__}: '
                        f'{exc})') from None
+    if total > limit:
+        raise BagError(f'the {fmt}-compressed file decompresses to more than '
+                       f'{limit_text(limit)}')
 
 
 def _parse(cls, body):
@@ -177,11 +164,16 @@ def _parse(cls, body):
         raise DamagedData(f'{cls.__name__} record does not parse ({type(exc).__name__})') from None
 
 
+def _closed(buf, end) -> bool:
+    """True if buf[:end] ends with the closing magic."""
+    return end >= len(MAGIC) and bytes(buf[end - len(MAGIC):end]) == MAGIC
+
+
 def _is_cut(buf, opcode, length, body, end) -> bool:
     """True if a top-level record whose ``length`` runs past the end of the file is the cut
     of a truncated file rather than a bad length: the file does not end with the closing
     magic, and a chunk's own header agrees with its length (as far as the file holds it)."""
-    if end >= len(MAGIC) and bytes(buf[end - len(MAGIC):end]) == MAGIC:
+    if _closed(buf, end):
         return False
     if opcode != Opcode.CHUNK or end - body < _CHUNK.size:
         return True
@@ -224,7 +216,7 @@ def _closes(buf, opcode, body, length, end) -> bool:
     End record of 4 bytes that ends a truncated file, or is followed by the summary the
     footer points to (or, without a summary, by the footer)."""
     nxt = body + length
-    closed = end >= len(MAGIC) and bytes(buf[end - len(MAGIC):end]) == MAGIC
+    closed = _closed(buf, end)
     if opcode == Opcode.FOOTER:
         return length == _FOOTER_BODY and closed and nxt + len(MAGIC) == end
     if length != 4:
@@ -254,7 +246,8 @@ class _Walker:
 
     # --- chunks
     def chunk_records(self, buf, body, end, cut=False):
-        """(records buffer, compression) of the chunk whose body is buf[body:end]."""
+        """The records buffer of the chunk whose body is buf[body:end] (None: cut and
+        compressed, it cannot be decoded)."""
         if end - body < _CHUNK.size:
             raise DamagedData('chunk header cut short')
         _, _, size, crc, clen = _CHUNK.unpack_from(buf, body)
@@ -274,9 +267,7 @@ class _Walker:
             raise BagError(f'a chunk declares {size} bytes uncompressed, over '
                            f'{limit_text(self.limit)}')
         if cut:
-            if fmt:
-                return None, fmt      # a cut compressed chunk cannot be decoded
-            return buf[pos:min(end, pos + rlen)], fmt
+            return None if fmt else buf[pos:min(end, pos + rlen)]
         if pos + rlen != end:
             raise DamagedData('chunk data length does not match the record')
         data = buf[pos:end]
@@ -286,10 +277,10 @@ class _Walker:
             raise DamagedData(f'uncompressed chunk of {rlen} bytes declares {size}')
         if crc and zlib.crc32(data) != crc:
             raise DamagedData('chunk CRC mismatch')
-        return data, fmt
+        return data
 
     def chunk(self, buf, body, end, offset, cut=False):
-        data, _ = self.chunk_records(buf, body, end, cut)
+        data = self.chunk_records(buf, body, end, cut)
         self.out.chunks += 1
         if data is not None:
             self.records(data, 0, len(data), _INNER, offset, partial=cut)
@@ -311,7 +302,7 @@ class _Walker:
                 return False
             if opcode == Opcode.CHUNK:
                 try:
-                    data, _ = self.chunk_records(buf, body, body + length)
+                    data = self.chunk_records(buf, body, body + length)
                 except (DamagedData, BagError):
                     return False
                 return self.check_chain(data, 0, len(data), _INNER, len(data), known)
@@ -366,12 +357,8 @@ class _Walker:
                 if opcode not in allowed and not (top and opcode >= 0x80):
                     raise DamagedData(f'unknown record opcode 0x{opcode:02x}')
                 if length > end - body:
-                    if top and _is_cut(buf, opcode, length, body, end):
-                        self.out.cut_at = pos
-                        if opcode == Opcode.CHUNK:
-                            self.chunk(buf, body, end, pos, cut=True)
-                        return
-                    again = self.resync(buf, pos, end, allowed)
+                    cut = top and _is_cut(buf, opcode, length, body, end)
+                    again = None if cut else self.resync(buf, pos, end, allowed)
                     if again is None:
                         if top:
                             self.out.cut_at = pos
@@ -389,12 +376,10 @@ class _Walker:
                     raise DamagedData(f'message on unknown channel {cid}')
                 elif opcode == Opcode.CHUNK:
                     self.chunk(buf, body, nxt, pos)
-                elif opcode == Opcode.SCHEMA:
-                    rec = _parse(Schema, buf[body:nxt])
-                    self.out.schemas[rec.id] = rec
-                elif opcode == Opcode.CHANNEL:
-                    rec = _parse(Channel, buf[body:nxt])
-                    self.out.channels[rec.id] = rec
+                elif opcode in (Opcode.SCHEMA, Opcode.CHANNEL):
+                    schema = opcode == Opcode.SCHEMA
+                    rec = _parse(Schema if schema else Channel, buf[body:nxt])
+                    (self.out.schemas if schema else self.out.channels)[rec.id] = rec
                 elif opcode == Opcode.METADATA:
                     self.out.metadata.append(_parse(Metadata, buf[body:nxt]))
                 elif opcode == Opcode.DATA_END:

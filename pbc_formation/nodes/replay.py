@@ -1,17 +1,9 @@
-"""Replay node: republishes a bag's serialized messages with their recorded timing.
+"""Replay node: republishes a bag's serialized messages (raw CDR) with their recorded timing.
 
-State: the open bag and one publisher per replayed topic (type and QoS from the bag: best
-effort or transient local where the recording's publishers offered it). What it publishes,
-its flags and why command topics are left out by default: docs/bags.md, Replay.
-
-Timing: message m is published at wall time w0 + (t_m - t_start) / rate, with t the recorded
-log time, or with ``sim_time`` the sim time of the last recorded ``/clock`` before it. The
-deadlines are absolute (:func:`play_schedule`): a late message is published at once and does
-not shift the ones after it; the lag is kept (:class:`LagStats`). Messages are published raw
-(the bag's CDR bytes through ``publish_raw``: no deserialization); the selected topics are
-read into memory at the start with one strict walk of the bag
-(:meth:`~pbc_formation.bag.reader.BagReader.scan`, which validates it whole before anything
-is published), so reading does not compete with the schedule.
+What it publishes, its flags, its timing and why command topics are left out by default:
+docs/bags.md, Replay. The deadlines are absolute (:func:`play_schedule`), the lag is kept
+(:class:`LagStats`); the selected topics are read into memory by one strict walk
+(:meth:`~pbc_formation.bag.reader.BagReader.scan`) before anything is published.
 """
 
 from __future__ import annotations
@@ -69,16 +61,12 @@ class LagStats:
                 return min((i + 1) * _LAG_BIN, self.max) if i < _LAG_BINS else self.max
         return self.max
 
-    def merge(self, other: 'LagStats') -> None:
-        self.hist = [a + b for a, b in zip(self.hist, other.hist)]
-        self.count += other.count
-        self.max = max(self.max, other.max)
-
 
 def play_schedule(offsets, publish, *, clock=time.monotonic, sleep=time.sleep, stop=None,
-                  idle=None, late=None, max_sleep: float = 0.05) -> LagStats:
+                  idle=None, late=None, max_sleep: float = 0.05, lags=None) -> LagStats:
     """Call ``publish(k)`` for every k at its absolute deadline ``w0 + offsets[k]`` [s], w0
-    = ``clock()`` at the call (``offsets`` ascending); returns the lags.
+    = ``clock()`` at the call (``offsets`` ascending); returns the lags (added to ``lags``
+    when given).
 
     A message found late is published at once and the ones after it keep their deadlines
     (nothing accumulates, as it would with sleeps between messages). While waiting,
@@ -87,7 +75,7 @@ def play_schedule(offsets, publish, *, clock=time.monotonic, sleep=time.sleep, s
     (a ``threading.Event``) is seen. ``late(k, lag)`` is called for a lag over
     :data:`LAG_WARNING`.
     """
-    lags = LagStats()
+    lags = LagStats() if lags is None else lags
     add = lags.add
     w0 = clock()
     for k, offset in enumerate(offsets):
@@ -172,11 +160,9 @@ class Replayer(Node):
         self.clock_period = float(clock_period)
         self.log_order = bool(log_order)
         self.topics = wanted
-        self._pubs = {}
-        for name in wanted:
-            info = self.reader.topics[name]
-            self._pubs[name] = self.create_publisher(message_class(info.type), name,
-                                                     _qos(info.qos))
+        infos = self.reader.topics
+        self._pubs = {name: self.create_publisher(message_class(infos[name].type), name,
+                                                  _qos(infos[name].qos)) for name in wanted}
         #: the publish function per topic: the handle's ``publish_raw`` (CDR bytes)
         self.senders = {name: RawPublisher(pub).publish for name, pub in self._pubs.items()}
         if self.clock:
@@ -224,14 +210,10 @@ class Replayer(Node):
     def _schedule(self, scanned, clock_map) -> None:
         """The messages to publish in order: bag times ``_t`` [ns], topic index ``_topic``
         (into :attr:`topics`) and data ``_data``, within the start / duration window."""
-        times, tids, datas = [], [], []
-        for i, name in enumerate(self.topics):
-            t, data = scanned[name]
-            times.append(t)
-            tids.append(np.full(len(t), i, dtype=np.int32))
-            datas.extend(data)
-        t = np.concatenate(times) if times else np.zeros(0, np.int64)
-        tid = np.concatenate(tids) if tids else np.zeros(0, np.int32)
+        t = np.concatenate([scanned[name][0] for name in self.topics] + [np.zeros(0, np.int64)])
+        tid = np.repeat(np.arange(len(self.topics), dtype=np.int32),
+                        [len(scanned[name][0]) for name in self.topics])
+        datas = [d for name in self.topics for d in scanned[name][1]]
         order = np.argsort(t, kind='stable')
         t, tid = t[order], tid[order]
         if clock_map is not None:      # the sim time of the last /clock at or before it
@@ -310,9 +292,8 @@ class Replayer(Node):
                 last_clock[0] = now_bag
             return self.clock_period / self.rate
 
-        lags = play_schedule(offsets, publish, stop=self._stop, idle=idle if clock else None,
-                             late=self._late if progress is not None else None)
-        stats.lags.merge(lags)
+        play_schedule(offsets, publish, stop=self._stop, idle=idle if clock else None,
+                      late=self._late if progress is not None else None, lags=stats.lags)
         n = done[0]
         for i, count in enumerate(np.bincount(self._topic[:n], minlength=len(self.topics))):
             stats.counts[self.topics[i]] += int(count)
