@@ -67,8 +67,9 @@ def _float(text, default=None):
         return default
 
 
-def _stamp(header) -> int:
-    return header.stamp.sec * 1_000_000_000 + header.stamp.nanosec
+def _ns(time) -> int:
+    """Integer nanoseconds of a builtin_interfaces/Time."""
+    return time.sec * 1_000_000_000 + time.nanosec
 
 
 def _planar(pose) -> tuple:
@@ -120,7 +121,7 @@ class BagRun:
                 else ()
         frames, stamps = [], []
         for msg in decoded(mocap):
-            stamps.append(_stamp(msg.header))
+            stamps.append(_ns(msg.header.stamp))
             frames.append([_planar(p) for p in msg.poses])
         arrays = {}      # the Float64MultiArray series: rows, the first layout's labels
         for topic in (energy, theta):
@@ -136,12 +137,11 @@ class BagRun:
                 if status.name == 'pbc_formation/controller':
                     last_diag = {kv.key: kv.value for kv in status.values}
         clock_log = log_times.get(clock, np.zeros(0, np.int64))
-        clock_val = np.asarray([m.clock.sec * 1_000_000_000 + m.clock.nanosec
-                                for m in decoded(clock)], dtype=np.int64)
+        clock_val = np.asarray([_ns(m.clock) for m in decoded(clock)], dtype=np.int64)
         per_robot: dict[int, dict] = {}
         for topic, i in pose_topics.items():
             for msg in decoded(topic):
-                per_robot.setdefault(_stamp(msg.header), {})[i] = _planar(msg.pose)
+                per_robot.setdefault(_ns(msg.header.stamp), {})[i] = _planar(msg.pose)
         if pose_topics:
             n = len(pose_topics)
             for stamp in sorted(per_robot):

@@ -2,12 +2,9 @@
 
 :func:`walk` reads the data section of an MCAP file (a buffer: bytes, mmap or memoryview)
 record by record from the magic to the Data End record, and descends into chunks. Every
-chunk is checked before its records are used: its declared uncompressed size against the
-decompression limit (``max_decompressed`` bytes, :data:`DEFAULT_MAX_DECOMPRESSED` unless raised:
-over the limit is a :class:`~pbc_formation.bag.errors.BagError`, never an allocation), the
-decompressed size against the declared one (the output is bounded while decompressing, so a
-chunk that lies about its size costs at most the limit), and its CRC when it has one. The Data
-End record's data-section CRC is checked when set.
+chunk is checked before its records are used (the decompression limit, over which is a
+:class:`~pbc_formation.bag.errors.BagError`, the declared size, the CRC: docs/bags.md, Limits),
+and the Data End record's data-section CRC when set.
 
 What fails a check is *damage*: a record whose length runs past the end of its buffer or
 past the next record, an unknown opcode, a record body that does not parse, a chunk that

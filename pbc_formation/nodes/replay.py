@@ -196,15 +196,11 @@ class Replayer(Node):
 
     def _clock_map(self, bag, scanned):
         """(log times, clock values) [ns] of the recorded /clock, for ``sim_time``."""
-        from rclpy.serialization import deserialize_message
-        from rosgraph_msgs.msg import Clock
         logs, datas = scanned.get('/clock', ((), ()))
         if not len(logs):
             raise BagError(f'{bag}: --sim-time needs a recorded /clock; the bag has none')
-        values = []
-        for data in datas:
-            msg = deserialize_message(data, Clock)
-            values.append(msg.clock.sec * 1_000_000_000 + msg.clock.nanosec)
+        clocks = (self.reader.deserialize(data, '/clock').clock for data in datas)
+        values = [c.sec * 1_000_000_000 + c.nanosec for c in clocks]
         return logs, np.maximum.accumulate(np.asarray(values, dtype=np.int64))
 
     def _schedule(self, scanned, clock_map) -> None:
