@@ -181,14 +181,13 @@ class BagReader:
                 schemas, channels = summary.schemas, summary.channels
             counts = found.counts
             self.message_count = sum(counts.values())
-            self.start_ns, self.end_ns = span if self.message_count else (None, None)
         else:
             schemas, channels = summary.schemas, summary.channels
             stats = summary.statistics
             counts = stats.channel_message_counts
             self.message_count = stats.message_count
-            self.start_ns = stats.message_start_time if stats.message_count else None
-            self.end_ns = stats.message_end_time if stats.message_count else None
+            span = stats.message_start_time, stats.message_end_time
+        self.start_ns, self.end_ns = span if self.message_count else (None, None)
         self._channels = channels
         topics = {}
         for cid, channel in channels.items():

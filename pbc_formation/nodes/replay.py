@@ -265,7 +265,7 @@ class Replayer(Node):
         senders = [self.senders[name] for name in self.topics]
         scale = 1e-9 / self.rate
         offsets = ((self._t - self.begin_ns) * scale).tolist()
-        done, base = [0], sum(stats.counts.values())     # base: the loops before this one
+        base = stats.lags.count        # the messages of the loops before this one
         progress, clock = self.progress, self.clock
         last_clock = [None]
 
@@ -277,7 +277,6 @@ class Replayer(Node):
                 self._publish_clock(t_list[k])
                 last_clock[0] = t_list[k]
             senders[tids[k]](data[k])
-            done[0] = k + 1
 
         def idle(elapsed: float) -> float:     # /clock going while waiting
             if not clock or last_clock[0] is None:
@@ -290,7 +289,7 @@ class Replayer(Node):
 
         play_schedule(offsets, publish, stop=self._stop, idle=idle if clock else None,
                       late=self._late if progress is not None else None, lags=stats.lags)
-        n = done[0]
+        n = stats.lags.count - base        # published (each has its lag)
         for i, count in enumerate(np.bincount(self._topic[:n], minlength=len(self.topics))):
             stats.counts[self.topics[i]] += int(count)
         if self.log_order:
