@@ -111,6 +111,15 @@ def test_sim_time_follows_the_recorded_clock(ctx, tmp_path):
         Replayer(_bag(tmp_path / 'noclock', n=3), sim_time=True, context=ctx)
 
 
+def test_sim_time_with_a_bad_recorded_clock_is_a_bag_error(ctx, tmp_path):
+    with BagWriter(tmp_path / 'bag') as w:
+        w.add_topic('/clock', 'rosgraph_msgs/msg/Clock', [qos_dict()])
+        w.write('/clock', b'\x00\x01', T0)
+    with pytest.raises(BagError, match='rosgraph_msgs/msg/Clock message on /clock does not '
+                                       'deserialize'):
+        Replayer(tmp_path / 'bag', sim_time=True, context=ctx)
+
+
 def test_bad_arguments(ctx, tmp_path):
     bag = _bag(tmp_path / 'bag', n=3)
     with pytest.raises(BagError, match='--rate'):

@@ -9,6 +9,7 @@ docs/bags.md, Replay. The deadlines are absolute (:func:`play_schedule`), the la
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from itertools import accumulate
 import math
 import sys
 import threading
@@ -54,12 +55,10 @@ class LagStats:
         """The upper edge of the bin holding quantile ``q`` (0..1) [s]; 0 without lags."""
         if not self.count:
             return 0.0
-        rank, seen = q * self.count, 0
-        for i, n in enumerate(self.hist):
-            seen += n
-            if seen >= rank and n:
-                return min((i + 1) * _LAG_BIN, self.max) if i < _LAG_BINS else self.max
-        return self.max
+        rank = q * self.count
+        i = next((i for i, seen in enumerate(accumulate(self.hist)) if seen >= rank and
+                  self.hist[i]), _LAG_BINS)
+        return min((i + 1) * _LAG_BIN, self.max) if i < _LAG_BINS else self.max
 
 
 def play_schedule(offsets, publish, *, clock=time.monotonic, sleep=time.sleep, stop=None,
