@@ -23,7 +23,7 @@ from pbc_formation.core.formation import formation_error, laplacian, potential
 from pbc_formation.core.scenario import mean_error_start
 from pbc_formation.core.textfmt import number, seconds
 
-__all__ = ['analyze_bag', 'load_run', 'summary_table', 'summary_text', 'BagRun']
+__all__ = ['analyze_bag', 'summary_table', 'summary_text', 'BagRun']
 
 _LAST_WINDOW = 5.0   # s, window of the mean formation error
 
@@ -258,11 +258,6 @@ class BagRun:
             trace['V'], trace['D'], trace['energy_t'] = V, D, self.energy_t
             trace['residual'] = self.energy_column('residual')
         return trace
-
-
-def load_run(path, max_decompressed: int = DEFAULT_MAX_DECOMPRESSED) -> BagRun:
-    """Decode the series of the bag at ``path``."""
-    return BagRun(path, max_decompressed)
 
 
 def analyze_bag(path, run: BagRun | None = None) -> dict:

@@ -11,7 +11,7 @@ from pathlib import Path
 import sys
 import time
 
-from pbc_formation.bag.analysis import analyze_bag, load_run, summary_table, summary_text
+from pbc_formation.bag.analysis import analyze_bag, BagRun, summary_table, summary_text
 from pbc_formation.bag.recover import recover_bag
 from pbc_formation.core.textfmt import Progress
 
@@ -29,7 +29,7 @@ def analyze(args) -> int:
                 f'{time.monotonic() - t0:.1f} s')
     with Progress(enabled=False if args.json else None).ticking(text):
         for bag in args.bags:
-            run = load_run(bag, args.max_decompressed)
+            run = BagRun(bag, args.max_decompressed)
             runs.append(run)
             summaries.append(analyze_bag(bag, run))
     plots, incomplete = [], []

@@ -152,12 +152,10 @@ def recover_bag(path, output=None, max_decompressed: int = DEFAULT_MAX_DECOMPRES
         os.replace(work / 'metadata.yaml', out_dir / 'metadata.yaml')
     finally:
         shutil.rmtree(work, ignore_errors=True)
-    report = RecoveryReport(output=out_dir, start_ns=start, end_ns=end,
-                            bytes_scanned=scan.good_bytes, bytes_total=scan.size,
-                            complete=scan.complete, damage=list(scan.damage),
-                            expected=scan.expected)
-    report.counts = {t['name']: t['count'] for t in topics}
-    return report
+    return RecoveryReport(output=out_dir, counts={t['name']: t['count'] for t in topics},
+                          start_ns=start, end_ns=end, bytes_scanned=scan.good_bytes,
+                          bytes_total=scan.size, complete=scan.complete,
+                          damage=list(scan.damage), expected=scan.expected)
 
 
 def _write(scan: _Scan, target: Path, src_dir: Path):
