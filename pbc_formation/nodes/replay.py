@@ -1,22 +1,15 @@
-"""Replay node: republishes a bag's serialized messages with their recorded timing.
+"""Replay node: republishes a bag's serialized messages (raw CDR) with their recorded timing.
 
-State: the open bag and one publisher per replayed topic (type and QoS from the bag: best
-effort or transient local where the recording's publishers offered it). What it publishes,
-its flags and why command topics are left out by default: docs/bags.md, Replay.
-
-Timing: message m is published at wall time w0 + (t_m - t_start) / rate, with t the recorded
-log time, or with ``sim_time`` the sim time of the last recorded ``/clock`` before it. The
-deadlines are absolute (:func:`play_schedule`): a late message is published at once and does
-not shift the ones after it; the lag is kept (:class:`LagStats`). Messages are published raw
-(the bag's CDR bytes through ``publish_raw``: no deserialization); the selected topics are
-read into memory at the start with one strict walk of the bag
-(:meth:`~pbc_formation.bag.reader.BagReader.scan`, which validates it whole before anything
-is published), so reading does not compete with the schedule.
+What it publishes, its flags, its timing and why command topics are left out by default:
+docs/bags.md, Replay. The deadlines are absolute (:func:`play_schedule`), the lag is kept
+(:class:`LagStats`); the selected topics are read into memory by one strict walk
+(:meth:`~pbc_formation.bag.reader.BagReader.scan`) before anything is published.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from itertools import accumulate
 import math
 import sys
 import threading
@@ -62,23 +55,17 @@ class LagStats:
         """The upper edge of the bin holding quantile ``q`` (0..1) [s]; 0 without lags."""
         if not self.count:
             return 0.0
-        rank, seen = q * self.count, 0
-        for i, n in enumerate(self.hist):
-            seen += n
-            if seen >= rank and n:
-                return min((i + 1) * _LAG_BIN, self.max) if i < _LAG_BINS else self.max
-        return self.max
-
-    def merge(self, other: 'LagStats') -> None:
-        self.hist = [a + b for a, b in zip(self.hist, other.hist)]
-        self.count += other.count
-        self.max = max(self.max, other.max)
+        rank = q * self.count
+        i = next((i for i, seen in enumerate(accumulate(self.hist)) if seen >= rank and
+                  self.hist[i]), _LAG_BINS)
+        return min((i + 1) * _LAG_BIN, self.max) if i < _LAG_BINS else self.max
 
 
 def play_schedule(offsets, publish, *, clock=time.monotonic, sleep=time.sleep, stop=None,
-                  idle=None, late=None, max_sleep: float = 0.05) -> LagStats:
+                  idle=None, late=None, max_sleep: float = 0.05, lags=None) -> LagStats:
     """Call ``publish(k)`` for every k at its absolute deadline ``w0 + offsets[k]`` [s], w0
-    = ``clock()`` at the call (``offsets`` ascending); returns the lags.
+    = ``clock()`` at the call (``offsets`` ascending); returns the lags (added to ``lags``
+    when given).
 
     A message found late is published at once and the ones after it keep their deadlines
     (nothing accumulates, as it would with sleeps between messages). While waiting,
@@ -87,7 +74,7 @@ def play_schedule(offsets, publish, *, clock=time.monotonic, sleep=time.sleep, s
     (a ``threading.Event``) is seen. ``late(k, lag)`` is called for a lag over
     :data:`LAG_WARNING`.
     """
-    lags = LagStats()
+    lags = LagStats() if lags is None else lags
     add = lags.add
     w0 = clock()
     for k, offset in enumerate(offsets):
@@ -172,11 +159,9 @@ class Replayer(Node):
         self.clock_period = float(clock_period)
         self.log_order = bool(log_order)
         self.topics = wanted
-        self._pubs = {}
-        for name in wanted:
-            info = self.reader.topics[name]
-            self._pubs[name] = self.create_publisher(message_class(info.type), name,
-                                                     _qos(info.qos))
+        infos = self.reader.topics
+        self._pubs = {name: self.create_publisher(message_class(infos[name].type), name,
+                                                  _qos(infos[name].qos)) for name in wanted}
         #: the publish function per topic: the handle's ``publish_raw`` (CDR bytes)
         self.senders = {name: RawPublisher(pub).publish for name, pub in self._pubs.items()}
         if self.clock:
@@ -210,28 +195,20 @@ class Replayer(Node):
 
     def _clock_map(self, bag, scanned):
         """(log times, clock values) [ns] of the recorded /clock, for ``sim_time``."""
-        from rclpy.serialization import deserialize_message
-        from rosgraph_msgs.msg import Clock
         logs, datas = scanned.get('/clock', ((), ()))
         if not len(logs):
             raise BagError(f'{bag}: --sim-time needs a recorded /clock; the bag has none')
-        values = []
-        for data in datas:
-            msg = deserialize_message(data, Clock)
-            values.append(msg.clock.sec * 1_000_000_000 + msg.clock.nanosec)
+        clocks = (self.reader.deserialize(data, '/clock').clock for data in datas)
+        values = [c.sec * 1_000_000_000 + c.nanosec for c in clocks]
         return logs, np.maximum.accumulate(np.asarray(values, dtype=np.int64))
 
     def _schedule(self, scanned, clock_map) -> None:
         """The messages to publish in order: bag times ``_t`` [ns], topic index ``_topic``
         (into :attr:`topics`) and data ``_data``, within the start / duration window."""
-        times, tids, datas = [], [], []
-        for i, name in enumerate(self.topics):
-            t, data = scanned[name]
-            times.append(t)
-            tids.append(np.full(len(t), i, dtype=np.int32))
-            datas.extend(data)
-        t = np.concatenate(times) if times else np.zeros(0, np.int64)
-        tid = np.concatenate(tids) if tids else np.zeros(0, np.int32)
+        t = np.concatenate([scanned[name][0] for name in self.topics] + [np.zeros(0, np.int64)])
+        tid = np.repeat(np.arange(len(self.topics), dtype=np.int32),
+                        [len(scanned[name][0]) for name in self.topics])
+        datas = [d for name in self.topics for d in scanned[name][1]]
         order = np.argsort(t, kind='stable')
         t, tid = t[order], tid[order]
         if clock_map is not None:      # the sim time of the last /clock at or before it
@@ -287,7 +264,7 @@ class Replayer(Node):
         senders = [self.senders[name] for name in self.topics]
         scale = 1e-9 / self.rate
         offsets = ((self._t - self.begin_ns) * scale).tolist()
-        done, base = [0], sum(stats.counts.values())     # base: the loops before this one
+        base = stats.lags.count        # the messages of the loops before this one
         progress, clock = self.progress, self.clock
         last_clock = [None]
 
@@ -299,7 +276,6 @@ class Replayer(Node):
                 self._publish_clock(t_list[k])
                 last_clock[0] = t_list[k]
             senders[tids[k]](data[k])
-            done[0] = k + 1
 
         def idle(elapsed: float) -> float:     # /clock going while waiting
             if not clock or last_clock[0] is None:
@@ -310,10 +286,9 @@ class Replayer(Node):
                 last_clock[0] = now_bag
             return self.clock_period / self.rate
 
-        lags = play_schedule(offsets, publish, stop=self._stop, idle=idle if clock else None,
-                             late=self._late if progress is not None else None)
-        stats.lags.merge(lags)
-        n = done[0]
+        play_schedule(offsets, publish, stop=self._stop, idle=idle if clock else None,
+                      late=self._late if progress is not None else None, lags=stats.lags)
+        n = stats.lags.count - base        # published (each has its lag)
         for i, count in enumerate(np.bincount(self._topic[:n], minlength=len(self.topics))):
             stats.counts[self.topics[i]] += int(count)
         if self.log_order:
