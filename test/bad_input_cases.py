@@ -58,6 +58,9 @@ BAD_FILES = [
     ({'uncertainty': 1.5}, 'uncertainty'),
     ({'uncertainty': 1.0}, 'uncertainty'),
     ({'uncertainty': -10.0}, 'uncertainty'),
+    # an integer beyond the floats (it loads as a Python int): refused, not an OverflowError
+    ({'duration': 10**400}, 'duration'),
+    ({'seed': 10**400}, 'seed'),
     # robots
     ({'robots': ['a', 'b', 'a', 'd']}, 'robots'),
     ({'robots': ['a', 'b', 'c']}, 'mass'),
@@ -183,6 +186,8 @@ def runtime_change(change: dict):
     if len(flat) != 1:
         return None
     (name, value), = flat.items()
+    if isinstance(value, int) and not -2**63 <= value < 2**63:
+        return None             # beyond a ROS integer parameter (int64)
     try:
         Parameter(name, value=value).to_parameter_msg()
     except (TypeError, ValueError, AssertionError):

@@ -18,6 +18,7 @@ matrices take (:func:`check_fleet_size`), before any is built.
 from __future__ import annotations
 
 import difflib
+import functools
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -75,46 +76,31 @@ class Param:
     def check(self, value):
         """Return ``value`` converted to this parameter's type, or raise ConfigError."""
         bad = ConfigError(self.name, value, self.allowed())
-        if self.kind in ('float', 'int'):
-            if isinstance(value, bool) or not isinstance(value, (int, float)):
-                raise bad
-            if self.kind == 'int' and not float(value).is_integer():
-                raise bad
-            value = int(value) if self.kind == 'int' else float(value)
-            self._range(value, bad)
-            return value
-        if self.kind == 'str':
-            if not isinstance(value, str) or (self.choices and value not in self.choices):
-                raise bad
-            return value
-        if self.kind == 'bool':
-            if not isinstance(value, bool):
-                raise bad
-            return value
+        if not self.kind.endswith('_list'):
+            return self._item(self.kind, value, bad)
         if not isinstance(value, (list, tuple)) or len(value) == 0:
             raise bad
-        out = []
-        for item in value:
-            if self.kind == 'str_list':
-                if not isinstance(item, str):
-                    raise bad
-                out.append(item)
-                continue
-            if isinstance(item, bool) or not isinstance(item, (int, float)):
-                raise bad
-            if self.kind == 'int_list' and not float(item).is_integer():
-                raise bad
-            item = int(item) if self.kind == 'int_list' else float(item)
-            self._range(item, bad)
-            out.append(item)
-        return out
+        return [self._item(self.kind[:-5], item, bad) for item in value]
 
-    def _range(self, value, bad):
-        if isinstance(value, float) and not math.isfinite(value):
+    def _item(self, kind, value, bad):
+        """One value (a scalar or a list's item) of ``kind`` float, int, str or bool."""
+        if kind in ('str', 'bool'):
+            if not isinstance(value, str if kind == 'str' else bool) or \
+                    (self.choices and value not in self.choices):
+                raise bad
+            return value
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or \
+                (kind == 'int' and isinstance(value, float) and not value.is_integer()):
             raise bad
-        if value < self.lo or value > self.hi or (self.lo_open and value == self.lo) or \
+        try:
+            value = int(value) if kind == 'int' else float(value)
+        except OverflowError:       # an integer of hundreds of digits: beyond every range
+            raise bad from None
+        if (isinstance(value, float) and not math.isfinite(value)) or value < self.lo or \
+                value > self.hi or (self.lo_open and value == self.lo) or \
                 (self.hi_open and value == self.hi):
             raise bad
+        return value
 
 
 def _bound(value: float, kind: str) -> str:
@@ -124,11 +110,24 @@ def _bound(value: float, kind: str) -> str:
     return f'{value:g}'
 
 
-def _p(*args, **kw):
-    return Param(*args, **kw)
-
-
+_p = Param
 _ROBOT = 'one per robot'
+
+
+def _gains(family, k_s, phi_stop):
+    """The gains of both schemes of ``family`` (time_varying, switching)."""
+    return [
+        _p(f'{family}.k_s', 'float', k_s, 'potential gain k_s (5.3)', 'N/m', 0, lo_open=True),
+        _p(f'{family}.b_s', 'float', 60.0, 'damping b_s', 'N s/m', 0, lo_open=True),
+        _p(f'{family}.k_p', 'float', 5.0, 'heading stiffness k_p', 'N m/rad', 0, lo_open=True),
+        _p(f'{family}.k_d', 'float', 3.0, 'heading damping k_d', 'N m s/rad', 0, lo_open=True),
+        _p(f'{family}.phi_stop', 'float', phi_stop, 'stopping threshold on phi', 'J', 0,
+           lo_open=True),
+        _p(f'{family}.stop_speed', 'float', 0.01, 'max ||v|| for the practical stop', 'm/s',
+           0, lo_open=True),
+    ]
+
+
 PARAMETERS = {p.name: p for p in [
     _p('robots', 'str_list', None, 'robot names, also their ROS namespaces', read_only=True),
     _p('mass', 'float_list', None, f'true mass m_i, {_ROBOT}', 'kg', 0, lo_open=True,
@@ -207,32 +206,13 @@ PARAMETERS = {p.name: p for p in [
        'finite difference)', '', 2, 240),
     _p('velocity.filter_hz', 'float', 20.0, 'low-pass cut-off of differentiated velocity',
        'Hz', 0.0, 1e4, lo_open=True),
-]}
-
-
-def _gain_params(prefix, k_s, phi_stop, extra):
-    common = [
-        _p(f'{prefix}.k_s', 'float', k_s, 'potential gain k_s (5.3)', 'N/m', 0, lo_open=True),
-        _p(f'{prefix}.b_s', 'float', 60.0, 'damping b_s', 'N s/m', 0, lo_open=True),
-        _p(f'{prefix}.k_p', 'float', 5.0, 'heading stiffness k_p', 'N m/rad', 0, lo_open=True),
-        _p(f'{prefix}.k_d', 'float', 3.0, 'heading damping k_d', 'N m s/rad', 0, lo_open=True),
-        _p(f'{prefix}.phi_stop', 'float', phi_stop, 'stopping threshold on phi', 'J', 0,
-           lo_open=True),
-        _p(f'{prefix}.stop_speed', 'float', 0.01, 'max ||v|| for the practical stop', 'm/s',
-           0, lo_open=True),
-    ]
-    for p in common + extra:
-        PARAMETERS[p.name] = p
-
-
-_gain_params('time_varying', 500.0, 1e-5, [
+] + _gains('time_varying', 500.0, 1e-5) + [
     _p('time_varying.omega_o', 'float', 1.0, 'heading reference rate omega_o', 'rad/s',
        -50.0, 50.0),
     _p('time_varying.heading0', 'float', 0.0, 'heading reference th_o(0)', 'rad', -10.0, 10.0),
     _p('time_varying.gamma', 'float', 50.0, 'APBVC adaptation gain gamma (3.10)', '', 0,
        lo_open=True),
-])
-_gain_params('switching', 200.0, 2e-5, [
+] + _gains('switching', 200.0, 2e-5) + [
     _p('switching.headings', 'float_list', [0.0, math.pi / 2], 'switching headings th_sigma',
        'rad', -10.0, 10.0),
     _p('switching.delta_m', 'float', 1e-4, 'strip half-width delta_m around G_sigma', 'm', 0,
@@ -246,8 +226,6 @@ _gain_params('switching', 200.0, 2e-5, [
     _p('switching.turn_time', 'float', 0.0, 'each set-point change followed as a '
        'minimum-jerk transition of this duration (0: a step, as in the thesis)', 's', 0.0,
        10.0),
-])
-for _q in [
     _p('robust.eta', 'float', 5.0, 'RPBSC sliding gain eta (4.5), >= |Theta_tilde| |w|',
        'kg m/s', 0.0),
     _p('robust.rho', 'float', 1.0, 'RPBSC bound rho >= ||Theta - Theta_hat|| (4.10)',
@@ -260,13 +238,9 @@ for _q in [
        choices=('equivalent', 'implicit', 'sgn')),
     _p('robust.leak_norm', 'str', 'robot', 'robot: |w_i| per robot; stacked: ||r\'||',
        choices=('robot', 'stacked')),
-]:
-    PARAMETERS[_q.name] = _q
-
-# The simulated world beyond the plant: the mocap sensor's faults, the motor drivers' model
-# and brake, the velocity-commanded base (issue 7). The simulator node and the drivers read
-# them; simulate and sweep model the velocity base.
-for _q in [
+    # The simulated world beyond the plant: the mocap sensor's faults, the motor drivers'
+    # model and brake, the velocity-commanded base (issue 7). The simulator node and the
+    # drivers read them; simulate and sweep model the velocity base.
     _p('mocap.latency', 'float', 0.0, 'delay of the published mocap frames (rounded to '
        'whole frames)', 's', 0.0, 1.0),
     _p('mocap.drop_rate', 'float', 0.0, 'probability that a mocap frame is dropped '
@@ -297,8 +271,7 @@ for _q in [
     _p('brake.damping', 'float', 0.05, 'simulator: motor drivers\' brake on a stop (zero) '
        'command or a command timeout, tau = -damping * wheel speed, limited by '
        'wheel_torque_limit (0: coast)', 'N m s/rad', 0.0, 10.0),
-]:
-    PARAMETERS[_q.name] = _q
+]}
 
 NODE_NAMES = frozenset((
     'pose_input', 'sync_tolerance', 'diagnostics_rate', 'lockstep', 'lockstep_timeout',
@@ -453,15 +426,11 @@ def _scalar_excerpt(nodes, limit: int) -> _Excerpt:
     return _Excerpt('[' + ', '.join(shown) + f', ... more than {limit} items]')
 
 
-_LOADERS = {}
-
-
+@functools.cache
 def _loader_classes():
     """The YAML loaders of :func:`load_yaml_parameters` (yaml is imported only here):
     PyYAML's safe loader with bounded composition and strict maps, over libyaml's event
     parser when PyYAML has it (3 to 10 times faster), else over PyYAML's Python parser."""
-    if _LOADERS:
-        return _LOADERS
     import yaml
     from yaml.composer import Composer
     from yaml.events import AliasEvent
@@ -478,7 +447,9 @@ def _loader_classes():
         """Composition that counts what it builds (values, aliases, depth, list lengths) and
         refuses a file beyond the limits; maps whose keys repeat are refused."""
 
-        def _bounds_init(self):
+        def __init__(self, stream):
+            self._parser.__init__(self, stream)
+            Composer.__init__(self)     # the anchors (libyaml's loader composes in C)
             self._values = 0          # nodes composed, aliases counted as they expand
             self._aliased = 0         # nodes added by aliases
             self._depth = 0           # collections open around the current node
@@ -571,22 +542,13 @@ def _loader_classes():
                                      f'{key_node.start_mark.line + 1}')
             return super().construct_mapping(node, deep=deep)
 
-    class PyLoader(Bounded, yaml.SafeLoader):
-        def __init__(self, stream):
-            yaml.SafeLoader.__init__(self, stream)
-            self._bounds_init()
-
-    _LOADERS['python'] = PyLoader
-    _LOADERS['limit'] = _Limit
+    parsers = {'python': yaml.SafeLoader}
     if getattr(yaml, '__with_libyaml__', False):
-        class CLoader(Bounded, yaml.CSafeLoader):
-            def __init__(self, stream):
-                yaml.CSafeLoader.__init__(self, stream)
-                Composer.__init__(self)
-                self._bounds_init()
-
-        _LOADERS['libyaml'] = CLoader
-    return _LOADERS
+        parsers['libyaml'] = yaml.CSafeLoader
+    loaders = {'limit': _Limit}
+    for key, parser in parsers.items():
+        loaders[key] = type(f'{key}_loader', (Bounded, parser), {'_parser': parser})
+    return loaders
 
 
 def read_yaml(path, parser: str | None = None, option: str = '--config'):
