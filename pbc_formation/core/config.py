@@ -20,7 +20,7 @@ from __future__ import annotations
 import difflib
 import functools
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, make_dataclass
 from pathlib import Path
 
 import numpy as np
@@ -664,51 +664,56 @@ class Timing:
                    int(math.ceil(plant / rate - 1e-9)))
 
 
-@dataclass(frozen=True)
-class Sensor:
-    """The mocap as simulated (noise std, faults) and where the velocities come from."""
-
-    position_noise: float   # [m]
-    yaw_noise: float        # [rad]
-    latency: float          # [s]
-    drop_rate: float
-    jitter: float           # [s]
-    velocity_source: str    # plant | differentiate
-    velocity_window: int
-    velocity_filter_hz: float
-
-    @classmethod
-    def from_values(cls, v: dict) -> 'Sensor':
-        return cls(v['mocap.position_noise'], v['mocap.yaw_noise'], v['mocap.latency'],
-                   v['mocap.drop_rate'], v['mocap.jitter'], v['velocity.source'],
-                   v['velocity.window'], v['velocity.filter_hz'])
+_TYPES = {'float': float, 'int': int, 'str': str, 'bool': bool}
 
 
-@dataclass(frozen=True)
-class Actuator:
-    """Between the controller's torques and the wheels: the limit at the wheel shaft, the
-    motor drivers (model, brake) or the velocity-commanded base (issue 7)."""
+def typed_view(name: str, table: dict, names, strip=(), doc: str = '', module: str = __name__):
+    """A frozen dataclass ``name`` with one field per parameter of ``names`` (keys of
+    ``table``), named as the parameter with a prefix in ``strip`` left out and its dots as
+    underscores. ``from_values(values)`` builds it from validated values: the table's default
+    where a name is absent, a list as a tuple."""
+    attrs = {}
+    for param in names:
+        short = next((param[len(prefix):] for prefix in strip if param.startswith(prefix)),
+                     param)
+        attrs[short.replace('.', '_')] = param
 
-    wheel_torque_limit: float | None    # [N m] per wheel (None: none)
-    output: str                         # effort | velocity
-    torque_constant: float              # [N m/A]
-    current_limit: float                # [A] (0: none)
-    torque_limit: float                 # [N m] before the gearbox (0: none)
-    brake_damping: float                # [N m s/rad]
-    max_speed: float                    # velocity mode limits (0: none)
-    max_yaw_rate: float
-    max_accel: float
-    max_yaw_accel: float
-    base_bandwidth: float               # [Hz], the simulated base's wheel-speed loop
-    base_torque_limit: float            # [N m] (0: none)
+    def from_values(cls, values: dict):
+        kw = {}
+        for attr, param in attrs.items():
+            value = values.get(param, table[param].default)
+            kw[attr] = tuple(value) if isinstance(value, list) else value
+        return cls(**kw)
 
-    @classmethod
-    def from_values(cls, v: dict) -> 'Actuator':
-        return cls(v.get('wheel_torque_limit'), v['driver.output'],
-                   v['driver.torque_constant'], v['driver.current_limit'],
-                   v['driver.torque_limit'], v['brake.damping'], v['driver.max_speed'],
-                   v['driver.max_yaw_rate'], v['driver.max_accel'], v['driver.max_yaw_accel'],
-                   v['base.bandwidth'], v['base.torque_limit'])
+    def annotation(p):
+        kind = tuple if p.kind.endswith('_list') else _TYPES[p.kind]
+        return kind if p.default is not None else kind | None
+    return make_dataclass(name, [(attr, annotation(table[param])) for attr, param in
+                                 attrs.items()], frozen=True,
+                          namespace={'from_values': classmethod(from_values), '__doc__': doc,
+                                     '__module__': module})
+
+
+Sensor = typed_view('Sensor', PARAMETERS, (
+    'mocap.position_noise', 'mocap.yaw_noise', 'mocap.latency', 'mocap.drop_rate',
+    'mocap.jitter', 'velocity.source', 'velocity.window', 'velocity.filter_hz'),
+    strip=('mocap.',), doc='The mocap as simulated (noise std, faults) and where the '
+    'velocities come from.')
+Actuator = typed_view('Actuator', PARAMETERS, (
+    'wheel_torque_limit', 'driver.output', 'driver.torque_constant', 'driver.current_limit',
+    'driver.torque_limit', 'brake.damping', 'driver.max_speed', 'driver.max_yaw_rate',
+    'driver.max_accel', 'driver.max_yaw_accel', 'base.bandwidth', 'base.torque_limit'),
+    strip=('driver.',), doc='Between the controller\'s torques and the wheels: the limit at '
+    'the wheel shaft, the motor drivers (model, brake) or the velocity-commanded base.')
+
+
+_GAIN_PARAMETERS = (
+    'restart_ratio', 'time_varying.omega_o', 'time_varying.heading0', 'time_varying.gamma',
+    'switching.delta_m', 'switching.eps_v', 'switching.heading_tol', 'switching.rate_tol',
+    'switching.min_dwell', 'switching.turn_time', 'robust.eta', 'robust.rho', 'robust.eps_r',
+    'robust.eps_s', 'robust.leak_norm', 'robust.sliding')
+"""The :class:`Gains` of every scheme named by their parameter's last part (and the family's
+k_s, b_s, k_p, k_d, phi_stop, stop_speed)."""
 
 
 @dataclass
@@ -754,13 +759,12 @@ class Config:
         if v['wheel_friction'] > 0 and v['driver.output'] == 'velocity':
             raise ConfigError('wheel_friction', v['wheel_friction'],
                               '0 with driver.output velocity (modelled for torque drivers)')
-        for name in ('initial_x', 'initial_y', 'initial_yaw'):
+        initial = ('initial_x', 'initial_y', 'initial_yaw')
+        for name in initial:
             if name in v:
                 as_robot_array(name, v[name], n)
-        given = [name in v for name in ('initial_x', 'initial_y', 'initial_yaw')]
-        if any(given) and not all(given):
-            missing = [nm for nm, g in zip(('initial_x', 'initial_y', 'initial_yaw'), given)
-                       if not g]
+        missing = [name for name in initial if name not in v]
+        if 0 < len(missing) < len(initial):
             raise ConfigError(missing[0], None, 'initial_x, initial_y and initial_yaw together')
         jitter = v.get('initial_jitter')
         if jitter is not None and (len(jitter) != 2 or 'initial_x' not in v):
@@ -803,31 +807,22 @@ class Config:
     def gains(self, scheme: str | None = None) -> Gains:
         """The :class:`Gains` of ``scheme`` (default: the configured scheme), built once."""
         scheme = scheme or self.scheme
-        gains = self._gains.get(scheme)
-        if gains is None:
-            gains = self._gains[scheme] = self._build_gains(scheme)
-        return gains
+        if scheme not in self._gains:
+            self._gains[scheme] = self._build_gains(scheme)
+        return self._gains[scheme]
 
     def _build_gains(self, scheme: str) -> Gains:
         if scheme not in SCHEMES:
             raise ConfigError('scheme', scheme, ', '.join(SCHEMES))
         v = self.values
         fam = 'time_varying' if scheme in TIME_VARYING else 'switching'
-        common = ('k_s', 'b_s', 'k_p', 'k_d', 'phi_stop', 'stop_speed')
-        kw = {k: v[f'{fam}.{k}'] for k in common}
-        kw.update(omega_o=v['time_varying.omega_o'], heading0=v['time_varying.heading0'],
-                  gamma=v['time_varying.gamma'], headings=tuple(v['switching.headings']),
-                  delta_m=v['switching.delta_m'], eps_v=v['switching.eps_v'],
-                  heading_tol=v['switching.heading_tol'], rate_tol=v['switching.rate_tol'],
-                  min_dwell=v['switching.min_dwell'], eta=v['robust.eta'],
-                  rho=v['robust.rho'], eps_r=v['robust.eps_r'], eps_s=v['robust.eps_s'],
-                  leak_norm=v['robust.leak_norm'], restart_ratio=v['restart_ratio'],
+        kw = {name.rsplit('.', 1)[-1]: v[name] for name in _GAIN_PARAMETERS +
+              tuple(f'{fam}.{k}' for k in ('k_s', 'b_s', 'k_p', 'k_d', 'phi_stop', 'stop_speed'))}
+        predict = v['supervisor.pose_predict']
+        kw.update(headings=tuple(v['switching.headings']), predict=v['zoh_compensation'],
                   final_heading=v.get('final_heading', float('nan')),
-                  predict=v['zoh_compensation'], sliding=v['robust.sliding'],
-                  turn_time=v['switching.turn_time'],
-                  pose_predict=v['velocity.source'] != 'differentiate'
-                  if v['supervisor.pose_predict'] == 'auto'
-                  else v['supervisor.pose_predict'] == 'twist')
+                  pose_predict=(v['velocity.source'] != 'differentiate' if predict == 'auto'
+                                else predict == 'twist'))
         if not v['noise_allowance']:
             return Gains(**kw)
         # the stop and switching tests see measured poses: allow for the declared noise

@@ -14,9 +14,7 @@ name what each node declares. No rclpy here: the face imports this module for ``
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
-from pbc_formation.core.config import PARAMETERS, Param
+from pbc_formation.core.config import PARAMETERS, Param, typed_view
 
 __all__ = ['NODE_PARAMETERS', 'FILE_PARAMETERS', 'NodeSettings', 'INPUT_PARAMETERS',
            'SCENARIO_PARAMETERS', 'SIMULATOR_PARAMETERS', 'CONTROLLER_PARAMETERS',
@@ -95,40 +93,11 @@ NODE_PARAMETERS = {p.name: p for p in [
 FILE_PARAMETERS = {**PARAMETERS, **NODE_PARAMETERS}
 
 
-@dataclass(frozen=True)
-class NodeSettings:
-    """The node-only values, typed (see :data:`NODE_PARAMETERS`; a name's dots become
-    underscores, ``driver.watchdog_periods`` is ``watchdog_periods``)."""
-
-    pose_input: str
-    sync_tolerance: float
-    diagnostics_rate: float
-    lockstep: bool
-    lockstep_timeout: float
-    cmd_timeout: float
-    watchdog_periods: float
-    mocap_topic_pattern: str
-    mocap_bodies: tuple | None
-    velocity_odom_sync: str
-    torque_output: str
-    torque_input: str
-    velocity_topic: str
-    pose_timeout: float
-    driver_timeout: float
-    realtime_priority: int
-    realtime_gc: str
-
-    @classmethod
-    def from_values(cls, values: dict) -> 'NodeSettings':
-        """From validated values; the table's default for a name a node does not declare."""
-        def get(name):
-            value = values.get(name, NODE_PARAMETERS[name].default)
-            return tuple(value) if isinstance(value, list) else value
-        kw = {name.split('.', 1)[-1] if name.startswith('driver.') else name.replace('.', '_'):
-              get(name) for name in NODE_PARAMETERS if not name.startswith('input.')}
-        return cls(**kw)
-
-
+NodeSettings = typed_view(
+    'NodeSettings', NODE_PARAMETERS, [n for n in NODE_PARAMETERS if not n.startswith('input.')],
+    strip=('driver.',), module=__name__, doc='The node-only values, typed (see '
+    ':data:`NODE_PARAMETERS`; dots become underscores, ``driver.watchdog_periods`` is '
+    '``watchdog_periods``).')
 INPUT_PARAMETERS = tuple(n for n in NODE_PARAMETERS if n.startswith('input.'))
 # the scenario every process of the suite shares (the controller and the simulator declare
 # it); the simulated world's faults and drivers apart
