@@ -7,6 +7,7 @@ The numerical core lives in :mod:`pbc_formation.core` (pure numpy); ROS 2 nodes 
 import argparse
 import ipaddress
 import math
+import sys
 
 __version__ = '0.1.0'
 
@@ -18,6 +19,16 @@ FOXGLOVE_PORT = 8765
 
 class PbcError(Exception):
     """Base class of every error raised by pbc_formation."""
+
+
+def report_errors(name: str, main) -> int:
+    """``main()``'s exit status; a :class:`PbcError` (bad input) is one line
+    ``NAME: error: ...`` on stderr and status 2."""
+    try:
+        return main()
+    except PbcError as exc:
+        print(f'{name}: error: {exc}', file=sys.stderr)
+        return 2
 
 
 class OneLineParser(argparse.ArgumentParser):
@@ -134,4 +145,4 @@ def add_scenario_arguments(parser) -> None:
 
 __all__ = ['PbcError', 'OneLineParser', 'finite_argument', 'parameter_argument', 'seed_argument',
            'positive_seconds', 'seconds_argument', 'parse_address', 'add_scenario_arguments',
-           'LOCALHOST', 'FOXGLOVE_PORT', '__version__']
+           'report_errors', 'LOCALHOST', 'FOXGLOVE_PORT', '__version__']

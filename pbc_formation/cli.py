@@ -18,13 +18,15 @@ import sys
 
 from pbc_formation import (FOXGLOVE_PORT, LOCALHOST, OneLineParser, PbcError,
                            add_scenario_arguments, finite_argument, parameter_argument,
-                           parse_address, positive_seconds, seconds_argument, seed_argument)
+                           parse_address, positive_seconds, report_errors, seconds_argument,
+                           seed_argument)
 from pbc_formation import sweep, tune
 from pbc_formation.bag import commands as bag_commands
 from pbc_formation.bag.walker import DEFAULT_MAX_DECOMPRESSED
 from pbc_formation.core.config import load_config
 from pbc_formation.core.scenario import simulate, simulate_velocity_batch
 from pbc_formation.core.textfmt import number, seconds, signed
+from pbc_formation.nodes.dds import apply_policy
 from pbc_formation.nodes.schema import FILE_PARAMETERS
 
 __all__ = ['main', 'build_parser', 'recorder_main', 'replay_main', 'DDS_COMMANDS']
@@ -500,6 +502,12 @@ def _quiet_stdout() -> None:
         pass
 
 
+def _command(args) -> int:
+    if args.command in DDS_COMMANDS:
+        apply_policy()
+    return int(args.func(args))
+
+
 def main(argv=None) -> int:
     """Entry point; returns the exit status.
 
@@ -508,16 +516,8 @@ def main(argv=None) -> int:
     :data:`SIGPIPE_STATUS`, as for other command-line tools in a pipeline.
     """
     try:
-        parser = build_parser()
-        args = parser.parse_args(argv)
-        try:
-            if args.command in DDS_COMMANDS:
-                from pbc_formation.nodes.dds import apply_policy
-                apply_policy()
-            status = int(args.func(args))
-        except PbcError as exc:
-            print(f'pbc-formation: error: {exc}', file=sys.stderr)
-            return 2
+        args = build_parser().parse_args(argv)
+        status = report_errors('pbc-formation', lambda: _command(args))
         sys.stdout.flush()
         return status
     except KeyboardInterrupt:
@@ -531,16 +531,15 @@ def main(argv=None) -> int:
 
 def recorder_main(args=None) -> int:
     """Entry point of the ``recorder`` executable (``ros2 run pbc_formation recorder``)."""
-    from pbc_formation.nodes import recorder
-    from pbc_formation.nodes.parameters import run_argparse_executable
-    return run_argparse_executable('recorder', build_recorder_parser, recorder.run, args)
+    from pbc_formation.nodes import parameters, recorder
+    return parameters.run_argparse_executable('recorder', build_recorder_parser, recorder.run,
+                                              args)
 
 
 def replay_main(args=None) -> int:
     """Entry point of the ``replay`` executable (``ros2 run pbc_formation replay``)."""
-    from pbc_formation.nodes import replay
-    from pbc_formation.nodes.parameters import run_argparse_executable
-    return run_argparse_executable('replay', build_replay_parser, replay.run, args)
+    from pbc_formation.nodes import parameters, replay
+    return parameters.run_argparse_executable('replay', build_replay_parser, replay.run, args)
 
 
 if __name__ == '__main__':

@@ -1,37 +1,41 @@
 """ROS parameters of the nodes, declared from the whole table
-:data:`pbc_formation.nodes.schema.FILE_PARAMETERS` (the core's scenario parameters and the
-nodes' own), each value checked once by :func:`pbc_formation.core.config.parse_parameters`.
+:data:`pbc_formation.nodes.schema.FILE_PARAMETERS`, each value checked once by
+:func:`pbc_formation.core.config.parse_parameters` (docs/nodes.md, Parameters); the
+executables' ``main`` and their shutdown order.
 
-Where the values come from, lowest priority first: the defaults of the table; the YAML file
-named by the ``config_file`` parameter (:func:`pbc_formation.core.config.load_yaml_parameters`:
-the ``/**`` section and the node's own); ROS parameter overrides (``--ros-args --params-file``,
-``-p name:=value``, in process ``Node(parameter_overrides=...)``). ROS parameter types are
-strict: an integer override of a float (or float-list) parameter is converted before it is
-declared, as files are. Every parameter is declared with a :class:`ParameterDescriptor`
-(docs/nodes.md, Parameters); optional ones without a default are declared typed but unset.
-:func:`declare_from_table` returns the typed values it declared: the node reads them, not
-the parameters back.
-
-At run time :class:`CheckedParameters` checks each table parameter (:func:`precheck`) before
-rclpy's own descriptor checks, so that every refusal names the parameter, the value and what
-is allowed (rclpy's refusals name neither the value nor the allowed range);
-:func:`check_changes` then only rebuilds the whole :class:`Config` (cross-parameter rules)
-in the node's on-set callback.
+Where the values come from, lowest priority first: the table's defaults; the YAML file of
+the ``config_file`` parameter (its ``/**`` section and the node's own); ROS overrides
+(``--ros-args --params-file``, ``-p name:=value``, ``Node(parameter_overrides=...)``), an
+integer for a float converted as in files. At run time :class:`CheckedParameters` checks
+each change (:func:`precheck`) before rclpy's descriptor checks, so that every refusal
+names the parameter, the value and what is allowed; :func:`check_changes` then rebuilds the
+whole :class:`Config` (cross-parameter rules) in the node's on-set callback.
 """
 
 from __future__ import annotations
 
 import difflib
 import math
+from pathlib import Path
 import re
+import signal
+import sys
+import threading
 
 from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
                                 SetParametersResult)
+import rclpy
 from rclpy.exceptions import ParameterUninitializedException
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.impl.implementation_singleton import rclpy_implementation
 from rclpy.parameter import Parameter
+from rclpy.signals import SignalHandlerOptions
+from rclpy.utilities import remove_ros_args
 
+from pbc_formation import report_errors
 from pbc_formation.core.config import Config, load_yaml_parameters, parse_parameters
 from pbc_formation.core.errors import ConfigError
+from pbc_formation.nodes.dds import apply_policy
 from pbc_formation.nodes.schema import FILE_PARAMETERS
 
 __all__ = ['TYPES', 'descriptor', 'declare_from_table', 'check_changes',
@@ -77,11 +81,11 @@ def _to_ros(p, value):
     return value
 
 
-def _given(node, own=()) -> dict:
+def check_overrides(node, own=()) -> dict:
     """Every parameter given to ``node`` (params files, ``-p``, ``parameter_overrides``),
-    checked: an unknown name (with the closest known one) or a bad value raises
-    :class:`ConfigError`, also for table parameters this node does not use. ``own``: the
-    node's parameters outside the table (rclpy checks them when they are declared)."""
+    typed; an unknown name (with the closest known one) or a bad value raises
+    :class:`ConfigError`, as a ``--config`` file does, also for table parameters this node
+    does not use. ``own``: the node's parameters outside the table (rclpy checks them)."""
     overrides = getattr(node, '_parameter_overrides', {})
     skip = {CONFIG_FILE, *ROS_PARAMETERS, *own}
     return parse_parameters({name: _plain(prm.value) for name, prm in overrides.items()
@@ -89,21 +93,12 @@ def _given(node, own=()) -> dict:
                             FILE_PARAMETERS)
 
 
-def check_overrides(node, own=()) -> None:
-    """Validate, as the CLI validates a ``--config`` file (:func:`parse_parameters`), every
-    parameter given to ``node`` (see :func:`_given`)."""
-    _given(node, own)
-
-
 def declare_from_table(node, names, own=()) -> dict:
-    """Declare ``names`` (keys of FILE_PARAMETERS) on ``node`` with descriptors (see module
-    doc) and return their typed values (those set). Also declares ``config_file``
-    (read-only string). First, like the CLI, every parameter given to the node and every
-    parameter of its ``config_file`` must be a known one with a valid value, checked once
-    (:func:`parse_parameters`; ``own``: the node's parameters outside the table), else
-    :class:`ConfigError`.
-    """
-    given = _given(node, own)
+    """Declare ``names`` (keys of FILE_PARAMETERS) and the read-only ``config_file`` on
+    ``node`` and return the typed values of those set (optional ones without a value are
+    declared typed but unset). Every parameter given and every one of the ``config_file`` is
+    checked first (:func:`check_overrides`)."""
+    given = check_overrides(node, own)
     path = node.declare_parameter(
         CONFIG_FILE, '', ParameterDescriptor(
             description='optional ROS parameter YAML file; its values are the defaults of '
@@ -222,9 +217,6 @@ def plain_text(doc: str) -> str:
 
 def usage_requested(args=None) -> bool:
     """True when ``-h``/``--help`` is among the non-ROS arguments of an executable."""
-    import sys
-
-    from rclpy.utilities import remove_ros_args
     argv = list(sys.argv if args is None else args)
     return any(a in ('-h', '--help') for a in remove_ros_args(args=argv)[1:])
 
@@ -248,10 +240,6 @@ def params_files(argv) -> list[str]:
 def check_ros_arguments(argv) -> None:
     """Before rclpy parses them: every params file exists (as ``--config`` must), and the
     ROS arguments parse; else a :class:`ConfigError` (one line)."""
-    from pathlib import Path
-
-    from rclpy.impl.implementation_singleton import rclpy_implementation
-    from rclpy.utilities import remove_ros_args
     for path in params_files(argv):
         if not Path(path).is_file():
             raise ConfigError('--params-file', path, 'an existing YAML parameter file')
@@ -266,9 +254,6 @@ def check_ros_arguments(argv) -> None:
 
 def _prepare(args):
     """Host-only DDS policy and the ROS arguments checked, before ``rclpy.init``."""
-    import sys
-
-    from pbc_formation.nodes.dds import apply_policy
     apply_policy()
     argv = list(sys.argv if args is None else args)
     check_ros_arguments(argv)
@@ -276,36 +261,21 @@ def _prepare(args):
 
 
 def run_executable(name: str, usage: str, doc: str, make_node, args=None, done=None) -> int:
-    """The ``main()`` of every executable (ros2/examples pattern).
-
-    The DDS policy (:func:`pbc_formation.nodes.dds.apply_policy`) and the ROS arguments
-    (:func:`check_ros_arguments`) first; ``-h``/``--help`` prints ``usage`` and ``doc``;
-    otherwise ``rclpy.init(args=args)``, build the node with ``make_node()`` (which rejects,
-    like the CLI, unknown parameters and bad values: :func:`declare_from_table`) and spin it
-    until SIGINT / SIGTERM, or until ``done(node)``. A :class:`~pbc_formation.PbcError` (bad
-    parameter) is one line on stderr and exit status 2.
+    """The ``main()`` of every executable (ros2/examples pattern): :func:`_prepare`;
+    ``-h``/``--help`` prints ``usage`` and ``doc``; otherwise ``rclpy.init(args=args)``, the
+    node of ``make_node()`` (which checks its parameters: :func:`declare_from_table`) spun
+    until SIGINT / SIGTERM or ``done(node)``. Bad input: one line on stderr, status 2.
 
     Shutdown order: the signals only set a flag (rclpy's own handlers, which shut the context
     down at once, are off), so no callback is running or will run when the loop ends; then
-    the node is destroyed (its timers and publishers), then the context is shut down. With
-    rclpy's handlers a callback still publishing (the controller's zero torques while its
-    input is stale) met a shut-down context: "publisher's context is invalid", a traceback
-    about one Ctrl-C in seven.
+    :func:`close_ros`. With rclpy's handlers a callback still publishing (the controller's
+    zero torques while its input is stale) met a shut-down context: "publisher's context is
+    invalid", a traceback about one Ctrl-C in seven.
     """
-    import signal
-    import sys
-    import threading
+    return report_errors(name, lambda: _spin(_prepare(args), usage, doc, make_node, done))
 
-    import rclpy
-    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
-    from rclpy.signals import SignalHandlerOptions
 
-    from pbc_formation import PbcError
-    try:
-        argv = _prepare(args)
-    except PbcError as exc:
-        print(f'{name}: error: {exc}', file=sys.stderr)
-        return 2
+def _spin(argv, usage, doc, make_node, done) -> int:
     if usage_requested(argv):
         print(f'usage: {usage}\n\n{plain_text(doc)}')
         return 0
@@ -323,9 +293,6 @@ def run_executable(name: str, usage: str, doc: str, make_node, args=None, done=N
             executor.spin_once(timeout_sec=0.1)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
-    except PbcError as exc:
-        print(f'{name}: error: {exc}', file=sys.stderr)
-        return 2
     finally:
         close_ros(node, executor)
         for sig, handler in previous.items():
@@ -337,7 +304,6 @@ def close_ros(node, executor, context=None) -> None:
     """The one teardown of a node spun by its own executor (node executables, ``bridge``,
     ``status``): the executor shut down (no callback runs after it), then the node destroyed
     (its timers and publishers), then the context; ``None`` for what was never made."""
-    import rclpy
     if executor is not None:
         executor.shutdown()
     if node is not None:
@@ -346,23 +312,10 @@ def close_ros(node, executor, context=None) -> None:
 
 
 def run_argparse_executable(name: str, build_parser, run, args=None) -> int:
-    """``main()`` of an executable with its own flags (recorder, replay): the DDS policy and
-    the ROS arguments checked as in :func:`run_executable`, the non-ROS arguments go to
-    ``build_parser()``, then ``run(parsed, ros_args=argv)``; a
-    :class:`~pbc_formation.PbcError` is one line on stderr and exit status 2."""
-    import sys
-
-    from rclpy.utilities import remove_ros_args
-
-    from pbc_formation import PbcError
-    try:
+    """``main()`` of an executable with its own flags (recorder, replay): :func:`_prepare`,
+    the non-ROS arguments to ``build_parser()``, then ``run(parsed, ros_args=argv)``; bad
+    input is one line on stderr and status 2."""
+    def main():
         argv = _prepare(args)
-    except PbcError as exc:
-        print(f'{name}: error: {exc}', file=sys.stderr)
-        return 2
-    parsed = build_parser().parse_args(remove_ros_args(argv)[1:])
-    try:
-        return run(parsed, ros_args=argv)
-    except PbcError as exc:
-        print(f'{name}: error: {exc}', file=sys.stderr)
-        return 2
+        return run(build_parser().parse_args(remove_ros_args(argv)[1:]), ros_args=argv)
+    return report_errors(name, main)
