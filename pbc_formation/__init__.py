@@ -38,23 +38,27 @@ class OneLineParser(argparse.ArgumentParser):
         self.exit(2, f'{self.prog}: error: {message}\n')
 
 
-def finite_argument(name, lo=-math.inf, hi=math.inf, lo_open=False, hi_open=False):
-    """An argparse ``type``: a finite number in the interval (NaN and inf refused)."""
+def checked_argument(name: str, convert, ok, allowed: str, unparsable: str | None = None):
+    """An argparse ``type``: ``convert(text)`` if ``ok`` of it, else the line ``NAME: invalid
+    value 'TEXT'; allowed: ALLOWED`` (``unparsable``, if given, when it does not convert)."""
     def conv(text):
         try:
-            value = float(text)
+            value = convert(text)
         except ValueError:
-            raise argparse.ArgumentTypeError(f'{name}: invalid value {text!r}; allowed: a '
-                                             'number') from None
-        ok = math.isfinite(value) and (value > lo if lo_open else value >= lo) and \
-            (value < hi if hi_open else value <= hi)
-        if not ok:
-            lb = '(' if lo_open else '['
-            rb = ')' if hi_open else ']'
-            raise argparse.ArgumentTypeError(
-                f'{name}: invalid value {text!r}; allowed: a number in {lb}{lo:g}, {hi:g}{rb}')
+            value = None
+        if value is None or not ok(value):
+            told = unparsable if value is None and unparsable else allowed
+            raise argparse.ArgumentTypeError(f'{name}: invalid value {text!r}; allowed: {told}')
         return value
     return conv
+
+
+def finite_argument(name, lo=-math.inf, hi=math.inf, lo_open=False, hi_open=False):
+    """An argparse ``type``: a finite number in the interval (NaN and inf refused)."""
+    lb, rb = '(' if lo_open else '[', ')' if hi_open else ']'
+    return checked_argument(name, float, lambda v: math.isfinite(v) and (
+        v > lo if lo_open else v >= lo) and (v < hi if hi_open else v <= hi),
+        f'a number in {lb}{lo:g}, {hi:g}{rb}', 'a number')
 
 
 def parameter_argument(name):
@@ -65,30 +69,15 @@ def parameter_argument(name):
     return finite_argument(f'--{name}', p.lo, p.hi, p.lo_open, p.hi_open)
 
 
-def seed_argument(text):
-    """argparse type of ``--seed``: an integer in [0, 2**31 - 1]."""
-    try:
-        value = int(text)
-    except ValueError:
-        value = -1                      # refused below with the same line
-    if not 0 <= value <= 2**31 - 1:
-        raise argparse.ArgumentTypeError(f'--seed: invalid value {text!r}; allowed: an '
-                                         'integer in [0, 2147483647]')
-    return value
+seed_argument = checked_argument('--seed', int, lambda v: 0 <= v <= 2**31 - 1,
+                                 'an integer in [0, 2147483647]')
+"""argparse type of ``--seed``: an integer in [0, 2**31 - 1]."""
 
 
 def seconds_argument(name: str):
     """An argparse ``type`` of a wall-time limit ``name``: seconds in (0, 1 year]."""
-    def conv(text: str) -> float:
-        try:
-            value = float(text)
-        except ValueError:
-            value = math.nan
-        if not (math.isfinite(value) and 0 < value <= 86400 * 365):
-            raise argparse.ArgumentTypeError(f'{name}: invalid value {text!r}; allowed: a '
-                                             'number of seconds in (0, 31536000]')
-        return value
-    return conv
+    return checked_argument(name, float, lambda v: math.isfinite(v) and 0 < v <= 86400 * 365,
+                            'a number of seconds in (0, 31536000]')
 
 
 positive_seconds = seconds_argument('--duration')
@@ -143,6 +132,7 @@ def add_scenario_arguments(parser) -> None:
                         help='simulated time [s]')
 
 
-__all__ = ['PbcError', 'OneLineParser', 'finite_argument', 'parameter_argument', 'seed_argument',
-           'positive_seconds', 'seconds_argument', 'parse_address', 'add_scenario_arguments',
-           'report_errors', 'LOCALHOST', 'FOXGLOVE_PORT', '__version__']
+__all__ = ['PbcError', 'OneLineParser', 'checked_argument', 'finite_argument',
+           'parameter_argument', 'seed_argument', 'positive_seconds', 'seconds_argument',
+           'parse_address', 'add_scenario_arguments', 'report_errors', 'LOCALHOST',
+           'FOXGLOVE_PORT', '__version__']

@@ -17,7 +17,8 @@ import select
 import sys
 
 from pbc_formation import (FOXGLOVE_PORT, LOCALHOST, OneLineParser, PbcError,
-                           add_scenario_arguments, finite_argument, parameter_argument,
+                           add_scenario_arguments, checked_argument, finite_argument,
+                           parameter_argument,
                            parse_address, positive_seconds, report_errors, seconds_argument,
                            seed_argument)
 from pbc_formation import sweep, tune
@@ -40,15 +41,8 @@ TOPIC_LAYOUTS = ('auto', 'per_robot', 'fleet')
 
 # -- argument types and shared flags ---------------------------------------------------------
 
-def _mib(text):
-    try:
-        value = int(text)
-    except ValueError:
-        value = 0
-    if value <= 0:
-        raise argparse.ArgumentTypeError(f'--max-decompressed: invalid value {text!r}; '
-                                         'allowed: a whole number of MiB > 0')
-    return value * 2**20
+_mib = checked_argument('--max-decompressed', lambda text: int(text) * 2**20, lambda v: v > 0,
+                        'a whole number of MiB > 0')
 
 
 def _add_max_decompressed(parser) -> None:
