@@ -8,6 +8,7 @@ simulator's log line format their values here, so that a missing value reads as 
 
 from __future__ import annotations
 
+import contextlib
 import math
 import sys
 import threading
@@ -110,39 +111,30 @@ class Progress:
         with self._lock:
             self._clear()
 
+    @contextlib.contextmanager
     def ticking(self, text):
         """A context manager that shows ``text()`` every ``interval`` s from a daemon
         thread (for work that cannot call :meth:`show` itself) and clears the line at the
         end; ``text`` runs in that thread: it only reads the worker's state."""
-        return _Ticker(self, text)
+        stop = threading.Event()
 
-
-class _Ticker:
-    def __init__(self, progress: Progress, text):
-        self.progress, self.text = progress, text
-        self._stop = threading.Event()
-        self._thread = None
-
-    def _loop(self) -> None:
-        while True:
-            try:
-                line = self.text()
-            except Exception:  # noqa: BLE001  (a state read mid-update: skip this tick)
-                line = None
-            if line is not None:
-                self.progress.show(line, force=True)
-            if self._stop.wait(self.progress.interval):
-                return
-
-    def __enter__(self):
-        if self.progress.enabled:
-            self._thread = threading.Thread(target=self._loop, daemon=True,
-                                            name='progress')
-            self._thread.start()
-        return self.progress
-
-    def __exit__(self, *exc) -> None:
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join()
-        self.progress.close()
+        def tick() -> None:
+            while True:
+                try:
+                    line = text()
+                except Exception:  # noqa: BLE001  (a state read mid-update: skip this tick)
+                    line = None
+                if line is not None:
+                    self.show(line, force=True)
+                if stop.wait(self.interval):
+                    return
+        thread = threading.Thread(target=tick, daemon=True, name='progress')
+        if self.enabled:
+            thread.start()
+        try:
+            yield self
+        finally:
+            stop.set()
+            if thread.is_alive():
+                thread.join()
+            self.close()
