@@ -1,19 +1,12 @@
-"""Monte-Carlo sweeps over schemes, uncertainties and seeds with the batched core
-(``pbc-formation sweep``; flags, rows and summaries: docs/sweeps.md).
-
-All (uncertainty, seed) pairs of one scheme are cut into batches of at most ``B`` scenarios
-(default :func:`auto_batch`); each batch is one call of
-:func:`pbc_formation.core.scenario.simulate_batch`, and batches are spread over ``J`` worker
-processes or, with ``--scheduler``, a Dask distributed cluster (:func:`connect`). A diverging
-scenario is reported in its row and never stops the others. With ``--out``, rows are
-appended as their batch completes and the sweep's definition is kept beside the CSV
-(``<out>.sweep.json``): ``--resume`` reruns only the batches whose rows are not all in the
-file, and the finished CSV is rewritten sorted by scheme, U, seed.
+"""``pbc-formation sweep``: Monte-Carlo runs over schemes, uncertainties and seeds, in batches
+of :func:`pbc_formation.core.scenario.simulate_batch` on worker processes or a Dask cluster,
+streamed to a CSV that ``--resume`` completes (docs/sweeps.md).
 """
 
 from __future__ import annotations
 
 import csv
+import functools
 import hashlib
 import io
 import json
@@ -81,20 +74,15 @@ def parse_floats(name: str, text: str, lo=-9.0, hi=1.0) -> list:
 
 def _rows(result, theta_true) -> list:
     rows = []
-    for i, s in enumerate(result.summaries):
-        th_hat = np.asarray(s['theta_hat_final'])
+    for s in result.summaries:
         e = s['energy']
         v0 = e['V0'] if e['V0'] > 0 else float('nan')
-        rows.append({
-            'scheme': s['scheme'], 'uncertainty': s['uncertainty'], 'seed': s['seed'],
-            'reached': s['reached'], 'converged': s['converged'], 't_conv': s['t_conv'],
-            'terminal_error_m': s['formation_error_m'], 'mean_error_m': s['mean_error_m'],
-            'switches': s['switches'],
-            'energy_residual_rel': e['residual'] / v0, 'max_leak_rel': e['max_leak'] / v0,
-            'theta_hat_error_rel': float(np.max(np.abs(th_hat / theta_true - 1.0))),
-            'diverged': s['diverged'], 't_diverged': s['t_diverged'],
-            'peak_wheel_torque_nm': s.get('peak_wheel_torque'),
-        })
+        th_hat = np.asarray(s['theta_hat_final'])
+        row = dict(s, terminal_error_m=s['formation_error_m'],
+                   energy_residual_rel=e['residual'] / v0, max_leak_rel=e['max_leak'] / v0,
+                   theta_hat_error_rel=float(np.max(np.abs(th_hat / theta_true - 1.0))),
+                   peak_wheel_torque_nm=s.get('peak_wheel_torque'))
+        rows.append({k: row[k] for k in ROW_FIELDS})
     return rows
 
 
@@ -174,7 +162,14 @@ def cluster_threads(client) -> int:
 def _execute(tasks, values, overrides, duration, jobs, client):
     """Yield (task index, rows) as each batch completes: inline (jobs 1), on a process
     pool, or on the Dask cluster of ``client``."""
-    if client is not None:
+    if client is None and jobs <= 1:
+        for i, (scheme, pairs) in enumerate(tasks):
+            yield i, _run_chunk(values, overrides, scheme, pairs, duration)[0]
+        return
+    if client is None:
+        pool = ProcessPoolExecutor(max_workers=jobs)
+        submit, completed, lost = pool.submit, as_completed, ()
+    else:
         import asyncio
         import concurrent.futures
 
@@ -185,44 +180,29 @@ def _execute(tasks, values, overrides, duration, jobs, client):
         # the scheduler or the connection to it went away), not errors of the batch itself
         lost = (KilledWorker, CommClosedError, asyncio.CancelledError,
                 concurrent.futures.CancelledError, TimeoutError, OSError)
-        futs = {}
+        submit = functools.partial(client.submit, pure=False)
+        completed = functools.partial(dask_completed, loop=client.loop)
+    futs = {}
+    try:
         for i, (scheme, pairs) in enumerate(tasks):
-            fut = client.submit(_run_chunk, values, overrides, scheme, pairs, duration,
-                                pure=False)
-            futs[fut] = i
-        try:
-            for fut in dask_completed(list(futs), loop=client.loop):
-                try:
-                    rows = fut.result()[0]
-                except lost as exc:
-                    text = ' '.join(str(exc).split())[:200]
-                    raise ClusterError(f'--scheduler {client.scheduler.address}: the cluster '
-                                       f'failed a batch ({type(exc).__name__}: {text})') \
-                        from None
-                yield futs[fut], rows
-        finally:
+            futs[submit(_run_chunk, values, overrides, scheme, pairs, duration)] = i
+        for fut in completed(list(futs)):
+            try:
+                rows = fut.result()[0]
+            except lost as exc:
+                text = ' '.join(str(exc).split())[:200]
+                raise ClusterError(f'--scheduler {client.scheduler.address}: the cluster '
+                                   f'failed a batch ({type(exc).__name__}: {text})') from None
+            yield futs[fut], rows
+    finally:
+        if client is None:
+            # on an interrupt: drop the batches not started, wait only for the running ones
+            pool.shutdown(wait=True, cancel_futures=True)
+        else:
             try:
                 client.cancel(list(futs))
             except Exception:       # noqa: B902 - the scheduler may be gone already
                 pass
-        return
-    if jobs <= 1:
-        for i, (scheme, pairs) in enumerate(tasks):
-            yield i, _run_chunk(values, overrides, scheme, pairs, duration)[0]
-        return
-    pool = ProcessPoolExecutor(max_workers=jobs)
-    try:
-        futs = {pool.submit(_run_chunk, values, overrides, scheme, pairs, duration): i
-                for i, (scheme, pairs) in enumerate(tasks)}
-        for fut in as_completed(futs):
-            yield futs[fut], fut.result()[0]
-    finally:
-        # on an interrupt: drop the batches not started, wait only for the running ones
-        pool.shutdown(wait=True, cancel_futures=True)
-
-
-def _values_of(config):
-    return (config if isinstance(config, Config) else load_config(config)).values
 
 
 def run_sweep(config, schemes, uncertainties, seeds, duration=None, jobs=1, batch=None,
@@ -234,7 +214,7 @@ def run_sweep(config, schemes, uncertainties, seeds, duration=None, jobs=1, batc
     :func:`connect` client). ``sink(rows)`` receives each batch's rows as it completes;
     ``done``: rows already computed (a resumed sweep): the batches all of whose runs are
     among them are not run again, and they are part of the result."""
-    values = _values_of(config)
+    values = (config if isinstance(config, Config) else load_config(config)).values
     overrides = dict(overrides or {})
     n_pairs = len(uncertainties) * len(seeds)
     if batch is None:
