@@ -1,18 +1,11 @@
-"""Typed, validated configuration loaded from a ROS 2 parameter YAML file.
+"""Typed, validated configuration from a ROS 2 parameter YAML file (docs/configuration.md).
 
-The file has the form ``/**: {ros__parameters: {...}}`` so that the same file configures
-the nodes with ``--ros-args --params-file``. Nested maps are ROS's dotted names
-(``time_varying: {k_s: 500.0}`` is the parameter ``time_varying.k_s``). Every parameter is
-listed in :data:`PARAMETERS` with its type, default, range, unit and description; the
-nodes declare their ROS parameters from the same table. A wrong value raises
-:class:`~pbc_formation.core.errors.ConfigError` naming the parameter, the value and what is
-allowed; an unknown key names the closest valid key.
-
-Every file is read by :func:`read_yaml` (the CLI's ``--config`` and the nodes' parameter
-files alike), within limits checked before the cost they bound is paid: the file's size,
-the number of values and what aliases add, the nesting depth, the length of per-robot
-lists, no repeated key in a map; and the fleet's size against the memory its N x N
-matrices take (:func:`check_fleet_size`), before any is built.
+:data:`PARAMETERS` lists every core parameter (type, default, range, unit, meaning; the nodes
+declare their ROS parameters from it too) and :func:`parse_parameters` is the one check of
+every value: a wrong one raises :class:`~pbc_formation.core.errors.ConfigError` naming the
+parameter, the value and what is allowed, an unknown name comes with the closest valid one.
+:func:`read_yaml` reads every file within limits checked before the cost they bound is
+paid, and :func:`check_fleet_size` bounds the fleet's N x N matrices before any is built.
 """
 
 from __future__ import annotations
@@ -35,10 +28,12 @@ from pbc_formation.core.params import Estimates, Fleet, as_robot_array
 __all__ = ['Param', 'PARAMETERS', 'NODE_NAMES', 'Config', 'Timing', 'Sensor', 'Actuator',
            'load_config', 'parse_parameters', 'fleet_from_values', 'estimates_from_values',
            'load_yaml_parameters', 'read_yaml', 'check_fleet_size', 'fleet_bytes',
-           'max_robots', 'MAX_ROBOTS', 'flatten_parameters', 'TIME_VARYING', 'SWITCHING']
+           'max_robots', 'MAX_ROBOTS', 'flatten_parameters', 'TIME_VARYING', 'SWITCHING',
+           'REQUIRED', 'typed_view']
 
 TIME_VARYING = ('pbvc', 'apbvc')
 SWITCHING = ('pbsc', 'rpbsc')
+REQUIRED = ('robots', 'mass', 'inertia', 'com_offset')     # the parameters without a default
 INF = math.inf
 
 
@@ -280,12 +275,10 @@ NODE_NAMES = frozenset((
     'input.max_yaw_rate', 'input.quaternion_tolerance', 'input.max_future', 'torque_output',
     'torque_input', 'velocity.topic', 'pose_timeout', 'driver_timeout', 'realtime.priority',
     'realtime.gc'))
-"""Names a parameter file may also hold: the nodes' own parameters, declared (type, range,
-meaning) by :data:`pbc_formation.nodes.schema.NODE_PARAMETERS` (test_core_config checks that
-the two agree). A reader of the core table alone (``load_config`` without ``schema``:
-``sweep``, ``tune``, a bag's run information) keeps them as given, unchecked, so that one
-file configures every program; the face, ``run`` and the node executables check them with
-the whole schema (``schema=FILE_PARAMETERS`` of pbc_formation.nodes.schema)."""
+"""Names a parameter file may also hold: the nodes' own parameters, declared by
+:data:`pbc_formation.nodes.schema.NODE_PARAMETERS` (test_core_config checks that the two
+agree). Without a ``schema`` (``sweep``, ``tune``, a bag's run information) they are kept
+unchecked, so that one file configures every program."""
 
 
 def flatten_parameters(tree, prefix=''):
@@ -740,7 +733,7 @@ class Config:
         for name, p in (PARAMETERS if self.schema is None else self.schema).items():
             if name not in v and p.default is not None:
                 v[name] = p.default
-        for name in ('robots', 'mass', 'inertia', 'com_offset'):
+        for name in REQUIRED:
             if name not in v:
                 raise ConfigError(name, None, f'required: {PARAMETERS[name].allowed()}')
         n = len(v['robots'])

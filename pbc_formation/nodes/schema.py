@@ -1,15 +1,8 @@
-"""The nodes' own parameters: declared here, checked by the core's one validator.
-
-:data:`NODE_PARAMETERS` holds what only the ROS nodes read (the controller's inputs and
-fault timeouts, lock-step, input validation, topic choices, scheduling), as
-:class:`~pbc_formation.core.config.Param` entries like the core table
-:data:`~pbc_formation.core.config.PARAMETERS`; :data:`FILE_PARAMETERS` is the two together:
-what a parameter file may hold, checked by
-:func:`~pbc_formation.core.config.parse_parameters` with ``schema=FILE_PARAMETERS`` in the
-face (``simulate``, ``run``), the node executables and every live change
-(:mod:`pbc_formation.nodes.parameters`). :class:`NodeSettings` is the typed view of these
-values, built once per (re)configuration, so the callbacks read attributes. The role tuples
-name what each node declares. No rclpy here: the face imports this module for ``simulate``.
+"""The nodes' own parameters (:data:`NODE_PARAMETERS`: inputs, fault timeouts, lock-step,
+input validation, topic choices, scheduling) and, with the core's, :data:`FILE_PARAMETERS`:
+what a parameter file may hold, checked by :func:`~pbc_formation.core.config.parse_parameters`
+everywhere; their typed view :class:`NodeSettings`, built once per (re)configuration; what
+each node declares. No rclpy here: the face imports this module for ``simulate``.
 """
 
 from __future__ import annotations

@@ -1,9 +1,6 @@
-"""Generated documentation: ``python -m pbc_formation.tools.docgen config`` prints
-docs/configuration.md, the reference of every parameter a file may hold,
-:data:`pbc_formation.nodes.schema.FILE_PARAMETERS` (the core's table and the nodes' own:
-meaning, unit, default, range), and of the shipped parameter files (their first comment
-line). ``test/test_docs.py`` fails when the committed file differs from this output. No
-rclpy: the tables only.
+"""``python -m pbc_formation.tools.docgen config`` prints docs/configuration.md: every
+parameter of :data:`pbc_formation.nodes.schema.FILE_PARAMETERS` and the shipped parameter
+files (``test/test_docs.py`` compares it with the committed file).
 """
 
 from __future__ import annotations
@@ -13,14 +10,13 @@ import math
 from pathlib import Path
 import sys
 
+from pbc_formation.core.config import REQUIRED
 from pbc_formation.nodes.schema import FILE_PARAMETERS
 
 __all__ = ['configuration_markdown', 'main']
 
 ROOT = Path(__file__).resolve().parents[2]
 COMMAND = 'python -m pbc_formation.tools.docgen config > docs/configuration.md'
-
-_REQUIRED = ('robots', 'mass', 'inertia', 'com_offset')
 
 _SECTIONS = {
     '': 'Scenario: fleet, formation, initial poses, rates',
@@ -99,24 +95,20 @@ def _range(p) -> str:
 
 def _default(p) -> str:
     if p.default is None:
-        return 'required' if p.name in _REQUIRED else 'absent'
-    value = p.default
+        return 'required' if p.name in REQUIRED else 'absent'
+    return _value(p.default)
+
+
+def _value(value) -> str:
     if isinstance(value, bool):
         return 'true' if value else 'false'
     if isinstance(value, float):
-        return _float(value)
+        return 'pi/2' if value == math.pi / 2 else repr(value)
     if isinstance(value, (list, tuple)):
-        return '[' + ', '.join(_float(v) if isinstance(v, float) else str(v)
-                               for v in value) + ']'
+        return '[' + ', '.join(_value(v) for v in value) + ']'
     if isinstance(value, str):
         return f'`{value}`' if value else "`''`"
     return str(value)
-
-
-def _float(value: float) -> str:
-    if value == math.pi / 2:
-        return 'pi/2'
-    return repr(value)
 
 
 def _cell(text: str) -> str:
