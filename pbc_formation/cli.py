@@ -71,10 +71,6 @@ def _add_cluster(p) -> None:
                    default=10.0, metavar='S', help='give up on --scheduler after S seconds')
 
 
-def _duration():
-    return parameter_argument('duration')
-
-
 # -- the parsers -----------------------------------------------------------------------------
 
 def build_parser() -> argparse.ArgumentParser:
@@ -222,7 +218,7 @@ def _add_sweep(sub) -> None:
     p.add_argument('--schemes', default='apbvc,rpbsc', help='comma-separated schemes')
     p.add_argument('--uncertainties', metavar='U,U,...', help='default: the file\'s U')
     p.add_argument('--seeds', default='0-9', help="e.g. '0-99' or '1,5,7'")
-    p.add_argument('--duration', type=_duration(), metavar='S',
+    p.add_argument('--duration', type=parameter_argument('duration'), metavar='S',
                    help='simulated time of every run [s] (default: the file\'s duration)')
     p.add_argument('--jobs', type=int, default=os.cpu_count() or 1, metavar='J',
                    help='worker processes (default: CPU count)')
@@ -264,7 +260,7 @@ def _add_tune(sub) -> None:
                    default=tune.DEFAULT_BUDGET, metavar='S',
                    help='wall-clock seconds for the whole command, search and held-out '
                    'runs (default: %(default)g, within 10 minutes; 0: none, needs --trials)')
-    p.add_argument('--duration', type=_duration(), metavar='S',
+    p.add_argument('--duration', type=parameter_argument('duration'), metavar='S',
                    help='simulated time of each run [s] (default: the file\'s)')
     p.add_argument('--storage', metavar='URL',
                    help='Optuna RDB storage (default: sqlite:///<out>.optuna.db)')
@@ -364,14 +360,13 @@ def _summary_text(s: dict) -> str:
 
 
 def _trace_from_result(result, cfg, index=0) -> dict:
-    ser = result.series
-    return {'t': result.t, 'x': ser['x'][:, index], 'y': ser['y'][:, index],
-            'th': ser['th'][:, index], 'theta_hat': ser['theta_hat'][:, index],
-            'phi': ser['phi'][:, index], 'V': ser['V'][:, index], 'D': ser['D'][:, index],
-            'theta_true': cfg.fleet.theta, 'edges': list(cfg.formation.edges),
-            'phi_stop': result.summaries[index]['phi_stop'], 'robots': list(cfg.fleet.names),
-            'title': f"{result.scheme.upper()}, U = {result.summaries[index]['uncertainty']:g}"
-                     f", seed {result.summaries[index]['seed']}"}
+    s = result.summaries[index]
+    trace = {k: result.series[k][:, index]
+             for k in ('x', 'y', 'th', 'theta_hat', 'phi', 'V', 'D')}
+    return {**trace, 't': result.t, 'theta_true': cfg.fleet.theta,
+            'edges': list(cfg.formation.edges), 'phi_stop': s['phi_stop'],
+            'robots': list(cfg.fleet.names),
+            'title': f"{result.scheme.upper()}, U = {s['uncertainty']:g}, seed {s['seed']}"}
 
 
 def _cmd_simulate(args) -> int:
@@ -386,12 +381,12 @@ def _cmd_simulate(args) -> int:
         from pbc_formation.bag.plots import plot_run     # matplotlib
         plot_run(_trace_from_result(result, cfg), args.plot)
         summary['plot'] = args.plot
-    if args.json:
-        print(json.dumps(summary))
-    else:
-        print(_summary_text(summary))
-        if args.plot:
-            print(f'plots written to {args.plot}')
+    return _report(args, summary, [f'plots written to {args.plot}'] if args.plot else [])
+
+
+def _report(args, summary: dict, lines) -> int:
+    """The run's summary: one JSON object (``--json``), else its text and ``lines``."""
+    print(json.dumps(summary) if args.json else '\n'.join([_summary_text(summary), *lines]))
     return 0
 
 
@@ -405,17 +400,11 @@ def _cmd_run(args) -> int:
                            progress=not args.json)
     if args.record:
         summary['record'] = args.record
-    if args.json:
-        print(json.dumps(summary))
-    else:
-        print(_summary_text(summary))
-        print(f"node suite: {summary['mode']}, real-time factor "
-              f"{summary['real_time_factor']:.2f}, lock-step timeouts "
-              f"{summary['lockstep_timeouts']}, rejected inputs {summary['rejected_inputs']}"
-              f", stale inputs {summary['stale_inputs']}")
-        if args.record:
-            print(f'bag written to {args.record}')
-    return 0
+    return _report(args, summary, [
+        f"node suite: {summary['mode']}, real-time factor {summary['real_time_factor']:.2f}, "
+        f"lock-step timeouts {summary['lockstep_timeouts']}, rejected inputs "
+        f"{summary['rejected_inputs']}, stale inputs {summary['stale_inputs']}"] +
+        ([f'bag written to {args.record}'] if args.record else []))
 
 
 def _cmd_record(args) -> int:
