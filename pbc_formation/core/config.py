@@ -445,7 +445,6 @@ def _loader_classes():
             Composer.__init__(self)     # the anchors (libyaml's loader composes in C)
             self._values = 0          # nodes composed, aliases counted as they expand
             self._aliased = 0         # nodes added by aliases
-            self._depth = 0           # collections open around the current node
             self._deepest = 0         # deepest level reached in the current subtree
             self._keys = []           # the key of each open collection (None: no key)
             self._open = set()        # anchors whose node is still being composed
@@ -469,17 +468,16 @@ def _loader_classes():
                                      f'{MAX_ALIAS_VALUES} values in all (the alias on line '
                                      f'{event.start_mark.line + 1} goes beyond)')
                     self._add_values(size, event)
-                    self._reach(self._depth + height, event)
+                    self._reach(len(self._keys) + height, event)
                 return super().compose_node(parent, index)
             event = self.peek_event()
             self._add_values(1, event)
             collection = not isinstance(event, yaml.ScalarEvent)
             start, outer = self._values - 1, self._deepest
-            level = self._depth + 1
+            level = len(self._keys) + 1     # one open collection per level around it
             self._deepest = level
             self._reach(level, event)
             if collection:
-                self._depth = level
                 self._keys.append(index.value if isinstance(index, ScalarNode) else None)
             if event.anchor is not None:
                 self._open.add(event.anchor)
@@ -487,7 +485,6 @@ def _loader_classes():
                 node = super().compose_node(parent, index)
             finally:
                 if collection:
-                    self._depth -= 1
                     self._keys.pop()
             if event.anchor is not None:
                 self._open.discard(event.anchor)
