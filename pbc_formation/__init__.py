@@ -55,10 +55,11 @@ def checked_argument(name: str, convert, ok, allowed: str, unparsable: str | Non
 
 def finite_argument(name, lo=-math.inf, hi=math.inf, lo_open=False, hi_open=False):
     """An argparse ``type``: a finite number in the interval (NaN and inf refused)."""
+    def ok(v):
+        return math.isfinite(v) and (v > lo if lo_open else v >= lo) and \
+            (v < hi if hi_open else v <= hi)
     lb, rb = '(' if lo_open else '[', ')' if hi_open else ']'
-    return checked_argument(name, float, lambda v: math.isfinite(v) and (
-        v > lo if lo_open else v >= lo) and (v < hi if hi_open else v <= hi),
-        f'a number in {lb}{lo:g}, {hi:g}{rb}', 'a number')
+    return checked_argument(name, float, ok, f'a number in {lb}{lo:g}, {hi:g}{rb}', 'a number')
 
 
 def parameter_argument(name):
