@@ -17,14 +17,17 @@ import select
 import sys
 
 from pbc_formation import (FOXGLOVE_PORT, LOCALHOST, OneLineParser, PbcError,
-                           add_scenario_arguments, finite_argument, parameter_argument,
-                           parse_address, positive_seconds, seconds_argument, seed_argument)
+                           add_scenario_arguments, checked_argument, finite_argument,
+                           parameter_argument,
+                           parse_address, positive_seconds, report_errors, seconds_argument,
+                           seed_argument)
 from pbc_formation import sweep, tune
 from pbc_formation.bag import commands as bag_commands
 from pbc_formation.bag.walker import DEFAULT_MAX_DECOMPRESSED
 from pbc_formation.core.config import load_config
 from pbc_formation.core.scenario import simulate, simulate_velocity_batch
 from pbc_formation.core.textfmt import number, seconds, signed
+from pbc_formation.nodes.dds import apply_policy
 from pbc_formation.nodes.schema import FILE_PARAMETERS
 
 __all__ = ['main', 'build_parser', 'recorder_main', 'replay_main', 'DDS_COMMANDS']
@@ -38,15 +41,8 @@ TOPIC_LAYOUTS = ('auto', 'per_robot', 'fleet')
 
 # -- argument types and shared flags ---------------------------------------------------------
 
-def _mib(text):
-    try:
-        value = int(text)
-    except ValueError:
-        value = 0
-    if value <= 0:
-        raise argparse.ArgumentTypeError(f'--max-decompressed: invalid value {text!r}; '
-                                         'allowed: a whole number of MiB > 0')
-    return value * 2**20
+_mib = checked_argument('--max-decompressed', lambda text: int(text) * 2**20, lambda v: v > 0,
+                        'a whole number of MiB > 0')
 
 
 def _add_max_decompressed(parser) -> None:
@@ -73,10 +69,6 @@ def _add_cluster(p) -> None:
     p.add_argument('--connect-timeout', type=finite_argument('--connect-timeout', 0.0, 600.0,
                                                              lo_open=True),
                    default=10.0, metavar='S', help='give up on --scheduler after S seconds')
-
-
-def _duration():
-    return parameter_argument('duration')
 
 
 # -- the parsers -----------------------------------------------------------------------------
@@ -226,7 +218,7 @@ def _add_sweep(sub) -> None:
     p.add_argument('--schemes', default='apbvc,rpbsc', help='comma-separated schemes')
     p.add_argument('--uncertainties', metavar='U,U,...', help='default: the file\'s U')
     p.add_argument('--seeds', default='0-9', help="e.g. '0-99' or '1,5,7'")
-    p.add_argument('--duration', type=_duration(), metavar='S',
+    p.add_argument('--duration', type=parameter_argument('duration'), metavar='S',
                    help='simulated time of every run [s] (default: the file\'s duration)')
     p.add_argument('--jobs', type=int, default=os.cpu_count() or 1, metavar='J',
                    help='worker processes (default: CPU count)')
@@ -268,7 +260,7 @@ def _add_tune(sub) -> None:
                    default=tune.DEFAULT_BUDGET, metavar='S',
                    help='wall-clock seconds for the whole command, search and held-out '
                    'runs (default: %(default)g, within 10 minutes; 0: none, needs --trials)')
-    p.add_argument('--duration', type=_duration(), metavar='S',
+    p.add_argument('--duration', type=parameter_argument('duration'), metavar='S',
                    help='simulated time of each run [s] (default: the file\'s)')
     p.add_argument('--storage', metavar='URL',
                    help='Optuna RDB storage (default: sqlite:///<out>.optuna.db)')
@@ -368,14 +360,13 @@ def _summary_text(s: dict) -> str:
 
 
 def _trace_from_result(result, cfg, index=0) -> dict:
-    ser = result.series
-    return {'t': result.t, 'x': ser['x'][:, index], 'y': ser['y'][:, index],
-            'th': ser['th'][:, index], 'theta_hat': ser['theta_hat'][:, index],
-            'phi': ser['phi'][:, index], 'V': ser['V'][:, index], 'D': ser['D'][:, index],
-            'theta_true': cfg.fleet.theta, 'edges': list(cfg.formation.edges),
-            'phi_stop': result.summaries[index]['phi_stop'], 'robots': list(cfg.fleet.names),
-            'title': f"{result.scheme.upper()}, U = {result.summaries[index]['uncertainty']:g}"
-                     f", seed {result.summaries[index]['seed']}"}
+    s = result.summaries[index]
+    trace = {k: result.series[k][:, index]
+             for k in ('x', 'y', 'th', 'theta_hat', 'phi', 'V', 'D')}
+    return {**trace, 't': result.t, 'theta_true': cfg.fleet.theta,
+            'edges': list(cfg.formation.edges), 'phi_stop': s['phi_stop'],
+            'robots': list(cfg.fleet.names),
+            'title': f"{result.scheme.upper()}, U = {s['uncertainty']:g}, seed {s['seed']}"}
 
 
 def _cmd_simulate(args) -> int:
@@ -390,12 +381,12 @@ def _cmd_simulate(args) -> int:
         from pbc_formation.bag.plots import plot_run     # matplotlib
         plot_run(_trace_from_result(result, cfg), args.plot)
         summary['plot'] = args.plot
-    if args.json:
-        print(json.dumps(summary))
-    else:
-        print(_summary_text(summary))
-        if args.plot:
-            print(f'plots written to {args.plot}')
+    return _report(args, summary, [f'plots written to {args.plot}'] if args.plot else [])
+
+
+def _report(args, summary: dict, lines) -> int:
+    """The run's summary: one JSON object (``--json``), else its text and ``lines``."""
+    print(json.dumps(summary) if args.json else '\n'.join([_summary_text(summary), *lines]))
     return 0
 
 
@@ -409,17 +400,11 @@ def _cmd_run(args) -> int:
                            progress=not args.json)
     if args.record:
         summary['record'] = args.record
-    if args.json:
-        print(json.dumps(summary))
-    else:
-        print(_summary_text(summary))
-        print(f"node suite: {summary['mode']}, real-time factor "
-              f"{summary['real_time_factor']:.2f}, lock-step timeouts "
-              f"{summary['lockstep_timeouts']}, rejected inputs {summary['rejected_inputs']}"
-              f", stale inputs {summary['stale_inputs']}")
-        if args.record:
-            print(f'bag written to {args.record}')
-    return 0
+    return _report(args, summary, [
+        f"node suite: {summary['mode']}, real-time factor {summary['real_time_factor']:.2f}, "
+        f"lock-step timeouts {summary['lockstep_timeouts']}, rejected inputs "
+        f"{summary['rejected_inputs']}, stale inputs {summary['stale_inputs']}"] +
+        ([f'bag written to {args.record}'] if args.record else []))
 
 
 def _cmd_record(args) -> int:
@@ -500,6 +485,12 @@ def _quiet_stdout() -> None:
         pass
 
 
+def _command(args) -> int:
+    if args.command in DDS_COMMANDS:
+        apply_policy()
+    return int(args.func(args))
+
+
 def main(argv=None) -> int:
     """Entry point; returns the exit status.
 
@@ -508,16 +499,8 @@ def main(argv=None) -> int:
     :data:`SIGPIPE_STATUS`, as for other command-line tools in a pipeline.
     """
     try:
-        parser = build_parser()
-        args = parser.parse_args(argv)
-        try:
-            if args.command in DDS_COMMANDS:
-                from pbc_formation.nodes.dds import apply_policy
-                apply_policy()
-            status = int(args.func(args))
-        except PbcError as exc:
-            print(f'pbc-formation: error: {exc}', file=sys.stderr)
-            return 2
+        args = build_parser().parse_args(argv)
+        status = report_errors('pbc-formation', lambda: _command(args))
         sys.stdout.flush()
         return status
     except KeyboardInterrupt:
@@ -531,16 +514,15 @@ def main(argv=None) -> int:
 
 def recorder_main(args=None) -> int:
     """Entry point of the ``recorder`` executable (``ros2 run pbc_formation recorder``)."""
-    from pbc_formation.nodes import recorder
-    from pbc_formation.nodes.parameters import run_argparse_executable
-    return run_argparse_executable('recorder', build_recorder_parser, recorder.run, args)
+    from pbc_formation.nodes import parameters, recorder
+    return parameters.run_argparse_executable('recorder', build_recorder_parser, recorder.run,
+                                              args)
 
 
 def replay_main(args=None) -> int:
     """Entry point of the ``replay`` executable (``ros2 run pbc_formation replay``)."""
-    from pbc_formation.nodes import replay
-    from pbc_formation.nodes.parameters import run_argparse_executable
-    return run_argparse_executable('replay', build_replay_parser, replay.run, args)
+    from pbc_formation.nodes import parameters, replay
+    return parameters.run_argparse_executable('replay', build_replay_parser, replay.run, args)
 
 
 if __name__ == '__main__':

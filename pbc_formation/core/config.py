@@ -1,25 +1,19 @@
-"""Typed, validated configuration loaded from a ROS 2 parameter YAML file.
+"""Typed, validated configuration from a ROS 2 parameter YAML file (docs/configuration.md).
 
-The file has the form ``/**: {ros__parameters: {...}}`` so that the same file configures
-the nodes with ``--ros-args --params-file``. Nested maps are ROS's dotted names
-(``time_varying: {k_s: 500.0}`` is the parameter ``time_varying.k_s``). Every parameter is
-listed in :data:`PARAMETERS` with its type, default, range, unit and description; the
-nodes declare their ROS parameters from the same table. A wrong value raises
-:class:`~pbc_formation.core.errors.ConfigError` naming the parameter, the value and what is
-allowed; an unknown key names the closest valid key.
-
-Every file is read by :func:`read_yaml` (the CLI's ``--config`` and the nodes' parameter
-files alike), within limits checked before the cost they bound is paid: the file's size,
-the number of values and what aliases add, the nesting depth, the length of per-robot
-lists, no repeated key in a map; and the fleet's size against the memory its N x N
-matrices take (:func:`check_fleet_size`), before any is built.
+:data:`PARAMETERS` lists every core parameter (type, default, range, unit, meaning; the nodes
+declare their ROS parameters from it too) and :func:`parse_parameters` is the one check of
+every value: a wrong one raises :class:`~pbc_formation.core.errors.ConfigError` naming the
+parameter, the value and what is allowed, an unknown name comes with the closest valid one.
+:func:`read_yaml` reads every file within limits checked before the cost they bound is
+paid, and :func:`check_fleet_size` bounds the fleet's N x N matrices before any is built.
 """
 
 from __future__ import annotations
 
 import difflib
+import functools
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, make_dataclass
 from pathlib import Path
 
 import numpy as np
@@ -34,10 +28,12 @@ from pbc_formation.core.params import Estimates, Fleet, as_robot_array
 __all__ = ['Param', 'PARAMETERS', 'NODE_NAMES', 'Config', 'Timing', 'Sensor', 'Actuator',
            'load_config', 'parse_parameters', 'fleet_from_values', 'estimates_from_values',
            'load_yaml_parameters', 'read_yaml', 'check_fleet_size', 'fleet_bytes',
-           'max_robots', 'MAX_ROBOTS', 'flatten_parameters', 'TIME_VARYING', 'SWITCHING']
+           'max_robots', 'MAX_ROBOTS', 'flatten_parameters', 'TIME_VARYING', 'SWITCHING',
+           'REQUIRED', 'typed_view']
 
 TIME_VARYING = ('pbvc', 'apbvc')
 SWITCHING = ('pbsc', 'rpbsc')
+REQUIRED = ('robots', 'mass', 'inertia', 'com_offset')     # the parameters without a default
 INF = math.inf
 
 
@@ -75,46 +71,31 @@ class Param:
     def check(self, value):
         """Return ``value`` converted to this parameter's type, or raise ConfigError."""
         bad = ConfigError(self.name, value, self.allowed())
-        if self.kind in ('float', 'int'):
-            if isinstance(value, bool) or not isinstance(value, (int, float)):
-                raise bad
-            if self.kind == 'int' and not float(value).is_integer():
-                raise bad
-            value = int(value) if self.kind == 'int' else float(value)
-            self._range(value, bad)
-            return value
-        if self.kind == 'str':
-            if not isinstance(value, str) or (self.choices and value not in self.choices):
-                raise bad
-            return value
-        if self.kind == 'bool':
-            if not isinstance(value, bool):
-                raise bad
-            return value
+        if not self.kind.endswith('_list'):
+            return self._item(self.kind, value, bad)
         if not isinstance(value, (list, tuple)) or len(value) == 0:
             raise bad
-        out = []
-        for item in value:
-            if self.kind == 'str_list':
-                if not isinstance(item, str):
-                    raise bad
-                out.append(item)
-                continue
-            if isinstance(item, bool) or not isinstance(item, (int, float)):
-                raise bad
-            if self.kind == 'int_list' and not float(item).is_integer():
-                raise bad
-            item = int(item) if self.kind == 'int_list' else float(item)
-            self._range(item, bad)
-            out.append(item)
-        return out
+        return [self._item(self.kind[:-5], item, bad) for item in value]
 
-    def _range(self, value, bad):
-        if isinstance(value, float) and not math.isfinite(value):
+    def _item(self, kind, value, bad):
+        """One value (a scalar or a list's item) of ``kind`` float, int, str or bool."""
+        if kind in ('str', 'bool'):
+            if not isinstance(value, str if kind == 'str' else bool) or \
+                    (self.choices and value not in self.choices):
+                raise bad
+            return value
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or \
+                (kind == 'int' and isinstance(value, float) and not value.is_integer()):
             raise bad
-        if value < self.lo or value > self.hi or (self.lo_open and value == self.lo) or \
+        try:
+            value = int(value) if kind == 'int' else float(value)
+        except OverflowError:       # an integer of hundreds of digits: beyond every range
+            raise bad from None
+        if (isinstance(value, float) and not math.isfinite(value)) or value < self.lo or \
+                value > self.hi or (self.lo_open and value == self.lo) or \
                 (self.hi_open and value == self.hi):
             raise bad
+        return value
 
 
 def _bound(value: float, kind: str) -> str:
@@ -124,11 +105,24 @@ def _bound(value: float, kind: str) -> str:
     return f'{value:g}'
 
 
-def _p(*args, **kw):
-    return Param(*args, **kw)
-
-
+_p = Param
 _ROBOT = 'one per robot'
+
+
+def _gains(family, k_s, phi_stop):
+    """The gains of both schemes of ``family`` (time_varying, switching)."""
+    return [
+        _p(f'{family}.k_s', 'float', k_s, 'potential gain k_s (5.3)', 'N/m', 0, lo_open=True),
+        _p(f'{family}.b_s', 'float', 60.0, 'damping b_s', 'N s/m', 0, lo_open=True),
+        _p(f'{family}.k_p', 'float', 5.0, 'heading stiffness k_p', 'N m/rad', 0, lo_open=True),
+        _p(f'{family}.k_d', 'float', 3.0, 'heading damping k_d', 'N m s/rad', 0, lo_open=True),
+        _p(f'{family}.phi_stop', 'float', phi_stop, 'stopping threshold on phi', 'J', 0,
+           lo_open=True),
+        _p(f'{family}.stop_speed', 'float', 0.01, 'max ||v|| for the practical stop', 'm/s',
+           0, lo_open=True),
+    ]
+
+
 PARAMETERS = {p.name: p for p in [
     _p('robots', 'str_list', None, 'robot names, also their ROS namespaces', read_only=True),
     _p('mass', 'float_list', None, f'true mass m_i, {_ROBOT}', 'kg', 0, lo_open=True,
@@ -207,32 +201,13 @@ PARAMETERS = {p.name: p for p in [
        'finite difference)', '', 2, 240),
     _p('velocity.filter_hz', 'float', 20.0, 'low-pass cut-off of differentiated velocity',
        'Hz', 0.0, 1e4, lo_open=True),
-]}
-
-
-def _gain_params(prefix, k_s, phi_stop, extra):
-    common = [
-        _p(f'{prefix}.k_s', 'float', k_s, 'potential gain k_s (5.3)', 'N/m', 0, lo_open=True),
-        _p(f'{prefix}.b_s', 'float', 60.0, 'damping b_s', 'N s/m', 0, lo_open=True),
-        _p(f'{prefix}.k_p', 'float', 5.0, 'heading stiffness k_p', 'N m/rad', 0, lo_open=True),
-        _p(f'{prefix}.k_d', 'float', 3.0, 'heading damping k_d', 'N m s/rad', 0, lo_open=True),
-        _p(f'{prefix}.phi_stop', 'float', phi_stop, 'stopping threshold on phi', 'J', 0,
-           lo_open=True),
-        _p(f'{prefix}.stop_speed', 'float', 0.01, 'max ||v|| for the practical stop', 'm/s',
-           0, lo_open=True),
-    ]
-    for p in common + extra:
-        PARAMETERS[p.name] = p
-
-
-_gain_params('time_varying', 500.0, 1e-5, [
+] + _gains('time_varying', 500.0, 1e-5) + [
     _p('time_varying.omega_o', 'float', 1.0, 'heading reference rate omega_o', 'rad/s',
        -50.0, 50.0),
     _p('time_varying.heading0', 'float', 0.0, 'heading reference th_o(0)', 'rad', -10.0, 10.0),
     _p('time_varying.gamma', 'float', 50.0, 'APBVC adaptation gain gamma (3.10)', '', 0,
        lo_open=True),
-])
-_gain_params('switching', 200.0, 2e-5, [
+] + _gains('switching', 200.0, 2e-5) + [
     _p('switching.headings', 'float_list', [0.0, math.pi / 2], 'switching headings th_sigma',
        'rad', -10.0, 10.0),
     _p('switching.delta_m', 'float', 1e-4, 'strip half-width delta_m around G_sigma', 'm', 0,
@@ -246,8 +221,6 @@ _gain_params('switching', 200.0, 2e-5, [
     _p('switching.turn_time', 'float', 0.0, 'each set-point change followed as a '
        'minimum-jerk transition of this duration (0: a step, as in the thesis)', 's', 0.0,
        10.0),
-])
-for _q in [
     _p('robust.eta', 'float', 5.0, 'RPBSC sliding gain eta (4.5), >= |Theta_tilde| |w|',
        'kg m/s', 0.0),
     _p('robust.rho', 'float', 1.0, 'RPBSC bound rho >= ||Theta - Theta_hat|| (4.10)',
@@ -260,13 +233,9 @@ for _q in [
        choices=('equivalent', 'implicit', 'sgn')),
     _p('robust.leak_norm', 'str', 'robot', 'robot: |w_i| per robot; stacked: ||r\'||',
        choices=('robot', 'stacked')),
-]:
-    PARAMETERS[_q.name] = _q
-
-# The simulated world beyond the plant: the mocap sensor's faults, the motor drivers' model
-# and brake, the velocity-commanded base (issue 7). The simulator node and the drivers read
-# them; simulate and sweep model the velocity base.
-for _q in [
+    # The simulated world beyond the plant: the mocap sensor's faults, the motor drivers'
+    # model and brake, the velocity-commanded base (issue 7). The simulator node and the
+    # drivers read them; simulate and sweep model the velocity base.
     _p('mocap.latency', 'float', 0.0, 'delay of the published mocap frames (rounded to '
        'whole frames)', 's', 0.0, 1.0),
     _p('mocap.drop_rate', 'float', 0.0, 'probability that a mocap frame is dropped '
@@ -297,8 +266,7 @@ for _q in [
     _p('brake.damping', 'float', 0.05, 'simulator: motor drivers\' brake on a stop (zero) '
        'command or a command timeout, tau = -damping * wheel speed, limited by '
        'wheel_torque_limit (0: coast)', 'N m s/rad', 0.0, 10.0),
-]:
-    PARAMETERS[_q.name] = _q
+]}
 
 NODE_NAMES = frozenset((
     'pose_input', 'sync_tolerance', 'diagnostics_rate', 'lockstep', 'lockstep_timeout',
@@ -307,12 +275,10 @@ NODE_NAMES = frozenset((
     'input.max_yaw_rate', 'input.quaternion_tolerance', 'input.max_future', 'torque_output',
     'torque_input', 'velocity.topic', 'pose_timeout', 'driver_timeout', 'realtime.priority',
     'realtime.gc'))
-"""Names a parameter file may also hold: the nodes' own parameters, declared (type, range,
-meaning) by :data:`pbc_formation.nodes.schema.NODE_PARAMETERS` (test_core_config checks that
-the two agree). A reader of the core table alone (``load_config`` without ``schema``:
-``sweep``, ``tune``, a bag's run information) keeps them as given, unchecked, so that one
-file configures every program; the face, ``run`` and the node executables check them with
-the whole schema (``schema=FILE_PARAMETERS`` of pbc_formation.nodes.schema)."""
+"""Names a parameter file may also hold: the nodes' own parameters, declared by
+:data:`pbc_formation.nodes.schema.NODE_PARAMETERS` (test_core_config checks that the two
+agree). Without a ``schema`` (``sweep``, ``tune``, a bag's run information) they are kept
+unchecked, so that one file configures every program."""
 
 
 def flatten_parameters(tree, prefix=''):
@@ -453,15 +419,11 @@ def _scalar_excerpt(nodes, limit: int) -> _Excerpt:
     return _Excerpt('[' + ', '.join(shown) + f', ... more than {limit} items]')
 
 
-_LOADERS = {}
-
-
+@functools.cache
 def _loader_classes():
     """The YAML loaders of :func:`load_yaml_parameters` (yaml is imported only here):
     PyYAML's safe loader with bounded composition and strict maps, over libyaml's event
     parser when PyYAML has it (3 to 10 times faster), else over PyYAML's Python parser."""
-    if _LOADERS:
-        return _LOADERS
     import yaml
     from yaml.composer import Composer
     from yaml.events import AliasEvent
@@ -478,10 +440,11 @@ def _loader_classes():
         """Composition that counts what it builds (values, aliases, depth, list lengths) and
         refuses a file beyond the limits; maps whose keys repeat are refused."""
 
-        def _bounds_init(self):
+        def __init__(self, stream):
+            self._parser.__init__(self, stream)
+            Composer.__init__(self)     # the anchors (libyaml's loader composes in C)
             self._values = 0          # nodes composed, aliases counted as they expand
             self._aliased = 0         # nodes added by aliases
-            self._depth = 0           # collections open around the current node
             self._deepest = 0         # deepest level reached in the current subtree
             self._keys = []           # the key of each open collection (None: no key)
             self._open = set()        # anchors whose node is still being composed
@@ -505,17 +468,16 @@ def _loader_classes():
                                      f'{MAX_ALIAS_VALUES} values in all (the alias on line '
                                      f'{event.start_mark.line + 1} goes beyond)')
                     self._add_values(size, event)
-                    self._reach(self._depth + height, event)
+                    self._reach(len(self._keys) + height, event)
                 return super().compose_node(parent, index)
             event = self.peek_event()
             self._add_values(1, event)
             collection = not isinstance(event, yaml.ScalarEvent)
             start, outer = self._values - 1, self._deepest
-            level = self._depth + 1
+            level = len(self._keys) + 1     # one open collection per level around it
             self._deepest = level
             self._reach(level, event)
             if collection:
-                self._depth = level
                 self._keys.append(index.value if isinstance(index, ScalarNode) else None)
             if event.anchor is not None:
                 self._open.add(event.anchor)
@@ -523,7 +485,6 @@ def _loader_classes():
                 node = super().compose_node(parent, index)
             finally:
                 if collection:
-                    self._depth -= 1
                     self._keys.pop()
             if event.anchor is not None:
                 self._open.discard(event.anchor)
@@ -571,22 +532,13 @@ def _loader_classes():
                                      f'{key_node.start_mark.line + 1}')
             return super().construct_mapping(node, deep=deep)
 
-    class PyLoader(Bounded, yaml.SafeLoader):
-        def __init__(self, stream):
-            yaml.SafeLoader.__init__(self, stream)
-            self._bounds_init()
-
-    _LOADERS['python'] = PyLoader
-    _LOADERS['limit'] = _Limit
+    parsers = {'python': yaml.SafeLoader}
     if getattr(yaml, '__with_libyaml__', False):
-        class CLoader(Bounded, yaml.CSafeLoader):
-            def __init__(self, stream):
-                yaml.CSafeLoader.__init__(self, stream)
-                Composer.__init__(self)
-                self._bounds_init()
-
-        _LOADERS['libyaml'] = CLoader
-    return _LOADERS
+        parsers['libyaml'] = yaml.CSafeLoader
+    loaders = {'limit': _Limit}
+    for key, parser in parsers.items():
+        loaders[key] = type(f'{key}_loader', (Bounded, parser), {'_parser': parser})
+    return loaders
 
 
 def read_yaml(path, parser: str | None = None, option: str = '--config'):
@@ -702,51 +654,56 @@ class Timing:
                    int(math.ceil(plant / rate - 1e-9)))
 
 
-@dataclass(frozen=True)
-class Sensor:
-    """The mocap as simulated (noise std, faults) and where the velocities come from."""
-
-    position_noise: float   # [m]
-    yaw_noise: float        # [rad]
-    latency: float          # [s]
-    drop_rate: float
-    jitter: float           # [s]
-    velocity_source: str    # plant | differentiate
-    velocity_window: int
-    velocity_filter_hz: float
-
-    @classmethod
-    def from_values(cls, v: dict) -> 'Sensor':
-        return cls(v['mocap.position_noise'], v['mocap.yaw_noise'], v['mocap.latency'],
-                   v['mocap.drop_rate'], v['mocap.jitter'], v['velocity.source'],
-                   v['velocity.window'], v['velocity.filter_hz'])
+_TYPES = {'float': float, 'int': int, 'str': str, 'bool': bool}
 
 
-@dataclass(frozen=True)
-class Actuator:
-    """Between the controller's torques and the wheels: the limit at the wheel shaft, the
-    motor drivers (model, brake) or the velocity-commanded base (issue 7)."""
+def typed_view(name: str, table: dict, names, strip=(), doc: str = '', module: str = __name__):
+    """A frozen dataclass ``name`` with one field per parameter of ``names`` (keys of
+    ``table``), named as the parameter with a prefix in ``strip`` left out and its dots as
+    underscores. ``from_values(values)`` builds it from validated values: the table's default
+    where a name is absent, a list as a tuple."""
+    attrs = {}
+    for param in names:
+        short = next((param[len(prefix):] for prefix in strip if param.startswith(prefix)),
+                     param)
+        attrs[short.replace('.', '_')] = param
 
-    wheel_torque_limit: float | None    # [N m] per wheel (None: none)
-    output: str                         # effort | velocity
-    torque_constant: float              # [N m/A]
-    current_limit: float                # [A] (0: none)
-    torque_limit: float                 # [N m] before the gearbox (0: none)
-    brake_damping: float                # [N m s/rad]
-    max_speed: float                    # velocity mode limits (0: none)
-    max_yaw_rate: float
-    max_accel: float
-    max_yaw_accel: float
-    base_bandwidth: float               # [Hz], the simulated base's wheel-speed loop
-    base_torque_limit: float            # [N m] (0: none)
+    def from_values(cls, values: dict):
+        kw = {}
+        for attr, param in attrs.items():
+            value = values.get(param, table[param].default)
+            kw[attr] = tuple(value) if isinstance(value, list) else value
+        return cls(**kw)
 
-    @classmethod
-    def from_values(cls, v: dict) -> 'Actuator':
-        return cls(v.get('wheel_torque_limit'), v['driver.output'],
-                   v['driver.torque_constant'], v['driver.current_limit'],
-                   v['driver.torque_limit'], v['brake.damping'], v['driver.max_speed'],
-                   v['driver.max_yaw_rate'], v['driver.max_accel'], v['driver.max_yaw_accel'],
-                   v['base.bandwidth'], v['base.torque_limit'])
+    def annotation(p):
+        kind = tuple if p.kind.endswith('_list') else _TYPES[p.kind]
+        return kind if p.default is not None else kind | None
+    return make_dataclass(name, [(attr, annotation(table[param])) for attr, param in
+                                 attrs.items()], frozen=True,
+                          namespace={'from_values': classmethod(from_values), '__doc__': doc,
+                                     '__module__': module})
+
+
+Sensor = typed_view('Sensor', PARAMETERS, (
+    'mocap.position_noise', 'mocap.yaw_noise', 'mocap.latency', 'mocap.drop_rate',
+    'mocap.jitter', 'velocity.source', 'velocity.window', 'velocity.filter_hz'),
+    strip=('mocap.',), doc='The mocap as simulated (noise std, faults) and where the '
+    'velocities come from.')
+Actuator = typed_view('Actuator', PARAMETERS, (
+    'wheel_torque_limit', 'driver.output', 'driver.torque_constant', 'driver.current_limit',
+    'driver.torque_limit', 'brake.damping', 'driver.max_speed', 'driver.max_yaw_rate',
+    'driver.max_accel', 'driver.max_yaw_accel', 'base.bandwidth', 'base.torque_limit'),
+    strip=('driver.',), doc='Between the controller\'s torques and the wheels: the limit at '
+    'the wheel shaft, the motor drivers (model, brake) or the velocity-commanded base.')
+
+
+_GAIN_PARAMETERS = (
+    'restart_ratio', 'time_varying.omega_o', 'time_varying.heading0', 'time_varying.gamma',
+    'switching.delta_m', 'switching.eps_v', 'switching.heading_tol', 'switching.rate_tol',
+    'switching.min_dwell', 'switching.turn_time', 'robust.eta', 'robust.rho', 'robust.eps_r',
+    'robust.eps_s', 'robust.leak_norm', 'robust.sliding')
+"""The :class:`Gains` of every scheme named by their parameter's last part (and the family's
+k_s, b_s, k_p, k_d, phi_stop, stop_speed)."""
 
 
 @dataclass
@@ -773,7 +730,7 @@ class Config:
         for name, p in (PARAMETERS if self.schema is None else self.schema).items():
             if name not in v and p.default is not None:
                 v[name] = p.default
-        for name in ('robots', 'mass', 'inertia', 'com_offset'):
+        for name in REQUIRED:
             if name not in v:
                 raise ConfigError(name, None, f'required: {PARAMETERS[name].allowed()}')
         n = len(v['robots'])
@@ -792,13 +749,12 @@ class Config:
         if v['wheel_friction'] > 0 and v['driver.output'] == 'velocity':
             raise ConfigError('wheel_friction', v['wheel_friction'],
                               '0 with driver.output velocity (modelled for torque drivers)')
-        for name in ('initial_x', 'initial_y', 'initial_yaw'):
+        initial = ('initial_x', 'initial_y', 'initial_yaw')
+        for name in initial:
             if name in v:
                 as_robot_array(name, v[name], n)
-        given = [name in v for name in ('initial_x', 'initial_y', 'initial_yaw')]
-        if any(given) and not all(given):
-            missing = [nm for nm, g in zip(('initial_x', 'initial_y', 'initial_yaw'), given)
-                       if not g]
+        missing = [name for name in initial if name not in v]
+        if 0 < len(missing) < len(initial):
             raise ConfigError(missing[0], None, 'initial_x, initial_y and initial_yaw together')
         jitter = v.get('initial_jitter')
         if jitter is not None and (len(jitter) != 2 or 'initial_x' not in v):
@@ -841,31 +797,22 @@ class Config:
     def gains(self, scheme: str | None = None) -> Gains:
         """The :class:`Gains` of ``scheme`` (default: the configured scheme), built once."""
         scheme = scheme or self.scheme
-        gains = self._gains.get(scheme)
-        if gains is None:
-            gains = self._gains[scheme] = self._build_gains(scheme)
-        return gains
+        if scheme not in self._gains:
+            self._gains[scheme] = self._build_gains(scheme)
+        return self._gains[scheme]
 
     def _build_gains(self, scheme: str) -> Gains:
         if scheme not in SCHEMES:
             raise ConfigError('scheme', scheme, ', '.join(SCHEMES))
         v = self.values
         fam = 'time_varying' if scheme in TIME_VARYING else 'switching'
-        common = ('k_s', 'b_s', 'k_p', 'k_d', 'phi_stop', 'stop_speed')
-        kw = {k: v[f'{fam}.{k}'] for k in common}
-        kw.update(omega_o=v['time_varying.omega_o'], heading0=v['time_varying.heading0'],
-                  gamma=v['time_varying.gamma'], headings=tuple(v['switching.headings']),
-                  delta_m=v['switching.delta_m'], eps_v=v['switching.eps_v'],
-                  heading_tol=v['switching.heading_tol'], rate_tol=v['switching.rate_tol'],
-                  min_dwell=v['switching.min_dwell'], eta=v['robust.eta'],
-                  rho=v['robust.rho'], eps_r=v['robust.eps_r'], eps_s=v['robust.eps_s'],
-                  leak_norm=v['robust.leak_norm'], restart_ratio=v['restart_ratio'],
+        kw = {name.rsplit('.', 1)[-1]: v[name] for name in _GAIN_PARAMETERS +
+              tuple(f'{fam}.{k}' for k in ('k_s', 'b_s', 'k_p', 'k_d', 'phi_stop', 'stop_speed'))}
+        predict = v['supervisor.pose_predict']
+        kw.update(headings=tuple(v['switching.headings']), predict=v['zoh_compensation'],
                   final_heading=v.get('final_heading', float('nan')),
-                  predict=v['zoh_compensation'], sliding=v['robust.sliding'],
-                  turn_time=v['switching.turn_time'],
-                  pose_predict=v['velocity.source'] != 'differentiate'
-                  if v['supervisor.pose_predict'] == 'auto'
-                  else v['supervisor.pose_predict'] == 'twist')
+                  pose_predict=(v['velocity.source'] != 'differentiate' if predict == 'auto'
+                                else predict == 'twist'))
         if not v['noise_allowance']:
             return Gains(**kw)
         # the stop and switching tests see measured poses: allow for the declared noise
