@@ -13,7 +13,10 @@ tracked by the base's wheel-speed loop (``base.bandwidth``, ``base.torque_limit`
 Outputs, once per frame (``control_rate``): ``mocap/poses`` (PoseArray), ``sim/energy``
 (the true audit), and while subscribed ``/clock``, ``<robot>/pose`` (under
 ``mocap.topic_pattern`` / ``mocap.bodies``), ``<robot>/odom``, ``formation/wheel_states``;
-after a rejected input, at most once a second, ``formation/diagnostics``.
+after a rejected input, at most once a second, ``formation/diagnostics``. In real time, an
+output that only viewers read (:data:`~pbc_formation.nodes.topics.VIEWER_NODES`: the
+Foxglove bridge, a recorder) goes out once every robot's command for the frame came back
+(else before the next frame), off the pose-to-torque path; the same message and stamp.
 
 Modes: ``lockstep: true`` advances one control period only when the commands stamped with the
 last published frame arrived from every robot (and, for APBVC, that frame's theta_hat), or
@@ -67,6 +70,7 @@ __all__ = ['SimulatorNode', 'SIMULATOR_PARAMETERS', 'main']
 
 CMD_VEL = 'cmd_vel'   # velocity base input, geometry_msgs/TwistStamped (issue 7)
 START_SETTLE_S = 0.5   # wall time between "all endpoints matched" and frame 0 (auto start)
+READERS_PERIOD_S = 0.1  # real time: how often the readers of the listener outputs are counted
 
 
 class SimulatorNode(CheckedParameters, InputRejections, Node):
@@ -136,6 +140,13 @@ class SimulatorNode(CheckedParameters, InputRejections, Node):
                                                       **tp.QUIET_PUB)
         # the per-frame publish path (topics.RawPublisher: no per-call Python checks)
         self._fast = tp.FastPublishers(self)
+        # real time: the listener outputs that only viewers read wait for the commands
+        self._viewer_only = {}       # publisher -> True: only viewers read it (_check_readers)
+        self._reader_counts = {}     # publisher -> its DDS reader count when classified
+        self._readers_at = 0.0       # time.monotonic() of the next count
+        self._pending = False        # a frame's viewer-only outputs wait (_flush)
+        self._pending_frame = None
+        self._pending_stamp = -1
         # subscriptions
         self.sub_theta = self.create_subscription(Float64MultiArray, tp.THETA_HAT,
                                                   self._on_theta_hat, tp.RELIABLE,
@@ -234,6 +245,9 @@ class SimulatorNode(CheckedParameters, InputRejections, Node):
             self.cmd_l[i] = a
             self.cmd_r[i] = b
             self.cmd_stamp[i] = stamp
+            if self._pending and stamp >= self._pending_stamp and \
+                    (self.cmd_stamp >= self._pending_stamp).all():
+                self._flush()        # the frame is answered: its viewers' outputs now
         if self.lockstep and stamp == self.waiting_ns:
             self.frame_l[i] = a
             self.frame_r[i] = b
@@ -331,6 +345,8 @@ class SimulatorNode(CheckedParameters, InputRejections, Node):
 
     def _advance(self):
         """Hold the commands over one period, then publish the next frame(s)."""
+        if self._pending:
+            self._flush()            # a command missed the last frame: its outputs first
         while True:
             tau_l, tau_r, brake = self._held_torques()
             self._plant_step(tau_l, tau_r, brake)
@@ -361,41 +377,85 @@ class SimulatorNode(CheckedParameters, InputRejections, Node):
             self._report_rejections()
         if frame is not None:
             self._send(frame)
-        energy = self._fast('pub_energy')
-        if energy.subscription_count() > 0:
-            energy.publish(self._c_energy.encode(be.energy))
+        self._outputs(frame, False)
+        if not self.lockstep:
+            self._pending, self._pending_frame = True, frame
+            self._pending_stamp = -1 if frame is None else frame.stamp_ns
         if be.done:
             self._finish()
         return frame is not None
 
     def _send(self, fr):
-        stamp = fr.stamp_ns
         # the pose frame first (all a controller on differentiated velocities waits for),
-        # then the odometry, sent only while someone subscribes
-        self._fast('pub_array').publish(self._c_array.encode(fr.x, fr.y, fr.th, stamp))
-        states = self._fast('pub_wheel_states')
-        if states.subscription_count() > 0:
-            states.publish(self._c_states.encode(fr.v.tolist(), fr.w.tolist(), stamp))
-        raw_odom, raw_pose = self._fast('pub_odom'), self._fast('pub_pose')
-        odom = [i for i, pub in enumerate(raw_odom) if pub.subscription_count() > 0]
-        if odom:
-            tx, ty, tth = fr.true_x.tolist(), fr.true_y.tolist(), fr.true_th.tolist()
-            tv, tw = fr.v.tolist(), fr.w.tolist()
-            for i in odom:
-                raw_odom[i].publish(self._c_odom[i].encode(tx[i], ty[i], tth[i], tv[i],
-                                                           tw[i], stamp))
-        poses = [i for i, pub in enumerate(raw_pose) if pub.subscription_count() > 0]
-        if poses:
-            mx, my, mth = fr.x.tolist(), fr.y.tolist(), fr.th.tolist()
-            for i in poses:
-                raw_pose[i].publish(self._c_pose.encode(mx[i], my[i], mth[i], stamp))
+        # then (_outputs) the odometry, sent only while someone subscribes
+        self._fast('pub_array').publish(self._c_array.encode(fr.x, fr.y, fr.th, fr.stamp_ns))
         self.waiting_ns = fr.stamp_ns
         self.wait_since = time.monotonic()
+
+    def _outputs(self, fr, later: bool) -> None:
+        """The outputs of frame ``fr`` (None: dropped) sent only while someone subscribes:
+        ``later`` False those a control node may read, with the frame; True those that only
+        viewers read (:meth:`_check_readers`; real time), once the frame is answered."""
+        only = self._viewer_only
+        if fr is not None:
+            stamp = fr.stamp_ns
+            states = self._fast('pub_wheel_states')
+            if only.get(self.pub_wheel_states, False) is later and \
+                    states.subscription_count() > 0:
+                states.publish(self._c_states.encode(fr.v.tolist(), fr.w.tolist(), stamp))
+            raw_odom, raw_pose = self._fast('pub_odom'), self._fast('pub_pose')
+            odom = [i for i, pub in enumerate(raw_odom) if only.get(self.pub_odom[i], False)
+                    is later and pub.subscription_count() > 0]
+            if odom:
+                tx, ty, tth = fr.true_x.tolist(), fr.true_y.tolist(), fr.true_th.tolist()
+                tv, tw = fr.v.tolist(), fr.w.tolist()
+                for i in odom:
+                    raw_odom[i].publish(self._c_odom[i].encode(tx[i], ty[i], tth[i], tv[i],
+                                                               tw[i], stamp))
+            poses = [i for i, pub in enumerate(raw_pose) if only.get(self.pub_pose[i], False)
+                     is later and pub.subscription_count() > 0]
+            if poses:
+                mx, my, mth = fr.x.tolist(), fr.y.tolist(), fr.th.tolist()
+                for i in poses:
+                    raw_pose[i].publish(self._c_pose.encode(mx[i], my[i], mth[i], stamp))
+        energy = self._fast('pub_energy')
+        if only.get(self.pub_energy, False) is later and energy.subscription_count() > 0:
+            energy.publish(self._c_energy.encode(self.backend.energy))
+
+    def _flush(self) -> None:
+        """Real time: the pending frame's viewer-only outputs (before the plant moves on:
+        the frame's audit), then, at most every :data:`READERS_PERIOD_S`, the readers."""
+        fr, self._pending, self._pending_frame = self._pending_frame, False, None
+        self._outputs(fr, True)
+        self._check_readers()
+
+    def _check_readers(self) -> None:
+        """Which listener outputs only viewers read: a publisher whose DDS reader count
+        changed is looked up in the ROS graph (off the pose-to-torque path: from
+        :meth:`_flush`); viewer-only when every reader's node is in
+        :data:`~pbc_formation.nodes.topics.VIEWER_NODES` (none: an in-process recorder's
+        tap at most). Until the graph shows as many readers as DDS counts: not."""
+        now = time.monotonic()
+        if now < self._readers_at:
+            return
+        self._readers_at = now + READERS_PERIOD_S
+        counts = self._reader_counts
+        for pub in (self.pub_wheel_states, *self.pub_odom, *self.pub_pose, self.pub_energy):
+            n = pub.get_subscription_count()
+            if counts.get(pub) == n:
+                continue
+            readers = self.get_subscriptions_info_by_topic(pub.topic_name)
+            settled = len(readers) == n
+            self._viewer_only[pub] = settled and all(
+                r.node_name in tp.VIEWER_NODES for r in readers)
+            counts[pub] = n if settled else None
 
     def _finish(self):
         if self.finished:
             return
         self.finished = True
+        if self._pending:
+            self._flush()            # the last frame's: nothing lost
         self.waiting_ns = None
         summary = self.backend.summary()
         summary['lockstep_timeouts'] = self.lockstep_timeouts

@@ -22,7 +22,7 @@ __all__ = ['POSE', 'POSE_ARRAY', 'ODOM', 'CLOCK', 'SIM_ENERGY', 'WHEEL_CMD', 'WH
            'THETA_HAT', 'DIAGNOSTICS', 'MARKERS', 'ESTOP', 'RELIABLE', 'SENSOR', 'LATCHED',
            'robot_topic', 'estop_topic', 'QUIET_PUB', 'QUIET_SUB', 'RawPublisher',
            'FastPublishers', 'DRIVER_STATUS', 'HEARTBEAT', 'HEARTBEAT_PERIOD_S',
-           'COMMAND_TOPICS', 'is_command_topic']
+           'COMMAND_TOPICS', 'is_command_topic', 'VIEWER_NODES']
 
 POSE = 'pose'
 POSE_ARRAY = 'mocap/poses'
@@ -46,6 +46,13 @@ DRIVER_STATUS = 'driver_status'
 #: dead driver). ``replay`` leaves them out unless asked (``--include-commands``); a test
 #: checks that every topic a driver subscribes to is here.
 COMMAND_TOPICS = (WHEEL_CMD, WHEEL_TORQUES, FLEET_TORQUES, WHEEL_STATES, ESTOP, DRIVER_STATUS)
+
+#: Node names of the suite's viewers (the Foxglove bridge, a recorder's reader, ``status``)
+#: and of the ROS tools doing the same jobs: readers that no control step waits for. A real-time
+#: simulator sends an output that only these read after the frame's commands came back
+#: (nodes/simulator.py); any other reader gets it with the frame.
+VIEWER_NODES = frozenset({'foxglove_bridge', 'recorder', 'recorder_take', 'status',
+                          'rosbag2_recorder'})
 
 RELIABLE = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
                       reliability=ReliabilityPolicy.RELIABLE,
