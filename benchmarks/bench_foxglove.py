@@ -9,7 +9,8 @@ scheduler thread measures ``BLOCKS`` blocks of three windows of ``WINDOW_S`` sec
 
 * ``none``: no Foxglove server (as ``run`` without ``--foxglove``);
 * ``client``: the bridge process that ``run --foxglove`` starts
-  (:class:`~pbc_formation.nodes.foxglove.BridgeProcess`, the same code) with Foxglove's own
+  (:class:`~pbc_formation.nodes.foxglove.BridgeProcess`, the same code, fed at the suite's
+  publishers: :class:`~pbc_formation.nodes.foxglove.Feed`) with Foxglove's own
   npm client (test/foxglove_js/client.js, ``@foxglove/ws-protocol``) connected and
   subscribed to every channel it serves (the benchmark waits until every suite topic is
   advertised before the client subscribes);
@@ -33,12 +34,15 @@ and of the client over each window, and the load average at each window's start 
 (the machine is shared).
 
 ``--layout``: a fourth kind, ``layout``, the client subscribed only to the topics of
-config/foxglove_layout.json. ``--keep-bridge``: one bridge process for the whole run
-(``none``: the server running with no client), so that windows can be short and many.
+config/foxglove_layout.json. ``--dds``: a kind ``dds``, the client on a bridge that is not
+fed and subscribes to every topic over DDS (as ``pbc-formation bridge`` serving a suite in
+another process, and ``run --foxglove`` before the feed). ``--keep-bridge``: one bridge
+process for the whole run (two with ``--dds``; ``none``: the server running with no client),
+so that windows can be short and many.
 ``--pin CPU``: this process's threads on one CPU.
 
 ``python -m benchmarks foxglove`` (defaults) or ``python -m benchmarks.bench_foxglove
-[--blocks N] [--window S] [--layout] [--keep-bridge] [--pin CPU]``.
+[--blocks N] [--window S] [--layout] [--dds] [--keep-bridge] [--pin CPU]``.
 """
 
 from __future__ import annotations
@@ -62,6 +66,9 @@ SETTLE_S = 2.0
 LEAD_S = 5.0                 # after the start: discovery, the formation's first transient
 KINDS = ('none', 'client', 'none2')
 LAYOUT_KIND = 'layout'      # --layout: a fourth window, the client on the layout's topics
+DDS_KIND = 'dds'            # --dds: the client on a bridge served over DDS (not fed)
+CLIENT_KINDS = ('client', LAYOUT_KIND, DDS_KIND)
+WATCHED = ('/formation/markers', '/clock')   # read by nothing in the suite: the client's
 LAYOUT = ROOT / 'config' / 'foxglove_layout.json'
 TARGET = 1.10
 MATCH_TIMEOUT_S = 30.0
@@ -124,8 +131,10 @@ class _Schedule:
     """The scheduler thread: the windows of every block, then the end of the run."""
 
     def __init__(self, controller, clock, finish, blocks: int, window_s: float, affinity,
-                 kinds=KINDS, keep_bridge: bool = False):
+                 kinds=KINDS, keep_bridge: bool = False, nodes=()):
         self.controller = controller    # the controller node (in this process)
+        self.nodes = list(nodes)        # the suite's nodes: a fed bridge taps them
+        self.dds_bridge = None          # --keep-bridge --dds: the bridge not fed
         self.clock = clock              # the simulator's /clock publisher, if in this process
         self.finish = finish            # ends the run
         self.keep_bridge = keep_bridge  # one bridge for the run; windows differ by the client
@@ -147,6 +156,17 @@ class _Schedule:
     def _remote_readers(self) -> bool:
         return self._readers() == 1 + (self.clock is not None)
 
+    def _fed(self, bridge) -> int:
+        """The watched topics a client of the fed ``bridge`` listens to: 0, 1 or 2."""
+        return sum(bridge.feed.listening(t) for t in WATCHED[:1 + (self.clock is not None)])
+
+    def _bridge(self, dds: bool):
+        from pbc_formation.nodes.foxglove import BridgeProcess
+        bridge = BridgeProcess('127.0.0.1', _free_port())
+        if not dds:
+            bridge.tap(self.nodes)      # as run --foxglove
+        return bridge
+
     def _main(self) -> None:
         # the processes this thread starts are not pinned (--pin pins the suite's threads)
         os.sched_setaffinity(0, self.affinity)
@@ -155,8 +175,9 @@ class _Schedule:
                   'no frame answered')
             time.sleep(LEAD_S)
             if self.keep_bridge:
-                from pbc_formation.nodes.foxglove import BridgeProcess
-                self.bridge = BridgeProcess('127.0.0.1', _free_port())
+                self.bridge = self._bridge(dds=False)
+                if DDS_KIND in self.kinds:
+                    self.dds_bridge = self._bridge(dds=True)
                 time.sleep(LEAD_S)        # its start-up (imports, discovery) is done
             for b in range(self.blocks):
                 k = b % len(self.kinds)
@@ -165,37 +186,40 @@ class _Schedule:
         except Exception as exc:  # noqa: BLE001 -- reported by main()
             self.error = exc
         finally:
-            if self.bridge is not None:
-                self.bridge.close()
+            for bridge in (self.bridge, self.dds_bridge):
+                if bridge is not None:
+                    bridge.close()
             self.finish()
 
     def _window(self, block: int, kind: str) -> dict:
         from benchmarks.foxglove_client import start_client
-        from pbc_formation.nodes.foxglove import BridgeProcess
         bridge = client = None
         out = {'block': block + 1, 'kind': kind}
+        dds = kind == DDS_KIND
+        kept = self.dds_bridge if dds else self.bridge
         try:
-            if kind in ('client', LAYOUT_KIND):
+            if kind in CLIENT_KINDS:
                 expected = sorted(_served(self.controller))
-                wanted = expected if kind == 'client' else _layout_topics(expected)
+                wanted = _layout_topics(expected) if kind == LAYOUT_KIND else expected
                 # kept bridge: the client leaves by itself HOLD_MARGIN_S after the window
                 # (its report tells what it got); else the bridge's end ends it
                 hold = self.window_s + SETTLE_S + (HOLD_MARGIN_S if self.keep_bridge else 60)
-                bridge = self.bridge or BridgeProcess('127.0.0.1', _free_port())
+                bridge = kept or self._bridge(dds)
                 client = start_client({
                     'url': bridge.url, 'expectTopics': expected, 'subscribe': wanted,
                     'decode': [], 'minMessages': 0, 'parameters': False, 'timeoutMs': 30000,
                     'holdMs': int(hold * 1000)})
-                # markers: subscribed in both, read by nothing in this process
-                _wait(lambda: self.controller.pub_markers.get_subscription_count() > 0,
-                      MATCH_TIMEOUT_S, 'the client\'s subscriptions did not reach the suite')
-                if kind == 'client':
-                    _wait(self._remote_readers, MATCH_TIMEOUT_S,
-                          'the client\'s subscriptions did not reach the suite')
+                # markers: subscribed in all, read by nothing in this process; /clock
+                # too with every topic (fed: the feed says so, DDS: the readers matched)
+                full = 1 if kind == LAYOUT_KIND else 1 + (self.clock is not None)
+                _wait((lambda: self._readers() >= full) if dds else
+                      (lambda: self._fed(bridge) >= full), MATCH_TIMEOUT_S,
+                      'the client\'s subscriptions did not reach the suite')
                 out['channels'] = len(wanted)
             else:
-                _wait(lambda: self._readers() == 0, MATCH_TIMEOUT_S,
-                      'the bridge\'s readers did not go')
+                _wait(lambda: self._readers() == 0 and not any(
+                    self._fed(b) for b in (self.bridge, self.dds_bridge) if b is not None),
+                    MATCH_TIMEOUT_S, 'the bridge\'s readers did not go')
             time.sleep(SETTLE_S)
             others = [p.pid for p in (bridge and bridge.proc, client) if p is not None]
             load0, cpu0, ocpu0 = os.getloadavg()[0], time.process_time(), \
@@ -210,7 +234,7 @@ class _Schedule:
                 out['client_cpu'] = ocpu[1] / self.window_s
             out['load'] = (load0, os.getloadavg()[0])
         finally:
-            if bridge is not None and bridge is not self.bridge:
+            if bridge is not None and bridge is not kept:
                 bridge.close()        # the client ends with the connection
             if client is not None:
                 import json
@@ -249,7 +273,7 @@ def _run_suite(config, ctx, total, schedule):
         def finish():
             if not done.done():
                 done.set_result(None)     # ends Suite.run
-        sched = schedule(suite.controller, suite.simulator.pub_clock, finish)
+        sched = schedule(suite.controller, suite.simulator.pub_clock, finish, suite.nodes)
         suite.run(timeout_s=total + 120.0)
         return sched, _frames(suite.controller)
     finally:
@@ -267,9 +291,9 @@ def _run(blocks: int, window_s: float, pin, kinds=KINDS,
     config = _no_stop_config(Path(tmp.name))
     holder = []
 
-    def schedule(controller, clock, finish):
+    def schedule(controller, clock, finish, nodes):
         sched = _Schedule(controller, clock, finish, blocks, window_s, affinity, kinds,
-                          keep_bridge)
+                          keep_bridge, nodes)
         holder.append(sched)
         sched.thread.start()
         return sched
@@ -356,11 +380,12 @@ def summarize(rows: list, kinds=KINDS) -> list[str]:
 
 
 def main(blocks: int = BLOCKS, window_s: float = WINDOW_S, pin=None,
-         layout: bool = False, keep_bridge: bool = False) -> str:
-    """Return the benchmark's windows table and summary (text); ``layout``: a fourth window
-    per block, the client subscribed to the shipped layout's topics only."""
+         layout: bool = False, keep_bridge: bool = False, dds: bool = False) -> str:
+    """Return the benchmark's windows table and summary (text); ``layout``: a window per
+    block with the client subscribed to the shipped layout's topics only; ``dds``: a window
+    with the client on a bridge served over DDS."""
     from benchmarks.__main__ import format_table
-    kinds = KINDS + ((LAYOUT_KIND,) if layout else ())
+    kinds = KINDS + ((LAYOUT_KIND,) if layout else ()) + ((DDS_KIND,) if dds else ())
     rows, info = _run(blocks, window_s, pin, kinds, keep_bridge)
     table = format_table([{k: v for k, v in r.items() if k != '_lat'} for r in rows])
     pinned = 'not pinned' if info['pinned'] is None else f'pinned to CPU {info["pinned"]}'
@@ -382,9 +407,13 @@ if __name__ == '__main__':
     parser.add_argument('--layout', action='store_true',
                         help='a fourth window per block: the client subscribed to the topics '
                         'of config/foxglove_layout.json only')
+    parser.add_argument('--dds', action='store_true',
+                        help='a window per block: the client on a bridge that subscribes '
+                        'over DDS (not fed at the publishers)')
     parser.add_argument('--keep-bridge', action='store_true',
                         help='one bridge process for the whole run ("none": the server '
                         'running with no client); short windows become possible')
     args = parser.parse_args()
     apply_policy()
-    print(main(args.blocks, args.window, args.pin, args.layout, args.keep_bridge))
+    print(main(args.blocks, args.window, args.pin, args.layout, args.keep_bridge,
+               args.dds))

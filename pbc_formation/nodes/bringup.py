@@ -304,6 +304,8 @@ def run_suite(config, *, context=None, lockstep: bool = True, scheme=None, uncer
                 tap=suite.nodes)    # at the publishers: no DDS hop in the process
             suite.executor.add_node(suite.recorder)
             suite.nodes.append(suite.recorder)
+        if bridge is not None:
+            bridge.tap(suite.nodes)   # after the recorder's tap: the bridge fed in process
         summary = suite.run()
         series = suite.phi_series()
         if keep_suite:

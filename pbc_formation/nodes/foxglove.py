@@ -29,7 +29,10 @@ the port reads every topic and sets gains, the protocol has no authentication).
 
 from __future__ import annotations
 
+import json
 import os
+import socket
+import struct
 import sys
 import threading
 import time
@@ -42,8 +45,8 @@ from pbc_formation import FOXGLOVE_PORT, LOCALHOST, PbcError, parse_address
 from pbc_formation.nodes.param import remote_parameters, SERVICE_TIMEOUT_S, wait_future
 from pbc_formation.nodes.parameters import close_ros
 
-__all__ = ['FoxgloveBridge', 'BridgeProcess', 'parse_address', 'serve', 'DEFAULT_HOST',
-           'DEFAULT_PORT', 'PARAMETER_NODES', 'SUBPROTOCOL']
+__all__ = ['FoxgloveBridge', 'BridgeProcess', 'Feed', 'parse_address', 'serve',
+           'DEFAULT_HOST', 'DEFAULT_PORT', 'PARAMETER_NODES', 'SUBPROTOCOL']
 
 DEFAULT_HOST = LOCALHOST
 DEFAULT_PORT = FOXGLOVE_PORT
@@ -55,6 +58,13 @@ QUEUE_DEPTH = 10             # of each forwarding subscription: a live view keep
 BRIDGE_NICE = 10             # run --foxglove: the bridge process's nice value
 # run --foxglove: the run's pid; the bridge ends when its parent is gone (even SIGKILL-ed)
 PARENT_ENV = 'PBC_FORMATION_FOXGLOVE_PARENT'
+# run --foxglove: the bridge's end (file descriptor) of the feed socket (:class:`Feed`)
+FEED_ENV = 'PBC_FORMATION_FOXGLOVE_FEED'
+FEED_DATAGRAM = 60_000       # bytes: a frame's batch is cut into datagrams of about this size
+FEED_RECEIVE = 1 << 20       # the largest datagram the bridge takes (larger: never sent)
+FEED_MAX_BATCH = 2_000       # messages queued before a batch goes without waiting for a frame
+_RECORD = struct.Struct('<HI')   # a fed message: channel id, length; then the CDR bytes
+_PAD = (b'', b'\0\0\0', b'\0\0', b'\0')   # by length % 4
 
 
 def served_topics():
@@ -134,7 +144,8 @@ class FoxgloveBridge(Node):
 
     def __init__(self, *, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT, topics=None,
                  node_name: str = 'foxglove_bridge', discovery_period: float = 0.5,
-                 parameter_nodes=PARAMETER_NODES, **kwargs):
+                 parameter_nodes=PARAMETER_NODES, feed: socket.socket | None = None,
+                 **kwargs):
         try:
             import foxglove
             from foxglove.websocket import Capability
@@ -153,6 +164,10 @@ class FoxgloveBridge(Node):
         self._dirty = False
         self._param_clients = {}      # node fully qualified name -> AsyncParameterClient
         self._closed = False
+        self._feed = feed             # run --foxglove: the parent's messages (Feed)
+        self._fed = {}                # topic -> channel id of the feed
+        self._fed_ids = {}            # channel id -> topic
+        self._fed_wanted = None       # the channel ids last asked of the parent
         self._fg_context = foxglove.Context()
         self.host = host
         try:
@@ -175,6 +190,10 @@ class FoxgloveBridge(Node):
         self._param_thread = threading.Thread(target=self._spin_parameters, daemon=True,
                                               name='foxglove-parameters')
         self._param_thread.start()
+        if feed is not None:
+            self._feed_thread = threading.Thread(target=self._take_feed, daemon=True,
+                                                 name='foxglove-feed')
+            self._feed_thread.start()
         self._discover()
         self._discovery_timer = self.create_timer(float(discovery_period), self._discover)
         self._sync_timer = self.create_timer(0.05, self._sync_subscriptions)
@@ -232,6 +251,15 @@ class FoxgloveBridge(Node):
         with self._lock:
             self._dirty = False
             wanted = {t for t, n in self._listeners.items() if n > 0 and t in self._channels}
+            fed = {t for t in wanted if t in self._fed}
+            wanted -= fed
+            ids = sorted(self._fed[t] for t in fed)
+        if self._feed is not None and ids != self._fed_wanted:
+            try:        # the parent sends what a client listens to, at its publishers
+                self._feed.send(b'W' + json.dumps(ids).encode())
+                self._fed_wanted = ids
+            except OSError:
+                pass    # the parent is gone: the bridge ends with it
         for topic in list(self._subs):
             if topic not in wanted:
                 self.destroy_subscription(self._subs.pop(topic))
@@ -249,6 +277,39 @@ class FoxgloveBridge(Node):
 
             self._subs[topic] = self.create_subscription(
                 message_class(self._types[topic]), topic, forward, qos, raw=True)
+
+    def _take_feed(self) -> None:
+        """The feed's thread: the parent's channel ids (``T``) and batches of messages
+        (``D``: id, length, CDR bytes each), logged to the channels (no DDS hop)."""
+        feed, record = self._feed, _RECORD
+        while not self._closed:
+            try:
+                data = feed.recv(FEED_RECEIVE)
+            except OSError:
+                return
+            if not data:
+                return          # the parent closed its end
+            kind, body = data[:1], memoryview(data)[1:]
+            if kind == b'T':
+                ids = json.loads(bytes(body))
+                with self._lock:
+                    self._fed.update(ids)
+                    self._fed_ids.update({cid: topic for topic, cid in ids.items()})
+                    self._dirty = True
+                continue
+            if kind != b'D':
+                continue
+            with self._lock:
+                logs = {cid: self._channels[t].log for cid, t in self._fed_ids.items()
+                        if t in self._channels}
+            at, end = 0, len(body)
+            while at + record.size <= end:
+                cid, n = record.unpack_from(body, at)
+                at += record.size
+                log = logs.get(cid)
+                if log is not None:     # zero-padded to 4 bytes, as DDS delivers it between
+                    log(bytes(body[at:at + n]) + _PAD[n % 4])    # processes (same bytes)
+                at += n
 
     # -- parameters --------------------------------------------------------------------------
 
@@ -363,6 +424,12 @@ class FoxgloveBridge(Node):
             return
         self._closed = True
         self.server.stop()
+        if self._feed is not None:
+            try:
+                self._feed.shutdown(socket.SHUT_RDWR)
+            except OSError:
+                pass
+            self._feed.close()
         for sub in self._subs.values():
             self.destroy_subscription(sub)
         self._subs.clear()
@@ -375,6 +442,185 @@ class FoxgloveBridge(Node):
     def destroy_node(self):
         self.close()
         return super().destroy_node()
+
+
+class Feed:
+    """``run --foxglove``: this process's suite messages to its bridge child at the
+    publishers, through a Unix socket, instead of a DDS write to the bridge's reader for each
+    (measured ~15-25 us on the publishing executor thread per message and reader, ~10 of
+    them before the torques go out). A tapped publisher's message, while a client listens
+    to its topic (the bridge says which, ``W``), is queued as CDR bytes (~1 us); the queue
+    goes as one batch (``D``) per frame once the frame is answered (the simulator's
+    ``answered_listeners``, real time; before the next frame, lock-step), without blocking
+    (a full socket: the batch is dropped, as a best-effort reader's messages are; counted in
+    :attr:`dropped`). A tapped publisher reports a subscriber to its node while a client
+    listens (so the listener-only outputs are built) or DDS (or a recorder's tap) counts
+    one. :meth:`close` gives the publishers back their own paths."""
+
+    def __init__(self, sock: socket.socket):
+        self.sock = sock
+        self.wants = []         # by channel id: a client listens (the reader thread sets it)
+        self.batch = []         # (channel id, CDR bytes) since the last send
+        self.ids = {}           # topic -> channel id
+        self.sent = 0           # messages sent
+        self.dropped = 0        # datagrams dropped (the socket full)
+        self._open = True
+        self._tapped = []       # (publisher, its own publish and tap attributes or None)
+        self._hooks = []        # (listener list, the listener added)
+        self._nodes = []
+        self._reader = threading.Thread(target=self._read, daemon=True,
+                                        name='foxglove-feed-wants')
+        self._reader.start()
+
+    def listening(self, topic: str) -> bool:
+        """True while a client of the bridge listens to ``topic`` (fully qualified)."""
+        cid = self.ids.get(topic)
+        return cid is not None and self.wants[cid]
+
+    def tap(self, nodes) -> list[str]:
+        """Feed the served topics (:func:`served_topics`) of these nodes' publishers (after a
+        recorder's tap, which stays in the chain); returns the topics tapped."""
+        from pbc_formation.nodes.recorder import is_suite_topic, _type_name
+        table, tapped = served_topics(), []
+        for node in nodes:
+            for pub in list(node.publishers):
+                name, msgtype = pub.topic_name, _type_name(pub.msg_type)
+                if 'feed' in vars(pub) or not is_suite_topic(name, msgtype, table):
+                    continue
+                cid = self.ids.get(name)
+                if cid is None:
+                    cid = self.ids[name] = len(self.wants)
+                    self.wants.append(False)
+                self._install(pub, cid)
+                tapped.append(name)
+            hook = getattr(node, 'answered_listeners', None)
+            if hook is not None:        # the simulator: a batch per answered frame
+                if node.lockstep:
+                    hook, listener = node.time_listeners, lambda _stamp: self.send()
+                else:
+                    listener = self.send
+                hook.append(listener)
+                self._hooks.append((hook, listener))
+            self._nodes.append(node)
+            self._reset(node)
+        self._send(b'T' + json.dumps(self.ids).encode())
+        return tapped
+
+    @staticmethod
+    def _reset(node) -> None:
+        fast = getattr(node, '_fast', None)
+        if fast is not None:        # a node that published already: its fast path anew
+            fast.reset()
+
+    def _install(self, pub, cid: int) -> None:
+        from rclpy.serialization import serialize_message
+        own = vars(pub)
+        self._tapped.append((pub, own.get('publish'), own.get('tap')))
+        tap = own.get('tap')
+        if tap is None:
+            tap = (pub.handle.publish_raw, pub.handle.get_subscription_count)
+        raw, count = tap
+        feed, wants = self, self.wants
+
+        def publish_raw(data: bytes) -> None:
+            if wants[cid]:
+                batch = feed.batch
+                batch.append((cid, data))
+                if len(batch) >= FEED_MAX_BATCH:
+                    feed.send()
+            if count():         # DDS readers, a recorder's tap: as without the feed
+                raw(data)
+
+        def subscribers() -> int:
+            return 1 if wants[cid] else count()
+
+        def publish(msg) -> None:
+            publish_raw(msg if msg.__class__ is bytes else serialize_message(msg))
+
+        pub.publish = publish
+        pub.tap = (publish_raw, subscribers)
+        pub.feed = cid
+
+    def _uninstall(self) -> None:
+        for hook, listener in self._hooks:
+            if listener in hook:
+                hook.remove(listener)
+        for pub, publish, tap in reversed(self._tapped):
+            for attr, value in (('publish', publish), ('tap', tap)):
+                if value is None:
+                    vars(pub).pop(attr, None)
+                else:
+                    setattr(pub, attr, value)
+            vars(pub).pop('feed', None)
+        for node in self._nodes:
+            self._reset(node)
+        self._hooks, self._tapped, self._nodes = [], [], []
+
+    def send(self) -> None:
+        """The queued messages to the bridge, in datagrams of about :data:`FEED_DATAGRAM`
+        bytes (a larger message alone), never blocking."""
+        batch = self.batch
+        if not batch:
+            return
+        self.batch = []
+        record, parts, size = _RECORD.pack, [b'D'], 1
+        for cid, data in batch:
+            if size + len(data) > FEED_DATAGRAM and size > 1:
+                self._send(b''.join(parts))
+                parts, size = [b'D'], 1
+            parts.append(record(cid, len(data)))
+            parts.append(data)
+            size += _RECORD.size + len(data)
+        self._send(b''.join(parts))
+        self.sent += len(batch)
+
+    def _send(self, payload: bytes) -> None:
+        if not self._open:
+            return
+        try:
+            self.sock.send(payload, socket.MSG_DONTWAIT)
+        except BlockingIOError:
+            self.dropped += 1
+        except OSError:
+            if len(payload) > FEED_RECEIVE:
+                self.dropped += 1       # one message too large for a datagram
+            else:
+                self._stop()            # the bridge is gone
+
+    def _read(self) -> None:
+        """The bridge's ``W`` datagrams: the channel ids a client listens to."""
+        while True:
+            try:
+                data = self.sock.recv(65536)
+            except OSError:
+                data = b''
+            if not data:
+                self._stop()
+                return
+            if data[:1] == b'W':
+                try:
+                    wanted = set(json.loads(data[1:]))
+                except ValueError:
+                    continue
+                for cid in range(len(self.wants)):
+                    self.wants[cid] = cid in wanted
+
+    def _stop(self) -> None:
+        self._open = False
+        for cid in range(len(self.wants)):
+            self.wants[cid] = False
+        self.batch = []
+
+    def close(self) -> None:
+        """Stop feeding, give the publishers back (idempotent)."""
+        self._stop()
+        self._uninstall()
+        try:
+            self.sock.shutdown(socket.SHUT_RDWR)
+        except OSError:
+            pass
+        self._reader.join(timeout=5.0)
+        self.sock.close()
 
 
 class BridgeProcess:
@@ -396,10 +642,21 @@ class BridgeProcess:
                  timeout_s: float = 30.0):
         import subprocess
         address = f'[{host}]:{port}' if ':' in host else f'{host}:{port}'
-        self.proc = subprocess.Popen(
-            [sys.executable, '-m', 'pbc_formation.cli', 'bridge', '--foxglove', address],
-            stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-            text=True, errors='replace', env=dict(os.environ, **{PARENT_ENV: str(os.getpid())}))
+        ours, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+        try:
+            self.proc = subprocess.Popen(
+                [sys.executable, '-m', 'pbc_formation.cli', 'bridge', '--foxglove', address],
+                stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                text=True, errors='replace', pass_fds=(theirs.fileno(),),
+                env=dict(os.environ, **{PARENT_ENV: str(os.getpid()),
+                                        FEED_ENV: str(theirs.fileno())}))
+        except BaseException:
+            ours.close()
+            raise
+        finally:
+            theirs.close()
+        #: this process's publishers to the bridge (:meth:`tap`); until then, DDS only
+        self.feed = Feed(ours)
         try:        # a viewer yields the CPU to the control loop
             os.setpriority(os.PRIO_PROCESS, self.proc.pid, BRIDGE_NICE)
         except OSError:
@@ -416,6 +673,7 @@ class BridgeProcess:
                                 f'{timeout_s:g} s')
         if self.url is None:         # the child ended first: its one-line reason
             self.proc.wait()
+            self.feed.close()
             last = next((ln.strip() for ln in reversed(self._early) if ln.strip()), '')
             raise FoxgloveError(last.split('error: ', 1)[-1] or
                                 f'--foxglove {address}: exit status {self.proc.returncode}')
@@ -436,6 +694,11 @@ class BridgeProcess:
             sys.stderr.write(line)
         self._ready.set()
 
+    def tap(self, nodes) -> list[str]:
+        """Serve these nodes' (this process's) topics through :attr:`feed` instead of
+        DDS (:meth:`Feed.tap`; call before they publish)."""
+        return self.feed.tap(nodes)
+
     def close(self, timeout_s: float = 10.0) -> None:
         """SIGTERM (the bridge stops its server and exits), then wait; kill if it hangs."""
         import subprocess
@@ -447,6 +710,7 @@ class BridgeProcess:
                 self.proc.kill()
                 self.proc.wait(timeout=timeout_s)
         self._copier.join(timeout=timeout_s)
+        self.feed.close()
 
 
 ANNOUNCE = 'foxglove: serving '
@@ -474,8 +738,14 @@ def serve(address, topics=None, duration_s=None) -> int:
     previous = {sig: signal.signal(sig, lambda *_: stop.set())
                 for sig in (signal.SIGINT, signal.SIGTERM)}
     node = executor = None
+    feed = None
+    try:            # run --foxglove's feed (else, or unusable: every topic over DDS)
+        fd = os.environ.pop(FEED_ENV, None)
+        feed = None if fd is None else socket.socket(fileno=int(fd))
+    except (ValueError, OSError):
+        feed = None
     try:
-        node = FoxgloveBridge(context=context, host=host, port=port, topics=topics)
+        node = FoxgloveBridge(context=context, host=host, port=port, topics=topics, feed=feed)
         executor = make_executor(default_executor(), context)
         executor.add_node(node)
         announce(node.url)

@@ -110,6 +110,9 @@ class SimulatorNode(CheckedParameters, InputRejections, Node):
         self.lockstep_timeouts = 0
         self.done = Future()
         self.time_listeners = []   # in process: callables(now_ns) told each new frame time
+        # in process, real time: callables() told once a frame's outputs are all out (its
+        # commands came back, or the next frame is due): the Foxglove feed's batch
+        self.answered_listeners = []
         self._last_stamp = 0
         # per-frame messages go out and come in as CDR bytes (nodes.msgs' fast path)
         self._c_clock = ClockCodec()
@@ -427,6 +430,8 @@ class SimulatorNode(CheckedParameters, InputRejections, Node):
         the frame's audit), then, at most every :data:`READERS_PERIOD_S`, the readers."""
         fr, self._pending, self._pending_frame = self._pending_frame, False, None
         self._outputs(fr, True)
+        for listener in self.answered_listeners:
+            listener()
         self._check_readers()
 
     def _check_readers(self) -> None:

@@ -110,6 +110,10 @@ class FastPublishers:
         self._owner = owner
         self._cache = {}
 
+    def reset(self) -> None:
+        """Forget every RawPublisher (a publisher tapped after the node published)."""
+        self._cache = {}
+
     def __call__(self, name: str):
         pub = getattr(self._owner, name)
         hit = self._cache.get(name)
