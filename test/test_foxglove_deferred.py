@@ -140,3 +140,66 @@ def test_lockstep_sends_everything_with_the_frame(ctx):
         executor.shutdown()
         for node in nodes:
             node.destroy_node()
+
+
+def test_feed_taps_the_publishers(ctx):
+    """run --foxglove's Feed: the topics a client listens to (the bridge's ``W``), as CDR
+    bytes in one batch per send, after (and with) a recorder's tap; nothing else; the
+    publishers given back on close."""
+    import json
+    import socket
+
+    from rclpy.serialization import serialize_message
+    from visualization_msgs.msg import MarkerArray
+
+    from pbc_formation.nodes.foxglove import _RECORD, Feed
+    node = Node('feed_test', context=ctx, namespace=NS)
+    energy = node.create_publisher(Float64MultiArray, '/sim/energy', tp.RELIABLE)
+    markers = node.create_publisher(MarkerArray, '/formation/markers', tp.RELIABLE)
+    other = node.create_publisher(Float64MultiArray, 'not_served', tp.RELIABLE)
+    bag = []
+    before = (bag.append, lambda: 1)     # a recorder's tap (nodes/recorder.py)
+    markers.tap = before
+    ours, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+    theirs.settimeout(10.0)
+    feed = Feed(ours)
+    try:
+        assert sorted(feed.tap([node])) == ['/formation/markers', '/sim/energy']
+        kind, ids = theirs.recv(65536).split(b'{', 1)
+        assert kind == b'T' and json.loads(b'{' + ids) == feed.ids
+        assert 'feed' not in vars(other)
+        raw_e, raw_m = tp.RawPublisher(energy), tp.RawPublisher(markers)
+        assert raw_e.subscription_count() == 0 and raw_m.subscription_count() == 1
+        raw_e.publish(b'\x00\x01\x00\x00unheard')
+        raw_m.publish(b'\x00\x01\x00\x00bagged')
+        assert feed.batch == [] and bag == [b'\x00\x01\x00\x00bagged']
+        theirs.send(b'W' + json.dumps([feed.ids['/sim/energy']]).encode())
+        deadline = time.monotonic() + 10.0
+        while not feed.listening('/sim/energy'):
+            assert time.monotonic() < deadline
+            time.sleep(0.01)
+        assert raw_e.subscription_count() == 1 and not feed.listening('/formation/markers')
+        msg = Float64MultiArray(data=[1.0, 2.5])
+        sent = [b'\x00\x01\x00\x00one', b'\x00\x01\x00\x00two', serialize_message(msg)]
+        raw_e.publish(sent[0])
+        raw_e.publish(sent[1])
+        energy.publish(msg)
+        raw_m.publish(b'\x00\x01\x00\x00bagged again')
+        assert len(feed.batch) == 3 and bag[-1] == b'\x00\x01\x00\x00bagged again'
+        feed.send()
+        data = theirs.recv(1 << 20)
+        assert data[:1] == b'D' and feed.batch == []
+        got, at = [], 1
+        while at < len(data):
+            cid, n = _RECORD.unpack_from(data, at)
+            at += _RECORD.size
+            got.append((cid, data[at:at + n]))
+            at += n
+        assert got == [(feed.ids['/sim/energy'], d) for d in sent]
+    finally:
+        feed.close()
+    assert 'publish' not in vars(energy) and 'tap' not in vars(energy)
+    assert markers.tap is before and 'feed' not in vars(markers)
+    assert theirs.recv(65536) == b''          # the feed's end is shut
+    theirs.close()
+    node.destroy_node()

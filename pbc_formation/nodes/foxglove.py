@@ -12,8 +12,10 @@ advertised with the topic's fully qualified name, encoding ``cdr`` and its ROS 2
 definition (schema encoding ``ros2msg``, the text rosbag2 embeds in a bag:
 :func:`pbc_formation.bag.schema.message_definition`); one raw DDS subscription per channel
 that a client subscribed to (``raw=True``: the CDR bytes the publisher sent go to the client
-undecoded; none while no client listens, so the controller's listener-only outputs stay off);
-one rclpy parameter client per ``controller`` and ``driver`` node of the graph.
+undecoded; none while no client listens, so the controller's listener-only outputs stay off),
+except for ``run --foxglove``'s own topics, which its process sends at the publishers
+(:class:`Feed`: no DDS reader in the bridge); one rclpy parameter client per ``controller``
+and ``driver`` node of the graph.
 
 Parameters capability: a client lists (empty name list), reads and sets the parameters of
 those nodes, named ``<node's fully qualified name>.<parameter>`` (``/controller.
@@ -612,7 +614,8 @@ class Feed:
         self.batch = []
 
     def close(self) -> None:
-        """Stop feeding, give the publishers back (idempotent)."""
+        """Send what is queued, stop feeding, give the publishers back (idempotent)."""
+        self.send()
         self._stop()
         self._uninstall()
         try:
@@ -629,12 +632,14 @@ class BridgeProcess:
     control process would share its interpreter lock with the control loop (measured: p50
     pose-to-torque latency 0.6 -> 1.6 ms with a thread; the SDK's ``Channel.log`` called at
     the publishers, no DDS hop: CPU per frame +0.63 ms, p50 x2); in a process of its own
-    (nice ``BRIDGE_NICE``), the suite pays only the DDS write to one more best-effort reader
-    in another process for each message of a topic a client subscribed to: ~15-25 us on the
-    publishing (executor) thread against ~4 us to in-process readers only, so +0.25-0.36 ms
-    of that thread's CPU per 240 Hz frame with every topic subscribed, about ten of those
-    writes before the torques go out (benchmarks/bench_foxglove.py, docs/foxglove.md).
-    The child's stderr is copied to ours;
+    (nice ``BRIDGE_NICE``), subscribing over DDS, the suite paid the DDS write to one more
+    best-effort reader in another process for each message of a topic a client subscribed
+    to: ~15-25 us on the publishing (executor) thread against ~4 us to in-process readers
+    only, about ten of those writes before the torques go out. :meth:`tap` feeds it this
+    process's publishers instead (:attr:`feed`, :class:`Feed`: a queued reference per
+    message, one batch per frame after the torques; benchmarks/bench_foxglove.py,
+    docs/foxglove.md); an untapped topic it serves over DDS. The child's stderr is copied to
+    ours;
     the constructor returns once the server listens (:attr:`url`), or raises
     :class:`FoxgloveError` with the child's one-line reason."""
 
