@@ -30,8 +30,9 @@ frames of a kind pooled. Target (issue 16): p99 with the client within 10 % of w
 reader tells a 10 % effect from noise by comparing the effect's ratios with the noise
 floor's. Beside the latency, the CPU time of this process per frame (all its threads; the
 suite's work, nearly independent of other load on the machine), of the bridge process
-and of the client over each window, and the load average at each window's start and end
-(the machine is shared).
+and of the client over each window, the executor thread's CPU time per frame in the
+simulator's frame tick and in the controller's frame callback (the pose-to-torque path),
+and the load average at each window's start and end (the machine is shared).
 
 ``--layout``: a fourth kind, ``layout``, the client subscribed only to the topics of
 config/foxglove_layout.json. ``--dds``: a kind ``dds``, the client on a bridge that is not
@@ -119,6 +120,36 @@ def _layout_topics(served) -> list[str]:
     return sorted(t for t in served if t in named)
 
 
+class _Probe:
+    """CPU time of the executor thread in a node's method (an instance attribute wrapping
+    it: the callers that look it up on the node go through it) and the number of calls."""
+
+    def __init__(self, node, name: str):
+        self.cpu_s, self.calls = 0.0, 0
+        inner = getattr(node, name)
+        clock = time.thread_time
+
+        def probe(*args):
+            t0 = clock()
+            try:
+                return inner(*args)
+            finally:
+                self.cpu_s += clock() - t0
+                self.calls += not args or args[0] is not None    # a frame (not None)
+        setattr(node, name, probe)
+
+    def read(self) -> tuple:
+        return self.cpu_s, self.calls
+
+
+def _probes(suite) -> dict:
+    """The pose-to-torque path on the executor thread, per frame: ``tick`` the simulator's
+    frame (plant step, the frame's messages; SimulatorNode._advance from its timer), ``ctrl``
+    the controller's frame (control step, torques, its outputs; ControllerNode._process)."""
+    return {'tick': _Probe(suite.simulator, '_advance'),
+            'ctrl': _Probe(suite.controller, '_process')}
+
+
 def _wait(predicate, timeout_s: float, what: str) -> None:
     deadline = time.monotonic() + timeout_s
     while not predicate():
@@ -131,10 +162,11 @@ class _Schedule:
     """The scheduler thread: the windows of every block, then the end of the run."""
 
     def __init__(self, controller, clock, finish, blocks: int, window_s: float, affinity,
-                 kinds=KINDS, keep_bridge: bool = False, nodes=()):
+                 kinds=KINDS, keep_bridge: bool = False, nodes=(), probes=None):
         self.controller = controller    # the controller node (in this process)
         self.nodes = list(nodes)        # the suite's nodes: a fed bridge taps them
         self.dds_bridge = None          # --keep-bridge --dds: the bridge not fed
+        self.probes = probes or {}      # name -> _Probe
         self.clock = clock              # the simulator's /clock publisher, if in this process
         self.finish = finish            # ends the run
         self.keep_bridge = keep_bridge  # one bridge for the run; windows differ by the client
@@ -224,10 +256,14 @@ class _Schedule:
             others = [p.pid for p in (bridge and bridge.proc, client) if p is not None]
             load0, cpu0, ocpu0 = os.getloadavg()[0], time.process_time(), \
                 [_cpu_s(p) for p in others]
+            probe0 = {k: p.read() for k, p in self.probes.items()}
             out['t0_ns'] = time.time_ns()
             time.sleep(self.window_s)
             out['t1_ns'] = time.time_ns()
             out['cpu_s'] = time.process_time() - cpu0
+            for k, p in self.probes.items():
+                (c1, n1), (c0, n0) = p.read(), probe0[k]
+                out[f'{k}_ms'] = 1e3 * (c1 - c0) / max(n1 - n0, 1)
             ocpu = [_cpu_s(p) - c for p, c in zip(others, ocpu0)]
             if bridge is not None:
                 out['bridge_cpu'] = ocpu[0] / self.window_s
@@ -273,7 +309,8 @@ def _run_suite(config, ctx, total, schedule):
         def finish():
             if not done.done():
                 done.set_result(None)     # ends Suite.run
-        sched = schedule(suite.controller, suite.simulator.pub_clock, finish, suite.nodes)
+        sched = schedule(suite.controller, suite.simulator.pub_clock, finish, suite.nodes,
+                         _probes(suite))
         suite.run(timeout_s=total + 120.0)
         return sched, _frames(suite.controller)
     finally:
@@ -291,9 +328,9 @@ def _run(blocks: int, window_s: float, pin, kinds=KINDS,
     config = _no_stop_config(Path(tmp.name))
     holder = []
 
-    def schedule(controller, clock, finish, nodes):
+    def schedule(controller, clock, finish, nodes, probes):
         sched = _Schedule(controller, clock, finish, blocks, window_s, affinity, kinds,
-                          keep_bridge, nodes)
+                          keep_bridge, nodes, probes)
         holder.append(sched)
         sched.thread.start()
         return sched
@@ -319,6 +356,7 @@ def _run(blocks: int, window_s: float, pin, kinds=KINDS,
                'p50_ms': float(np.percentile(sel, 50)),
                'p99_ms': float(np.percentile(sel, 99)), 'max_ms': float(sel.max()),
                'cpu_per_frame_ms': 1e3 * w['cpu_s'] / max(sel.size, 1),
+               'tick_ms': w.get('tick_ms', np.nan), 'ctrl_ms': w.get('ctrl_ms', np.nan),
                'load': f'{w["load"][0]:.1f}-{w["load"][1]:.1f}'}
         if 'bridge_cpu' in w:
             row.update(bridge_cpu=w['bridge_cpu'], client_cpu=w['client_cpu'],
@@ -366,6 +404,12 @@ def summarize(rows: list, kinds=KINDS) -> list[str]:
            for k in kinds}
     lines.append('CPU of the suite process per frame [ms] (median of windows): ' +
                  ', '.join(f'{k} {cpu[k]:.3f}' for k in kinds))
+    for probe, what in (('tick', 'the simulator\'s frame tick'),
+                        ('ctrl', 'the controller\'s frame callback')):
+        med = {k: np.median([r[f'{probe}_ms'] for r in rows if r['client'] == k])
+               for k in kinds}
+        lines.append(f'CPU of {what} per frame [ms] (executor thread, median of windows): ' +
+                     ', '.join(f'{k} {med[k]:.3f}' for k in kinds))
     loads = [float(x) for r in rows for x in r['load'].split('-')]
     lines.append(f'load average (1 min) over the windows: {min(loads):.1f}-{max(loads):.1f} '
                  f'on {os.cpu_count()} CPUs')
