@@ -11,6 +11,10 @@ Messages are encoded in batches (:meth:`BagWriter.write_many`: one ``struct.pack
 into the open chunk, ~1 us, the mcap library's ``add_message`` takes ~10 us), and
 :class:`WriterThread` runs a writer beside an executor: the executor's callbacks only append
 ``(channel, log time, bytes)`` to a queue, the thread encodes, writes and fsyncs.
+:class:`WriterProcess` runs the writer in a child process of its own (the in-process
+recording of ``run --record``): the publishers append a 14-byte frame header and the CDR
+bytes to a list, sent through a pipe in batches; the encoding, writing and fsyncing run on
+another core, off the control process's GIL.
 
 Crash safety: the open chunk is finished, written, flushed and fsync-ed at least every
 ``flush_period`` seconds (default 1 s) by :meth:`BagWriter.flush_if_due` (the writer thread
@@ -26,9 +30,16 @@ compressed, so even a chunk cut in the middle gives back its complete messages.
 from __future__ import annotations
 
 from collections import deque
+import contextlib
+import json
 import os
 from pathlib import Path
+import queue
+import select
+import signal
 import struct
+import subprocess
+import sys
 import threading
 import time
 from typing import Iterable, Mapping
@@ -43,7 +54,7 @@ import yaml
 from pbc_formation.bag.errors import BagError
 from pbc_formation.bag.schema import message_definition, type_hash
 
-__all__ = ['BagWriter', 'WriterThread', 'qos_dict', 'METADATA_NAME', 'write_metadata_yaml']
+__all__ = ['BagWriter', 'WriterThread', 'WriterProcess', 'qos_dict', 'METADATA_NAME', 'write_metadata_yaml']
 
 #: Name of the MCAP metadata record holding the run information.
 METADATA_NAME = 'pbc_formation'
@@ -503,3 +514,352 @@ class WriterThread:
         if error is not None:
             self.error = None
             raise BagError(f'{self.writer.path}: writing the bag failed: {error}') from None
+
+
+#: a frame of the pipe to a :class:`WriterProcess`: channel id (0: a request), log time [ns]
+#: (a request: its code), length of the bytes that follow
+FRAME = struct.Struct('<HqI')
+_ADD_TOPIC, _COUNTS, _CLOSE = 1, 2, 3
+#: frames buffered before a publish sends them without waiting for :meth:`WriterProcess.send`
+SEND_AT = 8192
+_PIPE_SIZE = 1 << 20     # F_SETPIPE_SZ: room for ~0.2 s of a lock-step run's messages
+_CHILD = ('import sys\nfrom pbc_formation.bag.writer import serve_process\n'
+          'sys.exit(serve_process(sys.argv[1]))')
+
+
+class WriterProcess:
+    """A :class:`BagWriter` in a child process, fed through a pipe (the API of
+    :class:`WriterThread`).
+
+    :meth:`put` takes ``(channel id, log time [ns], CDR bytes)`` (any thread); the hot path
+    (``frames, header = writer.sink``) appends ``header.pack(cid, log, len(data))`` and the
+    bytes to the ``frames`` list in one ``extend`` (atomic under the GIL, so a frame's two
+    parts stay together). :meth:`send` writes what is buffered to the pipe (the caller does it
+    every ``flush_period / 10``; a publish finding :data:`SEND_AT` frames buffered sends too),
+    under a lock, so frames of two threads never interleave. The child
+    (:func:`serve_process`) encodes as it reads and flushes with the slack of one more
+    period, so data reaches the disk within ``flush_period``. Requests (:meth:`add_topic`,
+    :attr:`counts`, :meth:`close`) go in order with the messages, each answered by one JSON
+    line. A failure of the child (disk full, or it died) is kept in :attr:`error` and raised
+    by :meth:`close` as a :class:`BagError`; what is published after it is dropped.
+
+    The child ignores SIGINT and SIGTERM (a Ctrl-C of the terminal's process group reaches it
+    too): it ends when told to close or when its input ends (this process died: it finishes
+    the bag with what it got).
+    """
+
+    def __init__(self, path, *, run_info: Mapping[str, object] | None = None,
+                 flush_period: float = 1.0, chunk_size: int = 256 * 1024):
+        self.path = Path(path)
+        self.flush_period = float(flush_period)
+        self.poll = self.flush_period / 10
+        config = json.dumps({'path': str(path), 'run_info': {str(k): str(v) for k, v in
+                                                             (run_info or {}).items()},
+                             'flush_period': self.flush_period, 'chunk_size': int(chunk_size)})
+        env = dict(os.environ)
+        env['PYTHONPATH'] = os.pathsep.join([p for p in sys.path if p] +
+                                            [p for p in [env.get('PYTHONPATH')] if p])
+        try:
+            self._proc = subprocess.Popen([sys.executable, '-c', _CHILD, config],
+                                          stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                          env=env, bufsize=0, close_fds=True)
+        except OSError as exc:
+            raise BagError(f'{self.path}: cannot start the bag writer process: '
+                           f'{exc.strerror}') from None
+        self._out = self._proc.stdin.fileno()
+        self._in = self._proc.stdout
+        with contextlib.suppress(OSError):
+            import fcntl
+            fcntl.fcntl(self._out, getattr(fcntl, 'F_SETPIPE_SZ', 1031), _PIPE_SIZE)
+        self.frames: list = []
+        self.header = FRAME
+        self.sink = (self.frames, FRAME)
+        self._lock = threading.Lock()
+        self._topics: dict[str, str] = {}
+        self._counts: dict[str, int] = {}
+        self.error: str | None = None
+        self._broken = False                    # the child is gone
+        self._closed = False
+        reply = self._reply()                   # the bag is open (or why not)
+        if 'path' not in reply:
+            self._closed = True
+            self._proc.wait()
+            raise BagError(reply.get('raise') or f'{self.path}: cannot start the bag writer '
+                           f'process: {self.error}')
+        self.path = Path(reply['path'])
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    @property
+    def pending(self) -> int:
+        """Messages buffered here, not yet sent."""
+        return len(self.frames) // 2
+
+    def put(self, item) -> None:
+        """Queue ``(channel id, log time [ns], CDR bytes)``."""
+        cid, log, data = item
+        frames = self.frames
+        frames.extend((FRAME.pack(cid, log, len(data)), data))
+        if len(frames) >= SEND_AT:
+            self.send()
+
+    def send(self) -> None:
+        """Write the buffered frames to the pipe (blocks while the child is behind: nothing
+        is dropped)."""
+        frames = self.frames
+        if not frames:
+            return
+        with self._lock:
+            batch = frames[:]
+            del frames[:len(batch)]
+            if self.error is None and not self._broken:
+                self._write(b''.join(batch))
+
+    def _write(self, data: bytes) -> None:
+        view = memoryview(data)
+        try:
+            while view:
+                view = view[os.write(self._out, view):]
+        except OSError:
+            self._failed()
+
+    def _failed(self) -> None:
+        """The child is gone (its input closed): its last word, or its exit status."""
+        if self._broken:
+            return
+        self._broken = True
+        line = b''
+        with contextlib.suppress(OSError):
+            if select.select([self._in], [], [], 1.0)[0]:
+                line = self._in.read()
+        for text in line.splitlines():
+            with contextlib.suppress(ValueError, AttributeError):
+                reply = json.loads(text)
+                self.error = self.error or reply.get('async_error') or reply.get('error')
+        if self.error is None:
+            code = self._proc.wait()
+            self.error = f'the bag writer process exited (status {code})'
+
+    def _request(self, code: int, payload=None):
+        """Send a request after what is buffered; its reply (a dict)."""
+        data = json.dumps(payload).encode()
+        with self._lock:
+            batch = self.frames[:]
+            del self.frames[:len(batch)]
+            if self._broken or self._closed:
+                return {'error': self.error or 'closed'}
+            if self.error is not None:
+                batch = []              # the child drops messages after its error
+            batch += (FRAME.pack(0, code, len(data)), data)
+            self._write(b''.join(batch))
+            if self._broken:
+                return {'error': self.error}
+            return self._reply()
+
+    def _reply(self) -> dict:
+        """The child's answer to the last request (a write error it reported meanwhile is
+        kept in :attr:`error`)."""
+        while True:
+            line = self._in.readline()
+            if not line:
+                self._failed()
+                return {'error': self.error}
+            reply = json.loads(line)
+            if 'async_error' not in reply:
+                break
+            self.error = self.error or reply['async_error']
+        if reply.get('error') and self.error is None:
+            self.error = reply['error']
+        return reply
+
+    def check(self) -> None:
+        """Read a write error the child reported (without waiting) into :attr:`error`."""
+        if self.error is not None or self._broken or self._closed or \
+                not self._lock.acquire(blocking=False):
+            return
+        try:                # (no request is waiting for its reply: this line is not one)
+            if select.select([self._in], [], [], 0)[0]:
+                line = self._in.readline()
+                if line:
+                    self.error = json.loads(line).get('async_error')
+                else:
+                    self._failed()
+        finally:
+            self._lock.release()
+
+    def add_topic(self, topic: str, msgtype: str, qos: Iterable[dict] = ()) -> int:
+        """As :meth:`BagWriter.add_topic` (the child answers with the channel id)."""
+        reply = self._request(_ADD_TOPIC, [topic, msgtype, list(qos)])
+        if 'raise' in reply:
+            raise BagError(reply['raise'])
+        if 'cid' not in reply:
+            raise BagError(f'{self.path}: writing the bag failed: {self.error}')
+        self._topics[topic] = msgtype
+        return reply['cid']
+
+    def topic_type(self, topic: str) -> str:
+        return self._topics[topic]
+
+    @property
+    def counts(self) -> dict[str, int]:
+        """Messages written per topic (everything sent before the request; after
+        :meth:`close`, the final counts)."""
+        if not self._closed and not self._broken:
+            self._counts = self._request(_COUNTS).get('counts', self._counts)
+        return dict(self._counts)
+
+    def close(self) -> None:
+        """Send what is buffered, finish the bag and wait for the child (idempotent); a
+        :class:`BagError` if writing failed."""
+        if self._closed:
+            return
+        reply = self._request(_CLOSE)
+        self._closed = True
+        self._counts = reply.get('counts', self._counts)
+        with contextlib.suppress(OSError):
+            self._proc.stdin.close()
+        try:
+            self._proc.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            self._proc.kill()
+            self._proc.wait()
+        self._in.close()
+        error = self.error or reply.get('error')
+        if error is not None:
+            self.error = None
+            raise BagError(f'{self.path}: writing the bag failed: {error}')
+
+
+def serve_process(config: str) -> int:
+    """The child of :class:`WriterProcess`: open the bag, then read frames from stdin and
+    write them, answering each request with one JSON line on stdout, until told to close or
+    stdin ends (then the bag is finished with what came). A write error is reported once
+    (``async_error``) and stops the writing; the requests are still answered."""
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, signal.SIG_IGN)
+    cfg = json.loads(config)
+    out = sys.stdout.buffer
+
+    def answer(**reply) -> None:
+        out.write(json.dumps(reply).encode() + b'\n')
+        out.flush()
+    writer = BagWriter(cfg['path'], run_info=cfg['run_info'], chunk_size=cfg['chunk_size'],
+                       flush_period=cfg['flush_period'])
+    try:
+        writer.open()
+    except (BagError, OSError) as exc:
+        answer(**{'raise': str(exc)})
+        return 2
+    answer(path=str(writer.path))
+    server = _Server(writer, answer)
+    chunks: queue.SimpleQueue = queue.SimpleQueue()
+    threading.Thread(target=_read_pipe, args=(sys.stdin.buffer.fileno(), chunks),
+                     name='bag-pipe', daemon=True).start()
+    poll = writer.flush_period / 10
+    while not server.done:
+        try:
+            data = chunks.get(timeout=poll)
+        except queue.Empty:
+            data = b''
+        while data:
+            server.feed(data)
+            if server.done:
+                break
+            try:
+                data = chunks.get_nowait()
+            except queue.Empty:
+                data = b''
+        if data is None:
+            break                   # the parent is gone: finish with what came
+        server.flush(slack=3 * poll)    # the parent sends every poll
+    if not server.done:
+        server.finish()
+    return 0
+
+
+def _read_pipe(fd: int, chunks) -> None:
+    """The child's reader thread: keeps the pipe drained while the writer is in a write or
+    an fsync (a full pipe would block the publishers); None at the end of the input."""
+    while True:
+        try:
+            data = os.read(fd, _PIPE_SIZE)
+        except OSError:
+            data = b''
+        chunks.put(data or None)
+        if not data:
+            return
+
+
+class _Server:
+    """The frame parser and bag writer of :func:`serve_process`."""
+
+    def __init__(self, writer: BagWriter, answer):
+        self.writer, self.answer = writer, answer
+        self.error: str | None = None
+        self.done = False
+        self._rest = b''
+
+    def feed(self, data: bytes) -> None:
+        buf = self._rest + data if self._rest else data
+        unpack, hsize = FRAME.unpack_from, FRAME.size
+        pos, end, items = 0, len(buf), []
+        while pos + hsize <= end:
+            cid, log, size = unpack(buf, pos)
+            stop = pos + hsize + size
+            if stop > end:
+                break
+            body = buf[pos + hsize:stop]
+            pos = stop
+            if cid:
+                items.append((cid, log, body))
+                continue
+            self._write(items)
+            items = []
+            self._request(log, body)
+            if self.done:
+                return
+        self._rest = buf[pos:]
+        self._write(items)
+
+    def _write(self, items) -> None:
+        if not items or self.error is not None:
+            return
+        try:
+            self.writer.write_many(items)
+        except (OSError, BagError) as exc:
+            self._fail(exc)
+
+    def flush(self, slack: float) -> None:
+        if self.error is None:
+            try:
+                self.writer.flush_if_due(slack=slack)
+            except OSError as exc:
+                self._fail(exc)
+
+    def _fail(self, exc) -> None:
+        self.error = str(exc)
+        self.answer(async_error=self.error)
+
+    def finish(self) -> None:
+        try:
+            self.writer.close()
+        except OSError as exc:
+            if self.error is None:
+                self.error = str(exc)
+        self.done = True
+
+    def _request(self, code: int, body: bytes) -> None:
+        w = self.writer
+        if code == _ADD_TOPIC:
+            topic, msgtype, qos = json.loads(body)
+            try:
+                self.answer(cid=w.add_topic(topic, msgtype, qos))
+            except BagError as exc:
+                self.answer(**{'raise': str(exc)})
+        elif code == _COUNTS:
+            self.answer(counts=w.counts, error=self.error)
+        else:
+            self.finish()
+            self.answer(counts=w.counts, error=self.error)

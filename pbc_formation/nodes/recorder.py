@@ -59,7 +59,7 @@ from rclpy.serialization import serialize_message
 
 from pbc_formation.bag.runinfo import complete_run_info
 from pbc_formation.bag.schema import message_class
-from pbc_formation.bag.writer import BagWriter, WriterThread, qos_dict
+from pbc_formation.bag.writer import SEND_AT, BagWriter, WriterProcess, WriterThread, qos_dict
 from pbc_formation.nodes.parameters import check_overrides
 
 __all__ = ['Recorder', 'SUITE_TOPICS', 'is_suite_topic', 'subscription_qos', 'run']
@@ -162,12 +162,20 @@ class Recorder(Node):
         self._sub_best_effort: dict[str, bool] = {}
         self._tapped: set[str] = set()
         self.run_info = complete_run_info(run_info)
-        bag = BagWriter(output, run_info=self.run_info,
-                        flush_period=float(self.get_parameter('flush_period').value))
-        bag.open()
-        #: the bag, written by its thread (:class:`~pbc_formation.bag.writer.WriterThread`)
-        self.writer = WriterThread(bag)
-        self.output = bag.path
+        flush_period = float(self.get_parameter('flush_period').value)
+        tap = list(tap)
+        if tap:
+            #: the bag: in process (``tap``), written by a child process
+            #: (:class:`~pbc_formation.bag.writer.WriterProcess`: off this process's GIL),
+            #: fed every ``flush_period / 10``; else by a thread
+            #: (:class:`~pbc_formation.bag.writer.WriterThread`)
+            self.writer = WriterProcess(output, run_info=self.run_info,
+                                        flush_period=flush_period)
+        else:
+            bag = BagWriter(output, run_info=self.run_info, flush_period=flush_period)
+            bag.open()
+            self.writer = WriterThread(bag)
+        self.output = self.writer.path
         if self.get_parameter('use_sim_time').value:
             clock = self.get_clock()
 
@@ -183,6 +191,9 @@ class Recorder(Node):
         self._discover()
         self._discovery_timer = self.create_timer(
             float(self.get_parameter('discovery_period').value), self._discover)
+        self._send_timer = None
+        if isinstance(self.writer, WriterProcess):
+            self._send_timer = self.create_timer(self.writer.poll, self.writer.send)
         self.get_logger().info(f'recording to {self.output}')
 
     # -- graph -------------------------------------------------------------------------------
@@ -209,6 +220,8 @@ class Recorder(Node):
     def _discover(self) -> None:
         if self.writer.closed:
             return
+        if isinstance(self.writer, WriterProcess):
+            self.writer.check()
         if self.writer.error is not None and not self._error_logged:
             self._error_logged = True
             self.get_logger().error(f'{self.output}: writing the bag failed: '
@@ -290,20 +303,37 @@ class Recorder(Node):
         return tapped
 
     def _install_tap(self, pub, cid: int) -> None:
-        put, now, live = self.writer.put, self._now, self._live
+        now, live = self._now, self._live
         handle = pub.handle
         raw, count = handle.publish_raw, handle.get_subscription_count
         mono = time.monotonic
         state = [0, 0.0]    # the DDS subscription count, when [s] to ask again
+        sink = getattr(self.writer, 'sink', None)
+        if sink is None:
+            put = self.writer.put
 
-        def publish_raw(data: bytes) -> None:
-            if live[0]:
-                put((cid, now(), data))
-            t = mono()
-            if t >= state[1]:
-                state[0], state[1] = count(), t + TAP_COUNT_PERIOD
-            if state[0]:           # a DDS write to no reader costs as much as encoding
-                raw(data)
+            def publish_raw(data: bytes) -> None:
+                if live[0]:
+                    put((cid, now(), data))
+                t = mono()
+                if t >= state[1]:
+                    state[0], state[1] = count(), t + TAP_COUNT_PERIOD
+                if state[0]:           # a DDS write to no reader costs as much as encoding
+                    raw(data)
+        else:       # the writer process's frames: header and bytes in one extend
+            frames, header = sink
+            extend, pack, send = frames.extend, header.pack, self.writer.send
+
+            def publish_raw(data: bytes) -> None:
+                if live[0]:
+                    extend((pack(cid, now(), len(data)), data))
+                    if len(frames) >= SEND_AT:
+                        send()
+                t = mono()
+                if t >= state[1]:
+                    state[0], state[1] = count(), t + TAP_COUNT_PERIOD
+                if state[0]:
+                    raw(data)
 
         def publish(msg) -> None:
             publish_raw(msg if msg.__class__ is bytes else serialize_message(msg))
