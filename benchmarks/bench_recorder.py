@@ -4,8 +4,8 @@ Rows (issue 18; the figures before it in ``previous``):
 
 * ``record/no-record`` (``part=lockstep``): ``run_suite`` lock-step, config/thesis_sim.yaml,
   ``LOCKSTEP_S`` s, with and without ``record``, alternating in this one run, ``REPEATS``
-  pairs; real-time factors and process CPU time of each, and their ratios (speed, target
-  >= 0.85; CPU time without / with).
+  pairs; real-time factors and CPU time of each (the suite's process, the bag writer's
+  child process, both), and their ratios (speed, target >= 0.85; CPU time without / with).
 * ``throughput`` (``part=throughput``): the highest loss-free rate of the recorder in its own
   process (below).
 * ``replay`` (``part=replay``): a bag recorded as ``make demo`` does (lock-step, the config's
@@ -52,7 +52,7 @@ RECORDER_MAIN = ('import sys\ntry:\n    from pbc_formation.cli import recorder_m
                  'sys.exit(main())')
 #: before issue 18 (idle 2-core machine, main at the time); after its second round (load
 #: 1.1-1.3) for the recorder rows
-PREVIOUS = {'record/no-record': 'median 0.74 (second round, load 1.1-1.2; before issue 18: '
+PREVIOUS = {'record/no-record': 'median 0.72 (writer thread, idle machine; before issue 18: '
                                 '2.82x / 4.66x = 0.61)',
             'throughput': '30,000 msg/s (executor callbacks; before issue 18: 20,000)',
             'replay': '--sim-time 5 s of bag time in 6.8 s (+36 %); log time --rate 4: '
@@ -126,20 +126,37 @@ def _measure(rate: float, seconds: float, workdir: Path, index: int) -> dict:
             'loss-free': recorded == total}
 
 
+def _lockstep_run(record) -> dict:
+    """One lock-step run (``record``: a bag directory or None): its row. ``cpu_s`` is the
+    suite's process, ``writer_cpu_s`` the bag writer's child process (``run --record``
+    writes the bag in a process of its own, on the other core), ``cpu_all_s`` both."""
+    import rclpy
+
+    from pbc_formation.nodes.bringup import run_suite
+    ctx = rclpy.context.Context()
+    rclpy.init(context=ctx, args=[])
+    try:
+        s, _, suite = run_suite(CONFIG, context=ctx, lockstep=True, duration=LOCKSTEP_S,
+                                record=None if record is None else str(record),
+                                keep_suite=True)
+        writer = suite.recorder.writer if suite.recorder is not None else None
+        suite.close()
+    finally:
+        rclpy.try_shutdown(context=ctx)
+    child = getattr(writer, 'child_cpu_s', None) or 0.0
+    return {'row': 'lockstep', 'record': record is not None, 'sim_s': s['duration'],
+            'wall_s': s['wall_s'], 'real_time_factor': s['real_time_factor'],
+            'cpu_s': s['cpu_s'], 'writer_cpu_s': child, 'cpu_all_s': s['cpu_s'] + child}
+
+
 def _lockstep_pair(tmp: Path, i: int) -> list[dict]:
     """One lock-step run without, then one with ``record``: their rows and the ratio."""
-    from pbc_formation.nodes.bringup import run_suite
-    rows = []
-    for record in (None, tmp / f'lockstep_{i}'):
-        s, _ = run_suite(CONFIG, lockstep=True, duration=LOCKSTEP_S,
-                         record=None if record is None else str(record))
-        rows.append({'row': 'lockstep', 'record': record is not None, 'sim_s': s['duration'],
-                     'wall_s': s['wall_s'], 'real_time_factor': s['real_time_factor'],
-                     'cpu_s': s['cpu_s']})
+    rows = [_lockstep_run(None), _lockstep_run(tmp / f'lockstep_{i}')]
     plain, rec = rows
     return rows + [{'row': 'record/no-record', 'pair': i,
                     'speed_ratio': rec['real_time_factor'] / plain['real_time_factor'],
                     'cpu_ratio': plain['cpu_s'] / rec['cpu_s'],
+                    'cpu_all_ratio': plain['cpu_all_s'] / rec['cpu_all_s'],
                     'previous': PREVIOUS['record/no-record']}]
 
 
@@ -197,9 +214,12 @@ def main() -> list[dict]:
                 rows.extend(_lockstep_pair(Path(tmp), i))
             ratios = sorted(r['speed_ratio'] for r in rows if r['row'] == 'record/no-record')
             cpu = sorted(r['cpu_ratio'] for r in rows if r['row'] == 'record/no-record')
+            both = sorted(r['cpu_all_ratio'] for r in rows if r['row'] == 'record/no-record')
             print(f'record / no record speed: median {ratios[len(ratios) // 2]:.2f} of '
                   f'{len(ratios)} pairs (target 0.85); CPU time without / with: median '
-                  f'{cpu[len(cpu) // 2]:.2f}')
+                  f'{cpu[len(cpu) // 2]:.2f} (the suite\'s process), '
+                  f'{both[len(both) // 2]:.2f} (with the writer process); load average '
+                  f'{os.getloadavg()[0]:.1f}')
         if 'throughput' in parts:
             found = []
             for i, rate in enumerate(rates):

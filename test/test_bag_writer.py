@@ -298,3 +298,106 @@ def test_writer_thread_failure_is_kept_and_raised_at_close(tmp_path, monkeypatch
     assert isinstance(thread.error, OSError)
     with pytest.raises(BagError, match='writing the bag failed: .*No space left'):
         thread.close()
+
+
+# -- the writer process (run --record) ---------------------------------------------------------
+def test_writer_process_writes_what_it_is_sent_in_order(tmp_path):
+    """Messages of the hot path (``sink``) and of ``put``, requests between them, counts,
+    the bag read back: every message once, in order, the bytes unchanged."""
+    from pbc_formation.bag.writer import WriterProcess
+    proc = WriterProcess(tmp_path / 'b', run_info={'scheme': 'apbvc'}, flush_period=0.2)
+    assert proc.path == tmp_path / 'b'
+    pose = proc.add_topic('/p', 'geometry_msgs/msg/PoseStamped', [qos_dict()])
+    frames, header = proc.sink
+    sent = [serialize_message(_pose(i)) for i in range(3000)]
+    for i, raw in enumerate(sent[:1000]):
+        frames.extend((header.pack(pose, T0 + i, len(raw)), raw))
+    clock = proc.add_topic('/clock', 'rosgraph_msgs/msg/Clock')   # after the buffered ones
+    assert proc.add_topic('/p', 'geometry_msgs/msg/PoseStamped') == pose
+    with pytest.raises(BagError, match='differs'):
+        proc.add_topic('/p', 'std_msgs/msg/Bool')
+    proc.send()
+    for i, raw in enumerate(sent[1000:], 1000):
+        proc.put((pose, T0 + i, raw))
+    proc.put((clock, T0, serialize_message(Clock())))
+    assert proc.counts == {'/p': 3000, '/clock': 1} and proc.pending == 0
+    proc.close()
+    proc.close()
+    assert proc.counts == {'/p': 3000, '/clock': 1}
+    with BagReader(tmp_path / 'b') as reader:
+        got = [(m.log_time, m.data) for m in reader.messages(['/p'])]
+        assert reader.run_info['scheme'] == 'apbvc'
+    assert got == [(T0 + i, raw) for i, raw in enumerate(sent)]
+    meta = yaml.safe_load((tmp_path / 'b' / 'metadata.yaml').read_text())
+    assert meta['rosbag2_bagfile_information']['custom_data']['pbc_formation.state'] == \
+        'complete'
+
+
+def test_writer_process_refuses_a_used_directory_in_one_line(tmp_path):
+    from pbc_formation.bag.writer import WriterProcess
+    (tmp_path / 'b').mkdir()
+    (tmp_path / 'b' / 'x').write_text('x')
+    with pytest.raises(BagError, match='exists and is not an empty directory'):
+        WriterProcess(tmp_path / 'b')
+
+
+def test_writer_process_failure_is_kept_and_raised_at_close(tmp_path):
+    """A full disk (here the file-size limit the child inherits) stops the writing: the error
+    reaches :attr:`error` (``check``) and ``close`` raises it; a dead child too."""
+    import resource
+    import signal
+    from pbc_formation.bag.writer import WriterProcess
+    soft, hard = resource.getrlimit(resource.RLIMIT_FSIZE)
+    old = signal.signal(signal.SIGXFSZ, signal.SIG_IGN)     # EFBIG instead of the signal
+    resource.setrlimit(resource.RLIMIT_FSIZE, (200_000, hard))
+    try:
+        proc = WriterProcess(tmp_path / 'full', flush_period=0.05)
+    finally:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (soft, hard))
+        signal.signal(signal.SIGXFSZ, old)
+    cid = proc.add_topic('/p', 'geometry_msgs/msg/PoseStamped')
+    raw = serialize_message(_pose(1))
+    deadline = time.monotonic() + 20
+    while proc.error is None and time.monotonic() < deadline:
+        for i in range(1000):
+            proc.put((cid, T0 + i, raw))
+        proc.send()
+        time.sleep(0.02)
+        proc.check()
+    assert 'File too large' in proc.error
+    with pytest.raises(BagError, match='writing the bag failed: .*File too large'):
+        proc.close()
+    dead = WriterProcess(tmp_path / 'dead')
+    cid = dead.add_topic('/p', 'geometry_msgs/msg/PoseStamped')
+    dead._proc.kill()
+    dead._proc.wait()
+    dead.put((cid, T0, raw))
+    dead.send()
+    assert 'exited' in dead.error
+    with pytest.raises(BagError, match='writing the bag failed: the bag writer process exited'):
+        dead.close()
+
+
+def test_writer_process_finishes_the_bag_when_its_parent_is_killed(tmp_path):
+    """SIGKILL of the recording process: the child reads the end of its input and finishes
+    the bag with everything that was sent (readable without ``bag recover``)."""
+    import subprocess
+    import sys
+    code = ('import os, signal, sys\n'
+            'from pbc_formation.bag.writer import WriterProcess\n'
+            'w = WriterProcess(sys.argv[1])\n'
+            'cid = w.add_topic("/c", "rosgraph_msgs/msg/Clock")\n'
+            'for i in range(5000):\n'
+            '    w.put((cid, 1000 + i, b"\\0\\1\\0\\0" + i.to_bytes(8, "little")))\n'
+            'w.send()\n'
+            'os.kill(os.getpid(), signal.SIGKILL)\n')
+    run = subprocess.run([sys.executable, '-c', code, str(tmp_path / 'k')],
+                         capture_output=True, timeout=60)
+    assert run.returncode == -9, run.stderr
+    meta = tmp_path / 'k' / 'metadata.yaml'      # rewritten (atomically) when finished
+    deadline = time.monotonic() + 20
+    while 'complete' not in meta.read_text() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    with BagReader(tmp_path / 'k') as reader:
+        assert reader.topics['/c'].count == 5000
+        assert [m.log_time for m in reader.messages(['/c'])] == [1000 + i for i in range(5000)]

@@ -47,6 +47,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from builtin_interfaces.msg import Time
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import Point, Pose, PoseArray, PoseStamped, Quaternion
 from nav_msgs.msg import Odometry
 from rclpy.serialization import deserialize_message, serialize_message
@@ -55,9 +56,11 @@ from rosbags.interfaces import Nodetype
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, Header, MultiArrayDimension
+from visualization_msgs.msg import MarkerArray
 
 from pbc_formation.bag.writer import BagWriter
 from pbc_formation.nodes.msgs.arrays import CTRL_ENERGY_FIELDS, SIM_ENERGY_FIELDS, ArrayCodec
+from pbc_formation.nodes.msgs.display import MarkersCodec, diagnostics_cdr, formation_markers
 from pbc_formation.nodes.msgs.fields import ClockCodec
 from pbc_formation.nodes.msgs.limits import InputLimits, MessageError
 from pbc_formation.nodes.msgs.odometry import OdometryCodec
@@ -213,6 +216,38 @@ def test_every_codec_is_rclpy_serialization_cut_to_the_cdr_length(n, robots, fra
             label = labels if isinstance(labels, str) else ','.join(labels)
             _assert_conforms(ArrayCodec(labels, len(vals)).encode(vals),
                              _multiarray(vals, label), f'ArrayCodec {label!r} {what}')
+
+
+@pytest.mark.parametrize('n, robots, frame', CASES, ids=[f'n{c[0]}' for c in CASES])
+def test_diagnostics_and_markers_bytes_are_rclpy_serialization_cut_to_the_cdr_length(
+        n, robots, frame):
+    """The controller's diagnostics (strings of every length mod 4, non-ASCII, no values)
+    and markers (the formation's targets and edges) as CDR bytes."""
+    rng = np.random.default_rng(200 + n)
+    values = {f'k{"x" * (i % 5)}': 'v' * ((i * n) % 7) for i in range(n)}
+    values.update({'robots': robots, 'phi': 1.25e-3, 'converged': True, 't_conv': None,
+                   'unicode': 'Theta_hat \u0398'})
+    for stamp in STAMPS:
+        for name, level, message, hw in (('pbc_formation/controller', 0, 'running', ''),
+                                         (robots[0], 2, 'driver missing: ' + frame, 'hw1'),
+                                         ('', 1, '', '')):
+            vals = values if level != 1 else {}
+            status = DiagnosticStatus(level=bytes([level]), name=name, message=message,
+                                      hardware_id=hw)
+            status.values = [KeyValue(key=k, value=','.join(v) if isinstance(v, list) else
+                                      {True: 'true', None: ''}.get(v, v) if not
+                                      isinstance(v, float) else repr(v))
+                             for k, v in vals.items()]
+            _assert_conforms(diagnostics_cdr(name, vals, stamp, level, message, hw),
+                             DiagnosticArray(header=_header(stamp, ''), status=[status]),
+                             f'diagnostics_cdr {name!r} n={n} stamp={stamp}')
+        x, y, tx, ty = (rng.normal(size=n) for _ in range(4))
+        edges = [(i, (i + 1) % n) for i in range(n)] + [(0, n // 2)]
+        ref = deserialize_message(serialize_message(formation_markers(tx, ty, edges, x, y,
+                                                                      stamp, frame)),
+                                  MarkerArray)      # (colors and scales are float32)
+        _assert_conforms(MarkersCodec(n, edges, frame).encode(tx, ty, x, y, stamp), ref,
+                         f'MarkersCodec n={n} stamp={stamp}')
 
 
 def _reference(codec):

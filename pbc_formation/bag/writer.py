@@ -35,6 +35,7 @@ import json
 import os
 from pathlib import Path
 import queue
+import resource
 import select
 import signal
 import struct
@@ -54,7 +55,8 @@ import yaml
 from pbc_formation.bag.errors import BagError
 from pbc_formation.bag.schema import message_definition, type_hash
 
-__all__ = ['BagWriter', 'WriterThread', 'WriterProcess', 'qos_dict', 'METADATA_NAME', 'write_metadata_yaml']
+__all__ = ['BagWriter', 'WriterThread', 'WriterProcess', 'serve_process', 'qos_dict',
+           'METADATA_NAME', 'write_metadata_yaml']
 
 #: Name of the MCAP metadata record holding the run information.
 METADATA_NAME = 'pbc_formation'
@@ -523,6 +525,7 @@ _ADD_TOPIC, _COUNTS, _CLOSE = 1, 2, 3
 #: frames buffered before a publish sends them without waiting for :meth:`WriterProcess.send`
 SEND_AT = 8192
 _PIPE_SIZE = 1 << 20     # F_SETPIPE_SZ: room for ~0.2 s of a lock-step run's messages
+_IOV = min(os.sysconf('SC_IOV_MAX'), 1024)    # buffers per writev
 _CHILD = ('import sys\nfrom pbc_formation.bag.writer import serve_process\n'
           'sys.exit(serve_process(sys.argv[1]))')
 
@@ -615,13 +618,19 @@ class WriterProcess:
             batch = frames[:]
             del frames[:len(batch)]
             if self.error is None and not self._broken:
-                self._write(b''.join(batch))
+                self._write(batch)
 
-    def _write(self, data: bytes) -> None:
-        view = memoryview(data)
+    def _write(self, parts: list) -> None:
+        """Write ``parts`` (bytes) to the pipe: ``writev`` of up to :data:`_IOV` at a time,
+        straight from the publishers' bytes (a join first would copy them once more)."""
         try:
-            while view:
-                view = view[os.write(self._out, view):]
+            for i in range(0, len(parts), _IOV):
+                some = parts[i:i + _IOV]
+                sent = os.writev(self._out, some)
+                if sent < sum(map(len, some)):      # interrupted: the rest, plainly
+                    view = memoryview(b''.join(some))[sent:]
+                    while view:
+                        view = view[os.write(self._out, view):]
         except OSError:
             self._failed()
 
@@ -653,7 +662,7 @@ class WriterProcess:
             if self.error is not None:
                 batch = []              # the child drops messages after its error
             batch += (FRAME.pack(0, code, len(data)), data)
-            self._write(b''.join(batch))
+            self._write(batch)
             if self._broken:
                 return {'error': self.error}
             return self._reply()
@@ -718,6 +727,8 @@ class WriterProcess:
         reply = self._request(_CLOSE)
         self._closed = True
         self._counts = reply.get('counts', self._counts)
+        #: the child's CPU time [s] (user + system), once closed
+        self.child_cpu_s = reply.get('cpu_s')
         with contextlib.suppress(OSError):
             self._proc.stdin.close()
         try:
@@ -862,4 +873,5 @@ class _Server:
             self.answer(counts=w.counts, error=self.error)
         else:
             self.finish()
-            self.answer(counts=w.counts, error=self.error)
+            use = resource.getrusage(resource.RUSAGE_SELF)
+            self.answer(counts=w.counts, error=self.error, cpu_s=use.ru_utime + use.ru_stime)

@@ -47,7 +47,7 @@ from visualization_msgs.msg import MarkerArray
 
 from pbc_formation.core.config import Config
 from pbc_formation.nodes.msgs.arrays import CTRL_ENERGY_FIELDS, ArrayCodec
-from pbc_formation.nodes.msgs.display import diagnostics_msg, formation_markers
+from pbc_formation.nodes.msgs.display import MarkersCodec, diagnostics_cdr
 from pbc_formation.nodes.msgs.limits import InputLimits, MessageError
 from pbc_formation.nodes.msgs.odometry import OdometryCodec
 from pbc_formation.nodes.msgs.poses import PoseArrayCodec, PoseStampedCodec
@@ -95,6 +95,7 @@ class ControllerNode(CheckedParameters, InputRejections, Node):
         self._c_wheel = WheelCodec()
         self._c_theta = ArrayCodec(','.join(self.robots), n)
         self._c_energy = ArrayCodec(CTRL_ENERGY_FIELDS, len(CTRL_ENERGY_FIELDS))
+        self._c_markers = None      # (formation, its MarkersCodec), built at the first use
         self._make_input_codecs()
         self._fast = tp.FastPublishers(self)     # the per-frame publish path
         self._make_torque_publishers()
@@ -535,12 +536,16 @@ class ControllerNode(CheckedParameters, InputRejections, Node):
             level, msg = 2, f'driver missing: {",".join(d["missing_drivers"])}; fleet held'
         if d['stale_input']:
             level, msg = 2, 'stale pose input: zero torque'
-        self.pub_diag.publish(diagnostics_msg(STATUS_NAME, d, stamp, level, msg))
+        # as CDR bytes (nodes.msgs.display), through the per-frame publish path
+        self._fast('pub_diag').publish(diagnostics_cdr(STATUS_NAME, d, stamp, level, msg))
         form = self.cfg.formation
         cx = float(np.mean(x - form.ox))
         cy = float(np.mean(y - form.oy))
-        self.pub_markers.publish(formation_markers(form.ox + cx, form.oy + cy, form.edges,
-                                                   x, y, stamp))
+        markers = self._c_markers
+        if markers is None or markers[0] is not form:
+            markers = self._c_markers = (form, MarkersCodec(len(self.robots), form.edges))
+        self._fast('pub_markers').publish(markers[1].encode(form.ox + cx, form.oy + cy, x, y,
+                                                            stamp))
 
 
 def main(args=None) -> int:

@@ -192,7 +192,7 @@ class Recorder(Node):
         self._discovery_timer = self.create_timer(
             float(self.get_parameter('discovery_period').value), self._discover)
         self._send_timer = None
-        if isinstance(self.writer, WriterProcess):
+        if getattr(self.writer, 'send', None) is not None:     # a WriterProcess
             self._send_timer = self.create_timer(self.writer.poll, self.writer.send)
         self.get_logger().info(f'recording to {self.output}')
 
@@ -220,8 +220,8 @@ class Recorder(Node):
     def _discover(self) -> None:
         if self.writer.closed:
             return
-        if isinstance(self.writer, WriterProcess):
-            self.writer.check()
+        if getattr(self.writer, 'check', None) is not None:
+            self.writer.check()     # a write error the writer process reported
         if self.writer.error is not None and not self._error_logged:
             self._error_logged = True
             self.get_logger().error(f'{self.output}: writing the bag failed: '

@@ -1,17 +1,23 @@
-"""Messages for people and their tools, published at a low rate as rclpy messages (no fast
-path): ``diagnostic_msgs/DiagnosticArray`` and the formation's RViz ``MarkerArray``."""
+"""Messages for people and their tools, published at a low rate:
+``diagnostic_msgs/DiagnosticArray`` and the formation's RViz ``MarkerArray``; builders (rclpy
+messages) and their CDR bytes (:func:`diagnostics_cdr`, :class:`MarkersCodec`: the controller
+publishes these, ~10x cheaper than building and serializing the messages)."""
 
 from __future__ import annotations
 
+import struct
+
+import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import Point
 from std_msgs.msg import ColorRGBA
 from visualization_msgs.msg import Marker, MarkerArray
 
-from pbc_formation.nodes.msgs.fields import set_stamp
+from pbc_formation.nodes.msgs.cdr import CdrLayout
+from pbc_formation.nodes.msgs.fields import set_stamp, split_ns
 from pbc_formation.nodes.msgs.limits import WORLD_FRAME
 
-__all__ = ['diagnostics_msg', 'formation_markers']
+__all__ = ['diagnostics_msg', 'diagnostics_cdr', 'formation_markers', 'MarkersCodec']
 
 
 def diagnostics_msg(name: str, values: dict, stamp_ns: int, level: int = 0,
@@ -23,6 +29,39 @@ def diagnostics_msg(name: str, values: dict, stamp_ns: int, level: int = 0,
     msg = DiagnosticArray(status=[status])
     set_stamp(msg.header, stamp_ns)
     return msg
+
+
+_U32 = struct.Struct('<I')
+_STAMP = struct.Struct('<iI')
+
+
+def _cdr_string(parts: list, pos: int, text: str) -> int:
+    """Append a CDR string (4-aligned length with the NUL, bytes, NUL) at data offset
+    ``pos`` to ``parts``; the offset after it."""
+    data = text.encode()
+    pad = -pos % 4
+    parts.append(b'\0' * pad + _U32.pack(len(data) + 1) + data + b'\0')
+    return pos + pad + 5 + len(data)
+
+
+def diagnostics_cdr(name: str, values: dict, stamp_ns: int, level: int = 0,
+                    message: str = '', hardware_id: str = '') -> bytes:
+    """:func:`diagnostics_msg` as CDR bytes (little endian, zero padding, the CDR length):
+    what rclpy serializes, without building the message."""
+    parts = [b'\0\1\0\0', _STAMP.pack(*split_ns(int(stamp_ns)))]
+    pos = _cdr_string(parts, 8, '')                 # header.frame_id
+    pad = -pos % 4
+    parts.append(b'\0' * pad + _U32.pack(1) + bytes([level]))   # one status; its level
+    pos += pad + 5
+    for text in (name, message, hardware_id):
+        pos = _cdr_string(parts, pos, text)
+    pad = -pos % 4
+    parts.append(b'\0' * pad + _U32.pack(len(values)))
+    pos += pad + 4
+    for key, value in values.items():
+        pos = _cdr_string(parts, pos, str(key))
+        pos = _cdr_string(parts, pos, _text(value))
+    return b''.join(parts)
 
 
 def _text(value) -> str:
@@ -59,3 +98,34 @@ def formation_markers(tx, ty, edges, x, y, stamp_ns: int,
                 (0.1, 0.8, 0.2, 0.8)),
         _marker(Marker.LINE_LIST, 1, stamp_ns, frame_id, lines, (0.02, 0.0, 0.0),
                 (0.2, 0.4, 1.0, 0.9))])
+
+
+class MarkersCodec:
+    """:func:`formation_markers` of ``n`` robots and the graph ``edges`` as CDR bytes (one
+    fixed layout: the stamps and the points' x and y are the slots)."""
+
+    def __init__(self, n: int, edges, frame_id: str = WORLD_FRAME):
+        self.edges = [(int(i), int(j)) for i, j in edges]
+        zeros = np.zeros(n)
+        proto = formation_markers(zeros, zeros, self.edges, zeros, zeros, 0, frame_id)
+        slots = []
+        for m, count in ((0, n), (1, 2 * len(self.edges))):
+            slots += [('i', ('markers', m, 'header', 'stamp', 'sec')),
+                      ('I', ('markers', m, 'header', 'stamp', 'nanosec'))]
+            for k in range(count):
+                slots += [('d', ('markers', m, 'points', k, 'x')),
+                          ('d', ('markers', m, 'points', k, 'y'))]
+        self.layout = CdrLayout(proto, slots)
+        self._ends = [k for i, j in self.edges for k in (i, j)]
+
+    def encode(self, tx, ty, x, y, stamp_ns: int) -> bytes:
+        """Targets (tx, ty) and the edges between the positions (x, y), (N,) each."""
+        sec, nsec = split_ns(int(stamp_ns))
+        vals = [sec, nsec]
+        for a, b in zip(np.asarray(tx, float).tolist(), np.asarray(ty, float).tolist()):
+            vals += (a, b)
+        vals += (sec, nsec)
+        xs, ys = np.asarray(x, float).tolist(), np.asarray(y, float).tolist()
+        for k in self._ends:
+            vals += (xs[k], ys[k])
+        return self.layout.encode(*vals)
