@@ -15,5 +15,6 @@ and read by the reference. Readers raise :class:`~.limits.MessageError` for a me
 cannot be used; the nodes count those as rejected inputs. Files: :mod:`.limits` (errors,
 ``input.*`` limits, checked values), :mod:`.fields` (stamps, planar poses, Clock),
 :mod:`.cdr` (the fixed CDR layout), per message :mod:`.poses`, :mod:`.odometry`,
-:mod:`.wheels`, :mod:`.arrays`, and :mod:`.display` (diagnostics, markers; no fast path).
+:mod:`.wheels`, :mod:`.arrays`, and :mod:`.display` (diagnostics and markers: builders, and
+the CDR bytes the controller publishes).
 """

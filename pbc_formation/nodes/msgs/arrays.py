@@ -51,7 +51,10 @@ class ArrayCodec:
                                 [('d', ('data', i)) for i in range(n)])
 
     def encode(self, values) -> bytes:
-        return self.layout.encode(*np.asarray(values, float).tolist())
+        """The message of ``values`` (a tuple of numbers as it is, else an array-like)."""
+        if values.__class__ is not tuple:
+            values = np.asarray(values, float).tolist()
+        return self.layout.encode(*values)
 
     def decode(self, raw: bytes) -> np.ndarray:
         """The values (n,); MessageError for another length or non-finite values."""
