@@ -617,7 +617,7 @@ class WriterProcess:
         with self._lock:
             batch = frames[:]
             del frames[:len(batch)]
-            if self.error is None and not self._broken:
+            if self.error is None and not self._broken and not self._closed:
                 self._write(batch)
 
     def _write(self, parts: list) -> None:
