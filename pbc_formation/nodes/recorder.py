@@ -25,7 +25,10 @@ In the same process as the nodes it records (``pbc-formation run --record``), ``
 (CDR bytes, or a message serialized once) is queued for the bag and published raw, and the
 topic is not subscribed (a DDS delivery to a subscription in the same process costs the
 executor ~15 us per message; the tap under 2 us). A tapped topic records the tapped
-publishers only (another process's publisher on it is not recorded).
+publishers only (another process's publisher on it is not recorded). A recorder made with
+``tap`` writes the bag in a child process (:class:`~pbc_formation.bag.writer.WriterProcess`:
+the taps append a frame header and the bytes to a list, a timer sends it every
+``flush_period / 10``), off the GIL of the process it records.
 
 Parameters: ``output`` (string, bag directory, read-only), ``topics`` (string array; empty =
 the suite's topics), ``discovery_period`` [s], ``flush_period`` [s], ``queue_depth``.
