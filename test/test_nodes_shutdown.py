@@ -123,3 +123,53 @@ def test_signal_on_a_standalone_controller(tmp_path, mocap, sig):
         assert 'Traceback' not in text and 'context is invalid' not in text, \
             f'try {i}: {text[-3000:]}'
         assert rc == 0, f'try {i}: exit status {rc}: {text[-2000:]}'
+
+
+@pytest.mark.parametrize('mode', ['--lockstep', '--realtime'])
+def test_signal_on_a_recorded_run(tmp_path, mode):
+    """Ctrl-C of ``pbc-formation run --record``: status 130, nothing logged as a failure
+    (rclpy's own handler raised KeyboardInterrupt inside whichever callback ran: "[FATAL]
+    Exception in 'timers' callback" and its location), and the bag finished and readable."""
+    from pbc_formation.bag.reader import BagReader
+    bag = tmp_path / 'bag'
+    log = open(tmp_path / 'run.log', 'w+')
+    proc = subprocess.Popen(
+        [sys.executable, '-m', 'pbc_formation.cli', 'run', '--config', str(SIM), mode,
+         '--duration', '60', '--record', str(bag)],
+        stdout=log, stderr=subprocess.STDOUT, cwd=ROOT)
+    try:
+        assert _wait_for(log, READY, START_TIMEOUT_S, proc), 'the run did not start'
+        time.sleep(1.5)          # running: frames, control, recording
+        assert proc.poll() is None
+        proc.send_signal(signal.SIGINT)
+        rc = proc.wait(timeout=STOP_TIMEOUT_S + 10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    log.seek(0)
+    text = log.read()
+    log.close()
+    for bad in ('Traceback', 'FATAL', 'Error occurred', 'context is invalid'):
+        assert bad not in text, text[-3000:]
+    assert rc == 130, f'exit status {rc}: {text[-2000:]}'
+    with BagReader(bag) as reader:      # finished: its summary, CRCs and counts agree
+        reader.validate()
+        assert reader.message_count > 1000 and '/mocap/poses' in reader.topics
+
+
+def test_lockstep_run_ends_at_its_wall_clock_limit(ctx):
+    """A busy lock-step spin still ends at ``Suite.run``'s wall-clock limit (rclpy's
+    EventsExecutor returns from its own timeout only when idle, never between the lock-step
+    callbacks): a 600 s run given 1 s stops within a few seconds, with the one-line error."""
+    from pbc_formation import PbcError
+    from pbc_formation.nodes.bringup import Suite
+    suite = Suite(str(SIM), ctx, lockstep=True, overrides={'duration': 600.0})
+    try:
+        t0 = time.monotonic()
+        with pytest.raises(PbcError, match='did not finish within 1 s wall'):
+            suite.run(timeout_s=1.0)
+        assert time.monotonic() - t0 < 1.0 + START_TIMEOUT_S
+        assert 0.0 < suite.simulator.backend.t < 600.0
+    finally:
+        suite.close()

@@ -25,6 +25,9 @@ overrides are passed as parameter overrides. :func:`run_suite` is the library en
 
 from __future__ import annotations
 
+import contextlib
+import signal
+import threading
 import time
 
 from pbc_formation import PbcError
@@ -60,6 +63,9 @@ class Suite:
         from pbc_formation.nodes.driver import DriverNode
         from pbc_formation.nodes.simulator import SimulatorNode
         self.context = context
+        #: set by SIGINT / SIGTERM in a ``run_suite`` that owns its context: :meth:`run`
+        #: stops between callbacks (a KeyboardInterrupt raised inside one was logged FATAL)
+        self.stop = threading.Event()
         common = [Parameter('config_file', value=str(config))]
         for name, value in (overrides or {}).items():
             if value is not None:
@@ -115,6 +121,8 @@ class Suite:
         while not predicate():
             if time.monotonic() > deadline:
                 return bool(predicate())
+            if self.stop.is_set():
+                raise KeyboardInterrupt
             self.executor.spin_once(timeout_sec=0.05)
         return True
 
@@ -140,14 +148,38 @@ class Suite:
         self.start()
         wall0 = time.perf_counter()
         cpu0 = time.process_time()
-        with self.progress.ticking(lambda: _progress_text(sim.backend, wall0)):
-            self.executor.spin_until_future_complete(sim.done, timeout_sec=timeout_s)
+        # one future for the end, the wall-clock limit and a signal: rclpy's EventsExecutor
+        # returns from a timeout only when idle, never in a busy lock-step run
+        from rclpy.task import Future
+        halt = self._halt = Future()
+        sim.done.add_done_callback(lambda _: self.interrupt(stop=False))
+        limit = threading.Timer(timeout_s, self.interrupt, kwargs={'stop': False})
+        limit.daemon = True
+        limit.start()
+        try:
+            with self.progress.ticking(lambda: _progress_text(sim.backend, wall0)):
+                if not (sim.done.done() or self.stop.is_set()):
+                    self.executor.spin_until_future_complete(halt, timeout_sec=timeout_s)
+        finally:
+            limit.cancel()
         self.cpu_s = time.process_time() - cpu0
+        if self.stop.is_set() and not sim.done.done():
+            raise KeyboardInterrupt     # here, not inside a callback: the finally blocks close
         if not sim.done.done():
             raise PbcError(f'bring-up: run did not finish within {timeout_s:g} s wall '
                            f'(t = {sim.backend.t:.3f} s)')
         wall = time.perf_counter() - wall0
         return self.summary(wall)
+
+    _halt = None
+
+    def interrupt(self, stop: bool = True) -> None:
+        """End :meth:`run`'s spin at the next callback (a signal handler's call: ``stop``)."""
+        if stop:
+            self.stop.set()
+        halt = self._halt
+        if halt is not None and not halt.done():
+            halt.set_result(None)
 
     #: the progress line of :meth:`run` (off unless ``run_suite(progress=True)``)
     progress = Progress(enabled=False)
@@ -258,6 +290,7 @@ def run_suite(config, *, context=None, lockstep: bool = True, scheme=None, uncer
     """
     import rclpy
     from rclpy.context import Context
+    from rclpy.signals import SignalHandlerOptions
 
     from pbc_formation.core.config import load_config
     from pbc_formation.nodes.schema import FILE_PARAMETERS
@@ -279,9 +312,21 @@ def run_suite(config, *, context=None, lockstep: bool = True, scheme=None, uncer
         from pbc_formation.nodes.foxglove import BridgeProcess
         bridge = BridgeProcess(*foxglove)
     own = context is None
+    stop = threading.Event()
+    signals = contextlib.ExitStack()
     if own:
+        if threading.current_thread() is threading.main_thread():
+            # rclpy's handlers would raise KeyboardInterrupt inside whichever callback runs
+            # (a FATAL log line and its location) and shut the context down under it
+            def on_signal(*_):
+                stop.set()
+                if suite is not None:
+                    suite.interrupt()
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                previous = signal.signal(sig, on_signal)
+                signals.callback(signal.signal, sig, previous)
         context = Context()
-        rclpy.init(context=context, args=[])
+        rclpy.init(context=context, args=[], signal_handler_options=SignalHandlerOptions.NO)
     suite = None
     try:
         suite = Suite(config, context, lockstep=lockstep, executor=executor,
@@ -291,6 +336,7 @@ def run_suite(config, *, context=None, lockstep: bool = True, scheme=None, uncer
                                  'torque_output': torques, 'torque_input': torques,
                                  'velocity.topic': velocities})
         suite.foxglove = bridge
+        suite.stop = stop
         if progress:
             suite.progress = Progress()
         if record:
@@ -318,3 +364,4 @@ def run_suite(config, *, context=None, lockstep: bool = True, scheme=None, uncer
             suite.close()
         if own and not keep_suite:
             rclpy.try_shutdown(context=context)
+        signals.close()
