@@ -49,8 +49,8 @@ if _wanted not in PLANT_KERNELS:
 
 __all__ = ['X', 'Y', 'TH', 'V', 'W', 'Z', 'NSTATE', 'PLANT_KERNEL', 'PLANT_KERNELS',
            'make_state', 'cos_sin', 'friction_wrench', 'reduced_rhs', 'rk4_step',
-           'integrate_hold', 'integrate_hold_numpy', 'integrate_hold_c', 'full_matrices',
-           'kinetic_energy', 'quaternion_yaw']
+           'integrate_hold', 'integrate_hold_numpy', 'integrate_hold_c', 'bind_hold',
+           'full_matrices', 'kinetic_energy', 'quaternion_yaw']
 
 X, Y, TH, V, W, Z = range(6)
 NSTATE = 6
@@ -143,6 +143,35 @@ def integrate_hold(state, u_s, u_r, period, substeps, mass, inertia, theta, fric
     if PLANT_KERNEL == 'numpy' or _plant is None:
         return integrate_hold_numpy(state, u_s, u_r, period, substeps, mass, inertia, theta)
     return integrate_hold_c(state, u_s, u_r, period, substeps, mass, inertia, theta)
+
+
+def bind_hold(period, substeps, mass, inertia, theta, friction=None):
+    """:func:`integrate_hold` with the period, the sub-steps and the parameters bound once:
+    ``hold(state, u_s, u_r)``, the same results. With the C kernel the parameters are made
+    contiguous here and a call whose arrays the kernel takes as they are (C-contiguous
+    float64, (u_s, u_r) of the state's (..., N)) goes to it straight (the plant's hot path,
+    ~10 us a period less at B = 1); any other call takes :func:`integrate_hold_c`."""
+    if friction is not None or PLANT_KERNEL == 'numpy' or _plant is None:
+        def hold(state, u_s, u_r):
+            return integrate_hold(state, u_s, u_r, period, substeps, mass, inertia, theta,
+                                  friction)
+        return hold
+    params = [np.ascontiguousarray(a, dtype=float) for a in (mass, inertia, theta)]
+    h = period / substeps
+    consts = (h, 0.5 * h, h / 6.0, int(substeps))
+    kernel = _plant.integrate_hold
+
+    def hold(state, u_s, u_r):
+        # the kernel checks the buffers (types, contiguity, sizes) and raises on any other
+        if getattr(state, 'ndim', 0) >= 2 and state.shape[-2] == NSTATE:
+            out = np.empty_like(state)
+            try:
+                kernel(state, out, u_s, u_r, *params, state.shape[-1], *consts)
+                return out
+            except (TypeError, ValueError, BufferError):
+                pass
+        return integrate_hold_c(state, u_s, u_r, period, substeps, mass, inertia, theta)
+    return hold
 
 
 def _as_robot_arrays(shape, arrays, shared=True):

@@ -140,9 +140,10 @@ def projected_gradient(ex, ey, th, k_s):
 def formation_error(x, y, ox, oy):
     """|| (s - o_d) - 1_N kron c* || [m] with c* the mean of s - o_d; shape (...)."""
     ex, ey = _err(x, y, ox, oy)
-    ex = ex - ex.mean(axis=-1, keepdims=True)
-    ey = ey - ey.mean(axis=-1, keepdims=True)
-    return np.sqrt(np.sum(ex * ex + ey * ey, axis=-1))
+    n = ex.shape[-1]      # the mean as numpy's: its sum (sum_robots, the same bits) / N
+    ex = ex - (sum_robots(ex) / n)[..., None]
+    ey = ey - (sum_robots(ey) / n)[..., None]
+    return np.sqrt(sum_robots(ex * ex + ey * ey))
 
 
 def laplacian_columns(lap) -> list:
@@ -255,6 +256,6 @@ def wrap_angle(a):
         return r % _TWO_PI - np.pi
     out = np.where(r < 0.0, r + _TWO_PI, r)
     far = ~(np.abs(r) < _TWO_PI)
-    if far.any():
+    if np.count_nonzero(far):
         out[far] = r[far] % _TWO_PI
     return out - np.pi

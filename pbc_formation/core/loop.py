@@ -154,11 +154,8 @@ class Plant:
             self.friction = (b_w, r_w, np.asarray(fleet.half_track, float))
             self.work = 2.0 * b_w / (r_w * r_w)     # u_s,f v = -(2 b_w / r_w^2) v^2
             self.kernel = 'numpy'
-
-    def hold(self, state, u_s, u_r):
-        """``state`` after one control period with (u_s, u_r) held."""
-        return dyn.integrate_hold(state, u_s, u_r, self.period, self.substeps, *self.params,
-                                  self.friction)
+        #: ``hold(state, u_s, u_r)``: ``state`` after one control period with (u_s, u_r) held
+        self.hold = dyn.bind_hold(period, substeps, *self.params, self.friction)
 
 
 class Sensor:
@@ -233,7 +230,7 @@ class TorqueActuator:
             tl, tr, _ = drive.saturate_pair(tl, tr, self.limit)
             u_s, u_r = drive.body_wrench(tl, tr, fl.wheel_radius, fl.half_track)
             ctrl.applied(u_s)
-        if diverged.any():
+        if np.count_nonzero(diverged):
             u_s = np.where(diverged[:, None], 0.0, u_s)
             u_r = np.where(diverged[:, None], 0.0, u_r)
         return (u_s, u_r), (u_s, u_r)
@@ -343,6 +340,14 @@ class Loop:
                        np.broadcast_to(fleet.theta, (n,)).tolist(), self.form.ox.tolist(),
                        self.form.oy.tolist(), laplacian_columns(self.form.lap)) \
             if self.floats else None
+        self._audit_frame = self._audit_floats if self.floats else self._audit
+        plant = self.plant
+        self._hold = (lambda st, cmd: plant.hold(st, *cmd)) \
+            if type(self.actuator).hold is TorqueActuator.hold \
+            else (lambda st, cmd: self.actuator.hold(plant, st, cmd))
+        # the torque drivers observe nothing (TorqueActuator.observe): no call per frame
+        self._observe = None if type(self.actuator).observe is TorqueActuator.observe \
+            else self.actuator.observe
         self.t_conv = np.full(b, np.nan)
         self.diverged = np.zeros(b, dtype=bool)
         self.t_div = np.full(b, np.nan)
@@ -391,8 +396,9 @@ class Loop:
         """Audit frame k (true energy, metrics, series) and measure it: (x, y, th) measured
         and the state they come from (its v, w are the true twist), each (B, N)."""
         st = self.plant.state
-        (self._audit_floats if self.floats else self._audit)(st, theta_hat)
-        self.actuator.observe(st)
+        self._audit_frame(st, theta_hat)
+        if self._observe is not None:
+            self._observe(st)
         self.measured = self.k + 1
         return self.sensor.measure(st, self.prev_state)
 
@@ -407,11 +413,11 @@ class Loop:
         self.ledger.update(val, sum_robots(dz), self.b_s, work)
         self.z_prev = z
         hit = (phi <= self.gains.phi_stop) & np.isnan(self.t_conv)
-        if hit.any():
+        if np.count_nonzero(hit):
             self.t_conv[hit] = t
         bad = self._not_finite(st) | (np.abs(phi) > 1e12)
         newly = bad & ~self.diverged
-        if newly.any():
+        if np.count_nonzero(newly):
             self.t_div[newly] = t
             self.diverged |= newly
         error = None
@@ -490,7 +496,7 @@ class Loop:
         # a finite sum means every entry is finite; only other rows are looked at entry by
         # entry (a sum can overflow), so this is ~isfinite(st).all(axis=(-2, -1))
         bad = ~np.isfinite(np.add.reduce(st.reshape(self.b, -1), axis=-1))
-        if bad.any():
+        if np.count_nonzero(bad):
             bad[bad] = ~np.isfinite(st[bad]).all(axis=(-2, -1))
         return bad
 
@@ -510,8 +516,8 @@ class Loop:
         """Hold the plant command over one control period (actuator, plant); k -> k + 1.
         Diverged scenarios stay frozen."""
         st = self.plant.state
-        new = self.actuator.hold(self.plant, st, cmd)
-        if self.diverged.any():
+        new = self._hold(st, cmd)
+        if np.count_nonzero(self.diverged):
             new = np.where(self.diverged[:, None, None], st, new)
         self.prev_state = st
         self.plant.state = new
@@ -537,25 +543,36 @@ class Loop:
         link = self.sensor.delivers
         u = cmd = (np.zeros((self.b, self.n)),) * 2
         first = last = None
+        # the per-frame calls bound once (~200 us a frame at B = 1: every call counts)
+        measure, step, advance = self.measure, ctrl.step, self.advance
+        command, deliver = self.actuator.command, self.sensor.deliver
+        record = self._record_control if self.record else None
+        diverged = self.diverged
         with np.errstate(all='ignore'):
             for k in range(steps + 1):
-                mx, my, mth, meas = self.measure(ctrl.state.theta_hat)
-                got = (k, mx, my, mth, meas[:, dyn.V], meas[:, dyn.W])
+                mx, my, mth, meas = measure(ctrl.state.theta_hat)
                 if link:        # the frame waits in the link: its own copy of the velocities
-                    got = self.sensor.deliver(got[:4] + (got[4].copy(), got[5].copy()))
-                if got is not None and k < steps:
-                    j, mx, my, mth, mv, mw = got
+                    got = deliver((k, mx, my, mth, meas[:, dyn.V].copy(),
+                                   meas[:, dyn.W].copy()))
+                    if got is None:
+                        mx = None
+                    else:
+                        j, mx, my, mth, mv, mw = got
+                else:
+                    j, mv, mw = k, meas[:, dyn.V], meas[:, dyn.W]
+                if mx is not None and k < steps:
                     first = j if first is None else first
                     if estimator is not None:
                         mv, mw = estimator.update(mx, my, mth,
                                                   0.0 if last is None else (j - last) * dt)
                     last = j
-                    out = ctrl.step((j - first) * dt, mx, my, mth, mv, mw, dt)
-                    cmd, u = self.actuator.command(ctrl, out.u_s, out.u_r, self.diverged)
-                self._record_control(ctrl, *u)
+                    out = step((j - first) * dt, mx, my, mth, mv, mw, dt)
+                    cmd, u = command(ctrl, out.u_s, out.u_r, diverged)
+                if record is not None:
+                    record(ctrl, *u)
                 if k == steps:
                     break
-                self.advance(cmd)
+                advance(cmd)
         return ctrl
 
     def summaries(self, facts, wall: float) -> list:
@@ -694,7 +711,7 @@ class FrameLoop:
 
     def _advance(self, cmd) -> None:
         self.loop.advance(cmd)
-        if self.loop._not_finite(self.loop.plant.state).any():
+        if np.count_nonzero(self.loop._not_finite(self.loop.plant.state)):
             raise FloatingPointError(f'plant state not finite at t = {self.t:.4f} s')
 
     def advance(self, tau_l, tau_r, brake=None) -> None:

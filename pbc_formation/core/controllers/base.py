@@ -131,15 +131,24 @@ class ControllerState:
         return copy.deepcopy(self)
 
 
-@dataclass
 class ControlOutput:
-    """One control step's output (arrays (..., N) unless noted)."""
+    """One control step's output (arrays (..., N) unless noted): ``u_s``, ``u_r``, ``phi``
+    (...), ``heading_ref`` (..., N), ``g`` (the projected gradient [N]). With ``shape``,
+    ``heading_ref`` is broadcast to it when first read (the loops never read it, and a
+    ``np.broadcast_to`` costs ~3 us a step)."""
 
-    u_s: np.ndarray
-    u_r: np.ndarray
-    phi: np.ndarray          # (...)
-    heading_ref: np.ndarray  # (..., N)
-    g: np.ndarray            # projected gradient [N]
+    __slots__ = ('u_s', 'u_r', 'phi', 'g', '_ref', '_shape')
+
+    def __init__(self, u_s, u_r, phi, heading_ref, g, shape=None):
+        self.u_s, self.u_r, self.phi, self.g = u_s, u_r, phi, g
+        self._ref, self._shape = heading_ref, shape
+
+    @property
+    def heading_ref(self) -> np.ndarray:
+        """The heading reference [rad] (..., N)."""
+        if self._shape is not None:
+            self._ref, self._shape = np.broadcast_to(self._ref, self._shape), None
+        return self._ref
 
 
 class Controller(abc.ABC):
@@ -243,7 +252,7 @@ class Controller(abc.ABC):
         if speed is None:
             speed = np.sqrt(sum_robots(v * v))
         newly = (~st.stopped) & (phi <= gn.phi_stop) & (speed <= gn.stop_speed)
-        if newly.any():
+        if np.count_nonzero(newly):
             final = hold_heading if np.isnan(gn.final_heading) else np.full_like(
                 hold_heading, gn.final_heading)
             st.ref_heading = np.where(newly, final, st.ref_heading)
@@ -251,7 +260,7 @@ class Controller(abc.ABC):
             st.stopped = st.stopped | newly
         if gn.restart_ratio > 0:
             resume = st.stopped & (phi > gn.restart_ratio * gn.phi_stop)
-            if resume.any():
+            if np.count_nonzero(resume):
                 st.stopped = st.stopped & ~resume
                 st.ref_t0 = np.where(resume, t, st.ref_t0)
                 st.t_last_switch = np.where(resume, t, st.t_last_switch)

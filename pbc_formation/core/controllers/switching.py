@@ -86,7 +86,7 @@ class PBSC(Controller):
                   & (t - st.t_last_switch >= gn.min_dwell))
         if gn.turn_time > 0:     # not during a set-point transition
             switch = switch & ~(t - st.turn_t0 < gn.turn_time)
-        if not switch.any():
+        if not np.count_nonzero(switch):
             return switch
         if switch.ndim:     # the candidates only
             cand = switch
@@ -101,7 +101,7 @@ class PBSC(Controller):
             switch[cand] = ok
         else:
             switch = switch & ok
-        if switch.any():
+        if np.count_nonzero(switch):
             st.sigma = np.where(switch, (st.sigma + 1) % len(gn.headings), st.sigma)
             st.switches = st.switches + switch
             st.t_last_switch = np.where(switch, t, st.t_last_switch)
@@ -141,12 +141,12 @@ class PBSC(Controller):
             return target[..., None], None, None
         st = self.state
         new = ~(st.turn_to == target)
-        if new.any():
+        if np.count_nonzero(new):
             cur = np.where(np.isnan(st.turn_to)[..., None], th, self.transition(t)[0])
             st.turn_from = np.where(new[..., None], cur, st.turn_from)
             st.turn_t0 = np.where(new, t, st.turn_t0)
             st.turn_to = np.where(new, target, st.turn_to)
-        elif not (t - st.turn_t0 < self.gains.turn_time).any():
+        elif not np.count_nonzero(t - st.turn_t0 < self.gains.turn_time):
             # every transition is over: r_o is the set-point, its rate and acceleration
             # zero (the values of transition(t) up to the sign of zeros, at less cost)
             return target[..., None], None, None
@@ -170,7 +170,7 @@ class PBSC(Controller):
                 u_r = u_r + self.inertia_hat * acc
         self._remember(v, w, u_s)
         return ControlOutput(u_s=u_s, u_r=u_r, phi=phi,
-                             heading_ref=np.broadcast_to(ref, th.shape), g=g)
+                             heading_ref=ref, g=g, shape=th.shape)
 
 
 class RPBSC(PBSC):

@@ -45,16 +45,18 @@ class PBVC(Controller):
         x, y, th = self._predict(x, y, th, v, w, dt)
         t = t + (0.5 * dt if gn.predict else 0.0)
         ex, ey, phi, g = self._common(x, y, th)
-        ref, _ = self.reference(t)
+        ref, omega = self.reference(t)
         # latch the stop with the reference heading of this instant
         phi_s = self._supervised(t, x, y, th, v, w, ex, ey, phi)[2]
+        before = (st.stopped, st.ref_heading, st.ref_t0)
         self._practical_stop(t, phi_s, v, ref)
-        ref, omega = self.reference(t)
+        if any(a is not b for a, b in zip(before, (st.stopped, st.ref_heading, st.ref_t0))):
+            ref, omega = self.reference(t)      # the stop latched or re-armed
         ref_n = ref[..., None]
         u_s = -st.theta_hat * w * w - gn.b_s * v - g
         u_r = -gn.k_d * (w - omega[..., None]) - gn.k_p * self.heading_error(th, ref_n)
         return ControlOutput(u_s=u_s, u_r=u_r, phi=phi,
-                             heading_ref=np.broadcast_to(ref_n, th.shape), g=g)
+                             heading_ref=ref_n, g=g, shape=th.shape)
 
 
 class APBVC(PBVC):
