@@ -647,6 +647,7 @@ class FrameLoop:
         self.braked = self._no_brake   # robots braked in the last period
         #: (t, phi, V, D, residual) of every frame measured, lists of floats
         self.records = {name: [] for name in ('t', 'phi', 'V', 'D', 'residual')}
+        self._appends = [rec.append for rec in self.records.values()]
         self.wall0 = time.perf_counter()
 
     @property
@@ -698,20 +699,27 @@ class FrameLoop:
     def measure(self, theta_hat, stamp_ns: int | None = None) -> Frame | None:
         """Audit and measure frame k (``theta_hat`` enters V for APBVC only); the frame to
         publish now, stamped ``stamp_ns`` (default: sim time of frame k), or None."""
-        mx, my, mth, meas = self.loop.measure(np.asarray(theta_hat, float))
-        val, _, phi, dis, res = self.energy
-        for name, q in zip(self.records, (self.t, phi, val, dis, res)):
-            self.records[name].append(q)
-        st = self.state
-        stamp = self.stamp_ns() if stamp_ns is None else int(stamp_ns)
-        return self.sensor.deliver(Frame(self.loop.k, stamp, mx[0].copy(), my[0].copy(),
-                                         mth[0].copy(), st[dyn.X].copy(), st[dyn.Y].copy(),
-                                         st[dyn.TH].copy(), meas[0, dyn.V].copy(),
-                                         meas[0, dyn.W].copy()))
+        lp = self.loop
+        mx, my, mth, meas = lp.measure(np.asarray(theta_hat, float))
+        led = lp.ledger
+        k = lp.k
+        for append, q in zip(self._appends, (k * self.dt, lp.phi[0], lp.val[0],
+                                             led.dissipated[0], led.residual[0])):
+            append(float(q))
+        stamp = frame_stamp_ns(k, self.rate) if stamp_ns is None else int(stamp_ns)
+        st = lp.plant.state[0].copy()       # one copy: the rows are views of it
+        if meas is lp.plant.state:          # no jitter: v, w are the plant's
+            v, w = st[dyn.V], st[dyn.W]
+        else:
+            v, w = meas[0, dyn.V].copy(), meas[0, dyn.W].copy()
+        return self.sensor.deliver(Frame(k, stamp, mx[0].copy(), my[0].copy(), mth[0].copy(),
+                                         st[dyn.X], st[dyn.Y], st[dyn.TH], v, w))
 
     def _advance(self, cmd) -> None:
-        self.loop.advance(cmd)
-        if np.count_nonzero(self.loop._not_finite(self.loop.plant.state)):
+        lp = self.loop
+        lp.advance(cmd)
+        if not math.isfinite(np.add.reduce(lp.plant.state, axis=None)) and \
+                np.count_nonzero(lp._not_finite(lp.plant.state)):
             raise FloatingPointError(f'plant state not finite at t = {self.t:.4f} s')
 
     def advance(self, tau_l, tau_r, brake=None) -> None:
