@@ -182,8 +182,9 @@ class ControllerBackend:
                 vv += q * q
             kappa *= 0.5
         else:
-            kappa = float(0.5 * np.sum(self.mass_hat * v * v))
-            vv = float(np.sum(v * v))
+            # np.sum's reduction without its Python wrapper (the same sums)
+            kappa = float(0.5 * np.add.reduce(self.mass_hat * v * v, axis=None))
+            vv = float(np.add.reduce(v * v, axis=None))
         if not first:
             self.dissipated += gains.b_s * vv * self.cfg.control_period
         if self.t_conv is None and res.phi <= gains.phi_stop:

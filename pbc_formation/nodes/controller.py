@@ -468,7 +468,9 @@ class ControllerNode(CheckedParameters, InputRejections, Node):
             self._publish_zero(stamp)
         else:
             tau_l, tau_r = res.tau_l, res.tau_r
-            if not (np.isfinite(tau_l).all() and np.isfinite(tau_r).all()):
+            finite = np.logical_and.reduce     # ndarray.all without its Python wrapper
+            if not (finite(np.isfinite(tau_l), axis=None) and
+                    finite(np.isfinite(tau_r), axis=None)):
                 # never a NaN on a wheel: validated inputs should make this unreachable
                 self.rejected_by['non_finite_output'] += 1
                 self.get_logger().error('non-finite wheel torques, commanding zero',

@@ -275,8 +275,11 @@ class SimulatorNode(CheckedParameters, InputRejections, Node):
     def _rejection_stamp(self) -> int:
         return self._last_stamp     # rejection reports (InputRejections) in frame time
 
+    def _all_got(self) -> bool:
+        return np.count_nonzero(self.got) == len(self.got)   # got.all(), a tenth the cost
+
     def _maybe_advance(self):
-        if self.got.all() and (self.got_theta or not self.need_theta):
+        if self._all_got() and (self.got_theta or not self.need_theta):
             self._advance()
 
     def _watch(self):
@@ -315,7 +318,7 @@ class SimulatorNode(CheckedParameters, InputRejections, Node):
         The motor drivers brake (:meth:`FrameLoop.advance`) a robot whose command is
         older than ``cmd_timeout`` (or none came yet) or is a stop command: exactly zero
         on both wheels, which is what a driver sends on its watchdog and on e-stop."""
-        if self.lockstep and self.got.all():     # the usual lock-step case, no masks needed
+        if self.lockstep and self._all_got():    # the usual lock-step case, no masks needed
             tau_l, tau_r = self.frame_l.copy(), self.frame_r.copy()
             return tau_l, tau_r, (tau_l == 0.0) & (tau_r == 0.0)
         age = (self._last_stamp - self.cmd_stamp) * 1e-9
