@@ -24,6 +24,7 @@ import sys
 import tempfile
 
 from benchmarks.__main__ import PREFIX, discover
+from pbc_formation.nodes import dds
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -39,7 +40,14 @@ def export(ref: str, directory: Path) -> Path:
 
 
 def run_in(tree: Path, name: str) -> str:
+    # both trees on this checkout's host-only DDS (an older tree's benchmarks used Fast DDS's
+    # built-in transports: its node figures would measure another transport set-up)
     env = dict(os.environ, PYTHONPATH=str(tree))
+    for variable, value in dds.policy(os.environ).items():
+        if value is None:
+            env.pop(variable, None)
+        else:
+            env[variable] = value
     out = subprocess.run([sys.executable, '-m', 'benchmarks', name], cwd=tree, env=env,
                          capture_output=True, text=True)
     text = out.stdout.strip()
