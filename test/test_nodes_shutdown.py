@@ -42,6 +42,17 @@ def _wait_for(log, text, timeout_s, proc):
     return False
 
 
+def _end(proc, log) -> str:
+    """Kill ``proc`` if it still runs; the text of its log (closed)."""
+    if proc.poll() is None:
+        proc.kill()
+        proc.wait()
+    log.seek(0)
+    text = log.read()
+    log.close()
+    return text
+
+
 @pytest.fixture
 def mocap(ctx):
     """A mocap stand-in in this process: ``send(seconds)`` publishes PoseArray frames of the
@@ -112,12 +123,7 @@ def test_signal_on_a_standalone_controller(tmp_path, mocap, sig):
                 _signal_while(mocap, proc, sig, rng.uniform(0.0, 0.2))
             rc = proc.wait(timeout=STOP_TIMEOUT_S)
         finally:
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait()
-        log.seek(0)
-        text = log.read()
-        log.close()
+            text = _end(proc, log)
         assert holding or not stale, f'try {i}: the controller never held the fleet: ' \
             f'{text[-2000:]}'
         assert 'Traceback' not in text and 'context is invalid' not in text, \
@@ -144,12 +150,7 @@ def test_signal_on_a_recorded_run(tmp_path, mode):
         proc.send_signal(signal.SIGINT)
         rc = proc.wait(timeout=STOP_TIMEOUT_S + 10)
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-    log.seek(0)
-    text = log.read()
-    log.close()
+        text = _end(proc, log)
     for bad in ('Traceback', 'FATAL', 'Error occurred', 'context is invalid'):
         assert bad not in text, text[-3000:]
     assert rc == 130, f'exit status {rc}: {text[-2000:]}'
