@@ -482,11 +482,12 @@ class Feed:
     def tap(self, nodes) -> list[str]:
         """Feed the served topics (:func:`served_topics`) of these nodes' publishers (after a
         recorder's tap, which stays in the chain); returns the topics tapped."""
-        from pbc_formation.nodes.recorder import is_suite_topic, _type_name
+        from pbc_formation.nodes.recorder import is_suite_topic
+        from pbc_formation.nodes.topics import type_name
         table, tapped = served_topics(), []
         for node in nodes:
             for pub in list(node.publishers):
-                name, msgtype = pub.topic_name, _type_name(pub.msg_type)
+                name, msgtype = pub.topic_name, type_name(pub.msg_type)
                 if 'feed' in vars(pub) or not is_suite_topic(name, msgtype, table):
                     continue
                 cid = self.ids.get(name)
@@ -515,7 +516,7 @@ class Feed:
             fast.reset()
 
     def _install(self, pub, cid: int) -> None:
-        from rclpy.serialization import serialize_message
+        from pbc_formation.nodes.topics import tap_publisher
         own = vars(pub)
         self._tapped.append((pub, own.get('publish'), own.get('tap')))
         tap = own.get('tap')
@@ -536,11 +537,7 @@ class Feed:
         def subscribers() -> int:
             return 1 if wants[cid] else count()
 
-        def publish(msg) -> None:
-            publish_raw(msg if msg.__class__ is bytes else serialize_message(msg))
-
-        pub.publish = publish
-        pub.tap = (publish_raw, subscribers)
+        tap_publisher(pub, publish_raw, subscribers)
         pub.feed = cid
 
     def _uninstall(self) -> None:

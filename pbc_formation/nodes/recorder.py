@@ -58,12 +58,12 @@ from rclpy.exceptions import InvalidHandle
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy)
-from rclpy.serialization import serialize_message
 
 from pbc_formation.bag.runinfo import complete_run_info
 from pbc_formation.bag.schema import message_class
 from pbc_formation.bag.writer import SEND_AT, BagWriter, WriterProcess, WriterThread, qos_dict
 from pbc_formation.nodes.parameters import check_overrides
+from pbc_formation.nodes.topics import tap_publisher, type_name
 
 __all__ = ['Recorder', 'SUITE_TOPICS', 'is_suite_topic', 'subscription_qos', 'run']
 
@@ -293,7 +293,7 @@ class Recorder(Node):
         for node in nodes:
             for pub in list(node.publishers):
                 name = pub.topic_name
-                msgtype = _type_name(pub.msg_type)
+                msgtype = type_name(pub.msg_type)
                 if 'tap' in vars(pub) or not self._wanted_topic(name, msgtype):
                     continue
                 sub = self._subs.pop(name, None)     # found by discovery: tapped instead
@@ -338,11 +338,7 @@ class Recorder(Node):
                 if state[0]:
                     raw(data)
 
-        def publish(msg) -> None:
-            publish_raw(msg if msg.__class__ is bytes else serialize_message(msg))
-
-        pub.publish = publish
-        pub.tap = (publish_raw, _ONE)
+        tap_publisher(pub, publish_raw, _ONE)
 
     # -- shutdown ----------------------------------------------------------------------------
 
@@ -538,11 +534,6 @@ class _Taker:
         self._wake.trigger()
         self._thread.join(timeout=5.0)
         self._node.destroy_node()
-
-
-def _type_name(cls) -> str:
-    """'pkg/msg/Type' of a generated rclpy message class."""
-    return f'{cls.__module__.split(".")[0]}/msg/{cls.__name__}'
 
 
 def make_executor(context):

@@ -22,7 +22,7 @@ __all__ = ['POSE', 'POSE_ARRAY', 'ODOM', 'CLOCK', 'SIM_ENERGY', 'WHEEL_CMD', 'WH
            'THETA_HAT', 'DIAGNOSTICS', 'MARKERS', 'ESTOP', 'RELIABLE', 'SENSOR', 'LATCHED',
            'robot_topic', 'estop_topic', 'QUIET_PUB', 'QUIET_SUB', 'RawPublisher',
            'FastPublishers', 'DRIVER_STATUS', 'HEARTBEAT', 'HEARTBEAT_PERIOD_S',
-           'COMMAND_TOPICS', 'is_command_topic', 'VIEWER_NODES']
+           'COMMAND_TOPICS', 'is_command_topic', 'VIEWER_NODES', 'type_name', 'tap_publisher']
 
 POSE = 'pose'
 POSE_ARRAY = 'mocap/poses'
@@ -94,11 +94,31 @@ class RawPublisher:
         if handle is None:      # not an rclpy Publisher (a test's stand-in): its own methods
             self.publish = publisher.publish
             self.subscription_count = publisher.get_subscription_count
-        elif tap is not None:   # (publish, count) of an in-process recorder (nodes/recorder.py)
+        elif tap is not None:   # (publish, count) of a tap: tap_publisher
             self.publish, self.subscription_count = tap
         else:
             self.publish = handle.publish_raw
             self.subscription_count = handle.get_subscription_count
+
+
+def type_name(cls) -> str:
+    """'pkg/msg/Type' of a generated rclpy message class."""
+    return f'{cls.__module__.split(".")[0]}/msg/{cls.__name__}'
+
+
+def tap_publisher(pub, publish_raw, subscription_count) -> None:
+    """Route an rclpy publisher through ``publish_raw(cdr_bytes)`` (an in-process recorder's
+    or viewer feed's tap, which forwards to DDS itself): its ``publish`` serializes a
+    message once, and its ``tap`` attribute (``publish_raw``, ``subscription_count``) is
+    what :class:`RawPublisher` takes, so nodes that publish only while someone listens
+    count the tap as a listener."""
+    from rclpy.serialization import serialize_message
+
+    def publish(msg) -> None:
+        publish_raw(msg if msg.__class__ is bytes else serialize_message(msg))
+
+    pub.publish = publish
+    pub.tap = (publish_raw, subscription_count)
 
 
 class FastPublishers:
