@@ -156,12 +156,8 @@ def _output(proc) -> str:
     return proc.stdout.read().decode(errors='replace')[-2000:]
 
 
-def test_per_robot_pose_topics_from_another_process(ctx):
-    ctrl = ControllerNode(context=ctx, parameter_overrides=[
-        Parameter('config_file', value=str(SIM)), Parameter('scheme', value='pbsc'),
-        Parameter('switching.turn_time', value=STEP['switching.turn_time']),
-        Parameter('pose_input', value='per_robot'),
-        Parameter('velocity.source', value='differentiate')])
+def _torque_probe(ctx, ctrl):
+    """A node that collects every robot's torques, and an executor spinning it with ctrl."""
     probe = rclpy.create_node('torque_probe', context=ctx)
     got = {r: [] for r in ctrl.robots}
     for r in ctrl.robots:
@@ -171,6 +167,26 @@ def test_per_robot_pose_topics_from_another_process(ctx):
     executor = SingleThreadedExecutor(context=ctx)
     executor.add_node(ctrl)
     executor.add_node(probe)
+    return probe, got, executor
+
+
+def _stop(mocap, executor, probe) -> None:
+    mocap.terminate()
+    try:
+        mocap.wait(timeout=10)
+    except subprocess.TimeoutExpired:
+        mocap.kill()
+    executor.shutdown()
+    probe.destroy_node()
+
+
+def test_per_robot_pose_topics_from_another_process(ctx):
+    ctrl = ControllerNode(context=ctx, parameter_overrides=[
+        Parameter('config_file', value=str(SIM)), Parameter('scheme', value='pbsc'),
+        Parameter('switching.turn_time', value=STEP['switching.turn_time']),
+        Parameter('pose_input', value='per_robot'),
+        Parameter('velocity.source', value='differentiate')])
+    probe, got, executor = _torque_probe(ctx, ctrl)
     wall0 = time.time_ns()
     mocap = subprocess.Popen([sys.executable, '-c', MOCAP], stdin=subprocess.PIPE,
                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
@@ -196,13 +212,7 @@ def test_per_robot_pose_topics_from_another_process(ctx):
             executor.spin_once(timeout_sec=0.05)
     finally:
         mocap.stdin.close()
-        mocap.terminate()
-        try:
-            mocap.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            mocap.kill()
-        executor.shutdown()
-        probe.destroy_node()
+        _stop(mocap, executor, probe)
     try:
         answers = _answers(ctrl, got, wall0, time.time_ns())
     finally:
@@ -264,15 +274,7 @@ def test_vrpn_mocap_topics_from_another_process_drive_the_controller(ctx):
         Parameter('mocap.topic_pattern', value='/vrpn_mocap/{body}/pose'),
         Parameter('mocap.bodies', value=BODIES)])
     assert ctrl.pose_topics == [f'/vrpn_mocap/{b}/pose' for b in BODIES]
-    probe = rclpy.create_node('torque_probe', context=ctx)
-    got = {r: [] for r in ctrl.robots}
-    for r in ctrl.robots:
-        probe.create_subscription(JointState, f'/{r}/wheel_torques',
-                                  lambda m, r=r: got[r].append(wheel_efforts(m)),
-                                  tp.RELIABLE)
-    executor = SingleThreadedExecutor(context=ctx)
-    executor.add_node(ctrl)
-    executor.add_node(probe)
+    probe, got, executor = _torque_probe(ctx, ctrl)
     wall0 = time.time_ns()
     mocap = subprocess.Popen([sys.executable, '-c', VRPN], stdout=subprocess.PIPE,
                              stderr=subprocess.STDOUT)
@@ -285,13 +287,7 @@ def test_vrpn_mocap_topics_from_another_process_drive_the_controller(ctx):
                 f'{_summary(ctrl, got)}\ndiag {ctrl.diagnostics()}'
             executor.spin_once(timeout_sec=0.05)
     finally:
-        mocap.terminate()
-        try:
-            mocap.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            mocap.kill()
-        executor.shutdown()
-        probe.destroy_node()
+        _stop(mocap, executor, probe)
     try:
         answers = _answers(ctrl, got, wall0, time.time_ns())
         tau_l, tau_r = _expected()
