@@ -1,10 +1,11 @@
 """The Foxglove test client (test/foxglove_js/client.js) from Python: tests and benchmarks.
 
-The npm packages pinned by ``test/foxglove_js/package-lock.json`` are installed with
-``npm ci`` into a cache folder outside the checkout,
-``${XDG_CACHE_HOME:-~/.cache}/pbc_formation/npm-<first 16 hex of the lock's sha256>``, once;
-later runs reuse it. :func:`npm_modules` raises :class:`ClientUnavailable` when ``node`` or
-``npm`` is missing or the install fails (the tests fail with that message, never skip).
+The npm packages pinned by ``test/foxglove_js/package-lock.json`` (and, for the bag reader
+test, ``test/interop_js/``) are installed with ``npm ci`` into a cache folder outside the
+checkout, ``${XDG_CACHE_HOME:-~/.cache}/pbc_formation/npm-<first 16 hex of the sha256 of
+package.json and the lock>``, once; later runs reuse it. :func:`npm_modules` raises
+:class:`ClientUnavailable` when ``node`` or ``npm`` is missing or the install fails or times
+out (the tests fail with that message, never skip).
 """
 
 from __future__ import annotations
@@ -32,27 +33,34 @@ def _cache_root() -> Path:
     return Path(base) / 'pbc_formation'
 
 
-def npm_modules() -> Path:
-    """The ``node_modules`` folder of the pinned packages (installed on first use)."""
-    lock = (JS_DIR / 'package-lock.json').read_bytes()
-    target = _cache_root() / f'npm-{hashlib.sha256(lock).hexdigest()[:16]}'
+def npm_modules(js_dir: Path = JS_DIR) -> Path:
+    """The ``node_modules`` folder of ``js_dir``'s pinned packages (installed on first use)."""
+    files = ('package.json', 'package-lock.json')
+    digest = hashlib.sha256(b''.join((js_dir / f).read_bytes() for f in files)).hexdigest()
+    target = _cache_root() / f'npm-{digest[:16]}'
     modules = target / 'node_modules'
     if (target / '.complete').is_file():
         return modules
     for tool in ('node', 'npm'):
         if shutil.which(tool) is None:
-            raise ClientUnavailable(f'{tool} not found on PATH (the Foxglove test client runs '
+            raise ClientUnavailable(f'{tool} not found on PATH (the Foxglove test clients run '
                                     'on node 20 with packages from npm)')
     target.parent.mkdir(parents=True, exist_ok=True)
     work = Path(tempfile.mkdtemp(prefix='npm-install-', dir=target.parent))
     try:
-        for name in ('package.json', 'package-lock.json'):
-            shutil.copy(JS_DIR / name, work / name)
-        proc = subprocess.run(['npm', 'ci', '--no-audit', '--no-fund', '--ignore-scripts'],
-                              cwd=work, capture_output=True, text=True, timeout=NPM_TIMEOUT_S)
+        for name in files:
+            shutil.copy(js_dir / name, work / name)
+        try:
+            proc = subprocess.run(['npm', 'ci', '--no-audit', '--no-fund', '--ignore-scripts',
+                                   '--loglevel=error'], cwd=work, capture_output=True,
+                                  text=True, timeout=NPM_TIMEOUT_S)
+        except subprocess.TimeoutExpired:
+            raise ClientUnavailable(f'npm ci of {js_dir / "package-lock.json"} took over '
+                                    f'{NPM_TIMEOUT_S} s') from None
         if proc.returncode != 0:
-            raise ClientUnavailable(f'npm ci failed ({proc.returncode}): '
-                                    f'{proc.stderr.strip()[-500:]}')
+            last = (proc.stderr.strip().splitlines() or ['no output'])[-1]
+            raise ClientUnavailable(f'npm ci of {js_dir / "package-lock.json"} failed '
+                                    f'(exit {proc.returncode}): {last}')
         (work / '.complete').write_text('npm ci of package-lock.json done\n')
         try:
             work.rename(target)       # atomic; a concurrent install that won is kept

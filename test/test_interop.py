@@ -27,18 +27,17 @@ lock-step run) is read whole, every message deserialized, by
 
 The readers agree on the count of every topic, and each flags a control bag whose one
 JointState carries the 8 extra bytes the templates had (so none of these checks is blind).
-The npm packages are installed by this test with ``npm ci`` from the committed lock file into
-``${XDG_CACHE_HOME:-~/.cache}/pbc_formation/npm-<hash of the lock>`` (reused when present);
-the test fails if node, npm or the registry is unavailable.
+The npm packages are installed by this test with ``npm ci`` from the committed lock file
+(``benchmarks.foxglove_client.npm_modules``) into
+``${XDG_CACHE_HOME:-~/.cache}/pbc_formation/npm-<hash of package.json and the lock>``
+(reused when present); the test fails if node, npm or the registry is unavailable.
 """
 
 import array
 import copy
-import hashlib
 import json
 import math
 import os
-import shutil
 import subprocess
 import sys
 from collections import Counter
@@ -58,6 +57,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, Header, MultiArrayDimension
 from visualization_msgs.msg import MarkerArray
 
+from benchmarks.foxglove_client import ClientUnavailable, npm_modules
 from pbc_formation.bag.writer import BagWriter
 from pbc_formation.nodes.msgs.arrays import CTRL_ENERGY_FIELDS, SIM_ENERGY_FIELDS, ArrayCodec
 from pbc_formation.nodes.msgs.display import MarkersCodec, diagnostics_cdr, formation_markers
@@ -71,7 +71,6 @@ from pbc_formation.nodes.msgs.wheels import (WHEEL_NAMES, FleetWheelCodec, Fleet
 ROOT = Path(__file__).resolve().parents[1]
 JS_DIR = Path(__file__).resolve().parent / 'interop_js'
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
-NPM_TIMEOUT_S = 240        # npm ci from the registry took 22 s here; a first install only
 
 # -- an independent CDR walker (XCDR1, little endian) over rosbags' message definitions -----
 _SIZES = {'bool': 1, 'byte': 1, 'char': 1, 'int8': 1, 'uint8': 1, 'int16': 2, 'uint16': 2,
@@ -473,45 +472,13 @@ def test_mcap_ros2_reads_every_message_with_crcs(bags):
 
 
 # -- Foxglove's TypeScript readers ------------------------------------------------------------
-def _cache_root() -> Path:
-    base = os.environ.get('XDG_CACHE_HOME') or os.path.join(os.path.expanduser('~'), '.cache')
-    return Path(base) / 'pbc_formation'
-
-
 def _node_modules() -> Path:
     """node_modules of ``npm ci`` of the committed lock, installed once per lock (fails the
     test, with the reason in one line, if node or npm or the registry is unavailable)."""
-    npm, node = shutil.which('npm'), shutil.which('node')
-    if not (npm and node):
-        pytest.fail('node and npm are needed for the Foxglove reader test (none on PATH)')
-    files = ('package.json', 'package-lock.json')
-    digest = hashlib.sha256(b''.join((JS_DIR / f).read_bytes() for f in files)).hexdigest()
-    target = _cache_root() / f'npm-{digest[:16]}'
-    if (target / 'node_modules').is_dir():
-        return target / 'node_modules'
-    target.parent.mkdir(parents=True, exist_ok=True)
-    tmp = target.with_name(f'{target.name}.tmp{os.getpid()}')
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir()
-    for f in files:
-        shutil.copy(JS_DIR / f, tmp / f)
     try:
-        proc = subprocess.run([npm, 'ci', '--ignore-scripts', '--no-audit', '--no-fund',
-                               '--loglevel=error'], cwd=tmp, capture_output=True, text=True,
-                              timeout=NPM_TIMEOUT_S)
-    except subprocess.TimeoutExpired:
-        shutil.rmtree(tmp, ignore_errors=True)
-        pytest.fail(f'npm ci of {JS_DIR / "package-lock.json"} took over {NPM_TIMEOUT_S} s')
-    if proc.returncode != 0:
-        shutil.rmtree(tmp, ignore_errors=True)
-        last = (proc.stderr.strip().splitlines() or ['no output'])[-1]
-        pytest.fail(f'npm ci of {JS_DIR / "package-lock.json"} failed '
-                    f'(exit {proc.returncode}): {last}')
-    try:
-        os.rename(tmp, target)          # atomic: a complete install or none
-    except OSError:                     # another run installed it meanwhile
-        shutil.rmtree(tmp, ignore_errors=True)
-    return target / 'node_modules'
+        return npm_modules(JS_DIR)
+    except ClientUnavailable as exc:
+        pytest.fail(str(exc))
 
 
 def test_foxglove_typescript_readers_read_every_message(bags):
