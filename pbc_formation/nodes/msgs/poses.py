@@ -107,8 +107,10 @@ class PoseArrayCodec:
                 checked_pose(a, b, 0.0, 0.0, 0.0, c, d, lim, f'mocap/poses[{i}]')
         if np.any(np.abs(norm - 1.0) > UNIT_NORM):
             qz, qw = qz / norm, qw / norm
-        # numpy's arctan2 is the same libm atan2 as math.atan2 (checked bit for bit)
-        th = np.arctan2(2.0 * (qw * qz + 0.0), 1.0 - 2.0 * (0.0 + qz * qz))
+        # the yaw by libm's atan2, as the reference (math.atan2): numpy's arctan2 has SIMD
+        # forms (AVX-512) that differ from libm by an ulp
+        th = np.array(list(map(math.atan2, (2.0 * (qw * qz + 0.0)).tolist(),
+                               (1.0 - 2.0 * (0.0 + qz * qz)).tolist())))
         return stamp, x, y, th
 
 
