@@ -308,8 +308,8 @@ def test_every_decoder_equals_its_reference(n, robots, frame):
     raw = fleet.encode(tl, tr, stamp)
     names = fleet_wheel_names(robots)
     ref = joint_values(deserialize_message(raw, JointState), 'effort', names, 'fleet')
-    got = fleet.decode_all(raw)
-    assert ref[0] == got[0] and ref[1] == [v for pair in zip(got[1], got[2]) for v in pair]
+    got = [fleet.decode_robot(raw, robot) for robot in robots]
+    assert {g[0] for g in got} == {ref[0]} and ref[1] == [v for g in got for v in g[1:]]
 
 
 def test_layouts_decode_what_they_encode_and_rclpys_longer_buffer():

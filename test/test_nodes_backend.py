@@ -6,14 +6,15 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.serialization import deserialize_message, serialize_message
 
 from pbc_formation.core.config import load_config
 from pbc_formation.core.drive import MotorModel
 from pbc_formation.core.loop import FrameLoop
 from pbc_formation.core.scenario import simulate
-from pbc_formation.nodes.msgs.arrays import (SIM_ENERGY_FIELDS, ArrayCodec, labelled_array_msg,
-                                             labelled_array_values)
-from pbc_formation.nodes.msgs.display import diagnostics_msg, formation_markers
+from pbc_formation.nodes.msgs.arrays import SIM_ENERGY_FIELDS, ArrayCodec, labelled_array_msg
+from pbc_formation.nodes.msgs.display import diagnostics_cdr, formation_markers
 from pbc_formation.nodes.msgs.fields import ClockCodec, clock_msg
 from pbc_formation.nodes.msgs.limits import MessageError
 from pbc_formation.nodes.msgs.odometry import OdometryCodec, odometry_msg, odometry_to_twist
@@ -133,9 +134,10 @@ def test_convert_round_trips():
         wheel_efforts(js)
     arr = labelled_array_msg([1, 2, 3, 4, 5], SIM_ENERGY_FIELDS)
     assert arr.layout.dim[0].label == 'V,kappa_s,phi,dissipated,residual'
-    assert labelled_array_values(arr)['residual'] == 5.0
-    diag = diagnostics_msg('pbc_formation/controller', {'converged': True, 't_conv': None,
-                                                        'robots': ['a', 'b']}, 3)
+    assert ArrayCodec(SIM_ENERGY_FIELDS, 5).decode(serialize_message(arr)).tolist() == \
+        [1, 2, 3, 4, 5]
+    diag = deserialize_message(diagnostics_cdr('pbc_formation/controller', {
+        'converged': True, 't_conv': None, 'robots': ['a', 'b']}, 3), DiagnosticArray)
     kv = {k.key: k.value for k in diag.status[0].values}
     assert kv == {'converged': 'true', 't_conv': '', 'robots': 'a,b'}
     mk = formation_markers([0, 1], [0, 0], [(0, 1)], [0, 1], [1, 1], 3)
@@ -172,7 +174,6 @@ def test_plant_audit_on_floats_equals_the_array_audit(scheme):
 
 
 def test_cdr_codecs_are_rclpys_serialization():
-    from rclpy.serialization import deserialize_message, serialize_message
     from geometry_msgs.msg import PoseArray
     x, y, th = np.array([0.5, -1.0, 2.0]), np.array([1.0, 0.0, -2.0]), np.array([0.3, -3.0, 1.0])
     stamp = 1_700_000_000_123_456_789

@@ -34,6 +34,13 @@ SIM = Path(__file__).resolve().parents[1] / 'config' / 'thesis_sim.yaml'
 ROBOTS = ['wmr1', 'wmr2', 'wmr3']
 
 
+def _decode_all(codec, raw):
+    """(stamp_ns, tau_L (N,), tau_R (N,)) of every robot of ``codec``, by ``decode_robot``."""
+    pairs = [codec.decode_robot(raw, robot) for robot in codec.robots]
+    assert len({p[0] for p in pairs}) == 1
+    return pairs[0][0], np.array([p[1] for p in pairs]), np.array([p[2] for p in pairs])
+
+
 def test_fleet_codec_matches_rclpy_and_reads_foreign_layouts():
     rng = np.random.default_rng(1)
     for n in (3, 40):
@@ -45,7 +52,7 @@ def test_fleet_codec_matches_rclpy_and_reads_foreign_layouts():
         theirs = serialize_message(fleet_wheel_msg(robots, tl, tr, stamp))
         assert len(ours) <= len(theirs)     # the CDR length (test_interop.py)
         for raw in (ours, theirs):
-            s, got_l, got_r = codec.decode_all(raw)
+            s, got_l, got_r = _decode_all(codec, raw)
             assert s == stamp
             assert got_l.tolist() == tl.tolist() and got_r.tolist() == tr.tolist()
         # another controller's robot order: looked up by name
@@ -84,7 +91,7 @@ def test_layout_ignores_stale_bytes_in_padding_and_tail(monkeypatch):
     tl, tr = np.arange(40.0), -np.arange(40.0)
     enc = codec.encode(tl, tr, 7)
     assert enc == clean.encode(tl, tr, 7)
-    assert codec.decode_all(enc)[1].tolist() == tl.tolist()
+    assert _decode_all(codec, enc)[1].tolist() == tl.tolist()
 
 
 class FleetBench:

@@ -28,7 +28,7 @@ from pbc_formation.core.drive import wheel_speeds
 from pbc_formation.nodes.msgs.limits import MessageError
 from pbc_formation.nodes.msgs.odometry import odometry_msg
 from pbc_formation.nodes.msgs.poses import pose_array_msg
-from pbc_formation.nodes.msgs.wheels import FleetWheelStateCodec, fleet_wheel_state_msg
+from pbc_formation.nodes.msgs.wheels import FleetWheelStateCodec, fleet_wheel_msg
 from pbc_formation.nodes import topics as tp
 from pbc_formation.nodes.bringup import run_suite
 
@@ -45,7 +45,7 @@ def test_codec_matches_rclpy_and_the_drive_geometry():
         stamp = 1_234_567_890_123
         ours = codec.encode(v.tolist(), w.tolist(), stamp)
         om_l, om_r = wheel_speeds(v, w, r_w, c)
-        theirs = serialize_message(fleet_wheel_state_msg(robots, om_l, om_r, stamp))
+        theirs = serialize_message(fleet_wheel_msg(robots, om_l, om_r, stamp, 'velocity'))
         assert len(ours) <= len(theirs)     # the CDR length (test_interop.py)
         for raw in (ours, theirs):
             s, got_v, got_w = codec.decode(raw)
@@ -65,17 +65,17 @@ def test_codec_rejects_what_it_cannot_read():
         with pytest.raises(MessageError) as err:
             codec.decode(serialize_message(msg))
         return err.value.reason
-    assert reason(fleet_wheel_state_msg(['a'], [1.0], [1.0], 5)) == 'malformed'
-    assert reason(fleet_wheel_state_msg(['a', 'b', 'a'], [1.0] * 3, [1.0] * 3, 5)) == \
+    assert reason(fleet_wheel_msg(['a'], [1.0], [1.0], 5, 'velocity')) == 'malformed'
+    assert reason(fleet_wheel_msg(['a', 'b', 'a'], [1.0] * 3, [1.0] * 3, 5, 'velocity')) == \
         'malformed'
-    msg = fleet_wheel_state_msg(['a', 'b'], [1.0] * 2, [1.0] * 2, 5)
+    msg = fleet_wheel_msg(['a', 'b'], [1.0] * 2, [1.0] * 2, 5, 'velocity')
     msg.velocity = msg.velocity[:3]
     assert reason(msg) == 'malformed'
-    assert reason(fleet_wheel_state_msg(['a', 'b'], [1.0, float('nan')], [1.0] * 2,
-                                        5)) == 'non_finite'
-    assert reason(fleet_wheel_state_msg(['a', 'b'], [1e6, 0.0], [1e6, 0.0], 5)) == \
+    assert reason(fleet_wheel_msg(['a', 'b'], [1.0, float('nan')], [1.0] * 2,
+                                  5, 'velocity')) == 'non_finite'
+    assert reason(fleet_wheel_msg(['a', 'b'], [1e6, 0.0], [1e6, 0.0], 5, 'velocity')) == \
         'out_of_range'
-    msg = fleet_wheel_state_msg(['a', 'b'], [1.0] * 2, [1.0] * 2, 5)
+    msg = fleet_wheel_msg(['a', 'b'], [1.0] * 2, [1.0] * 2, 5, 'velocity')
     msg.header.stamp.sec = -1
     assert reason(msg) == 'malformed'
 
@@ -125,7 +125,7 @@ def test_controller_on_wheel_states_commands_what_odometry_gives(ctx):
         v, w = [0.2, -0.1, 0.05, 0.3], [0.5, -0.2, 1.0, 0.0]
         stamp = time.time_ns()
         # a bad message first: counted, no step
-        pub_states.publish(fleet_wheel_state_msg(robots[:3], [0.0] * 3, [0.0] * 3, stamp))
+        pub_states.publish(fleet_wheel_msg(robots[:3], [0.0] * 3, [0.0] * 3, stamp, 'velocity'))
         for k in range(3):
             s = stamp + k * 4_166_667
             for ns in got:
@@ -133,7 +133,7 @@ def test_controller_on_wheel_states_commands_what_odometry_gives(ctx):
             for i, r in enumerate(robots):
                 pub_odom[i].publish(odometry_msg(r, x[i], y[i], th[i], v[i], w[i], s))
             om_l, om_r = wheel_speeds(np.array(v), np.array(w), fl.wheel_radius, fl.half_track)
-            pub_states.publish(fleet_wheel_state_msg(robots, om_l, om_r, s))
+            pub_states.publish(fleet_wheel_msg(robots, om_l, om_r, s, 'velocity'))
         _spin_until(ex, lambda: len(got['o']) == 3 and len(got['f']) == 3)
         assert fleet.rejected_by['malformed'] == 1
         assert odom.backend.steps == fleet.backend.steps == 3

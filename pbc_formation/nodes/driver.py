@@ -43,7 +43,7 @@ from pbc_formation.core.drive import MotorModel
 from pbc_formation.core.errors import ConfigError
 from pbc_formation.core.params import as_robot_array
 from pbc_formation.core.velocity_base import NominalIntegrator, limits_from_config
-from pbc_formation.nodes.msgs.display import diagnostics_msg
+from pbc_formation.nodes.msgs.display import diagnostics_cdr
 from pbc_formation.nodes.msgs.odometry import twist_stamped_msg
 from pbc_formation.nodes.msgs.wheels import FleetWheelCodec, WheelCodec
 from pbc_formation.nodes import topics as tp
@@ -53,8 +53,6 @@ from pbc_formation.nodes.parameters import (CheckedParameters, check_changes,
 from pbc_formation.nodes.schema import DRIVER_PARAMETERS, FILE_PARAMETERS
 
 __all__ = ['DriverNode', 'DRIVER_PARAMETERS', 'main']
-
-CMD_VEL = 'cmd_vel'
 
 
 class DriverNode(CheckedParameters, InputRejections, Node):
@@ -87,13 +85,13 @@ class DriverNode(CheckedParameters, InputRejections, Node):
         self.published = 0
         self.pub_cmd = self.create_publisher(JointState, tp.WHEEL_CMD, tp.RELIABLE, **tp.QUIET_PUB)
         self.pub_vel = None if self.integrator is None else self.create_publisher(
-            TwistStamped, CMD_VEL, tp.RELIABLE)
+            TwistStamped, tp.CMD_VEL, tp.RELIABLE)
         self._fast = tp.FastPublishers(self)     # the per-frame publish path
         self._subscribe_torques()
-        self.estop_name = tp.estop_topic(self.get_namespace())
+        self.estop_name = tp.suite_topic(self.get_namespace(), tp.ESTOP)
         # rejections are reported on the suite's formation/diagnostics (status
         # pbc_formation/driver/<robot>), at most once a second, checked every period
-        self.diag_name = self.estop_name[:-len(tp.ESTOP)] + tp.DIAGNOSTICS
+        self.diag_name = tp.suite_topic(self.get_namespace(), tp.DIAGNOSTICS)
         self.pub_diag = self.create_publisher(DiagnosticArray, self.diag_name, tp.RELIABLE,
                                               **tp.QUIET_PUB)
         self.sub_estop = self.create_subscription(Bool, self.estop_name, self._on_estop,
@@ -117,7 +115,7 @@ class DriverNode(CheckedParameters, InputRejections, Node):
         now = self._now_ns()
         level = 2 if self.estopped else (1 if self.zeroed else 0)
         text = 'e-stop' if self.estopped else ('watchdog: zero torque' if self.zeroed else 'ok')
-        self.pub_status.publish(diagnostics_msg(
+        self.pub_status.publish(diagnostics_cdr(
             f'pbc_formation/driver/{self.robot}',
             {'estopped': self.estopped, 'zeroed': self.zeroed, 'rejected': self.rejected,
              'saturated': self.saturated, 'pid': os.getpid()}, now, level, text, self.robot))

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import time
 
-from pbc_formation.nodes.msgs.display import diagnostics_msg
+from pbc_formation.nodes.msgs.display import diagnostics_cdr
 from pbc_formation.nodes.msgs.limits import REJECT_REASONS
 
 __all__ = ['InputRejections']
@@ -54,6 +54,6 @@ class InputRejections:
             return
         self._diag_wall = now
         self._diag_pending = False
-        self.pub_diag.publish(diagnostics_msg(
+        self.pub_diag.publish(diagnostics_cdr(
             self.rejection_status, self.diagnostics(), self._rejection_stamp(), 1,
             f'{self.rejected} input messages rejected'))

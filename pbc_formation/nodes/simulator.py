@@ -43,7 +43,7 @@ from rclpy.node import Node
 from rclpy.task import Future
 
 from diagnostic_msgs.msg import DiagnosticArray
-from geometry_msgs.msg import PoseArray, PoseStamped
+from geometry_msgs.msg import PoseArray, PoseStamped, TwistStamped
 from nav_msgs.msg import Odometry
 from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import JointState
@@ -68,7 +68,6 @@ from pbc_formation.nodes.schema import (FILE_PARAMETERS, SIMULATOR_LIVE, SIMULAT
 
 __all__ = ['SimulatorNode', 'SIMULATOR_PARAMETERS', 'main']
 
-CMD_VEL = 'cmd_vel'   # velocity base input, geometry_msgs/TwistStamped (issue 7)
 START_SETTLE_S = 0.5   # wall time between "all endpoints matched" and frame 0 (auto start)
 READERS_PERIOD_S = 0.1  # real time: how often the readers of the listener outputs are counted
 
@@ -154,15 +153,14 @@ class SimulatorNode(CheckedParameters, InputRejections, Node):
         self.sub_theta = self.create_subscription(Float64MultiArray, tp.THETA_HAT,
                                                   self._on_theta_hat, tp.RELIABLE,
                                                   raw=True, **tp.QUIET_SUB)
+        # the commands: wheel torques, or a velocity base's twist (v, w) from <robot>/cmd_vel
+        # (TwistStamped, read as a message), held in cmd_l / cmd_r (frame_l / frame_r)
         self.velocity_base = self.cfg.actuator.output == 'velocity'
-        if self.velocity_base:
-            self._subscribe_cmd_vel()
-        else:
-            self.sub_cmd = [self.create_subscription(
-                JointState, tp.robot_topic(r, tp.WHEEL_CMD),
-                lambda msg, i=i: self._on_wheel_cmd(i, msg), tp.RELIABLE, raw=True,
-                **tp.QUIET_SUB)
-                for i, r in enumerate(self.robots)]
+        kind, topic, on_cmd = (TwistStamped, tp.CMD_VEL, self._on_cmd_vel) if \
+            self.velocity_base else (JointState, tp.WHEEL_CMD, self._on_wheel_cmd)
+        self.sub_cmd = [self.create_subscription(
+            kind, tp.robot_topic(r, topic), lambda msg, i=i: on_cmd(i, msg), tp.RELIABLE,
+            raw=not self.velocity_base, **tp.QUIET_SUB) for i, r in enumerate(self.robots)]
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)
         if self.lockstep:
             self.timer = self.create_timer(0.01, self._watch, clock=self._steady)
@@ -256,15 +254,6 @@ class SimulatorNode(CheckedParameters, InputRejections, Node):
             self.frame_r[i] = b
             self.got[i] = True
             self._maybe_advance()
-
-    def _subscribe_cmd_vel(self):
-        """Velocity base: ``<robot>/cmd_vel`` (TwistStamped) instead of ``wheel_cmd``; the
-        held (v, w) is kept in ``cmd_l`` / ``cmd_r`` (``frame_l`` / ``frame_r``)."""
-        from geometry_msgs.msg import TwistStamped
-        self.sub_cmd = [self.create_subscription(
-            TwistStamped, tp.robot_topic(r, CMD_VEL),
-            lambda msg, i=i: self._on_cmd_vel(i, msg), tp.RELIABLE, **tp.QUIET_SUB)
-            for i, r in enumerate(self.robots)]
 
     def _on_cmd_vel(self, i: int, msg):
         try:

@@ -20,7 +20,7 @@ __all__ = ['POSE', 'POSE_ARRAY', 'ODOM', 'CLOCK', 'SIM_ENERGY', 'WHEEL_CMD', 'WH
            'FLEET_TORQUES', 'WHEEL_STATES', 'PER_ROBOT_TORQUES_MAX', 'torque_mode',
            'suite_topic', 'ENERGY',
            'THETA_HAT', 'DIAGNOSTICS', 'MARKERS', 'ESTOP', 'RELIABLE', 'SENSOR', 'LATCHED',
-           'robot_topic', 'estop_topic', 'QUIET_PUB', 'QUIET_SUB', 'RawPublisher',
+           'robot_topic', 'CMD_VEL', 'QUIET_PUB', 'QUIET_SUB', 'RawPublisher',
            'FastPublishers', 'DRIVER_STATUS', 'HEARTBEAT', 'HEARTBEAT_PERIOD_S',
            'COMMAND_TOPICS', 'is_command_topic', 'VIEWER_NODES', 'type_name', 'tap_publisher']
 
@@ -31,6 +31,7 @@ CLOCK = '/clock'
 SIM_ENERGY = 'sim/energy'
 WHEEL_CMD = 'wheel_cmd'
 WHEEL_TORQUES = 'wheel_torques'
+CMD_VEL = 'cmd_vel'     # a velocity base's input, geometry_msgs/TwistStamped (issue 7)
 FLEET_TORQUES = 'formation/wheel_torques'
 WHEEL_STATES = 'formation/wheel_states'
 ENERGY = 'formation/energy'
@@ -155,18 +156,10 @@ def robot_topic(robot: str, topic: str) -> str:
 
 def suite_topic(node_namespace: str, topic: str) -> str:
     """Absolute name of the suite topic ``topic`` for a node in ``<suite ns>/<robot>``: the
-    relative name resolved in the suite namespace (the parent of the node's namespace)."""
+    relative name resolved in the suite namespace (the parent of the node's namespace): one
+    e-stop topic (``<suite ns>/formation/estop``) reaches every robot of the suite."""
     parent = node_namespace.rstrip('/').rsplit('/', 1)[0]
     return f'{parent}/{topic}' if parent else f'/{topic}'
-
-
-def estop_topic(node_namespace: str) -> str:
-    """Absolute e-stop name for a driver in ``<suite ns>/<robot>``: ``<suite ns>/formation/estop``.
-
-    The relative name ``formation/estop`` resolved in the suite namespace (the parent of the
-    driver's namespace), so one e-stop topic reaches every robot of the suite.
-    """
-    return suite_topic(node_namespace, ESTOP)
 
 
 # ``auto``: per-robot torque topics up to this many robots, the fleet topic above: per-robot

@@ -1,6 +1,6 @@
 """Labelled vectors: ``std_msgs/Float64MultiArray`` with one layout dimension labelled with
 the comma-joined field names (``sim/energy``, ``formation/energy``,
-``formation/theta_hat``); builder, reader, codec."""
+``formation/theta_hat``); builder and codec."""
 
 from __future__ import annotations
 
@@ -13,8 +13,7 @@ from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 from pbc_formation.nodes.msgs.cdr import CdrLayout
 from pbc_formation.nodes.msgs.limits import MessageError
 
-__all__ = ['SIM_ENERGY_FIELDS', 'CTRL_ENERGY_FIELDS', 'labelled_array_msg',
-           'labelled_array_values', 'ArrayCodec']
+__all__ = ['SIM_ENERGY_FIELDS', 'CTRL_ENERGY_FIELDS', 'labelled_array_msg', 'ArrayCodec']
 
 SIM_ENERGY_FIELDS = ('V', 'kappa_s', 'phi', 'dissipated', 'residual')
 CTRL_ENERGY_FIELDS = ('V', 'kappa_s', 'phi', 'dissipated')
@@ -28,17 +27,6 @@ def labelled_array_msg(values, labels: Sequence[str] | str) -> Float64MultiArray
     msg = Float64MultiArray(data=data)
     msg.layout.dim = [MultiArrayDimension(label=label, size=len(data), stride=len(data))]
     return msg
-
-
-def labelled_array_values(msg: Float64MultiArray) -> dict:
-    """{label: value} of a message built by :func:`labelled_array_msg`."""
-    if len(msg.layout.dim) != 1:
-        raise MessageError(f'labelled array: {len(msg.layout.dim)} layout dimensions, expected 1')
-    labels = msg.layout.dim[0].label.split(',')
-    data = list(msg.data)
-    if len(labels) != len(data):
-        raise MessageError(f'labelled array: {len(labels)} labels but {len(data)} values')
-    return dict(zip(labels, data))
 
 
 class ArrayCodec:

@@ -1,14 +1,14 @@
 """Messages for people and their tools, published at a low rate:
-``diagnostic_msgs/DiagnosticArray`` and the formation's RViz ``MarkerArray``; builders (rclpy
-messages) and their CDR bytes (:func:`diagnostics_cdr`, :class:`MarkersCodec`: the controller
-publishes these, ~10x cheaper than building and serializing the messages)."""
+``diagnostic_msgs/DiagnosticArray`` as CDR bytes (:func:`diagnostics_cdr`, every node's
+diagnostics and the drivers' heartbeat) and the formation's RViz ``MarkerArray`` (its builder
+and :class:`MarkersCodec`, the bytes the controller publishes): ~10x cheaper than building and
+serializing the messages."""
 
 from __future__ import annotations
 
 import struct
 
 import numpy as np
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import Point
 from std_msgs.msg import ColorRGBA
 from visualization_msgs.msg import Marker, MarkerArray
@@ -17,18 +17,7 @@ from pbc_formation.nodes.msgs.cdr import CdrLayout
 from pbc_formation.nodes.msgs.fields import set_stamp, split_ns
 from pbc_formation.nodes.msgs.limits import WORLD_FRAME
 
-__all__ = ['diagnostics_msg', 'diagnostics_cdr', 'formation_markers', 'MarkersCodec']
-
-
-def diagnostics_msg(name: str, values: dict, stamp_ns: int, level: int = 0,
-                    message: str = '', hardware_id: str = '') -> DiagnosticArray:
-    """``diagnostic_msgs/DiagnosticArray`` with one status carrying ``values`` as strings."""
-    status = DiagnosticStatus(level=bytes([level]), name=name, message=message,
-                              hardware_id=hardware_id)
-    status.values = [KeyValue(key=str(k), value=_text(v)) for k, v in values.items()]
-    msg = DiagnosticArray(status=[status])
-    set_stamp(msg.header, stamp_ns)
-    return msg
+__all__ = ['diagnostics_cdr', 'formation_markers', 'MarkersCodec']
 
 
 _U32 = struct.Struct('<I')
@@ -46,8 +35,9 @@ def _cdr_string(parts: list, pos: int, text: str) -> int:
 
 def diagnostics_cdr(name: str, values: dict, stamp_ns: int, level: int = 0,
                     message: str = '', hardware_id: str = '') -> bytes:
-    """:func:`diagnostics_msg` as CDR bytes (little endian, zero padding, the CDR length):
-    what rclpy serializes, without building the message."""
+    """``diagnostic_msgs/DiagnosticArray`` with one status carrying ``values`` as strings, as
+    CDR bytes (little endian, zero padding, the CDR length): what rclpy serializes, without
+    building the message."""
     parts = [b'\0\1\0\0', _STAMP.pack(*split_ns(int(stamp_ns)))]
     pos = _cdr_string(parts, 8, '')                 # header.frame_id
     pad = -pos % 4

@@ -18,8 +18,7 @@ from pbc_formation.nodes.msgs.limits import (InputLimits, MessageError, checked_
                                              checked_stamp, checked_twist)
 
 __all__ = ['WHEEL_NAMES', 'wheel_msg', 'wheel_efforts', 'joint_values', 'WheelCodec',
-           'fleet_wheel_names', 'fleet_wheel_msg', 'FleetWheelCodec', 'fleet_wheel_state_msg',
-           'FleetWheelStateCodec']
+           'fleet_wheel_names', 'fleet_wheel_msg', 'FleetWheelCodec', 'FleetWheelStateCodec']
 
 WHEEL_NAMES = ('left_wheel', 'right_wheel')
 
@@ -93,29 +92,19 @@ def fleet_wheel_names(robots: Sequence[str]) -> list:
     return [f'{r}/{side}' for r in robots for side in ('left', 'right')]
 
 
-def _fleet_joint_state(robots, left, right, stamp_ns: int, field: str) -> JointState:
-    msg = JointState()
-    msg.name = fleet_wheel_names(robots)
+def fleet_wheel_msg(robots: Sequence[str], left, right, stamp_ns: int,
+                    field: str = 'effort') -> JointState:
+    """``sensor_msgs/JointState`` of the whole fleet, stamp = the pose frame's, names from
+    :func:`fleet_wheel_names`, ``field`` [left1, right1, left2, ...], the other two empty:
+    ``effort`` the wheel torques [N m] (``formation/wheel_torques``), ``velocity`` the wheel
+    speeds [rad/s] like a robot's ``joint_states`` (``formation/wheel_states``)."""
+    msg = JointState(name=fleet_wheel_names(robots))
     set_stamp(msg.header, stamp_ns)
     vals = np.empty(2 * len(robots))
     vals[0::2] = np.asarray(left, float)
     vals[1::2] = np.asarray(right, float)
     setattr(msg, field, array.array('d', vals.tolist()))
     return msg
-
-
-def fleet_wheel_msg(robots: Sequence[str], tau_l, tau_r, stamp_ns: int) -> JointState:
-    """``sensor_msgs/JointState`` of the whole fleet: effort [tau_L1, tau_R1, tau_L2, ...]
-    [N m], names from :func:`fleet_wheel_names`, stamp = the pose frame's."""
-    return _fleet_joint_state(robots, tau_l, tau_r, stamp_ns, 'effort')
-
-
-def fleet_wheel_state_msg(robots: Sequence[str], omega_l, omega_r,
-                          stamp_ns: int) -> JointState:
-    """``sensor_msgs/JointState`` of the whole fleet's wheel speeds, like a robot's
-    ``joint_states``: names from :func:`fleet_wheel_names`, velocity [omega_L1, omega_R1,
-    omega_L2, ...] [rad/s], position and effort empty, stamp = the pose frame's."""
-    return _fleet_joint_state(robots, omega_l, omega_r, stamp_ns, 'velocity')
 
 
 class FleetWheelCodec:
@@ -177,17 +166,9 @@ class FleetWheelCodec:
         checked_pair(tau_l, tau_r, what, robot)
         return stamp, tau_l, tau_r
 
-    def decode_all(self, raw: bytes):
-        """(stamp_ns, tau_L (N,), tau_R (N,)) in this codec's robot order (tests, tools)."""
-        out_l, out_r = np.empty(self.n), np.empty(self.n)
-        stamp = None
-        for i, robot in enumerate(self.robots):
-            stamp, out_l[i], out_r[i] = self.decode_robot(raw, robot)
-        return stamp, out_l, out_r
-
 
 class FleetWheelStateCodec:
-    """``formation/wheel_states`` (:func:`fleet_wheel_state_msg`) as CDR bytes, converted with
+    """``formation/wheel_states`` (:func:`fleet_wheel_msg`, velocity) as CDR bytes, converted with
     the drive geometry (wheel radius r_w, half track c, (N,) each; docs/theory.md):
 
         omega_L = (v - c w) / r_w,  omega_R = (v + c w) / r_w     (:meth:`encode`)
@@ -205,8 +186,9 @@ class FleetWheelStateCodec:
         self.robots = list(robots)
         n = self.n = len(self.robots)
         self.limits = limits
-        self.layout = CdrLayout(fleet_wheel_state_msg(self.robots, np.zeros(n), np.zeros(n), 0),
-                                STAMP + [('d', ('velocity', k)) for k in range(2 * n)])
+        self.layout = CdrLayout(
+            fleet_wheel_msg(self.robots, np.zeros(n), np.zeros(n), 0, 'velocity'),
+            STAMP + [('d', ('velocity', k)) for k in range(2 * n)])
         self._geometry = list(zip(*(np.broadcast_to(np.asarray(v, float), (n,)).tolist()
                                     for v in (wheel_radius, half_track))))
         self._names = fleet_wheel_names(self.robots)     # read by name: in config order
