@@ -17,7 +17,7 @@ from pbc_formation.nodes.msgs.arrays import SIM_ENERGY_FIELDS, ArrayCodec, label
 from pbc_formation.nodes.msgs.display import diagnostics_cdr, formation_markers
 from pbc_formation.nodes.msgs.fields import ClockCodec, clock_msg
 from pbc_formation.nodes.msgs.limits import MessageError
-from pbc_formation.nodes.msgs.odometry import OdometryCodec, odometry_msg, odometry_to_twist
+from pbc_formation.nodes.msgs.odometry import OdometryCodec, odometry_msg
 from pbc_formation.nodes.msgs.poses import (PoseArrayCodec, PoseStampedCodec, pose_array_msg,
                                             pose_array_to_arrays, pose_stamped_msg)
 from pbc_formation.nodes.msgs.wheels import WheelCodec, wheel_efforts, wheel_msg
@@ -123,7 +123,7 @@ def test_convert_round_trips():
         pose_array_to_arrays(msg, 3)
     odom = odometry_msg('wmr1', 1.0, 2.0, 0.3, 0.4, -0.5, 7)
     assert odom.child_frame_id == 'wmr1/base_link'
-    assert odometry_to_twist(odom) == (7, 0.4, -0.5)
+    assert OdometryCodec('wmr1').decode_twist(serialize_message(odom)) == (7, 0.4, -0.5)
     js = wheel_msg(1.5, -2.5, 9)
     assert list(js.name) == ['left_wheel', 'right_wheel']
     assert wheel_efforts(js) == (9, 1.5, -2.5)

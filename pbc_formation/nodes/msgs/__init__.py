@@ -8,13 +8,13 @@ by joint name; labelled vectors are ``std_msgs/Float64MultiArray`` whose one dim
 labelled with the comma-joined field names (``'V,kappa_s,phi,dissipated'``).
 
 One API per message: a per-frame topic has a codec (``encode`` -> CDR bytes, ``decode`` of
-bytes -> stamp and values, validated) beside its reference functions on rclpy messages
-(``*_msg`` builds, the reader validates). The codec is the fast path: its bytes are rclpy's
-serialization (test/test_interop.py), and a message not of its exact layout is deserialized
-and read by the reference. Readers raise :class:`~.limits.MessageError` for a message that
-cannot be used; the nodes count those as rejected inputs. Files: :mod:`.limits` (errors,
-``input.*`` limits, checked values), :mod:`.fields` (stamps, planar poses, Clock),
-:mod:`.cdr` (the fixed CDR layout), per message :mod:`.poses`, :mod:`.odometry`,
-:mod:`.wheels`, :mod:`.arrays`, and :mod:`.display` (diagnostics and markers: builders, and
-the CDR bytes the controller publishes).
+bytes -> stamp and values, validated) beside its rclpy-message builder (``*_msg``, the
+codec's template). The codec is the fast path: its bytes are rclpy's serialization
+(test/test_interop.py), and a message not of its exact layout is deserialized and read from
+the message (joint names looked up by name). Decoders raise :class:`~.limits.MessageError`
+for a message that cannot be used; the nodes count those as rejected inputs. Files:
+:mod:`.limits` (errors, ``input.*`` limits, checked values), :mod:`.fields` (stamps, planar
+poses, Clock), :mod:`.cdr` (the fixed CDR layout), per message :mod:`.poses`,
+:mod:`.odometry`, :mod:`.wheels`, :mod:`.arrays`, and :mod:`.display` (diagnostics as CDR
+bytes, markers: builder and codec).
 """

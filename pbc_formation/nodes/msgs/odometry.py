@@ -1,5 +1,5 @@
 """Body velocities: ``nav_msgs/Odometry`` (``<robot>/odom``, true pose and twist; builder,
-reader, codec) and ``geometry_msgs/TwistStamped`` (``<robot>/cmd_vel`` of a velocity-
+codec) and ``geometry_msgs/TwistStamped`` (``<robot>/cmd_vel`` of a velocity-
 commanded base, issue 7)."""
 
 from __future__ import annotations
@@ -14,8 +14,7 @@ from pbc_formation.nodes.msgs.fields import set_pose, set_stamp, split_ns
 from pbc_formation.nodes.msgs.limits import (WORLD_FRAME, InputLimits, MessageError,
                                              checked_finite, checked_stamp, checked_twist)
 
-__all__ = ['odometry_msg', 'odometry_to_twist', 'OdometryCodec', 'twist_stamped_msg',
-           'twist_stamped_to_vw']
+__all__ = ['odometry_msg', 'OdometryCodec', 'twist_stamped_msg', 'twist_stamped_to_vw']
 
 
 def odometry_msg(robot: str, x: float, y: float, th: float, v: float, w: float,
@@ -28,14 +27,6 @@ def odometry_msg(robot: str, x: float, y: float, th: float, v: float, w: float,
     msg.twist.twist.linear.x = float(v)
     msg.twist.twist.angular.z = float(w)
     return msg
-
-
-def odometry_to_twist(msg: Odometry, limits: InputLimits | None = None):
-    """(stamp_ns, v [m/s], w [rad/s]); raises MessageError for NaN or Inf or a twist beyond
-    ``limits`` (:class:`InputLimits`)."""
-    st = msg.header.stamp
-    return checked_stamp(st.sec, st.nanosec, 'odom'), *checked_twist(
-        msg.twist.twist.linear.x, msg.twist.twist.angular.z, limits)
 
 
 class OdometryCodec:
@@ -55,12 +46,16 @@ class OdometryCodec:
                                   v, w)
 
     def decode_twist(self, raw: bytes):
-        """(stamp_ns, v, w) like :func:`odometry_to_twist`."""
+        """(stamp_ns, v [m/s], w [rad/s]); MessageError for an invalid stamp, NaN or Inf or
+        a twist beyond the limits (:class:`InputLimits`)."""
         vals = self.layout.decode(raw)
-        if vals is None:
-            return odometry_to_twist(self.layout.deserialize(raw), self.limits)
-        stamp = checked_stamp(vals[0], vals[1], 'odom')
-        return stamp, *checked_twist(vals[6], vals[7], self.limits)
+        if vals is None:        # another layout (frame ids, covariances): the message's
+            msg = self.layout.deserialize(raw)
+            st, tw = msg.header.stamp, msg.twist.twist
+            sec, nsec, v, w = st.sec, st.nanosec, tw.linear.x, tw.angular.z
+        else:
+            sec, nsec, _, _, _, _, v, w = vals
+        return checked_stamp(sec, nsec, 'odom'), *checked_twist(v, w, self.limits)
 
 
 def twist_stamped_msg(v: float, w: float, stamp_ns: int, frame_id: str = '') -> TwistStamped:

@@ -16,7 +16,7 @@ from pbc_formation.nodes.msgs.limits import (DEFAULT_LIMITS, UNIT_NORM, WORLD_FR
                                              checked_pose, checked_stamp)
 
 __all__ = ['pose_array_msg', 'pose_array_to_arrays', 'PoseArrayCodec', 'pose_stamped_msg',
-           'pose_stamped_to_pose', 'PoseStampedCodec']
+           'PoseStampedCodec']
 
 _YAW_LOOP_MAX = 16     # robots up to which plain floats beat numpy (its per-call overhead)
 
@@ -122,15 +122,6 @@ def pose_stamped_msg(x: float, y: float, th: float, stamp_ns: int,
     return msg
 
 
-def pose_stamped_to_pose(msg: PoseStamped, limits: InputLimits | None = None):
-    """(stamp_ns, x, y, th); raises MessageError for NaN or Inf or a pose that violates
-    ``limits`` (:class:`InputLimits`; the frame id is checked by the codec)."""
-    q, o = msg.pose.position, msg.pose.orientation
-    th = checked_pose(q.x, q.y, q.z, o.x, o.y, o.z, o.w, limits or DEFAULT_LIMITS, 'pose')
-    st = msg.header.stamp
-    return checked_stamp(st.sec, st.nanosec, 'pose'), float(q.x), float(q.y), th
-
-
 class PoseStampedCodec:
     """``<robot>/pose`` (:func:`pose_stamped_msg`) as CDR bytes."""
 
@@ -144,12 +135,15 @@ class PoseStampedCodec:
         return self.layout.encode(*split_ns(stamp_ns), x, y, math.sin(half), math.cos(half))
 
     def decode(self, raw: bytes):
-        """(stamp_ns, x, y, th) like :func:`pose_stamped_to_pose`."""
+        """(stamp_ns, x, y, th); MessageError for another frame id, NaN or Inf, or a pose
+        that violates the limits."""
         vals = self.layout.decode(raw)
         if vals is None:
             msg = self.layout.deserialize(raw)
             check_frame(msg.header.frame_id, self.limits, 'pose')
-            return pose_stamped_to_pose(msg, self.limits)
+            q, o, st = msg.pose.position, msg.pose.orientation, msg.header.stamp
+            th = checked_pose(q.x, q.y, q.z, o.x, o.y, o.z, o.w, self.limits, 'pose')
+            return checked_stamp(st.sec, st.nanosec, 'pose'), float(q.x), float(q.y), th
         sec, nsec, x, y, qz, qw = vals
         th = checked_pose(x, y, 0.0, 0.0, 0.0, qz, qw, self.limits, 'pose')
         return checked_stamp(sec, nsec, 'pose'), x, y, th
