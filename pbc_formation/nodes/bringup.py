@@ -111,7 +111,7 @@ class Suite:
         torques = all(p.get_subscription_count() > 0 for p in ctrl.pub_torque) and (
             ctrl.pub_fleet is None or ctrl.pub_fleet.get_subscription_count() >=
             sum(d.fleet_input for d in self.drivers))
-        cmds = all(_driver_output(d).get_subscription_count() > 0 for d in self.drivers)
+        cmds = all((d.pub_vel or d.pub_cmd).get_subscription_count() > 0 for d in self.drivers)
         theta = ctrl.pub_theta.get_subscription_count() > 0
         return poses and odom and torques and cmds and theta
 
@@ -190,7 +190,8 @@ class Suite:
         ctrl = self.controller
         wanted = {ctrl.resolve_topic_name(t) for t in (tp.POSE_ARRAY, tp.THETA_HAT, tp.ENERGY)}
         wanted.add(self.simulator.resolve_topic_name(tp.SIM_ENERGY))
-        wanted.update(_driver_output(d).topic_name for d in self.drivers)
+        # a driver commands its base on cmd_vel in velocity mode (issue 7), else wheel_cmd
+        wanted.update((d.pub_vel or d.pub_cmd).topic_name for d in self.drivers)
 
         def subscribed():
             return wanted <= set(self.recorder.recorded_topics)
@@ -237,12 +238,6 @@ class Suite:
             self.executor.remove_node(node)
             node.destroy_node()
         self.executor.shutdown()
-
-
-def _driver_output(driver):
-    """The publisher a driver commands its base with: ``cmd_vel`` in velocity mode (issue
-    7), else ``wheel_cmd``."""
-    return driver.pub_vel if getattr(driver, 'pub_vel', None) is not None else driver.pub_cmd
 
 
 def make_executor(kind: str, context):

@@ -325,10 +325,6 @@ class ControllerNode(CheckedParameters, InputRejections, Node):
         result, new, cfg = check_changes(self.values, params)
         if not result.successful:
             return result
-        for key in ('pose_input', 'mocap.topic_pattern', 'mocap.bodies'):
-            if new.get(key) != self.values.get(key):
-                return type(result)(successful=False,
-                                    reason=f'{key}: applies at start only (restart the node)')
         old, settings = self.cfg.sensor, NodeSettings.from_values(new)
         input_changed = any(new.get(k) != self.values.get(k) for k in INPUT_PARAMETERS)
         resync = cfg.sensor.velocity_source != old.velocity_source or \
@@ -392,16 +388,17 @@ class ControllerNode(CheckedParameters, InputRejections, Node):
         self._process(self.mocap.add_pose(self.assembler, i, stamp, x, y, th))
 
     def _on_odom(self, i, msg):
-        if not self.assembler.need_twist:
-            self._keep_latest_odom(i, msg)
-            return
         try:
             stamp, v, w = self._c_odom[i].decode_twist(msg)
-            self._check_stamp(stamp, f'{self.robots[i]}/odom')
+            if self.assembler.need_twist:
+                self._check_stamp(stamp, f'{self.robots[i]}/odom')
         except Exception as exc:  # noqa: BLE001
             self._reject(f'{self.robots[i]}/odom', exc)
             return
-        self._process(self.assembler.add_twist(i, stamp, v, w))
+        if self.assembler.need_twist:
+            self._process(self.assembler.add_twist(i, stamp, v, w))
+        elif self.cfg.sensor.velocity_source == 'plant':     # velocity.odom_sync latest
+            self._keep_latest(i, stamp, v, w)
 
     def _on_wheel_states(self, msg):
         """``formation/wheel_states``: every robot's (v, w) from its wheel speeds."""
@@ -412,26 +409,15 @@ class ControllerNode(CheckedParameters, InputRejections, Node):
         except Exception as exc:  # noqa: BLE001
             self._reject(tp.WHEEL_STATES, exc)
             return
-        if not self.assembler.need_twist:      # velocity.odom_sync latest
-            if self.cfg.sensor.velocity_source == 'plant':
-                for i in range(len(self.robots)):
-                    self._keep_latest(i, stamp, v[i], w[i])
-            return
-        self._process(self.assembler.add_twists(stamp, v, w))
+        if self.assembler.need_twist:
+            self._process(self.assembler.add_twists(stamp, v, w))
+        elif self.cfg.sensor.velocity_source == 'plant':     # velocity.odom_sync latest
+            for i in range(len(self.robots)):
+                self._keep_latest(i, stamp, v[i], w[i])
 
     # -- control step -----------------------------------------------------------------------
-    def _keep_latest_odom(self, i, msg):
-        """``velocity.odom_sync: latest``: keep each robot's newest (stamp, v, w)."""
-        if self.cfg.sensor.velocity_source != 'plant':
-            return
-        try:
-            stamp, v, w = self._c_odom[i].decode_twist(msg)
-        except (MessageError, ValueError) as exc:
-            self._reject(f'{self.robots[i]}/odom', exc)
-            return
-        self._keep_latest(i, stamp, v, w)
-
     def _keep_latest(self, i, stamp, v, w):
+        """``velocity.odom_sync: latest``: keep each robot's newest (stamp, v, w)."""
         latest = self.latest_odom
         if i not in latest or stamp >= latest[i][0]:
             latest[i] = (stamp, v, w)

@@ -87,6 +87,7 @@ class DriverNode(CheckedParameters, InputRejections, Node):
         self.pub_vel = None if self.integrator is None else self.create_publisher(
             TwistStamped, tp.CMD_VEL, tp.RELIABLE)
         self._fast = tp.FastPublishers(self)     # the per-frame publish path
+        self._codec = WheelCodec()     # CDR bytes in and out (nodes.msgs' fast path)
         self._subscribe_torques()
         self.estop_name = tp.suite_topic(self.get_namespace(), tp.ESTOP)
         # rejections are reported on the suite's formation/diagnostics (status
@@ -97,7 +98,6 @@ class DriverNode(CheckedParameters, InputRejections, Node):
         self.sub_estop = self.create_subscription(Bool, self.estop_name, self._on_estop,
                                                   tp.LATCHED)
         self.period = 1.0 / self.values['control_rate']     # read-only: fixed at start
-        self._codec = WheelCodec()     # CDR bytes in and out (nodes.msgs' fast path)
         # checked every control period; the age test below does not rely on timer.reset()
         # (whose semantics differ between executors). With an external clock the owner
         # calls tick() once per period instead.
@@ -127,25 +127,14 @@ class DriverNode(CheckedParameters, InputRejections, Node):
         per_robot, _ = tp.torque_mode(self.values['torque_input'], len(robots))
         self.fleet_input = not per_robot
         if self.fleet_input:
-            self._c_fleet = FleetWheelCodec(robots)
+            fleet = FleetWheelCodec(robots)
+            self._decode = lambda raw: fleet.decode_robot(raw, self.robot)
             self.torque_topic = tp.suite_topic(self.get_namespace(), tp.FLEET_TORQUES)
-            callback = self._on_fleet_torques
         else:
-            self.torque_topic = tp.WHEEL_TORQUES
-            callback = self._on_torques
-        self.sub_torque = self.create_subscription(JointState, self.torque_topic, callback,
-                                                   tp.RELIABLE, raw=True, **tp.QUIET_SUB)
-
-    def _on_fleet_torques(self, msg):
-        """This robot's (tau_L, tau_R) from ``formation/wheel_torques``; a message without
-        this robot, with names and efforts of different lengths or a non-finite value for
-        this robot is rejected and counted, like a bad ``wheel_torques``."""
-        try:
-            stamp, tau_l, tau_r = self._c_fleet.decode_robot(msg, self.robot)
-        except Exception as exc:  # noqa: BLE001 -- an input boundary: count, never raise
-            self._reject(tp.FLEET_TORQUES, exc)
-            return
-        self._apply(stamp, tau_l, tau_r)
+            self._decode, self.torque_topic = self._codec.decode, tp.WHEEL_TORQUES
+        self.sub_torque = self.create_subscription(JointState, self.torque_topic,
+                                                   self._on_torques, tp.RELIABLE, raw=True,
+                                                   **tp.QUIET_SUB)
 
     def _make_model(self):
         """The motor model, the watchdog's timeout and (velocity mode) the integrator, from
@@ -226,15 +215,15 @@ class DriverNode(CheckedParameters, InputRejections, Node):
             self._publish_status()
 
     def _on_torques(self, msg):
+        """A torque request for the frame of its stamp (``wheel_torques``, or this robot's
+        entries of ``formation/wheel_torques``): motor model, then wheel_cmd. A message
+        without this robot, with names and efforts of different lengths or a non-finite
+        value for this robot is rejected and counted."""
         try:
-            stamp, tau_l, tau_r = self._codec.decode(msg)
+            stamp, tau_l, tau_r = self._decode(msg)
         except Exception as exc:  # noqa: BLE001 -- an input boundary: count, never raise
-            self._reject(tp.WHEEL_TORQUES, exc)
+            self._reject(self.torque_topic, exc)
             return
-        self._apply(stamp, tau_l, tau_r)
-
-    def _apply(self, stamp, tau_l, tau_r):
-        """A valid torque request for the frame at ``stamp``: motor model, then wheel_cmd."""
         self.last_valid = self._now_ns()
         if self.zeroed:
             self.zeroed = False

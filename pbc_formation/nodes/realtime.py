@@ -88,14 +88,9 @@ class GcPolicy:
 
     def after_frame(self) -> None:
         if self.mode == 'frame' and gc.get_count()[0] > self._threshold:
-            self._collect()
+            self._young += 1
+            gen = 2 if self._young % 100 == 0 else (1 if self._young % 10 == 0 else 0)
+            gc.collect(gen)
+            self.collections += 1
 
-    def idle(self) -> None:
-        if self.mode == 'frame' and gc.get_count()[0] > self._threshold:
-            self._collect()
-
-    def _collect(self):
-        self._young += 1
-        gen = 2 if self._young % 100 == 0 else (1 if self._young % 10 == 0 else 0)
-        gc.collect(gen)
-        self.collections += 1
+    idle = after_frame      # the periodic check while no frame comes: the same test

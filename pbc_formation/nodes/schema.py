@@ -16,7 +16,8 @@ __all__ = ['NODE_PARAMETERS', 'FILE_PARAMETERS', 'NodeSettings', 'INPUT_PARAMETE
 _p = Param
 NODE_PARAMETERS = {p.name: p for p in [
     _p('pose_input', 'str', 'array', 'controller input: array (mocap/poses) or per_robot '
-       '(<robot>/pose, frames assembled by stamp)', choices=('array', 'per_robot')),
+       '(<robot>/pose, frames assembled by stamp)', choices=('array', 'per_robot'),
+       read_only=True),
     _p('sync_tolerance', 'float', 1e-3, 'stamps within this tolerance form one frame', 's',
        0.0, 1.0),
     _p('diagnostics_rate', 'float', 10.0, 'rate of formation/diagnostics and '
@@ -31,9 +32,9 @@ NODE_PARAMETERS = {p.name: p for p in [
        'older than this many control periods (checked every period)', '', 0.5, 100.0),
     _p('mocap.topic_pattern', 'str', '{robot}/pose', 'per-robot pose topic (controller '
        'pose_input per_robot; simulator output); {robot} and {body} are replaced, e.g. '
-       '/vrpn_mocap/{body}/pose'),
+       '/vrpn_mocap/{body}/pose', read_only=True),
     _p('mocap.bodies', 'str_list', None, 'mocap rigid-body name of each robot, for {body} '
-       '(absent: the robot names)'),
+       '(absent: the robot names)', read_only=True),
     _p('velocity.odom_sync', 'str', 'stamp', 'velocity.source plant: stamp (odometry '
        'stamped like the pose frame, as the simulator sends it) or latest (each robot\'s '
        'newest odometry, e.g. a base\'s wheel odometry; older than 0.1 s: frame skipped)',

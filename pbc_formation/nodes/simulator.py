@@ -263,15 +263,6 @@ class SimulatorNode(CheckedParameters, InputRejections, Node):
             return
         self._hold(i, stamp, v_cmd, w_cmd)
 
-    def _plant_step(self, a, b, brake=None):
-        """Hold the commands over one period: wheel torques (tau_L, tau_R) with the motor
-        drivers' brake mask, or for a velocity base the twist (v, w) tracked by its
-        wheel-speed loop (a stale command is a zero twist: the base brakes)."""
-        if self.velocity_base:
-            self.backend.advance_velocity(a, b)
-        else:
-            self.backend.advance(a, b, brake)
-
     def diagnostics(self) -> dict:
         """The KeyValues of the simulator's status on ``formation/diagnostics``."""
         return {'rejected_inputs': self.rejected,
@@ -343,8 +334,13 @@ class SimulatorNode(CheckedParameters, InputRejections, Node):
         if self._pending:
             self._flush()            # a command missed the last frame: its outputs first
         while True:
-            tau_l, tau_r, brake = self._held_torques()
-            self._plant_step(tau_l, tau_r, brake)
+            a, b, brake = self._held_torques()
+            # wheel torques with the motor drivers' brake mask, or a velocity base's twist
+            # (v, w) tracked by its wheel-speed loop (a stale command: zero twist, it brakes)
+            if self.velocity_base:
+                self.backend.advance_velocity(a, b)
+            else:
+                self.backend.advance(a, b, brake)
             published = self._publish_frame()
             if published or self.finished or not self.lockstep:
                 return
