@@ -99,14 +99,10 @@ class ControllerNode(CheckedParameters, InputRejections, Node):
         self._make_input_codecs()
         self._fast = tp.FastPublishers(self)     # the per-frame publish path
         self._make_torque_publishers()
-        self.pub_theta = self.create_publisher(Float64MultiArray, tp.THETA_HAT, tp.RELIABLE,
-                                               **tp.QUIET_PUB)
-        self.pub_energy = self.create_publisher(Float64MultiArray, tp.ENERGY, tp.RELIABLE,
-                                                **tp.QUIET_PUB)
-        self.pub_diag = self.create_publisher(DiagnosticArray, tp.DIAGNOSTICS, tp.RELIABLE,
-                                              **tp.QUIET_PUB)
-        self.pub_markers = self.create_publisher(MarkerArray, tp.MARKERS, tp.RELIABLE,
-                                                 **tp.QUIET_PUB)
+        self.pub_theta = tp.quiet_publisher(self, Float64MultiArray, tp.THETA_HAT)
+        self.pub_energy = tp.quiet_publisher(self, Float64MultiArray, tp.ENERGY)
+        self.pub_diag = tp.quiet_publisher(self, DiagnosticArray, tp.DIAGNOSTICS)
+        self.pub_markers = tp.quiet_publisher(self, MarkerArray, tp.MARKERS)
         self.mocap = None
         if self.per_robot:
             self._subscribe_mocap()
@@ -167,11 +163,9 @@ class ControllerNode(CheckedParameters, InputRejections, Node):
                 f'torque topics; above {tp.PER_ROBOT_TORQUES_MAX} robots they cost more than '
                 'the fleet message and cannot keep 240 Hz at 64 (docs/performance.md); '
                 'torque_output auto uses the fleet topic there')
-        self.pub_torque = [self.create_publisher(JointState, tp.robot_topic(r, tp.WHEEL_TORQUES),
-                                                 tp.RELIABLE, **tp.QUIET_PUB)
-                           for r in self.robots] if per_robot else []
-        self.pub_fleet = self.create_publisher(JointState, tp.FLEET_TORQUES, tp.RELIABLE,
-                                               **tp.QUIET_PUB) if fleet else None
+        self.pub_torque = [tp.quiet_publisher(self, JointState, tp.robot_topic(
+            r, tp.WHEEL_TORQUES)) for r in self.robots] if per_robot else []
+        self.pub_fleet = tp.quiet_publisher(self, JointState, tp.FLEET_TORQUES) if fleet else None
         self._c_fleet = FleetWheelCodec(self.robots) if fleet else None
 
     def torque_publishers(self) -> list:

@@ -83,7 +83,7 @@ class DriverNode(CheckedParameters, InputRejections, Node):
         self._init_rejections()
         self.saturated = 0
         self.published = 0
-        self.pub_cmd = self.create_publisher(JointState, tp.WHEEL_CMD, tp.RELIABLE, **tp.QUIET_PUB)
+        self.pub_cmd = tp.quiet_publisher(self, JointState, tp.WHEEL_CMD)
         self.pub_vel = None if self.integrator is None else self.create_publisher(
             TwistStamped, tp.CMD_VEL, tp.RELIABLE)
         self._fast = tp.FastPublishers(self)     # the per-frame publish path
@@ -93,8 +93,7 @@ class DriverNode(CheckedParameters, InputRejections, Node):
         # rejections are reported on the suite's formation/diagnostics (status
         # pbc_formation/driver/<robot>), at most once a second, checked every period
         self.diag_name = tp.suite_topic(self.get_namespace(), tp.DIAGNOSTICS)
-        self.pub_diag = self.create_publisher(DiagnosticArray, self.diag_name, tp.RELIABLE,
-                                              **tp.QUIET_PUB)
+        self.pub_diag = tp.quiet_publisher(self, DiagnosticArray, self.diag_name)
         self.sub_estop = self.create_subscription(Bool, self.estop_name, self._on_estop,
                                                   tp.LATCHED)
         self.period = 1.0 / self.values['control_rate']     # read-only: fixed at start

@@ -124,22 +124,18 @@ class SimulatorNode(CheckedParameters, InputRejections, Node):
         self._c_wheel = WheelCodec()
         self._c_theta = ArrayCodec(','.join(self.robots), n)
         # publishers
-        self.pub_clock = self.create_publisher(ClockMsg, tp.CLOCK, tp.RELIABLE, **tp.QUIET_PUB)
-        self.pub_array = self.create_publisher(PoseArray, tp.POSE_ARRAY, tp.RELIABLE,
-                                               **tp.QUIET_PUB)
-        self.pub_energy = self.create_publisher(Float64MultiArray, tp.SIM_ENERGY, tp.RELIABLE,
-                                                **tp.QUIET_PUB)
+        self.pub_clock = tp.quiet_publisher(self, ClockMsg, tp.CLOCK)
+        self.pub_array = tp.quiet_publisher(self, PoseArray, tp.POSE_ARRAY)
+        self.pub_energy = tp.quiet_publisher(self, Float64MultiArray, tp.SIM_ENERGY)
         bodies = self.settings.mocap_bodies
         self.pose_topics = pose_topics(self.settings.mocap_topic_pattern, self.robots,
                                        bodies and list(bodies))  # as a mocap driver names them
-        self.pub_pose = [self.create_publisher(PoseStamped, name, tp.SENSOR, **tp.QUIET_PUB)
+        self.pub_pose = [tp.quiet_publisher(self, PoseStamped, name, tp.SENSOR)
                          for name in self.pose_topics]
-        self.pub_diag = self.create_publisher(DiagnosticArray, tp.DIAGNOSTICS, tp.RELIABLE,
-                                              **tp.QUIET_PUB)
-        self.pub_odom = [self.create_publisher(Odometry, tp.robot_topic(r, tp.ODOM),
-                                               tp.RELIABLE, **tp.QUIET_PUB) for r in self.robots]
-        self.pub_wheel_states = self.create_publisher(JointState, tp.WHEEL_STATES, tp.RELIABLE,
-                                                      **tp.QUIET_PUB)
+        self.pub_diag = tp.quiet_publisher(self, DiagnosticArray, tp.DIAGNOSTICS)
+        self.pub_odom = [tp.quiet_publisher(self, Odometry, tp.robot_topic(r, tp.ODOM))
+                         for r in self.robots]
+        self.pub_wheel_states = tp.quiet_publisher(self, JointState, tp.WHEEL_STATES)
         # the per-frame publish path (topics.RawPublisher: no per-call Python checks)
         self._fast = tp.FastPublishers(self)
         # real time: the listener outputs that only viewers read wait for the commands

@@ -20,7 +20,7 @@ __all__ = ['POSE', 'POSE_ARRAY', 'ODOM', 'CLOCK', 'SIM_ENERGY', 'WHEEL_CMD', 'WH
            'FLEET_TORQUES', 'WHEEL_STATES', 'PER_ROBOT_TORQUES_MAX', 'torque_mode',
            'suite_topic', 'ENERGY',
            'THETA_HAT', 'DIAGNOSTICS', 'MARKERS', 'ESTOP', 'RELIABLE', 'SENSOR', 'LATCHED',
-           'robot_topic', 'CMD_VEL', 'QUIET_PUB', 'QUIET_SUB', 'RawPublisher',
+           'robot_topic', 'CMD_VEL', 'QUIET_PUB', 'QUIET_SUB', 'quiet_publisher', 'RawPublisher',
            'FastPublishers', 'DRIVER_STATUS', 'HEARTBEAT', 'HEARTBEAT_PERIOD_S',
            'COMMAND_TOPICS', 'is_command_topic', 'VIEWER_NODES', 'type_name', 'tap_publisher']
 
@@ -73,6 +73,11 @@ HEARTBEAT = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
 # odometry, e-stop) keep them, so an incompatible QoS offer is still reported.
 QUIET_PUB = {'event_callbacks': PublisherEventCallbacks(use_default_callbacks=False)}
 QUIET_SUB = {'event_callbacks': SubscriptionEventCallbacks(use_default_callbacks=False)}
+
+
+def quiet_publisher(node, msg_type, name: str, qos=RELIABLE):
+    """``node``'s publisher of a link inside the suite: ``qos``, no QoS-event handlers."""
+    return node.create_publisher(msg_type, name, qos, **QUIET_PUB)
 
 
 class RawPublisher:

@@ -11,8 +11,8 @@ from pbc_formation.core.dynamics import quaternion_yaw as yaw
 from pbc_formation.nodes.schema import INPUT_PARAMETERS
 
 __all__ = ['MessageError', 'REJECT_REASONS', 'INPUT_PARAMETERS', 'InputLimits', 'WORLD_FRAME',
-           'checked_stamp', 'checked_pose', 'check_frame', 'checked_twist', 'checked_finite',
-           'checked_pair', 'yaw']
+           'checked_stamp', 'checked_pose', 'check_frame', 'checked_twist', 'checked_pair',
+           'yaw']
 
 WORLD_FRAME = 'world'
 # Why an input message was rejected (the per-reason counters of the nodes' diagnostics).
@@ -108,13 +108,6 @@ def checked_twist(v: float, w: float, limits: InputLimits | None, what: str = 'o
                            f'({limits.max_speed:g} m/s, {limits.max_yaw_rate:g} rad/s) '
                            '(input.max_speed, input.max_yaw_rate)', 'out_of_range')
     return v, w
-
-
-def checked_finite(values: list, what: str) -> list:
-    """``values`` if all are finite; MessageError (reason ``non_finite``) otherwise."""
-    if not all(math.isfinite(q) for q in values):
-        raise MessageError(f'{what}: non-finite value in {values}', 'non_finite')
-    return values
 
 
 def checked_pair(a: float, b: float, what: str, robot: str = '') -> tuple:

@@ -12,7 +12,7 @@ from nav_msgs.msg import Odometry
 from pbc_formation.nodes.msgs.cdr import STAMP, CdrLayout, pose_slots
 from pbc_formation.nodes.msgs.fields import set_pose, set_stamp, split_ns
 from pbc_formation.nodes.msgs.limits import (WORLD_FRAME, InputLimits, MessageError,
-                                             checked_finite, checked_stamp, checked_twist)
+                                             checked_stamp, checked_twist)
 
 __all__ = ['odometry_msg', 'OdometryCodec', 'twist_stamped_msg', 'twist_stamped_to_vw']
 
@@ -74,7 +74,9 @@ def twist_stamped_to_vw(msg: TwistStamped):
     non-finite value or a component a differential drive cannot follow (linear.y/z,
     angular.x/y not zero)."""
     lin, ang = msg.twist.linear, msg.twist.angular
-    vals = checked_finite([lin.x, lin.y, lin.z, ang.x, ang.y, ang.z], 'cmd_vel')
+    vals = [lin.x, lin.y, lin.z, ang.x, ang.y, ang.z]
+    if not all(math.isfinite(q) for q in vals):
+        raise MessageError(f'cmd_vel: non-finite value in {vals}', 'non_finite')
     if lin.y or lin.z or ang.x or ang.y:
         raise MessageError(f'cmd_vel: a differential drive takes linear.x and angular.z '
                            f'only, got {vals}')
