@@ -43,7 +43,7 @@ from pbc_formation.core.drive import MotorModel
 from pbc_formation.core.errors import ConfigError
 from pbc_formation.core.params import as_robot_array
 from pbc_formation.core.velocity_base import NominalIntegrator, limits_from_config
-from pbc_formation.nodes.msgs.display import diagnostics_msg
+from pbc_formation.nodes.msgs.display import diagnostics_cdr
 from pbc_formation.nodes.msgs.odometry import twist_stamped_msg
 from pbc_formation.nodes.msgs.wheels import FleetWheelCodec, WheelCodec
 from pbc_formation.nodes import topics as tp
@@ -53,8 +53,6 @@ from pbc_formation.nodes.parameters import (CheckedParameters, check_changes,
 from pbc_formation.nodes.schema import DRIVER_PARAMETERS, FILE_PARAMETERS
 
 __all__ = ['DriverNode', 'DRIVER_PARAMETERS', 'main']
-
-CMD_VEL = 'cmd_vel'
 
 
 class DriverNode(CheckedParameters, InputRejections, Node):
@@ -85,21 +83,20 @@ class DriverNode(CheckedParameters, InputRejections, Node):
         self._init_rejections()
         self.saturated = 0
         self.published = 0
-        self.pub_cmd = self.create_publisher(JointState, tp.WHEEL_CMD, tp.RELIABLE, **tp.QUIET_PUB)
+        self.pub_cmd = tp.quiet_publisher(self, JointState, tp.WHEEL_CMD)
         self.pub_vel = None if self.integrator is None else self.create_publisher(
-            TwistStamped, CMD_VEL, tp.RELIABLE)
+            TwistStamped, tp.CMD_VEL, tp.RELIABLE)
         self._fast = tp.FastPublishers(self)     # the per-frame publish path
+        self._codec = WheelCodec()     # CDR bytes in and out (nodes.msgs' fast path)
         self._subscribe_torques()
-        self.estop_name = tp.estop_topic(self.get_namespace())
+        self.estop_name = tp.suite_topic(self.get_namespace(), tp.ESTOP)
         # rejections are reported on the suite's formation/diagnostics (status
         # pbc_formation/driver/<robot>), at most once a second, checked every period
-        self.diag_name = self.estop_name[:-len(tp.ESTOP)] + tp.DIAGNOSTICS
-        self.pub_diag = self.create_publisher(DiagnosticArray, self.diag_name, tp.RELIABLE,
-                                              **tp.QUIET_PUB)
+        self.diag_name = tp.suite_topic(self.get_namespace(), tp.DIAGNOSTICS)
+        self.pub_diag = tp.quiet_publisher(self, DiagnosticArray, self.diag_name)
         self.sub_estop = self.create_subscription(Bool, self.estop_name, self._on_estop,
                                                   tp.LATCHED)
         self.period = 1.0 / self.values['control_rate']     # read-only: fixed at start
-        self._codec = WheelCodec()     # CDR bytes in and out (nodes.msgs' fast path)
         # checked every control period; the age test below does not rely on timer.reset()
         # (whose semantics differ between executors). With an external clock the owner
         # calls tick() once per period instead.
@@ -117,7 +114,7 @@ class DriverNode(CheckedParameters, InputRejections, Node):
         now = self._now_ns()
         level = 2 if self.estopped else (1 if self.zeroed else 0)
         text = 'e-stop' if self.estopped else ('watchdog: zero torque' if self.zeroed else 'ok')
-        self.pub_status.publish(diagnostics_msg(
+        self.pub_status.publish(diagnostics_cdr(
             f'pbc_formation/driver/{self.robot}',
             {'estopped': self.estopped, 'zeroed': self.zeroed, 'rejected': self.rejected,
              'saturated': self.saturated, 'pid': os.getpid()}, now, level, text, self.robot))
@@ -129,25 +126,14 @@ class DriverNode(CheckedParameters, InputRejections, Node):
         per_robot, _ = tp.torque_mode(self.values['torque_input'], len(robots))
         self.fleet_input = not per_robot
         if self.fleet_input:
-            self._c_fleet = FleetWheelCodec(robots)
+            fleet = FleetWheelCodec(robots)
+            self._decode = lambda raw: fleet.decode_robot(raw, self.robot)
             self.torque_topic = tp.suite_topic(self.get_namespace(), tp.FLEET_TORQUES)
-            callback = self._on_fleet_torques
         else:
-            self.torque_topic = tp.WHEEL_TORQUES
-            callback = self._on_torques
-        self.sub_torque = self.create_subscription(JointState, self.torque_topic, callback,
-                                                   tp.RELIABLE, raw=True, **tp.QUIET_SUB)
-
-    def _on_fleet_torques(self, msg):
-        """This robot's (tau_L, tau_R) from ``formation/wheel_torques``; a message without
-        this robot, with names and efforts of different lengths or a non-finite value for
-        this robot is rejected and counted, like a bad ``wheel_torques``."""
-        try:
-            stamp, tau_l, tau_r = self._c_fleet.decode_robot(msg, self.robot)
-        except Exception as exc:  # noqa: BLE001 -- an input boundary: count, never raise
-            self._reject(tp.FLEET_TORQUES, exc)
-            return
-        self._apply(stamp, tau_l, tau_r)
+            self._decode, self.torque_topic = self._codec.decode, tp.WHEEL_TORQUES
+        self.sub_torque = self.create_subscription(JointState, self.torque_topic,
+                                                   self._on_torques, tp.RELIABLE, raw=True,
+                                                   **tp.QUIET_SUB)
 
     def _make_model(self):
         """The motor model, the watchdog's timeout and (velocity mode) the integrator, from
@@ -228,15 +214,15 @@ class DriverNode(CheckedParameters, InputRejections, Node):
             self._publish_status()
 
     def _on_torques(self, msg):
+        """A torque request for the frame of its stamp (``wheel_torques``, or this robot's
+        entries of ``formation/wheel_torques``): motor model, then wheel_cmd. A message
+        without this robot, with names and efforts of different lengths or a non-finite
+        value for this robot is rejected and counted."""
         try:
-            stamp, tau_l, tau_r = self._codec.decode(msg)
+            stamp, tau_l, tau_r = self._decode(msg)
         except Exception as exc:  # noqa: BLE001 -- an input boundary: count, never raise
-            self._reject(tp.WHEEL_TORQUES, exc)
+            self._reject(self.torque_topic, exc)
             return
-        self._apply(stamp, tau_l, tau_r)
-
-    def _apply(self, stamp, tau_l, tau_r):
-        """A valid torque request for the frame at ``stamp``: motor model, then wheel_cmd."""
         self.last_valid = self._now_ns()
         if self.zeroed:
             self.zeroed = False

@@ -43,7 +43,7 @@ from rclpy.node import Node
 from rclpy.task import Future
 
 from diagnostic_msgs.msg import DiagnosticArray
-from geometry_msgs.msg import PoseArray, PoseStamped
+from geometry_msgs.msg import PoseArray, PoseStamped, TwistStamped
 from nav_msgs.msg import Odometry
 from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import JointState
@@ -68,7 +68,6 @@ from pbc_formation.nodes.schema import (FILE_PARAMETERS, SIMULATOR_LIVE, SIMULAT
 
 __all__ = ['SimulatorNode', 'SIMULATOR_PARAMETERS', 'main']
 
-CMD_VEL = 'cmd_vel'   # velocity base input, geometry_msgs/TwistStamped (issue 7)
 START_SETTLE_S = 0.5   # wall time between "all endpoints matched" and frame 0 (auto start)
 READERS_PERIOD_S = 0.1  # real time: how often the readers of the listener outputs are counted
 
@@ -125,22 +124,18 @@ class SimulatorNode(CheckedParameters, InputRejections, Node):
         self._c_wheel = WheelCodec()
         self._c_theta = ArrayCodec(','.join(self.robots), n)
         # publishers
-        self.pub_clock = self.create_publisher(ClockMsg, tp.CLOCK, tp.RELIABLE, **tp.QUIET_PUB)
-        self.pub_array = self.create_publisher(PoseArray, tp.POSE_ARRAY, tp.RELIABLE,
-                                               **tp.QUIET_PUB)
-        self.pub_energy = self.create_publisher(Float64MultiArray, tp.SIM_ENERGY, tp.RELIABLE,
-                                                **tp.QUIET_PUB)
+        self.pub_clock = tp.quiet_publisher(self, ClockMsg, tp.CLOCK)
+        self.pub_array = tp.quiet_publisher(self, PoseArray, tp.POSE_ARRAY)
+        self.pub_energy = tp.quiet_publisher(self, Float64MultiArray, tp.SIM_ENERGY)
         bodies = self.settings.mocap_bodies
         self.pose_topics = pose_topics(self.settings.mocap_topic_pattern, self.robots,
                                        bodies and list(bodies))  # as a mocap driver names them
-        self.pub_pose = [self.create_publisher(PoseStamped, name, tp.SENSOR, **tp.QUIET_PUB)
+        self.pub_pose = [tp.quiet_publisher(self, PoseStamped, name, tp.SENSOR)
                          for name in self.pose_topics]
-        self.pub_diag = self.create_publisher(DiagnosticArray, tp.DIAGNOSTICS, tp.RELIABLE,
-                                              **tp.QUIET_PUB)
-        self.pub_odom = [self.create_publisher(Odometry, tp.robot_topic(r, tp.ODOM),
-                                               tp.RELIABLE, **tp.QUIET_PUB) for r in self.robots]
-        self.pub_wheel_states = self.create_publisher(JointState, tp.WHEEL_STATES, tp.RELIABLE,
-                                                      **tp.QUIET_PUB)
+        self.pub_diag = tp.quiet_publisher(self, DiagnosticArray, tp.DIAGNOSTICS)
+        self.pub_odom = [tp.quiet_publisher(self, Odometry, tp.robot_topic(r, tp.ODOM))
+                         for r in self.robots]
+        self.pub_wheel_states = tp.quiet_publisher(self, JointState, tp.WHEEL_STATES)
         # the per-frame publish path (topics.RawPublisher: no per-call Python checks)
         self._fast = tp.FastPublishers(self)
         # real time: the listener outputs that only viewers read wait for the commands
@@ -154,15 +149,14 @@ class SimulatorNode(CheckedParameters, InputRejections, Node):
         self.sub_theta = self.create_subscription(Float64MultiArray, tp.THETA_HAT,
                                                   self._on_theta_hat, tp.RELIABLE,
                                                   raw=True, **tp.QUIET_SUB)
+        # the commands: wheel torques, or a velocity base's twist (v, w) from <robot>/cmd_vel
+        # (TwistStamped, read as a message), held in cmd_l / cmd_r (frame_l / frame_r)
         self.velocity_base = self.cfg.actuator.output == 'velocity'
-        if self.velocity_base:
-            self._subscribe_cmd_vel()
-        else:
-            self.sub_cmd = [self.create_subscription(
-                JointState, tp.robot_topic(r, tp.WHEEL_CMD),
-                lambda msg, i=i: self._on_wheel_cmd(i, msg), tp.RELIABLE, raw=True,
-                **tp.QUIET_SUB)
-                for i, r in enumerate(self.robots)]
+        kind, topic, on_cmd = (TwistStamped, tp.CMD_VEL, self._on_cmd_vel) if \
+            self.velocity_base else (JointState, tp.WHEEL_CMD, self._on_wheel_cmd)
+        self.sub_cmd = [self.create_subscription(
+            kind, tp.robot_topic(r, topic), lambda msg, i=i: on_cmd(i, msg), tp.RELIABLE,
+            raw=not self.velocity_base, **tp.QUIET_SUB) for i, r in enumerate(self.robots)]
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)
         if self.lockstep:
             self.timer = self.create_timer(0.01, self._watch, clock=self._steady)
@@ -257,15 +251,6 @@ class SimulatorNode(CheckedParameters, InputRejections, Node):
             self.got[i] = True
             self._maybe_advance()
 
-    def _subscribe_cmd_vel(self):
-        """Velocity base: ``<robot>/cmd_vel`` (TwistStamped) instead of ``wheel_cmd``; the
-        held (v, w) is kept in ``cmd_l`` / ``cmd_r`` (``frame_l`` / ``frame_r``)."""
-        from geometry_msgs.msg import TwistStamped
-        self.sub_cmd = [self.create_subscription(
-            TwistStamped, tp.robot_topic(r, CMD_VEL),
-            lambda msg, i=i: self._on_cmd_vel(i, msg), tp.RELIABLE, **tp.QUIET_SUB)
-            for i, r in enumerate(self.robots)]
-
     def _on_cmd_vel(self, i: int, msg):
         try:
             stamp, v_cmd, w_cmd = twist_stamped_to_vw(msg)
@@ -273,15 +258,6 @@ class SimulatorNode(CheckedParameters, InputRejections, Node):
             self._reject(f'{self.robots[i]}/cmd_vel', exc)
             return
         self._hold(i, stamp, v_cmd, w_cmd)
-
-    def _plant_step(self, a, b, brake=None):
-        """Hold the commands over one period: wheel torques (tau_L, tau_R) with the motor
-        drivers' brake mask, or for a velocity base the twist (v, w) tracked by its
-        wheel-speed loop (a stale command is a zero twist: the base brakes)."""
-        if self.velocity_base:
-            self.backend.advance_velocity(a, b)
-        else:
-            self.backend.advance(a, b, brake)
 
     def diagnostics(self) -> dict:
         """The KeyValues of the simulator's status on ``formation/diagnostics``."""
@@ -354,8 +330,13 @@ class SimulatorNode(CheckedParameters, InputRejections, Node):
         if self._pending:
             self._flush()            # a command missed the last frame: its outputs first
         while True:
-            tau_l, tau_r, brake = self._held_torques()
-            self._plant_step(tau_l, tau_r, brake)
+            a, b, brake = self._held_torques()
+            # wheel torques with the motor drivers' brake mask, or a velocity base's twist
+            # (v, w) tracked by its wheel-speed loop (a stale command: zero twist, it brakes)
+            if self.velocity_base:
+                self.backend.advance_velocity(a, b)
+            else:
+                self.backend.advance(a, b, brake)
             published = self._publish_frame()
             if published or self.finished or not self.lockstep:
                 return
