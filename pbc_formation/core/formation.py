@@ -8,6 +8,8 @@ the Laplacian ``L`` is (N, N). All functions accept leading batch axes.
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from pbc_formation.core.arrays import sum_robots
@@ -15,7 +17,7 @@ from pbc_formation.core.dynamics import cos_sin
 from pbc_formation.core.errors import ConfigError
 
 __all__ = ['GRAPH_PRESETS', 'SHAPE_PRESETS', 'edges_for', 'laplacian', 'shape_offsets',
-           'potential', 'potential_floats', 'laplacian_columns', 'gradient',
+           'potential', 'errors_and_potential_floats', 'laplacian_columns', 'gradient',
            'projected_gradient', 'formation_error', 'ManifoldDistance', 'Formation',
            'wrap_angle']
 
@@ -154,11 +156,14 @@ def laplacian_columns(lap) -> list:
     return [[(i, lap[i][j]) for i in range(n) if lap[i][j] != 0.0] for j in range(n)]
 
 
-def potential_floats(x, y, ox, oy, cols, k_s) -> float:
-    """:func:`potential` of one scenario on Python floats (lists of N), ``cols`` from
-    :func:`laplacian_columns`: the same products and sums in the same order."""
+def errors_and_potential_floats(x, y, ox, oy, cols, k_s):
+    """:meth:`Formation.errors_and_potential` of one scenario on Python floats (lists of N),
+    ``cols`` from :func:`laplacian_columns`: the same products and sums in the same order;
+    (e_x, e_y) lists and phi."""
     erx = [a - c for a, c in zip(x, ox)]
     ery = [a - c for a, c in zip(y, oy)]
+    ex = []
+    ey = []
     qx = 0.0
     qy = 0.0
     for j, col in enumerate(cols):
@@ -167,9 +172,11 @@ def potential_floats(x, y, ox, oy, cols, k_s) -> float:
         for i, lij in col:
             sx += erx[i] * lij
             sy += ery[i] * lij
+        ex.append(sx)
+        ey.append(sy)
         qx += erx[j] * sx
         qy += ery[j] * sy
-    return 0.5 * k_s * (qx + qy)
+    return ex, ey, 0.5 * k_s * (qx + qy)
 
 
 class ManifoldDistance:
@@ -191,6 +198,13 @@ class ManifoldDistance:
             k = np.hstack([c @ lap, s @ lap])
             mats.append(np.linalg.pinv(k @ k.T, rcond=1e-10, hermitian=True))
         self._pinv = np.stack(mats)  # (P, N, N)
+
+    @functools.cached_property
+    def lists(self) -> tuple:
+        """(headings, their cos, their sin, (K K^T)^+ per heading) as lists of floats (the
+        scalar supervisor's), built on first use."""
+        hdg = self.headings
+        return hdg.tolist(), np.cos(hdg).tolist(), np.sin(hdg).tolist(), self._pinv.tolist()
 
     def __call__(self, ex, ey, sigma) -> np.ndarray:
         """Distance [m] for Laplacian errors ``ex, ey`` (..., N) and index ``sigma`` (...)."""

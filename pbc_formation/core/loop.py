@@ -48,7 +48,7 @@ from pbc_formation.core.controllers.scalar import SCALAR_MAX_ROBOTS
 from pbc_formation.core.energy import EnergyLedger, lyapunov
 from pbc_formation.core.errors import ConfigError
 from pbc_formation.core.estimation import PoseNoise, VelocityEstimator
-from pbc_formation.core.formation import laplacian_columns, potential_floats
+from pbc_formation.core.formation import errors_and_potential_floats, laplacian_columns
 from pbc_formation.core.velocity_base import (NominalIntegrator, VelocityActuator,
                                               base_from_config, limits_from_config)
 
@@ -441,7 +441,7 @@ class Loop:
         for m, q in zip(mass, v):
             kappa += m * q * q
         kappa = 0.5 * kappa
-        phi = potential_floats(x, y, ox, oy, cols, self.k_s)
+        phi = errors_and_potential_floats(x, y, ox, oy, cols, self.k_s)[2]
         val = kappa + phi
         if self.gamma is not None:
             acc = 0.0

@@ -25,7 +25,7 @@ import numpy as np
 from pbc_formation.core.controllers.base import ControlOutput
 from pbc_formation.core.controllers.switching import PBSC, RPBSC
 from pbc_formation.core.controllers.time_varying import APBVC, PBVC
-from pbc_formation.core.formation import laplacian_columns
+from pbc_formation.core.formation import errors_and_potential_floats, laplacian_columns
 
 __all__ = ['SCALAR_MAX_ROBOTS', 'ScalarPBVC', 'ScalarAPBVC', 'ScalarPBSC', 'ScalarRPBSC',
            'SCALAR_SCHEMES']
@@ -41,15 +41,10 @@ _TWO_PI = 2.0 * math.pi
 
 def _flat(a, n):
     """A length-n list of floats from an array-like of n (or 1) values."""
-    if isinstance(a, np.ndarray):
-        out = a.ravel().tolist()
-    elif type(a) is list and len(a) == n:
+    if type(a) is list and len(a) == n:
         return a
-    else:
-        out = np.ravel(np.asarray(a, dtype=float)).tolist()
-    if len(out) != n:
-        out = np.broadcast_to(np.asarray(out, dtype=float), (n,)).tolist()
-    return out
+    a = np.ravel(np.asarray(a, dtype=float))
+    return (a if a.size == n else np.broadcast_to(a, (n,))).tolist()
 
 
 def _item(a):
@@ -67,6 +62,14 @@ def _clip(x, lo, hi):
     if x > hi:
         return hi
     return x
+
+
+def _norm(seq):
+    # np.sqrt(np.sum(a * a, axis=-1)): the squares added left to right
+    ss = 0.0
+    for a in seq:
+        ss += a * a
+    return math.sqrt(ss)
 
 
 def _max_abs(seq):
@@ -92,7 +95,8 @@ class _ScalarMixin:
 
     impl = 'scalar'
 
-    def _scalar_setup(self):
+    def reset(self, t0: float = 0.0) -> None:
+        super().reset(t0)
         form = self.formation
         self._n = n = form.n
         self._lap_cols = laplacian_columns(form.lap)
@@ -129,25 +133,7 @@ class _ScalarMixin:
     def _common_scalar(self, x, y, th):
         """Laplacian errors, phi and the projected gradient (as Controller._common)."""
         k_s = self.gains.k_s
-        erx = [a - b for a, b in zip(x, self._ox)]
-        ery = [a - b for a, b in zip(y, self._oy)]
-        ex = []
-        ey = []
-        for col in self._lap_cols:
-            sx = 0.0
-            sy = 0.0
-            for i, lij in col:
-                sx += erx[i] * lij
-                sy += ery[i] * lij
-            ex.append(sx)
-            ey.append(sy)
-        qx = 0.0
-        qy = 0.0
-        for a, b in zip(erx, ex):
-            qx += a * b
-        for a, b in zip(ery, ey):
-            qy += a * b
-        phi = 0.5 * k_s * (qx + qy)
+        ex, ey, phi = errors_and_potential_floats(x, y, self._ox, self._oy, self._lap_cols, k_s)
         cos, sin = math.cos, math.sin
         g = [k_s * (cos(t) * a + sin(t) * b) for t, a, b in zip(th, ex, ey)]
         return ex, ey, phi, g
@@ -179,22 +165,19 @@ class _ScalarMixin:
         st.pose_f = np.array((fx, fy, ft), dtype=float).reshape((3,) + self._nshape)
         if gn.pose_predict:
             self._set_scalar('pose_f_t', t)
-        exf, eyf, phif, _ = self._common_scalar(fx, fy, ft)
+        exf, eyf, phif = errors_and_potential_floats(fx, fy, self._ox, self._oy, self._lap_cols,
+                                                     gn.k_s)
         return exf, eyf, phif - gn.phi_bias, ft
 
-    def _stop_scalar(self, t, phi, v, hold, stopped):
+    def _stop_scalar(self, t, phi, speed, hold, stopped):
         """Practical stop and restart (as Controller._practical_stop); returns stopped."""
         gn = self.gains
-        if not stopped:
-            ss = 0.0
-            for a in v:
-                ss += a * a
-            if phi <= gn.phi_stop and math.sqrt(ss) <= gn.stop_speed:
-                final = hold if math.isnan(gn.final_heading) else gn.final_heading
-                self._set_scalar('ref_heading', final)
-                self._set_scalar('t_stop', t)
-                self._set_scalar('stopped', True, bool)
-                stopped = True
+        if not stopped and phi <= gn.phi_stop and speed <= gn.stop_speed:
+            final = hold if math.isnan(gn.final_heading) else gn.final_heading
+            self._set_scalar('ref_heading', final)
+            self._set_scalar('t_stop', t)
+            self._set_scalar('stopped', True, bool)
+            stopped = True
         if gn.restart_ratio > 0 and stopped and phi > gn.restart_ratio * gn.phi_stop:
             stopped = False
             self._set_scalar('stopped', False, bool)
@@ -218,11 +201,7 @@ class _ScalarMixin:
 
 
 class _ScalarTimeVarying(_ScalarMixin):
-    """PBVC / APBVC step on floats (see TimeVarying step in time_varying.py)."""
-
-    def reset(self, t0: float = 0.0) -> None:
-        super().reset(t0)
-        self._scalar_setup()
+    """PBVC / APBVC step on floats (see PBVC.step in time_varying.py)."""
 
     def step_floats(self, t, x, y, th, v, w, dt):
         gn = self.gains
@@ -242,7 +221,7 @@ class _ScalarTimeVarying(_ScalarMixin):
         stopped = bool(_item(st.stopped))
         omega = 0.0 if stopped else gn.omega_o
         ref = _item(st.ref_heading) + omega * (t - _item(st.ref_t0))
-        stopped = self._stop_scalar(t, phi_s, v, ref, stopped)
+        stopped = self._stop_scalar(t, phi_s, _norm(v), ref, stopped)
         omega = 0.0 if stopped else gn.omega_o
         ref = _item(st.ref_heading) + omega * (t - _item(st.ref_t0))
         b_s, k_d, k_p = gn.b_s, gn.k_d, gn.k_p
@@ -262,19 +241,6 @@ class ScalarAPBVC(_ScalarTimeVarying, APBVC):
 class _ScalarSwitching(_ScalarMixin):
     """PBSC / RPBSC step on floats (see PBSC.step, RPBSC._sliding_s in switching.py)."""
 
-    def reset(self, t0: float = 0.0) -> None:
-        super().reset(t0)
-        self._scalar_setup()
-        self._dist_cache = None
-
-    def _dist_data(self):
-        dist = self._dist
-        if self._dist_cache is None or self._dist_cache[0] is not dist:
-            hdg = dist.headings
-            self._dist_cache = (dist, hdg.tolist(), np.cos(hdg).tolist(),
-                                np.sin(hdg).tolist(), dist._pinv.tolist())
-        return self._dist_cache
-
     def step_floats(self, t, x, y, th, v, w, dt):
         gn = self.gains
         st = self.state
@@ -282,11 +248,12 @@ class _ScalarSwitching(_ScalarMixin):
         x, y, th, v, w = self._inputs(x, y, th, v, w, dt)
         ex, ey, phi, g = self._common_scalar(x, y, th)
         # supervisor (PBSC._supervise)
-        _, hdgs, chs, shs, pinv = self._dist_data()
+        hdgs, chs, shs, pinv = self._dist.lists
         sigma = int(_item(st.sigma))
         hd = hdgs[sigma]
         exs, eys, phi_s, ths = self._supervised_scalar(t, x, y, th, v, w, ex, ey, phi)
-        stopped = self._stop_scalar(t, phi_s, v, hd, bool(_item(st.stopped)))
+        speed = _norm(v)
+        stopped = self._stop_scalar(t, phi_s, speed, hd, bool(_item(st.stopped)))
         ch, sh = chs[sigma], shs[sigma]
         h = [ch * a + sh * b for a, b in zip(exs, eys)]
         d2 = 0.0
@@ -297,10 +264,7 @@ class _ScalarSwitching(_ScalarMixin):
             d2 += hi * acc
         dist = math.sqrt(d2) if d2 > 0.0 else (0.0 if d2 == d2 else d2)
         if (not stopped) and phi_s > gn.phi_stop and dist <= gn.delta_m:
-            ss = 0.0
-            for a in v:
-                ss += a * a
-            if (math.sqrt(ss) <= gn.eps_v
+            if (speed <= gn.eps_v
                     and _max_abs(_wrap(ti - hd) for ti in ths) <= gn.heading_tol
                     and _max_abs(w) <= gn.rate_tol
                     and t - _item(st.t_last_switch) >= gn.min_dwell
@@ -369,22 +333,16 @@ class _ScalarSwitching(_ScalarMixin):
         return self._transition_scalar(t, _flat(st.turn_from, self._n), _item(st.turn_to),
                                        _item(st.turn_t0))
 
-    def _sliding_mode(self):
-        return 'sgn' if self._mass_list is None else self.gains.sliding
-
     def _sliding_s_scalar(self, v, w, dt):
         gn = self.gains
         n = self._n
         if gn.leak_norm == 'stacked':
-            ss = 0.0
-            for a in w:
-                ss += a * a
-            wn = [math.sqrt(ss)] * n
+            wn = [_norm(w)] * n
         else:
             wn = [abs(a) for a in w]
         eta, rate_tol, eps_s = gn.eta, gn.rate_tol, gn.eps_s
         force = [eta * a for a in wn]
-        mode = self._sliding_mode()
+        mode = 'sgn' if self._mass_list is None else gn.sliding
         out = []
         if mode == 'sgn':
             for fi, vi, wi in zip(force, v, w):
@@ -422,10 +380,7 @@ class _ScalarSwitching(_ScalarMixin):
     def _sliding_r_scalar(self, v, w):
         gn = self.gains
         y = [vi * wi * wi for vi, wi in zip(v, w)]
-        ss = 0.0
-        for a in y:
-            ss += a * a
-        norm = math.sqrt(ss)
+        norm = _norm(y)
         den = norm if norm > gn.eps_r or norm != norm else gn.eps_r
         rho = -gn.rho
         return [rho * a / den for a in y]
