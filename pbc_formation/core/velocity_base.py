@@ -79,6 +79,10 @@ def _clip(a, bound):
     return a if bound == math.inf else np.clip(a, -bound, bound)
 
 
+def _clip_float(a, bound):
+    return min(max(a, -bound), bound)
+
+
 class NominalIntegrator:
     """Wheel torques -> commanded twist through the nominal reduced dynamics.
 
@@ -114,60 +118,32 @@ class NominalIntegrator:
         self.v = np.broadcast_to(np.asarray(v, dtype=float), self.v.shape).copy()
         self.w = np.broadcast_to(np.asarray(w, dtype=float), self.w.shape).copy()
 
-    def _rates(self, v, w, u_s, u_r):
-        lim = self.limits
-        dv = (u_s + self.theta * w * w) / self.mass
-        dw = (u_r - self.theta * w * v) / self.inertia
-        return _clip(dv, lim._bound(lim.max_accel)), _clip(dw, lim._bound(lim.max_yaw_accel))
-
     def step(self, tau_l, tau_r, period: float):
         """Hold (tau_L, tau_R) [N m] over ``period`` [s]; return the new twist (v, w).
 
-        A non-finite torque raises ValueError and leaves the state unchanged.
+        A non-finite torque raises ValueError and leaves the state unchanged. One robot (the
+        driver node) steps on Python floats, the same operations (~20x faster).
         """
         tau_l = np.asarray(tau_l, dtype=float)
         tau_r = np.asarray(tau_r, dtype=float)
         if not (np.all(np.isfinite(tau_l)) and np.all(np.isfinite(tau_r))):
             raise ValueError(f'non-finite wheel torque {tau_l.tolist()}, {tau_r.tolist()}')
         u_s, u_r = drive.body_wrench(tau_l, tau_r, self.wheel_radius, self.half_track)
-        if self.v.ndim == 0:   # one robot (the driver node): the same RK4 on Python floats
-            return self._step_scalar(float(u_s), float(u_r), period)
-        h = period / self.substeps
-        v, w = self.v, self.w
-        for _ in range(self.substeps):
-            a1, b1 = self._rates(v, w, u_s, u_r)
-            a2, b2 = self._rates(v + 0.5 * h * a1, w + 0.5 * h * b1, u_s, u_r)
-            a3, b3 = self._rates(v + 0.5 * h * a2, w + 0.5 * h * b2, u_s, u_r)
-            a4, b4 = self._rates(v + h * a3, w + h * b3, u_s, u_r)
-            v = v + (h / 6.0) * (a1 + 2 * a2 + 2 * a3 + a4)
-            w = w + (h / 6.0) * (b1 + 2 * b2 + 2 * b3 + b4)
-        # accelerations that hit their limit: the exact rates were clipped above
-        raw_dv = (u_s + self.theta * self.w ** 2) / self.mass
-        raw_dw = (u_r - self.theta * self.w * self.v) / self.inertia
-        lim = self.limits
-        hit = (np.abs(raw_dv) > lim._bound(lim.max_accel)) | \
-            (np.abs(raw_dw) > lim._bound(lim.max_yaw_accel))
-        vmax, wmax = lim._bound(lim.max_speed), lim._bound(lim.max_yaw_rate)
-        hit = hit | (np.abs(v) > vmax) | (np.abs(w) > wmax)
-        self.v = _clip(v, vmax)
-        self.w = _clip(w, wmax)
-        self.limited = self.limited + hit
-        return self.v.copy(), self.w.copy()
-
-    def _step_scalar(self, u_s: float, u_r: float, period: float):
-        """:meth:`step` for one robot, operation for operation on floats (~20x faster)."""
         lim = self.limits
         amax, bmax = lim._bound(lim.max_accel), lim._bound(lim.max_yaw_accel)
         vmax, wmax = lim._bound(lim.max_speed), lim._bound(lim.max_yaw_rate)
-        m, inr, tq = float(self.mass), float(self.inertia), float(self.theta)
+        one = self.v.ndim == 0
+        if one:
+            m, inr, tq = float(self.mass), float(self.inertia), float(self.theta)
+            u_s, u_r, v0, w0 = float(u_s), float(u_r), float(self.v), float(self.w)
+            clip = _clip_float
+        else:
+            m, inr, tq, v0, w0 = self.mass, self.inertia, self.theta, self.v, self.w
+            clip = _clip
 
         def rates(v, w):
-            dv = (u_s + tq * w * w) / m
-            dw = (u_r - tq * w * v) / inr
-            return min(max(dv, -amax), amax), min(max(dw, -bmax), bmax)
-
+            return clip((u_s + tq * w * w) / m, amax), clip((u_r - tq * w * v) / inr, bmax)
         h = period / self.substeps
-        v0, w0 = float(self.v), float(self.w)
         v, w = v0, w0
         for _ in range(self.substeps):
             a1, b1 = rates(v, w)
@@ -176,14 +152,13 @@ class NominalIntegrator:
             a4, b4 = rates(v + h * a3, w + h * b3)
             v = v + (h / 6.0) * (a1 + 2 * a2 + 2 * a3 + a4)
             w = w + (h / 6.0) * (b1 + 2 * b2 + 2 * b3 + b4)
-        hit = abs((u_s + tq * w0 * w0) / m) > amax or abs((u_r - tq * w0 * v0) / inr) > bmax \
-            or abs(v) > vmax or abs(w) > wmax
-        v = min(max(v, -vmax), vmax)
-        w = min(max(w, -wmax), wmax)
-        self.v = np.asarray(v)
-        self.w = np.asarray(w)
-        self.limited = self.limited + int(hit)
-        return v, w
+        # accelerations that hit their limit (the exact rates were clipped above), speeds
+        hit = (abs((u_s + tq * w0 * w0) / m) > amax) | (abs((u_r - tq * w0 * v0) / inr) > bmax) \
+            | (abs(v) > vmax) | (abs(w) > wmax)
+        v, w = clip(v, vmax), clip(w, wmax)
+        self.v, self.w = np.asarray(v), np.asarray(w)
+        self.limited = self.limited + hit
+        return (v, w) if one else (v.copy(), w.copy())
 
 
 def base_wrench(v, w, v_cmd, w_cmd, mass, inertia, wheel_radius, half_track, omega_b,
