@@ -10,6 +10,7 @@ paid, and :func:`check_fleet_size` bounds the fleet's N x N matrices before any 
 
 from __future__ import annotations
 
+import bisect
 import difflib
 import functools
 import math
@@ -28,11 +29,10 @@ from pbc_formation.core.params import Estimates, Fleet, as_robot_array
 __all__ = ['Param', 'PARAMETERS', 'NODE_NAMES', 'Config', 'Timing', 'Sensor', 'Actuator',
            'load_config', 'parse_parameters', 'fleet_from_values', 'estimates_from_values',
            'load_yaml_parameters', 'read_yaml', 'check_fleet_size', 'fleet_bytes',
-           'max_robots', 'MAX_ROBOTS', 'flatten_parameters', 'TIME_VARYING', 'SWITCHING',
-           'REQUIRED', 'typed_view']
+           'max_robots', 'MAX_ROBOTS', 'flatten_parameters', 'TIME_VARYING', 'REQUIRED',
+           'typed_view']
 
 TIME_VARYING = ('pbvc', 'apbvc')
-SWITCHING = ('pbsc', 'rpbsc')
 REQUIRED = ('robots', 'mass', 'inertia', 'com_offset')     # the parameters without a default
 INF = math.inf
 
@@ -53,8 +53,9 @@ class Param:
     hi_open: bool = False
     read_only: bool = False
 
-    def allowed(self) -> str:
-        """Human description of the allowed values."""
+    def allowed(self, unit: bool = True) -> str:
+        """Human description of the allowed values (with the unit, unless ``unit`` is
+        false)."""
         if self.choices:
             return 'one of ' + ', '.join(self.choices)
         base = {'float': 'a number', 'int': 'an integer', 'str': 'a string',
@@ -64,7 +65,7 @@ class Param:
             lo = '(' if self.lo_open else '['
             hi = ')' if self.hi_open else ']'
             base += f' in {lo}{_bound(self.lo, self.kind)}, {_bound(self.hi, self.kind)}{hi}'
-        if self.unit:
+        if self.unit and unit:
             base += f' [{self.unit}]'
         return base
 
@@ -358,15 +359,10 @@ def graph_edge_count(graph: str | None, n: int, edges=None) -> int:
 def max_robots(graph: str | None = None, headings: int = 2, edges=None) -> int:
     """The largest fleet whose :func:`fleet_bytes` fits :data:`FLEET_MEMORY_BYTES` (``graph``
     None: whatever the graph, the edges not counted)."""
-    lo, hi = 0, math.isqrt(FLEET_MEMORY_BYTES // (8 * (10 + headings))) + 1
-    while lo < hi:          # the largest n that fits (fleet_bytes grows with n)
-        mid = (lo + hi + 1) // 2
-        if fleet_bytes(mid, headings, graph_edge_count(graph, mid, edges)) <= \
-                FLEET_MEMORY_BYTES:
-            lo = mid
-        else:
-            hi = mid - 1
-    return lo
+    cap = math.isqrt(FLEET_MEMORY_BYTES // (8 * (10 + headings))) + 1
+    # the fleets of 0..cap robots that fit come first (fleet_bytes grows with n)
+    return bisect.bisect_right(range(cap + 1), FLEET_MEMORY_BYTES, key=lambda n: fleet_bytes(
+        n, headings, graph_edge_count(graph, n, edges))) - 1
 
 
 MAX_ROBOTS = max_robots()

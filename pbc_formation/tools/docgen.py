@@ -85,14 +85,6 @@ the ordinary way (a shared list, a shared block) load as before.
 """
 
 
-def _range(p) -> str:
-    """The allowed values of ``p`` without the unit (the table has a unit column)."""
-    text = p.allowed()
-    if p.unit and text.endswith(f' [{p.unit}]'):
-        text = text[:-len(p.unit) - 3]
-    return text.replace('|', '\\|')
-
-
 def _default(p) -> str:
     if p.default is None:
         return 'required' if p.name in REQUIRED else 'absent'
@@ -146,8 +138,8 @@ def configuration_markdown(root: Path = ROOT) -> str:
                   '|---|---|---|---|---|---|']
         for p in params:
             meaning = _cell(p.description) + (' *(start-up)*' if p.read_only else '')
-            lines.append(f'| `{p.name}` | {p.kind} | {_cell(_default(p))} | {_range(p)} | '
-                         f'{_cell(p.unit) or "-"} | {meaning} |')
+            lines.append(f'| `{p.name}` | {p.kind} | {_cell(_default(p))} | '
+                         f'{_cell(p.allowed(unit=False))} | {_cell(p.unit) or "-"} | {meaning} |')
     lines += ['', _LIMITS.rstrip('\n')]
     return '\n'.join(lines) + '\n'
 
