@@ -53,8 +53,8 @@ from pbc_formation.core.velocity_base import (NominalIntegrator, VelocityActuato
                                               base_from_config, limits_from_config)
 
 __all__ = ['SimResult', 'Frame', 'Plant', 'Sensor', 'TorqueActuator', 'Loop', 'FrameLoop',
-           'run_metrics', 'first_crossing', 'MEAN_ERROR_WINDOW', 'mean_error_start',
-           'mean_error_first', 'frame_stamp_ns']
+           'run_metrics', 'MEAN_ERROR_WINDOW', 'mean_error_start', 'mean_error_first',
+           'frame_stamp_ns']
 
 NS = 1_000_000_000
 #: The thesis' metric for runs that do not converge (Sec. 5.2): the average Euclidean norm
@@ -99,13 +99,6 @@ class Frame:
 def frame_stamp_ns(k: int, rate_hz: float) -> int:
     """Stamp of frame ``k`` on the sim clock: round(k / rate) in ns (drift-free)."""
     return int(round(k * NS / rate_hz))
-
-
-def first_crossing(t, values, threshold):
-    """First time ``values <= threshold`` along axis 0, NaN where never; shape values[0]."""
-    hit = values <= threshold
-    idx = np.argmax(hit, axis=0)
-    return np.where(np.any(hit, axis=0), t[idx], np.nan)
 
 
 def mean_error_start(duration: float) -> float:

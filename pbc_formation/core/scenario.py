@@ -12,12 +12,11 @@ from __future__ import annotations
 import time
 
 from pbc_formation.core.config import Config
-from pbc_formation.core.loop import (MEAN_ERROR_WINDOW, Loop, SimResult, first_crossing,
-                                     mean_error_first, mean_error_start, run_metrics)
+from pbc_formation.core.loop import (MEAN_ERROR_WINDOW, Loop, SimResult, mean_error_first,
+                                     mean_error_start, run_metrics)
 
 __all__ = ['SimResult', 'simulate', 'simulate_batch', 'simulate_velocity_batch',
-           'first_crossing', 'MEAN_ERROR_WINDOW', 'mean_error_start', 'mean_error_first',
-           'run_metrics']
+           'MEAN_ERROR_WINDOW', 'mean_error_start', 'mean_error_first', 'run_metrics']
 
 
 def simulate_batch(cfg: Config, scheme: str | None = None, uncertainties=None, seeds=None,
