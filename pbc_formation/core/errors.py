@@ -45,12 +45,6 @@ class _BoundedRepr(reprlib.Repr):
             return f'<an integer of {x.bit_length()} bits>'
         return super().repr_int(x, level)
 
-    def repr_instance(self, x, level):
-        try:
-            return super().repr_instance(x, level)
-        except Exception:                  # a value whose repr fails still gets a message
-            return f'<{type(x).__name__}>'
-
 
 _REPR = _BoundedRepr()
 
