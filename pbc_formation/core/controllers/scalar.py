@@ -43,8 +43,8 @@ def _flat(a, n):
     """A length-n list of floats from an array-like of n (or 1) values."""
     if type(a) is list and len(a) == n:
         return a
-    a = np.ravel(np.asarray(a, dtype=float))
-    return (a if a.size == n else np.broadcast_to(a, (n,))).tolist()
+    out = (a if isinstance(a, np.ndarray) else np.asarray(a, dtype=float)).ravel().tolist()
+    return out if len(out) == n else np.broadcast_to(np.asarray(out, dtype=float), (n,)).tolist()
 
 
 def _item(a):
@@ -169,10 +169,10 @@ class _ScalarMixin:
                                                      gn.k_s)
         return exf, eyf, phif - gn.phi_bias, ft
 
-    def _stop_scalar(self, t, phi, speed, hold, stopped):
+    def _stop_scalar(self, t, phi, v, hold, stopped):
         """Practical stop and restart (as Controller._practical_stop); returns stopped."""
         gn = self.gains
-        if not stopped and phi <= gn.phi_stop and speed <= gn.stop_speed:
+        if not stopped and phi <= gn.phi_stop and _norm(v) <= gn.stop_speed:
             final = hold if math.isnan(gn.final_heading) else gn.final_heading
             self._set_scalar('ref_heading', final)
             self._set_scalar('t_stop', t)
@@ -221,7 +221,7 @@ class _ScalarTimeVarying(_ScalarMixin):
         stopped = bool(_item(st.stopped))
         omega = 0.0 if stopped else gn.omega_o
         ref = _item(st.ref_heading) + omega * (t - _item(st.ref_t0))
-        stopped = self._stop_scalar(t, phi_s, _norm(v), ref, stopped)
+        stopped = self._stop_scalar(t, phi_s, v, ref, stopped)
         omega = 0.0 if stopped else gn.omega_o
         ref = _item(st.ref_heading) + omega * (t - _item(st.ref_t0))
         b_s, k_d, k_p = gn.b_s, gn.k_d, gn.k_p
@@ -252,8 +252,7 @@ class _ScalarSwitching(_ScalarMixin):
         sigma = int(_item(st.sigma))
         hd = hdgs[sigma]
         exs, eys, phi_s, ths = self._supervised_scalar(t, x, y, th, v, w, ex, ey, phi)
-        speed = _norm(v)
-        stopped = self._stop_scalar(t, phi_s, speed, hd, bool(_item(st.stopped)))
+        stopped = self._stop_scalar(t, phi_s, v, hd, bool(_item(st.stopped)))
         ch, sh = chs[sigma], shs[sigma]
         h = [ch * a + sh * b for a, b in zip(exs, eys)]
         d2 = 0.0
@@ -264,7 +263,7 @@ class _ScalarSwitching(_ScalarMixin):
             d2 += hi * acc
         dist = math.sqrt(d2) if d2 > 0.0 else (0.0 if d2 == d2 else d2)
         if (not stopped) and phi_s > gn.phi_stop and dist <= gn.delta_m:
-            if (speed <= gn.eps_v
+            if (_norm(v) <= gn.eps_v
                     and _max_abs(_wrap(ti - hd) for ti in ths) <= gn.heading_tol
                     and _max_abs(w) <= gn.rate_tol
                     and t - _item(st.t_last_switch) >= gn.min_dwell
