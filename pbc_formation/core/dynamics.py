@@ -81,11 +81,9 @@ def make_state(x, y, th, v=None, w=None) -> np.ndarray:
     """Stack per-robot arrays (..., N) into a state of shape (..., 6, N)."""
     x = np.asarray(x, dtype=float)
     zeros = np.zeros_like(x)
-    y = np.broadcast_to(np.asarray(y, dtype=float), x.shape)
-    th = np.broadcast_to(np.asarray(th, dtype=float), x.shape)
-    v = zeros if v is None else np.broadcast_to(np.asarray(v, dtype=float), x.shape)
-    w = zeros if w is None else np.broadcast_to(np.asarray(w, dtype=float), x.shape)
-    return np.stack([x, y, th, v, w, zeros], axis=-2)
+    rows = (np.broadcast_to(np.asarray(zeros if a is None else a, dtype=float), x.shape)
+            for a in (y, th, v, w))
+    return np.stack([x, *rows, zeros], axis=-2)
 
 
 def friction_wrench(v, w, friction):
