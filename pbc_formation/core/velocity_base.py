@@ -143,6 +143,7 @@ class NominalIntegrator:
 
         def rates(v, w):
             return clip((u_s + tq * w * w) / m, amax), clip((u_r - tq * w * v) / inr, bmax)
+
         h = period / self.substeps
         v, w = v0, w0
         for _ in range(self.substeps):
