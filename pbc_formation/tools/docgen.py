@@ -10,7 +10,9 @@ import math
 from pathlib import Path
 import sys
 
+from pbc_formation.core import config
 from pbc_formation.core.config import REQUIRED
+from pbc_formation.core.errors import MESSAGE_NAME_CHARS, MESSAGE_VALUE_CHARS
 from pbc_formation.nodes.schema import FILE_PARAMETERS
 
 __all__ = ['configuration_markdown', 'main']
@@ -59,7 +61,11 @@ parameter: [nodes.md](nodes.md#parameters); why the shipped gains are what they 
 """
 
 
-_LIMITS = """\
+def _limits() -> str:
+    """The section on the loader's limits, its numbers read from the core's constants."""
+    mib = config.MAX_FILE_BYTES / 2**20
+    fleet_mib = config.FLEET_MEMORY_BYTES / 2**20
+    return f"""\
 ## Limits on parameter files
 
 Every parameter file (`--config` of `simulate`, `run` and `sweep`, and the node executables'
@@ -69,18 +75,22 @@ cost the limit guards against:
 
 | limit | value |
 |---|---|
-| file size (not read past it) | 4 MiB |
-| YAML values in all, aliases counted as what they expand to | 50,000 |
-| values added by aliases | 10,000 |
-| nesting of lists and maps (an alias counts at the depth it expands to) | 32 |
-| items of a list other than `edges` (one entry per robot) | 2,364 |
-| fleet memory: ~10 + P dense N x N float64 matrices (P headings), ~200 B per edge | 512 MiB |
+| file size (not read past it) | {mib:g} MiB |
+| YAML values in all, aliases counted as what they expand to | {config.MAX_YAML_VALUES:,} |
+| values added by aliases | {config.MAX_ALIAS_VALUES:,} |
+| nesting of lists and maps (an alias counts at the depth it expands to) | \
+{config.MAX_YAML_DEPTH} |
+| items of a list other than `edges` (one entry per robot) | {config.MAX_ROBOTS:,} |
+| fleet memory: ~10 + P dense N x N float64 matrices (P headings), \
+~{config.EDGE_BYTES} B per edge | {fleet_mib:g} MiB |
 
-The fleet check allows at most 2,363 robots on a ring or path graph with two headings and 1,655
+The fleet check allows at most {config.max_robots('ring'):,} robots on a ring or path graph \
+with two headings and {config.max_robots('complete'):,}
 on a complete graph; its message states the limit and what the requested fleet would need. A
 key may appear only once in a map (the message gives both line numbers); merge keys (`<<:`)
 still work, and the map's own keys win. An alias may not be used inside its own anchor. Error
-messages show at most 240 characters of a value and 120 of a name. Anchors and aliases used in
+messages show at most {MESSAGE_VALUE_CHARS} characters of a value and {MESSAGE_NAME_CHARS} \
+of a name. Anchors and aliases used in
 the ordinary way (a shared list, a shared block) load as before.
 """
 
@@ -140,7 +150,7 @@ def configuration_markdown(root: Path = ROOT) -> str:
             meaning = _cell(p.description) + (' *(start-up)*' if p.read_only else '')
             lines.append(f'| `{p.name}` | {p.kind} | {_cell(_default(p))} | '
                          f'{_cell(p.allowed(unit=False))} | {_cell(p.unit) or "-"} | {meaning} |')
-    lines += ['', _LIMITS.rstrip('\n')]
+    lines += ['', _limits().rstrip('\n')]
     return '\n'.join(lines) + '\n'
 
 
