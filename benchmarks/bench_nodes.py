@@ -172,7 +172,7 @@ class _Helper:
         import sys
         import threading
         self.proc = subprocess.Popen([sys.executable, '-m', 'benchmarks.mocap_feeder', *args],
-                                     cwd=ROOT, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                     cwd=ROOT, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
                                      stderr=subprocess.DEVNULL, text=True)
         self.lines = queue.Queue()
         self.seen = []
@@ -193,10 +193,6 @@ class _Helper:
                 break
             self.seen.append(line)
         return word in self.seen
-
-    def tell(self, word: str) -> None:
-        self.proc.stdin.write(word + '\n')
-        self.proc.stdin.flush()
 
     def result(self, timeout: float) -> dict:
         """The helper's last line (JSON) once it exited; {} if there is none."""
@@ -313,7 +309,11 @@ def _controller_fleet(n: int, output: str, frames: int, directory, priority: int
 
     The feed starts once both ends of every link have matched (the controller's
     subscription has the feeder's publisher, the sink's subscriptions the controller's
-    publishers); after the feeder's last frame the controller's stale-input watchdog is
+    publishers) and each of the three processes had its :class:`~benchmarks.mocap_feeder.
+    Hello` acknowledged by the other two (every shared-memory port between them open: the
+    first packet to a port can stall its sender for 333 ms, docs/performance.md): the
+    benchmark then publishes the start message and the feeder's first frame follows its
+    arrival; after the feeder's last frame the controller's stale-input watchdog is
     stopped (the stream ends by design).
     Per frame: latency = system time when the torques are published - the frame's stamp
     (the feeder stamps at publication); late = latency > one period, or never answered;
@@ -334,6 +334,9 @@ def _controller_fleet(n: int, output: str, frames: int, directory, priority: int
     from rclpy.context import Context
     from rclpy.parameter import Parameter
 
+    from std_msgs.msg import Empty
+
+    from benchmarks.mocap_feeder import START_TOPIC, Hello
     from pbc_formation.nodes import topics as tp
     from pbc_formation.nodes.bringup import make_executor
     from pbc_formation.nodes.controller import ControllerNode
@@ -345,9 +348,9 @@ def _controller_fleet(n: int, output: str, frames: int, directory, priority: int
     prio = ['--priority', str(priority)]
     # both helpers start at once (their imports overlap); the feed starts when told below
     sink = _Helper('sink', '--config', str(path), '--topics',
-                   'per_robot' if per_robot else 'fleet', *prio)
+                   'per_robot' if per_robot else 'fleet', '--hello', *prio)
     feeder = _Helper('feed', '--config', str(path), '--frames', str(frames), '--trace',
-                     str(trace), *prio)
+                     str(trace), '--hello', *prio)
     ctrl = None
     pauses, gc_t0 = [], [0]
 
@@ -367,14 +370,17 @@ def _controller_fleet(n: int, output: str, frames: int, directory, priority: int
         executor.add_node(ctrl)
         deadline = time.monotonic() + 60.0
         pubs = ctrl.torque_publishers()
-        while not (all(p.get_subscription_count() > 0 for p in pubs) and sink.said('ready')
-                   and ctrl.sub_pose[0].get_publisher_count() > 0 and feeder.said('ready')):
+        start = ctrl.create_publisher(Empty, START_TOPIC, tp.LATCHED)
+        hello = Hello(ctrl)
+        while not (all(p.get_subscription_count() > 0 for p in pubs + [start])
+                   and sink.said('ready') and ctrl.sub_pose[0].get_publisher_count() > 0
+                   and feeder.said('ready') and hello.acked()):
             if time.monotonic() > deadline:
                 raise RuntimeError('controller bench: the helpers did not match')
             executor.spin_once(timeout_sec=0.02)
         gc.callbacks.append(on_gc)
         psi0, wall0 = _cpu_pressure_us(), time.monotonic()
-        feeder.tell('go')
+        start.publish(Empty())      # the feeder's first frame follows its arrival
         cpu = {}
 
         def watch():

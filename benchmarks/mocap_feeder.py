@@ -6,11 +6,21 @@ torque sink, each its own rclpy process as a mocap driver and the robots' driver
     wall-clock schedule at ``rate`` (default: the config's ``control_rate``; after a late
     frame the next one waits at least half a period, no bursts) for exactly K frames, each
     stamped with the system clock at publication (as a mocap driver does). It starts when
-    told: once its publisher has a subscription it prints ``ready`` and waits for a line
-    ``go`` on stdin, which the benchmark sends when both sides of every match are up (the
-    controller's subscription has seen this publisher, the sink's subscriptions the
-    controller's publishers): a reliable reader that has not matched the writer yet drops
-    the first frames, or holds later ones until the writer's next heartbeat. The poses: the
+    told, over DDS: once its publisher has a subscription and its subscription to
+    :data:`START_TOPIC` a publisher it prints ``ready``, and it sends its first frame when a
+    message on :data:`START_TOPIC` arrives, which the benchmark publishes from the
+    controller's process once both sides of every match are up (the controller's
+    subscription has seen this publisher, the sink's subscriptions the controller's
+    publishers). A reliable reader that has not matched the writer yet drops the first
+    frames, or holds later ones until the writer's next heartbeat; and the start message is
+    the proof that the controller's process has sent to this process: Fast DDS opens a
+    shared-memory port on the first packet to it, and that opening can sleep a listener
+    period (333 ms) holding the sending process's send lock and the sending reader's lock
+    (docs/performance.md, Controller stalls), which without it happens on the controller's
+    first ACKNACK, 70 ms after the match, in the first frames. With ``--hello`` (the
+    benchmark's rows) ``ready`` also waits for this process's :class:`Hello` to be
+    acknowledged by the controller's and the sink's: then every pair of the three processes
+    has exchanged packets both ways before the feed. The poses: the
     config's formation, 20 % too large, turning about its centre at 0.2 rad/s, robots
     heading along their path (smooth, so the differentiated velocities are sane). After the
     last frame it prints ``end`` at once (the benchmark stops the controller's stale-input
@@ -22,11 +32,12 @@ torque sink, each its own rclpy process as a mocap driver and the robots' driver
     CPU time [s]. ``--trace F``: (stamp, publish returned) of every frame [ns] to ``F``
     (``.npy``), for the benchmark's stall attribution.
 
-``python -m benchmarks.mocap_feeder sink --config FILE --topics fleet|per_robot``
+``python -m benchmarks.mocap_feeder sink --config FILE --topics fleet|per_robot [--hello]``
     subscribes to the controller's wheel torques (``formation/wheel_torques`` or every
     ``<robot>/wheel_torques``; raw, not deserialized; rclpy's events executor, as cheap per
     message as rclpy gets: the sink shares the machine with the controller it measures),
-    prints ``ready`` once every subscription has matched a publisher and counts the
+    prints ``ready`` once every subscription has matched a publisher (and, ``--hello``, its
+    :class:`Hello` was acknowledged) and counts the
     messages until SIGINT / SIGTERM; prints one JSON line: messages received and its CPU
     time [s].
 
@@ -44,6 +55,41 @@ import math
 import signal
 import sys
 import time
+
+
+#: the benchmark's start signal to the feeder, and the hello of every process of a
+#: controller row (std_msgs/Empty, ``topics.LATCHED``)
+START_TOPIC = 'mocap_feeder/start'
+HELLO_TOPIC = 'mocap_feeder/hello'
+HELLO_PROCESSES = 3         # the controller's (the benchmark), the feeder's, the sink's
+
+
+class Hello:
+    """This process's hello to the other processes of a controller row, on ``node``: once
+    the hello subscriptions of all :data:`HELLO_PROCESSES` have matched, :meth:`acked`
+    publishes one message, and is true once every one of them acknowledged it. An
+    acknowledged message is the proof that this process and each other one have sent each
+    other a packet (the message, its ACKNACK), so that every shared-memory port between them
+    is open: Fast DDS opens one on the first packet to it, and the opening can sleep 333 ms
+    holding the sender's send lock (docs/performance.md, Controller stalls)."""
+
+    def __init__(self, node):
+        from std_msgs.msg import Empty
+
+        from pbc_formation.nodes import topics as tp
+        self._empty = Empty
+        self.pub = node.create_publisher(Empty, HELLO_TOPIC, tp.LATCHED)
+        self.sub = node.create_subscription(Empty, HELLO_TOPIC, lambda _msg: None, tp.LATCHED)
+        self.sent = False
+
+    def acked(self) -> bool:
+        from rclpy.duration import Duration
+        if not self.sent:
+            if self.pub.get_subscription_count() < HELLO_PROCESSES:
+                return False
+            self.pub.publish(self._empty())
+            self.sent = True
+        return self.pub.wait_for_all_acked(Duration(seconds=0))
 
 
 def _config(path):
@@ -68,6 +114,7 @@ def feed(args) -> dict:
     from rclpy.node import Node
 
     from geometry_msgs.msg import PoseArray
+    from std_msgs.msg import Empty
 
     from pbc_formation.nodes.msgs.poses import PoseArrayCodec
     from pbc_formation.nodes import topics as tp
@@ -82,11 +129,16 @@ def feed(args) -> dict:
     rclpy.init(args=[])
     node = Node('mocap_feeder')
     pub = node.create_publisher(PoseArray, tp.POSE_ARRAY, tp.RELIABLE)
+    started = []
+    start = node.create_subscription(Empty, START_TOPIC, started.append, tp.LATCHED)
+    hello = Hello(node) if args.hello else None
     give_up = time.monotonic() + args.timeout
-    while pub.get_subscription_count() == 0 and time.monotonic() < give_up:
+    while not (pub.get_subscription_count() > 0 and start.get_publisher_count() > 0 and
+               (hello is None or hello.acked())) and time.monotonic() < give_up:
         time.sleep(0.05)
     print('ready', flush=True)
-    _wait_for_go(give_up)
+    while not started and time.monotonic() < give_up:
+        rclpy.spin_once(node, timeout_sec=0.05)
     _settle(args.priority)
     late = []
     own = []            # stamp -> publish returned [ns]
@@ -132,17 +184,6 @@ def feed(args) -> dict:
             'feeder_slow': int(np.sum(own > period_ns)), 'cpu_s': time.process_time()}
 
 
-def _wait_for_go(give_up: float) -> None:
-    """Block until a line ``go`` on stdin (or EOF, or ``give_up`` on the monotonic clock)."""
-    import select
-    while time.monotonic() < give_up:
-        ready, _, _ = select.select([sys.stdin], [], [], 0.1)
-        if ready:
-            line = sys.stdin.readline()
-            if not line or line.strip() == 'go':
-                return
-
-
 def sink(args) -> dict:
     import rclpy
     from rclpy.context import Context
@@ -173,6 +214,7 @@ def sink(args) -> dict:
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
     give_up = time.monotonic() + args.timeout
+    hello = Hello(node) if args.hello else None
     executor = EventsExecutor(context=ctx)
     executor.add_node(node)
     _settle(args.priority)
@@ -180,7 +222,8 @@ def sink(args) -> dict:
     try:
         while not stop[0] and time.monotonic() < give_up:
             executor.spin_once(timeout_sec=0.1)
-            if not said and all(s.get_publisher_count() > 0 for s in subs):
+            if not said and all(s.get_publisher_count() > 0 for s in subs) and \
+                    (hello is None or hello.acked()):
                 print('ready', flush=True)
                 said = True
     except (KeyboardInterrupt, ExternalShutdownException):
@@ -203,11 +246,13 @@ def main(argv=None) -> int:
     f.add_argument('--timeout', type=float, default=120.0)
     f.add_argument('--priority', type=int, default=0)
     f.add_argument('--trace', default=None)
+    f.add_argument('--hello', action='store_true')
     s = sub.add_parser('sink')
     s.add_argument('--config', required=True)
     s.add_argument('--topics', choices=('fleet', 'per_robot'), required=True)
     s.add_argument('--timeout', type=float, default=120.0)
     s.add_argument('--priority', type=int, default=0)
+    s.add_argument('--hello', action='store_true')
     args = parser.parse_args(argv)
     out = feed(args) if args.role == 'feed' else sink(args)
     print(json.dumps(out), flush=True)

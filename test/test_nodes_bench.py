@@ -105,3 +105,46 @@ def test_controller_warns_of_per_robot_torques_for_a_large_fleet(ctx, tmp_path, 
             node.destroy_node()
         err = capfd.readouterr().err
         assert ('per-robot torque topics' in err) == warned, (n, output, err)
+
+
+def test_feeder_sends_its_first_frame_after_the_start_message(ctx, tmp_path):
+    """The feed starts on a message from the benchmark's process over DDS (the proof that
+    this process has sent to the feeder's, docs/performance.md, Controller stalls), not on
+    the matches alone: matched and ready, the feeder publishes nothing until it arrives."""
+    import time
+
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.node import Node
+
+    from geometry_msgs.msg import PoseArray
+    from std_msgs.msg import Empty
+
+    from pbc_formation.nodes import topics as tp
+    bench = _bench()
+    from benchmarks.mocap_feeder import START_TOPIC
+    node = Node('start_probe', context=ctx)
+    frames = []
+    node.create_subscription(PoseArray, tp.POSE_ARRAY, frames.append, tp.RELIABLE, raw=True)
+    start = node.create_publisher(Empty, START_TOPIC, tp.LATCHED)
+    executor = SingleThreadedExecutor(context=ctx)
+    executor.add_node(node)
+    feeder = bench._Helper('feed', '--config', str(bench.fleet_config(4, tmp_path)),
+                           '--frames', '24', '--timeout', '60')
+    try:
+        deadline = time.monotonic() + 60.0
+        while not (feeder.said('ready') and start.get_subscription_count() > 0):
+            assert time.monotonic() < deadline and feeder.proc.poll() is None
+            executor.spin_once(timeout_sec=0.05)
+        quiet = time.monotonic() + 0.5
+        while time.monotonic() < quiet:
+            executor.spin_once(timeout_sec=0.05)
+        assert frames == [] and not feeder.said('end')   # matched, ready, and silent
+        start.publish(Empty())
+        while not (feeder.said('end') and len(frames) == 24):
+            assert time.monotonic() < deadline
+            executor.spin_once(timeout_sec=0.05)
+        assert feeder.result(timeout=30)['frames'] == 24
+    finally:
+        feeder.stop()
+        executor.shutdown()
+        node.destroy_node()
