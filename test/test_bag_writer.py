@@ -255,55 +255,11 @@ def test_deserialize_written_bytes_roundtrip(tmp_path):
     assert len(msg.poses) == 3
 
 
-def test_writer_thread_writes_the_queue_in_order_and_flushes(tmp_path):
-    from pbc_formation.bag.writer import WriterThread
-    now = [0.0]
-    w = BagWriter(tmp_path / 'b', flush_period=1.0, clock=lambda: now[0]).open()
-    thread = WriterThread(w, poll=0.01)
-    cid = thread.add_topic('/p', 'geometry_msgs/msg/PoseStamped')
-    for i in range(100):
-        thread.put((cid, T0 + i, serialize_message(_pose(i))))
-    deadline = time.monotonic() + 10
-    while thread.counts['/p'] < 100 and time.monotonic() < deadline:
-        time.sleep(0.01)
-    assert thread.counts == {'/p': 100}             # taken by the thread, not yet on disk
-    assert len(scan_mcap(tmp_path / 'b' / 'b_0.mcap').messages) == 0
-    now[0] = 1.0                                    # flush due: the thread writes and fsyncs
-    while len(scan_mcap(tmp_path / 'b' / 'b_0.mcap').messages) < 100 and \
-            time.monotonic() < deadline:
-        time.sleep(0.01)
-    assert len(scan_mcap(tmp_path / 'b' / 'b_0.mcap').messages) == 100
-    thread.put((cid, T0 + 100, serialize_message(_pose(100))))
-    thread.close()                                  # the rest of the queue, then the footer
-    thread.close()
-    with BagReader(tmp_path / 'b') as reader:
-        got = [deserialize_message(m.data, PoseStamped).header.stamp.sec
-               for m in reader.messages(['/p'])]
-    assert got == list(range(101))
-
-
-def test_writer_thread_failure_is_kept_and_raised_at_close(tmp_path, monkeypatch):
-    from pbc_formation.bag.writer import WriterThread
-    w = BagWriter(tmp_path / 'b').open()
-    thread = WriterThread(w, poll=0.01)
-    cid = thread.add_topic('/p', 'geometry_msgs/msg/PoseStamped')
-
-    def full(items):
-        raise OSError(28, 'No space left on device')
-    monkeypatch.setattr(w, 'write_many', full)
-    thread.put((cid, T0, serialize_message(_pose(0))))
-    deadline = time.monotonic() + 10
-    while thread.error is None and time.monotonic() < deadline:
-        time.sleep(0.01)
-    assert isinstance(thread.error, OSError)
-    with pytest.raises(BagError, match='writing the bag failed: .*No space left'):
-        thread.close()
-
-
-# -- the writer process (run --record) ---------------------------------------------------------
+# -- the writer process (the recorder's) ------------------------------------------------------
 def test_writer_process_writes_what_it_is_sent_in_order(tmp_path):
     """Messages of the hot path (``sink``) and of ``put``, requests between them, counts,
-    the bag read back: every message once, in order, the bytes unchanged."""
+    on the disk before the close (the child flushes on its own), the bag read back: every
+    message once, in order, the bytes unchanged."""
     from pbc_formation.bag.writer import WriterProcess
     proc = WriterProcess(tmp_path / 'b', run_info={'scheme': 'apbvc'}, flush_period=0.2)
     assert proc.path == tmp_path / 'b'
@@ -321,6 +277,11 @@ def test_writer_process_writes_what_it_is_sent_in_order(tmp_path):
         proc.put((pose, T0 + i, raw))
     proc.put((clock, T0, serialize_message(Clock())))
     assert proc.counts == {'/p': 3000, '/clock': 1} and proc.pending == 0
+    deadline = time.monotonic() + 10                # flushed, fsync-ed: crash-safe
+    while len(scan_mcap(tmp_path / 'b' / 'b_0.mcap').messages) < 3001 and \
+            time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert len(scan_mcap(tmp_path / 'b' / 'b_0.mcap').messages) == 3001
     proc.close()
     proc.close()
     assert proc.counts == {'/p': 3000, '/clock': 1}

@@ -9,15 +9,13 @@ repeats them with the statistics and the chunk and metadata indexes.
 
 Messages are encoded in batches (:meth:`BagWriter.write_many`: one ``struct.pack`` per message
 into the open chunk, ~1 us, the mcap library's ``add_message`` takes ~10 us), and
-:class:`WriterThread` runs a writer beside an executor: the executor's callbacks only append
-``(channel, log time, bytes)`` to a queue, the thread encodes, writes and fsyncs.
-:class:`WriterProcess` runs the writer in a child process of its own (the in-process
-recording of ``run --record``): the publishers append a 14-byte frame header and the CDR
+:class:`WriterProcess` runs the writer in a child process of its own (the recorder's, both
+stand-alone and in ``run --record``): the recorder appends a 14-byte frame header and the CDR
 bytes to a list, sent through a pipe in batches; the encoding, writing and fsyncing run on
-another core, off the control process's GIL.
+another core, off the recording process's GIL.
 
 Crash safety: the open chunk is finished, written, flushed and fsync-ed at least every
-``flush_period`` seconds (default 1 s) by :meth:`BagWriter.flush_if_due` (the writer thread
+``flush_period`` seconds (default 1 s) by :meth:`BagWriter.flush_if_due` (the writer process
 calls it every ``flush_period / 10``; :meth:`BagWriter.write` calls it too), and whenever it
 exceeds ``chunk_size``. A killed writer therefore loses at most the last ``flush_period`` of
 data, and :func:`pbc_formation.bag.recover.recover_bag` rebuilds the index. Chunks are not
@@ -29,7 +27,6 @@ compressed, so even a chunk cut in the middle gives back its complete messages.
 
 from __future__ import annotations
 
-from collections import deque
 import contextlib
 import json
 import os
@@ -55,7 +52,7 @@ import yaml
 from pbc_formation.bag.errors import BagError
 from pbc_formation.bag.schema import message_definition, type_hash
 
-__all__ = ['BagWriter', 'WriterThread', 'WriterProcess', 'serve_process', 'qos_dict',
+__all__ = ['BagWriter', 'WriterProcess', 'serve_process', 'qos_dict',
            'METADATA_NAME', 'write_metadata_yaml']
 
 #: Name of the MCAP metadata record holding the run information.
@@ -128,7 +125,7 @@ def _record(record) -> bytes:
 
 class BagWriter:
     """Writes a rosbag2 (MCAP storage) bag directory; not thread-safe (see
-    :class:`WriterThread`).
+    :class:`WriterProcess`).
 
     :param path: the bag directory; created, must not exist or be empty.
     :param run_info: string map stored as MCAP metadata ``pbc_formation`` and as
@@ -305,8 +302,9 @@ class BagWriter:
         """Flush if the last flush is ``flush_period - slack`` [s] old; True if it flushed.
 
         A caller polling every ``p`` seconds passes ``slack >= p`` so that the gap between
-        two flushes stays below ``flush_period`` (the writer thread polls every period / 10
-        with slack = period / 5: a flush at least every 0.9 period).
+        two flushes stays below ``flush_period`` (the writer process polls every period / 10
+        with slack = 3 period / 10: a flush at least every 0.8 period, and the parent's sends,
+        every period / 10, keep the data's wait below 0.9 period).
         """
         if not self._open or not (self._dirty or self._out):
             return False
@@ -424,100 +422,6 @@ class BagWriter:
         return _metadata(self.file_name, topics, self._start, self._end, custom)
 
 
-#: messages the writer thread encodes between two releases of the GIL
-SLICE = 200
-
-
-class WriterThread:
-    """A :class:`BagWriter` written from a thread of its own, beside an executor.
-
-    :meth:`put` (``deque.append`` of ``(channel id, log time [ns], CDR bytes)``; any thread,
-    no lock) is all a subscription callback does; the thread wakes every ``poll`` seconds
-    (default ``flush_period / 10``), encodes what is queued (:meth:`BagWriter.write_many`) and
-    flushes with slack ``2 * poll``, so data reaches the disk at least every ``flush_period``.
-    :meth:`add_topic` and :attr:`counts` take the lock the thread writes under. An error of
-    the thread (disk full) stops it and is kept in :attr:`error`; :meth:`close` raises it as a
-    :class:`BagError` after finishing what it can.
-    """
-
-    def __init__(self, writer: BagWriter, poll: float | None = None):
-        self.writer = writer
-        self.poll = float(poll if poll is not None else writer.flush_period / 10)
-        self._queue: deque = deque()
-        self.put = self._queue.append
-        self._lock = threading.Lock()
-        self._stop = threading.Event()
-        self.error: BaseException | None = None
-        self._thread = threading.Thread(target=self._run, name='bag-writer', daemon=True)
-        self._thread.start()
-
-    @property
-    def path(self) -> Path:
-        return self.writer.path
-
-    @property
-    def closed(self) -> bool:
-        return self.writer.closed
-
-    @property
-    def counts(self) -> dict[str, int]:
-        """Messages written per topic (queued ones once the thread has taken them)."""
-        with self._lock:
-            return self.writer.counts
-
-    @property
-    def pending(self) -> int:
-        """Messages queued, not yet taken by the thread."""
-        return len(self._queue)
-
-    def add_topic(self, topic: str, msgtype: str, qos: Iterable[dict] = ()) -> int:
-        with self._lock:
-            return self.writer.add_topic(topic, msgtype, qos)
-
-    def topic_type(self, topic: str) -> str:
-        with self._lock:
-            return self.writer.topic_type(topic)
-
-    def _drain(self) -> None:
-        """Encode what is queued and flush when due (under the lock), in slices of
-        :data:`SLICE` messages with the GIL released between them: an executor thread
-        waiting for the GIL to run a callback gets it after each slice, not after the
-        interpreter's switch interval (5 ms) per callback."""
-        queue = self._queue
-        with self._lock:
-            if self.writer.closed:
-                return
-            while queue:
-                n = min(len(queue), SLICE)
-                self.writer.write_many([queue.popleft() for _ in range(n)])
-                time.sleep(0)
-            self.writer.flush_if_due(slack=2 * self.poll)
-
-    def _run(self) -> None:
-        try:
-            while not self._stop.wait(self.poll):
-                self._drain()
-        except Exception as exc:  # noqa: BLE001 - kept for close() and the recorder's log
-            self.error = exc
-
-    def close(self) -> None:
-        """Stop the thread, write what is queued, finish the bag (idempotent); a
-        :class:`BagError` if writing failed."""
-        self._stop.set()
-        self._thread.join()
-        error = self.error
-        try:
-            if error is None:
-                self._drain()
-            with self._lock:
-                self.writer.close()
-        except OSError as exc:
-            error = error or exc
-        if error is not None:
-            self.error = None
-            raise BagError(f'{self.writer.path}: writing the bag failed: {error}') from None
-
-
 #: a frame of the pipe to a :class:`WriterProcess`: channel id (0: a request), log time [ns]
 #: (a request: its code), length of the bytes that follow
 FRAME = struct.Struct('<HqI')
@@ -531,8 +435,8 @@ _CHILD = ('import sys\nfrom pbc_formation.bag.writer import serve_process\n'
 
 
 class WriterProcess:
-    """A :class:`BagWriter` in a child process, fed through a pipe (the API of
-    :class:`WriterThread`).
+    """A :class:`BagWriter` in a child process, fed through a pipe (the recorder's writer:
+    the stand-alone recorder's take thread and the taps of ``run --record`` feed it).
 
     :meth:`put` takes ``(channel id, log time [ns], CDR bytes)`` (any thread); the hot path
     (``frames, header = writer.sink``) appends ``header.pack(cid, log, len(data))`` and the

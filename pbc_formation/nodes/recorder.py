@@ -1,34 +1,35 @@
 """Recorder node: writes the suite's topics to a rosbag2 MCAP bag, as they arrive.
 
-State: the open :class:`~pbc_formation.bag.writer.BagWriter` and one raw subscription per
-recorded topic. Inputs: every topic of the suite (default; the graph is searched every
-``discovery_period`` seconds, so publishers that appear later are picked up) or the topics in
-``topics``. Output: the bag directory ``output``.
+State: the bag's writer (:class:`~pbc_formation.bag.writer.WriterProcess`) and one raw
+subscription per recorded topic. Inputs: every topic of the suite (default; the graph is
+searched every ``discovery_period`` seconds, so publishers that appear later are picked up)
+or the topics in ``topics``. Output: the bag directory ``output``.
 
 Messages are stored as they arrive, serialized (``raw=True`` subscriptions: no
 deserialize-reserialize), with log time = the node's clock (system time, or sim time with
 ``use_sim_time``). The subscriptions are taken on a thread of their own (:class:`_Taker`:
 one rcl wait set, every ready subscription taken until empty, no executor dispatch or
 callback per message; they belong to a helper node ``<node name>_take``), which only
-appends ``(channel, log time, bytes)`` to the queue of a
-:class:`~pbc_formation.bag.writer.WriterThread`, which encodes, writes and fsyncs beside it.
+appends a frame header and the bytes to the list of the
+:class:`~pbc_formation.bag.writer.WriterProcess`; a timer sends it every
+``flush_period / 10`` to the child process that encodes, writes and fsyncs, off this
+process's GIL.
 A subscription replaced by another one (:meth:`Recorder._rematch`) is taken from for the last
 time while it is replaced (what it holds is recorded once, nothing after), and a transient
 local one's replacement skips the history it delivers again. QoS is matched to the
 publishers: best effort if any publisher is best effort, transient local if every publisher
 offers it; keep-last with a deep queue (``queue_depth``).
-The writer flushes and fsyncs at least every ``flush_period`` seconds, so a SIGKILL loses at
-most that much; SIGINT/SIGTERM finish the bag (:meth:`Recorder.close`).
+The writer flushes and fsyncs at least every ``flush_period`` seconds, so a SIGKILL of both
+processes loses at most that much; a SIGKILL of this one leaves the child to finish the bag
+with what it was sent; SIGINT/SIGTERM finish the bag (:meth:`Recorder.close`).
 
 In the same process as the nodes it records (``pbc-formation run --record``), ``tap=nodes``
 (:meth:`Recorder.tap`) takes their publishers' messages at the source instead: each publish
 (CDR bytes, or a message serialized once) is queued for the bag and published raw, and the
 topic is not subscribed (a DDS delivery to a subscription in the same process costs the
 executor ~15 us per message; the tap under 2 us). A tapped topic records the tapped
-publishers only (another process's publisher on it is not recorded). A recorder made with
-``tap`` writes the bag in a child process (:class:`~pbc_formation.bag.writer.WriterProcess`:
-the taps append a frame header and the bytes to a list, a timer sends it every
-``flush_period / 10``), off the GIL of the process it records.
+publishers only (another process's publisher on it is not recorded). The taps append to
+the writer process's list as the take thread does.
 
 Parameters: ``output`` (string, bag directory, read-only), ``topics`` (string array; empty =
 the suite's topics), ``discovery_period`` [s], ``flush_period`` [s], ``queue_depth``.
@@ -61,7 +62,7 @@ from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityP
 
 from pbc_formation.bag.runinfo import complete_run_info
 from pbc_formation.bag.schema import message_class
-from pbc_formation.bag.writer import SEND_AT, BagWriter, WriterProcess, WriterThread, qos_dict
+from pbc_formation.bag.writer import SEND_AT, WriterProcess, qos_dict
 from pbc_formation.nodes.parameters import check_overrides
 from pbc_formation.nodes.topics import tap_publisher, type_name
 
@@ -165,19 +166,10 @@ class Recorder(Node):
         self._sub_best_effort: dict[str, bool] = {}
         self._tapped: set[str] = set()
         self.run_info = complete_run_info(run_info)
-        flush_period = float(self.get_parameter('flush_period').value)
-        tap = list(tap)
-        if tap:
-            #: the bag: in process (``tap``), written by a child process
-            #: (:class:`~pbc_formation.bag.writer.WriterProcess`: off this process's GIL),
-            #: fed every ``flush_period / 10``; else by a thread
-            #: (:class:`~pbc_formation.bag.writer.WriterThread`)
-            self.writer = WriterProcess(output, run_info=self.run_info,
-                                        flush_period=flush_period)
-        else:
-            bag = BagWriter(output, run_info=self.run_info, flush_period=flush_period)
-            bag.open()
-            self.writer = WriterThread(bag)
+        #: the bag, written by a child process (off this process's GIL), fed every
+        #: ``flush_period / 10``
+        self.writer = WriterProcess(output, run_info=self.run_info,
+                                    flush_period=float(self.get_parameter('flush_period').value))
         self.output = self.writer.path
         if self.get_parameter('use_sim_time').value:
             clock = self.get_clock()
@@ -194,9 +186,7 @@ class Recorder(Node):
         self._discover()
         self._discovery_timer = self.create_timer(
             float(self.get_parameter('discovery_period').value), self._discover)
-        self._send_timer = None
-        if getattr(self.writer, 'send', None) is not None:     # a WriterProcess
-            self._send_timer = self.create_timer(self.writer.poll, self.writer.send)
+        self._send_timer = self.create_timer(self.writer.poll, self.writer.send)
         self.get_logger().info(f'recording to {self.output}')
 
     # -- graph -------------------------------------------------------------------------------
@@ -208,11 +198,11 @@ class Recorder(Node):
 
     @property
     def counts(self) -> dict[str, int]:
-        """Messages recorded per topic (written by the writer thread, every 0.1 s)."""
+        """Messages recorded per topic (everything sent to the writer process)."""
         return self.writer.counts
 
     def received(self) -> int:
-        """Messages taken so far (written or queued for the writer thread)."""
+        """Messages taken so far (written or buffered for the writer process)."""
         return sum(self.writer.counts.values()) + self.writer.pending
 
     def _wanted_topic(self, name: str, msgtype: str) -> bool:
@@ -223,8 +213,7 @@ class Recorder(Node):
     def _discover(self) -> None:
         if self.writer.closed:
             return
-        if getattr(self.writer, 'check', None) is not None:
-            self.writer.check()     # a write error the writer process reported
+        self.writer.check()     # a write error the writer process reported
         if self.writer.error is not None and not self._error_logged:
             self._error_logged = True
             self.get_logger().error(f'{self.output}: writing the bag failed: '
@@ -311,32 +300,19 @@ class Recorder(Node):
         raw, count = handle.publish_raw, handle.get_subscription_count
         mono = time.monotonic
         state = [0, 0.0]    # the DDS subscription count, when [s] to ask again
-        sink = getattr(self.writer, 'sink', None)
-        if sink is None:
-            put = self.writer.put
+        frames, header = self.writer.sink       # header and bytes in one extend
+        extend, pack, send = frames.extend, header.pack, self.writer.send
 
-            def publish_raw(data: bytes) -> None:
-                if live[0]:
-                    put((cid, now(), data))
-                t = mono()
-                if t >= state[1]:
-                    state[0], state[1] = count(), t + TAP_COUNT_PERIOD
-                if state[0]:           # a DDS write to no reader costs as much as encoding
-                    raw(data)
-        else:       # the writer process's frames: header and bytes in one extend
-            frames, header = sink
-            extend, pack, send = frames.extend, header.pack, self.writer.send
-
-            def publish_raw(data: bytes) -> None:
-                if live[0]:
-                    extend((pack(cid, now(), len(data)), data))
-                    if len(frames) >= SEND_AT:
-                        send()
-                t = mono()
-                if t >= state[1]:
-                    state[0], state[1] = count(), t + TAP_COUNT_PERIOD
-                if state[0]:
-                    raw(data)
+        def publish_raw(data: bytes) -> None:
+            if live[0]:
+                extend((pack(cid, now(), len(data)), data))
+                if len(frames) >= SEND_AT:
+                    send()
+            t = mono()
+            if t >= state[1]:
+                state[0], state[1] = count(), t + TAP_COUNT_PERIOD
+            if state[0]:           # a DDS write to no reader costs as much as encoding
+                raw(data)
 
         tap_publisher(pub, publish_raw, _ONE)
 
