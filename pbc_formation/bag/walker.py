@@ -80,7 +80,6 @@ class Walk:
     metadata: list = field(default_factory=list)
     counts: dict = field(default_factory=dict)       # messages per channel id
     damage: list = field(default_factory=list)
-    chunks: int = 0
     complete: bool = False      # the Data End record was reached
     cut_at: int | None = None   # offset of the record cut by the end of the file
     good_bytes: int = 0         # end offset of the last record read whole
@@ -278,7 +277,6 @@ class _Walker:
 
     def chunk(self, buf, body, end, offset, cut=False):
         data = self.chunk_records(buf, body, end, cut)
-        self.out.chunks += 1
         if data is not None:
             self.records(data, 0, len(data), _INNER, offset, partial=cut)
 

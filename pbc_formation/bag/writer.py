@@ -479,7 +479,6 @@ class WriterProcess:
             import fcntl
             fcntl.fcntl(self._out, getattr(fcntl, 'F_SETPIPE_SZ', 1031), _PIPE_SIZE)
         self.frames: list = []
-        self.header = FRAME
         self.sink = (self.frames, FRAME)
         self._lock = threading.Lock()
         self._topics: dict[str, str] = {}

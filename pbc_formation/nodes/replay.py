@@ -105,7 +105,6 @@ class ReplayStats:
     counts: dict = field(default_factory=dict)
     bag_seconds: float = 0.0
     wall_seconds: float = 0.0
-    loops: int = 0
     #: (topic, log time [ns]) of every message in publish order, when ``log_order`` is set
     order: list = field(default_factory=list)
     lags: LagStats = field(default_factory=LagStats)
@@ -248,7 +247,6 @@ class Replayer(Node):
         stats = ReplayStats(counts={t: 0 for t in self.topics})
         wall_start = time.monotonic()
         while not self._stop.is_set():
-            stats.loops += 1
             self._play_once(stats)
             if not self.loop or not len(self._t):
                 break
