@@ -265,9 +265,9 @@ class Recorder(Node):
 
     # -- in-process tap ----------------------------------------------------------------------
 
-    def tap(self, nodes: Iterable[Node]) -> list[str]:
+    def tap(self, nodes: Iterable[Node]) -> None:
         """Record the recorded topics (``topics``, or the suite's) of these nodes (same
-        process) at their publishers; returns the topics tapped. Call before they publish
+        process) at their publishers. Call before they publish
         (a subscription discovery made to one of these topics is replaced).
 
         A tapped rclpy ``Publisher`` gets an instance ``publish`` that queues the CDR bytes
@@ -278,7 +278,6 @@ class Recorder(Node):
         uses: nodes that publish only while someone subscribes publish to the bag too.
         ``get_subscription_count`` stays the DDS count (the bring-up's discovery checks).
         """
-        tapped = []
         for node in nodes:
             for pub in list(node.publishers):
                 name = pub.topic_name
@@ -291,8 +290,6 @@ class Recorder(Node):
                 cid = self._add_topic(name, msgtype, [pub.qos_profile])
                 self._install_tap(pub, cid)
                 self._tapped.add(name)
-                tapped.append(name)
-        return tapped
 
     def _install_tap(self, pub, cid: int) -> None:
         now, live = self._now, self._live
