@@ -19,7 +19,8 @@ Throughput: the recorder runs as its own process (``pbc_formation.cli.recorder_m
 geometry_msgs/PoseStamped messages (raw bytes through the publisher handle, as the suite's nodes
 do; reliable, keep-last 1000) on ``TOPICS`` topics,
 round-robin, at a target total rate for ``SECONDS`` s, waits, stops the recorder with SIGINT and
-counts the bag. A rate is loss-free when the bag holds every published message.
+counts the bag. A rate is loss-free when the bag holds every published message. Before the
+SIGINT, the CPU time so far of the recorder's process and of its writer process (from /proc).
 
 Environment: ``PBC_BENCH_SMOKE=1`` runs one short low rate (for the test suite);
 ``PBC_BENCH_RATES`` (comma-separated msg/s) and ``PBC_BENCH_SECONDS`` override the sweep;
@@ -111,6 +112,9 @@ def _measure(rate: float, seconds: float, workdir: Path, index: int) -> dict:
                     time.sleep(delay)
         achieved = total / (time.perf_counter() - t0)
         time.sleep(1.5)   # let the recorder drain its queues
+        cpu = _cpu_s(proc.pid)
+        children = open(f'/proc/{proc.pid}/task/{proc.pid}/children').read().split()
+        writer_cpu = sum(_cpu_s(int(pid)) for pid in children)    # the writer process
         proc.send_signal(signal.SIGINT)
         proc.wait(timeout=60)
         with BagReader(out) as reader:
@@ -123,7 +127,13 @@ def _measure(rate: float, seconds: float, workdir: Path, index: int) -> dict:
         rclpy.try_shutdown(context=ctx)
     return {'target msg/s': int(rate), 'published msg/s': round(achieved),
             'published': total, 'recorded': recorded, 'lost': total - recorded,
-            'loss-free': recorded == total}
+            'loss-free': recorded == total, 'recorder_cpu_s': cpu, 'writer_cpu_s': writer_cpu}
+
+
+def _cpu_s(pid: int) -> float:
+    """CPU time [s] (user + system) of process ``pid`` so far."""
+    fields = open(f'/proc/{pid}/stat').read().rsplit(')', 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf('SC_CLK_TCK')
 
 
 def _lockstep_run(record) -> dict:
