@@ -212,10 +212,6 @@ class BagWriter:
         self._open = False
         write_metadata_yaml(self.path, info)
 
-    @property
-    def closed(self) -> bool:
-        return self._closed
-
     # -- writing -----------------------------------------------------------------------------
 
     def add_topic(self, topic: str, msgtype: str, qos: Iterable[dict] = ()) -> int:
@@ -247,10 +243,6 @@ class BagWriter:
         self._topics[topic] = {'name': topic, 'type': msgtype, 'qos': qos, 'hash': digest,
                                'channel': channel.id}
         return channel.id
-
-    def topic_type(self, topic: str) -> str:
-        """The message type of a registered topic."""
-        return self._topics[topic]['type']
 
     def write(self, topic: str, data: bytes, log_time_ns: int) -> None:
         """Append one serialized (CDR) message of a registered topic (publish time = log
