@@ -34,30 +34,28 @@ def _find_topic(topics, suffix: str):
     return hits[0] if hits else None
 
 
-def _floats(text, name, bag):
+def _listed(info, name, bag, item, what):
+    """The run info list ``name`` (a JSON list, or items separated by commas), each item
+    read by ``item``; None when absent or empty."""
+    text = info.get(name)
     if text is None or text == '':
         return None
     try:
-        value = json.loads(text) if text.strip().startswith('[') else \
-            [float(v) for v in text.split(',')]
-        return np.asarray(value, dtype=float)
+        return [item(v) for v in (json.loads(text) if text.strip().startswith('[')
+                                  else text.split(','))]
     except (ValueError, TypeError):
-        raise BagError(f'{bag}: run info {name}={text!r} is not a list of numbers') from None
+        raise BagError(f'{bag}: run info {name}={text!r} is not a list of {what}') from None
 
 
-def _edges(text, bag):
-    if text is None or text == '':
-        return None
-    try:
-        if text.strip().startswith('['):
-            return [tuple(int(v) for v in e) for e in json.loads(text)]
-        out = []
-        for item in text.split(','):
-            a, b = item.replace(':', '-').split('-')
-            out.append((int(a), int(b)))
-        return out
-    except (ValueError, TypeError):
-        raise BagError(f'{bag}: run info edges={text!r} is not a list of i-j pairs') from None
+def _floats(info, name, bag):
+    value = _listed(info, name, bag, float, 'numbers')
+    return None if value is None else np.asarray(value, dtype=float)
+
+
+def _edge(item) -> tuple:
+    """(i, j) of an edge: [i, j] (JSON) or 'i-j' / 'i:j'."""
+    a, b = item.replace(':', '-').split('-') if isinstance(item, str) else item
+    return int(a), int(b)
 
 
 def _float(text, default=None):
@@ -202,10 +200,10 @@ class BagRun:
         self.diagnostics = last_diag
         self.k_s = _float(info.get('k_s'))
         self.phi_stop = _float(info.get('phi_stop'))
-        self.ox = _floats(info.get('offsets_x'), 'offsets_x', bag)
-        self.oy = _floats(info.get('offsets_y'), 'offsets_y', bag)
-        self.edges = _edges(info.get('edges'), bag)
-        self.theta_true = _floats(info.get('theta_true'), 'theta_true', bag)
+        self.ox = _floats(info, 'offsets_x', bag)
+        self.oy = _floats(info, 'offsets_y', bag)
+        self.edges = _listed(info, 'edges', bag, _edge, 'i-j pairs')
+        self.theta_true = _floats(info, 'theta_true', bag)
         for name in ('ox', 'oy', 'theta_true'):
             value = getattr(self, name)
             if value is not None and len(value) != n:
