@@ -122,11 +122,12 @@ def test_budget_stops_the_search_in_time_for_the_held_out_runs(tmp_path):
     whole_s = res['slowest_trial_s']     # with sampling and the storage's commit
     res = tune(trials=None, deadline=time.monotonic() - 1.0, **common)
     assert res['ran_now'] == 0 and res['trials'] == 1 and res['stopped_by'] == 'budget'
-    # a deadline with room for ~12 trials and a reserve of 40 % of it for the held-out
+    # a deadline with room for ~24 trials and a reserve of 40 % of it for the held-out
     # runs: the search stops in time for the reserve (Optuna's timeout alone would run up to
     # the deadline); 40 trials is the cap a broken budget would run into. The room is
-    # counted in whole trials (the run alone, as before, left room for one under load)
-    span = max(2.0, 12 * whole_s)
+    # counted in whole trials (the run alone, as before, left room for one under load; 12
+    # left room for one when a trial of this call took 3x the first call's, seen idle)
+    span = max(2.0, 24 * whole_s)
     reserve = math.ceil(0.4 * span / trial_s)      # a trial is one run
     t0 = time.monotonic()
     res = tune(trials=40, deadline=t0 + span, reserve_runs=reserve, **common)
